@@ -1,0 +1,96 @@
+"""TDFalconLearner: the TD-FALCON cycle of SPEC §1 for one agent, against any field interface.
+
+The learner knows nothing of domains or of the bus. Per decision it asks its field for Q(s, a) of every
+action once, and the same answer serves both the TD target of the previous step and the choice of the next
+action, so a remote field costs one blocking round trip per decision; the learn call that follows may be
+fire-and-forget.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from policy_store.params import FieldParams
+
+
+class FieldInterface(Protocol):
+    """What a learner needs of a cognitive field: a local CognitiveField or a remote one."""
+
+    def predict(self, state: np.ndarray) -> np.ndarray:
+        """Q(state, a) for every action, shape (n_actions,), in [0, 1]."""
+        ...
+
+    def learn(self, state: np.ndarray, action: int, q: float) -> int | None:
+        """Teach Q(state, action) = q; returns the node index where known."""
+        ...
+
+
+class TDFalconLearner:
+    """Epsilon-greedy TD-FALCON agent (Q-learning or SARSA, bounded or unbounded rule).
+
+    Use per trial: `a = start(s, mask)`, then `a = step(r, s, mask)` after every non-terminal step, and
+    `finish(terminal_value)` once when the agent's trial ends (1 on success, 0 on failure); `finish` also
+    decays epsilon. Masks are boolean arrays of valid actions (None: all valid).
+    """
+
+    def __init__(self, field: FieldInterface, n_actions: int, params: FieldParams,
+                 rng: np.random.Generator) -> None:
+        if n_actions < 1:
+            raise ValueError(f"n_actions must be >= 1, got {n_actions}")
+        self.field = field
+        self.n_actions = int(n_actions)
+        self.params = params
+        self.rng = rng
+        self.epsilon = params.epsilon_start
+        self._prev: tuple[np.ndarray, int, float] | None = None  # (state, action, Q(state, action))
+
+    def start(self, state: np.ndarray, mask: np.ndarray | None = None) -> int:
+        """First decision of a trial: no previous transition to learn from."""
+        self._prev = None
+        q = self.field.predict(state)
+        action = self._choose(q, mask)
+        self._prev = (state, action, float(q[action]))
+        return action
+
+    def step(self, reward: float, state: np.ndarray, mask: np.ndarray | None = None) -> int:
+        """Learn from (s, a, reward, state) and choose the next action in `state`."""
+        q = self.field.predict(state)
+        action = self._choose(q, mask)
+        if self.params.td_rule == "sarsa":
+            bootstrap = float(q[action])
+        else:
+            bootstrap = float(q.max() if mask is None else q[np.asarray(mask, bool)].max())
+        self._learn_prev(reward + self.params.discount * bootstrap)
+        self._prev = (state, action, float(q[action]))
+        return action
+
+    def finish(self, terminal_value: float) -> None:
+        """End of this agent's trial: the TD target is the terminal value; then decay epsilon."""
+        if self._prev is not None:
+            self._learn_prev(terminal_value)
+        self._prev = None
+        p = self.params
+        self.epsilon = max(self.epsilon - p.epsilon_decay, p.epsilon_min)
+
+    def td_update(self, q_sa: float, target: float) -> float:
+        """The new value of Q(s, a) given the TD target, in [0, 1] (SPEC §1 step 4)."""
+        delta = target - q_sa
+        new = q_sa + self.params.eta * delta * ((1.0 - q_sa) if self.params.bounded else 1.0)
+        return min(max(new, 0.0), 1.0)
+
+    def _learn_prev(self, target: float) -> None:
+        state, action, q_sa = self._prev
+        self.field.learn(state, action, self.td_update(q_sa, target))
+
+    def _choose(self, q: np.ndarray, mask: np.ndarray | None) -> int:
+        """Epsilon-greedy over valid actions, random tie-break among equal maxima."""
+        valid = np.flatnonzero(mask) if mask is not None else np.arange(self.n_actions)
+        if valid.size == 0:
+            raise ValueError("no valid action: the action mask is all False")
+        if self.rng.random() < self.epsilon:
+            return int(valid[self.rng.integers(valid.size)])
+        qv = q[valid]
+        best = valid[qv == qv.max()]
+        return int(best[0] if best.size == 1 else best[self.rng.integers(best.size)])

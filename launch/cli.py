@@ -1,0 +1,102 @@
+"""The `falconet` command (also `python -m launch`): run, bench."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from launch.config import MODES, SHARINGS, TEAMS, RunConfig, parse_param
+
+
+def _run_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="train a team on a domain and write the results contract",
+                       description="Train TD-FALCON agents on a domain; writes trials.csv, summary.json, "
+                                   "success.png and nodes.png into --out.")
+    p.add_argument("domain", help="minefield")
+    p.add_argument("--trials", type=int, default=1000, help="trials per seed (default 1000)")
+    p.add_argument("--seeds", type=int, default=1, help="number of seeds (default 1)")
+    p.add_argument("--first-seed", type=int, default=0, help="first seed; seeds are consecutive (default 0)")
+    p.add_argument("--mode", choices=MODES, default="inprocess", help="where agents run (default inprocess)")
+    p.add_argument("--sharing", choices=SHARINGS, default="shared", help="policy mapping (default shared)")
+    p.add_argument("--team", choices=TEAMS, default="nam", help="herding sensing mechanism (default nam)")
+    p.add_argument("--workers", type=int, default=1, help="seeds run in parallel processes (default 1)")
+    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a FieldParams value, e.g. --param rho=0.2,0.2,0.9 (repeatable)")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="domain option, e.g. --option n_mines=10 (repeatable)")
+    p.add_argument("--out", default=None, help="output directory (default results/DOMAIN)")
+
+
+def _key_values(items: list[str], what: str) -> dict:
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--{what} takes KEY=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        out[key.strip()] = json.loads(value) if value.strip()[:1] in "[{0123456789-tfn\"" else value
+    return out
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from launch.inprocess import run_inprocess
+    from launch.results import write_results
+
+    config = RunConfig(
+        domain=args.domain, trials=args.trials, seeds=args.seeds, first_seed=args.first_seed,
+        mode=args.mode, sharing=args.sharing, team=args.team, workers=args.workers,
+        out=args.out or f"results/{args.domain}",
+        domain_options=_key_values(args.option, "option"),
+        param_overrides=dict(parse_param(p) for p in args.param),
+    )
+    if config.mode == "distributed":
+        raise ValueError("--mode distributed is not available yet; use --mode inprocess")
+    start = time.perf_counter()
+    results = run_inprocess(config)
+    info = {**config.to_dict(), "params": config.params.to_dict()}
+    summary = write_results(Path(config.out), info, results, time.perf_counter() - start)
+    print(f"final_success {summary['final_success']:.3f} | trials_to_80 {summary['trials_to_80']} | "
+          f"nodes_total_final {summary['nodes_total_final']:.0f} | wall {summary['wall_s']:.1f}s | "
+          f"results in {config.out}/")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace, rest: list[str]) -> int:
+    if args.what == "engine":
+        from launch.bench import engine_main
+
+        return engine_main(rest)
+    raise ValueError(f"unknown benchmark {args.what!r}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="falconet", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    _run_parser(sub)
+    b = sub.add_parser("bench", help="benchmarks that print numbers (engine)", add_help=False)
+    b.add_argument("what", choices=["engine"], help="which benchmark; `falconet bench engine --help`")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser()
+    args, rest = parser.parse_known_args(argv)
+    try:
+        if args.command == "bench":
+            return cmd_bench(args, rest)
+        if rest:
+            parser.error(f"unrecognized arguments: {' '.join(rest)}")
+        return cmd_run(args)
+    except ValueError as exc:
+        print(f"falconet: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("falconet: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

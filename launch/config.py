@@ -1,0 +1,94 @@
+"""RunConfig: what one `falconet run` does, validated before anything starts.
+
+Per-domain default learning parameters live here (DOMAIN_PARAMS): they were chosen by measurement (README,
+"Defaults"), and every run writes the values it used into summary.json.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from policy_store.params import FieldParams
+
+MODES = ("inprocess", "distributed")
+SHARINGS = ("shared", "individual")
+TEAMS = ("nam", "cat", "joint")
+
+DOMAIN_PARAMS: dict[str, dict[str, Any]] = {
+    # Measured on minefield (README "Defaults"): reward vigilance 0.5 (the 2008 value) keeps the field too
+    # coarse to separate good from bad moves.
+    "minefield": {"rho": (0.2, 0.2, 0.9)},
+}
+
+
+@dataclass
+class RunConfig:
+    """One run: a domain, how many trials and seeds, and how agents map onto fields."""
+
+    domain: str
+    trials: int = 1000
+    seeds: int = 1
+    first_seed: int = 0
+    mode: str = "inprocess"
+    sharing: str = "shared"
+    team: str = "nam"
+    out: str = "results/run"
+    workers: int = 1
+    domain_options: dict[str, Any] = field(default_factory=dict)
+    param_overrides: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        from world_server.domains import DOMAINS
+
+        if self.domain not in DOMAINS:
+            raise ValueError(f"unknown domain {self.domain!r}; choose one of {sorted(DOMAINS)}")
+        for name in ("trials", "seeds", "workers"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"--{name} must be a positive integer, got {value!r}")
+        if self.first_seed < 0:
+            raise ValueError(f"--first-seed must be >= 0, got {self.first_seed}")
+        for name, allowed in (("mode", MODES), ("sharing", SHARINGS), ("team", TEAMS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"--{name} must be one of {', '.join(allowed)}; got {getattr(self, name)!r}")
+        _ = self.params  # validate the learning parameters now, not inside a worker
+
+    @property
+    def params(self) -> FieldParams:
+        """The domain defaults with the user's overrides applied."""
+        return FieldParams().replace(**{**DOMAIN_PARAMS.get(self.domain, {}), **self.param_overrides})
+
+    @property
+    def seed_list(self) -> list[int]:
+        return list(range(self.first_seed, self.first_seed + self.seeds))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def parse_param(text: str) -> tuple[str, Any]:
+    """Parse one `--param KEY=VALUE`: VALUE is a number, a comma-separated triple, true/false, or a word."""
+    if "=" not in text:
+        raise ValueError(f"--param takes KEY=VALUE, got {text!r}")
+    key, raw = (s.strip() for s in text.split("=", 1))
+    known = {f.name for f in dataclasses.fields(FieldParams)}
+    if key not in known:
+        raise ValueError(f"--param: unknown parameter {key!r}; known: {', '.join(sorted(known))}")
+    return key, _parse_value(raw)
+
+
+def _parse_value(raw: str) -> Any:
+    if "," in raw:
+        return tuple(_parse_value(part.strip()) for part in raw.split(","))
+    if raw.lower() in ("true", "false"):
+        return raw.lower() == "true"
+    try:
+        return int(raw)
+    except ValueError:
+        pass
+    try:
+        return float(raw)
+    except ValueError:
+        return raw

@@ -1,0 +1,174 @@
+"""The results contract of SPEC §6: trials.csv, summary.json, success.png, nodes.png; and progress lines.
+
+trials.csv: one row per (seed, trial); `trial` counts from 1; `success` is the fraction of the team's agents
+that succeeded (0 or 1 where the team wins or loses together); `nodes` is the total committed nodes over all
+fields after the trial; `wall_s` is wall-clock seconds since that seed's first trial began.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import astuple, dataclass, fields
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+WINDOW = 100  # trials in the moving average of trials_to_80 and of the success plot
+
+
+@dataclass(frozen=True)
+class TrialRow:
+    seed: int
+    trial: int
+    success: float
+    steps: int
+    nodes: int
+    epsilon: float
+    wall_s: float
+
+
+TRIAL_COLUMNS = [f.name for f in fields(TrialRow)]
+
+
+@dataclass
+class SeedResult:
+    """Everything one seed's run produced."""
+
+    seed: int
+    rows: list[TrialRow]
+    field_nodes: dict[str, int]
+    env_steps: int
+    decisions: int
+    wall_s: float
+
+
+class Progress:
+    """Prints `label trial i/N | success(100) | nodes | eps | ETA` at most every `every_s` seconds."""
+
+    def __init__(self, label: str, total: int, stream: TextIO, every_s: float = 2.0) -> None:
+        self.label, self.total, self.stream, self.every_s = label, total, stream, every_s
+        self.start = self.last = time.perf_counter()
+        self.recent: list[float] = []
+
+    def update(self, row: TrialRow) -> None:
+        self.recent = (self.recent + [row.success])[-WINDOW:]
+        now = time.perf_counter()
+        if now - self.last >= self.every_s or row.trial == self.total:
+            self.last = now
+            eta = (now - self.start) / row.trial * (self.total - row.trial)
+            print(f"[{self.label}] trial {row.trial}/{self.total} | success({len(self.recent)}) "
+                  f"{np.mean(self.recent):.3f} | nodes {row.nodes} | eps {row.epsilon:.3f} | "
+                  f"ETA {eta:5.0f}s", file=self.stream, flush=True)
+
+    def close(self) -> None:
+        self.stream.flush()
+
+
+def moving_average(x: np.ndarray, window: int = WINDOW) -> np.ndarray:
+    """Trailing mean over full windows: element i is mean(x[i-window+1 .. i]); length len(x)-window+1."""
+    if len(x) < window:
+        return np.empty(0)
+    c = np.concatenate([[0.0], np.cumsum(x, dtype=float)])
+    return (c[window:] - c[:-window]) / window
+
+
+def trials_to_threshold(success: np.ndarray, threshold: float = 0.8, window: int = WINDOW) -> int | None:
+    """First trial number (from 1) at which the trailing `window`-trial mean reaches `threshold`, or None."""
+    ma = moving_average(success, window)
+    hits = np.flatnonzero(ma >= threshold - 1e-12)
+    return int(hits[0]) + window if hits.size else None
+
+
+def summarize(config: dict[str, Any], results: list[SeedResult], wall_s: float) -> dict[str, Any]:
+    """summary.json of SPEC §6. trials_to_80 is null unless every seed reaches 0.8 (per-seed values kept)."""
+    tail = max(1, config["trials"] // 10)
+    finals = [float(np.mean([r.success for r in res.rows[-tail:]])) for res in results]
+    t80 = [trials_to_threshold(np.array([r.success for r in res.rows])) for res in results]
+    steps = sum(r.env_steps for r in results)
+    decisions = sum(r.decisions for r in results)
+    busy = sum(r.wall_s for r in results)
+    return {
+        "domain": config["domain"],
+        "team": config["team"],
+        "sharing": config["sharing"],
+        "mode": config["mode"],
+        "trials": config["trials"],
+        "seeds": [r.seed for r in results],
+        "params": config["params"],
+        "domain_options": config.get("domain_options", {}),
+        "final_success": float(np.mean(finals)),
+        "final_success_per_seed": finals,
+        "trials_to_80": None if any(t is None for t in t80) else float(np.mean(t80)),
+        "trials_to_80_per_seed": t80,
+        "nodes_total_final": float(np.mean([sum(r.field_nodes.values()) for r in results])),
+        "nodes_max_field_final": float(np.mean([max(r.field_nodes.values()) for r in results])),
+        "field_nodes_final": [r.field_nodes for r in results],
+        "wall_s": wall_s,
+        "env_steps_per_s": steps / busy if busy > 0 else 0.0,
+        "decisions_per_s": decisions / busy if busy > 0 else 0.0,
+    }
+
+
+def write_results(out: Path, config: dict[str, Any], results: list[SeedResult], wall_s: float) -> dict:
+    """Write trials.csv, summary.json and the two plots into `out`; returns the summary."""
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "trials.csv", "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(TRIAL_COLUMNS)
+        for res in results:
+            writer.writerows(astuple(row) for row in res.rows)
+    summary = summarize(config, results, wall_s)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    label = f"{config['domain']} ({config['mode']}, {config['sharing']}"
+    label += f", {config['team']})" if config["domain"] == "herding" else ")"
+    plot_curves({label: results}, out / "success.png", out / "nodes.png")
+    return summary
+
+
+def read_trials(path: Path) -> dict[int, dict[str, np.ndarray]]:
+    """trials.csv back as {seed: {column: array}}."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    by_seed: dict[int, dict[str, list[float]]] = {}
+    for row in rows:
+        cols = by_seed.setdefault(int(row["seed"]), {c: [] for c in TRIAL_COLUMNS})
+        for c in TRIAL_COLUMNS:
+            cols[c].append(float(row[c]))
+    return {s: {c: np.array(v) for c, v in cols.items()} for s, cols in by_seed.items()}
+
+
+def plot_curves(curves: dict[str, list[SeedResult]], success_png: Path, nodes_png: Path,
+                title_prefix: str = "") -> None:
+    """Success (100-trial moving average) and total nodes vs trial: mean over seeds, min-max band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for path, column, ylabel in ((success_png, "success", f"success rate ({WINDOW}-trial moving average)"),
+                                 (nodes_png, "nodes", "cognitive nodes (total)")):
+        fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
+        for label, results in curves.items():
+            series = [np.array([getattr(r, column) for r in res.rows], float) for res in results]
+            if column == "success":
+                series = [moving_average(s, min(WINDOW, len(s))) for s in series]
+            n = min(len(s) for s in series)
+            data = np.stack([s[:n] for s in series])
+            x = np.arange(1, n + 1) + (len(results[0].rows) - n)
+            ax.plot(x, data.mean(axis=0), label=label)
+            if len(series) > 1:
+                ax.fill_between(x, data.min(axis=0), data.max(axis=0), alpha=0.2)
+        ax.set_xlabel("trial")
+        ax.set_ylabel(ylabel)
+        if column == "success":
+            ax.set_ylim(0, 1.02)
+        seeds = len(next(iter(curves.values())))
+        ax.set_title(f"{title_prefix}{ylabel.split(' (')[0]}, mean of {seeds} seed(s), band = min-max")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+        fig.tight_layout()
+        fig.savefig(path)
+        plt.close(fig)

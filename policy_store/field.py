@@ -1,0 +1,305 @@
+"""CognitiveField: the fusion-ART field of TD-FALCON (SPEC §1), in numpy over arrays.
+
+Three input channels (state S, action A, reward R) meet one field of cognitive nodes. Nodes 0..n-1 are
+committed; node n is the single uncommitted node (all weights 1). Everything here is pure numpy: no Zenoh,
+no randomness, so the in-process runner and the policy-store service compute exactly the same thing.
+
+Inputs are already coded by the domain: a state is a vector in [0, 1] whose analog features arrive
+complement-coded and whose bearings arrive one-hot; the field only checks shape and range.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from policy_store.params import FieldParams
+
+SNAPSHOT_FORMAT = "falconet.cognitive_field"
+SNAPSHOT_VERSION = 1
+_DTYPE = np.float64
+
+
+class SnapshotError(ValueError):
+    """A field snapshot is corrupt, truncated, foreign, or of an unsupported version."""
+
+
+class CognitiveField:
+    """A TD-FALCON cognitive field with state, action and reward channels.
+
+    Args:
+        state_dim: length of the (already coded) state vector, >= 1.
+        n_actions: number of actions, >= 1; actions are presented one-hot.
+        params: FieldParams; the SPEC defaults when None.
+        capacity: initial row capacity of the weight arrays (grows by doubling).
+    """
+
+    def __init__(self, state_dim: int, n_actions: int, params: FieldParams | None = None,
+                 capacity: int = 64) -> None:
+        for name, value in (("state_dim", state_dim), ("n_actions", n_actions), ("capacity", capacity)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        self.state_dim = int(state_dim)
+        self.n_actions = int(n_actions)
+        self.params = params if params is not None else FieldParams()
+        if not isinstance(self.params, FieldParams):
+            raise ValueError(f"params must be a FieldParams, got {type(self.params).__name__}")
+        self._n = 0
+        self._cap = 0
+        # Templates are stored channel-major, one column per node: (dim, capacity). Reductions over a channel
+        # then add a few long rows (fast) instead of many short ones.
+        self._ws = np.empty((self.state_dim, 0), _DTYPE)
+        self._wa = np.empty((self.n_actions, 0), _DTYPE)
+        self._wr = np.empty((2, 0), _DTYPE)
+        self._norm = np.empty((3, 0), _DTYPE)      # |w_S|, |w_A|, |w_R| per node
+        self._inv_s = np.empty(0, _DTYPE)          # gamma_S / (alpha_S + |w_S|)
+        self._act = np.empty((self.n_actions, 0), _DTYPE)  # gamma_A * w_A / (alpha_A + |w_A|)
+        self._q = np.empty(0, _DTYPE)              # value readout per node
+        self._grow(int(capacity))
+        self._reset_row(0)
+        self._eye = np.eye(self.n_actions, dtype=_DTYPE)
+
+    # ------------------------------------------------------------------ public API
+
+    @property
+    def n_nodes(self) -> int:
+        """Number of committed cognitive nodes."""
+        return self._n
+
+    def predict(self, state: np.ndarray) -> np.ndarray:
+        """Q(state, a) for every action a, shape (n_actions,), values in [0, 1] (SPEC §1 step 1).
+
+        With zero prediction vigilance (the default) this is one pass over the field: the state term of the
+        choice is shared by all actions, so the winners of all actions come from one (N, n_actions) argmax.
+        """
+        xs = self._check_state(state)
+        p = self.params
+        if not any(p.rho_predict):
+            m = self._n + 1
+            state_term = np.minimum(self._ws[:, :m], xs[:, None]).sum(axis=0)
+            state_term *= self._inv_s[:m]
+            return self._q[(self._act[:, :m] + state_term).argmax(axis=1)]
+        unknown = np.ones(2, _DTYPE)
+        gamma = (p.gamma[0], p.gamma[1], 0.0)
+        winners = [self._search(xs, self._eye[a], unknown, p.alpha, gamma, p.rho_predict)[0]
+                   for a in range(self.n_actions)]
+        return self._q[winners]
+
+    def learn(self, state: np.ndarray, action: int, q: float) -> int:
+        """Present (state, one-hot action, (q, 1-q)) with the learning vigilances and learn.
+
+        Returns the index of the node that learned: a committed node that resonated, a node overwritten on a
+        perfect state match, or the newly committed node (then n_nodes grows by one).
+        """
+        xs = self._check_state(state)
+        a = self._check_action(action)
+        q = _check_unit("q", q)
+        p = self.params
+        xa = self._eye[a]
+        xr = np.array([q, 1.0 - q], _DTYPE)
+        j, perfect_mismatch = self._search(xs, xa, xr, p.alpha, p.gamma, p.rho)
+        if perfect_mismatch:
+            self._set_row(j, xs, xa, xr)
+        elif j == self._n:
+            self._commit(xs, xa, xr)
+        else:
+            b = p.beta
+            ws, wa, wr = self._ws[:, j], self._wa[:, j], self._wr[:, j]
+            self._set_row(j, (1 - b) * ws + b * np.minimum(xs, ws), (1 - b) * wa + b * np.minimum(xa, wa),
+                          (1 - b) * wr + b * np.minimum(xr, wr))
+        return j
+
+    def direct_access(self, state: np.ndarray) -> int | None:
+        """Direct code access (SPEC §1): one search with A = all ones and R = (1, 0).
+
+        Returns the argmax of the winner's action template, or None when the search ends on the uncommitted
+        node or on a perfect state mismatch ("no idea": the caller acts at random).
+        """
+        xs = self._check_state(state)
+        p = self.params
+        alpha = (p.direct_alpha,) * 3
+        j, perfect_mismatch = self._search(xs, np.ones(self.n_actions, _DTYPE), np.array([1.0, 0.0]),
+                                           alpha, p.gamma, p.direct_rho)
+        if perfect_mismatch or j == self._n:
+            return None
+        return int(np.argmax(self._wa[:, j]))
+
+    def templates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Copies of the committed nodes' templates: (w_S (n, state_dim), w_A (n, n_actions), w_R (n, 2))."""
+        n = self._n
+        return self._ws[:, :n].T.copy(), self._wa[:, :n].T.copy(), self._wr[:, :n].T.copy()
+
+    def node_values(self) -> np.ndarray:
+        """Value readout of every committed node, shape (n_nodes,)."""
+        return self._q[: self._n].copy()
+
+    # ------------------------------------------------------------------ snapshot
+
+    def to_bytes(self) -> bytes:
+        """A msgpack snapshot with format name, version and a SHA-256 checksum of the payload."""
+        n = self._n
+        payload = msgpack.packb({
+            "state_dim": self.state_dim,
+            "n_actions": self.n_actions,
+            "n_nodes": n,
+            "params": self.params.to_dict(),
+            "dtype": "<f8",
+            "w_state": np.ascontiguousarray(self._ws[:, :n].T, "<f8").tobytes(),
+            "w_action": np.ascontiguousarray(self._wa[:, :n].T, "<f8").tobytes(),
+            "w_reward": np.ascontiguousarray(self._wr[:, :n].T, "<f8").tobytes(),
+        }, use_bin_type=True)
+        return msgpack.packb({"format": SNAPSHOT_FORMAT, "version": SNAPSHOT_VERSION,
+                              "sha256": hashlib.sha256(payload).hexdigest(), "payload": payload},
+                             use_bin_type=True)
+
+    @classmethod
+    def from_bytes(cls, blob: bytes) -> "CognitiveField":
+        """Rebuild a field from to_bytes(); raises SnapshotError naming what is wrong."""
+        if not isinstance(blob, (bytes, bytearray, memoryview)):
+            raise SnapshotError(f"snapshot must be bytes, got {type(blob).__name__}")
+        envelope = _unpack(bytes(blob), "snapshot envelope")
+        if not isinstance(envelope, dict) or envelope.get("format") != SNAPSHOT_FORMAT:
+            raise SnapshotError(f"not a falconet field snapshot (expected format {SNAPSHOT_FORMAT!r})")
+        if envelope.get("version") != SNAPSHOT_VERSION:
+            raise SnapshotError(f"unsupported snapshot version {envelope.get('version')!r} "
+                                f"(this build reads version {SNAPSHOT_VERSION})")
+        payload = envelope.get("payload")
+        if not isinstance(payload, bytes) or hashlib.sha256(payload).hexdigest() != envelope.get("sha256"):
+            raise SnapshotError("snapshot checksum mismatch: the file is corrupt or truncated")
+        body = _unpack(payload, "snapshot payload")
+        try:
+            s, a, n = int(body["state_dim"]), int(body["n_actions"]), int(body["n_nodes"])
+            params = FieldParams.from_dict(body["params"])
+            ws = np.frombuffer(body["w_state"], "<f8").reshape(n, s)
+            wa = np.frombuffer(body["w_action"], "<f8").reshape(n, a)
+            wr = np.frombuffer(body["w_reward"], "<f8").reshape(n, 2)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SnapshotError(f"snapshot payload is malformed: {exc}") from exc
+        for name, w in (("w_state", ws), ("w_action", wa), ("w_reward", wr)):
+            if not (np.all(np.isfinite(w)) and np.all((w >= 0) & (w <= 1))):
+                raise SnapshotError(f"snapshot {name} holds values outside [0, 1]")
+        field = cls(s, a, params, capacity=max(64, 2 * (n + 1)))
+        field._ws[:, :n], field._wa[:, :n], field._wr[:, :n] = ws.T, wa.T, wr.T
+        field._n = n
+        field._refresh_rows(slice(0, n))
+        field._reset_row(n)
+        return field
+
+    # ------------------------------------------------------------------ internals
+
+    def _search(self, xs: np.ndarray, xa: np.ndarray, xr: np.ndarray, alpha: tuple[float, float, float],
+                gamma: tuple[float, float, float], rho: tuple[float, float, float]) -> tuple[int, bool]:
+        """Resonance search with match tracking on the state channel (SPEC §1, field dynamics).
+
+        Candidates are visited in choice order (first index on ties). Only events matter (a resonance, a
+        perfect-state-match stop, a vigilance raise), so the walk jumps from one event to the next with one
+        masked argmax each: no sort and no Python loop over nodes.
+        Returns (winner, perfect_mismatch). The uncommitted node always resonates, so the walk ends.
+        """
+        m = self._n + 1
+        ws, wa, wr, norm = self._ws[:, :m], self._wa[:, :m], self._wr[:, :m], self._norm[:, :m]
+        num_s = np.minimum(ws, xs[:, None]).sum(axis=0)
+        num_a = np.minimum(wa, xa[:, None]).sum(axis=0)
+        num_r = np.minimum(wr, xr[:, None]).sum(axis=0)
+        choice = (gamma[0] * num_s / (alpha[0] + norm[0]) + gamma[1] * num_a / (alpha[1] + norm[1])
+                  + gamma[2] * num_r / (alpha[2] + norm[2]))
+        # |x_S| by the same reduction as num_s, so a node with w_S >= x_S compares exactly equal (match 1).
+        sum_s = xs[:, None].sum(axis=0)[0]
+        sum_a, sum_r = xa.sum(), xr.sum()
+        match_s = num_s / sum_s if sum_s > 0 else np.ones(m)
+        fails_other = ((num_a / sum_a if sum_a > 0 else 1.0) < rho[1]) | \
+                      ((num_r / sum_r if sum_r > 0 else 1.0) < rho[2])
+        perfect = num_s >= sum_s
+        stops = ~fails_other | perfect    # reaching one of these ends the search (if its state match passes)
+        rho_s, unvisited = rho[0], None
+        while True:
+            # The next event in choice order (first index on ties) is the best candidate that either ends the
+            # search or raises the vigilance; candidates in between fail silently and need no visit.
+            events = (match_s >= rho_s) & (stops | (match_s > rho_s))
+            if unvisited is not None:
+                events &= unvisited
+            k = int(np.argmax(np.where(events, choice, -1.0)))
+            if not fails_other[k]:
+                return k, False                      # resonance
+            if perfect[k]:
+                return k, True                       # fails with state match exactly 1: stop, overwrite
+            rho_s = min(match_s[k] + self.params.psi, 1.0)     # match tracking
+            after = (choice < choice[k]) | ((choice == choice[k]) & (np.arange(m) > k))
+            unvisited = after if unvisited is None else unvisited & after
+
+    def _commit(self, xs: np.ndarray, xa: np.ndarray, xr: np.ndarray) -> None:
+        if self._n + 2 > self._cap:
+            self._grow(2 * self._cap)
+        self._set_row(self._n, xs, xa, xr)
+        self._n += 1
+        self._reset_row(self._n)
+
+    def _set_row(self, j: int, ws: np.ndarray, wa: np.ndarray, wr: np.ndarray) -> None:
+        self._ws[:, j], self._wa[:, j], self._wr[:, j] = ws, wa, wr
+        self._refresh_rows(slice(j, j + 1))
+
+    def _reset_row(self, j: int) -> None:
+        """Make row j the uncommitted node: all weights 1, value initial_q."""
+        self._ws[:, j], self._wa[:, j], self._wr[:, j] = 1.0, 1.0, 1.0
+        self._refresh_rows(slice(j, j + 1))
+        self._q[j] = self.params.initial_q
+
+    def _refresh_rows(self, rows: slice) -> None:
+        """Recompute the cached norms, choice denominators, action terms and readouts of some rows."""
+        p = self.params
+        self._norm[0, rows] = self._ws[:, rows].sum(axis=0)
+        self._norm[1, rows] = self._wa[:, rows].sum(axis=0)
+        self._norm[2, rows] = self._wr[:, rows].sum(axis=0)
+        self._inv_s[rows] = p.gamma[0] / (p.alpha[0] + self._norm[0, rows])
+        self._act[:, rows] = p.gamma[1] * self._wa[:, rows] / (p.alpha[1] + self._norm[1, rows])
+        wr = self._wr[:, rows]
+        self._q[rows] = wr[0] if p.readout == "lower" else (wr[0] + 1.0 - wr[1]) / 2.0
+
+    def _grow(self, capacity: int) -> None:
+        def grown(a: np.ndarray) -> np.ndarray:
+            out = np.ones(a.shape[:-1] + (capacity,), _DTYPE)
+            out[..., : a.shape[-1]] = a
+            return out
+        self._ws, self._wa, self._wr = grown(self._ws), grown(self._wa), grown(self._wr)
+        self._norm, self._inv_s, self._act, self._q = (grown(self._norm), grown(self._inv_s),
+                                                       grown(self._act), grown(self._q))
+        self._cap = capacity
+
+    def _check_state(self, state: Any) -> np.ndarray:
+        x = np.asarray(state, dtype=_DTYPE)
+        if x.shape != (self.state_dim,):
+            raise ValueError(f"state must have shape ({self.state_dim},), got {x.shape}")
+        lo, hi = x.min(), x.max()
+        if not (lo >= 0.0 and hi <= 1.0):
+            if np.isnan(x).any():
+                raise ValueError(f"state contains NaN at index {int(np.flatnonzero(np.isnan(x))[0])}")
+            bad = int(np.flatnonzero((x < 0) | (x > 1))[0])
+            raise ValueError(f"state values must lie in [0, 1]; index {bad} is {x[bad]!r}")
+        return x
+
+    def _check_action(self, action: Any) -> int:
+        if isinstance(action, bool) or not isinstance(action, (int, np.integer)):
+            raise ValueError(f"action must be an int, got {type(action).__name__} {action!r}")
+        if not 0 <= action < self.n_actions:
+            raise ValueError(f"action {action} out of range [0, {self.n_actions})")
+        return int(action)
+
+
+def _check_unit(name: str, value: Any) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number in [0, 1], got {value!r}") from None
+    if not 0.0 <= v <= 1.0:  # also rejects NaN
+        raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
+    return v
+
+
+def _unpack(blob: bytes, what: str) -> Any:
+    try:
+        return msgpack.unpackb(blob, raw=False)
+    except Exception as exc:  # msgpack raises several unrelated types on garbage
+        raise SnapshotError(f"{what} is not valid msgpack ({type(exc).__name__}: {exc})") from exc

@@ -1,0 +1,119 @@
+"""FieldParams: every TD-FALCON parameter of SPEC §1, validated.
+
+One record holds the network parameters (choice, vigilance, learning rate), the TD rule and the exploration
+schedule, so that a run can write down exactly what it used and agents that share a field share one rule.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Literal
+
+Triple = tuple[float, float, float]
+
+TD_RULES = ("q_learning", "sarsa")
+READOUTS = ("lower", "midpoint")
+
+
+@dataclass(frozen=True)
+class FieldParams:
+    """Parameters of one TD-FALCON field and of the learners that use it.
+
+    Per-channel triples are ordered (state, action, reward). All values are plain floats in the ranges given.
+    """
+
+    alpha: Triple = (0.1, 0.1, 0.1)
+    """Choice parameter per channel, > 0."""
+    gamma: Triple = (1.0, 1.0, 0.0)
+    """Contribution of each channel to the choice, >= 0. Prediction always uses gamma_R = 0."""
+    beta: float = 1.0
+    """Template learning rate in (0, 1]; 1 is fast learning."""
+    rho: Triple = (0.2, 0.2, 0.5)
+    """Learning vigilance per channel, in [0, 1]."""
+    rho_predict: Triple = (0.0, 0.0, 0.0)
+    """Prediction vigilance per channel, in [0, 1]. All zeros (the default) takes the one-pass fast path."""
+    psi: float = 0.001
+    """Match-tracking step added to the state match on reset, in [0, 1)."""
+    initial_q: float = 0.5
+    """Value read from the uncommitted node, in [0, 1]."""
+    readout: Literal["lower", "midpoint"] = "lower"
+    """Value readout of a node: 'lower' is w_R[0]; 'midpoint' is (w_R[0] + 1 - w_R[1]) / 2."""
+    direct_rho: Triple = (0.25, 0.1, 0.5)
+    """Vigilance of direct code access."""
+    direct_alpha: float = 0.001
+    """Choice parameter (all channels) of direct code access, > 0."""
+    eta: float = 0.5
+    """TD learning rate, in (0, 1]."""
+    discount: float = 0.9
+    """TD discount factor g, in [0, 1]."""
+    td_rule: Literal["q_learning", "sarsa"] = "q_learning"
+    """Bootstrap with max_a' Q(s', a') ('q_learning') or with Q of the next chosen action ('sarsa')."""
+    bounded: bool = True
+    """Bounded rule Q + eta*delta*(1-Q) (True) or Q + eta*delta (False); both are clipped to [0, 1]."""
+    epsilon_start: float = 0.5
+    """Exploration rate of the first trial, in [0, 1]."""
+    epsilon_decay: float = 0.0005
+    """Amount subtracted from epsilon after each trial, >= 0."""
+    epsilon_min: float = 0.005
+    """Floor of epsilon, in [0, 1]."""
+
+    def __post_init__(self) -> None:
+        for name in ("alpha", "gamma", "rho", "rho_predict", "direct_rho"):
+            value = getattr(self, name)
+            if not (isinstance(value, (tuple, list)) and len(value) == 3):
+                raise ValueError(f"FieldParams.{name} must be a (state, action, reward) triple, got {value!r}")
+            object.__setattr__(self, name, tuple(_real(f"{name}[{i}]", v) for i, v in enumerate(value)))
+        for name in ("beta", "psi", "initial_q", "direct_alpha", "eta", "discount", "epsilon_start",
+                     "epsilon_decay", "epsilon_min"):
+            object.__setattr__(self, name, _real(name, getattr(self, name)))
+        _check(all(a > 0 for a in self.alpha), "alpha", self.alpha, "every entry > 0")
+        _check(all(g >= 0 for g in self.gamma) and sum(self.gamma[:2]) > 0, "gamma", self.gamma,
+               "entries >= 0 with gamma_S + gamma_A > 0")
+        for name in ("rho", "rho_predict", "direct_rho"):
+            _check(all(0 <= r <= 1 for r in getattr(self, name)), name, getattr(self, name), "entries in [0, 1]")
+        _check(0 < self.beta <= 1, "beta", self.beta, "in (0, 1]")
+        _check(0 <= self.psi < 1, "psi", self.psi, "in [0, 1)")
+        _check(0 <= self.initial_q <= 1, "initial_q", self.initial_q, "in [0, 1]")
+        _check(self.readout in READOUTS, "readout", self.readout, f"one of {READOUTS}")
+        _check(self.direct_alpha > 0, "direct_alpha", self.direct_alpha, "> 0")
+        _check(0 < self.eta <= 1, "eta", self.eta, "in (0, 1]")
+        _check(0 <= self.discount <= 1, "discount", self.discount, "in [0, 1]")
+        _check(self.td_rule in TD_RULES, "td_rule", self.td_rule, f"one of {TD_RULES}")
+        _check(isinstance(self.bounded, bool), "bounded", self.bounded, "a bool")
+        _check(0 <= self.epsilon_start <= 1, "epsilon_start", self.epsilon_start, "in [0, 1]")
+        _check(self.epsilon_decay >= 0, "epsilon_decay", self.epsilon_decay, ">= 0")
+        _check(0 <= self.epsilon_min <= 1, "epsilon_min", self.epsilon_min, "in [0, 1]")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form (lists for triples), for JSON and msgpack."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "FieldParams":
+        """Inverse of to_dict; unknown keys are an error naming them."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown FieldParams key(s): {', '.join(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+    def replace(self, **changes: Any) -> "FieldParams":
+        """A copy with some values changed (validated like the constructor)."""
+        data = self.to_dict()
+        data.update(changes)
+        return FieldParams.from_dict(data)
+
+
+def _real(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"FieldParams.{name} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _check(ok: bool, name: str, value: Any, rule: str) -> None:
+    if not ok:
+        raise ValueError(f"FieldParams.{name} must be {rule}, got {value!r}")
+
+
+__all__ = ["FieldParams", "TD_RULES", "READOUTS"]

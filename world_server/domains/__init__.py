@@ -1,0 +1,21 @@
+"""The domains: pure, seeded simulations with the PettingZoo Parallel API and no knowledge of the bus."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from world_server.domains.minefield import MinefieldWorld
+
+DOMAINS: dict[str, type] = {"minefield": MinefieldWorld}
+
+
+def make(name: str, **options: Any) -> Any:
+    """A new world of the named domain; unknown names and options are a ValueError naming them."""
+    try:
+        cls = DOMAINS[name]
+    except KeyError:
+        raise ValueError(f"unknown domain {name!r}; choose one of {sorted(DOMAINS)}") from None
+    try:
+        return cls(**options)
+    except TypeError as exc:
+        raise ValueError(f"bad option for domain {name!r}: {exc}") from None

@@ -1,0 +1,45 @@
+"""Grid geometry shared by the domains (SPEC §2): cells are (x, y), x to the east, y to the south.
+
+Bearings are the 8 compass directions N=0, NE=1, E=2, SE=3, S=4, SW=5, W=6, NW=7, from the signs of
+(dx, dy); index 8 is "same place" where a 9-way bearing is used. Distances are Chebyshev.
+"""
+
+from __future__ import annotations
+
+DIRECTIONS: tuple[tuple[int, int], ...] = ((0, -1), (1, -1), (1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1))
+"""Unit step (dx, dy) of each bearing index 0..7."""
+
+SAME_PLACE = 8
+
+_BEARING = {d: i for i, d in enumerate(DIRECTIONS)}
+
+
+def sign(v: float) -> int:
+    """-1, 0 or 1."""
+    return (v > 0) - (v < 0)
+
+
+def bearing9(dx: float, dy: float, fractional: bool = False) -> int:
+    """Bearing index 0..8 of the offset (dx, dy); 8 when both components count as 0.
+
+    With fractional=True a component with |d| < 0.5 counts as 0 (the dead zone for centres of agents).
+    """
+    if fractional:
+        sx = 0 if abs(dx) < 0.5 else (1 if dx > 0 else -1)
+        sy = 0 if abs(dy) < 0.5 else (1 if dy > 0 else -1)
+    else:
+        sx, sy = sign(dx), sign(dy)
+    return SAME_PLACE if sx == 0 and sy == 0 else _BEARING[(sx, sy)]
+
+
+def bearing8(dx: float, dy: float, fractional: bool = False) -> int:
+    """Bearing index 0..7 of a nonzero offset; raises ValueError for the same place."""
+    b = bearing9(dx, dy, fractional)
+    if b == SAME_PLACE:
+        raise ValueError(f"no 8-way bearing for a zero offset ({dx}, {dy})")
+    return b
+
+
+def chebyshev(dx: float, dy: float) -> float:
+    """Chebyshev distance max(|dx|, |dy|) of an offset, in cells."""
+    return max(abs(dx), abs(dy))
