@@ -1,4 +1,4 @@
-"""The `falconet` command (also `python -m launch`): run, bench."""
+"""The `falconet` command (also `python -m launch`): run, sweep, bench."""
 
 from __future__ import annotations
 
@@ -11,10 +11,7 @@ from pathlib import Path
 from launch.config import MODES, SHARINGS, TEAMS, RunConfig, parse_param
 
 
-def _run_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("run", help="train a team on a domain and write the results contract",
-                       description="Train TD-FALCON agents on a domain; writes trials.csv, summary.json, "
-                                   "success.png and nodes.png into --out.")
+def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("domain", help="minefield")
     p.add_argument("--trials", type=int, default=1000, help="trials per seed (default 1000)")
     p.add_argument("--seeds", type=int, default=1, help="number of seeds (default 1)")
@@ -28,6 +25,16 @@ def _run_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="domain option, e.g. --option n_mines=10 (repeatable)")
     p.add_argument("--out", default=None, help="output directory (default results/DOMAIN)")
+
+
+def _config(args: argparse.Namespace) -> RunConfig:
+    return RunConfig(
+        domain=args.domain, trials=args.trials, seeds=args.seeds, first_seed=args.first_seed,
+        mode=args.mode, sharing=args.sharing, team=args.team, workers=args.workers,
+        out=args.out or f"results/{args.domain}",
+        domain_options=_key_values(args.option, "option"),
+        param_overrides=dict(parse_param(p) for p in args.param),
+    )
 
 
 def _key_values(items: list[str], what: str) -> dict:
@@ -44,13 +51,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from launch.inprocess import run_inprocess
     from launch.results import write_results
 
-    config = RunConfig(
-        domain=args.domain, trials=args.trials, seeds=args.seeds, first_seed=args.first_seed,
-        mode=args.mode, sharing=args.sharing, team=args.team, workers=args.workers,
-        out=args.out or f"results/{args.domain}",
-        domain_options=_key_values(args.option, "option"),
-        param_overrides=dict(parse_param(p) for p in args.param),
-    )
+    config = _config(args)
     if config.mode == "distributed":
         raise ValueError("--mode distributed is not available yet; use --mode inprocess")
     start = time.perf_counter()
@@ -60,6 +61,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"final_success {summary['final_success']:.3f} | trials_to_80 {summary['trials_to_80']} | "
           f"nodes_total_final {summary['nodes_total_final']:.0f} | wall {summary['wall_s']:.1f}s | "
           f"results in {config.out}/")
+    return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from launch.sweep import parse_axes, run_sweep
+
+    if not args.vary:
+        raise ValueError("sweep needs at least one --vary KEY=V1|V2")
+    config = _config(args)
+    run_sweep(config, parse_axes(args.vary), Path(args.out or f"results/sweep-{args.domain}"))
     return 0
 
 
@@ -74,7 +85,16 @@ def cmd_bench(args: argparse.Namespace, rest: list[str]) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="falconet", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    _run_parser(sub)
+    run = sub.add_parser("run", help="train a team on a domain and write the results contract",
+                         description="Train TD-FALCON agents on a domain; writes trials.csv, summary.json, "
+                                     "success.png and nodes.png into --out.")
+    _add_run_options(run)
+    sweep = sub.add_parser("sweep", help="run a grid of parameter settings, one CSV of summaries",
+                           description="Every --vary KEY=V1|V2|... adds an axis; the grid is their product. "
+                                       "Writes sweep.csv and sweep.json into --out.")
+    _add_run_options(sweep)
+    sweep.add_argument("--vary", action="append", default=[], metavar="KEY=V1|V2",
+                       help="a FieldParams axis, e.g. --vary 'rho=0.2,0.2,0.8|0.2,0.2,0.9' (repeatable)")
     b = sub.add_parser("bench", help="benchmarks that print numbers (engine)", add_help=False)
     b.add_argument("what", choices=["engine"], help="which benchmark; `falconet bench engine --help`")
     return parser
@@ -89,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_bench(args, rest)
         if rest:
             parser.error(f"unrecognized arguments: {' '.join(rest)}")
-        return cmd_run(args)
+        return cmd_sweep(args) if args.command == "sweep" else cmd_run(args)
     except ValueError as exc:
         print(f"falconet: error: {exc}", file=sys.stderr)
         return 2

@@ -40,10 +40,11 @@ class RunConfig:
     param_overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        from world_server.domains import DOMAINS
+        from world_server.domains import DOMAINS, make
 
         if self.domain not in DOMAINS:
             raise ValueError(f"unknown domain {self.domain!r}; choose one of {sorted(DOMAINS)}")
+        make(self.domain, **self.domain_options).close()  # bad domain options fail here, before any work
         for name in ("trials", "seeds", "workers"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:

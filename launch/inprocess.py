@@ -105,9 +105,12 @@ def run_seed(config: RunConfig, seed: int) -> SeedResult:
 
 def run_inprocess(config: RunConfig) -> list[SeedResult]:
     """Every seed of the run, in `config.workers` spawned processes (never forked)."""
-    seeds = config.seed_list
-    if config.workers == 1 or len(seeds) == 1:
-        return [run_seed(config, s) for s in seeds]
-    with ProcessPoolExecutor(max_workers=min(config.workers, len(seeds)),
-                             mp_context=get_context("spawn")) as pool:
-        return list(pool.map(run_seed, [config] * len(seeds), seeds))
+    return run_tasks([(config, s) for s in config.seed_list], config.workers)
+
+
+def run_tasks(tasks: list[tuple[RunConfig, int]], workers: int) -> list[SeedResult]:
+    """Run (config, seed) tasks, in order of the list, on up to `workers` spawned processes."""
+    if workers == 1 or len(tasks) == 1:
+        return [run_seed(c, s) for c, s in tasks]
+    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=get_context("spawn")) as pool:
+        return list(pool.map(run_seed, *zip(*tasks)))

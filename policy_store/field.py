@@ -172,6 +172,8 @@ class CognitiveField:
         body = _unpack(payload, "snapshot payload")
         try:
             s, a, n = int(body["state_dim"]), int(body["n_actions"]), int(body["n_nodes"])
+            if s < 1 or a < 1 or n < 0:
+                raise ValueError(f"impossible sizes state_dim={s}, n_actions={a}, n_nodes={n}")
             params = FieldParams.from_dict(body["params"])
             ws = np.frombuffer(body["w_state"], "<f8").reshape(n, s)
             wa = np.frombuffer(body["w_action"], "<f8").reshape(n, a)
@@ -206,13 +208,15 @@ class CognitiveField:
         num_r = np.minimum(wr, xr[:, None]).sum(axis=0)
         choice = (gamma[0] * num_s / (alpha[0] + norm[0]) + gamma[1] * num_a / (alpha[1] + norm[1])
                   + gamma[2] * num_r / (alpha[2] + norm[2]))
-        # |x_S| by the same reduction as num_s, so a node with w_S >= x_S compares exactly equal (match 1).
-        sum_s = xs[:, None].sum(axis=0)[0]
-        sum_a, sum_r = xa.sum(), xr.sum()
+        # |x| per channel from the uncommitted node's column (all ones: |x ^ 1| = |x|), reduced exactly like the
+        # other columns, so a node with w >= x matches exactly 1, the uncommitted node included.
+        sum_s, sum_a, sum_r = num_s[-1], num_a[-1], num_r[-1]
         match_s = num_s / sum_s if sum_s > 0 else np.ones(m)
-        fails_other = ((num_a / sum_a if sum_a > 0 else 1.0) < rho[1]) | \
-                      ((num_r / sum_r if sum_r > 0 else 1.0) < rho[2])
+        match_a = num_a / sum_a if sum_a > 0 else np.ones(m)
+        fails_other = (match_a < rho[1]) | ((num_r / sum_r if sum_r > 0 else 1.0) < rho[2])
         perfect = num_s >= sum_s
+        if self.params.overwrite == "state_action":
+            perfect &= match_a >= 1.0
         stops = ~fails_other | perfect    # reaching one of these ends the search (if its state match passes)
         rho_s, unvisited = rho[0], None
         while True:
@@ -277,7 +281,7 @@ class CognitiveField:
             if np.isnan(x).any():
                 raise ValueError(f"state contains NaN at index {int(np.flatnonzero(np.isnan(x))[0])}")
             bad = int(np.flatnonzero((x < 0) | (x > 1))[0])
-            raise ValueError(f"state values must lie in [0, 1]; index {bad} is {x[bad]!r}")
+            raise ValueError(f"state values must lie in [0, 1]; index {bad} is {float(x[bad])}")
         return x
 
     def _check_action(self, action: Any) -> int:

@@ -14,6 +14,7 @@ Triple = tuple[float, float, float]
 
 TD_RULES = ("q_learning", "sarsa")
 READOUTS = ("lower", "midpoint")
+OVERWRITES = ("state", "state_action")
 
 
 @dataclass(frozen=True)
@@ -35,6 +36,9 @@ class FieldParams:
     """Prediction vigilance per channel, in [0, 1]. All zeros (the default) takes the one-pass fast path."""
     psi: float = 0.001
     """Match-tracking step added to the state match on reset, in [0, 1)."""
+    overwrite: Literal["state", "state_action"] = "state"
+    """When a failing winner is overwritten: its state match is exactly 1 ('state', SPEC §1), or its state and
+    action matches both are ('state_action': a node is never overwritten with another action)."""
     initial_q: float = 0.5
     """Value read from the uncommitted node, in [0, 1]."""
     readout: Literal["lower", "midpoint"] = "lower"
@@ -76,6 +80,7 @@ class FieldParams:
         _check(0 <= self.psi < 1, "psi", self.psi, "in [0, 1)")
         _check(0 <= self.initial_q <= 1, "initial_q", self.initial_q, "in [0, 1]")
         _check(self.readout in READOUTS, "readout", self.readout, f"one of {READOUTS}")
+        _check(self.overwrite in OVERWRITES, "overwrite", self.overwrite, f"one of {OVERWRITES}")
         _check(self.direct_alpha > 0, "direct_alpha", self.direct_alpha, "> 0")
         _check(0 < self.eta <= 1, "eta", self.eta, "in (0, 1]")
         _check(0 <= self.discount <= 1, "discount", self.discount, "in [0, 1]")
@@ -116,4 +121,4 @@ def _check(ok: bool, name: str, value: Any, rule: str) -> None:
         raise ValueError(f"FieldParams.{name} must be {rule}, got {value!r}")
 
 
-__all__ = ["FieldParams", "TD_RULES", "READOUTS"]
+__all__ = ["FieldParams", "TD_RULES", "READOUTS", "OVERWRITES"]

@@ -1,0 +1,74 @@
+"""The in-process runner: minefield learns, runs are deterministic, and the results contract is written."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from launch.config import RunConfig
+from launch.inprocess import run_inprocess
+from launch.results import TRIAL_COLUMNS, trials_to_threshold
+
+
+def test_minefield_learns():
+    """Seed 0, 1,500 trials: success over the last 200 trials is far above the first 200."""
+    (result,) = run_inprocess(RunConfig("minefield", trials=1500, seeds=1))
+    success = np.array([r.success for r in result.rows])
+    first, last = success[:200].mean(), success[-200:].mean()
+    assert last >= 0.6, (first, last)
+    assert last >= first + 0.4, (first, last)
+    assert result.field_nodes["shared"] == result.rows[-1].nodes > 100
+
+
+def test_same_seed_same_run():
+    """Two in-process runs with the same seed give the same trials (wall time aside)."""
+    runs = [run_inprocess(RunConfig("minefield", trials=60, seeds=1, first_seed=4))[0] for _ in range(2)]
+    strip = [[(r.trial, r.success, r.steps, r.nodes, r.epsilon) for r in run.rows] for run in runs]
+    assert strip[0] == strip[1]
+    other = run_inprocess(RunConfig("minefield", trials=60, seeds=1, first_seed=5))[0]
+    assert [(r.steps, r.nodes) for r in other.rows] != [(r.steps, r.nodes) for r in runs[0].rows]
+
+
+def test_trials_to_threshold_uses_full_windows():
+    s = np.zeros(300)
+    s[150:] = 1.0
+    # the window ending at trial t covers trials t-99..t; 80 of them are successes first at t = 230
+    assert trials_to_threshold(s) == 230
+    assert trials_to_threshold(np.ones(50)) is None
+
+
+def test_cli_writes_the_results_contract(tmp_path):
+    out = tmp_path / "mf"
+    proc = subprocess.run([sys.executable, "-m", "launch", "run", "minefield", "--trials", "40", "--seeds", "2",
+                           "--mode", "inprocess", "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "trial 40/40" in proc.stderr
+    with open(out / "trials.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == TRIAL_COLUMNS
+    assert len(rows) == 80 and {r["seed"] for r in rows} == {"0", "1"}
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("domain", "team", "sharing", "mode", "trials", "seeds", "params", "final_success",
+                "trials_to_80", "nodes_total_final", "nodes_max_field_final", "wall_s", "env_steps_per_s",
+                "decisions_per_s"):
+        assert key in summary, key
+    assert summary["domain"] == "minefield" and summary["trials"] == 40 and summary["seeds"] == [0, 1]
+    assert summary["params"]["rho"] == [0.2, 0.2, 0.9]
+    assert (out / "success.png").stat().st_size > 1000 and (out / "nodes.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--trials", "0"], "--trials must be a positive integer"),
+    (["--param", "rho=0.2,0.2,1.5"], "FieldParams.rho must be entries in"),
+    (["--param", "nonsense=1"], "unknown parameter 'nonsense'"),
+    (["--option", "n_mines=999"], "n_mines"),
+])
+def test_cli_reports_bad_configuration(tmp_path, args, message):
+    proc = subprocess.run([sys.executable, "-m", "launch", "run", "minefield", "--out", str(tmp_path), *args],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert message in proc.stderr
+    assert not (tmp_path / "trials.csv").exists()

@@ -1,0 +1,119 @@
+"""TDFalconLearner: the TD rules, targets, terminal values, exploration schedule and masks (SPEC §1)."""
+
+import numpy as np
+import pytest
+
+from agent_node.learner import TDFalconLearner
+from policy_store.params import FieldParams
+
+
+class TableField:
+    """A stand-in field for unit tests: fixed Q vectors per state, and a log of learn calls."""
+
+    def __init__(self, table: dict[bytes, np.ndarray]) -> None:
+        self.table = table
+        self.learned: list[tuple[bytes, int, float]] = []
+
+    def predict(self, state: np.ndarray) -> np.ndarray:
+        return self.table[state.tobytes()].copy()
+
+    def learn(self, state: np.ndarray, action: int, q: float) -> int:
+        self.learned.append((state.tobytes(), action, q))
+        return 0
+
+
+S0, S1 = np.array([0.0, 1.0]), np.array([1.0, 0.0])
+
+
+def make(params: FieldParams, q0=(0.4, 0.6, 0.5), q1=(0.2, 0.9, 0.3), seed: int = 0):
+    field = TableField({S0.tobytes(): np.array(q0), S1.tobytes(): np.array(q1)})
+    return field, TDFalconLearner(field, 3, params, np.random.default_rng(seed))
+
+
+def test_bounded_rule_keeps_q_in_unit_interval():
+    """Q + eta*delta*(1-Q), for any Q in [0,1] and any target in [0, 1+g], stays in [0, 1]."""
+    rng = np.random.default_rng(1)
+    for eta in (0.1, 0.5, 1.0):
+        _, learner = make(FieldParams(eta=eta))
+        for q, target in zip(rng.random(2000), rng.random(2000) * 1.9):
+            assert 0.0 <= learner.td_update(q, target) <= 1.0
+
+
+def test_bounded_and_unbounded_rules_on_numbers():
+    """Q=0.4, target 0.8, eta 0.5: bounded 0.4 + 0.5*0.4*0.6 = 0.52; unbounded 0.4 + 0.5*0.4 = 0.6."""
+    _, bounded = make(FieldParams(eta=0.5, bounded=True))
+    _, unbounded = make(FieldParams(eta=0.5, bounded=False))
+    assert bounded.td_update(0.4, 0.8) == pytest.approx(0.52)
+    assert unbounded.td_update(0.4, 0.8) == pytest.approx(0.6)
+    assert unbounded.td_update(0.9, 1.9) == 1.0  # clipped
+
+
+@pytest.mark.parametrize("rule", ["q_learning", "sarsa"])
+def test_td_targets_q_learning_vs_sarsa(rule):
+    """From S0 take a, get r=0.1, land in S1: Q-learning bootstraps max Q(S1)=0.9, SARSA Q(S1, a')."""
+    params = FieldParams(td_rule=rule, epsilon_start=1.0, epsilon_min=1.0, eta=0.5, discount=0.9)
+    field, learner = make(params, seed=3)
+    a0 = learner.start(S0)
+    a1 = learner.step(0.1, S1)
+    q1 = np.array([0.2, 0.9, 0.3])
+    bootstrap = q1.max() if rule == "q_learning" else q1[a1]
+    q_sa = [0.4, 0.6, 0.5][a0]
+    expected = q_sa + 0.5 * (0.1 + 0.9 * bootstrap - q_sa) * (1 - q_sa)
+    assert field.learned == [(S0.tobytes(), a0, pytest.approx(expected))]
+
+
+def test_sarsa_and_q_learning_differ_when_exploring():
+    """Over many explored transitions, SARSA's targets differ from Q-learning's (the rule is used)."""
+    targets = {}
+    for rule in ("q_learning", "sarsa"):
+        field, learner = make(FieldParams(td_rule=rule, epsilon_start=1.0, epsilon_min=1.0), seed=5)
+        learner.start(S0)
+        for _ in range(50):
+            learner.step(0.0, S1)
+        targets[rule] = [q for _, _, q in field.learned]
+    assert targets["q_learning"] != targets["sarsa"]
+
+
+def test_terminal_target_is_the_terminal_value():
+    """finish(1) teaches Q toward 1 and finish(0) toward 0, with no bootstrap."""
+    for value in (1.0, 0.0):
+        field, learner = make(FieldParams(epsilon_start=0.0, eta=0.5))
+        a = learner.start(S0)
+        learner.finish(value)
+        q_sa = [0.4, 0.6, 0.5][a]
+        assert field.learned[-1][2] == pytest.approx(q_sa + 0.5 * (value - q_sa) * (1 - q_sa))
+
+
+def test_q_learning_bootstrap_respects_the_mask():
+    """max_a' Q(s', a') runs over valid actions only: with action 1 masked, the max is 0.3, not 0.9."""
+    field, learner = make(FieldParams(epsilon_start=0.0))
+    a0 = learner.start(S0)
+    learner.step(0.0, S1, np.array([True, False, True]))
+    q_sa = [0.4, 0.6, 0.5][a0]
+    assert field.learned[0][2] == pytest.approx(q_sa + 0.5 * (0.9 * 0.3 - q_sa) * (1 - q_sa))
+
+
+def test_epsilon_schedule():
+    """epsilon starts at 0.5, loses 0.0005 per trial, and never goes below 0.005."""
+    _, learner = make(FieldParams())
+    assert learner.epsilon == 0.5
+    for _ in range(10):
+        learner.start(S0)
+        learner.finish(0.0)
+    assert learner.epsilon == pytest.approx(0.5 - 10 * 0.0005)
+    for _ in range(2000):
+        learner.finish(0.0)
+    assert learner.epsilon == pytest.approx(0.005)
+
+
+def test_greedy_choice_breaks_ties_at_random_and_respects_mask():
+    """With Q = (0.7, 0.7, 0.1) both maxima are chosen; a masked action is never chosen, even exploring."""
+    _, greedy = make(FieldParams(epsilon_start=0.0), q0=(0.7, 0.7, 0.1))
+    picks = {greedy.start(S0) for _ in range(200)}
+    assert picks == {0, 1}
+    _, explorer = make(FieldParams(epsilon_start=1.0), q0=(0.7, 0.7, 0.1))
+    mask = np.array([False, True, True])
+    picks = {explorer.start(S0, mask) for _ in range(200)}
+    assert picks == {1, 2}
+    with pytest.raises(ValueError, match="no valid action"):
+        explorer.start(S0, np.zeros(3, bool))

@@ -1,0 +1,89 @@
+"""MinefieldWorld rules and sensing on hand-built positions (SPEC §3, minefield)."""
+
+import numpy as np
+import pytest
+
+from world_server.domains.minefield import AGENT, MinefieldWorld
+
+
+def world_at(pos, heading, target, mines=(), max_steps=30) -> MinefieldWorld:
+    """A world reset and then arranged by hand."""
+    w = MinefieldWorld(max_steps=max_steps)
+    w.reset(seed=0)
+    w.mines[:] = False
+    for x, y in mines:
+        w.mines[y, x] = True
+    w.pos, w.heading, w.target, w.steps = pos, heading, target, 0
+    return w
+
+
+def test_sonar_and_bearing_layout():
+    """Heading N at (5,5): left (W) border 6 away -> 1/6, front-left mine at (3,3) 2 away -> 1/2,
+    front (N) border 6 away, front-right (NE) border 6 away, right (E) mine at (7,5) 2 away.
+    Target due south: relative bearing 4 (behind)."""
+    w = world_at((5, 5), 0, (5, 12), mines=[(3, 3), (7, 5)])
+    obs = w.observe()
+    sonar = obs[0:10:2]
+    assert sonar == pytest.approx([1 / 6, 1 / 2, 1 / 6, 1 / 6, 1 / 2])
+    assert obs[1:10:2] == pytest.approx(1 - sonar)
+    assert obs[10:].tolist() == [0, 0, 0, 0, 1, 0, 0, 0]
+    assert w.observation_space(AGENT).contains(obs)
+
+
+def test_bearing_is_relative_to_heading():
+    """Target NE of the vehicle: heading N sees it at 1 (front-right); heading E sees it at 7 (front-left)."""
+    assert np.argmax(world_at((5, 5), 0, (9, 1)).observe()[10:]) == 1
+    assert np.argmax(world_at((5, 5), 2, (9, 1)).observe()[10:]) == 7
+
+
+def test_turns_then_moves():
+    """Action 4 (+90) from heading N moves east; action 0 (-90) moves west; action 1 (-45) moves NW."""
+    for action, expected in ((4, (6, 5)), (0, (4, 5)), (1, (4, 4)), (2, (5, 4))):
+        w = world_at((5, 5), 0, (12, 12))
+        w.step({AGENT: action})
+        assert w.pos == expected
+
+
+def test_reaching_target_succeeds_with_reward_one():
+    w = world_at((5, 5), 2, (6, 5))
+    _, rew, term, trunc, info = w.step({AGENT: 2})
+    assert rew[AGENT] == 1.0 and term[AGENT] and not trunc[AGENT]
+    assert info[AGENT]["success"] and info[AGENT]["outcome"] == "success"
+    assert w.agents == []
+
+
+@pytest.mark.parametrize("pos,heading,mines,outcome", [
+    ((5, 5), 2, [(6, 5)], "crash"),       # into a mine
+    ((15, 5), 2, [], "crash"),            # off the east border
+])
+def test_mines_and_borders_end_the_trial(pos, heading, mines, outcome):
+    w = world_at(pos, heading, (0, 0), mines=mines)
+    _, rew, term, _, info = w.step({AGENT: 2})
+    assert rew[AGENT] == 0.0 and term[AGENT]
+    assert not info[AGENT]["success"] and info[AGENT]["outcome"] == outcome
+
+
+def test_timeout_is_a_truncated_failure():
+    w = world_at((5, 5), 0, (12, 12), max_steps=2)
+    w.step({AGENT: 4})             # east
+    _, rew, term, trunc, info = w.step({AGENT: 0})   # back north
+    assert trunc[AGENT] and not term[AGENT] and rew[AGENT] == 0.0
+    assert info[AGENT]["outcome"] == "timeout"
+
+
+def test_same_seed_same_layout_different_seed_differs():
+    a, b, c = MinefieldWorld(), MinefieldWorld(), MinefieldWorld()
+    oa, _ = a.reset(seed=7)
+    ob, _ = b.reset(seed=7)
+    c.reset(seed=8)
+    assert (a.pos, a.target, a.heading) == (b.pos, b.target, b.heading)
+    assert np.array_equal(a.mines, b.mines) and np.array_equal(oa[AGENT], ob[AGENT])
+    assert not np.array_equal(a.mines, c.mines)
+    assert a.mines.sum() == 10 and not a.mines[a.pos[1], a.pos[0]] and not a.mines[a.target[1], a.target[0]]
+
+
+def test_bad_configuration_is_rejected():
+    with pytest.raises(ValueError, match="n_mines"):
+        MinefieldWorld(n_mines=300)
+    with pytest.raises(ValueError, match="max_steps"):
+        MinefieldWorld(max_steps=0)
