@@ -17,9 +17,9 @@ SHARINGS = ("shared", "individual")
 TEAMS = ("nam", "cat", "joint")
 
 DOMAIN_PARAMS: dict[str, dict[str, Any]] = {
-    # Measured on minefield (README "Defaults"): reward vigilance 0.5 (the 2008 value) keeps the field too
-    # coarse to separate good from bad moves.
-    "minefield": {"rho": (0.2, 0.2, 0.9)},
+    # Chosen by `falconet sweep` on minefield (README "Defaults"): with the 2008 values (reward vigilance 0.5)
+    # the field stays too coarse to separate good moves from bad ones.
+    "minefield": {"rho": (0.2, 0.2, 0.9), "alpha": (0.5, 0.5, 0.5), "readout": "midpoint"},
 }
 
 
