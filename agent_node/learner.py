@@ -15,6 +15,11 @@ import numpy as np
 from policy_store.params import FieldParams
 
 
+def agent_rng(seed: int, agent_index: int) -> np.random.Generator:
+    """The exploration RNG of agent number `agent_index` (its place in possible_agents) in seed `seed`'s run."""
+    return np.random.default_rng(np.random.SeedSequence([seed, 1_000_003, agent_index]))
+
+
 class FieldInterface(Protocol):
     """What a learner needs of a cognitive field: a local CognitiveField or a remote one."""
 

@@ -14,22 +14,12 @@ from multiprocessing import get_context
 
 import numpy as np
 
-from agent_node.learner import TDFalconLearner
+from agent_node.learner import TDFalconLearner, agent_rng
 from launch.config import RunConfig
 from launch.results import Progress, SeedResult, TrialRow
 from policy_store.field import CognitiveField
 from policy_store.mapping import policy_mapping
-from world_server.domains import make
-
-
-def trial_seed(seed: int, trial: int) -> int:
-    """The world seed of one trial: a pure function of (run seed, trial number), shared by both modes."""
-    return int(np.random.SeedSequence([seed, trial]).generate_state(1)[0])
-
-
-def agent_rng(seed: int, agent_index: int) -> np.random.Generator:
-    """The exploration RNG of one agent in one seed's run."""
-    return np.random.default_rng(np.random.SeedSequence([seed, 1_000_003, agent_index]))
+from world_server.domains import make, trial_seed
 
 
 @dataclass

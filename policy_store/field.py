@@ -88,6 +88,22 @@ class CognitiveField:
                    for a in range(self.n_actions)]
         return self._q[winners]
 
+    def predict_many(self, states: np.ndarray) -> np.ndarray:
+        """predict() for a batch of states (K, state_dim) in one pass over the field; returns (K, n_actions).
+
+        With nonzero prediction vigilance the states are predicted one by one.
+        """
+        xs = np.asarray(states, dtype=_DTYPE)
+        if xs.ndim != 2:
+            raise ValueError(f"states must have shape (K, {self.state_dim}), got {xs.shape}")
+        for row in xs:
+            self._check_state(row)
+        if any(self.params.rho_predict):
+            return np.stack([self.predict(x) for x in xs]) if len(xs) else np.empty((0, self.n_actions))
+        m = self._n + 1
+        state_term = np.minimum(self._ws[None, :, :m], xs[:, :, None]).sum(axis=1) * self._inv_s[:m]  # (K, m)
+        return self._q[(self._act[None, :, :m] + state_term[:, None, :]).argmax(axis=2)]
+
     def learn(self, state: np.ndarray, action: int, q: float) -> int:
         """Present (state, one-hot action, (q, 1-q)) with the learning vigilances and learn.
 

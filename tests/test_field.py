@@ -854,3 +854,16 @@ def test_field_params_dict_round_trip_and_unknown_key():
         FieldParams.from_dict({**p.to_dict(), "zeta": 1, "bogus": 2})
     with pytest.raises(ValueError, match=r"FieldParams\.rho"):
         p.replace(rho=(0.2, 0.2, 1.5))
+
+
+def test_predict_many_equals_predict_one_by_one():
+    """predict_many over a batch gives exactly the rows predict gives, with and without prediction vigilance."""
+    rng = np.random.default_rng(11)
+    for params in (FieldParams(rho=(0.6, 0.2, 0.7)), FieldParams(rho=(0.6, 0.2, 0.7), rho_predict=(0.3, 0, 0))):
+        f = CognitiveField(7, 4, params)
+        for _ in range(150):
+            f.learn(rng.random(7), int(rng.integers(4)), float(rng.random()))
+        batch = rng.random((9, 7))
+        assert np.array_equal(f.predict_many(batch), np.stack([f.predict(x) for x in batch]))
+    with pytest.raises(ValueError, match="states must have shape"):
+        f.predict_many(np.zeros(7))

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from world_server.domains.minefield import MinefieldWorld
 
 DOMAINS: dict[str, type] = {"minefield": MinefieldWorld}
@@ -19,3 +21,8 @@ def make(name: str, **options: Any) -> Any:
         return cls(**options)
     except TypeError as exc:
         raise ValueError(f"bad option for domain {name!r}: {exc}") from None
+
+
+def trial_seed(seed: int, trial: int) -> int:
+    """The world seed of trial `trial` (from 1) of seed `seed`'s run; both run modes use it."""
+    return int(np.random.SeedSequence([seed, trial]).generate_state(1)[0])

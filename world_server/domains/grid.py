@@ -16,7 +16,7 @@ _BEARING = {d: i for i, d in enumerate(DIRECTIONS)}
 
 def sign(v: float) -> int:
     """-1, 0 or 1."""
-    return (v > 0) - (v < 0)
+    return int(v > 0) - int(v < 0)
 
 
 def bearing9(dx: float, dy: float, fractional: bool = False) -> int:

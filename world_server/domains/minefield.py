@@ -38,6 +38,7 @@ class MinefieldWorld:
     """
 
     metadata = {"name": "minefield_v0", "render_modes": ["ansi"], "is_parallelizable": True}
+    default_action = 2   # go straight: what the world server plays for an agent whose action is missing
 
     def __init__(self, size: int = 16, n_mines: int = 10, max_steps: int = 30,
                  render_mode: str | None = None) -> None:
