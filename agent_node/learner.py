@@ -67,7 +67,7 @@ class TDFalconLearner:
             bootstrap = float(q[action])
         else:
             bootstrap = float(q.max() if mask is None else q[np.asarray(mask, bool)].max())
-        self._learn_prev(reward + self.params.discount * bootstrap)
+        self._learn_prev(self.params.reward_scale * reward + self.params.discount * bootstrap)
         self._prev = (state, action, float(q[action]))
         return action
 

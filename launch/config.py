@@ -44,7 +44,7 @@ class RunConfig:
 
         if self.domain not in DOMAINS:
             raise ValueError(f"unknown domain {self.domain!r}; choose one of {sorted(DOMAINS)}")
-        make(self.domain, **self.domain_options).close()  # bad domain options fail here, before any work
+        make(self.domain, **self.world_options).close()  # bad domain options fail here, before any work
         for name in ("trials", "seeds", "workers"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -60,6 +60,15 @@ class RunConfig:
     def params(self) -> FieldParams:
         """The domain defaults with the user's overrides applied."""
         return FieldParams().replace(**{**DOMAIN_PARAMS.get(self.domain, {}), **self.param_overrides})
+
+    @property
+    def world_options(self) -> dict[str, Any]:
+        """Keyword arguments of the world: the domain options, plus the team for domains that take one."""
+        from world_server.domains import DOMAINS
+
+        if hasattr(DOMAINS[self.domain], "teams"):
+            return {**self.domain_options, "team": self.team}
+        return dict(self.domain_options)
 
     @property
     def seed_list(self) -> list[int]:

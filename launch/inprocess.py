@@ -74,7 +74,7 @@ def play_trial(env, team: Team, world_seed: int) -> tuple[float, int, int]:
 
 def run_seed(config: RunConfig, seed: int) -> SeedResult:
     """All trials of one seed, with progress on stderr."""
-    env = make(config.domain, **config.domain_options)
+    env = make(config.domain, **config.world_options)
     team = build_team(config, env, seed)
     progress = Progress(f"{config.domain} seed {seed}", config.trials, stream=sys.stderr)
     rows: list[TrialRow] = []

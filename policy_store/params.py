@@ -51,6 +51,10 @@ class FieldParams:
     """TD learning rate, in (0, 1]."""
     discount: float = 0.9
     """TD discount factor g, in [0, 1]."""
+    reward_scale: float = 1.0
+    """Factor on every non-terminal reward in the TD target, in [0, 1]. A per-step reward r kept up forever is
+    worth r / (1 - g); scaling by about (1 - g) keeps such returns below the terminal success value 1, so a
+    bounded Q does not saturate (1 is the SPEC rule; see README, Defaults)."""
     td_rule: Literal["q_learning", "sarsa"] = "q_learning"
     """Bootstrap with max_a' Q(s', a') ('q_learning') or with Q of the next chosen action ('sarsa')."""
     bounded: bool = True
@@ -68,7 +72,7 @@ class FieldParams:
             if not (isinstance(value, (tuple, list)) and len(value) == 3):
                 raise ValueError(f"FieldParams.{name} must be a (state, action, reward) triple, got {value!r}")
             object.__setattr__(self, name, tuple(_real(f"{name}[{i}]", v) for i, v in enumerate(value)))
-        for name in ("beta", "psi", "initial_q", "direct_alpha", "eta", "discount", "epsilon_start",
+        for name in ("beta", "psi", "initial_q", "direct_alpha", "eta", "discount", "reward_scale", "epsilon_start",
                      "epsilon_decay", "epsilon_min"):
             object.__setattr__(self, name, _real(name, getattr(self, name)))
         _check(all(a > 0 for a in self.alpha), "alpha", self.alpha, "every entry > 0")
@@ -84,6 +88,7 @@ class FieldParams:
         _check(self.direct_alpha > 0, "direct_alpha", self.direct_alpha, "> 0")
         _check(0 < self.eta <= 1, "eta", self.eta, "in (0, 1]")
         _check(0 <= self.discount <= 1, "discount", self.discount, "in [0, 1]")
+        _check(0 <= self.reward_scale <= 1, "reward_scale", self.reward_scale, "in [0, 1]")
         _check(self.td_rule in TD_RULES, "td_rule", self.td_rule, f"one of {TD_RULES}")
         _check(isinstance(self.bounded, bool), "bounded", self.bounded, "a bool")
         _check(0 <= self.epsilon_start <= 1, "epsilon_start", self.epsilon_start, "in [0, 1]")

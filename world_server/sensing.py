@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from world_server.domains.grid import bearing9, chebyshev
+from world_server.grid import bearing9, chebyshev
 
 NAM_DIM = 21
 JOINT_MEMBER_DIM = 10

@@ -6,9 +6,10 @@ from typing import Any
 
 import numpy as np
 
+from world_server.domains.herding import HerdingWorld
 from world_server.domains.minefield import MinefieldWorld
 
-DOMAINS: dict[str, type] = {"minefield": MinefieldWorld}
+DOMAINS: dict[str, type] = {"minefield": MinefieldWorld, "herding": HerdingWorld}
 
 
 def make(name: str, **options: Any) -> Any:

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from world_server.domains.grid import DIRECTIONS, bearing8
+from world_server.grid import DIRECTIONS, bearing8
 
 AGENT = "vehicle"
 TURNS = (-2, -1, 0, 1, 2)       # heading change per action, in eighths of a turn (-90 .. +90 degrees)

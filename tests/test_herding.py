@@ -1,0 +1,169 @@
+"""HerdingWorld rules on hand-built positions, determinism, and the baselines that make it a real game."""
+
+import numpy as np
+import pytest
+
+from world_server.domains import herding_policies as policies
+from world_server.domains.herding import SHEPHERDS, HerdingWorld
+
+STAY, N, E, S, W = range(5)
+
+
+def world_at(sheep, shepherds, steps=0, **kw) -> HerdingWorld:
+    w = HerdingWorld(**kw)
+    w.reset(seed=0)
+    w.sheep, w.shepherds, w.steps = sheep, list(shepherds), steps
+    return w
+
+
+def act(w, *moves):
+    return w.step(dict(zip(SHEPHERDS, moves)))
+
+
+def test_start_positions():
+    """Shepherds on the west, north and east borders (corners excluded); the sheep at the centre cell."""
+    w = HerdingWorld()
+    for seed in range(20):
+        w.reset(seed=seed)
+        (xw, yw), (xn, yn), (xe, ye) = w.shepherds
+        assert xw == 0 and yn == 0 and xe == 15 and all(1 <= v <= 14 for v in (yw, xn, ye))
+        assert w.sheep == (7, 7)
+
+
+def test_shepherd_moves_and_masks():
+    """Moves are one square; off the field, into the sheep or into another shepherd is masked and a no-op."""
+    w = world_at((7, 7), [(0, 5), (7, 6), (8, 8)])
+    masks = w.action_masks()
+    assert masks[0].tolist() == [1, 1, 1, 1, 0]        # west border: W invalid
+    assert masks[1].tolist() == [1, 1, 1, 0, 1]        # S is the sheep
+    act(w, E, N, W)
+    assert w.shepherds == [(1, 5), (7, 5), (7, 8)]
+    w = world_at((7, 7), [(0, 5), (7, 6), (8, 8)])
+    act(w, W, S, STAY)                                 # invalid moves do nothing
+    assert w.shepherds == [(0, 5), (7, 6), (8, 8)]
+
+
+def test_two_shepherds_into_one_cell():
+    """The later shepherd (agent order) that moves into a cell just taken stays where it was."""
+    w = world_at((12, 12), [(3, 4), (4, 3), (14, 14)])
+    act(w, E, S, STAY)
+    assert w.shepherds[:2] == [(4, 4), (4, 3)]
+
+
+def test_sheep_grazes_unless_alerted_and_moves_every_second_step():
+    """No shepherd within 4: the sheep stays. A shepherd north-west within 4 blocks N and W: on step 2 (not
+    step 1) the sheep moves towards the nearest open border, here east (15 - 9 = 6 < 15 - 7 = 8)."""
+    far = world_at((7, 7), [(0, 1), (7, 0), (15, 14)])
+    act(far, STAY, STAY, STAY)
+    act(far, STAY, STAY, STAY)
+    assert far.sheep == (7, 7)
+    w = world_at((9, 7), [(6, 4), (1, 1), (1, 14)])
+    act(w, STAY, STAY, STAY)
+    assert w.sheep == (9, 7)
+    act(w, STAY, STAY, STAY)
+    assert w.sheep == (10, 7)
+
+
+def test_sheep_takes_the_one_open_way():
+    """Shepherds north-west, north-east and north within reach block N, W and E: the sheep walks south."""
+    w = world_at((7, 7), [(5, 5), (9, 5), (7, 4)], steps=1)
+    act(w, STAY, STAY, STAY)
+    assert w.sheep == (7, 8)
+
+
+def test_sheep_blocked_everywhere_stays():
+    """Shepherds west, east and south-ish within reach, and one north: every way is blocked."""
+    w = world_at((7, 7), [(5, 7), (9, 6), (8, 9)], steps=1)   # W; NE blocks N and E; SE blocks S and E
+    act(w, STAY, STAY, STAY)
+    assert w.sheep == (7, 7)
+
+
+def test_sheep_ties_are_broken_by_the_seeded_rng():
+    """From (7,7) with a lone shepherd south-east within reach, N and W are both 7 away: both occur."""
+    seen = set()
+    for seed in range(20):
+        w = HerdingWorld()
+        w.reset(seed=seed)
+        w.sheep, w.shepherds, w.steps = (7, 7), [(10, 10), (1, 14), (14, 14)], 1
+        act(w, STAY, STAY, STAY)
+        seen.add(w.sheep)
+    assert seen == {(7, 6), (6, 7)}
+
+
+def test_corral_success_rewards_everyone():
+    w = world_at((6, 14), [(5, 12), (7, 12), (6, 13)], steps=1, corral=(4, 11))
+    obs, rew, term, trunc, info = act(w, STAY, STAY, STAY)
+    assert w.sheep == (6, 15)
+    assert all(term.values()) and not any(trunc.values()) and set(rew.values()) == {1.0}
+    assert all(i["success"] and i["outcome"] == "success" for i in info.values())
+    assert w.agents == []
+
+
+@pytest.mark.parametrize("sheep,shepherds,end", [
+    ((2, 14), [(1, 12), (3, 12), (2, 13)], (2, 15)),    # south border outside the corral
+    ((1, 7), [(2, 5), (3, 7), (2, 9)], (0, 7)),          # west border
+])
+def test_border_escape_fails(sheep, shepherds, end):
+    w = world_at(sheep, shepherds, steps=1, corral=(4, 11))
+    _, rew, term, _, info = act(w, STAY, STAY, STAY)
+    assert w.sheep == end and all(term.values()) and set(rew.values()) == {0.0}
+    assert all(not i["success"] and i["outcome"] == "escape" for i in info.values())
+
+
+def test_timeout_is_a_truncated_failure_and_steps_pay_the_hybrid_reward():
+    w = world_at((7, 7), [(0, 1), (7, 0), (15, 14)], max_steps=2)
+    _, rew, term, trunc, _ = act(w, STAY, STAY, STAY)
+    assert not any(term.values()) and not any(trunc.values())
+    assert rew["shepherd-1"] == pytest.approx(1 / ((1 + 7) * (1 + max(abs(22 / 3 - 7), abs(5 - 7)))))
+    _, rew, term, trunc, info = act(w, STAY, STAY, STAY)
+    assert all(trunc.values()) and not any(term.values()) and set(rew.values()) == {0.0}
+    assert info["shepherd-0"]["outcome"] == "timeout"
+
+
+def test_joint_team_one_agent_125_actions():
+    w = HerdingWorld(team="joint")
+    obs, infos = w.reset(seed=3)
+    assert w.agents == ["team"] and obs["team"].shape == (30,)
+    assert w.action_space("team").n == 125 and infos["team"]["action_mask"].shape == (125,)
+    before = list(w.shepherds)
+    w.step({"team": 2 * 25 + 3 * 5 + 4})             # E, S, W
+    assert w.shepherds == [(before[0][0] + 1, before[0][1]), (before[1][0], before[1][1] + 1),
+                           (before[2][0] - 1, before[2][1])]
+
+
+def test_determinism():
+    def trajectory(seed):
+        w, rng = HerdingWorld(), np.random.default_rng(1)
+        obs, infos = w.reset(seed=seed)
+        out = []
+        while w.agents:
+            obs, *_ = w.step({a: int(rng.integers(5)) for a in w.agents})
+            out.append((w.sheep, tuple(w.shepherds)))
+        return out
+    assert trajectory(5) == trajectory(5)
+    assert trajectory(5) != trajectory(6)
+
+
+def test_bad_configuration():
+    for kw, msg in ((dict(team="x"), "team"), (dict(corral=(0, 3)), "corral"), (dict(max_steps=0), "max_steps"),
+                    (dict(alert_radius=0), "alert_radius")):
+        with pytest.raises(ValueError, match=msg):
+            HerdingWorld(**kw)
+
+
+def success_rate(policy, trials):
+    w, rng, wins = HerdingWorld(), np.random.default_rng(0), 0
+    for trial in range(trials):
+        obs, infos = w.reset(seed=10_000 + trial)
+        while w.agents:
+            obs, _, _, _, infos = w.step({a: policy(obs[a], infos[a]["action_mask"], rng) for a in w.agents})
+        wins += infos[SHEPHERDS[0]]["success"]
+    return wins / trials
+
+
+def test_baselines_make_it_a_real_game():
+    """Measured over 1,000 trials in the README (stay 0%, random 6.1%, NAM hand policy 92.2%); here 300
+    trials with margin: staying never wins, random rarely does, the NAM-only hand policy mostly does."""
+    assert success_rate(policies.stay_policy, 100) == 0.0
+    assert success_rate(policies.random_policy, 300) < 0.10
+    assert success_rate(policies.nam_policy, 300) >= 0.80

@@ -1,0 +1,51 @@
+"""The worlds pass PettingZoo's own conformance checks (Parallel API, AEC via parallel_to_aec, seeding,
+max cycles)."""
+
+import types
+
+import pytest
+from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, parallel_seed_test, seed_test
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from world_server.domains import DOMAINS
+
+WORLDS = {
+    "minefield": lambda **kw: DOMAINS["minefield"](**kw),
+    "herding-nam": lambda **kw: DOMAINS["herding"](team="nam", **kw),
+    "herding-cat": lambda **kw: DOMAINS["herding"](team="cat", **kw),
+    "herding-joint": lambda **kw: DOMAINS["herding"](team="joint", **kw),
+}
+if "traffic" in DOMAINS:
+    WORLDS["traffic-3"] = lambda **kw: DOMAINS["traffic"](vehicles=3, **kw)
+    WORLDS["traffic-4"] = lambda **kw: DOMAINS["traffic"](vehicles=4, **kw)
+
+
+@pytest.fixture(params=sorted(WORLDS))
+def make_world(request):
+    return WORLDS[request.param]
+
+
+def test_parallel_api(make_world):
+    parallel_api_test(make_world(), num_cycles=200)
+
+
+def test_parallel_seed(make_world):
+    parallel_seed_test(make_world, num_cycles=100)
+
+
+def test_aec_api(make_world):
+    api_test(parallel_to_aec(make_world()), num_cycles=100)
+
+
+def test_aec_seed(make_world):
+    seed_test(lambda: parallel_to_aec(make_world()), num_cycles=100)
+
+
+@pytest.mark.parametrize("name", [w for w in sorted(WORLDS) if w != "minefield"])
+def test_max_cycles(name):
+    """max_cycles_test needs trials that cannot end before the step limit under random actions; a random
+    minefield vehicle crashes within a few steps, so minefield's limit is tested in test_minefield.py."""
+    make_world = WORLDS[name]
+    module = types.SimpleNamespace(parallel_env=lambda max_cycles: make_world(max_steps=max_cycles),
+                                   env=lambda max_cycles: parallel_to_aec(make_world(max_steps=max_cycles)))
+    max_cycles_test(module)

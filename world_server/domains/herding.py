@@ -1,0 +1,232 @@
+"""HerdingWorld: three shepherds push a sheep into a corral (paper §4.2, SPEC §3 herding).
+
+Field: `size` x `size` cells (default 16), (x, y) with x to the east and y to the south. The sheep starts at
+the centre cell (size//2 - 1, size//2 - 1); the shepherds start on the west, north and east borders, one
+each, at a seeded random cell of that border (corners excluded). The corral is the run of south-border
+cells with x in [corral[0], corral[1]].
+
+Each step every shepherd stays or moves one square (actions 0 stay, 1 N, 2 E, 3 S, 4 W). A move off the field
+or into the sheep's or another shepherd's cell is invalid (masked). Shepherds move in agent order; a valid
+move into a cell that an earlier shepherd has just entered is cancelled (the shepherd stays).
+
+Sheep model ("alert, then flee to the nearest open border"), applied on every second step (steps 2, 4, ...):
+- The sheep is *alerted* when some shepherd is within `alert_radius` (Chebyshev) of it. An unalerted sheep
+  grazes (stays): it only runs for a border when it is being herded.
+- An alerted sheep looks at the four borders. The way to a border is *blocked* when a shepherd within
+  `alert_radius` stands on that side of the sheep (north: dy < 0; east: dx > 0; south: dy > 0; west:
+  dx < 0; a diagonal shepherd blocks two sides) or when the next cell that way is occupied. Otherwise the
+  path is *open*.
+- The sheep moves one square towards the nearest open border (ties broken by the world's seeded RNG); with
+  no open path it stays.
+This keeps the paper's rules: shepherds stay or move one square; the sheep moves one square every two steps,
+towards a border, when a path is open. Encircling from three sides leaves one open path and the sheep takes
+it, which is what "encircle and force" asks of the team.
+
+Outcome: success when the sheep stands in the corral; failure when it stands on any other border cell, or
+after `max_steps` steps (a truncation). Rewards: the hybrid reward of SPEC §2 each step (target = the sheep),
+1 to every shepherd on success, 0 on failure.
+
+Teams (`team`): "nam" (one agent per shepherd, NAM state, sigma and epsilon as given), "cat" (one agent per
+shepherd, CAT state), "joint" (one agent "team" choosing all three moves as one of 5**3 actions, joint state,
+reward = the mean of the shepherds' rewards). Observation layouts: world_server/sensing.py.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from world_server.sensing import (JOINT_MEMBER_DIM, NAM_DIM, cat_state, hybrid_reward, joint_action_members,
+                                  joint_state, nam_state)
+
+MOVES: tuple[tuple[int, int], ...] = ((0, 0), (0, -1), (1, 0), (0, 1), (-1, 0))   # stay, N, E, S, W
+SHEPHERDS = ("shepherd-0", "shepherd-1", "shepherd-2")   # start on the west, north and east borders
+TEAMS = ("nam", "cat", "joint")
+JOINT_AGENT = "team"
+
+
+class HerdingWorld:
+    """The herding game with the PettingZoo Parallel API (rules in the module docstring).
+
+    Args:
+        team: "nam", "cat" or "joint" (the sensing mechanism and agent layout).
+        size: side of the field in cells, >= 8.
+        corral: inclusive x range of the corral on the south border.
+        max_steps: step limit of a trial, >= 1.
+        alert_radius: Chebyshev distance within which a shepherd alerts the sheep and blocks a side, >= 1.
+        sigma, epsilon: NAM critical-point distance and dummy value.
+        render_mode: None or "ansi".
+    """
+
+    metadata = {"name": "herding_v0", "render_modes": ["ansi"], "is_parallelizable": True}
+    default_action = 0   # stay
+    teams = TEAMS        # the world takes a `team` option (RunConfig passes --team through)
+
+    def __init__(self, team: str = "nam", size: int = 16, corral: tuple[int, int] = (4, 11),
+                 max_steps: int = 60, alert_radius: int = 4, sigma: float = 2.0, epsilon: float = 0.001,
+                 render_mode: str | None = None) -> None:
+        if team not in TEAMS:
+            raise ValueError(f"team must be one of {TEAMS}, got {team!r}")
+        if size < 8:
+            raise ValueError(f"size must be >= 8, got {size}")
+        corral = tuple(int(c) for c in corral)
+        if len(corral) != 2 or not 1 <= corral[0] <= corral[1] <= size - 2:
+            raise ValueError(f"corral must be an x range [a, b] with 1 <= a <= b <= {size - 2}, got {corral}")
+        if max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+        if alert_radius < 1:
+            raise ValueError(f"alert_radius must be >= 1, got {alert_radius}")
+        if not sigma > 0 or not 0 < epsilon < 1:
+            raise ValueError(f"sigma must be > 0 and epsilon in (0, 1), got {sigma}, {epsilon}")
+        if render_mode not in (None, "ansi"):
+            raise ValueError(f"render_mode must be None or 'ansi', got {render_mode!r}")
+        self.team, self.size, self.corral, self.max_steps = team, size, corral, max_steps
+        self.alert_radius, self.sigma, self.epsilon, self.render_mode = alert_radius, sigma, epsilon, render_mode
+        self.possible_agents = [JOINT_AGENT] if team == "joint" else list(SHEPHERDS)
+        dim = JOINT_MEMBER_DIM * len(SHEPHERDS) if team == "joint" else NAM_DIM
+        n_actions = len(MOVES) ** len(SHEPHERDS) if team == "joint" else len(MOVES)
+        self._observation_space = spaces.Box(0.0, 1.0, (dim,), np.float64)
+        self._action_space = spaces.Discrete(n_actions)
+        self.agents: list[str] = []
+        self._rng = np.random.default_rng()
+        self.sheep = (0, 0)
+        self.shepherds: list[tuple[int, int]] = []
+        self.steps = 0
+
+    def observation_space(self, agent: str) -> spaces.Box:
+        return self._observation_space
+
+    def action_space(self, agent: str) -> spaces.Discrete:
+        return self._action_space
+
+    @property
+    def unwrapped(self) -> "HerdingWorld":
+        return self
+
+    # ------------------------------------------------------------------ episode
+
+    def reset(self, seed: int | None = None, options: dict | None = None
+              ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        n = self.size
+        y_w, x_n, y_e = (int(v) for v in self._rng.integers(1, n - 1, size=3))
+        self.shepherds = [(0, y_w), (x_n, 0), (n - 1, y_e)]
+        self.sheep = (n // 2 - 1, n // 2 - 1)
+        self.steps = 0
+        self.agents = list(self.possible_agents)
+        return self._observations(), self._infos()
+
+    def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
+        if not self.agents:
+            raise RuntimeError("step() called on a finished trial; call reset()")
+        for i, move in enumerate(self._member_actions(actions)):
+            target = self._moved(self.shepherds[i], move)
+            if target is not None and target not in self.shepherds and target != self.sheep:
+                self.shepherds[i] = target
+        self.steps += 1
+        if self.steps % 2 == 0:
+            self.sheep = self.sheep_move()
+        x, y = self.sheep
+        in_corral = y == self.size - 1 and self.corral[0] <= x <= self.corral[1]
+        escaped = not in_corral and (x in (0, self.size - 1) or y in (0, self.size - 1))
+        terminated = in_corral or escaped
+        truncated = not terminated and self.steps >= self.max_steps
+        if terminated or truncated:
+            rewards = [1.0 if in_corral else 0.0] * len(SHEPHERDS)
+        else:
+            rewards = [hybrid_reward(i, np.array(self.shepherds), self.sheep) for i in range(len(SHEPHERDS))]
+        obs, infos = self._observations(), self._infos()
+        if terminated or truncated:
+            outcome = "success" if in_corral else ("escape" if escaped else "timeout")
+            for info in infos.values():
+                info.update(success=bool(in_corral), outcome=outcome)
+        agents = self.agents
+        if terminated or truncated:
+            self.agents = []
+        if self.team == "joint":
+            rewards = [float(np.mean(rewards))]
+        return (obs, dict(zip(agents, rewards)), {a: terminated for a in agents},
+                {a: truncated for a in agents}, infos)
+
+    # ------------------------------------------------------------------ rules
+
+    def sheep_move(self) -> tuple[int, int]:
+        """The sheep's next cell under the sheep model (module docstring); its cell if it stays."""
+        sx, sy = self.sheep
+        r = self.alert_radius
+        near = [(x - sx, y - sy) for x, y in self.shepherds if max(abs(x - sx), abs(y - sy)) <= r]
+        if not near:
+            return self.sheep
+        n = self.size - 1
+        # (step, distance to that border, blocked by a shepherd on that side) for N, E, S, W
+        ways = (((0, -1), sy, any(dy < 0 for _, dy in near)), ((1, 0), n - sx, any(dx > 0 for dx, _ in near)),
+                ((0, 1), n - sy, any(dy > 0 for _, dy in near)), ((-1, 0), sx, any(dx < 0 for dx, _ in near)))
+        open_ways = [(dist, step) for step, dist, blocked in ways
+                     if not blocked and (sx + step[0], sy + step[1]) not in self.shepherds]
+        if not open_ways:
+            return self.sheep
+        nearest = min(d for d, _ in open_ways)
+        choices = [step for d, step in open_ways if d == nearest]
+        dx, dy = choices[0] if len(choices) == 1 else choices[int(self._rng.integers(len(choices)))]
+        return sx + dx, sy + dy
+
+    def action_masks(self) -> list[np.ndarray]:
+        """Per shepherd, the valid moves (int8, 5): on the field and not into the sheep or another shepherd."""
+        masks = []
+        for i, pos in enumerate(self.shepherds):
+            others = set(self.shepherds[:i] + self.shepherds[i + 1:]) | {self.sheep}
+            masks.append(np.array([m == (0, 0) or (self._moved(pos, m) is not None and self._moved(pos, m)
+                                                   not in others) for m in MOVES], np.int8))
+        return masks
+
+    def _moved(self, pos: tuple[int, int], move: int | tuple[int, int]) -> tuple[int, int] | None:
+        dx, dy = MOVES[move] if isinstance(move, (int, np.integer)) else move
+        x, y = pos[0] + dx, pos[1] + dy
+        return (x, y) if 0 <= x < self.size and 0 <= y < self.size else None
+
+    def _member_actions(self, actions: dict[str, int]) -> tuple[int, ...]:
+        if self.team == "joint":
+            return joint_action_members(int(actions[JOINT_AGENT]), len(SHEPHERDS), len(MOVES))
+        moves = tuple(int(actions[a]) for a in SHEPHERDS)
+        for agent, move in zip(SHEPHERDS, moves):
+            if not 0 <= move < len(MOVES):
+                raise ValueError(f"{agent}: action {move} out of range [0, {len(MOVES)})")
+        return moves
+
+    # ------------------------------------------------------------------ sensing
+
+    def _observations(self) -> dict[str, np.ndarray]:
+        team = np.array(self.shepherds, float)
+        if self.team == "joint":
+            return {JOINT_AGENT: joint_state(team, self.sheep)}
+        if self.team == "cat":
+            return {a: cat_state(i, team, self.sheep, self.epsilon) for i, a in enumerate(SHEPHERDS)}
+        return {a: nam_state(i, team, self.sheep, self.sigma, self.epsilon) for i, a in enumerate(SHEPHERDS)}
+
+    def _infos(self) -> dict[str, dict[str, Any]]:
+        masks = self.action_masks()
+        if self.team == "joint":
+            joint = np.einsum("i,j,k->ijk", *masks).reshape(-1).astype(np.int8)
+            return {JOINT_AGENT: {"action_mask": joint}}
+        return {a: {"action_mask": m} for a, m in zip(SHEPHERDS, masks)}
+
+    # ------------------------------------------------------------------ rendering
+
+    def render(self) -> str | None:
+        return self.text() if self.render_mode == "ansi" else None
+
+    def text(self) -> str:
+        """Text picture: '.' grass, '=' corral, 'o' sheep, '0' '1' '2' shepherds."""
+        rows = [["." for _ in range(self.size)] for _ in range(self.size)]
+        for x in range(self.corral[0], self.corral[1] + 1):
+            rows[self.size - 1][x] = "="
+        for i, (x, y) in enumerate(self.shepherds):
+            rows[y][x] = str(i)
+        rows[self.sheep[1]][self.sheep[0]] = "o"
+        return "\n".join("".join(r) for r in rows) + f"\nstep {self.steps}/{self.max_steps}"
+
+    def close(self) -> None:
+        pass
