@@ -151,19 +151,20 @@ def test_bad_configuration():
             HerdingWorld(**kw)
 
 
-def success_rate(policy, trials):
-    w, rng, wins = HerdingWorld(), np.random.default_rng(0), 0
-    for trial in range(trials):
-        obs, infos = w.reset(seed=10_000 + trial)
-        while w.agents:
-            obs, _, _, _, infos = w.step({a: policy(obs[a], infos[a]["action_mask"], rng) for a in w.agents})
-        wins += infos[SHEPHERDS[0]]["success"]
-    return wins / trials
-
-
 def test_baselines_make_it_a_real_game():
-    """Measured over 1,000 trials in the README (stay 0%, random 6.1%, NAM hand policy 92.2%); here 300
+    """Measured over 1,000 trials in the README (stay 0%, random 5.9%, NAM hand policy 92.9%); here 300
     trials with margin: staying never wins, random rarely does, the NAM-only hand policy mostly does."""
-    assert success_rate(policies.stay_policy, 100) == 0.0
-    assert success_rate(policies.random_policy, 300) < 0.10
-    assert success_rate(policies.nam_policy, 300) >= 0.80
+    assert policies.measure(policies.stay_policy, 100)["success"] == 0
+    assert policies.measure(policies.random_policy, 300)["success"] < 30
+    assert policies.measure(policies.nam_policy, 300)["success"] >= 240
+
+
+def test_fleeing_sheep_runs_directly_away():
+    """sheep_model='flee': a lone shepherd due north within reach sends the sheep south (not west, although
+    west is the nearer open border), and one due east sends it west."""
+    w = world_at((7, 7), [(7, 4), (1, 14), (14, 14)], steps=1, sheep_model="flee")
+    act(w, STAY, STAY, STAY)
+    assert w.sheep == (7, 8)
+    w = world_at((7, 7), [(10, 7), (1, 14), (14, 1)], steps=1, sheep_model="flee")
+    act(w, STAY, STAY, STAY)
+    assert w.sheep == (6, 7)

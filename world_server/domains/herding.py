@@ -17,7 +17,8 @@ Sheep model ("alert, then flee to the nearest open border"), applied on every se
   dx < 0; a diagonal shepherd blocks two sides) or when the next cell that way is occupied. Otherwise the
   path is *open*.
 - The sheep moves one square towards the nearest open border (ties broken by the world's seeded RNG); with
-  no open path it stays.
+  no open path it stays. With sheep_model="flee" it first keeps, of the open ways, those that take it
+  farthest (Euclidean) from the centre of the alerting shepherds, then applies the same rule.
 This keeps the paper's rules: shepherds stay or move one square; the sheep moves one square every two steps,
 towards a border, when a path is open. Encircling from three sides leaves one open path and the sheep takes
 it, which is what "encircle and force" asks of the team.
@@ -44,6 +45,7 @@ from world_server.sensing import (JOINT_MEMBER_DIM, NAM_DIM, cat_state, hybrid_r
 MOVES: tuple[tuple[int, int], ...] = ((0, 0), (0, -1), (1, 0), (0, 1), (-1, 0))   # stay, N, E, S, W
 SHEPHERDS = ("shepherd-0", "shepherd-1", "shepherd-2")   # start on the west, north and east borders
 TEAMS = ("nam", "cat", "joint")
+SHEEP_MODELS = ("nearest", "flee")
 JOINT_AGENT = "team"
 
 
@@ -56,6 +58,7 @@ class HerdingWorld:
         corral: inclusive x range of the corral on the south border.
         max_steps: step limit of a trial, >= 1.
         alert_radius: Chebyshev distance within which a shepherd alerts the sheep and blocks a side, >= 1.
+        sheep_model: "nearest" (run for the nearest open border) or "flee" (run away first, module docstring).
         sigma, epsilon: NAM critical-point distance and dummy value.
         render_mode: None or "ansi".
     """
@@ -65,8 +68,8 @@ class HerdingWorld:
     teams = TEAMS        # the world takes a `team` option (RunConfig passes --team through)
 
     def __init__(self, team: str = "nam", size: int = 16, corral: tuple[int, int] = (4, 11),
-                 max_steps: int = 60, alert_radius: int = 4, sigma: float = 2.0, epsilon: float = 0.001,
-                 render_mode: str | None = None) -> None:
+                 max_steps: int = 60, alert_radius: int = 4, sheep_model: str = "nearest", sigma: float = 2.0,
+                 epsilon: float = 0.001, render_mode: str | None = None) -> None:
         if team not in TEAMS:
             raise ValueError(f"team must be one of {TEAMS}, got {team!r}")
         if size < 8:
@@ -83,6 +86,9 @@ class HerdingWorld:
         if render_mode not in (None, "ansi"):
             raise ValueError(f"render_mode must be None or 'ansi', got {render_mode!r}")
         self.team, self.size, self.corral, self.max_steps = team, size, corral, max_steps
+        if sheep_model not in SHEEP_MODELS:
+            raise ValueError(f"sheep_model must be one of {SHEEP_MODELS}, got {sheep_model!r}")
+        self.sheep_model = sheep_model
         self.alert_radius, self.sigma, self.epsilon, self.render_mode = alert_radius, sigma, epsilon, render_mode
         self.possible_agents = [JOINT_AGENT] if team == "joint" else list(SHEPHERDS)
         dim = JOINT_MEMBER_DIM * len(SHEPHERDS) if team == "joint" else NAM_DIM
@@ -168,6 +174,12 @@ class HerdingWorld:
                      if not blocked and (sx + step[0], sy + step[1]) not in self.shepherds]
         if not open_ways:
             return self.sheep
+        if self.sheep_model == "flee":
+            # away from the alerting shepherds first (squared distance of the new cell from their centre)
+            cx, cy = sum(dx for dx, _ in near) / len(near), sum(dy for _, dy in near) / len(near)
+            key = {step: -((step[0] - cx) ** 2 + (step[1] - cy) ** 2) for _, step in open_ways}
+            best = min(key.values())
+            open_ways = [(d, step) for d, step in open_ways if key[step] == best]
         nearest = min(d for d, _ in open_ways)
         choices = [step for d, step in open_ways if d == nearest]
         dx, dy = choices[0] if len(choices) == 1 else choices[int(self._rng.integers(len(choices)))]

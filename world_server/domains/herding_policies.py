@@ -6,7 +6,14 @@ and where its detectable neighbours are); `stay_policy` and `random_policy` are 
 
 from __future__ import annotations
 
+import collections
+from collections.abc import Callable
+
 import numpy as np
+
+from world_server.domains.herding import SHEPHERDS, HerdingWorld
+
+Policy = Callable[[np.ndarray, np.ndarray, np.random.Generator], int]
 
 STAY, N, E, S, W = range(5)
 
@@ -50,3 +57,18 @@ def nam_policy(obs: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> i
         if mask[action]:
             return action
     return STAY
+
+
+def measure(policy: Policy, trials: int, **options) -> collections.Counter:
+    """Outcome counts ("success", "escape", "timeout") of `policy` played by every shepherd.
+
+    Trial t uses world seed 10_000 + t; the policies' coin flips come from one RNG seeded 0.
+    """
+    world, rng, outcomes = HerdingWorld(**options), np.random.default_rng(0), collections.Counter()
+    for trial in range(trials):
+        obs, infos = world.reset(seed=10_000 + trial)
+        while world.agents:
+            obs, _, _, _, infos = world.step({a: policy(obs[a], infos[a]["action_mask"], rng)
+                                              for a in world.agents})
+        outcomes[infos[SHEPHERDS[0]]["outcome"]] += 1
+    return outcomes
