@@ -36,6 +36,8 @@ class RunConfig:
     team: str = "nam"
     out: str = "results/run"
     workers: int = 1
+    record: int = 0
+    """Record every `record`-th trial (and the last) as a replay under out/replays/; 0 records none."""
     domain_options: dict[str, Any] = field(default_factory=dict)
     param_overrides: dict[str, Any] = field(default_factory=dict)
 
@@ -49,6 +51,8 @@ class RunConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"--{name} must be a positive integer, got {value!r}")
+        if isinstance(self.record, bool) or not isinstance(self.record, int) or self.record < 0:
+            raise ValueError(f"--record must be an integer >= 0, got {self.record!r}")
         if self.first_seed < 0:
             raise ValueError(f"--first-seed must be >= 0, got {self.first_seed}")
         for name, allowed in (("mode", MODES), ("sharing", SHARINGS), ("team", TEAMS)):
@@ -69,6 +73,10 @@ class RunConfig:
         if hasattr(DOMAINS[self.domain], "teams"):
             return {**self.domain_options, "team": self.team}
         return dict(self.domain_options)
+
+    def records(self, trial: int) -> bool:
+        """Whether trial `trial` (from 1) is recorded."""
+        return self.record > 0 and (trial % self.record == 0 or trial == self.trials)
 
     @property
     def seed_list(self) -> list[int]:

@@ -6,16 +6,19 @@ mapping and the trial seeds), so the two modes cannot drift apart.
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from multiprocessing import get_context
+from pathlib import Path
 
 import numpy as np
 
 from agent_node.learner import TDFalconLearner, agent_rng
 from launch.config import RunConfig
+from launch.replay import recording
 from launch.results import Progress, SeedResult, TrialRow
 from policy_store.field import CognitiveField
 from policy_store.mapping import policy_mapping
@@ -52,15 +55,22 @@ def build_team(config: RunConfig, env, seed: int) -> Team:
     return Team(learners, fields)
 
 
-def play_trial(env, team: Team, world_seed: int) -> tuple[float, int, int]:
-    """Play one trial to its end. Returns (success fraction over agents, env steps, agent decisions)."""
+def play_trial(env, team: Team, world_seed: int, frames: list[str] | None = None) -> tuple[float, int, int]:
+    """Play one trial to its end. Returns (success fraction over agents, env steps, agent decisions).
+
+    With `frames` given, the world's text picture before the first step and after every step is appended.
+    """
     learners = team.learners
     obs, infos = env.reset(seed=world_seed)
+    if frames is not None:
+        frames.append(env.text())
     actions = {a: learners[a].start(obs[a], infos[a]["action_mask"]) for a in env.agents}
     decisions, steps, outcomes = len(actions), 0, []
     while actions:
         obs, rewards, terminations, truncations, infos = env.step(actions)
         steps += 1
+        if frames is not None:
+            frames.append(env.text())
         actions = {}
         for agent, reward in rewards.items():
             if terminations[agent] or truncations[agent]:
@@ -81,7 +91,13 @@ def run_seed(config: RunConfig, seed: int) -> SeedResult:
     steps_total = decisions_total = 0
     start = time.perf_counter()
     for trial in range(1, config.trials + 1):
-        success, steps, decisions = play_trial(env, team, trial_seed(seed, trial))
+        frames = [] if config.records(trial) else None
+        success, steps, decisions = play_trial(env, team, trial_seed(seed, trial), frames)
+        if frames is not None:
+            outcome = {1.0: "success", 0.0: "failure"}.get(success, f"success {success:.2f}")
+            path = Path(config.out) / "replays" / f"seed{seed}_trial{trial}.json"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(recording(config.domain, seed, trial, frames, outcome)))
         steps_total += steps
         decisions_total += decisions
         counts = team.node_counts()
