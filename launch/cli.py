@@ -1,4 +1,4 @@
-"""The `falconet` command (also `python -m launch`): run, sweep, bench."""
+"""The `falconet` command (also `python -m launch`): run, sweep, bench, router, agent."""
 
 from __future__ import annotations
 
@@ -11,15 +11,19 @@ from pathlib import Path
 from launch.config import MODES, SHARINGS, TEAMS, RunConfig, parse_param
 
 
-def _add_run_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("domain", help="minefield")
+def _add_run_options(p: argparse.ArgumentParser, default_mode: str = "distributed") -> None:
+    p.add_argument("domain", help="minefield, herding, traffic or echo")
     p.add_argument("--trials", type=int, default=1000, help="trials per seed (default 1000)")
     p.add_argument("--seeds", type=int, default=1, help="number of seeds (default 1)")
     p.add_argument("--first-seed", type=int, default=0, help="first seed; seeds are consecutive (default 0)")
-    p.add_argument("--mode", choices=MODES, default="inprocess", help="where agents run (default inprocess)")
+    p.add_argument("--mode", choices=MODES, default=default_mode,
+                   help=f"distributed: every agent its own process over Zenoh; inprocess: one process, no bus "
+                        f"(default {default_mode})")
     p.add_argument("--sharing", choices=SHARINGS, default="shared", help="policy mapping (default shared)")
     p.add_argument("--team", choices=TEAMS, default="nam", help="herding sensing mechanism (default nam)")
-    p.add_argument("--workers", type=int, default=1, help="seeds run in parallel processes (default 1)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="inprocess: seeds run in parallel processes (default 1); distributed runs seeds one "
+                        "after another")
     p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                    help="override a FieldParams value, e.g. --param rho=0.2,0.2,0.9 (repeatable)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
@@ -47,15 +51,60 @@ def _key_values(items: list[str], what: str) -> dict:
     return out
 
 
+def _add_distributed_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("distributed mode")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="join this router (e.g. tcp/HOST:7447) instead of embedding one")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint of the embedded router (default: a free port on 127.0.0.1)")
+    g.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config for every process")
+    g.add_argument("--run", default=None, metavar="NAME",
+                   help="run name; seed s runs as NAME-s<s> under falconet/NAME-s<s>/ (default falconet-<random>)")
+    g.add_argument("--remote-agents", default="", metavar="ID,ID",
+                   help="agents not started here: they join with `falconet agent --connect ... --run NAME-s<s> "
+                        "--id ID`")
+    g.add_argument("--join-timeout", type=float, default=60.0,
+                   help="seconds the world waits for the store and every agent (default 60)")
+    g.add_argument("--action-timeout", type=float, default=5.0,
+                   help="seconds the world waits for one step's actions (default 5)")
+
+
+def _run_distributed(config: RunConfig, args: argparse.Namespace) -> list:
+    import logging
+
+    from launch.processes import DistributedOptions, run_distributed
+
+    logging.basicConfig(level=logging.WARNING, format="falconet: %(levelname)s %(message)s")
+
+    options = DistributedOptions(connect=args.connect, listen=args.listen, zenoh_config=args.zenoh_config,
+                                 run=args.run, join_timeout=args.join_timeout, action_timeout=args.action_timeout,
+                                 remote_agents=[a.strip() for a in args.remote_agents.split(",") if a.strip()])
+    if config.workers > 1:
+        print("falconet: note: distributed mode runs seeds one after another (--workers ignored)", file=sys.stderr)
+    results, summaries = run_distributed(config, options)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "distributed.json").write_text(json.dumps({"run": options.run, "worlds": summaries}, indent=2) + "\n")
+    return results
+
+
 def cmd_run(args: argparse.Namespace) -> int:
-    from launch.inprocess import run_inprocess
     from launch.results import write_results
 
     config = _config(args)
-    if config.mode == "distributed":
-        raise ValueError("--mode distributed is not available yet; use --mode inprocess")
     start = time.perf_counter()
-    results = run_inprocess(config)
+    if config.mode == "distributed":
+        from launch.processes import RunFailed
+
+        try:
+            results = _run_distributed(config, args)
+        except (RunFailed, ConnectionError) as exc:
+            print(f"falconet: error: {exc}", file=sys.stderr)
+            return 1
+    else:
+        from launch.inprocess import run_inprocess
+
+        results = run_inprocess(config)
     info = {**config.to_dict(), "params": config.params.to_dict()}
     summary = write_results(Path(config.out), info, results, time.perf_counter() - start)
     print(f"final_success {summary['final_success']:.3f} | trials_to_80 {summary['trials_to_80']} | "
@@ -69,6 +118,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     if not args.vary:
         raise ValueError("sweep needs at least one --vary KEY=V1|V2")
+    if args.mode != "inprocess":
+        raise ValueError("sweep runs in-process only; use --mode inprocess")
     config = _config(args)
     run_sweep(config, parse_axes(args.vary), Path(args.out or f"results/sweep-{args.domain}"))
     return 0
@@ -79,6 +130,10 @@ def cmd_bench(args: argparse.Namespace, rest: list[str]) -> int:
         from launch.bench import engine_main
 
         return engine_main(rest)
+    if args.what == "bus":
+        from launch.bench_bus import bus_main
+
+        return bus_main(rest)
     raise ValueError(f"unknown benchmark {args.what!r}")
 
 
@@ -89,14 +144,18 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Train TD-FALCON agents on a domain; writes trials.csv, summary.json, "
                                      "success.png and nodes.png into --out.")
     _add_run_options(run)
+    _add_distributed_options(run)
     sweep = sub.add_parser("sweep", help="run a grid of parameter settings, one CSV of summaries",
                            description="Every --vary KEY=V1|V2|... adds an axis; the grid is their product. "
                                        "Writes sweep.csv and sweep.json into --out.")
-    _add_run_options(sweep)
+    _add_run_options(sweep, default_mode="inprocess")
     sweep.add_argument("--vary", action="append", default=[], metavar="KEY=V1|V2",
                        help="a FieldParams axis, e.g. --vary 'rho=0.2,0.2,0.8|0.2,0.2,0.9' (repeatable)")
-    b = sub.add_parser("bench", help="benchmarks that print numbers (engine)", add_help=False)
-    b.add_argument("what", choices=["engine"], help="which benchmark; `falconet bench engine --help`")
+    b = sub.add_parser("bench", help="benchmarks that print numbers (engine, bus)", add_help=False)
+    b.add_argument("what", choices=["engine", "bus"], help="which benchmark; `falconet bench engine --help`")
+    sub.add_parser("router", help="a Zenoh router for falconet processes; `falconet router --help`",
+                   add_help=False)
+    sub.add_parser("agent", help="one agent process that joins a run; `falconet agent --help`", add_help=False)
     return parser
 
 
@@ -107,6 +166,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "bench":
             return cmd_bench(args, rest)
+        if args.command == "router":
+            from launch.router import main as router_main
+
+            return router_main(rest)
+        if args.command == "agent":
+            from agent_node.node import main as agent_main
+
+            return agent_main(rest, prog="falconet agent")
         if rest:
             parser.error(f"unrecognized arguments: {' '.join(rest)}")
         return cmd_sweep(args) if args.command == "sweep" else cmd_run(args)

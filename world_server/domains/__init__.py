@@ -6,10 +6,11 @@ from typing import Any
 
 import numpy as np
 
+from world_server.domains.echo import EchoWorld
 from world_server.domains.herding import HerdingWorld
 from world_server.domains.minefield import MinefieldWorld
 
-DOMAINS: dict[str, type] = {"minefield": MinefieldWorld, "herding": HerdingWorld}
+DOMAINS: dict[str, type] = {"minefield": MinefieldWorld, "herding": HerdingWorld, "echo": EchoWorld}
 
 
 def make(name: str, **options: Any) -> Any:

@@ -1,0 +1,214 @@
+"""Bus benchmark (`falconet bench bus`): raw Zenoh latencies and the distributed system's step rate, one run.
+
+Raw (this process hosts the router, as the launcher does; a helper subprocess answers):
+- pub -> sub one way: this process puts a ping carrying time.monotonic_ns() (CLOCK_MONOTONIC, shared by all
+  processes of the machine); the helper's subscriber answers with a pong carrying its receive time. One way
+  = receive - send; the next ping goes once the pong is back (no queueing).
+- get round trip: a get to the helper's queryable, which replies at once; timed from the call to the reply.
+Both use direct callbacks (wire.callback), as every falconet process does.
+
+System: `falconet run echo --mode distributed` with N agents (world_server.domains.echo: the learners' fields
+stay tiny, so a step costs the bus, not the engine): the world's step latency (observations out -> every
+action in) p50/p99, env steps/s and decisions/s over the seed's trials.
+
+Targets (3 agents): world step p50 <= 2.5 x the raw get round trip p50; env steps/s >= 40% of the rate that
+raw round trips allow (1 / get p50).
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import platform
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from launch.router import local_router
+from wire import Membership, StopFlag, add_zenoh_args, callback, install_signal_handlers, make_config
+
+DEFAULT_AGENTS = (1, 3, 8)
+STEP_TARGET_X = 2.5
+RATE_TARGET = 0.4
+
+
+def _helper(argv: list[str]) -> int:
+    """The answering side of the raw measurements (python -m launch.bench_bus --helper ...)."""
+    p = argparse.ArgumentParser()
+    p.add_argument("--helper", action="store_true")
+    add_zenoh_args(p)
+    args = p.parse_args(argv)
+    stop = StopFlag()
+    install_signal_handlers(stop)
+    root = f"bench/{args.run}"
+    with zenoh.open(make_config("client", args.connect, [], args.zenoh_config, args.connect_timeout)) as session:
+        pong = session.declare_publisher(f"{root}/pong", express=True)
+
+        def on_ping(sample: zenoh.Sample) -> None:
+            now = time.monotonic_ns()
+            pong.put(sample.payload.to_bytes() + now.to_bytes(8, "little"))
+
+        def on_query(query: zenoh.Query) -> None:
+            with query:
+                query.reply(query.key_expr, b"r")
+        session.declare_subscriber(f"{root}/ping", callback(on_ping))
+        session.declare_queryable(f"{root}/rtt", callback(on_query))
+        session.declare_subscriber(f"{root}/quit", callback(lambda _s: stop.set("quit")))
+        token = session.liveliness().declare_token(f"{root}/alive")
+        stop.wait(60.0)
+        token.undeclare()
+    return 0
+
+
+def _pct(values: list[float]) -> dict[str, float]:
+    a = np.array(values) * 1e3
+    return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "n": int(a.size)}
+
+
+def bench_raw(session: zenoh.Session, endpoint: str, seconds: float) -> dict[str, Any]:
+    """pub->sub one way and get round trip against a helper subprocess, `seconds` each."""
+    run = f"raw{int(time.time() * 1e3) % 10**8}"
+    root = f"bench/{run}"
+    helper = subprocess.Popen([sys.executable, "-m", "launch.bench_bus", "--helper", "--connect", endpoint,
+                               "--run", run], stdin=subprocess.DEVNULL)
+    try:
+        members = Membership(session, f"{root}/alive")
+        if members.wait_for([f"{root}/alive"], 30.0):
+            raise RuntimeError("bench helper did not come up within 30 s")
+        members.close()
+        pongs: list[bytes] = []
+        got = threading.Condition()
+
+        def on_pong(sample: zenoh.Sample) -> None:
+            with got:
+                pongs.append(sample.payload.to_bytes())
+                got.notify()
+        sub = session.declare_subscriber(f"{root}/pong", callback(on_pong))
+        ping = session.declare_publisher(f"{root}/ping", express=True)
+        one_way, pubsub_rtt = [], []
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            t0 = time.monotonic_ns()
+            with got:
+                ping.put(t0.to_bytes(8, "little"))
+                if not got.wait_for(lambda: pongs, timeout=2.0):
+                    raise RuntimeError("no pong within 2 s")
+                payload = pongs.pop()
+            t2 = time.monotonic_ns()
+            one_way.append((int.from_bytes(payload[8:16], "little") - t0) / 1e9)
+            pubsub_rtt.append((t2 - t0) / 1e9)
+        sub.undeclare()
+        querier = session.declare_querier(f"{root}/rtt", timeout=2.0)
+        get_rtt = []
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            t0 = time.perf_counter()
+            replies = list(querier.get())
+            get_rtt.append(time.perf_counter() - t0)
+            if not replies:
+                raise RuntimeError("get without reply")
+        session.put(f"{root}/quit", b"q")
+        return {"pubsub_one_way": _pct(one_way), "pubsub_round_trip": _pct(pubsub_rtt), "get_round_trip": _pct(get_rtt)}
+    finally:
+        try:
+            helper.wait(10)
+        except subprocess.TimeoutExpired:
+            helper.kill()
+            helper.wait(5)
+
+
+def bench_system(n_agents: int, trials: int, out: Path, endpoint: str) -> dict[str, Any]:
+    """One distributed echo run with n agents through the given router; the world's step figures."""
+    from launch.config import RunConfig
+    from launch.processes import DistributedOptions, run_distributed
+
+    config = RunConfig("echo", trials=trials, seeds=1, mode="distributed", out=str(out / f"echo-{n_agents}"),
+                       domain_options={"n_agents": n_agents})
+    options = DistributedOptions(connect=[endpoint], run=f"bench{n_agents}", log_level="WARNING")
+    _, summaries = run_distributed(config, options, stream=io.StringIO())
+    s = summaries[0]
+    return {"agents": n_agents, "trials": trials, "env_steps": s["env_steps"], "missing": s["missing"],
+            "step_p50_ms": s["step_p50_ms"], "step_p99_ms": s["step_p99_ms"],
+            "env_steps_per_s": s["env_steps_per_s"], "decisions_per_s": s["decisions_per_s"]}
+
+
+def bench_bus(agents: tuple[int, ...] = DEFAULT_AGENTS, seconds: float = 2.0, trials: int = 200) -> dict[str, Any]:
+    machine = _machine()   # before the bench adds its own load
+    router = local_router()
+    try:
+        raw = bench_raw(router.session, router.endpoint, seconds)
+        with tempfile.TemporaryDirectory(prefix="falconet-bench-") as tmp:
+            system = [bench_system(n, trials, Path(tmp), router.endpoint) for n in agents]
+    finally:
+        router.close()
+    rtt = raw["get_round_trip"]["p50_ms"]
+    targets = {}
+    three = next((s for s in system if s["agents"] == 3), None)
+    if three is not None:
+        targets = {"step_p50_limit_ms": STEP_TARGET_X * rtt, "step_p50_ms": three["step_p50_ms"],
+                   "step_ok": three["step_p50_ms"] <= STEP_TARGET_X * rtt,
+                   "env_steps_per_s_floor": RATE_TARGET * 1e3 / rtt, "env_steps_per_s": three["env_steps_per_s"],
+                   "rate_ok": three["env_steps_per_s"] >= RATE_TARGET * 1e3 / rtt}
+    return {"raw": raw, "system": system, "targets": targets, "machine": machine}
+
+
+def _machine() -> str:
+    import os
+    from importlib.metadata import version
+
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return (f"{platform.platform()}; {os.cpu_count()} logical cores; load average {load:.1f} at start; "
+            f"Python {platform.python_version()}; eclipse-zenoh {version('eclipse-zenoh')}")
+
+
+def format_bus(result: dict[str, Any]) -> str:
+    raw, lines = result["raw"], []
+    lines.append("raw Zenoh through the Python router (ms)      p50      p99")
+    for name, label in (("pubsub_one_way", "pub -> sub, one way"),
+                        ("pubsub_round_trip", "pub -> sub -> pub, round trip"), ("get_round_trip", "get round trip")):
+        lines.append(f"  {label:<40} {raw[name]['p50_ms']:7.3f}  {raw[name]['p99_ms']:7.3f}")
+    lines.append("")
+    lines.append("system: echo domain, distributed   step p50 ms | step p99 ms | env steps/s | decisions/s | missing")
+    for s in result["system"]:
+        lines.append(f"  {s['agents']:>2} agent(s){'':<23} {s['step_p50_ms']:11.3f} | {s['step_p99_ms']:11.3f} | "
+                     f"{s['env_steps_per_s']:11,.0f} | {s['decisions_per_s']:11,.0f} | {s['missing']:>7}")
+    t = result["targets"]
+    if t:
+        lines.append("")
+        lines.append(f"targets (3 agents): step p50 {t['step_p50_ms']:.3f} ms vs <= {t['step_p50_limit_ms']:.3f} ms "
+                     f"(2.5 x get p50): {'met' if t['step_ok'] else 'NOT met'}; env steps/s "
+                     f"{t['env_steps_per_s']:,.0f} vs >= {t['env_steps_per_s_floor']:,.0f} (40% of 1 / get p50): "
+                     f"{'met' if t['rate_ok'] else 'NOT met'}")
+    lines.append(f"machine: {result['machine']}")
+    return "\n".join(lines)
+
+
+def bus_main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="falconet bench bus",
+                                description="Raw Zenoh latencies and the distributed system's step rate.")
+    p.add_argument("--agents", type=int, nargs="+", default=list(DEFAULT_AGENTS), help="team sizes (default 1 3 8)")
+    p.add_argument("--seconds", type=float, default=2.0, help="seconds per raw measurement (default 2)")
+    p.add_argument("--trials", type=int, default=200, help="echo trials (10 steps each) per team size (default 200)")
+    p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the numbers to FILE")
+    args = p.parse_args(argv)
+    if any(n < 1 for n in args.agents) or args.seconds <= 0 or args.trials < 1:
+        raise ValueError("--agents, --seconds and --trials must be positive")
+    result = bench_bus(tuple(args.agents), args.seconds, args.trials)
+    print(format_bus(result))
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    if "--helper" in sys.argv[1:]:
+        sys.exit(_helper(sys.argv[1:]))
+    sys.exit(bus_main())

@@ -1,0 +1,438 @@
+"""Integration tests of the distributed mode: a real router in this process, real processes via subprocess.
+
+No mocked bus and no sleeps as synchronisation: the tests wait on liveliness tokens, messages and process
+exits, always with timeouts, so a failure never hangs. Every test has a pytest-timeout as a last resort.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from launch.config import RunConfig
+from launch.inprocess import run_inprocess
+from launch.processes import DistributedOptions, run_distributed
+from launch.results import TRIAL_COLUMNS
+from launch.router import local_router
+from policy_store.client import RemoteField, RemoteFieldError, fetch_info, fetch_stats
+from policy_store.field import CognitiveField
+from policy_store.params import FieldParams
+from wire import Control, Keys, Membership, TrialRecord, callback, payload_bytes
+from world_server.domains import DOMAINS
+
+pytestmark = pytest.mark.timeout(120)
+
+PY = sys.executable
+SUMMARY_KEYS = ("domain", "team", "sharing", "mode", "trials", "seeds", "params", "final_success", "trials_to_80",
+                "nodes_total_final", "nodes_max_field_final", "wall_s", "env_steps_per_s", "decisions_per_s")
+
+
+@pytest.fixture(scope="module")
+def router():
+    r = local_router()
+    yield r
+    r.close()
+
+
+class Procs:
+    """Processes started by a test; whatever is still running at teardown is killed (with its group)."""
+
+    def __init__(self, tmp: Path, endpoint: str) -> None:
+        self.tmp, self.endpoint, self.started = tmp, endpoint, []
+
+    def start(self, name: str, module: str, *args: str, run: str) -> subprocess.Popen:
+        log = open(self.tmp / f"{name}.log", "wb")
+        p = subprocess.Popen([PY, "-m", module, "--connect", self.endpoint, "--run", run, *args],
+                             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+        log.close()
+        p.log_path = self.tmp / f"{name}.log"
+        self.started.append(p)
+        return p
+
+    def cleanup(self) -> None:
+        for p in self.started:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(10)
+
+
+@pytest.fixture
+def procs(tmp_path, router):
+    p = Procs(tmp_path, router.endpoint)
+    yield p
+    p.cleanup()
+
+
+def _wait_tokens(session, keys: list[str], timeout: float = 30.0) -> None:
+    members = Membership(session, keys[0].rsplit("/alive/", 1)[0] + "/alive/**")
+    try:
+        missing = members.wait_for(keys, timeout)
+    finally:
+        members.close()
+    assert not missing, f"liveliness tokens missing after {timeout} s: {missing}"
+
+
+def _log(p: subprocess.Popen) -> str:
+    return Path(p.log_path).read_text(errors="replace")
+
+
+def _store_args(agents: str, params: FieldParams | None = None, *extra: str) -> list[str]:
+    return ["--agents", agents, "--params", json.dumps((params or FieldParams()).to_dict()), *extra]
+
+
+def _read_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _children(pid: int) -> list[int]:
+    """Pids whose parent is `pid`, from /proc/*/stat (no psutil)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except (OSError, IndexError):
+                continue
+            if int(fields[1]) == pid:
+                found.append(int(entry.name))
+    return sorted(found)
+
+
+def _alive(pid: int) -> bool:
+    """True while `pid` exists and is not a zombie (no psutil: /proc and kill(pid, 0))."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state not in ("Z", "X")
+
+
+# ---------------------------------------------------------------------------------------------- the store
+
+
+def test_remote_field_equals_a_local_field(router, procs):
+    """Predictions through the store equal a local CognitiveField fed the same learns; errors are replies."""
+    run = "rf"
+    keys = Keys(run)
+    params = FieldParams(rho=(0.2, 0.2, 0.9))
+    store = procs.start("store", "policy_store", *_store_args("a,b", params), run=run)
+    s = router.session
+    _wait_tokens(s, [keys.alive_store])
+    info = fetch_info(s, keys, "b")
+    assert info.field == "shared" and FieldParams.from_dict(info.params) == params
+    remote, local = RemoteField(s, keys, "a", 5), CognitiveField(18, 5, params)
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        state = rng.random(18)
+        assert np.array_equal(remote.predict(state), local.predict(state))
+        action, q = int(rng.integers(5)), float(rng.random())
+        remote.learn(state, action, q)
+        local.learn(state, action, q)
+    assert np.array_equal(remote.predict(np.full(18, 0.5)), local.predict(np.full(18, 0.5)))
+    assert remote.n_nodes == local.n_nodes > 10 and remote.field_name == "shared"
+    assert fetch_stats(s, keys).fields == {"shared": local.n_nodes}
+    with pytest.raises(RemoteFieldError, match="has state_dim 18 and n_actions 5; agent 'b' sent state_dim 18 "
+                                               "and n_actions 4"):
+        RemoteField(s, keys, "b", 4).predict(np.zeros(18))
+    with pytest.raises(RemoteFieldError, match="agent 'zz' is not in this store's policy mapping"):
+        RemoteField(s, keys, "zz", 5).predict(np.zeros(18))
+    with pytest.raises(RemoteFieldError, match=r"state values must lie in \[0, 1\]"):
+        remote.predict(np.full(18, 2.0))
+    # malformed payloads: a predict gets an error reply naming the problem, a learn is logged and dropped
+    replies = list(s.get(keys.predict("a"), payload=b"\x93\x01\x02\x03", timeout=10))
+    assert len(replies) == 1 and replies[0].err is not None
+    assert b"foreign payload" in payload_bytes(replies[0].err.payload)
+    s.put(keys.learn("a"), b"not msgpack \xc1")
+    assert np.array_equal(remote.predict(np.full(18, 0.5)), local.predict(np.full(18, 0.5)))  # still serving
+    store.send_signal(signal.SIGTERM)
+    assert store.wait(20) == 0, _log(store)
+    assert "learn dropped: bad payload on falconet/rf/store/learn/a: not valid msgpack" in _log(store)
+
+
+class _FakeQuery:
+    """Stands in for a zenoh.Query in PolicyStore.handle: records the reply and whether it was finalised."""
+
+    def __init__(self, key: str, payload: bytes) -> None:
+        self.key_expr, self.payload, self.replies, self.finalised = key, payload, [], False
+
+    def reply(self, key, payload) -> None:
+        self.replies.append(("ok", payload))
+
+    def reply_err(self, payload) -> None:
+        self.replies.append(("err", payload))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.finalised = True
+
+
+def test_store_batches_predicts_between_learns(monkeypatch, tmp_path):
+    """A batch is served in arrival order: predicts of a field between two of its learns share one
+    predict_many pass, and each answer is what serving the requests one by one would give."""
+    from policy_store import service
+    from wire import Learn, PredictReply, PredictRequest
+
+    keys = Keys("batch")
+    store = service.PolicyStore(keys, {"a": "shared", "b": "shared", "c": "solo"}, FieldParams(),
+                                snapshot_dir=tmp_path / "snap")
+    reference = CognitiveField(3, 2, FieldParams())
+    calls = []
+    real = CognitiveField.predict_many
+    monkeypatch.setattr(CognitiveField, "predict_many", lambda self, xs: calls.append(len(xs)) or real(self, xs))
+    s1, s2 = np.array([1.0, 0.0, 0.5]), np.array([0.0, 1.0, 0.5])
+
+    def predict(agent, state, n_actions=2):
+        return (service._PREDICT, _FakeQuery(keys.predict(agent), PredictRequest(state, n_actions).encode()))
+
+    def learn(agent, state, action, q):
+        return (service._LEARN, keys.learn(agent), Learn(state, 2, action, q).encode())
+
+    batch = [predict("a", s1), predict("b", s2), predict("c", s1), learn("a", s1, 0, 0.9), predict("b", s1),
+             predict("a", s1, n_actions=3), (service._STATS, _FakeQuery(keys.stats, b""))]
+    store.handle(batch)
+    queries = [item[1] for item in batch if item[0] != service._LEARN]
+    assert all(q.finalised and len(q.replies) == 1 for q in queries)
+    answers = [PredictReply.decode(q.replies[0][1], "k") for q in queries[:4]]
+    expected_before = [reference.predict(s1), reference.predict(s2)]
+    assert np.array_equal(answers[0].q, expected_before[0]) and np.array_equal(answers[1].q, expected_before[1])
+    assert np.array_equal(answers[2].q, reference.predict(s1)) and answers[2].field == "solo"
+    reference.learn(s1, 0, 0.9)
+    assert np.array_equal(answers[3].q, reference.predict(s1)) and answers[3].n_nodes == 1
+    assert sorted(calls) == [1, 1, 2]   # a+b before the learn in one pass, c alone, b after the learn
+    kind, payload = queries[4].replies[0]
+    assert kind == "err" and b"has state_dim 3 and n_actions 2; agent 'a' sent state_dim 3 and n_actions 3" in payload
+    assert queries[5].replies[0][0] == "ok" and store.node_counts() == {"shared": 1, "solo": 0}
+    assert sorted(p.name for p in store.snapshot()) == ["shared.field", "solo.field"]
+    assert store.snapshot() == []   # nothing changed since
+
+
+def test_store_persists_and_reloads(router, procs, tmp_path):
+    """Snapshots are written on shutdown (atomically) and loaded on the next start; --fresh ignores them."""
+    run, snap = "persist", tmp_path / "snap"
+    keys = Keys(run)
+    args = _store_args("a,b", None, "--sharing", "individual", "--snapshot-dir", str(snap))
+    store = procs.start("store1", "policy_store", *args, run=run)
+    s = router.session
+    _wait_tokens(s, [keys.alive_store])
+    field = RemoteField(s, keys, "a", 3)
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        field.learn(rng.random(4), int(rng.integers(3)), float(rng.random()))
+    nodes = fetch_stats(s, keys).fields   # answered after the 50 learns, which came first on the same link
+    assert nodes["a"] > 0 and nodes["b"] == 0
+    store.send_signal(signal.SIGTERM)
+    assert store.wait(20) == 0, _log(store)
+    assert sorted(p.name for p in snap.iterdir()) == ["a.field"]   # no temporary file left
+    assert CognitiveField.from_bytes((snap / "a.field").read_bytes()).n_nodes == nodes["a"]
+    members = Membership(s, keys.alive_store)
+    assert not members.wait_gone([keys.alive_store], 10)
+    store = procs.start("store2", "policy_store", *args, run=run)
+    assert not members.wait_for([keys.alive_store], 30)
+    assert fetch_stats(s, keys).fields == nodes
+    store.send_signal(signal.SIGINT)
+    assert store.wait(20) == 0, _log(store)
+    assert not members.wait_gone([keys.alive_store], 10)
+    store = procs.start("store3", "policy_store", *args, "--fresh", run=run)
+    assert not members.wait_for([keys.alive_store], 30)
+    members.close()
+    assert fetch_stats(s, keys).fields == {"a": 0, "b": 0}
+    store.send_signal(signal.SIGTERM)
+    assert store.wait(20) == 0
+
+
+# ---------------------------------------------------------------------------------------------- whole runs
+
+
+def _check_contract(out: Path, trials: int, seeds: list[int], mode: str = "distributed") -> dict:
+    rows = _read_csv(out / "trials.csv")
+    assert list(rows[0]) == TRIAL_COLUMNS
+    assert len(rows) == trials * len(seeds) and sorted({int(r["seed"]) for r in rows}) == seeds
+    summary = json.loads((out / "summary.json").read_text())
+    for key in SUMMARY_KEYS:
+        assert key in summary, key
+    assert summary["mode"] == mode and summary["trials"] == trials and summary["seeds"] == seeds
+    assert (out / "success.png").stat().st_size > 1000 and (out / "nodes.png").stat().st_size > 1000
+    return summary
+
+
+def test_cli_minefield_run_writes_the_contract(tmp_path):
+    """`falconet run minefield` (distributed is the default) completes; every process exits 0."""
+    out = tmp_path / "mf"
+    proc = subprocess.run([PY, "-m", "launch", "run", "minefield", "--trials", "25", "--seeds", "2",
+                           "--out", str(out), "--run", "cli"], capture_output=True, text=True, timeout=110)
+    assert proc.returncode == 0, proc.stderr
+    assert "trial 25/25" in proc.stderr and "(distributed)" in proc.stderr
+    summary = _check_contract(out, 25, [0, 1])
+    assert summary["params"]["rho"] == [0.2, 0.2, 0.9] and summary["env_steps_per_s"] > 0
+    worlds = json.loads((out / "distributed.json").read_text())["worlds"]
+    assert [w["run"] for w in worlds] == ["cli-s0", "cli-s1"] and all(w["missing"] == 0 for w in worlds)
+    for seed in (0, 1):   # each seed is its own run, with its own logs, rows and store snapshot
+        logs = out / "logs" / f"cli-s{seed}"
+        assert {"store.log", "world.log", "agent-vehicle.log", "rows.jsonl"} <= {p.name for p in logs.iterdir()}
+        assert (out / "snapshots" / f"cli-s{seed}" / "shared.field").exists()
+
+
+@pytest.mark.skipif(not {"herding", "traffic"} & set(DOMAINS), reason="no 3-agent research domain yet")
+def test_three_agent_domain_runs(router, tmp_path):
+    domain = "herding" if "herding" in DOMAINS else "traffic"
+    config = RunConfig(domain, trials=4, mode="distributed", out=str(tmp_path / domain))
+    results, summaries = run_distributed(config, DistributedOptions(connect=[router.endpoint], run=f"{domain}3"))
+    (result,) = results
+    assert len(result.rows) == 4 and summaries[0]["missing"] == 0
+    assert result.decisions >= 3 * result.rows[0].steps and result.env_steps == sum(r.steps for r in result.rows)
+
+
+@pytest.mark.parametrize("sharing", ["shared", "individual"])
+def test_policy_mapping_on_three_agents(router, tmp_path, sharing):
+    """shared: every agent's learns land in one field; individual: one field per agent."""
+    config = RunConfig("echo", trials=15, mode="distributed", sharing=sharing, out=str(tmp_path / sharing),
+                       domain_options={"n_agents": 3})
+    (result,), (summary,) = run_distributed(config, DistributedOptions(connect=[router.endpoint],
+                                                                        run=f"map-{sharing}"))
+    if sharing == "shared":
+        assert list(result.field_nodes) == ["shared"] and result.field_nodes["shared"] > 0
+    else:
+        assert sorted(result.field_nodes) == ["agent_0", "agent_1", "agent_2"]
+        assert all(n > 0 for n in result.field_nodes.values())
+    assert result.rows[-1].nodes == sum(result.field_nodes.values())
+    assert summary["decisions"] == 3 * 10 * 15 and summary["missing"] == 0
+
+
+def test_distributed_learns_like_inprocess(router, tmp_path):
+    """Same seed, same 300 minefield trials: same columns, and (with no missing action) the very same trials.
+
+    The stated tolerance for comparable learning is |final success difference| <= 0.1; a distributed run
+    without missing actions computes exactly what the in-process runner computes (same worlds, same learner
+    RNG, the store applies each agent's messages in its order), so it is checked to be identical.
+    """
+    config = RunConfig("minefield", trials=300, mode="distributed", out=str(tmp_path / "d"))
+    (dist,), (summary,) = run_distributed(config, DistributedOptions(connect=[router.endpoint], run="cmp"))
+    (local,) = run_inprocess(RunConfig("minefield", trials=300))
+    final = [np.mean([r.success for r in res.rows[-30:]]) for res in (dist, local)]
+    assert abs(final[0] - final[1]) <= 0.1, final
+    if summary["missing"] == 0:
+        strip = lambda res: [(r.trial, r.success, r.steps, r.nodes, round(r.epsilon, 12)) for r in res.rows]  # noqa
+        assert strip(dist) == strip(local)
+        assert dist.field_nodes == local.field_nodes and dist.decisions == local.decisions
+    from launch.results import write_results
+    write_results(tmp_path / "d", {**config.to_dict(), "params": config.params.to_dict()}, [dist], 1.0)
+    assert list(_read_csv(tmp_path / "d" / "trials.csv")[0]) == TRIAL_COLUMNS
+
+
+# ---------------------------------------------------------------------------------------------- membership
+
+
+def test_world_waits_for_a_late_agent(router, procs):
+    run = "late"
+    keys = Keys(run)
+    s = router.session
+    rows: queue.SimpleQueue = queue.SimpleQueue()
+    sub = s.declare_subscriber(keys.trials, callback(lambda smp: rows.put(payload_bytes(smp.payload))))
+    params = RunConfig("minefield").params
+    procs.start("store", "policy_store", *_store_args("vehicle", params), run=run)
+    world = procs.start("world", "world_server", "--domain", "minefield", "--trials", "5", "--join-timeout", "60",
+                        run=run)
+    _wait_tokens(s, [keys.alive_store, keys.alive_world])
+    # the world is up and the store too, but no agent: nothing is played
+    assert world.poll() is None and rows.empty()
+    agent = procs.start("agent", "agent_node", "--id", "vehicle", run=run)
+    assert world.wait(60) == 0, _log(world)
+    assert agent.wait(20) == 0, _log(agent)
+    got = [TrialRecord.decode(rows.get(timeout=10), keys.trials) for _ in range(5)]
+    assert [r.trial for r in got] == [1, 2, 3, 4, 5] and all(r.missing == 0 for r in got)
+    sub.undeclare()
+
+
+def test_agent_that_never_comes_is_a_clear_error(tmp_path):
+    """The launcher's world waits --join-timeout for a remote agent that never joins, then everything stops."""
+    out = tmp_path / "never"
+    start = time.monotonic()
+    proc = subprocess.run([PY, "-m", "launch", "run", "minefield", "--trials", "5", "--out", str(out),
+                           "--run", "never", "--remote-agents", "vehicle", "--join-timeout", "3"],
+                          capture_output=True, text=True, timeout=90)
+    assert proc.returncode == 1, proc.stderr
+    assert "agent 'vehicle' never came (waited 3 s" in proc.stderr, proc.stderr
+    assert time.monotonic() - start < 60
+    assert not (out / "trials.csv").exists()
+
+
+def test_world_aborts_when_the_store_never_comes(router, procs):
+    run = "nostore"
+    world = procs.start("world", "world_server", "--domain", "echo", "--options", '{"n_agents": 2}',
+                        "--join-timeout", "2", run=run)
+    assert world.wait(30) == 3
+    text = _log(world)
+    assert "the policy store, agent 'agent_0', agent 'agent_1' never came (waited 2 s" in text, text
+
+
+def test_sigterm_to_the_launcher_leaves_no_process(router, tmp_path):
+    run = "term"
+    keys = Keys(f"{run}-s0")
+    s = router.session
+    rows: queue.SimpleQueue = queue.SimpleQueue()
+    sub = s.declare_subscriber(keys.trials, callback(lambda smp: rows.put(payload_bytes(smp.payload))))
+    launcher = subprocess.Popen([PY, "-m", "launch", "run", "echo", "--trials", "100000", "--option", "n_agents=3",
+                                 "--out", str(tmp_path / "t"), "--run", run, "--connect", router.endpoint],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        rows.get(timeout=60)   # the run is under way: store, world and 3 agents are up
+        children = _children(launcher.pid)
+        assert len(children) == 5, children
+        launcher.send_signal(signal.SIGTERM)
+        _, err = launcher.communicate(timeout=60)
+        assert launcher.returncode == 130, err
+        assert "interrupted" in err
+        assert [pid for pid in children if _alive(pid)] == []
+        members = Membership(s, keys.alive_all)
+        assert members.alive() == set()
+        members.close()
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait(10)
+        sub.undeclare()
+
+
+def test_control_done_ends_an_agent(router, procs):
+    """An agent exits 0 on the control 'done' message (and logs bad payloads without dying)."""
+    run = "ctl"
+    keys = Keys(run)
+    s = router.session
+    procs.start("store", "policy_store", *_store_args("vehicle"), run=run)
+    agent = procs.start("agent", "agent_node", "--id", "vehicle", run=run)
+    _wait_tokens(s, [keys.alive_store, keys.alive_agent("vehicle")])
+    s.put(keys.obs("vehicle"), b"garbage")
+    s.put(keys.control, Control("done").encode())
+    assert agent.wait(20) == 0, _log(agent)
+    assert "observation dropped: bad payload on falconet/ctl/obs/vehicle: not valid msgpack" in _log(agent)
+
+
+def test_bench_bus_smoke():
+    """`falconet bench bus` in miniature: raw latencies and one system run, positive and formatted."""
+    from launch.bench_bus import bench_bus, format_bus
+
+    result = bench_bus((1,), seconds=0.2, trials=3)
+    raw = result["raw"]
+    for name in ("pubsub_one_way", "pubsub_round_trip", "get_round_trip"):
+        assert raw[name]["n"] > 10 and 0 < raw[name]["p50_ms"] <= raw[name]["p99_ms"]
+    (system,) = result["system"]
+    assert system["agents"] == 1 and system["env_steps"] == 30 and system["env_steps_per_s"] > 0
+    assert result["targets"] == {}   # no 3-agent row
+    assert "get round trip" in format_bus(result)

@@ -1,0 +1,203 @@
+"""wire: key expressions and message codecs (round trips; malformed payloads raise WireError naming the problem)."""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+
+from wire import (PROTOCOL_VERSION, Act, Control, ErrorReply, Info, Keys, Learn, Obs, PredictReply, PredictRequest,
+                  Stats, TrialRecord, WireError, check_name, make_config, peek_kind)
+from wire.liveliness import _common_prefix
+
+KEY = "falconet/r/obs/a"
+
+
+def _obs(**changes) -> Obs:
+    base = dict(trial=3, step=2, seed=7, index=1, state=np.array([0.0, 0.25, 1.0]), mask=np.array([1, 0, 1, 1]),
+                reward=0.5)
+    base.update(changes)
+    return Obs(**base)
+
+
+def _raw(**fields) -> bytes:
+    return msgpack.packb(fields, use_bin_type=True)
+
+
+# ---------------------------------------------------------------------------------------------- keys
+
+
+def test_keys_are_built_from_the_run_name():
+    k = Keys("exp-1")
+    assert k.obs("vehicle") == "falconet/exp-1/obs/vehicle"
+    assert k.act("A") == "falconet/exp-1/act/A" and k.act_all == "falconet/exp-1/act/*"
+    assert k.predict("A") == "falconet/exp-1/store/predict/A"
+    assert k.learn("A") == "falconet/exp-1/store/learn/A"
+    assert k.info("A") == "falconet/exp-1/store/info/A"
+    assert k.stats == "falconet/exp-1/store/stats"
+    assert k.trials == "falconet/exp-1/world/trials" and k.control == "falconet/exp-1/control"
+    assert k.alive_agent("shepherd-0") == "falconet/exp-1/alive/agent/shepherd-0"
+    assert k.alive_store == "falconet/exp-1/alive/store" and k.alive_world == "falconet/exp-1/alive/world"
+    assert k.agent_of("falconet/exp-1/store/predict/A", "store/predict") == "A"
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "*", "**", "a*", "$x", "-lead", "a b", "é"])
+def test_bad_names_are_rejected(bad):
+    with pytest.raises(ValueError, match="letters, digits"):
+        check_name("agent id", bad)
+    with pytest.raises(ValueError):
+        Keys(bad)
+
+
+def test_agent_of_rejects_foreign_keys():
+    k = Keys("r")
+    with pytest.raises(ValueError, match="is not under"):
+        k.agent_of("falconet/other/act/a", "act")
+    with pytest.raises(ValueError, match="agent id"):
+        k.agent_of("falconet/r/act/*", "act")
+
+
+def test_common_prefix_of_token_keys():
+    assert _common_prefix({"f/r/alive/agent/a", "f/r/alive/agent/b"}) == "f/r/alive/agent/"
+    assert _common_prefix({"f/r/alive/store", "f/r/alive/agent/x"}) == "f/r/alive/"
+    assert _common_prefix({"a/b", "a/b/c"}) == "a/"
+
+
+# ---------------------------------------------------------------------------------------------- round trips
+
+
+def test_obs_round_trip():
+    obs = _obs()
+    back = Obs.decode(obs.encode(), KEY)
+    assert back.trial == 3 and back.step == 2 and back.seed == 7 and back.index == 1
+    assert np.array_equal(back.state, obs.state) and back.state.dtype == np.float64 and back.state.flags.writeable
+    assert back.mask.tolist() == [True, False, True, True] and back.n_actions == 4 and back.state_dim == 3
+    assert back.reward == 0.5 and back.done is False and back.terminal is None
+    done = Obs.decode(_obs(done=True, terminal=1.0, success=True).encode(), KEY)
+    assert done.done and done.terminal == 1.0 and done.success is True
+    first = Obs.decode(_obs(step=0, reward=None).encode(), KEY)
+    assert first.reward is None
+
+
+def test_other_round_trips():
+    act = Act.decode(Act(4, 9, 2, 0.25).encode(), "k")
+    assert (act.trial, act.step, act.action, act.epsilon, act.done) == (4, 9, 2, 0.25, False)
+    ack = Act.decode(Act(4, 10, None, 0.2495, done=True).encode(), "k")
+    assert ack.action is None and ack.done
+    req = PredictRequest.decode(PredictRequest(np.linspace(0, 1, 18), 5).encode(), "k")
+    assert req.state_dim == 18 and req.n_actions == 5
+    rep = PredictReply.decode(PredictReply(np.array([0.5, 0.1]), "shared", 12).encode(), "k")
+    assert rep.q.tolist() == [0.5, 0.1] and rep.field == "shared" and rep.n_nodes == 12
+    learn = Learn.decode(Learn(np.ones(4), 3, 2, 0.75).encode(), "k")
+    assert learn.action == 2 and learn.q == 0.75 and learn.state_dim == 4
+    info = Info.decode(Info("a", "shared", {"beta": 1.0}).encode(), "k")
+    assert info.params == {"beta": 1.0}
+    stats = Stats.decode(Stats({"a": 3, "b": 0}, 10, 11).encode(), "k")
+    assert stats.fields == {"a": 3, "b": 0} and stats.learns == 10 and stats.predicts == 11
+    assert ErrorReply.decode(ErrorReply("nope").encode(), "k").message == "nope"
+    rec = TrialRecord(0, 1, 1.0, 12, 40, 0.4995, 0.01, 12, 0, {"shared": 40})
+    assert TrialRecord.decode(rec.encode(), "k") == rec
+    assert TrialRecord.from_dict(rec.to_dict()) == rec
+    ctl = Control.decode(Control("done", summary={"env_steps": 5}).encode(), "k")
+    assert ctl.command == "done" and ctl.summary == {"env_steps": 5}
+    assert peek_kind(act.encode(), "k") == "act"
+
+
+def test_unknown_extra_fields_are_ignored():
+    payload = msgpack.unpackb(Act(1, 0, 1, 0.5).encode())
+    payload["future_field"] = [1, 2]
+    assert Act.decode(msgpack.packb(payload), "k").action == 1
+
+
+# ---------------------------------------------------------------------------------------------- malformed
+
+
+@pytest.mark.parametrize("payload,problem", [
+    (b"", "empty payload"),
+    (None, "empty payload"),
+    (b"\xc1\xc1garbage", "not valid msgpack"),
+    (msgpack.packb([1, 2, 3]), "foreign payload: a msgpack list"),
+    (_raw(kind="obs", trial=1), "no protocol version field 'v'"),
+    (_raw(v=PROTOCOL_VERSION + 1, kind="obs"), f"protocol version {PROTOCOL_VERSION + 1}; this build speaks"),
+    (_raw(v=PROTOCOL_VERSION), "no message kind"),
+    (Act(1, 0, 1, 0.5).encode(), "expected kind 'obs', got 'act'"),
+])
+def test_envelope_problems_are_named(payload, problem):
+    with pytest.raises(WireError) as info:
+        Obs.decode(payload, KEY)
+    assert problem in str(info.value)
+    assert KEY in str(info.value) and info.value.key == KEY
+    assert isinstance(info.value, ValueError)
+
+
+def _obs_fields(**changes) -> bytes:
+    d = msgpack.unpackb(_obs().encode())
+    for k, v in changes.items():
+        if v is ...:
+            del d[k]
+        else:
+            d[k] = v
+    return msgpack.packb(d, use_bin_type=True)
+
+
+@pytest.mark.parametrize("changes,problem", [
+    ({"trial": ...}, "missing field 'trial'"),
+    ({"trial": "1"}, "field 'trial' must be an int >= 1, got '1'"),
+    ({"trial": 0}, "field 'trial' must be an int >= 1, got 0"),
+    ({"trial": True}, "field 'trial' must be an int"),
+    ({"state_dim": 4}, "field 'state' must be 4 float64 values (32 bytes), got 24 bytes"),
+    ({"state": b"\x00" * 7}, "field 'state' must be 3 float64 values"),
+    ({"state": np.array([0.0, np.nan, 1.0]).tobytes()}, "non-finite value"),
+    ({"mask": b"\x01\x02\x00\x01"}, "a byte other than 0 or 1"),
+    ({"mask": b"\x01"}, "field 'mask' must be 4 bytes of 0/1"),
+    ({"reward": "high"}, "field 'reward' must be a finite number"),
+    ({"reward": float("inf")}, "field 'reward' must be a finite number"),
+    ({"done": 1}, "field 'done' must be a bool"),
+    ({"done": True}, "a done observation needs field 'terminal'"),
+    ({"done": True, "terminal": 2.0}, "field 'terminal' must be a finite number in [0.0, 1.0]"),
+])
+def test_obs_field_problems_are_named(changes, problem):
+    with pytest.raises(WireError) as info:
+        Obs.decode(_obs_fields(**changes), KEY)
+    assert problem in str(info.value), str(info.value)
+
+
+def test_other_message_problems_are_named():
+    with pytest.raises(WireError, match="not a done ack"):
+        Act.decode(_raw(v=1, kind="act", trial=1, step=0, action=None, epsilon=0.1, done=False), "k")
+    with pytest.raises(WireError, match=r"field 'epsilon' must be a finite number in \[0.0, 1.0\]"):
+        Act.decode(_raw(v=1, kind="act", trial=1, step=0, action=1, epsilon=1.5, done=False), "k")
+    with pytest.raises(WireError, match=r"action 5 out of range \[0, 5\)"):
+        Learn.decode(Learn(np.ones(3), 5, 4, 0.5).encode().replace(b"\xa6action\x04", b"\xa6action\x05"), "k")
+    with pytest.raises(WireError, match="field 'q' must be a finite number in"):
+        Learn.decode(_raw(v=1, kind="learn", state=np.ones(2).tobytes(), state_dim=2, n_actions=2, action=0, q=1.5),
+                     "k")
+    with pytest.raises(WireError, match="must map names to counts"):
+        Stats.decode(_raw(v=1, kind="stats", fields={"a": -1}, learns=0, predicts=0), "k")
+    with pytest.raises(WireError, match="unknown command 'explode'"):
+        Control.decode(_raw(v=1, kind="control", command="explode"), "k")
+    with pytest.raises(WireError, match="field 'success' must be a finite number in"):
+        TrialRecord.from_dict({**TrialRecord(0, 1, 1.0, 1, 1, 0.1, 0.0).to_dict(), "success": 2.0})
+
+
+# ---------------------------------------------------------------------------------------------- session config
+
+
+def test_client_config_turns_scouting_off_and_sets_endpoints(tmp_path):
+    import json
+
+    conf = make_config("client", ["tcp/127.0.0.1:7999"], [], None, 2.5)
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7999"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("scouting/gossip/enabled")) is False
+    assert json.loads(conf.get_json("connect/timeout_ms")) == 2500
+    # a JSON5 file is the base: its other settings pass through
+    path = tmp_path / "z.json5"
+    path.write_text("{ // comment\n transport: { link: { tx: { lease: 4000 } } }, mode: 'peer' }\n")
+    conf = make_config("router", [], ["tcp/127.0.0.1:7998"], str(path))
+    assert json.loads(conf.get_json("mode")) == "router"
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 4000
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7998"]
+    with pytest.raises(ValueError, match="cannot read Zenoh config"):
+        make_config("client", [], [], str(tmp_path / "missing.json5"))

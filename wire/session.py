@@ -1,0 +1,178 @@
+"""Opening Zenoh sessions from command-line flags, and the callback wrapper every process uses.
+
+Every falconet process takes the same flags (add_zenoh_args): ``--connect ENDPOINT`` and ``--listen ENDPOINT``
+(repeatable), ``--zenoh-config FILE`` (a Zenoh JSON5 config passed through: auth, TLS, ACL, lease, ...),
+``--connect-timeout S`` and ``--run NAME``. The config file is the base; falconet then sets the mode of the
+process's role (``client`` for store, world and agents; ``router`` for the router), turns multicast and
+gossip scouting off (SPEC §5: peers that only share a router did not exchange data, and a stray router on the
+host must not join a run), and sets the endpoints given on the command line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+log = logging.getLogger("falconet.wire")
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser, run_required: bool = True) -> None:
+    """The flags every process accepts (see the module docstring)."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help=f"router endpoint to connect to, e.g. tcp/HOST:7447 (repeatable; default "
+                        f"{DEFAULT_ENDPOINT} for clients unless --listen or the config file names endpoints)")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    g.add_argument("--zenoh-config", metavar="FILE", default=None,
+                   help="Zenoh JSON5 configuration used as the base (mode and scouting are set by falconet)")
+    g.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                   help="seconds to keep trying to reach the router at start (default 10)")
+    g.add_argument("--run", required=run_required, default=None if run_required else "falconet",
+                   help="run name: every key is under falconet/<run>/")
+    g.add_argument("--exit-with-parent", type=int, default=None, metavar="PID", help=argparse.SUPPRESS)
+    g.add_argument("--log-level", default=os.environ.get("FALCONET_LOG", "INFO"),
+                   help="logging level (default INFO, or $FALCONET_LOG)")
+
+
+def make_config(mode: str, connect: list[str] | None = None, listen: list[str] | None = None,
+                config_file: str | None = None, connect_timeout: float | None = None) -> zenoh.Config:
+    """A zenoh.Config for one falconet process (see the module docstring for what is set)."""
+    if mode not in ("client", "router", "peer"):
+        raise ValueError(f"mode must be client, router or peer, got {mode!r}")
+    if config_file:
+        try:
+            conf = zenoh.Config.from_file(config_file)
+        except Exception as exc:
+            raise ValueError(f"cannot read Zenoh config {config_file}: {exc}") from None
+    else:
+        conf = zenoh.Config()
+    connect, listen = list(connect or []), list(listen or [])
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    if mode == "client" and not connect and not listen and not _has_endpoints(conf, "connect"):
+        connect = [DEFAULT_ENDPOINT]
+    try:
+        if connect:
+            conf.insert_json5("connect/endpoints", json.dumps(connect))
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(listen))
+        if connect_timeout is not None and mode == "client":
+            conf.insert_json5("connect/timeout_ms", str(int(max(0.0, connect_timeout) * 1000)))
+    except Exception as exc:
+        raise ValueError(f"bad endpoint in {connect + listen}: {exc}") from None
+    return conf
+
+
+def _has_endpoints(conf: zenoh.Config, section: str) -> bool:
+    try:
+        value = json.loads(conf.get_json(f"{section}/endpoints"))
+    except Exception:
+        return False
+    return bool(value)
+
+
+def config_from_args(args: argparse.Namespace, mode: str = "client") -> zenoh.Config:
+    return make_config(mode, args.connect, args.listen, args.zenoh_config, args.connect_timeout)
+
+
+def open_session(conf: zenoh.Config) -> zenoh.Session:
+    """zenoh.open with an error that says where it tried to connect."""
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:
+        try:
+            where = conf.get_json("connect/endpoints")
+        except Exception:
+            where = "?"
+        raise ConnectionError(f"cannot open a Zenoh session (connect endpoints {where}): {exc}") from None
+
+
+def callback(fn: Callable[[Any], Any]) -> Any:
+    """A direct Zenoh callback: runs in Zenoh's network thread, so it must stay O(µs) (enqueue only).
+
+    Direct callbacks keep the order in which one link delivered messages across all of a session's
+    subscribers and queryables. zenoh-python's default (indirect: one Python thread per declared entity)
+    loses it: measured here, 25-30% of an agent's predicts reached the store before the learn it had put
+    just before, which would make a distributed run differ from the in-process one.
+    """
+    def safe(arg: Any) -> None:
+        try:
+            fn(arg)
+        except Exception:  # an exception must never unwind into Zenoh's thread
+            log.exception("callback %s failed", getattr(fn, "__qualname__", fn))
+    return zenoh.handlers.Callback(safe, indirect=False)
+
+
+def setup_logging(level: str, name: str) -> None:
+    logging.basicConfig(level=getattr(logging, str(level).upper(), logging.INFO),
+                        format=f"%(asctime)s {name} %(levelname)s %(message)s", datefmt="%H:%M:%S")
+
+
+class StopFlag:
+    """Set by SIGTERM/SIGINT (install_signal_handlers) or by the parent going away (watch_parent)."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.reason = ""
+        self._listeners: list[Callable[[], None]] = []
+
+    def set(self, reason: str) -> None:
+        if not self.event.is_set():
+            self.reason = reason
+            self.event.set()
+            for fn in list(self._listeners):
+                try:
+                    fn()
+                except Exception:
+                    log.exception("stop listener failed")
+
+    def on_set(self, fn: Callable[[], None]) -> None:
+        self._listeners.append(fn)
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+    def wait(self, timeout: float | None) -> bool:
+        return self.event.wait(timeout)
+
+
+def install_signal_handlers(stop: StopFlag) -> None:
+    """SIGTERM and SIGINT set the stop flag (the main loop then leaves its `with zenoh.open` block)."""
+    import signal
+
+    def handler(signum: int, _frame: Any) -> None:
+        stop.set(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def watch_parent(pid: int | None, stop: StopFlag, every_s: float = 0.5) -> None:
+    """When started by the launcher: stop if it disappears (e.g. SIGKILLed), so no process is orphaned.
+
+    This is a watchdog, not synchronisation: a daemon thread checks the parent pid twice a second.
+    """
+    if not pid:
+        return
+
+    def watch() -> None:
+        while not stop.wait(every_s):
+            if os.getppid() != pid:
+                stop.set(f"parent {pid} is gone")
+                return
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+__all__ = ["add_zenoh_args", "make_config", "config_from_args", "open_session", "callback", "setup_logging",
+           "StopFlag", "install_signal_handlers", "watch_parent", "DEFAULT_ENDPOINT"]

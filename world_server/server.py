@@ -1,0 +1,351 @@
+"""The world server: runs one domain in lock-step with its agents over Zenoh (SPEC §4).
+
+Per trial t of seed s (world seed `trial_seed(s, t)`, exactly as in-process):
+- reset, then for every step: publish each agent's observation on ``obs/<agent>`` (wire.Obs: trial, step,
+  state, mask, reward of the previous action), wait for every live agent's action on ``act/<agent>`` with a
+  bounded wait (a missing or invalid action becomes the domain's `default_action` and is counted), step the
+  world. Actions whose (trial, step) is not the one awaited are late or duplicates and are dropped.
+- an agent whose trial ended gets a done observation (terminal value = its final reward, success) and
+  answers with a done ack carrying its epsilon after the end-of-trial decay.
+- then one get on the store's ``store/stats`` gives the node counts; the trial's row (wire.TrialRecord) is
+  published on ``world/trials`` and appended to the rows file (JSON lines) when one is given.
+Before the first trial the server waits for the store's and every agent's liveliness token (a clear error
+naming the missing ones after `join_timeout`). At the end it publishes ``control`` done (with its totals)
+and waits, bounded, for the agents' tokens to go.
+
+Callbacks only enqueue (direct, O(µs)); the main thread does everything else. The world server imports
+nothing of policy_store or agent_node: it speaks to them through wire only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from wire import (Act, Control, ErrorReply, Keys, Membership, Obs, Stats, StopFlag, TrialRecord, WireError,
+                  add_zenoh_args, callback, config_from_args, install_signal_handlers, open_session,
+                  payload_bytes, setup_logging, watch_parent)
+from world_server.domains import DOMAINS, make, trial_seed
+
+log = logging.getLogger("falconet.world")
+
+_ACT, _ALIVE, _STOP = range(3)
+
+EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_JOIN = 0, 1, 2, 3
+
+
+class Stopped(Exception):
+    """SIGTERM/SIGINT or the parent went away."""
+
+
+class RunAborted(Exception):
+    """The run cannot go on (store gone, every agent gone, agents never came)."""
+
+
+class WorldServer:
+    """One domain, one seed, `trials` trials over the bus (module docstring)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, domain: str, options: dict[str, Any], seed: int,
+                 trials: int, stop: StopFlag, action_timeout: float = 5.0, join_timeout: float = 60.0,
+                 stats_timeout: float = 10.0, rows_path: str | Path | None = None) -> None:
+        self.session, self.keys, self.stop = session, keys, stop
+        self.env = make(domain, **options)
+        self.domain, self.seed, self.trials = domain, int(seed), int(trials)
+        self.action_timeout, self.join_timeout, self.stats_timeout = action_timeout, join_timeout, stats_timeout
+        self.rows_path = Path(rows_path) if rows_path else None
+        self.agents: list[str] = list(self.env.possible_agents)
+        self.index = {a: i for i, a in enumerate(self.agents)}
+        self.default_action = int(getattr(self.env, "default_action", 0))
+        self.n_actions = {a: int(self.env.action_space(a).n) for a in self.agents}
+        self._alive_key = {a: keys.alive_agent(a) for a in self.agents}
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.epsilon = {a: 0.0 for a in self.agents}
+        self.env_steps = self.decisions = self.missing = self.dropped = 0
+        self.step_latency: list[float] = []
+        self.rows: list[TrialRecord] = []
+
+    # ------------------------------------------------------------------ run
+
+    def run(self) -> int:
+        k, s = self.keys, self.session
+        stop_sentinel = lambda: self._queue.put((_STOP,))  # noqa: E731
+        self.stop.on_set(stop_sentinel)
+        act_sub = s.declare_subscriber(k.act_all, callback(
+            lambda smp: self._queue.put((_ACT, str(smp.key_expr), payload_bytes(smp.payload)))))
+        self.members = Membership(s, k.alive_all, lambda key, alive: self._queue.put((_ALIVE, key, alive)))
+        block = zenoh.CongestionControl.BLOCK
+        self._obs_pub = {a: s.declare_publisher(k.obs(a), congestion_control=block) for a in self.agents}
+        self._trial_pub = s.declare_publisher(k.trials, congestion_control=block)
+        self._control_pub = s.declare_publisher(k.control, congestion_control=block)
+        token = s.liveliness().declare_token(k.alive_world)
+        try:
+            self._join()
+            rows_file = open(self.rows_path, "w") if self.rows_path else None
+            try:
+                self._play(rows_file)
+            finally:
+                if rows_file:
+                    rows_file.close()
+            self._control_pub.put(Control("done", summary=self.summary()).encode())
+            log.info("done: %d trials, %d env steps, %d decisions, %d missing actions; step p50 %.2f ms",
+                     len(self.rows), self.env_steps, self.decisions, self.missing, self.summary()["step_p50_ms"])
+            left = self.members.wait_gone(self._alive_key.values(), timeout=5.0)
+            if left:
+                log.warning("agents still up 5 s after 'done': %s", ", ".join(sorted(left)))
+            return EXIT_OK
+        except RunAborted as exc:
+            log.error("%s", exc)
+            self._control_pub.put(Control("abort", reason=str(exc), summary=self.summary()).encode())
+            return EXIT_JOIN if "never came" in str(exc) else EXIT_ERROR
+        except Stopped:
+            log.info("stopped (%s) after %d trials", self.stop.reason, len(self.rows))
+            self._control_pub.put(Control("abort", reason=f"world server stopped ({self.stop.reason})",
+                                          summary=self.summary()).encode())
+            return EXIT_OK
+        finally:
+            token.undeclare()
+            self.members.close()
+            act_sub.undeclare()
+
+    def _join(self) -> None:
+        want = {self.keys.alive_store, *self._alive_key.values()}
+        log.info("waiting up to %.0f s for the store and %d agent(s): %s", self.join_timeout, len(self.agents),
+                 ", ".join(self.agents))
+        wake = self.stop.event
+        self.stop.on_set(self.members.wake)
+        missing = self.members.wait_for(want, self.join_timeout, wake)
+        if self.stop.is_set():
+            raise Stopped()
+        if missing:
+            names = (["the policy store"] if self.keys.alive_store in missing else []) + \
+                [f"agent {a!r}" for a in self.agents if self._alive_key[a] in missing]
+            raise RunAborted(f"{', '.join(names)} never came (waited {self.join_timeout:g} s for liveliness "
+                             f"tokens under {self.keys.root}/alive/)")
+        log.info("all %d agent(s) and the store are up", len(self.agents))
+
+    def _play(self, rows_file) -> None:
+        start = time.perf_counter()
+        for trial in range(1, self.trials + 1):
+            if not self.members.is_alive(self.keys.alive_store):
+                raise RunAborted(f"the policy store is gone (before trial {trial})")
+            if not any(self.members.is_alive(k) for k in self._alive_key.values()):
+                raise RunAborted(f"every agent is gone (before trial {trial})")
+            success, steps, decisions, missing = self.play_trial(trial)
+            counts = self.node_counts()
+            row = TrialRecord(self.seed, trial, success, steps, sum(counts.values()),
+                              float(np.mean([self.epsilon[a] for a in self.agents])), time.perf_counter() - start,
+                              decisions, missing, counts)
+            self.rows.append(row)
+            self._trial_pub.put(row.encode())
+            if rows_file:
+                rows_file.write(json.dumps(row.to_dict()) + "\n")
+                rows_file.flush()
+        self.wall_s = time.perf_counter() - start
+
+    # ------------------------------------------------------------------ one trial
+
+    def play_trial(self, trial: int) -> tuple[float, int, int, int]:
+        """Mirror of launch.inprocess.play_trial over the bus: (success, env steps, decisions, missing)."""
+        env = self.env
+        obs, infos = env.reset(seed=trial_seed(self.seed, trial))
+        for agent in env.agents:
+            self._publish(agent, Obs(trial, 0, self.seed, self.index[agent], obs[agent],
+                                     infos[agent]["action_mask"]))
+        masks = {a: infos[a]["action_mask"] for a in env.agents}
+        self._pending_acks: set[str] = set()
+        actions, got = self._collect(trial, 0, masks)
+        decisions, missing, steps, outcomes = got, len(actions) - got, 0, []
+        while actions:
+            obs, rewards, terminations, truncations, infos = env.step(actions)
+            steps += 1
+            masks = {}
+            for agent, reward in rewards.items():
+                if terminations[agent] or truncations[agent]:
+                    success = bool(infos[agent].get("success", False))
+                    outcomes.append(success)
+                    self._pending_acks.add(agent)
+                    self._publish(agent, Obs(trial, steps, self.seed, self.index[agent], obs[agent],
+                                             infos[agent]["action_mask"], reward, True, float(reward), success))
+                else:
+                    masks[agent] = infos[agent]["action_mask"]
+                    self._publish(agent, Obs(trial, steps, self.seed, self.index[agent], obs[agent],
+                                             masks[agent], reward))
+            actions, got = self._collect(trial, steps, masks)
+            decisions += got
+            missing += len(actions) - got
+        self._collect(trial, steps, {}, wait_acks=True)   # the remaining done acks (their epsilons)
+        self.env_steps += steps
+        self.decisions += decisions
+        self.missing += missing
+        return float(np.mean(outcomes)), steps, decisions, missing
+
+    def _publish(self, agent: str, obs: Obs) -> None:
+        self._obs_pub[agent].put(obs.encode())
+
+    def _collect(self, trial: int, step: int, masks: dict[str, np.ndarray],
+                 wait_acks: bool = False) -> tuple[dict[str, int], int]:
+        """Actions for (trial, step) of the agents in `masks` (and, with wait_acks, the done acks still owed).
+
+        Waits until every live agent answered or `action_timeout` passed; done acks that arrive meanwhile are
+        recorded. Returns (actions with defaults filled in, number of actions received).
+        """
+        t0 = time.perf_counter()
+        alive = self.members.is_alive
+        waiting = {a for a in masks if alive(self._alive_key[a])}
+        pending = self._pending_acks
+        ack_waiting = {a for a in pending if alive(self._alive_key[a])} if wait_acks else set()
+        actions: dict[str, int] = {}
+        deadline = time.monotonic() + self.action_timeout
+        while waiting or ack_waiting:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            try:
+                item = self._queue.get(timeout=left)
+            except queue.Empty:
+                break
+            kind = item[0]
+            if kind == _STOP:
+                raise Stopped()
+            if kind == _ALIVE:
+                _, key, is_alive = item
+                if not is_alive:
+                    gone = key.rsplit("/", 1)[-1]
+                    if key in self._alive_key.values():
+                        log.warning("agent %r is gone (trial %d, step %d)", gone, trial, step)
+                        waiting.discard(gone)
+                        ack_waiting.discard(gone)
+                    elif key == self.keys.alive_store:
+                        raise RunAborted(f"the policy store is gone (trial {trial}, step {step})")
+                continue
+            _, key, payload = item
+            try:
+                agent = self.keys.agent_of(key, "act")
+                if agent not in self.index:
+                    raise WireError(key, f"{agent!r} is not an agent of this world")
+                msg = Act.decode(payload, key)
+            except (WireError, ValueError) as exc:
+                log.warning("action dropped: %s", exc)
+                continue
+            self.epsilon[agent] = msg.epsilon
+            if msg.done:
+                if msg.trial == trial:
+                    pending.discard(agent)
+                    ack_waiting.discard(agent)
+                continue
+            if msg.trial != trial or msg.step != step or agent not in waiting:
+                self.dropped += 1
+                log.debug("late or duplicate action of %r for (%d, %d) dropped at (%d, %d)", agent, msg.trial,
+                          msg.step, trial, step)
+                continue
+            mask = masks[agent]
+            if msg.action >= self.n_actions[agent] or not mask[msg.action]:
+                log.warning("invalid action %d of %r at (%d, %d) replaced by the default", msg.action, agent,
+                            trial, step)
+                waiting.discard(agent)
+                continue
+            actions[agent] = msg.action
+            waiting.discard(agent)
+        if masks:
+            self.step_latency.append(time.perf_counter() - t0)
+        got = len(actions)
+        for agent in masks:
+            if agent not in actions:
+                actions[agent] = self.default_action
+                log.debug("no action of %r at (%d, %d): default action %d", agent, trial, step,
+                          self.default_action)
+        if wait_acks and ack_waiting:
+            log.warning("trial %d: no done ack from %s", trial, ", ".join(sorted(ack_waiting)))
+        if len(actions) > got:
+            log.warning("trial %d step %d: %d action(s) missing, default action played", trial, step,
+                        len(actions) - got)
+        return actions, got
+
+    def node_counts(self) -> dict[str, int]:
+        """One get on the store's stats (after the trial's learns, which the store applies in order)."""
+        key = self.keys.stats
+        for reply in self.session.get(key, timeout=self.stats_timeout):
+            if reply.ok is not None:
+                try:
+                    return dict(Stats.decode(reply.ok.payload, key).fields)
+                except WireError as exc:
+                    raise RunAborted(str(exc)) from None
+            try:
+                message = ErrorReply.decode(reply.err.payload, key).message
+            except WireError as exc:
+                message = str(exc)
+            raise RunAborted(f"{key}: the store answered: {message}")
+        raise RunAborted(f"{key}: no reply from the policy store within {self.stats_timeout:g} s")
+
+    def summary(self) -> dict[str, Any]:
+        lat = np.array(self.step_latency) * 1e3
+        wall = getattr(self, "wall_s", self.rows[-1].wall_s if self.rows else 0.0)
+        return {"trials": len(self.rows), "env_steps": self.env_steps, "decisions": self.decisions,
+                "missing": self.missing, "dropped": self.dropped, "wall_s": wall,
+                "step_p50_ms": float(np.percentile(lat, 50)) if lat.size else 0.0,
+                "step_p99_ms": float(np.percentile(lat, 99)) if lat.size else 0.0,
+                "env_steps_per_s": self.env_steps / wall if wall > 0 else 0.0,
+                "decisions_per_s": self.decisions / wall if wall > 0 else 0.0}
+
+
+def run(conf: zenoh.Config, args: argparse.Namespace, options: dict[str, Any], stop: StopFlag) -> int:
+    """The world process: one session, one seed's trials."""
+    with open_session(conf) as session:
+        server = WorldServer(session, Keys(args.run), args.domain, options, args.seed, args.trials, stop,
+                             args.action_timeout, args.join_timeout, args.stats_timeout, args.rows)
+        return server.run()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m world_server",
+                                description="The world server: runs one domain in lock-step with its agents.")
+    p.add_argument("--domain", required=True, help=f"one of {', '.join(sorted(DOMAINS))}")
+    p.add_argument("--options", default="{}", help="domain options as a JSON object (default {})")
+    p.add_argument("--seed", type=int, default=0, help="run seed: trial t plays world trial_seed(seed, t)")
+    p.add_argument("--trials", type=int, default=1000, help="trials to play (default 1000)")
+    p.add_argument("--action-timeout", type=float, default=5.0,
+                   help="seconds to wait for the actions of one step (default 5)")
+    p.add_argument("--join-timeout", type=float, default=60.0,
+                   help="seconds to wait for the store's and every agent's liveliness token (default 60)")
+    p.add_argument("--stats-timeout", type=float, default=10.0, help="seconds to wait for the store's stats")
+    p.add_argument("--rows", default=None, metavar="FILE", help="also append every trial row to FILE (JSON lines)")
+    add_zenoh_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level, "world")
+    try:
+        Keys(args.run)
+        options = json.loads(args.options)
+        if not isinstance(options, dict):
+            raise ValueError("--options must be a JSON object")
+        make(args.domain, **options).close()
+        if args.trials < 1 or args.seed < 0:
+            raise ValueError("--trials must be >= 1 and --seed >= 0")
+        conf = config_from_args(args)
+    except (ValueError, json.JSONDecodeError) as exc:
+        log.error("%s", exc)
+        return EXIT_USAGE
+    stop = StopFlag()
+    install_signal_handlers(stop)
+    watch_parent(args.exit_with_parent, stop)
+    try:
+        return run(conf, args, options, stop)
+    except Exception as exc:
+        log.error("%s", exc)
+        return EXIT_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())
