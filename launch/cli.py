@@ -1,4 +1,4 @@
-"""The `falconet` command (also `python -m launch`): run, sweep, bench, router, agent."""
+"""The `falconet` command (also `python -m launch`): run, sweep, replay, bench, router, agent."""
 
 from __future__ import annotations
 
@@ -28,15 +28,24 @@ def _add_run_options(p: argparse.ArgumentParser, default_mode: str = "distribute
                    help="override a FieldParams value, e.g. --param rho=0.2,0.2,0.9 (repeatable)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="domain option, e.g. --option n_mines=10 (repeatable)")
+    p.add_argument("--vehicles", type=int, default=None, help="traffic: team size (default 4)")
+    p.add_argument("--record", type=int, default=0, metavar="N",
+                   help="in-process: save every N-th trial (and the last) as a replay in OUT/replays/")
     p.add_argument("--out", default=None, help="output directory (default results/DOMAIN)")
 
 
 def _config(args: argparse.Namespace) -> RunConfig:
+    options = _key_values(args.option, "option")
+    if args.vehicles is not None:
+        if args.domain != "traffic":
+            raise ValueError("--vehicles is a traffic option")
+        options["vehicles"] = args.vehicles
+    if args.record and args.mode != "inprocess":
+        raise ValueError("--record needs --mode inprocess (replays are not recorded over the bus yet)")
     return RunConfig(
         domain=args.domain, trials=args.trials, seeds=args.seeds, first_seed=args.first_seed,
-        mode=args.mode, sharing=args.sharing, team=args.team, workers=args.workers,
-        out=args.out or f"results/{args.domain}",
-        domain_options=_key_values(args.option, "option"),
+        mode=args.mode, sharing=args.sharing, team=args.team, workers=args.workers, record=args.record,
+        out=args.out or f"results/{args.domain}", domain_options=options,
         param_overrides=dict(parse_param(p) for p in args.param),
     )
 
@@ -125,6 +134,18 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from launch.replay import load, render
+
+    if args.every < 1:
+        raise ValueError(f"--every must be >= 1, got {args.every}")
+    record = load(Path(args.recording))
+    out = render(record, Path(args.out or Path(args.recording).with_suffix(".gif")), every=args.every)
+    print(f"{len(record['frames'])} frames of {record['domain']} seed {record['seed']} trial {record['trial']} "
+          f"({record['outcome']}) -> {out}")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace, rest: list[str]) -> int:
     if args.what == "engine":
         from launch.bench import engine_main
@@ -151,6 +172,13 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(sweep, default_mode="inprocess")
     sweep.add_argument("--vary", action="append", default=[], metavar="KEY=V1|V2",
                        help="a FieldParams axis, e.g. --vary 'rho=0.2,0.2,0.8|0.2,0.2,0.9' (repeatable)")
+    replay = sub.add_parser("replay", help="turn a recorded trial into an animated GIF or a PNG strip",
+                            description="Render a recording written by `falconet run --record N` "
+                                        "(OUT/replays/seedS_trialT.json).")
+    replay.add_argument("recording", help="a replay JSON file")
+    replay.add_argument("--out", default=None, help="FILE.gif (animation) or FILE.png (strip); default: "
+                                                    "the recording's name with .gif")
+    replay.add_argument("--every", type=int, default=1, help="keep every K-th frame (default 1)")
     b = sub.add_parser("bench", help="benchmarks that print numbers (engine, bus)", add_help=False)
     b.add_argument("what", choices=["engine", "bus"], help="which benchmark; `falconet bench engine --help`")
     sub.add_parser("router", help="a Zenoh router for falconet processes; `falconet router --help`",
@@ -176,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
             return agent_main(rest, prog="falconet agent")
         if rest:
             parser.error(f"unrecognized arguments: {' '.join(rest)}")
+        if args.command == "replay":
+            return cmd_replay(args)
         return cmd_sweep(args) if args.command == "sweep" else cmd_run(args)
     except ValueError as exc:
         print(f"falconet: error: {exc}", file=sys.stderr)

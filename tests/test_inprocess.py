@@ -72,3 +72,29 @@ def test_cli_reports_bad_configuration(tmp_path, args, message):
     assert proc.returncode == 2
     assert message in proc.stderr
     assert not (tmp_path / "trials.csv").exists()
+
+
+def test_record_and_replay(tmp_path):
+    """--record 5 saves trials 5, 10 and the last (12); `falconet replay` turns one into a GIF and a PNG strip."""
+    out = tmp_path / "h"
+    proc = subprocess.run([sys.executable, "-m", "launch", "run", "herding", "--mode", "inprocess", "--trials", "12",
+                           "--record", "5", "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in (out / "replays").iterdir()) == [
+        "seed0_trial10.json", "seed0_trial12.json", "seed0_trial5.json"]
+    record = json.loads((out / "replays" / "seed0_trial5.json").read_text())
+    assert record["domain"] == "herding" and record["trial"] == 5 and len(record["frames"]) >= 2
+    for name in ("t5.gif", "t5.png"):
+        proc = subprocess.run([sys.executable, "-m", "launch", "replay", str(out / "replays" / "seed0_trial5.json"),
+                               "--out", str(tmp_path / name)], capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 0, proc.stderr
+        assert (tmp_path / name).stat().st_size > 1000
+    from PIL import Image
+
+    with Image.open(tmp_path / "t5.gif") as gif:
+        assert gif.n_frames == len(record["frames"])
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    proc = subprocess.run([sys.executable, "-m", "launch", "replay", str(bad)], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2 and "has no 'domain'" in proc.stderr
