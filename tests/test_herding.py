@@ -9,6 +9,9 @@ from world_server.domains.herding import SHEPHERDS, HerdingWorld
 STAY, N, E, S, W = range(5)
 
 
+NEAREST = dict(sheep_model="nearest", alert_radius=4)   # the rules below are easiest to see with this sheep
+
+
 def world_at(sheep, shepherds, steps=0, **kw) -> HerdingWorld:
     w = HerdingWorld(**kw)
     w.reset(seed=0)
@@ -53,11 +56,11 @@ def test_two_shepherds_into_one_cell():
 def test_sheep_grazes_unless_alerted_and_moves_every_second_step():
     """No shepherd within 4: the sheep stays. A shepherd north-west within 4 blocks N and W: on step 2 (not
     step 1) the sheep moves towards the nearest open border, here east (15 - 9 = 6 < 15 - 7 = 8)."""
-    far = world_at((7, 7), [(0, 1), (7, 0), (15, 14)])
+    far = world_at((7, 7), [(0, 1), (7, 0), (15, 14)], **NEAREST)
     act(far, STAY, STAY, STAY)
     act(far, STAY, STAY, STAY)
     assert far.sheep == (7, 7)
-    w = world_at((9, 7), [(6, 4), (1, 1), (1, 14)])
+    w = world_at((9, 7), [(6, 4), (1, 1), (1, 14)], **NEAREST)
     act(w, STAY, STAY, STAY)
     assert w.sheep == (9, 7)
     act(w, STAY, STAY, STAY)
@@ -66,14 +69,14 @@ def test_sheep_grazes_unless_alerted_and_moves_every_second_step():
 
 def test_sheep_takes_the_one_open_way():
     """Shepherds north-west, north-east and north within reach block N, W and E: the sheep walks south."""
-    w = world_at((7, 7), [(5, 5), (9, 5), (7, 4)], steps=1)
+    w = world_at((7, 7), [(5, 5), (9, 5), (7, 4)], steps=1, **NEAREST)
     act(w, STAY, STAY, STAY)
     assert w.sheep == (7, 8)
 
 
 def test_sheep_blocked_everywhere_stays():
     """Shepherds west, east and south-ish within reach, and one north: every way is blocked."""
-    w = world_at((7, 7), [(5, 7), (9, 6), (8, 9)], steps=1)   # W; NE blocks N and E; SE blocks S and E
+    w = world_at((7, 7), [(5, 7), (9, 6), (8, 9)], steps=1, **NEAREST)   # W; NE blocks N, E; SE blocks S, E
     act(w, STAY, STAY, STAY)
     assert w.sheep == (7, 7)
 
@@ -82,7 +85,7 @@ def test_sheep_ties_are_broken_by_the_seeded_rng():
     """From (7,7) with a lone shepherd south-east within reach, N and W are both 7 away: both occur."""
     seen = set()
     for seed in range(20):
-        w = HerdingWorld()
+        w = HerdingWorld(**NEAREST)
         w.reset(seed=seed)
         w.sheep, w.shepherds, w.steps = (7, 7), [(10, 10), (1, 14), (14, 14)], 1
         act(w, STAY, STAY, STAY)
@@ -101,7 +104,7 @@ def test_corral_success_rewards_everyone():
 
 @pytest.mark.parametrize("sheep,shepherds,end", [
     ((2, 14), [(1, 12), (3, 12), (2, 13)], (2, 15)),    # south border outside the corral
-    ((1, 7), [(2, 5), (3, 7), (2, 9)], (0, 7)),          # west border
+    ((1, 7), [(2, 6), (2, 7), (2, 8)], (0, 7)),          # west border
 ])
 def test_border_escape_fails(sheep, shepherds, end):
     w = world_at(sheep, shepherds, steps=1, corral=(4, 11))
@@ -152,19 +155,30 @@ def test_bad_configuration():
 
 
 def test_baselines_make_it_a_real_game():
-    """Measured over 1,000 trials in the README (stay 0%, random 5.9%, NAM hand policy 92.9%); here 300
+    """Measured over 1,000 trials in the README (stay 0%, random 0.1%, NAM hand policy 99.2%); here 300
     trials with margin: staying never wins, random rarely does, the NAM-only hand policy mostly does."""
     assert policies.measure(policies.stay_policy, 100)["success"] == 0
-    assert policies.measure(policies.random_policy, 300)["success"] < 30
+    assert policies.measure(policies.random_policy, 300)["success"] < 15
     assert policies.measure(policies.nam_policy, 300)["success"] >= 240
+
+
+def test_default_sheep_notices_adjacent_shepherds_only():
+    """Default (alert radius 1, fleeing): a shepherd two squares north leaves the sheep grazing; one adjacent
+    to the north-west sends it away from it: east and south tie on distance, east is the nearer border."""
+    w = world_at((7, 7), [(7, 5), (1, 14), (14, 14)], steps=1)
+    act(w, STAY, STAY, STAY)
+    assert w.sheep == (7, 7)
+    w = world_at((9, 7), [(8, 6), (1, 14), (14, 14)], steps=1)
+    act(w, STAY, STAY, STAY)
+    assert w.sheep == (10, 7)
 
 
 def test_fleeing_sheep_runs_directly_away():
     """sheep_model='flee': a lone shepherd due north within reach sends the sheep south (not west, although
     west is the nearer open border), and one due east sends it west."""
-    w = world_at((7, 7), [(7, 4), (1, 14), (14, 14)], steps=1, sheep_model="flee")
+    w = world_at((7, 7), [(7, 4), (1, 14), (14, 14)], steps=1, sheep_model="flee", alert_radius=4)
     act(w, STAY, STAY, STAY)
     assert w.sheep == (7, 8)
-    w = world_at((7, 7), [(10, 7), (1, 14), (14, 1)], steps=1, sheep_model="flee")
+    w = world_at((7, 7), [(10, 7), (1, 14), (14, 1)], steps=1, sheep_model="flee", alert_radius=4)
     act(w, STAY, STAY, STAY)
     assert w.sheep == (6, 7)

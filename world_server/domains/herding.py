@@ -9,16 +9,17 @@ Each step every shepherd stays or moves one square (actions 0 stay, 1 N, 2 E, 3 
 or into the sheep's or another shepherd's cell is invalid (masked). Shepherds move in agent order; a valid
 move into a cell that an earlier shepherd has just entered is cancelled (the shepherd stays).
 
-Sheep model ("alert, then flee to the nearest open border"), applied on every second step (steps 2, 4, ...):
-- The sheep is *alerted* when some shepherd is within `alert_radius` (Chebyshev) of it. An unalerted sheep
-  grazes (stays): it only runs for a border when it is being herded.
-- An alerted sheep looks at the four borders. The way to a border is *blocked* when a shepherd within
-  `alert_radius` stands on that side of the sheep (north: dy < 0; east: dx > 0; south: dy > 0; west:
-  dx < 0; a diagonal shepherd blocks two sides) or when the next cell that way is occupied. Otherwise the
-  path is *open*.
-- The sheep moves one square towards the nearest open border (ties broken by the world's seeded RNG); with
-  no open path it stays. With sheep_model="flee" it first keeps, of the open ways, those that take it
-  farthest (Euclidean) from the centre of the alerting shepherds, then applies the same rule.
+Sheep model, applied on every second step (steps 2, 4, ...):
+- The sheep is *alerted* when some shepherd is within `alert_radius` (Chebyshev; default 1, i.e. adjacent,
+  which is also exactly what a NAM shepherd with sigma = 2 can tell). An unalerted sheep grazes (stays): it
+  only runs for a border when it is being herded.
+- An alerted sheep looks at its four ways (N, E, S, W). A way is *blocked* when an alerting shepherd stands on
+  that side of the sheep (north: dy < 0; east: dx > 0; south: dy > 0; west: dx < 0; a diagonal shepherd
+  blocks two ways) or when the next cell that way is occupied. Otherwise the path is *open*.
+- sheep_model="flee" (default): of the open ways, the sheep keeps those that take it farthest (Euclidean)
+  from the centre of the alerting shepherds, then takes the one towards the nearest border (remaining ties
+  broken by the world's seeded RNG). sheep_model="nearest": it takes the open way towards the nearest border.
+  With no open way it stays.
 This keeps the paper's rules: shepherds stay or move one square; the sheep moves one square every two steps,
 towards a border, when a path is open. Encircling from three sides leaves one open path and the sheep takes
 it, which is what "encircle and force" asks of the team.
@@ -58,7 +59,7 @@ class HerdingWorld:
         corral: inclusive x range of the corral on the south border.
         max_steps: step limit of a trial, >= 1.
         alert_radius: Chebyshev distance within which a shepherd alerts the sheep and blocks a side, >= 1.
-        sheep_model: "nearest" (run for the nearest open border) or "flee" (run away first, module docstring).
+        sheep_model: "flee" (run away first) or "nearest" (run for the nearest open border); module docstring.
         sigma, epsilon: NAM critical-point distance and dummy value.
         render_mode: None or "ansi".
     """
@@ -68,7 +69,7 @@ class HerdingWorld:
     teams = TEAMS        # the world takes a `team` option (RunConfig passes --team through)
 
     def __init__(self, team: str = "nam", size: int = 16, corral: tuple[int, int] = (4, 11),
-                 max_steps: int = 60, alert_radius: int = 4, sheep_model: str = "nearest", sigma: float = 2.0,
+                 max_steps: int = 60, alert_radius: int = 1, sheep_model: str = "flee", sigma: float = 2.0,
                  epsilon: float = 0.001, render_mode: str | None = None) -> None:
         if team not in TEAMS:
             raise ValueError(f"team must be one of {TEAMS}, got {team!r}")

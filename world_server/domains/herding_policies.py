@@ -28,31 +28,26 @@ def random_policy(obs: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -
 
 
 def nam_policy(obs: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> int:
-    """Take a flank on the sheep's north side (north-west or north-east), then follow it south.
+    """Come round to the sheep's north side and push it south; uses only the 21-float NAM state.
 
-    Uses only the 21-float NAM state. A diagonal shepherd blocks two of the sheep's ways, so two flankers on
-    the north-west and north-east leave only the way south open.
-    - Sheep north of me, or level with me: go north (sidestep when it is dead ahead).
-    - Sheep south-east / south-west of me (I am a flank): close in diagonally, alternating S and E/W moves.
-    - Sheep due south of me: step aside to become a flank, away from my detectable neighbours' centre.
+    With the default sheep (alerted only by adjacent shepherds, sigma = 2 makes "adjacent" exactly what D_t
+    tells) a shepherd next to the sheep knows its cell from the bearing alone.
+    - Sheep due south: close in, then wait beside it (it flees south, away from me).
+    - Sheep south-east / south-west: close in diagonally (S and E/W moves in random order), then wait.
+    - Sheep level with me or north of me (I would push it the wrong way): go north.
+    - Sheep due north: sidestep east or west at random.
     """
     bearing = int(np.argmax(obs[2:10]))   # from me to the sheep: 0 N, 1 NE, ... 7 NW
     adjacent = obs[0] > 0.1
-    if bearing == 0:
-        wanted = [E, W] if rng.random() < 0.5 else [W, E]
-    elif bearing in (1, 7, 2, 6):
-        wanted = [N]
+    if bearing == 4:
+        wanted = [STAY] if adjacent else [S]
     elif bearing in (3, 5):
         side = E if bearing == 3 else W
-        wanted = [STAY] if adjacent else ([S, side] if rng.random() < 0.5 else [side, S])
-    else:  # due south
-        from_centre = int(np.argmax(obs[12:21])) if obs[12:21].any() else 8   # bearing centre -> me
-        if from_centre in (1, 2, 3):
-            wanted = [E]
-        elif from_centre in (5, 6, 7):
-            wanted = [W]
-        else:
-            wanted = [E, W] if rng.random() < 0.5 else [W, E]
+        wanted = [STAY] if adjacent else ([side, S] if rng.random() < 0.5 else [S, side])
+    elif bearing == 0:
+        wanted = [E, W] if rng.random() < 0.5 else [W, E]
+    else:  # 1 NE, 2 E, 6 W, 7 NW
+        wanted = [N]
     for action in wanted:
         if mask[action]:
             return action
