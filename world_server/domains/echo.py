@@ -17,8 +17,10 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from world_server.domains.base import ParallelWorld
 
-class EchoWorld:
+
+class EchoWorld(ParallelWorld):
     """N agents that learn to echo a cue.
 
     Args:
@@ -36,28 +38,14 @@ class EchoWorld:
                 raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
         self.n_agents, self.n_actions, self.max_steps = n_agents, n_actions, max_steps
         self.possible_agents = [f"agent_{i}" for i in range(n_agents)]
-        self.agents: list[str] = []
-        self._observation_space = spaces.Box(0.0, 1.0, (n_actions,), np.float64)
-        self._action_space = spaces.Discrete(n_actions)
-        self._rng = np.random.default_rng()
+        super().__init__(spaces.Box(0.0, 1.0, (n_actions,), np.float64), spaces.Discrete(n_actions))
         self._cues = np.zeros((n_agents, max_steps + 1), np.int64)
         self._right = np.zeros(n_agents, np.int64)
         self.steps = 0
 
-    def observation_space(self, agent: str) -> spaces.Box:
-        return self._observation_space
-
-    def action_space(self, agent: str) -> spaces.Discrete:
-        return self._action_space
-
-    @property
-    def unwrapped(self) -> "EchoWorld":
-        return self
-
     def reset(self, seed: int | None = None, options: dict | None = None
               ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
+        self._seed(seed)
         self._cues = self._rng.integers(self.n_actions, size=(self.n_agents, self.max_steps + 1))
         self._right[:] = 0
         self.steps = 0
@@ -104,6 +92,3 @@ class EchoWorld:
         rows = [f"{a}: cue {int(self._cues[i, min(self.steps, self.max_steps)])}, right {int(self._right[i])}"
                 for i, a in enumerate(self.possible_agents)]
         return "\n".join(rows) + f"\nstep {self.steps}/{self.max_steps}"
-
-    def close(self) -> None:
-        pass

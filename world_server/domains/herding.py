@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from world_server.domains.base import ParallelWorld
 from world_server.sensing import (JOINT_MEMBER_DIM, NAM_DIM, cat_state, hybrid_reward, joint_action_members,
                                   joint_state, nam_state)
 
@@ -50,7 +51,7 @@ SHEEP_MODELS = ("nearest", "flee")
 JOINT_AGENT = "team"
 
 
-class HerdingWorld:
+class HerdingWorld(ParallelWorld):
     """The herding game with the PettingZoo Parallel API (rules in the module docstring).
 
     Args:
@@ -84,40 +85,24 @@ class HerdingWorld:
             raise ValueError(f"alert_radius must be >= 1, got {alert_radius}")
         if not sigma > 0 or not 0 < epsilon < 1:
             raise ValueError(f"sigma must be > 0 and epsilon in (0, 1), got {sigma}, {epsilon}")
-        if render_mode not in (None, "ansi"):
-            raise ValueError(f"render_mode must be None or 'ansi', got {render_mode!r}")
         self.team, self.size, self.corral, self.max_steps = team, size, corral, max_steps
         if sheep_model not in SHEEP_MODELS:
             raise ValueError(f"sheep_model must be one of {SHEEP_MODELS}, got {sheep_model!r}")
         self.sheep_model = sheep_model
-        self.alert_radius, self.sigma, self.epsilon, self.render_mode = alert_radius, sigma, epsilon, render_mode
+        self.alert_radius, self.sigma, self.epsilon = alert_radius, sigma, epsilon
         self.possible_agents = [JOINT_AGENT] if team == "joint" else list(SHEPHERDS)
         dim = JOINT_MEMBER_DIM * len(SHEPHERDS) if team == "joint" else NAM_DIM
         n_actions = len(MOVES) ** len(SHEPHERDS) if team == "joint" else len(MOVES)
-        self._observation_space = spaces.Box(0.0, 1.0, (dim,), np.float64)
-        self._action_space = spaces.Discrete(n_actions)
-        self.agents: list[str] = []
-        self._rng = np.random.default_rng()
+        super().__init__(spaces.Box(0.0, 1.0, (dim,), np.float64), spaces.Discrete(n_actions), render_mode)
         self.sheep = (0, 0)
         self.shepherds: list[tuple[int, int]] = []
         self.steps = 0
-
-    def observation_space(self, agent: str) -> spaces.Box:
-        return self._observation_space
-
-    def action_space(self, agent: str) -> spaces.Discrete:
-        return self._action_space
-
-    @property
-    def unwrapped(self) -> "HerdingWorld":
-        return self
 
     # ------------------------------------------------------------------ episode
 
     def reset(self, seed: int | None = None, options: dict | None = None
               ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
+        self._seed(seed)
         n = self.size
         y_w, x_n, y_e = (int(v) for v in self._rng.integers(1, n - 1, size=3))
         self.shepherds = [(0, y_w), (x_n, 0), (n - 1, y_e)]
@@ -228,9 +213,6 @@ class HerdingWorld:
 
     # ------------------------------------------------------------------ rendering
 
-    def render(self) -> str | None:
-        return self.text() if self.render_mode == "ansi" else None
-
     def text(self) -> str:
         """Text picture: '.' grass, '=' corral, 'o' sheep, '0' '1' '2' shepherds."""
         rows = [["." for _ in range(self.size)] for _ in range(self.size)]
@@ -240,6 +222,3 @@ class HerdingWorld:
             rows[y][x] = str(i)
         rows[self.sheep[1]][self.sheep[0]] = "o"
         return "\n".join("".join(r) for r in rows) + f"\nstep {self.steps}/{self.max_steps}"
-
-    def close(self) -> None:
-        pass

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from world_server.domains.base import ParallelWorld
 from world_server.grid import DIRECTIONS, bearing8
 
 AGENT = "vehicle"
@@ -27,7 +28,7 @@ TURNS = (-2, -1, 0, 1, 2)       # heading change per action, in eighths of a tur
 SONAR = (-2, -1, 0, 1, 2)       # left, front-left, front, front-right, right, relative to the heading
 
 
-class MinefieldWorld:
+class MinefieldWorld(ParallelWorld):
     """Minefield navigation with the PettingZoo Parallel API (one agent, "vehicle").
 
     Args:
@@ -48,36 +49,20 @@ class MinefieldWorld:
             raise ValueError(f"n_mines must be in [0, {size * size - 2}), got {n_mines}")
         if max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
-        if render_mode not in (None, "ansi"):
-            raise ValueError(f"render_mode must be None or 'ansi', got {render_mode!r}")
-        self.size, self.n_mines, self.max_steps, self.render_mode = size, n_mines, max_steps, render_mode
+        super().__init__(spaces.Box(0.0, 1.0, (18,), np.float64), spaces.Discrete(len(TURNS)), render_mode)
+        self.size, self.n_mines, self.max_steps = size, n_mines, max_steps
         self.possible_agents = [AGENT]
-        self.agents: list[str] = []
-        self._observation_space = spaces.Box(0.0, 1.0, (18,), np.float64)
-        self._action_space = spaces.Discrete(len(TURNS))
         self._mask = np.ones(len(TURNS), np.int8)
-        self._rng = np.random.default_rng()
         self.mines = np.zeros((size, size), bool)   # indexed [y, x]
         self.pos = (0, 0)
         self.target = (0, 0)
         self.heading = 0
         self.steps = 0
 
-    def observation_space(self, agent: str) -> spaces.Box:
-        return self._observation_space
-
-    def action_space(self, agent: str) -> spaces.Discrete:
-        return self._action_space
-
-    @property
-    def unwrapped(self) -> "MinefieldWorld":
-        return self
-
     def reset(self, seed: int | None = None, options: dict | None = None
               ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
         """Place vehicle, target and mines on distinct random cells; random heading."""
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
+        self._seed(seed)
         cells = self._rng.choice(self.size * self.size, self.n_mines + 2, replace=False)
         ys, xs = np.divmod(cells, self.size)
         self.pos, self.target = (int(xs[0]), int(ys[0])), (int(xs[1]), int(ys[1]))
@@ -129,11 +114,6 @@ class MinefieldWorld:
         obs[10 + rel] = 1.0
         return obs
 
-    def render(self) -> str | None:
-        if self.render_mode != "ansi":
-            return None
-        return self.text()
-
     def text(self) -> str:
         """Text picture: '.' free, '*' mine, 'T' target, vehicle as an arrow of its heading."""
         rows = [["*" if m else "." for m in row] for row in self.mines]
@@ -143,9 +123,6 @@ class MinefieldWorld:
         if 0 <= x < self.size and 0 <= y < self.size:
             rows[y][x] = "^/>\\v/<\\"[self.heading]
         return "\n".join("".join(r) for r in rows) + f"\nstep {self.steps}/{self.max_steps}"
-
-    def close(self) -> None:
-        pass
 
     def _info(self) -> dict[str, Any]:
         return {"action_mask": self._mask.copy()}
