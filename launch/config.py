@@ -20,6 +20,9 @@ DOMAIN_PARAMS: dict[str, dict[str, Any]] = {
     # Chosen by `falconet sweep` on minefield (README "Defaults"): with the 2008 values (reward vigilance 0.5)
     # the field stays too coarse to separate good moves from bad ones.
     "minefield": {"rho": (0.2, 0.2, 0.9), "alpha": (0.5, 0.5, 0.5), "readout": "midpoint"},
+    # Traffic: a sweep of reward vigilance 0.5 / 0.9 / 0.95 and alpha 0.1 / 0.5 found only these learning
+    # (reward vigilance 0.5 learns nothing); README "Defaults".
+    "traffic": {"rho": (0.2, 0.2, 0.9), "alpha": (0.5, 0.5, 0.5), "readout": "midpoint"},
 }
 
 

@@ -9,8 +9,9 @@ import numpy as np
 from world_server.domains.echo import EchoWorld
 from world_server.domains.herding import HerdingWorld
 from world_server.domains.minefield import MinefieldWorld
+from world_server.domains.traffic import TrafficWorld
 
-DOMAINS: dict[str, type] = {"minefield": MinefieldWorld, "herding": HerdingWorld, "echo": EchoWorld}
+DOMAINS: dict[str, type] = {"minefield": MinefieldWorld, "herding": HerdingWorld, "traffic": TrafficWorld, "echo": EchoWorld}
 
 
 def make(name: str, **options: Any) -> Any:

@@ -1,0 +1,323 @@
+"""TrafficWorld: the traffic-control domain of the paper's §4.1 (SPEC §3, "Traffic control").
+
+Map. A text file of equal-length rows: '1'..'6' are the six cities, '#' a single-lane road square, '.' empty.
+Cells are (x, y), x the column to the east, y the row to the south. A city counts as road for moving. Every city
+must appear exactly once and all six must be joined by roads. The default map (maps/traffic_default.txt):
+    ..1#######2..      a ring road (9 x 5) with cities 1, 2, 3 eight squares apart along it;
+    ..#.......#..      a cross road (row 2) from city 4 to city 5 that crosses the ring twice;
+    4###########5      a side road (column 4) from the cross road through the ring's bottom row
+    ..#.#.....#..      down to city 6.
+    ..####3####..
+    ....#........
+    ....6........
+Every trip has at least two routes (sharing at most the two-square spurs to cities 4, 5 and 6). The
+first-listed-target rule below sends A, B and C clockwise round the ring (A 1 -> 2 -> 3, B 2 -> 3 -> 1,
+C 3 -> 1 -> 2); D's trips 4 -> 6 -> 5 cross the ring traffic at the junctions (2, 2), (4, 4) and (10, 2) or
+share its roads, and a vehicle that turns the other way meets the ring traffic head-on on a single lane.
+
+Vehicles. Agent ids "A".."F" (`vehicles` 1..6, default 4; the paper uses 3 and 4). Vehicle k starts at city k;
+A visits cities 2 and 3, B 3 and 1, C 1 and 2, D 5 and 6, and by the same rotation E 6 and 4, F 4 and 5; the two
+targets may be visited in either order. The world has no randomness: `reset(seed)` accepts a seed for the API
+and every trial starts the same way; variety comes from the agents.
+
+Actions (9): 0 stay; 1..4 move one square N, E, S, W; 5..8 move two squares N, E, S, W (straight on). A move is
+masked unless every square it enters is road or city (a speed-2 move needs both). Stay is always valid. A masked
+action is played as stay (agents should not send one; the mask is in `infos[agent]["action_mask"]`); an
+out-of-range action is a ValueError.
+
+Collisions. During a step every vehicle moves at constant speed along its squares, so a speed-2 vehicle is on
+its middle square at half-step, a speed-1 vehicle is between its two squares at half-step and a staying vehicle
+is on its own square throughout. Two vehicles collide, and both fail, when
+  (a) they end the step on the same road square (not a city), or
+  (b) they are on the same road square at half-step: a speed-2 vehicle's middle square is the square of a
+      staying vehicle or the middle square of another speed-2 vehicle (driving through a vehicle, or two
+      vehicles crossing a junction at once), or
+  (c) they cross the same edge between adjacent squares in opposite directions (a head-on pass-through,
+      including swapping squares), wherever the edge is, even next to a city: the road is single-lane up to it.
+With straight moves these are exactly the cases where two vehicles are at the same point at the same time
+t in (0, 1] outside a city square. Several vehicles may collide at once; each fails. Cities hold any number of
+vehicles. A vehicle that follows another closely in the same direction does not collide.
+
+Targets. A target is visited when the vehicle ends a step on that city; driving through it at speed 2 does not
+count (a vehicle must arrive, as in the paper). The current target is the nearest unvisited target by road
+distance (BFS over road squares), ties to the first-listed target (A: 2, B: 3, C: 1, D: 5, E: 6, F: 4).
+
+Ends and rewards (per vehicle). Both targets visited: terminated, reward 1, info success True. Collision:
+terminated, reward 0 (a collision in the step that visits the last target is still a collision). Step limit
+(`max_steps` steps of the world): truncated, reward 0. Otherwise the reward is 1 / (1 + road distance to the
+current target), in (0, 1]. A vehicle that ends leaves the road: it is removed from `agents` and from the
+collision checks and sensing of later steps. At its end info also holds "outcome": "success", "collision" or
+"timeout".
+
+Observation (25 floats in [0, 1]): the NAM state of `world_server.sensing.nam_state` (21 floats) with the
+current target city as T and the other vehicles still on the road as neighbours, then 4 road bits: 1.0 if the
+square to the N, E, S, W is road or city. Chebyshev distances, as in SPEC §2.
+
+sigma = 5 (default). In one step two vehicles can meet only if each moves at most two squares, so only when
+their road distance, and hence their Chebyshev distance, is at most 4; a neighbour is detectable when
+d < sigma, so sigma = 5 is the smallest value under which every vehicle that could collide with this one in the
+next step, speed-2 head-on included, is seen. The same sigma applies to the target distance D_t.
+
+max_steps = 40 (default): the shortest tours take 8 steps (A, B, C: 16 squares) and 10 steps (D: 20 squares)
+at full speed, and the collision-free hand policy of traffic_policies.py, which waits and detours, needed at
+most 21 in 1,000 trials; 40 leaves room for learners. Random driving rarely succeeds: a lone random vehicle
+(A) within 40 steps about 5% of the time, a team of four about 1%, most random vehicles colliding; even with
+200 steps a random team succeeds only ~7% (scripts/traffic_baselines.py measures these).
+
+Pure and seeded: no bus, no global state. Follows the PettingZoo Parallel API.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from world_server.domains.base import ParallelWorld
+from world_server.sensing import NAM_DIM, nam_state
+
+Cell = tuple[int, int]
+Route = tuple[Cell, ...]
+"""The squares a move passes, in order: (start,), (start, end) or (start, middle, end)."""
+
+AGENT_IDS = ("A", "B", "C", "D", "E", "F")
+TARGETS: dict[str, tuple[int, int]] = {"A": (2, 3), "B": (3, 1), "C": (1, 2), "D": (5, 6), "E": (6, 4),
+                                       "F": (4, 5)}
+"""The two target cities of each vehicle; vehicle number k (A = 1) starts at city k."""
+HEADINGS: tuple[Cell, ...] = ((0, -1), (1, 0), (0, 1), (-1, 0))   # N, E, S, W
+ACTIONS: tuple[tuple[int, int, int], ...] = ((0, 0, 0),) + tuple(
+    (dx, dy, speed) for speed in (1, 2) for dx, dy in HEADINGS)
+"""(dx, dy, speed) of actions 0..8: stay, N1, E1, S1, W1, N2, E2, S2, W2."""
+OBS_DIM = NAM_DIM + 4
+DEFAULT_MAP = Path(__file__).with_name("maps") / "traffic_default.txt"
+CITY_CHARS = "123456"
+
+
+class RoadMap:
+    """A parsed traffic map with its move tables and road distances, all computed once.
+
+    Attributes:
+        rows: the map text, one string per row.
+        width, height: size in squares.
+        cities: city number (1..6) -> its cell. city_at: the inverse.
+        routes: road cell -> per action the Route of the move, or None where it is masked.
+        masks: road cell -> read-only int8 action mask (1 = valid), shape (9,).
+        road_bits: road cell -> (N, E, S, W) floats, 1.0 where the neighbour square is road or city.
+        dist: city -> {road cell: road distance in squares to that city}.
+    """
+
+    def __init__(self, text: str, source: str = "<text>") -> None:
+        lines = [line.rstrip() for line in text.splitlines()]
+        while lines and not lines[-1]:
+            lines.pop()
+        while lines and not lines[0]:
+            lines.pop(0)
+        if not lines:
+            raise ValueError(f"traffic map {source} is empty")
+        if len({len(line) for line in lines}) != 1:
+            raise ValueError(f"traffic map {source}: rows must all have the same length, got "
+                             f"{sorted({len(line) for line in lines})}")
+        self.rows = tuple(lines)
+        self.width, self.height = len(lines[0]), len(lines)
+        self.cities: dict[int, Cell] = {}
+        road: set[Cell] = set()
+        for y, line in enumerate(lines):
+            for x, ch in enumerate(line):
+                if ch in CITY_CHARS:
+                    if int(ch) in self.cities:
+                        raise ValueError(f"traffic map {source}: city {ch} appears twice, at "
+                                         f"{self.cities[int(ch)]} and {(x, y)}")
+                    self.cities[int(ch)] = (x, y)
+                elif ch not in "#.":
+                    raise ValueError(f"traffic map {source}: unknown character {ch!r} at (x={x}, y={y}); "
+                                     f"use '1'..'6' for cities, '#' for road, '.' for empty")
+                if ch != ".":
+                    road.add((x, y))
+        missing = [c for c in range(1, 7) if c not in self.cities]
+        if missing:
+            raise ValueError(f"traffic map {source}: missing city {', '.join(map(str, missing))}")
+        self.city_at: dict[Cell, int] = {cell: c for c, cell in self.cities.items()}
+        self.dist = {c: road_distances(cell, road) for c, cell in self.cities.items()}
+        cut_off = [c for c in range(2, 7) if self.cities[c] not in self.dist[1]]
+        if cut_off:
+            raise ValueError(f"traffic map {source}: no road from city 1 to city "
+                             f"{', '.join(map(str, cut_off))}")
+        self.routes: dict[Cell, tuple[Route | None, ...]] = {}
+        self.masks: dict[Cell, np.ndarray] = {}
+        self.road_bits: dict[Cell, tuple[float, ...]] = {}
+        for x, y in road:
+            routes = tuple(_route((x, y), dx, dy, speed, road) for dx, dy, speed in ACTIONS)
+            mask = np.array([r is not None for r in routes], np.int8)
+            mask.flags.writeable = False
+            self.routes[(x, y)], self.masks[(x, y)] = routes, mask
+            self.road_bits[(x, y)] = tuple(float((x + dx, y + dy) in road) for dx, dy in HEADINGS)
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "RoadMap":
+        return cls(Path(path).read_text(), str(path))
+
+    def is_road(self, cell: Cell) -> bool:
+        """True for road and city squares."""
+        return cell in self.routes
+
+
+def road_distances(start: Cell, road: set[Cell] | dict[Cell, Any]) -> dict[Cell, int]:
+    """Road distance in squares (BFS) from `start` to every cell of `road` connected to it."""
+    dist = {start: 0}
+    queue = deque([start])
+    while queue:
+        x, y = queue.popleft()
+        for dx, dy in HEADINGS:
+            n = (x + dx, y + dy)
+            if n in road and n not in dist:
+                dist[n] = dist[(x, y)] + 1
+                queue.append(n)
+    return dist
+
+
+def _route(cell: Cell, dx: int, dy: int, speed: int, road: set[Cell]) -> Route | None:
+    """The squares a move passes, or None if one it enters is not road."""
+    squares = [(cell[0] + k * dx, cell[1] + k * dy) for k in range(speed + 1)]
+    return tuple(squares) if all(s in road for s in squares[1:]) else None
+
+
+def collisions(routes: dict[str, Route], cities: dict[Cell, int] | set[Cell]) -> set[str]:
+    """The agents that collide when every agent drives its Route in the same step (rules (a)-(c) above)."""
+    hit: set[str] = set()
+    ends: dict[Cell, str] = {}
+    halves: dict[Cell, str] = {}
+    edges: dict[tuple[Cell, Cell], list[str]] = {}
+    for agent, route in routes.items():
+        half = route[1] if len(route) == 3 else (route[0] if len(route) == 1 else None)
+        for cell, seen in ((route[-1], ends), (half, halves)):
+            if cell is not None and cell not in cities:
+                other = seen.setdefault(cell, agent)
+                if other != agent:
+                    hit.update((agent, other))
+        for edge in zip(route, route[1:]):
+            edges.setdefault(edge, []).append(agent)
+    for (u, v), agents in edges.items():
+        if (v, u) in edges:
+            hit.update(agents)
+    return hit
+
+
+class TrafficWorld(ParallelWorld):
+    """Traffic control with the PettingZoo Parallel API (agents "A".."F"; rules in the module docstring).
+
+    Args:
+        map_path: a map file; None for the default map.
+        vehicles: team size, 1..6 (A.. in order).
+        max_steps: step limit of a trial, >= 1.
+        sigma: NAM critical-point distance in squares, > 0.
+        epsilon: NAM dummy value, in [0, 1).
+        render_mode: None or "ansi".
+
+    State you may set by hand after reset (tests do): `pos[agent]` (a road cell), `visited[agent]` (a set of
+    target cities), `agents` (the vehicles on the road) and `steps`.
+    """
+
+    metadata = {"name": "traffic_v0", "render_modes": ["ansi"], "is_parallelizable": True}
+    default_action = 0   # stay: what the world server plays for an agent whose action is missing
+
+    def __init__(self, map_path: str | None = None, vehicles: int = 4, max_steps: int = 40,
+                 sigma: float = 5.0, epsilon: float = 0.001, render_mode: str | None = None) -> None:
+        if isinstance(vehicles, bool) or not isinstance(vehicles, int) or not 1 <= vehicles <= 6:
+            raise ValueError(f"vehicles must be an integer in 1..6, got {vehicles!r}")
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+        if not sigma > 0:
+            raise ValueError(f"sigma must be > 0, got {sigma!r}")
+        if not 0 <= epsilon < 1:
+            raise ValueError(f"epsilon must be in [0, 1), got {epsilon!r}")
+        super().__init__(spaces.Box(0.0, 1.0, (OBS_DIM,), np.float64), spaces.Discrete(len(ACTIONS)), render_mode)
+        self.map = RoadMap.from_file(DEFAULT_MAP if map_path is None else map_path)
+        self.vehicles, self.max_steps = vehicles, max_steps
+        self.sigma, self.epsilon = float(sigma), float(epsilon)
+        self.possible_agents = list(AGENT_IDS[:vehicles])
+        self.starts: dict[str, Cell] = {a: self.map.cities[k + 1] for k, a in enumerate(self.possible_agents)}
+        self.targets = {a: TARGETS[a] for a in self.possible_agents}
+        self.pos: dict[str, Cell] = dict(self.starts)
+        self.visited: dict[str, set[int]] = {a: set() for a in self.possible_agents}
+        self.steps = 0
+
+    def reset(self, seed: int | None = None, options: dict | None = None
+              ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
+        """Every vehicle at its start city, nothing visited. The seed is accepted and unused (no randomness)."""
+        self.agents = list(self.possible_agents)
+        self.pos = dict(self.starts)
+        self.visited = {a: set() for a in self.possible_agents}
+        self.steps = 0
+        return ({a: self.observe(a) for a in self.agents},
+                {a: {"action_mask": self.map.masks[self.pos[a]]} for a in self.agents})
+
+    def current_target(self, agent: str) -> int:
+        """The nearest unvisited target city of `agent` by road distance (ties: the first-listed target)."""
+        dist, here = self.map.dist, self.pos[agent]
+        return min((dist[c][here], k, c) for k, c in enumerate(self.targets[agent])
+                   if c not in self.visited[agent])[2]
+
+    def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
+        """Move every vehicle on the road at once, then judge collisions, visits, success and the step limit."""
+        if not self.agents:
+            raise RuntimeError("step() called on a finished trial; call reset()")
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ValueError(f"no action for {', '.join(missing)}")
+        routes = {}
+        for agent in self.agents:
+            action = int(actions[agent])
+            if not 0 <= action < len(ACTIONS):
+                raise ValueError(f"action {action} of {agent} out of range [0, {len(ACTIONS)})")
+            routes[agent] = self.map.routes[self.pos[agent]][action] or (self.pos[agent],)
+        crashed = collisions(routes, self.map.city_at)
+        self.steps += 1
+        timeout = self.steps >= self.max_steps
+        rewards, terms, truncs, infos, ended = {}, {}, {}, {}, []
+        for agent, route in routes.items():
+            here = self.pos[agent] = route[-1]
+            city = self.map.city_at.get(here)
+            if city in self.targets[agent] and agent not in crashed:
+                self.visited[agent].add(city)
+            success = len(self.visited[agent]) == 2 and agent not in crashed
+            terms[agent] = success or agent in crashed
+            truncs[agent] = timeout and not terms[agent]
+            info: dict[str, Any] = {"action_mask": self.map.masks[here]}
+            if terms[agent] or truncs[agent]:
+                rewards[agent] = 1.0 if success else 0.0
+                info["success"] = success
+                info["outcome"] = "success" if success else ("collision" if agent in crashed else "timeout")
+                ended.append(agent)
+            else:
+                rewards[agent] = 1.0 / (1.0 + self.map.dist[self.current_target(agent)][here])
+            infos[agent] = info
+        self.agents = [a for a in self.agents if a not in ended]
+        obs = {a: self.observe(a) for a in routes}
+        return obs, rewards, terms, truncs, infos
+
+    def observe(self, agent: str) -> np.ndarray:
+        """The 25-float sensory state of `agent` (layout in the module docstring)."""
+        here = self.pos[agent]
+        team = [here] + [self.pos[a] for a in self.agents if a != agent]
+        visited = self.visited[agent]
+        target = self.map.cities[self.current_target(agent)] if len(visited) < 2 else here
+        obs = np.empty(OBS_DIM)
+        obs[:NAM_DIM] = nam_state(0, team, target, self.sigma, self.epsilon)
+        obs[NAM_DIM:] = self.map.road_bits[here]
+        return obs
+
+    def text(self) -> str:
+        """The map with each vehicle on the road as its letter ('*' for several in one city), then one line
+        per vehicle on the road (cell, current target, visited targets) and the step count."""
+        rows = [list(row) for row in self.map.rows]
+        lines = []
+        for agent in self.agents:
+            x, y = self.pos[agent]
+            rows[y][x] = "*" if rows[y][x] in AGENT_IDS else agent
+            visited = ",".join(map(str, sorted(self.visited[agent]))) or "-"
+            lines.append(f"{agent} at {(x, y)} target {self.current_target(agent)} visited {visited}")
+        picture = ["".join(r) for r in rows]
+        return "\n".join(picture + lines + [f"step {self.steps}/{self.max_steps}"])
