@@ -98,3 +98,13 @@ def test_record_and_replay(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "launch", "replay", str(bad)], capture_output=True, text=True,
                           timeout=60)
     assert proc.returncode == 2 and "has no 'domain'" in proc.stderr
+
+
+def test_traffic_runs_differ_by_seed_only_through_the_agents():
+    """The traffic world has no randomness, so the run seed acts through the agents' exploration: the same
+    seed repeats a run exactly, another seed gives another run."""
+    def run(seed):
+        (res,) = run_inprocess(RunConfig("traffic", trials=30, seeds=1, first_seed=seed))
+        return [(r.success, r.steps, r.nodes) for r in res.rows]
+    assert run(3) == run(3)
+    assert run(3) != run(4)
