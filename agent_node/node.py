@@ -4,15 +4,23 @@ Start-up: subscribe to ``obs/<agent>`` and ``control``, wait for the store's liv
 agent's field name and FieldParams from ``store/info/<agent>``, then declare ``alive/agent/<agent>`` (the
 world starts when every agent's token is up).
 
-Per observation (the callback only enqueues; the main thread does the rest): the first observation of a
-trial calls `start`, later ones `step(reward, ...)`, a done observation `finish(terminal)`; each answer goes to
-``act/<agent>`` with the observation's (trial, step) and the learner's epsilon (a done observation gets a
-done ack). The learner is the in-process one, TDFalconLearner, on a RemoteField, seeded with
-`agent_rng(seed, index)` from the seed and index the world puts in every observation, so a distributed run
-makes the same choices as an in-process one. Observations at or before the last (trial, step) handled are
-duplicates or late and are dropped. The learn of a step is put right after its action (RemoteField with
-defer_learns), off the world's critical path and still before the next predict on the same link; on a done
-observation it goes before the ack, so the world's stats query after the trial counts it.
+Per observation: the first observation of a trial calls `start`, later ones `step(reward, ...)`, a done
+observation `finish(terminal)`; each answer goes to ``act/<agent>`` with the observation's (trial, step) and
+the learner's epsilon (a done observation gets a done ack). The learner is the in-process one,
+TDFalconLearner, on the agent's field in the store, seeded with `agent_rng(seed, index)` from the seed and
+index the world puts in every observation, so a distributed run makes the same choices as an in-process one.
+Observations at or before the last (trial, step) handled are duplicates or late and are dropped.
+
+The hot path has no thread hand-off. The observation's direct callback (Zenoh's network thread) decodes it
+and sends the predict as a non-blocking get (RemoteField.predict_async); the reply's direct callback hands
+the Q values to the learner (through `_AnsweredField`, so the learner's single predict of the decision is
+that reply), which chooses the action, and puts the action. Each callback runs for tens of µs (decode, a few
+numpy operations on n_actions values, encode, one send) and never waits. Observations are handled strictly
+one after another: one that arrives while a predict is in flight waits in a backlog until its reply has
+been handled. The learn of a step (computed when the next observation's Q values come back) travels inside
+the next predict request (the store applies it first); on a done observation the trial's last learns go as
+standalone puts before the ack, so the world's stats query after the trial counts them. The main thread
+only waits for the end.
 
 Exit 0 on the control message (done or abort) or SIGTERM/SIGINT; 1 when the store stops answering; 3 when
 the store never came.
@@ -21,22 +29,42 @@ the store never came.
 from __future__ import annotations
 
 import argparse
+import collections
 import logging
-import queue
 import sys
+import threading
 
+import numpy as np
 import zenoh
 
 from agent_node.learner import TDFalconLearner, agent_rng
 from policy_store.client import RemoteField, RemoteFieldError, fetch_params
 from wire import (Act, Control, Keys, Membership, Obs, StopFlag, WireError, add_zenoh_args, callback,
-                  check_name, config_from_args, install_signal_handlers, open_session, payload_bytes,
+                  check_name, config_from_args, configure_runtime, install_signal_handlers, open_session, payload_bytes,
                   setup_logging, watch_parent)
 
 log = logging.getLogger("falconet.agent")
 
-_OBS, _CONTROL, _STOP = range(3)
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_JOIN = 0, 1, 2, 3
+
+
+class _AnsweredField:
+    """The learner's field for one decision: `predict` returns the Q values the store already sent for that
+    state (the learner predicts exactly once per start/step), `learn` goes to the RemoteField (deferred: it
+    travels with the next predict request)."""
+
+    def __init__(self, remote: RemoteField) -> None:
+        self.remote = remote
+        self.answer: tuple[np.ndarray, np.ndarray] | None = None   # (state, q)
+
+    def predict(self, state: np.ndarray) -> np.ndarray:
+        answer, self.answer = self.answer, None
+        if answer is None or answer[0] is not state:
+            raise RuntimeError("the learner asked for a prediction the agent node did not fetch")
+        return answer[1]
+
+    def learn(self, state: np.ndarray, action: int, q: float) -> None:
+        self.remote.learn(state, action, q)
 
 
 class AgentNode:
@@ -46,24 +74,29 @@ class AgentNode:
                  join_timeout: float = 60.0, predict_timeout: float = 10.0) -> None:
         self.session, self.keys, self.agent, self.stop = session, keys, agent, stop
         self.join_timeout, self.predict_timeout = join_timeout, predict_timeout
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self.learner: TDFalconLearner | None = None
         self.field: RemoteField | None = None
+        self._answered: _AnsweredField | None = None
         self.params = None   # FieldParams, from the store
         self.seed: int | None = None
         self._last: tuple[int, int] | None = None
         self._trial: int | None = None   # the trial in progress (between start and finish)
         self.decisions = self.trials = self.dropped = 0
+        self._lock = threading.RLock()   # the learner's state; RLock: an error may be reported inside a call
+        self._backlog: collections.deque[Obs] = collections.deque()
+        self._in_flight = False          # a predict is out; later observations wait in the backlog
+        self._ready = False              # observations before the learner's params are known wait too
+        self._exit: int | None = None
 
     def run(self) -> int:
         k, s, agent = self.keys, self.session, self.agent
-        obs_key = k.obs(agent)
-        self.stop.on_set(lambda: self._queue.put((_STOP,)))
-        subs = [s.declare_subscriber(obs_key, callback(
-                    lambda smp: self._queue.put((_OBS, payload_bytes(smp.payload))))),
-                s.declare_subscriber(k.control, callback(
-                    lambda smp: self._queue.put((_CONTROL, payload_bytes(smp.payload)))))]
-        self._act_pub = s.declare_publisher(k.act(agent), congestion_control=zenoh.CongestionControl.BLOCK)
+        self._obs_key = k.obs(agent)
+        subs = [s.declare_subscriber(self._obs_key, callback(self._on_obs)),
+                s.declare_subscriber(k.control, callback(self._on_control))]
+        self._act_pub = s.declare_publisher(k.act(agent),
+                                            congestion_control=zenoh.CongestionControl.BLOCK)
+        self.field = RemoteField(s, k, agent, None, self.predict_timeout, defer_learns=True)
+        self._answered = _AnsweredField(self.field)
         members = Membership(s, k.alive_store)
         self.stop.on_set(members.wake)
         try:
@@ -72,54 +105,86 @@ class AgentNode:
                     return EXIT_OK
                 log.error("the policy store never came (waited %g s for %s)", self.join_timeout, k.alive_store)
                 return EXIT_JOIN
-            field_name, self.params = fetch_params(s, k, agent, self.predict_timeout)
+            field_name, params = fetch_params(s, k, agent, self.predict_timeout)
             log.info("agent %r on field %r of run %r", agent, field_name, k.run)
         except RemoteFieldError as exc:
             log.error("cannot get this agent's field from the store: %s", exc)
             return EXIT_ERROR
         finally:
             members.close()
+        with self._lock:
+            self.params, self._ready = params, True
+            self._drain()
         token = s.liveliness().declare_token(k.alive_agent(agent))
         try:
-            return self._loop(obs_key)
-        except RemoteFieldError as exc:
-            log.error("%s", exc)
-            return EXIT_ERROR
+            self.stop.wait(None)
+            with self._lock:
+                code = EXIT_OK if self._exit is None else self._exit
+                self._exit = code   # callbacks from now on do nothing
+            if code == EXIT_OK and not self.stop.reason.startswith("control"):
+                log.info("stopped (%s)", self.stop.reason)
+            return code
         finally:
             token.undeclare()
             for sub in subs:
                 sub.undeclare()
-            if self.field is not None:
-                self.field.close()
+            with self._lock:   # from now on callbacks leave the field alone
+                if self._exit is None:
+                    self._exit = EXIT_OK
+            self.field.close()   # not under the lock: a callback waiting for it would hold Zenoh's only thread
             log.info("%d trials, %d decisions, %d dropped observations", self.trials, self.decisions, self.dropped)
 
-    def _loop(self, obs_key: str) -> int:
-        while True:
-            item = self._queue.get()
-            kind = item[0]
-            if kind == _STOP:
-                log.info("stopped (%s)", self.stop.reason)
-                return EXIT_OK
-            if kind == _CONTROL:
-                try:
-                    msg = Control.decode(item[1], self.keys.control)
-                except WireError as exc:
-                    log.warning("control message dropped: %s", exc)
-                    continue
-                if msg.command == "abort":
-                    log.warning("the world aborted the run: %s", msg.reason)
-                else:
-                    log.info("the run is done")
-                return EXIT_OK
+    def _finish(self, code: int, reason: str) -> None:
+        """End the agent with exit status `code` (the first call wins)."""
+        with self._lock:
+            if self._exit is None:
+                self._exit = code
+        self.stop.set(reason)
+
+    # ------------------------------------------------------------------ callbacks (Zenoh's network thread)
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = Control.decode(payload_bytes(sample.payload), self.keys.control)
+        except WireError as exc:
+            log.warning("control message dropped: %s", exc)
+            return
+        if msg.command == "abort":
+            log.warning("the world aborted the run: %s", msg.reason)
+        else:
+            log.info("the run is done")
+        self._finish(EXIT_OK, f"control {msg.command}")
+
+    def _on_obs(self, sample: zenoh.Sample) -> None:
+        try:
+            obs = Obs.decode(payload_bytes(sample.payload), self._obs_key)
+        except WireError as exc:
+            log.warning("observation dropped: %s", exc)
+            return
+        with self._lock:
+            if self._exit is not None:
+                return
+            self._backlog.append(obs)
+            self._drain()
+
+    def _drain(self) -> None:
+        """Handle backlogged observations until one needs the store (lock held)."""
+        while self._backlog and self._ready and not self._in_flight and self._exit is None:
             try:
-                obs = Obs.decode(item[1], obs_key)
-            except WireError as exc:
-                log.warning("observation dropped: %s", exc)
-                continue
-            self.handle(obs)
+                self.handle(self._backlog.popleft())
+            except Exception as exc:
+                self._fail(exc)
+
+    def _fail(self, exc: Exception) -> None:
+        if isinstance(exc, RemoteFieldError):
+            log.error("%s", exc)
+            self._finish(EXIT_ERROR, "the policy store stopped answering")
+        else:
+            log.error("agent failed: %s: %s", type(exc).__name__, exc, exc_info=exc)
+            self._finish(EXIT_ERROR, f"error: {exc}")
 
     def handle(self, obs: Obs) -> None:
-        """Turn one observation into an action (or a done ack) on act/<agent>."""
+        """Start on one observation: a done ack at once, or a predict whose reply makes the action (lock held)."""
         pos = (obs.trial, obs.step)
         if self._last is not None and pos <= self._last:
             self.dropped += 1
@@ -132,25 +197,46 @@ class AgentNode:
                 learner.finish(obs.terminal)
                 self.trials += 1
             self._trial = None
-            self.field.flush()   # before the ack: the world's stats query after the trial must see this learn
+            self.field.flush()   # before the ack: the world's stats query after the trial must see these learns
             self._act_pub.put(Act(obs.trial, obs.step, None, learner.epsilon, done=True).encode())
             return
-        if obs.step == 0 or self._trial != obs.trial:
-            if self._trial is not None and self._trial != obs.trial:
-                log.warning("trial %d never finished; trial %d begins", self._trial, obs.trial)
-            action = learner.start(obs.state, obs.mask)
-            self._trial = obs.trial
-        else:
-            action = learner.step(0.0 if obs.reward is None else obs.reward, obs.state, obs.mask)
-        self.decisions += 1
-        self._act_pub.put(Act(obs.trial, obs.step, action, learner.epsilon).encode())
-        self.field.flush()   # the learn of the previous step goes after the action, off the world's critical path
+        self._in_flight = True
+        self.field.predict_async(obs.state, lambda q: self._decide(obs, q), self._on_predict_error)
+
+    def _on_predict_error(self, exc: RemoteFieldError) -> None:
+        with self._lock:
+            self._in_flight = False
+            if self._exit is None:
+                self._fail(exc)
+
+    def _decide(self, obs: Obs, q: np.ndarray) -> None:
+        """The store's Q values for obs.state are in: the learner decides; the action goes out."""
+        with self._lock:
+            self._in_flight = False
+            if self._exit is not None:
+                return
+            learner = self.learner
+            self._answered.answer = (obs.state, q)
+            try:
+                if obs.step == 0 or self._trial != obs.trial:
+                    if self._trial is not None and self._trial != obs.trial:
+                        log.warning("trial %d never finished; trial %d begins", self._trial, obs.trial)
+                    action = learner.start(obs.state, obs.mask)
+                    self._trial = obs.trial
+                else:
+                    action = learner.step(0.0 if obs.reward is None else obs.reward, obs.state, obs.mask)
+                self.decisions += 1
+                self._act_pub.put(Act(obs.trial, obs.step, action, learner.epsilon).encode())
+            except Exception as exc:
+                self._fail(exc)
+                return
+            self._drain()
 
     def _learner(self, obs: Obs) -> TDFalconLearner:
         if self.learner is None:
-            self.field = RemoteField(self.session, self.keys, self.agent, obs.n_actions, self.predict_timeout,
-                                     defer_learns=True)
-            self.learner = TDFalconLearner(self.field, obs.n_actions, self.params, agent_rng(obs.seed, obs.index))
+            self.field.n_actions = obs.n_actions
+            self.learner = TDFalconLearner(self._answered, obs.n_actions, self.params,
+                                           agent_rng(obs.seed, obs.index))
             self.seed = obs.seed
             log.info("learner: seed %d, index %d, state_dim %d, %d actions", obs.seed, obs.index, obs.state_dim,
                      obs.n_actions)
@@ -186,6 +272,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m agent_node") -> i
     except ValueError as exc:
         log.error("%s", exc)
         return EXIT_USAGE
+    configure_runtime()
     stop = StopFlag()
     install_signal_handlers(stop)
     watch_parent(args.exit_with_parent, stop)

@@ -9,10 +9,14 @@ Both use direct callbacks (wire.callback), as every falconet process does.
 
 System: `falconet run echo --mode distributed` with N agents (world_server.domains.echo: the learners' fields
 stay tiny, so a step costs the bus, not the engine): the world's step latency (observations out -> every
-action in) p50/p99, env steps/s and decisions/s over the seed's trials.
+action in) p50/p99, env steps/s and decisions/s over the seed's trials, and the CPU time every process of
+the run used per env step (from /proc, between the first and the last trial row; "router" is this process:
+the embedded router and the launcher's bookkeeping), summed, with the cores that kept busy on average.
 
-Targets (3 agents): world step p50 <= 2.5 x the raw get round trip p50; env steps/s >= 40% of the rate that
-raw round trips allow (1 / get p50).
+Targets (3 agents), against R = the raw get round trip p50 measured in the same run:
+- step ratio: world step p50 / R <= 2.5;
+- rate ratio: env steps/s / (1 / R) >= 40%, where 1 / R is the rate that raw round trips allow: the env steps
+  per second of a loop doing nothing but one get round trip after another.
 """
 
 from __future__ import annotations
@@ -20,7 +24,9 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import os
 import platform
+import queue
 import subprocess
 import sys
 import tempfile
@@ -33,7 +39,8 @@ import numpy as np
 import zenoh
 
 from launch.router import local_router
-from wire import Membership, StopFlag, add_zenoh_args, callback, install_signal_handlers, make_config
+from wire import (Keys, Membership, StopFlag, TrialRecord, add_zenoh_args, callback, configure_runtime,
+                  install_signal_handlers, make_config, payload_bytes)
 
 DEFAULT_AGENTS = (1, 3, 8)
 STEP_TARGET_X = 2.5
@@ -48,6 +55,7 @@ def _helper(argv: list[str]) -> int:
     args = p.parse_args(argv)
     stop = StopFlag()
     install_signal_handlers(stop)
+    configure_runtime()   # like the processes it stands in for
     root = f"bench/{args.run}"
     with zenoh.open(make_config("client", args.connect, [], args.zenoh_config, args.connect_timeout)) as session:
         pong = session.declare_publisher(f"{root}/pong", express=True)
@@ -108,6 +116,7 @@ def bench_raw(session: zenoh.Session, endpoint: str, seconds: float) -> dict[str
         sub.undeclare()
         querier = session.declare_querier(f"{root}/rtt", timeout=2.0)
         get_rtt = []
+        cpu0 = (_cpu_s("self"), _cpu_s(helper.pid))
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             t0 = time.perf_counter()
@@ -115,8 +124,13 @@ def bench_raw(session: zenoh.Session, endpoint: str, seconds: float) -> dict[str
             get_rtt.append(time.perf_counter() - t0)
             if not replies:
                 raise RuntimeError("get without reply")
+        cpu1 = (_cpu_s("self"), _cpu_s(helper.pid))
         session.put(f"{root}/quit", b"q")
-        return {"pubsub_one_way": _pct(one_way), "pubsub_round_trip": _pct(pubsub_rtt), "get_round_trip": _pct(get_rtt)}
+        result = {"pubsub_one_way": _pct(one_way), "pubsub_round_trip": _pct(pubsub_rtt),
+                  "get_round_trip": _pct(get_rtt)}
+        if None not in cpu0 + cpu1:   # CPU of one get round trip: querier + router (this process) and helper
+            result["get_round_trip"]["cpu_ms"] = 1e3 * (cpu1[0] - cpu0[0] + cpu1[1] - cpu0[1]) / len(get_rtt)
+        return result
     finally:
         try:
             helper.wait(10)
@@ -125,19 +139,101 @@ def bench_raw(session: zenoh.Session, endpoint: str, seconds: float) -> dict[str
             helper.wait(5)
 
 
-def bench_system(n_agents: int, trials: int, out: Path, endpoint: str) -> dict[str, Any]:
-    """One distributed echo run with n agents through the given router; the world's step figures."""
+_CLOCK_TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def _cpu_s(pid: int | str) -> float | None:
+    """User + system CPU seconds of a process (Linux /proc), None if it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / _CLOCK_TICK
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _role(pid: int) -> str:
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
+    except OSError:
+        return "other"
+    module = argv[argv.index("-m") + 1] if "-m" in argv[:-1] else ""
+    return {"policy_store": "store", "world_server": "world", "agent_node": "agents"}.get(module, "other")
+
+
+def _cpu_snapshot() -> dict[str, float]:
+    """CPU seconds of this process ("router") and of its children by role."""
+    me = os.getpid()
+    out = {"router": _cpu_s("self") or 0.0}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            if int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1]) != me:
+                continue
+        except (OSError, IndexError, ValueError):
+            continue
+        cpu = _cpu_s(entry.name)
+        if cpu is not None:
+            role = _role(int(entry.name))
+            out[role] = out.get(role, 0.0) + cpu
+    return out
+
+
+class _CpuPerStep:
+    """CPU per env step of every process of a run, between its first and its last trial row (Linux only)."""
+
+    def __init__(self, session: zenoh.Session, run: str, trials: int) -> None:
+        self.trials, self.rows = trials, queue.SimpleQueue()
+        self.result: dict[str, float] = {}
+        self._sub = session.declare_subscriber(Keys(run).trials, callback(
+            lambda smp: self.rows.put(payload_bytes(smp.payload))))
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+        self._thread.start()
+
+    def _watch(self) -> None:
+        start = t0 = None
+        steps = 0
+        while True:
+            try:
+                rec = TrialRecord.decode(self.rows.get(timeout=600), "trials")
+            except (queue.Empty, ValueError):
+                return
+            if start is None:
+                start, t0 = _cpu_snapshot(), time.perf_counter()
+                continue
+            steps += rec.steps
+            if rec.trial >= self.trials:
+                end, wall = _cpu_snapshot(), time.perf_counter() - t0
+                used = {k: max(0.0, end.get(k, 0.0) - start.get(k, 0.0)) for k in end}
+                total = sum(used.values())
+                self.result = {**{f"{k}_ms": 1e3 * v / steps for k, v in used.items()},
+                               "total_ms": 1e3 * total / steps, "cores_busy": total / wall, "steps": steps}
+                return
+
+    def close(self) -> dict[str, float]:
+        self._thread.join(timeout=10)
+        self._sub.undeclare()
+        return self.result
+
+
+def bench_system(n_agents: int, trials: int, out: Path, endpoint: str,
+                 session: zenoh.Session | None = None) -> dict[str, Any]:
+    """One distributed echo run with n agents through the given router; the world's step figures (and, given
+    the router's session on Linux, the CPU per env step of every process)."""
     from launch.config import RunConfig
     from launch.processes import DistributedOptions, run_distributed
 
     config = RunConfig("echo", trials=trials, seeds=1, mode="distributed", out=str(out / f"echo-{n_agents}"),
                        domain_options={"n_agents": n_agents})
     options = DistributedOptions(connect=[endpoint], run=f"bench{n_agents}", log_level="WARNING")
+    cpu = (_CpuPerStep(session, f"{options.run}-s0", trials)
+           if session is not None and trials >= 2 and Path("/proc/self/stat").exists() else None)
     _, summaries = run_distributed(config, options, stream=io.StringIO())
     s = summaries[0]
     return {"agents": n_agents, "trials": trials, "env_steps": s["env_steps"], "missing": s["missing"],
             "step_p50_ms": s["step_p50_ms"], "step_p99_ms": s["step_p99_ms"],
-            "env_steps_per_s": s["env_steps_per_s"], "decisions_per_s": s["decisions_per_s"]}
+            "env_steps_per_s": s["env_steps_per_s"], "decisions_per_s": s["decisions_per_s"],
+            "cpu_per_step": cpu.close() if cpu is not None else {}}
 
 
 def bench_bus(agents: tuple[int, ...] = DEFAULT_AGENTS, seconds: float = 2.0, trials: int = 200) -> dict[str, Any]:
@@ -146,17 +242,21 @@ def bench_bus(agents: tuple[int, ...] = DEFAULT_AGENTS, seconds: float = 2.0, tr
     try:
         raw = bench_raw(router.session, router.endpoint, seconds)
         with tempfile.TemporaryDirectory(prefix="falconet-bench-") as tmp:
-            system = [bench_system(n, trials, Path(tmp), router.endpoint) for n in agents]
+            system = [bench_system(n, trials, Path(tmp), router.endpoint, router.session) for n in agents]
     finally:
         router.close()
     rtt = raw["get_round_trip"]["p50_ms"]
     targets = {}
     three = next((s for s in system if s["agents"] == 3), None)
     if three is not None:
-        targets = {"step_p50_limit_ms": STEP_TARGET_X * rtt, "step_p50_ms": three["step_p50_ms"],
-                   "step_ok": three["step_p50_ms"] <= STEP_TARGET_X * rtt,
-                   "env_steps_per_s_floor": RATE_TARGET * 1e3 / rtt, "env_steps_per_s": three["env_steps_per_s"],
-                   "rate_ok": three["env_steps_per_s"] >= RATE_TARGET * 1e3 / rtt}
+        rate_limit = 1e3 / rtt   # env steps/s of back-to-back raw get round trips
+        step_ratio, rate_ratio = three["step_p50_ms"] / rtt, three["env_steps_per_s"] / rate_limit
+        targets = {"get_p50_ms": rtt, "step_p50_ms": three["step_p50_ms"], "step_ratio": step_ratio,
+                   "step_ratio_max": STEP_TARGET_X, "step_ok": step_ratio <= STEP_TARGET_X,
+                   "step_p50_limit_ms": STEP_TARGET_X * rtt,
+                   "env_steps_per_s": three["env_steps_per_s"], "raw_rate_per_s": rate_limit,
+                   "rate_ratio": rate_ratio, "rate_ratio_min": RATE_TARGET, "rate_ok": rate_ratio >= RATE_TARGET,
+                   "env_steps_per_s_floor": RATE_TARGET * rate_limit}
     return {"raw": raw, "system": system, "targets": targets, "machine": machine}
 
 
@@ -175,18 +275,33 @@ def format_bus(result: dict[str, Any]) -> str:
     for name, label in (("pubsub_one_way", "pub -> sub, one way"),
                         ("pubsub_round_trip", "pub -> sub -> pub, round trip"), ("get_round_trip", "get round trip")):
         lines.append(f"  {label:<40} {raw[name]['p50_ms']:7.3f}  {raw[name]['p99_ms']:7.3f}")
+    if "cpu_ms" in raw["get_round_trip"]:
+        lines.append(f"  CPU of one get round trip, all processes: {raw['get_round_trip']['cpu_ms']:.3f} ms")
     lines.append("")
     lines.append("system: echo domain, distributed   step p50 ms | step p99 ms | env steps/s | decisions/s | missing")
     for s in result["system"]:
         lines.append(f"  {s['agents']:>2} agent(s){'':<23} {s['step_p50_ms']:11.3f} | {s['step_p99_ms']:11.3f} | "
                      f"{s['env_steps_per_s']:11,.0f} | {s['decisions_per_s']:11,.0f} | {s['missing']:>7}")
+    cpu_rows = [s for s in result["system"] if s.get("cpu_per_step")]
+    if cpu_rows:
+        lines.append("")
+        lines.append("CPU per env step (ms)    world |  store | agents | router |  total | cores busy")
+        for s in cpu_rows:
+            c = s["cpu_per_step"]
+            lines.append(f"  {s['agents']:>2} agent(s){'':<12} {c.get('world_ms', 0):6.3f} | "
+                         f"{c.get('store_ms', 0):6.3f} | {c.get('agents_ms', 0):6.3f} | {c.get('router_ms', 0):6.3f} | "
+                         f"{c['total_ms']:6.3f} | {c['cores_busy']:5.2f} of {os.cpu_count()}")
     t = result["targets"]
     if t:
+        ok = lambda flag: "PASS" if flag else "FAIL"  # noqa: E731
         lines.append("")
-        lines.append(f"targets (3 agents): step p50 {t['step_p50_ms']:.3f} ms vs <= {t['step_p50_limit_ms']:.3f} ms "
-                     f"(2.5 x get p50): {'met' if t['step_ok'] else 'NOT met'}; env steps/s "
-                     f"{t['env_steps_per_s']:,.0f} vs >= {t['env_steps_per_s_floor']:,.0f} (40% of 1 / get p50): "
-                     f"{'met' if t['rate_ok'] else 'NOT met'}")
+        lines.append(f"targets (3 agents), against R = raw get round trip p50 of this run = {t['get_p50_ms']:.3f} ms; "
+                     f"1 / R = {t['raw_rate_per_s']:,.0f} steps/s is the rate raw round trips allow")
+        lines.append(f"  step ratio: world step p50 / R = {t['step_p50_ms']:.3f} / {t['get_p50_ms']:.3f} = "
+                     f"{t['step_ratio']:.2f}x  (target <= {t['step_ratio_max']:g}x): {ok(t['step_ok'])}")
+        lines.append(f"  rate ratio: env steps/s / (1 / R) = {t['env_steps_per_s']:,.0f} / "
+                     f"{t['raw_rate_per_s']:,.0f} = {100 * t['rate_ratio']:.1f}%  "
+                     f"(target >= {100 * t['rate_ratio_min']:.0f}%): {ok(t['rate_ok'])}")
     lines.append(f"machine: {result['machine']}")
     return "\n".join(lines)
 

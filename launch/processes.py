@@ -40,7 +40,8 @@ import zenoh
 from launch.config import RunConfig
 from launch.results import Progress, SeedResult, TrialRow
 from launch.router import Router, local_router
-from wire import Control, Keys, TrialRecord, WireError, callback, check_name, make_config, payload_bytes
+from wire import (Control, Keys, TrialRecord, WireError, callback, check_name, configure_runtime, make_config,
+                  payload_bytes)
 from world_server.domains import make
 
 log = logging.getLogger("falconet.launch")
@@ -173,6 +174,7 @@ def run_distributed(config: RunConfig, options: DistributedOptions | None = None
     router: Router | None = None
     try:
         if options.connect:
+            configure_runtime()   # the launcher's own session: callbacks that only enqueue
             session = zenoh.open(make_config("client", options.connect, [], options.zenoh_config, 10.0))
             endpoints = list(options.connect)
         else:

@@ -13,7 +13,8 @@ import sys
 
 import zenoh
 
-from wire import Membership, StopFlag, add_zenoh_args, install_signal_handlers, make_config, setup_logging
+from wire import (Membership, StopFlag, add_zenoh_args, configure_runtime, install_signal_handlers, make_config,
+                  setup_logging)
 
 log = logging.getLogger("falconet.router")
 
@@ -54,6 +55,7 @@ class Router:
 
     def open(self) -> "Router":
         conf = make_config("router", self.connect, self.listen, self.config_file)
+        configure_runtime()   # no effect if this process already opened a session
         try:
             self.session = zenoh.open(conf)
         except Exception as exc:

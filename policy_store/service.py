@@ -3,13 +3,23 @@
 Keys (wire.keys): queryables ``store/predict/<agent>``, ``store/info/<agent>``, ``store/stats``; subscriber
 ``store/learn/<agent>``; liveliness token ``alive/store`` declared once all of them are.
 
-Threads. Zenoh callbacks only enqueue (direct callbacks, O(µs), SPEC §5); one worker thread drains the queue
-and does all the work, so the fields need no locks. A drained batch is handled in arrival order: a learn is
-applied where it arrived, and the predicts of one field that arrived between two of its learns are answered
-together with one `predict_many` pass. Every predict is therefore answered exactly as if the requests had
-been served one by one in arrival order (what the in-process runner computes), while concurrent agents on a
-shared field share one pass over it. Direct callbacks also keep each link's order, so an agent's predict
-always sees the learn it put just before.
+Requests. A predict may carry the agent's learns since its previous predict (PredictRequest.learns, the
+agent's usual way to send them): they are applied in order, then the predict is answered. Standalone learns
+on ``store/learn/<agent>`` (the last learns of a trial, RemoteField without deferral) are applied where they
+arrive.
+
+Threads. Requests are handled in arrival order, either inline in the direct Zenoh callback that received
+them or by one worker thread (never both at once: one lock). A callback handles its request itself only when
+that is cheap and safe: nothing is queued for the worker (so the order is kept), the worker is idle, and no
+field is larger than `inline_max_nodes` nodes (then a predict plus its learn takes ~60-100 µs here, about
+the price of the thread hand-off it saves; it only delays the store's own next requests, which would wait
+for the worker anyway). Otherwise the callback only enqueues (O(µs), SPEC §5) and the worker drains the
+queue: a drained batch is handled in arrival order, a learn where it arrived, and the predicts of one field
+that arrived between two of its learns are answered together (one: `predict`; several: one `predict_many`
+pass, which gives each the answer it would get alone). A request whose learns are invalid gets an error
+reply and none of them is applied. Every predict is therefore answered exactly as if the requests had been
+served one by one in arrival order (what the in-process runner computes). Direct callbacks also keep each
+link's order, so an agent's predict always sees the learns it sent before.
 
 Fields are created lazily by the first predict or learn of an agent, with that request's state_dim and
 n_actions; a later request with other dimensions gets an error reply (predict) or is logged and dropped
@@ -41,14 +51,15 @@ from policy_store.field import CognitiveField, SnapshotError
 from policy_store.mapping import policy_mapping
 from policy_store.params import FieldParams
 from wire import (ErrorReply, Info, Keys, Learn, PredictReply, PredictRequest, Stats, StopFlag, WireError,
-                  add_zenoh_args, callback, check_name, config_from_args, install_signal_handlers, open_session,
-                  payload_bytes, setup_logging, watch_parent)
+                  add_zenoh_args, callback, check_name, config_from_args, configure_runtime, install_signal_handlers,
+                  open_session, payload_bytes, setup_logging, watch_parent)
 
 log = logging.getLogger("falconet.store")
 
 _PREDICT, _LEARN, _INFO, _STATS, _STOP = range(5)
 SNAPSHOT_SUFFIX = ".field"
 MAX_BATCH = 4096
+INLINE_MAX_NODES = 1000
 
 
 class PolicyStore:
@@ -61,11 +72,13 @@ class PolicyStore:
         snapshot_dir: where fields are persisted (None: not persisted).
         snapshot_interval: seconds between snapshots of changed fields.
         fresh: start empty even if snapshots exist (they are overwritten).
+        inline_max_nodes: callbacks handle a request themselves while no field has more nodes (0: never;
+            module docstring).
     """
 
     def __init__(self, keys: Keys, mapping: Mapping[str, str], params: FieldParams,
                  snapshot_dir: str | Path | None = None, snapshot_interval: float = 30.0,
-                 fresh: bool = False) -> None:
+                 fresh: bool = False, inline_max_nodes: int = INLINE_MAX_NODES) -> None:
         self.keys = keys
         self.mapping = {check_name("agent id", a): check_name("field name", f) for a, f in mapping.items()}
         if not self.mapping:
@@ -74,24 +87,32 @@ class PolicyStore:
         self.snapshot_dir = Path(snapshot_dir) if snapshot_dir else None
         self.snapshot_interval = float(snapshot_interval)
         self.fields: dict[str, CognitiveField] = {}
-        self.learns = self.predicts = self.batches = 0
+        self.learns = self.predicts = self.batches = self.piggybacked = self.inline = 0
+        self.inline_max_nodes = int(inline_max_nodes)
         self._dirty: set[str] = set()
+        self._agent_keys: dict[str, str] = {}
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._worker: threading.Thread | None = None
+        self._busy = threading.Lock()    # held by whoever handles requests: a callback inline, or the worker
+        self._mu = threading.Lock()      # guards _queued
+        self._queued = 0                 # requests put on the queue and not handled yet
+        self._small = True               # no field has more than inline_max_nodes nodes
         if self.snapshot_dir is not None and not fresh:
             self._load()
+        self._update_small()
 
-    # ------------------------------------------------------------------ Zenoh side (callbacks enqueue only)
+    # ------------------------------------------------------------------ Zenoh side
 
     def serve(self, session: zenoh.Session, stop: StopFlag) -> None:
         """Declare everything, run the worker until `stop`, then finalise pending queries and snapshot."""
         k = self.keys
+        arrive = self._arrive
         entities = [
-            session.declare_queryable(k.predict_all, callback(lambda q: self._queue.put((_PREDICT, q)))),
-            session.declare_queryable(k.info_all, callback(lambda q: self._queue.put((_INFO, q)))),
-            session.declare_queryable(k.stats, callback(lambda q: self._queue.put((_STATS, q)))),
+            session.declare_queryable(k.predict_all, callback(lambda q: arrive((_PREDICT, q)))),
+            session.declare_queryable(k.info_all, callback(lambda q: arrive((_INFO, q)))),
+            session.declare_queryable(k.stats, callback(lambda q: arrive((_STATS, q)))),
             session.declare_subscriber(k.learn_all, callback(
-                lambda s: self._queue.put((_LEARN, str(s.key_expr), payload_bytes(s.payload))))),
+                lambda s: arrive((_LEARN, str(s.key_expr), payload_bytes(s.payload))))),
         ]
         stop.on_set(lambda: self._queue.put((_STOP,)))
         self._worker = threading.Thread(target=self._work, name="store-worker", daemon=True)
@@ -107,10 +128,31 @@ class PolicyStore:
             self._worker.join(timeout=30)
             for entity in entities:
                 entity.undeclare()
-            self._finalise_pending()
-            self.snapshot()
-            log.info("stopped (%s): %d learns, %d predicts in %d batches; nodes %s", stop.reason, self.learns,
-                     self.predicts, self.batches, self.node_counts())
+            with self._busy:
+                self._finalise_pending()
+                self.snapshot()
+            log.info("stopped (%s): %d learns (%d inside predicts), %d predicts; %d requests handled inline, "
+                     "%d batches by the worker; nodes %s", stop.reason, self.learns, self.piggybacked,
+                     self.predicts, self.inline, self.batches, self.node_counts())
+
+    def _arrive(self, item: tuple) -> None:
+        """A direct callback's request: handled here when cheap and in order (module docstring), else queued."""
+        with self._mu:
+            if not (self._queued == 0 and self._small and self._busy.acquire(blocking=False)):
+                self._queued += 1
+                self._queue.put(item)
+                return
+        try:
+            self.inline += 1
+            self.handle([item])
+        except Exception:
+            log.exception("store: inline request failed")
+        finally:
+            self._busy.release()
+
+    def _update_small(self) -> None:
+        limit = self.inline_max_nodes
+        self._small = limit > 0 and all(f.n_nodes <= limit for f in self.fields.values())
 
     def _work(self) -> None:
         next_snapshot = time.monotonic() + self.snapshot_interval
@@ -126,12 +168,19 @@ class PolicyStore:
                 except queue.Empty:
                     break
             stopping = any(item[0] == _STOP for item in batch)
-            try:
-                self.handle([item for item in batch if item[0] != _STOP])
-            except Exception:
-                log.exception("store worker: batch failed")
+            work = [item for item in batch if item[0] != _STOP]
+            if work:
+                with self._busy:
+                    try:
+                        self.batches += 1
+                        self.handle(work)
+                    except Exception:
+                        log.exception("store worker: batch failed")
+                with self._mu:
+                    self._queued -= len(work)
             if self.snapshot_dir is not None and time.monotonic() >= next_snapshot:
-                self.snapshot()
+                with self._busy:
+                    self.snapshot()
                 next_snapshot = time.monotonic() + self.snapshot_interval
             if stopping:
                 return
@@ -149,8 +198,10 @@ class PolicyStore:
     # ------------------------------------------------------------------ request handling (worker thread)
 
     def handle(self, batch: list[tuple]) -> None:
-        """Handle a batch in arrival order (module docstring); public so tests can drive it without Zenoh."""
-        self.batches += 1
+        """Handle a batch in arrival order (module docstring); public so tests can drive it without Zenoh.
+
+        The caller holds the handling lock (or is the only thread, as in tests).
+        """
         pending: dict[str, list[tuple[Any, np.ndarray]]] = {}
         for item in batch:
             kind = item[0]
@@ -158,19 +209,30 @@ class PolicyStore:
                 query = item[1]
                 try:
                     key = str(query.key_expr)
-                    agent = self.keys.agent_of(key, "store/predict")
+                    agent = self._agent_of(key, "store/predict")
                     req = PredictRequest.decode(query.payload, key)
                     name = self._field_for(agent, req.state_dim, req.n_actions)
                     _check_state(req.state)
+                    for i, msg in enumerate(req.learns):
+                        _check_state(msg.state, f"learns[{i}]: ")
                 except Exception as exc:
                     _log_drop("predict", exc)
                     _reply_err(query, str(exc))
                     continue
+                if req.learns:   # the agent's learns since its last predict come first
+                    if name in pending:
+                        self._flush(name, pending.pop(name))
+                    field = self.fields[name]
+                    for msg in req.learns:
+                        field.learn(msg.state, msg.action, msg.q)
+                    self.learns += len(req.learns)
+                    self.piggybacked += len(req.learns)
+                    self._dirty.add(name)
                 pending.setdefault(name, []).append((query, req.state))
             elif kind == _LEARN:
                 _, key, payload = item
                 try:
-                    agent = self.keys.agent_of(key, "store/learn")
+                    agent = self._agent_of(key, "store/learn")
                     msg = Learn.decode(payload, key)
                     name = self._field_for(agent, msg.state_dim, msg.n_actions)
                     if name in pending:
@@ -188,11 +250,23 @@ class PolicyStore:
                 _reply(query, Stats(self.node_counts(), self.learns, self.predicts).encode())
         for name, items in pending.items():
             self._flush(name, items)
+        if self._small:
+            self._update_small()
+
+    def _agent_of(self, key: str, section: str) -> str:
+        """Keys.agent_of, remembered for the mapping's agents (a request's key is one of a few)."""
+        agent = self._agent_keys.get(key)
+        if agent is None:
+            agent = self.keys.agent_of(key, section)
+            if agent in self.mapping:
+                self._agent_keys[key] = agent
+        return agent
 
     def _flush(self, name: str, items: list[tuple[Any, np.ndarray]]) -> None:
         field = self.fields[name]
-        try:
-            qs = field.predict_many(np.stack([state for _, state in items]))
+        try:   # one request alone (the usual case): predict, the in-process runner's own call; else one pass
+            qs = ([field.predict(items[0][1])] if len(items) == 1 else
+                  field.predict_many(np.stack([state for _, state in items])))
         except Exception as exc:  # cannot happen for checked states; never leave a query unanswered
             log.exception("predict_many on %s failed", name)
             for query, _ in items:
@@ -290,10 +364,11 @@ def _log_drop(what: str, exc: Exception) -> None:
         log.exception("%s dropped: unexpected %s", what, type(exc).__name__)
 
 
-def _check_state(state: np.ndarray) -> None:
-    if not np.all((state >= 0.0) & (state <= 1.0)):
-        bad = int(np.flatnonzero((state < 0) | (state > 1))[0])
-        raise ValueError(f"state values must lie in [0, 1]; index {bad} is {float(state[bad])}")
+def _check_state(state: np.ndarray, where: str = "") -> None:
+    values = state.tolist()   # finite already (the codec checks); Python's min/max beat numpy's on short vectors
+    if values and (min(values) < 0.0 or max(values) > 1.0):
+        bad = next(i for i, v in enumerate(values) if not 0.0 <= v <= 1.0)
+        raise ValueError(f"{where}state values must lie in [0, 1]; index {bad} is {values[bad]}")
 
 
 def _reply(query: Any, payload: bytes) -> None:
@@ -363,6 +438,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--snapshot-dir", default=None, help="persist fields here (default: not persisted)")
     p.add_argument("--snapshot-interval", type=float, default=30.0, help="seconds between snapshots (default 30)")
     p.add_argument("--fresh", action="store_true", help="ignore existing snapshots (they are overwritten)")
+    p.add_argument("--inline-max-nodes", type=int, default=INLINE_MAX_NODES, metavar="N",
+                   help=f"callbacks answer requests themselves while no field has more than N nodes (default "
+                        f"{INLINE_MAX_NODES}; 0: always hand requests to the worker thread)")
     add_zenoh_args(p)
     return p
 
@@ -375,11 +453,12 @@ def main(argv: list[str] | None = None) -> int:
         agents = [a.strip() for a in args.agents.split(",") if a.strip()]
         mapping = policy_mapping(agents, parse_sharing(args.sharing))
         store = PolicyStore(keys, mapping, parse_params(args.params), args.snapshot_dir, args.snapshot_interval,
-                            args.fresh)
+                            args.fresh, args.inline_max_nodes)
         conf = config_from_args(args)
     except ValueError as exc:
         log.error("%s", exc)
         return 2
+    configure_runtime()
     stop = StopFlag()
     install_signal_handlers(stop)
     watch_parent(args.exit_with_parent, stop)

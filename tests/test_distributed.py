@@ -27,7 +27,7 @@ from launch.router import local_router
 from policy_store.client import RemoteField, RemoteFieldError, fetch_info, fetch_stats
 from policy_store.field import CognitiveField
 from policy_store.params import FieldParams
-from wire import Control, Keys, Membership, TrialRecord, callback, payload_bytes
+from wire import Control, Keys, Membership, Obs, TrialRecord, callback, payload_bytes
 from world_server.domains import DOMAINS
 
 pytestmark = pytest.mark.timeout(120)
@@ -145,7 +145,18 @@ def test_remote_field_equals_a_local_field(router, procs):
         local.learn(state, action, q)
     assert np.array_equal(remote.predict(np.full(18, 0.5)), local.predict(np.full(18, 0.5)))
     assert remote.n_nodes == local.n_nodes > 10 and remote.field_name == "shared"
+    # b shares the field and defers its learns: each travels inside b's next predict, applied before it
+    deferred = RemoteField(s, keys, "b", 5, defer_learns=True)
+    for _ in range(100):
+        state = rng.random(18)
+        assert np.array_equal(deferred.predict(state), local.predict(state))
+        action, q = int(rng.integers(5)), float(rng.random())
+        deferred.learn(state, action, q)
+        local.learn(state, action, q)
+    assert deferred.piggybacked == 99 and deferred.learns == 100
+    deferred.flush()   # the last one as a standalone learn
     assert fetch_stats(s, keys).fields == {"shared": local.n_nodes}
+    assert np.array_equal(remote.predict(np.full(18, 0.25)), local.predict(np.full(18, 0.25)))
     with pytest.raises(RemoteFieldError, match="has state_dim 18 and n_actions 5; agent 'b' sent state_dim 18 "
                                                "and n_actions 4"):
         RemoteField(s, keys, "b", 4).predict(np.zeros(18))
@@ -158,6 +169,8 @@ def test_remote_field_equals_a_local_field(router, procs):
     assert len(replies) == 1 and replies[0].err is not None
     assert b"foreign payload" in payload_bytes(replies[0].err.payload)
     s.put(keys.learn("a"), b"not msgpack \xc1")
+    with pytest.raises(RemoteFieldError, match="no policy store answered"):   # nobody serves another run's keys
+        RemoteField(s, Keys("rf-nobody"), "a", 5).predict(np.zeros(18))
     assert np.array_equal(remote.predict(np.full(18, 0.5)), local.predict(np.full(18, 0.5)))  # still serving
     store.send_signal(signal.SIGTERM)
     assert store.wait(20) == 0, _log(store)
@@ -194,8 +207,14 @@ def test_store_batches_predicts_between_learns(monkeypatch, tmp_path):
                                 snapshot_dir=tmp_path / "snap")
     reference = CognitiveField(3, 2, FieldParams())
     calls = []
-    real = CognitiveField.predict_many
+    real, real_one = CognitiveField.predict_many, CognitiveField.predict
     monkeypatch.setattr(CognitiveField, "predict_many", lambda self, xs: calls.append(len(xs)) or real(self, xs))
+
+    def predict_one(self, x):   # the store predicts a request alone with predict (reference: not counted)
+        if self is not reference:
+            calls.append(1)
+        return real_one(self, x)
+    monkeypatch.setattr(CognitiveField, "predict", predict_one)
     s1, s2 = np.array([1.0, 0.0, 0.5]), np.array([0.0, 1.0, 0.5])
 
     def predict(agent, state, n_actions=2):
@@ -215,12 +234,96 @@ def test_store_batches_predicts_between_learns(monkeypatch, tmp_path):
     assert np.array_equal(answers[2].q, reference.predict(s1)) and answers[2].field == "solo"
     reference.learn(s1, 0, 0.9)
     assert np.array_equal(answers[3].q, reference.predict(s1)) and answers[3].n_nodes == 1
-    assert sorted(calls) == [1, 1, 2]   # a+b before the learn in one pass, c alone, b after the learn
+    assert sorted(calls) == [1, 1, 2]   # a+b before the learn in one pass, c alone, b after the learn (predict)
     kind, payload = queries[4].replies[0]
     assert kind == "err" and b"has state_dim 3 and n_actions 2; agent 'a' sent state_dim 3 and n_actions 3" in payload
     assert queries[5].replies[0][0] == "ok" and store.node_counts() == {"shared": 1, "solo": 0}
     assert sorted(p.name for p in store.snapshot()) == ["shared.field", "solo.field"]
     assert store.snapshot() == []   # nothing changed since
+
+
+def test_store_applies_piggybacked_learns_before_the_predict():
+    """A predict's learns are applied first, in order; predicts of the field that came before them do not see
+    them (they are answered first, in one pass)."""
+    from policy_store import service
+    from wire import Learn, PredictReply, PredictRequest
+
+    keys = Keys("piggy")
+    store = service.PolicyStore(keys, {"a": "shared", "b": "shared"}, FieldParams())
+    reference = CognitiveField(3, 2, FieldParams())
+    s1, s2, s3 = np.array([1.0, 0.0, 0.5]), np.array([0.0, 1.0, 0.5]), np.array([0.5, 0.5, 0.5])
+    learns = [Learn(s1, 2, 0, 0.9), Learn(s2, 2, 1, 0.2)]
+    batch = [(service._PREDICT, _FakeQuery(keys.predict("b"), PredictRequest(s3, 2).encode())),
+             (service._PREDICT, _FakeQuery(keys.predict("a"), PredictRequest(s3, 2, learns).encode())),
+             (service._PREDICT, _FakeQuery(keys.predict("a"), PredictRequest(
+                 s1, 2, [Learn(np.array([2.0, 0.0, 0.0]), 2, 0, 0.5)]).encode()))]   # a bad learn state
+    store.handle(batch)
+    before = reference.predict(s3)
+    for m in learns:
+        reference.learn(m.state, m.action, m.q)
+    (kind_b, b), (kind_a, a), (kind_bad, bad) = (q.replies[0] for _, q in batch)
+    assert kind_b == kind_a == "ok" and kind_bad == "err"
+    assert np.array_equal(PredictReply.decode(b, "k").q, before)
+    assert np.array_equal(PredictReply.decode(a, "k").q, reference.predict(s3))
+    assert PredictReply.decode(a, "k").n_nodes == reference.n_nodes == 2
+    assert b"learns[0]: state values must lie in [0, 1]" in bad
+    assert store.learns == store.piggybacked == 2 and store.node_counts() == {"shared": 2}   # nothing of the bad one
+
+
+def test_store_callbacks_answer_inline_only_in_order():
+    """A callback answers itself only while nothing is queued and the worker is idle; otherwise requests queue
+    and the worker answers them in arrival order (then callbacks answer inline again)."""
+    from policy_store import service
+    from wire import PredictRequest
+
+    keys = Keys("inline")
+    store = service.PolicyStore(keys, {"a": "f"}, FieldParams())
+    order: list[str] = []
+
+    class Query(_FakeQuery):
+        def __exit__(self, *exc) -> None:
+            order.append(self.name)
+            super().__exit__(*exc)
+
+    def query(name: str) -> Query:
+        q = Query(keys.predict("a"), PredictRequest(np.full(3, 0.5), 2).encode())
+        q.name = name
+        return q
+
+    store._arrive((service._PREDICT, query("inline1")))
+    assert order == ["inline1"] and store.inline == 1
+    with store._busy:   # the worker is busy (e.g. a snapshot): callbacks queue
+        store._arrive((service._PREDICT, query("queued1")))
+        store._arrive((service._PREDICT, query("queued2")))
+        assert order == ["inline1"] and store._queued == 2
+    store._arrive((service._PREDICT, query("queued3")))   # idle now, but the queue comes first
+    assert order == ["inline1"] and store._queued == 3
+    store._queue.put((service._STOP,))
+    store._work()   # one drained batch, then the stop
+    assert order == ["inline1", "queued1", "queued2", "queued3"] and store._queued == 0 and store.batches == 1
+    store._arrive((service._PREDICT, query("inline2")))
+    assert order[-1] == "inline2" and store.inline == 2
+    big = service.PolicyStore(keys, {"a": "f"}, FieldParams(), inline_max_nodes=0)   # 0: always the worker
+    big._arrive((service._PREDICT, query("worker")))
+    assert big._queued == 1 and big.inline == 0
+
+
+def test_agent_exits_when_no_store_answers(router, procs):
+    """An agent whose predict finds no store (it was killed) exits 1 with the reason."""
+    run = "nostore2"
+    keys = Keys(run)
+    s = router.session
+    store = procs.start("store", "policy_store", *_store_args("vehicle"), run=run)
+    agent = procs.start("agent", "agent_node", "--id", "vehicle", run=run)
+    _wait_tokens(s, [keys.alive_store, keys.alive_agent("vehicle")])
+    members = Membership(s, keys.alive_store)
+    store.kill()
+    store.wait(10)
+    assert not members.wait_gone([keys.alive_store], 10)
+    members.close()
+    s.put(keys.obs("vehicle"), Obs(1, 0, 0, 0, np.zeros(4), np.ones(3, bool)).encode())
+    assert agent.wait(20) == 1, _log(agent)
+    assert "no policy store answered" in _log(agent)
 
 
 def test_store_persists_and_reloads(router, procs, tmp_path):
@@ -357,6 +460,30 @@ def test_world_waits_for_a_late_agent(router, procs):
     assert agent.wait(20) == 0, _log(agent)
     got = [TrialRecord.decode(rows.get(timeout=10), keys.trials) for _ in range(5)]
     assert [r.trial for r in got] == [1, 2, 3, 4, 5] and all(r.missing == 0 for r in got)
+    sub.undeclare()
+
+
+def test_world_stops_waiting_for_an_agent_that_is_gone(router, procs):
+    """An agent killed mid-run: its liveliness token goes and the world stops waiting for it at once (not after
+    the 30 s action timeout); the other agent plays on and the gone one's actions count as missing."""
+    run = "gone"
+    keys = Keys(run)
+    s = router.session
+    rows: queue.SimpleQueue = queue.SimpleQueue()
+    sub = s.declare_subscriber(keys.trials, callback(lambda smp: rows.put(payload_bytes(smp.payload))))
+    procs.start("store", "policy_store", *_store_args("agent_0,agent_1"), run=run)
+    agents = [procs.start(f"agent{i}", "agent_node", "--id", f"agent_{i}", run=run) for i in range(2)]
+    world = procs.start("world", "world_server", "--domain", "echo", "--options", '{"n_agents": 2}',
+                        "--trials", "200", "--action-timeout", "30", run=run)
+    rows.get(timeout=60)   # under way
+    agents[1].kill()
+    start = time.monotonic()
+    assert world.wait(60) == 0, _log(world)
+    assert time.monotonic() - start < 25, "the world waited for the gone agent"
+    assert agents[0].wait(20) == 0, _log(agents[0])
+    assert "agent 'agent_1' is gone" in _log(world)
+    got = [TrialRecord.decode(rows.get(timeout=10), keys.trials) for _ in range(199)]
+    assert got[-1].trial == 200 and got[-1].missing == 10   # agent_1's ten actions of the last trial
     sub.undeclare()
 
 

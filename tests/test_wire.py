@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import re
+
 import msgpack
 import numpy as np
 import pytest
@@ -164,18 +167,18 @@ def test_obs_field_problems_are_named(changes, problem):
 
 def test_other_message_problems_are_named():
     with pytest.raises(WireError, match="not a done ack"):
-        Act.decode(_raw(v=1, kind="act", trial=1, step=0, action=None, epsilon=0.1, done=False), "k")
+        Act.decode(_raw(v=PROTOCOL_VERSION, kind="act", trial=1, step=0, action=None, epsilon=0.1, done=False), "k")
     with pytest.raises(WireError, match=r"field 'epsilon' must be a finite number in \[0.0, 1.0\]"):
-        Act.decode(_raw(v=1, kind="act", trial=1, step=0, action=1, epsilon=1.5, done=False), "k")
+        Act.decode(_raw(v=PROTOCOL_VERSION, kind="act", trial=1, step=0, action=1, epsilon=1.5, done=False), "k")
     with pytest.raises(WireError, match=r"action 5 out of range \[0, 5\)"):
         Learn.decode(Learn(np.ones(3), 5, 4, 0.5).encode().replace(b"\xa6action\x04", b"\xa6action\x05"), "k")
     with pytest.raises(WireError, match="field 'q' must be a finite number in"):
-        Learn.decode(_raw(v=1, kind="learn", state=np.ones(2).tobytes(), state_dim=2, n_actions=2, action=0, q=1.5),
-                     "k")
+        Learn.decode(_raw(v=PROTOCOL_VERSION, kind="learn", state=np.ones(2).tobytes(), state_dim=2, n_actions=2,
+                          action=0, q=1.5), "k")
     with pytest.raises(WireError, match="must map names to counts"):
-        Stats.decode(_raw(v=1, kind="stats", fields={"a": -1}, learns=0, predicts=0), "k")
+        Stats.decode(_raw(v=PROTOCOL_VERSION, kind="stats", fields={"a": -1}, learns=0, predicts=0), "k")
     with pytest.raises(WireError, match="unknown command 'explode'"):
-        Control.decode(_raw(v=1, kind="control", command="explode"), "k")
+        Control.decode(_raw(v=PROTOCOL_VERSION, kind="control", command="explode"), "k")
     with pytest.raises(WireError, match="field 'success' must be a finite number in"):
         TrialRecord.from_dict({**TrialRecord(0, 1, 1.0, 1, 1, 0.1, 0.0).to_dict(), "success": 2.0})
 
@@ -201,3 +204,88 @@ def test_client_config_turns_scouting_off_and_sets_endpoints(tmp_path):
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7998"]
     with pytest.raises(ValueError, match="cannot read Zenoh config"):
         make_config("client", [], [], str(tmp_path / "missing.json5"))
+
+
+# ---------------------------------------------------------------------------------------------- protocol 2
+
+
+def test_predict_request_carries_learns_in_order():
+    learns = [Learn(np.array([0.0, 0.5, 1.0]), 4, 3, 0.25), Learn(np.array([1.0, 1.0, 0.0]), 4, 0, 1.0)]
+    payload = PredictRequest(np.array([0.1, 0.2, 0.3]), 4, learns).encode()
+    back = PredictRequest.decode(payload, "k")
+    assert back.state.tolist() == [0.1, 0.2, 0.3] and back.n_actions == 4 and len(back.learns) == 2
+    for got, sent in zip(back.learns, learns):
+        assert np.array_equal(got.state, sent.state) and (got.action, got.q, got.n_actions) == (sent.action, sent.q, 4)
+    assert "learns" not in msgpack.unpackb(PredictRequest(np.ones(3), 4).encode())   # none: left out
+    assert PredictRequest.decode(PredictRequest(np.ones(3), 4).encode(), "k").learns == []
+    with pytest.raises(ValueError, match="piggybacked learn has state_dim 2"):
+        PredictRequest(np.ones(3), 4, [Learn(np.ones(2), 4, 0, 0.5)]).encode()
+
+
+def _predict_fields(**changes) -> bytes:
+    d = msgpack.unpackb(PredictRequest(np.ones(2), 3, [Learn(np.zeros(2), 3, 1, 0.5)]).encode())
+    d.update(changes)
+    return msgpack.packb(d, use_bin_type=True)
+
+
+@pytest.mark.parametrize("learns,problem", [
+    ({"a": 1}, "field 'learns' must be a list of [state, action, q] triples"),
+    ([[np.zeros(2).tobytes(), 1]], "field 'learns[0]' must be a [state, action, q] triple"),
+    ([[np.zeros(3).tobytes(), 1, 0.5]], "learns[0]: field 'state' must be 2 float64 values"),
+    ([[np.array([0.0, np.inf]).tobytes(), 1, 0.5]], "learns[0]: field 'state' holds a non-finite value"),
+    ([[np.zeros(2).tobytes(), 0, 0.5], [np.zeros(2).tobytes(), 3, 0.5]], r"learns\[1\]: action 3 out of range"),
+    ([[np.zeros(2).tobytes(), True, 0.5]], "learns[0]: field 'action' must be an int"),
+    ([[np.zeros(2).tobytes(), 1, 1.5]], "learns[0]: field 'q' must be a finite number in [0.0, 1.0]"),
+])
+def test_bad_piggybacked_learns_are_named(learns, problem):
+    with pytest.raises(WireError) as info:
+        PredictRequest.decode(_predict_fields(learns=learns), "falconet/r/store/predict/a")
+    assert problem in str(info.value) or re.search(problem, str(info.value)), str(info.value)
+
+
+def test_fast_and_checked_decoding_accept_the_same_payloads(monkeypatch):
+    """The fast path takes what this build encodes; other valid encodings (ints for floats) take the checked
+    path; both decode every message to the same values."""
+    import wire.codec
+
+    act = msgpack.unpackb(Act(2, 3, 1, 0.5).encode())
+    act["epsilon"] = 1   # an int where a float is expected: valid
+    assert Act.decode(msgpack.packb(act), "k").epsilon == 1.0
+    obs = msgpack.unpackb(_obs().encode())
+    obs["reward"] = 2
+    assert Obs.decode(msgpack.packb(obs, use_bin_type=True), KEY).reward == 2.0
+    payloads = [(_obs().encode(), Obs), (_obs(done=True, terminal=0.0, success=False).encode(), Obs),
+                (Act(1, 0, None, 0.1, True).encode(), Act), (Act(1, 4, 2, 0.3).encode(), Act),
+                (PredictRequest(np.ones(2), 3, [Learn(np.zeros(2), 3, 2, 0.5)]).encode(), PredictRequest),
+                (PredictReply(np.array([0.25, 1.0]), "f", 3).encode(), PredictReply),
+                (Learn(np.zeros(3), 2, 1, 0.0).encode(), Learn)]
+    fast = [repr(cls.decode(p, "k")) for p, cls in payloads]
+    monkeypatch.setattr(wire.codec, "_fast_map", lambda payload, kind: None)   # every decode takes the checked path
+    assert [repr(cls.decode(p, "k")) for p, cls in payloads] == fast
+
+
+def test_runtime_choice(monkeypatch):
+    from wire.session import RUNTIME_PROFILES, configure_runtime
+
+    for var in ("ZENOH_RUNTIME", "FALCONET_ZENOH_RUNTIME", "FALCONET_ZENOH_RUNTIME_SET"):
+        monkeypatch.delenv(var, raising=False)
+    assert configure_runtime() == RUNTIME_PROFILES["single"] == os.environ["ZENOH_RUNTIME"]
+    monkeypatch.setenv("FALCONET_ZENOH_RUNTIME", "zenoh")   # a child of a falconet process may still choose
+    assert configure_runtime() is None and "ZENOH_RUNTIME" not in os.environ
+    monkeypatch.setenv("ZENOH_RUNTIME", "(app: (worker_threads: 2))")   # the user's own: kept
+    monkeypatch.setenv("FALCONET_ZENOH_RUNTIME", "single")
+    assert configure_runtime() == "(app: (worker_threads: 2))"
+
+
+def test_config_raises_the_tx_queue(tmp_path):
+    import json
+
+    from wire.session import TX_QUEUE_BATCHES
+
+    conf = make_config("client", ["tcp/127.0.0.1:7999"])
+    assert json.loads(conf.get_json("transport/link/tx/queue/size/data")) == TX_QUEUE_BATCHES
+    path = tmp_path / "z.json5"
+    path.write_text("{ transport: { link: { tx: { queue: { size: { data: 4, control: 3 } } } } } }")
+    conf = make_config("client", ["tcp/127.0.0.1:7999"], [], str(path))
+    assert json.loads(conf.get_json("transport/link/tx/queue/size/data")) == TX_QUEUE_BATCHES   # raised
+    assert json.loads(conf.get_json("transport/link/tx/queue/size/control")) == 3   # the rest passes through

@@ -5,6 +5,14 @@ little-endian bytes: float64 for states and Q vectors, uint8 (0/1) for action ma
 separate field so a truncated vector is caught. Unknown extra fields are ignored (a later minor addition
 stays readable); a missing or mistyped field, another kind, another protocol version, or a payload that is not
 msgpack raises WireError naming the key and the problem. Receivers log it and drop the message.
+
+Speed. The messages of a step (Obs, Act, PredictRequest, PredictReply, Learn) decode on a fast path: one
+msgpack unpack, then plain type and range checks of the values; only a payload that fails one of them takes
+the checked path (_Reader), which names the problem. Both paths accept exactly the same payloads.
+
+Protocol version 2: a PredictRequest may carry the agent's learns since its last request ("learns"), which
+the store applies, in order, before it predicts (version 1 had no such field, and a version-1 store would
+silently drop them, hence the new version).
 """
 
 from __future__ import annotations
@@ -16,7 +24,7 @@ from typing import Any, ClassVar
 import msgpack
 import numpy as np
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 
 _F64 = np.dtype("<f8")
 
@@ -41,7 +49,49 @@ def payload_bytes(payload: Any) -> bytes:
 
 
 def _pack(kind: str, body: dict[str, Any]) -> bytes:
-    return msgpack.packb({"v": PROTOCOL_VERSION, "kind": kind, **body}, use_bin_type=True)
+    body["v"], body["kind"] = PROTOCOL_VERSION, kind   # callers pass a fresh dict
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def _fast_map(payload: Any, kind: str) -> dict | None:
+    """The decoded map when the envelope is right (a map of this version and kind); None: take the checked
+    path, which names the problem."""
+    raw = payload if type(payload) is bytes else payload_bytes(payload)
+    try:
+        data = msgpack.unpackb(raw, raw=False, strict_map_key=True)
+    except Exception:
+        return None
+    if type(data) is dict and data.get("v") == PROTOCOL_VERSION and data.get("kind") == kind:
+        return data
+    return None
+
+
+def _fast_f64(v: Any, length: int) -> np.ndarray | None:
+    """A writable float64 copy of `length` finite values, or None (the checked path names the problem)."""
+    if type(v) is not bytes or len(v) != 8 * length:
+        return None
+    arr = np.frombuffer(v, _F64)
+    try:   # a finite exact sum means every value is finite; else (or on overflow) the exact, slower check
+        finite = math.isfinite(math.fsum(arr.tolist()))
+    except (OverflowError, ValueError):   # huge values; inf + -inf
+        finite = False
+    if not finite and not np.isfinite(arr).all():
+        return None
+    return arr.copy()
+
+
+def _fast_mask(v: Any, length: int) -> np.ndarray | None:
+    if type(v) is not bytes or len(v) != length or v.translate(None, b"\x00\x01"):
+        return None
+    return np.frombuffer(v, np.bool_).copy()
+
+
+def _is_int(v: Any, lo: int) -> bool:
+    return type(v) is int and v >= lo
+
+
+def _is_unit(v: Any) -> bool:
+    return type(v) is float and 0.0 <= v <= 1.0
 
 
 def peek_kind(payload: Any, key: str) -> str:
@@ -204,6 +254,24 @@ class Obs:
 
     @classmethod
     def decode(cls, payload: Any, key: str) -> "Obs":
+        d = _fast_map(payload, cls.KIND)
+        if d is not None:
+            g = d.get
+            trial, step, seed, index, sd, na = g("trial"), g("step"), g("seed"), g("index"), g("state_dim"), g(
+                "n_actions")
+            reward, done, terminal, success = g("reward"), g("done"), g("terminal"), g("success")
+            if (_is_int(trial, 1) and _is_int(step, 0) and _is_int(seed, 0) and _is_int(index, 0)
+                    and _is_int(sd, 1) and _is_int(na, 1) and type(done) is bool
+                    and (reward is None or (type(reward) is float and math.isfinite(reward)))
+                    and (terminal is None or _is_unit(terminal)) and (success is None or type(success) is bool)
+                    and not (done and (terminal is None or step == 0))):
+                state, mask = _fast_f64(g("state"), sd), _fast_mask(g("mask"), na)
+                if state is not None and mask is not None:
+                    return cls(trial, step, seed, index, state, mask, reward, done, terminal, success)
+        return cls._decode_checked(payload, key)
+
+    @classmethod
+    def _decode_checked(cls, payload: Any, key: str) -> "Obs":
         r = _Reader.open(payload, key, cls.KIND)
         state_dim, n_actions = r.int("state_dim", 1), r.int("n_actions", 1)
         obs = cls(trial=r.int("trial", 1), step=r.int("step", 0), seed=r.int("seed", 0), index=r.int("index", 0),
@@ -239,6 +307,13 @@ class Act:
 
     @classmethod
     def decode(cls, payload: Any, key: str) -> "Act":
+        d = _fast_map(payload, cls.KIND)
+        if d is not None:
+            g = d.get
+            trial, step, action, epsilon, done = g("trial"), g("step"), g("action"), g("epsilon"), g("done")
+            if (_is_int(trial, 1) and _is_int(step, 0) and _is_unit(epsilon) and type(done) is bool
+                    and (_is_int(action, 0) or (action is None and done))):
+                return cls(trial, step, action, epsilon, done)
         r = _Reader.open(payload, key, cls.KIND)
         act = cls(trial=r.int("trial", 1), step=r.int("step", 0), action=r.int("action", 0, optional=True),
                   epsilon=r.float("epsilon", 0.0, 1.0), done=r.bool("done"))
@@ -252,25 +327,77 @@ class Act:
 
 @dataclass
 class PredictRequest:
-    """Agent -> store, the payload of a get on store/predict/<agent>. The dims create the field lazily."""
+    """Agent -> store, the payload of a get on store/predict/<agent>. The dims create the field lazily.
+
+    `learns`: the agent's learns since its previous request, oldest first (each with this request's state_dim
+    and n_actions); the store applies them, in order, before it predicts. On the wire: a list of
+    [state bytes, action, q] triples, left out when empty.
+    """
 
     KIND: ClassVar[str] = "predict"
     state: np.ndarray
     n_actions: int
+    learns: list["Learn"] = field(default_factory=list)
 
     @property
     def state_dim(self) -> int:
         return int(len(self.state))
 
     def encode(self) -> bytes:
-        return _pack(self.KIND, {"state": _f64_bytes(self.state), "state_dim": self.state_dim,
-                                 "n_actions": int(self.n_actions)})
+        body = {"state": _f64_bytes(self.state), "state_dim": self.state_dim, "n_actions": int(self.n_actions)}
+        if self.learns:
+            dim = self.state_dim
+            for m in self.learns:
+                if m.state_dim != dim or int(m.n_actions) != int(self.n_actions):
+                    raise ValueError(f"a piggybacked learn has state_dim {m.state_dim} and n_actions {m.n_actions}; "
+                                     f"the request has {dim} and {self.n_actions}")
+            body["learns"] = [[_f64_bytes(m.state), int(m.action), float(m.q)] for m in self.learns]
+        return _pack(self.KIND, body)
 
     @classmethod
     def decode(cls, payload: Any, key: str) -> "PredictRequest":
+        d = _fast_map(payload, cls.KIND)
+        if d is not None:
+            sd, na, raw_learns = d.get("state_dim"), d.get("n_actions"), d.get("learns")
+            if _is_int(sd, 1) and _is_int(na, 1):
+                state = _fast_f64(d.get("state"), sd)
+                learns = [] if raw_learns is None else _fast_learns(raw_learns, sd, na)
+                if state is not None and learns is not None:
+                    return cls(state, na, learns)
         r = _Reader.open(payload, key, cls.KIND)
-        state_dim = r.int("state_dim", 1)
-        return cls(state=r.f64("state", state_dim), n_actions=r.int("n_actions", 1))
+        state_dim, n_actions = r.int("state_dim", 1), r.int("n_actions", 1)
+        state = r.f64("state", state_dim)
+        raw_learns = r.data.get("learns")
+        if raw_learns is None:
+            return cls(state, n_actions)
+        if type(raw_learns) is not list:
+            raise r._bad("learns", "a list of [state, action, q] triples", raw_learns)
+        learns = []
+        for i, item in enumerate(raw_learns):
+            name = f"learns[{i}]"
+            if type(item) is not list or len(item) != 3:
+                raise r._bad(name, "a [state, action, q] triple", item)
+            sub = _Reader({"state": item[0], "action": item[1], "q": item[2]}, key, f"predict: {name}")
+            msg = Learn(sub.f64("state", state_dim), n_actions, sub.int("action", 0), sub.float("q", 0.0, 1.0))
+            if msg.action >= n_actions:
+                raise WireError(key, f"predict: {name}: action {msg.action} out of range [0, {n_actions})")
+            learns.append(msg)
+        return cls(state, n_actions, learns)
+
+
+def _fast_learns(raw: Any, state_dim: int, n_actions: int) -> list | None:
+    if type(raw) is not list:
+        return None
+    out = []
+    for item in raw:
+        if type(item) is not list or len(item) != 3:
+            return None
+        state, action, q = item
+        state = _fast_f64(state, state_dim)
+        if state is None or not (_is_int(action, 0) and action < n_actions and _is_unit(q)):
+            return None
+        out.append(Learn(state, n_actions, action, q))
+    return out
 
 
 @dataclass
@@ -288,6 +415,13 @@ class PredictReply:
 
     @classmethod
     def decode(cls, payload: Any, key: str) -> "PredictReply":
+        d = _fast_map(payload, cls.KIND)
+        if d is not None:
+            na, name, n = d.get("n_actions"), d.get("field"), d.get("n_nodes")
+            if _is_int(na, 1) and type(name) is str and _is_int(n, 0):
+                q = _fast_f64(d.get("q"), na)
+                if q is not None:
+                    return cls(q, name, n)
         r = _Reader.open(payload, key, cls.KIND)
         return cls(q=r.f64("q", r.int("n_actions", 1)), field=r.str("field"), n_nodes=r.int("n_nodes", 0))
 
@@ -312,6 +446,13 @@ class Learn:
 
     @classmethod
     def decode(cls, payload: Any, key: str) -> "Learn":
+        d = _fast_map(payload, cls.KIND)
+        if d is not None:
+            sd, na, action, q = d.get("state_dim"), d.get("n_actions"), d.get("action"), d.get("q")
+            if _is_int(sd, 1) and _is_int(na, 1) and _is_int(action, 0) and action < na and _is_unit(q):
+                state = _fast_f64(d.get("state"), sd)
+                if state is not None:
+                    return cls(state, na, action, q)
         r = _Reader.open(payload, key, cls.KIND)
         state_dim, n_actions = r.int("state_dim", 1), r.int("n_actions", 1)
         msg = cls(state=r.f64("state", state_dim), n_actions=n_actions, action=r.int("action", 0),

@@ -5,7 +5,8 @@ Every falconet process takes the same flags (add_zenoh_args): ``--connect ENDPOI
 ``--connect-timeout S`` and ``--run NAME``. The config file is the base; falconet then sets the mode of the
 process's role (``client`` for store, world and agents; ``router`` for the router), turns multicast and
 gossip scouting off (SPEC §5: peers that only share a router did not exchange data, and a stray router on the
-host must not join a run), and sets the endpoints given on the command line.
+host must not join a run), raises the link's queue of data batches to at least TX_QUEUE_BATCHES (see
+configure_runtime), and sets the endpoints given on the command line.
 """
 
 from __future__ import annotations
@@ -23,6 +24,46 @@ import zenoh
 log = logging.getLogger("falconet.wire")
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+# Zenoh's runtime threads (the ZENOH_RUNTIME environment variable, read when a process opens its first
+# session). Zenoh's default is five tokio runtimes of up to two threads each (rx, tx, app, net, acc): a message
+# then crosses several threads in every process, and on this machine each wake-up costs more than the Python
+# work of a step. falconet's default, "single", runs all of Zenoh on one thread: a direct callback runs in the
+# thread that read the message, and what it sends is written when it returns. Measured here (3 agents, echo):
+# world step p50 1.7-1.8 ms instead of 2.8-3.0 ms. The price: a callback must never block on Zenoh, since
+# the thread that would unblock it is the one it occupies; falconet's callbacks only enqueue, or (agent,
+# store) send at most a few small non-express messages, which fit in the link's current batch.
+RUNTIME_PROFILES = {
+    "single": "(rx: (handover: app), tx: (handover: app), net: (handover: app), acc: (handover: app), "
+              "app: (worker_threads: 1))",
+}
+_RUNTIME_MARK = "FALCONET_ZENOH_RUNTIME_SET"   # the ZENOH_RUNTIME value falconet set (a child may redo it)
+# With one thread, what a callback sends waits in the link's queue until the callback returns; Zenoh's default
+# queue holds 2 batches of up to 64 KB for data, and an express message closes its batch, so a callback with
+# three express puts blocked (for the 5 s congestion timeout: measured). falconet's callbacks send no express
+# messages, and the queue is raised to this many batches (Zenoh's maximum) as a margin.
+TX_QUEUE_BATCHES = 16
+
+
+def configure_runtime() -> str | None:
+    """Choose Zenoh's runtime threads for this process before its first session opens (see above).
+
+    $FALCONET_ZENOH_RUNTIME overrides the default "single": a profile name, "zenoh" (Zenoh's own default
+    threads), or a ZENOH_RUNTIME value. A ZENOH_RUNTIME set by the user (not inherited from a falconet
+    parent) is left alone. Returns the ZENOH_RUNTIME value in effect (None: Zenoh's default). Without effect
+    once the process has opened a session.
+    """
+    current = os.environ.get("ZENOH_RUNTIME")
+    if current is not None and current != os.environ.get(_RUNTIME_MARK):
+        return current   # the user's
+    choice = os.environ.get("FALCONET_ZENOH_RUNTIME", "").strip() or "single"
+    if choice == "zenoh":
+        os.environ.pop("ZENOH_RUNTIME", None)
+        os.environ.pop(_RUNTIME_MARK, None)
+        return None
+    value = RUNTIME_PROFILES.get(choice, choice)
+    os.environ["ZENOH_RUNTIME"] = os.environ[_RUNTIME_MARK] = value
+    return value
 
 
 def add_zenoh_args(parser: argparse.ArgumentParser, run_required: bool = True) -> None:
@@ -60,6 +101,12 @@ def make_config(mode: str, connect: list[str] | None = None, listen: list[str] |
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
+    try:
+        batches = int(json.loads(conf.get_json("transport/link/tx/queue/size/data")))
+    except Exception:
+        batches = 0
+    if batches < TX_QUEUE_BATCHES:
+        conf.insert_json5("transport/link/tx/queue/size/data", str(TX_QUEUE_BATCHES))
     if mode == "client" and not connect and not listen and not _has_endpoints(conf, "connect"):
         connect = [DEFAULT_ENDPOINT]
     try:
@@ -99,7 +146,8 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
 
 
 def callback(fn: Callable[[Any], Any]) -> Any:
-    """A direct Zenoh callback: runs in Zenoh's network thread, so it must stay O(µs) (enqueue only).
+    """A direct Zenoh callback: runs in Zenoh's network thread, so it must stay short (µs to tens of µs) and
+    never block on Zenoh: no blocking get, no express put, no more than a few small puts (configure_runtime).
 
     Direct callbacks keep the order in which one link delivered messages across all of a session's
     subscribers and queryables. zenoh-python's default (indirect: one Python thread per declared entity)
@@ -175,4 +223,5 @@ def watch_parent(pid: int | None, stop: StopFlag, every_s: float = 0.5) -> None:
 
 
 __all__ = ["add_zenoh_args", "make_config", "config_from_args", "open_session", "callback", "setup_logging",
-           "StopFlag", "install_signal_handlers", "watch_parent", "DEFAULT_ENDPOINT"]
+           "StopFlag", "install_signal_handlers", "watch_parent", "DEFAULT_ENDPOINT", "configure_runtime",
+           "RUNTIME_PROFILES"]

@@ -13,17 +13,20 @@ Before the first trial the server waits for the store's and every agent's liveli
 naming the missing ones after `join_timeout`). At the end it publishes ``control`` done (with its totals)
 and waits, bounded, for the agents' tokens to go.
 
-Callbacks only enqueue (direct, O(µs)); the main thread does everything else. The world server imports
-nothing of policy_store or agent_node: it speaks to them through wire only.
+Callbacks stay O(µs) (direct): the action callback decodes the Act and appends it to an inbox, and wakes the
+main thread only when the step's last awaited action (or done ack) is in, or for a membership change or a
+stop; so a step costs the main thread one wake-up, not one per agent. The main thread does everything else.
+The world server imports nothing of policy_store or agent_node: it speaks to them through wire only.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import logging
-import queue
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -32,13 +35,13 @@ import numpy as np
 import zenoh
 
 from wire import (Act, Control, ErrorReply, Keys, Membership, Obs, Stats, StopFlag, TrialRecord, WireError,
-                  add_zenoh_args, callback, config_from_args, install_signal_handlers, open_session,
+                  add_zenoh_args, callback, config_from_args, configure_runtime, install_signal_handlers, open_session,
                   payload_bytes, setup_logging, watch_parent)
 from world_server.domains import DOMAINS, make, trial_seed
 
 log = logging.getLogger("falconet.world")
 
-_ACT, _ALIVE, _STOP = range(3)
+_ACT, _BAD, _ALIVE, _STOP = range(4)
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_JOIN = 0, 1, 2, 3
 
@@ -67,7 +70,11 @@ class WorldServer:
         self.default_action = int(getattr(self.env, "default_action", 0))
         self.n_actions = {a: int(self.env.action_space(a).n) for a in self.agents}
         self._alive_key = {a: keys.alive_agent(a) for a in self.agents}
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._cv = threading.Condition()
+        self._inbox: collections.deque = collections.deque()   # what the callbacks received, in order
+        self._awaiting: dict[str, tuple] = {}   # agent -> ("act", trial, step) | ("ack", trial) not yet in
+        self._wake = False                      # set by a callback when the main thread has to look
+        self._outbox: list[tuple[Any, bytes]] = []   # the step's encoded observations
         self.epsilon = {a: 0.0 for a in self.agents}
         self.env_steps = self.decisions = self.missing = self.dropped = 0
         self.step_latency: list[float] = []
@@ -77,13 +84,12 @@ class WorldServer:
 
     def run(self) -> int:
         k, s = self.keys, self.session
-        stop_sentinel = lambda: self._queue.put((_STOP,))  # noqa: E731
-        self.stop.on_set(stop_sentinel)
-        act_sub = s.declare_subscriber(k.act_all, callback(
-            lambda smp: self._queue.put((_ACT, str(smp.key_expr), payload_bytes(smp.payload)))))
-        self.members = Membership(s, k.alive_all, lambda key, alive: self._queue.put((_ALIVE, key, alive)))
+        self.stop.on_set(lambda: self._post((_STOP,)))
+        act_sub = s.declare_subscriber(k.act_all, callback(self._on_act))
+        self.members = Membership(s, k.alive_all, lambda key, alive: self._post((_ALIVE, key, alive)))
         block = zenoh.CongestionControl.BLOCK
-        self._obs_pub = {a: s.declare_publisher(k.obs(a), congestion_control=block) for a in self.agents}
+        self._obs_pub = {a: s.declare_publisher(k.obs(a), congestion_control=block)
+                         for a in self.agents}
         self._trial_pub = s.declare_publisher(k.trials, congestion_control=block)
         self._control_pub = s.declare_publisher(k.control, congestion_control=block)
         token = s.liveliness().declare_token(k.alive_world)
@@ -162,6 +168,7 @@ class WorldServer:
                                      infos[agent]["action_mask"]))
         masks = {a: infos[a]["action_mask"] for a in env.agents}
         self._pending_acks: set[str] = set()
+        self._send()
         actions, got = self._collect(trial, 0, masks)
         decisions, missing, steps, outcomes = got, len(actions) - got, 0, []
         while actions:
@@ -179,6 +186,7 @@ class WorldServer:
                     masks[agent] = infos[agent]["action_mask"]
                     self._publish(agent, Obs(trial, steps, self.seed, self.index[agent], obs[agent],
                                              masks[agent], reward))
+            self._send()
             actions, got = self._collect(trial, steps, masks)
             decisions += got
             missing += len(actions) - got
@@ -189,7 +197,74 @@ class WorldServer:
         return float(np.mean(outcomes)), steps, decisions, missing
 
     def _publish(self, agent: str, obs: Obs) -> None:
-        self._obs_pub[agent].put(obs.encode())
+        self._outbox.append((self._obs_pub[agent], obs.encode()))
+
+    def _send(self) -> None:
+        """Put the step's observations back to back (encoded first: they leave in one batch, one write)."""
+        for pub, payload in self._outbox:
+            pub.put(payload)
+        self._outbox.clear()
+
+    # ------------------------------------------------------------------ callbacks (Zenoh's network thread)
+
+    def _post(self, item: tuple) -> None:
+        """A membership change or a stop: always wakes the main thread."""
+        with self._cv:
+            self._inbox.append(item)
+            self._wake = True
+            self._cv.notify()
+
+    def _on_act(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            agent = self.keys.agent_of(key, "act")
+            if agent not in self.index:
+                raise WireError(key, f"{agent!r} is not an agent of this world")
+            msg = Act.decode(payload_bytes(sample.payload), key)
+        except (WireError, ValueError) as exc:
+            with self._cv:
+                self._inbox.append((_BAD, exc))
+            return
+        with self._cv:
+            self._inbox.append((_ACT, agent, msg))
+            if self._awaiting and _matches(self._awaiting.get(agent), msg):
+                del self._awaiting[agent]
+                if not self._awaiting:
+                    self._wake = True
+                    self._cv.notify()
+
+    def _expect(self, trial: int, step: int, waiting: set[str], ack_waiting: set[str]) -> None:
+        """What the callbacks wake the main thread for; what already came (the inbox) counts."""
+        awaiting: dict[str, tuple] = {a: ("act", trial, step) for a in waiting}
+        awaiting.update((a, ("ack", trial)) for a in ack_waiting)
+        with self._cv:
+            self._wake = False   # recomputed from what is in the inbox
+            for item in self._inbox:
+                if item[0] == _ACT and _matches(awaiting.get(item[1]), item[2]):
+                    del awaiting[item[1]]
+                elif item[0] != _BAD and item[0] != _ACT:
+                    self._wake = True
+            self._awaiting = awaiting
+            if not awaiting:
+                self._wake = True
+
+    def _forget(self, still: set[str]) -> None:
+        """Stop waking for agents the main thread no longer waits for (gone); wake at once if none is left."""
+        with self._cv:
+            for agent in [a for a in self._awaiting if a not in still]:
+                del self._awaiting[agent]
+            if not self._awaiting:
+                self._wake = True
+
+    def _take(self, timeout: float) -> list[tuple]:
+        """The inbox, once a callback says so or after `timeout` seconds (then possibly empty)."""
+        with self._cv:
+            if not self._wake:
+                self._cv.wait_for(lambda: self._wake, timeout)
+            self._wake = False
+            items = list(self._inbox)
+            self._inbox.clear()
+            return items
 
     def _collect(self, trial: int, step: int, masks: dict[str, np.ndarray],
                  wait_acks: bool = False) -> tuple[dict[str, int], int]:
@@ -205,14 +280,17 @@ class WorldServer:
         ack_waiting = {a for a in pending if alive(self._alive_key[a])} if wait_acks else set()
         actions: dict[str, int] = {}
         deadline = time.monotonic() + self.action_timeout
+        self._expect(trial, step, waiting, ack_waiting)
+        items: collections.deque = collections.deque()
         while waiting or ack_waiting:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                break
-            try:
-                item = self._queue.get(timeout=left)
-            except queue.Empty:
-                break
+            if not items:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._forget(waiting | ack_waiting)
+                items.extend(self._take(left))
+                continue
+            item = items.popleft()
             kind = item[0]
             if kind == _STOP:
                 raise Stopped()
@@ -227,15 +305,10 @@ class WorldServer:
                     elif key == self.keys.alive_store:
                         raise RunAborted(f"the policy store is gone (trial {trial}, step {step})")
                 continue
-            _, key, payload = item
-            try:
-                agent = self.keys.agent_of(key, "act")
-                if agent not in self.index:
-                    raise WireError(key, f"{agent!r} is not an agent of this world")
-                msg = Act.decode(payload, key)
-            except (WireError, ValueError) as exc:
-                log.warning("action dropped: %s", exc)
+            if kind == _BAD:
+                log.warning("action dropped: %s", item[1])
                 continue
+            _, agent, msg = item
             self.epsilon[agent] = msg.epsilon
             if msg.done:
                 if msg.trial == trial:
@@ -255,6 +328,11 @@ class WorldServer:
                 continue
             actions[agent] = msg.action
             waiting.discard(agent)
+        if items:   # received after the last awaited one: for the next collect, in order
+            with self._cv:
+                self._inbox.extendleft(reversed(items))
+        with self._cv:
+            self._awaiting = {}
         if masks:
             self.step_latency.append(time.perf_counter() - t0)
         got = len(actions)
@@ -297,6 +375,15 @@ class WorldServer:
                 "decisions_per_s": self.decisions / wall if wall > 0 else 0.0}
 
 
+def _matches(want: tuple | None, msg: Act) -> bool:
+    """Whether `msg` is the awaited action ("act", trial, step) or done ack ("ack", trial)."""
+    if want is None:
+        return False
+    if want[0] == "ack":
+        return msg.done and msg.trial == want[1]
+    return not msg.done and msg.trial == want[1] and msg.step == want[2]
+
+
 def run(conf: zenoh.Config, args: argparse.Namespace, options: dict[str, Any], stop: StopFlag) -> int:
     """The world process: one session, one seed's trials."""
     with open_session(conf) as session:
@@ -337,6 +424,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, json.JSONDecodeError) as exc:
         log.error("%s", exc)
         return EXIT_USAGE
+    configure_runtime()
     stop = StopFlag()
     install_signal_handlers(stop)
     watch_parent(args.exit_with_parent, stop)
