@@ -39,9 +39,8 @@ import zenoh
 
 from agent_node.learner import TDFalconLearner, agent_rng
 from policy_store.client import RemoteField, RemoteFieldError, fetch_params
-from wire import (Act, Control, Keys, Membership, Obs, StopFlag, WireError, add_zenoh_args, callback,
-                  check_name, config_from_args, configure_runtime, install_signal_handlers, open_session, payload_bytes,
-                  setup_logging, watch_parent)
+from wire import (Act, Control, Keys, Membership, Obs, StopFlag, WireError, add_zenoh_args, callback, check_name,
+                  config_from_args, open_session, payload_bytes, run_process, setup_logging)
 
 log = logging.getLogger("falconet.agent")
 
@@ -272,15 +271,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m agent_node") -> i
     except ValueError as exc:
         log.error("%s", exc)
         return EXIT_USAGE
-    configure_runtime()
-    stop = StopFlag()
-    install_signal_handlers(stop)
-    watch_parent(args.exit_with_parent, stop)
-    try:
-        return run(conf, args, stop)
-    except Exception as exc:
-        log.error("%s", exc)
-        return EXIT_ERROR
+    return run_process(lambda stop: run(conf, args, stop), args.exit_with_parent, log, EXIT_ERROR)
 
 
 if __name__ == "__main__":

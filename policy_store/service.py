@@ -51,8 +51,8 @@ from policy_store.field import CognitiveField, SnapshotError
 from policy_store.mapping import policy_mapping
 from policy_store.params import FieldParams
 from wire import (ErrorReply, Info, Keys, Learn, PredictReply, PredictRequest, Stats, StopFlag, WireError,
-                  add_zenoh_args, callback, check_name, config_from_args, configure_runtime, install_signal_handlers,
-                  open_session, payload_bytes, setup_logging, watch_parent)
+                  add_zenoh_args, callback, check_name, config_from_args, open_session, payload_bytes, run_process,
+                  setup_logging)
 
 log = logging.getLogger("falconet.store")
 
@@ -458,15 +458,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         log.error("%s", exc)
         return 2
-    configure_runtime()
-    stop = StopFlag()
-    install_signal_handlers(stop)
-    watch_parent(args.exit_with_parent, stop)
-    try:
-        return run(conf, store, stop)
-    except Exception as exc:  # e.g. no router to connect to
-        log.error("%s", exc)
-        return 1
+    return run_process(lambda stop: run(conf, store, stop), args.exit_with_parent, log, 1)
 
 
 __all__ = ["PolicyStore", "run", "main", "SNAPSHOT_SUFFIX", "parse_sharing", "parse_params"]

@@ -222,6 +222,21 @@ def watch_parent(pid: int | None, stop: StopFlag, every_s: float = 0.5) -> None:
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
-__all__ = ["add_zenoh_args", "make_config", "config_from_args", "open_session", "callback", "setup_logging",
+def run_process(body: Callable[[StopFlag], int], parent_pid: int | None, log: logging.Logger,
+                error_status: int = 1) -> int:
+    """The common tail of every process's main: set the Zenoh runtime, install SIGTERM/SIGINT handlers and
+    the parent watchdog, then run `body(stop)`; an exception is logged and becomes `error_status`."""
+    configure_runtime()
+    stop = StopFlag()
+    install_signal_handlers(stop)
+    watch_parent(parent_pid, stop)
+    try:
+        return body(stop)
+    except Exception as exc:  # e.g. no router to connect to
+        log.error("%s", exc)
+        return error_status
+
+
+__all__ = ["run_process", "add_zenoh_args", "make_config", "config_from_args", "open_session", "callback", "setup_logging",
            "StopFlag", "install_signal_handlers", "watch_parent", "DEFAULT_ENDPOINT", "configure_runtime",
            "RUNTIME_PROFILES"]

@@ -35,8 +35,7 @@ import numpy as np
 import zenoh
 
 from wire import (Act, Control, ErrorReply, Keys, Membership, Obs, Stats, StopFlag, TrialRecord, WireError,
-                  add_zenoh_args, callback, config_from_args, configure_runtime, install_signal_handlers, open_session,
-                  payload_bytes, setup_logging, watch_parent)
+                  add_zenoh_args, callback, config_from_args, open_session, payload_bytes, run_process, setup_logging)
 from world_server.domains import DOMAINS, make, trial_seed
 
 log = logging.getLogger("falconet.world")
@@ -424,15 +423,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, json.JSONDecodeError) as exc:
         log.error("%s", exc)
         return EXIT_USAGE
-    configure_runtime()
-    stop = StopFlag()
-    install_signal_handlers(stop)
-    watch_parent(args.exit_with_parent, stop)
-    try:
-        return run(conf, args, options, stop)
-    except Exception as exc:
-        log.error("%s", exc)
-        return EXIT_ERROR
+    return run_process(lambda stop: run(conf, args, options, stop), args.exit_with_parent, log, EXIT_ERROR)
 
 
 if __name__ == "__main__":
