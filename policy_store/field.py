@@ -74,14 +74,13 @@ class CognitiveField:
 
         With zero prediction vigilance (the default) this is one pass over the field: the state term of the
         choice is shared by all actions, so the winners of all actions come from one (N, n_actions) argmax.
+        A state prediction vigilance of 1 is also one pass (`_vigilant_winners`); other nonzero prediction
+        vigilances run one resonance search per action.
         """
         xs = self._check_state(state)
         p = self.params
-        if not any(p.rho_predict):
-            m = self._n + 1
-            state_term = np.minimum(self._ws[:, :m], xs[:, None]).sum(axis=0)
-            state_term *= self._inv_s[:m]
-            return self._q[(self._act[:, :m] + state_term).argmax(axis=1)]
+        if not any(p.rho_predict) or p.rho_predict[0] >= 1.0:
+            return self.predict_many(xs[None, :])[0]
         unknown = np.ones(2, _DTYPE)
         gamma = (p.gamma[0], p.gamma[1], 0.0)
         winners = [self._search(xs, self._eye[a], unknown, p.alpha, gamma, p.rho_predict)[0]
@@ -91,18 +90,41 @@ class CognitiveField:
     def predict_many(self, states: np.ndarray) -> np.ndarray:
         """predict() for a batch of states (K, state_dim) in one pass over the field; returns (K, n_actions).
 
-        With nonzero prediction vigilance the states are predicted one by one.
+        With a nonzero prediction vigilance below 1 on the state channel the states are predicted one by one.
         """
         xs = np.asarray(states, dtype=_DTYPE)
         if xs.ndim != 2:
             raise ValueError(f"states must have shape (K, {self.state_dim}), got {xs.shape}")
         for row in xs:
             self._check_state(row)
-        if any(self.params.rho_predict):
+        rho = self.params.rho_predict
+        if any(rho) and rho[0] < 1.0:
             return np.stack([self.predict(x) for x in xs]) if len(xs) else np.empty((0, self.n_actions))
         m = self._n + 1
-        state_term = np.minimum(self._ws[None, :, :m], xs[:, :, None]).sum(axis=1) * self._inv_s[:m]  # (K, m)
-        return self._q[(self._act[None, :, :m] + state_term[:, None, :]).argmax(axis=2)]
+        num_s = np.minimum(self._ws[None, :, :m], xs[:, :, None]).sum(axis=1)          # (K, m)
+        choice = self._act[None, :, :m] + (num_s * self._inv_s[:m])[:, None, :]          # (K, A, m)
+        if any(rho):
+            choice = np.where(self._vigilant_winners(num_s), choice, -1.0)
+        return self._q[choice.argmax(axis=2)]
+
+    def _vigilant_winners(self, num_s: np.ndarray) -> np.ndarray:
+        """Which nodes a prediction search with state vigilance 1 can end on, per state and action: (K, A, m).
+
+        With rho_S = 1 match tracking cannot raise the vigilance further, so the search (SPEC §1) ends on the
+        best node in choice order whose state match is 1 and that either resonates (action match >= rho_A and
+        reward match >= rho_R for R = (1, 1)) or stops the search as a perfect mismatch ('state' overwrite: any
+        such node; 'state_action': one whose action match is also 1). The uncommitted node always qualifies.
+        """
+        p = self.params
+        m = self._n + 1
+        exact_state = num_s >= num_s[:, -1:]                                            # (K, m)
+        wa = self._wa[:, :m]                                                            # (A, m)
+        if p.overwrite == "state":
+            ends = np.ones_like(wa, dtype=bool)
+        else:
+            resonates = (wa >= p.rho_predict[1]) & (self._norm[2, :m] / 2.0 >= p.rho_predict[2])
+            ends = resonates | (wa >= 1.0)
+        return exact_state[:, None, :] & ends[None, :, :]
 
     def learn(self, state: np.ndarray, action: int, q: float) -> int:
         """Present (state, one-hot action, (q, 1-q)) with the learning vigilances and learn.

@@ -45,12 +45,12 @@ def _nodes_with_uncommitted(templates, state_dim: int, n_actions: int) -> list[t
     return nodes
 
 
-def reference_search(templates, x, alpha, gamma, rho, psi) -> tuple[int, bool]:
+def reference_search(templates, x, alpha, gamma, rho, psi, overwrite: str = "state") -> tuple[int, bool]:
     """Resonance search of SPEC §1, one Python iteration per visited node.
 
     templates: (w_S, w_A, w_R) of the committed nodes, as returned by CognitiveField.templates().
     x: the input (x_S, x_A, x_R). Returns (J, perfect_mismatch): the node where the search ends and whether it
-    ended because a failing winner had state match exactly 1.
+    ended because a failing winner had state match exactly 1 (and, with overwrite 'state_action', action match 1).
     """
     x = tuple(np.asarray(v, float) for v in x)
     nodes = _nodes_with_uncommitted(templates, len(x[0]), len(x[1]))
@@ -78,7 +78,7 @@ def reference_search(templates, x, alpha, gamma, rho, psi) -> tuple[int, bool]:
         if m[0] >= rho_s and m[1] >= rho[1] and m[2] >= rho[2]:
             return J, False                       # resonance
         remaining.remove(J)                       # reset
-        if m[0] == 1.0:
+        if m[0] == 1.0 and (overwrite == "state" or m[1] == 1.0):
             return J, True                        # perfect state match: stop (and overwrite when learning)
         if m[0] > rho_s:
             rho_s = min(m[0] + psi, 1.0)          # match tracking on the state channel only
@@ -94,7 +94,8 @@ def reference_learn(templates, xs, action: int, q: float, params: FieldParams):
     xs = np.asarray(xs, float)
     xa = np.eye(wa.shape[1])[action]
     xr = np.array([q, 1.0 - q])
-    J, perfect = reference_search((ws, wa, wr), (xs, xa, xr), params.alpha, params.gamma, params.rho, params.psi)
+    J, perfect = reference_search((ws, wa, wr), (xs, xa, xr), params.alpha, params.gamma, params.rho, params.psi,
+                                  params.overwrite)
     n = len(ws)
     if perfect:
         ws[J], wa[J], wr[J] = xs, xa, xr
@@ -140,7 +141,8 @@ def reference_predict(field: CognitiveField, state) -> np.ndarray:
                     best, best_t = j, t
         else:
             x = (xs, np.eye(field.n_actions)[a], np.ones(2))
-            best, _ = reference_search(tpl, x, p.alpha, (p.gamma[0], p.gamma[1], 0.0), p.rho_predict, p.psi)
+            best, _ = reference_search(tpl, x, p.alpha, (p.gamma[0], p.gamma[1], 0.0), p.rho_predict, p.psi,
+                                       p.overwrite)
         out[a] = p.initial_q if best == n else _readout(tpl[2][best], p)
     return out
 
@@ -149,7 +151,8 @@ def reference_direct_access(field: CognitiveField, state) -> int | None:
     """Direct code access by the reference search: A = all ones, R = (1, 0), direct vigilance and alpha."""
     p = field.params
     x = (np.asarray(state, float), np.ones(field.n_actions), np.array([1.0, 0.0]))
-    J, perfect = reference_search(field.templates(), x, (p.direct_alpha,) * 3, p.gamma, p.direct_rho, p.psi)
+    J, perfect = reference_search(field.templates(), x, (p.direct_alpha,) * 3, p.gamma, p.direct_rho, p.psi,
+                                  p.overwrite)
     if perfect or J == field.n_nodes:
         return None
     return int(np.argmax(field.templates()[1][J]))
@@ -516,6 +519,12 @@ CONFIGS = [
     ("discrete-beta-half", 8, 4, "discrete", dict(beta=0.5, rho=(0.4, 0.2, 0.5), psi=0.0)),
     ("predict-vigilance", 8, 3, "complement", dict(rho=(0.4, 0.2, 0.7), rho_predict=(0.5, 0.5, 0.0))),
     ("predict-vigilance-reward", 6, 3, "uniform", dict(rho=(0.3, 0.2, 0.6), rho_predict=(0.2, 0.0, 0.6))),
+    ("state-action-overwrite", 8, 3, "discrete", dict(rho=(0.6, 0.5, 0.8), overwrite="state_action")),
+    ("exact-predict-state-overwrite", 6, 3, "discrete", dict(rho=(0.5, 0.2, 0.7), rho_predict=(1.0, 0.0, 0.0))),
+    ("exact-state-action", 8, 4, "discrete", dict(rho=(1.0, 1.0, 1.0), rho_predict=(1.0, 1.0, 0.0),
+                                                  overwrite="state_action")),
+    ("exact-predict-reward-vigilance", 6, 3, "discrete", dict(rho=(0.8, 0.5, 0.7), rho_predict=(1.0, 0.5, 0.6),
+                                                              overwrite="state_action")),
 ]
 CONFIG_IDS = [c[0] for c in CONFIGS]
 
@@ -867,3 +876,21 @@ def test_predict_many_equals_predict_one_by_one():
         assert np.array_equal(f.predict_many(batch), np.stack([f.predict(x) for x in batch]))
     with pytest.raises(ValueError, match="states must have shape"):
         f.predict_many(np.zeros(7))
+
+
+def test_exact_prediction_vigilance_reads_initial_q_for_unseen_pairs():
+    """With rho = (1, 1, 1), rho_predict = (1, 1, 0) and 'state_action' overwrite every visited (state, action)
+    keeps its own node: a seen pair reads its value, an unseen action of a seen state and every action of an
+    unseen state read initial_q. Without the prediction vigilance an unseen action reads a neighbour's value."""
+    exact = dict(rho=(1.0, 1.0, 1.0), overwrite="state_action")
+    f = _field(2, 3, rho_predict=(1.0, 1.0, 0.0), **exact)
+    f.learn([0.25, 0.75], 0, 0.875)
+    f.learn([0.25, 0.75], 1, 0.125)
+    f.learn([0.25, 0.75], 0, 0.75)          # same pair, other value: overwritten in place, no new node
+    assert f.n_nodes == 2
+    np.testing.assert_array_equal(f.predict([0.25, 0.75]), [0.75, 0.125, 0.5])
+    np.testing.assert_array_equal(f.predict([0.5, 0.5]), [0.5, 0.5, 0.5])
+    g = _field(2, 3, **exact)
+    for a, q in ((0, 0.875), (1, 0.125)):
+        g.learn([0.25, 0.75], a, q)
+    assert g.predict([0.25, 0.75])[2] != 0.5
