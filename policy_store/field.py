@@ -79,7 +79,12 @@ class CognitiveField:
         """
         xs = self._check_state(state)
         p = self.params
-        if not any(p.rho_predict) or p.rho_predict[0] >= 1.0:
+        if not any(p.rho_predict):
+            m = self._n + 1
+            state_term = np.minimum(self._ws[:, :m], xs[:, None]).sum(axis=0)
+            state_term *= self._inv_s[:m]
+            return self._q[(self._act[:, :m] + state_term).argmax(axis=1)]
+        if p.rho_predict[0] >= 1.0:
             return self.predict_many(xs[None, :])[0]
         unknown = np.ones(2, _DTYPE)
         gamma = (p.gamma[0], p.gamma[1], 0.0)
