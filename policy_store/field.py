@@ -297,9 +297,11 @@ class CognitiveField:
     def _refresh_rows(self, rows: slice) -> None:
         """Recompute the cached norms, choice denominators, action terms and readouts of some rows."""
         p = self.params
-        self._norm[0, rows] = self._ws[:, rows].sum(axis=0)
-        self._norm[1, rows] = self._wa[:, rows].sum(axis=0)
-        self._norm[2, rows] = self._wr[:, rows].sum(axis=0)
+        # Each node's sums are taken over a contiguous row, so they do not depend on how many rows are refreshed
+        # together: a field rebuilt by from_bytes holds bit for bit the sums that learn computed one by one.
+        self._norm[0, rows] = np.ascontiguousarray(self._ws[:, rows].T).sum(axis=1)
+        self._norm[1, rows] = np.ascontiguousarray(self._wa[:, rows].T).sum(axis=1)
+        self._norm[2, rows] = np.ascontiguousarray(self._wr[:, rows].T).sum(axis=1)
         self._inv_s[rows] = p.gamma[0] / (p.alpha[0] + self._norm[0, rows])
         self._act[:, rows] = p.gamma[1] * self._wa[:, rows] / (p.alpha[1] + self._norm[1, rows])
         wr = self._wr[:, rows]

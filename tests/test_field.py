@@ -894,3 +894,22 @@ def test_exact_prediction_vigilance_reads_initial_q_for_unseen_pairs():
     for a, q in ((0, 0.875), (1, 0.125)):
         g.learn([0.25, 0.75], a, q)
     assert g.predict([0.25, 0.75])[2] != 0.5
+
+
+def test_snapshot_reload_keeps_the_cached_sums_bit_for_bit():
+    """A field rebuilt from a snapshot computes exactly what the original computes: the per-node sums that the
+    choice uses are recomputed identically (a resumed run must equal an uninterrupted one bit for bit)."""
+    rng = np.random.default_rng(5)
+    f = CognitiveField(21, 5, FieldParams(rho=(0.2, 0.2, 0.9)))
+    for _ in range(400):
+        v = rng.random(10)
+        f.learn(np.concatenate([v, 1 - v, [rng.random()]]), int(rng.integers(5)), float(rng.random()))
+    g = CognitiveField.from_bytes(f.to_bytes())
+    assert np.array_equal(g._norm[:, :g.n_nodes], f._norm[:, :f.n_nodes])
+    assert np.array_equal(g._inv_s[:g.n_nodes], f._inv_s[:f.n_nodes])
+    assert np.array_equal(g._act[:, :g.n_nodes], f._act[:, :f.n_nodes])
+    for _ in range(50):
+        s = rng.random(21)
+        assert np.array_equal(f.predict(s), g.predict(s))
+        a, q = int(rng.integers(5)), float(rng.random())
+        assert f.learn(s, a, q) == g.learn(s, a, q)
