@@ -8,7 +8,8 @@ fire-and-forget.
 
 from __future__ import annotations
 
-from typing import Protocol
+from collections.abc import Mapping
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -78,6 +79,32 @@ class TDFalconLearner:
         self._prev = None
         p = self.params
         self.epsilon = max(self.epsilon - p.epsilon_decay, p.epsilon_min)
+
+    def state(self) -> dict[str, Any]:
+        """What the learner carries from one trial to the next: epsilon and its RNG's bit-generator state.
+
+        Plain JSON-serialisable data (the RNG state holds integers wider than 64 bits); only defined between
+        trials (after `finish`), where nothing else is pending. `load_state` restores it.
+        """
+        if self._prev is not None:
+            raise RuntimeError("a learner's state is only defined between trials: finish() the trial first")
+        return {"epsilon": float(self.epsilon), "rng": self.rng.bit_generator.state}
+
+    def load_state(self, state: Mapping[str, Any]) -> None:
+        """Continue from `state()` of an earlier learner: its epsilon (in [0, 1]) and RNG stream, bit for bit."""
+        try:
+            epsilon, rng_state = float(state["epsilon"]), state["rng"]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"learner state needs 'epsilon' (a number) and 'rng': {exc!r}") from None
+        if not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"learner state: epsilon must lie in [0, 1], got {epsilon!r}")
+        try:
+            self.rng.bit_generator.state = rng_state
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"learner state: 'rng' is not a {type(self.rng.bit_generator).__name__} state "
+                             f"({exc})") from None
+        self.epsilon = epsilon
+        self._prev = None
 
     def td_update(self, q_sa: float, target: float) -> float:
         """The new value of Q(s, a) given the TD target, in [0, 1] (SPEC §1 step 4)."""

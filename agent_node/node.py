@@ -22,6 +22,21 @@ the next predict request (the store applies it first); on a done observation the
 standalone puts before the ack, so the world's stats query after the trial counts them. The main thread
 only waits for the end.
 
+Invalid observations and control messages (wire.codec rejects them) are counted and logged, rate-limited
+(InvalidMessages); every done ack carries the count so far (Act.invalid), which is how it reaches the
+world's summary; the last log line has the final count.
+
+Faults. With `--store-wait S` (the launcher passes it) a predict that finds no store is sent again once the
+store is back, within S seconds (policy_store.client: retries), so a store restart costs a pause, not the
+agent. A learner created on an observation past the run's very first one (trial > 1 or step > 0: the agent
+was restarted, or joined late) cannot know its predecessor's state, so it recomputes it: epsilon from the
+schedule after `trial - 1` end-of-trial decays, and its RNG `rejoin_rng(seed, index, trial)`, a child of
+agent_rng's seed sequence; a fault-free run keeps agent_rng, so it still equals the in-process one. The
+observation's trial counts the world's attempts, so after v voided trials the recomputed epsilon is v decays
+below its teammates' (v * epsilon_decay; v is a few at most). When the world's liveliness token comes back (a
+restarted world resuming the run, or a reconnection), the duplicate filter forgets the last (trial, step), so
+the world's next numbers are accepted; a trial left unfinished then simply begins anew.
+
 Exit 0 on the control message (done or abort) or SIGTERM/SIGINT; 1 when the store stops answering; 3 when
 the store never came.
 """
@@ -41,6 +56,7 @@ from agent_node.learner import TDFalconLearner, agent_rng
 from policy_store.client import RemoteField, RemoteFieldError, fetch_params
 from wire import (Act, Control, Keys, Membership, Obs, StopFlag, WireError, add_zenoh_args, callback, check_name,
                   config_from_args, open_session, payload_bytes, run_process, setup_logging)
+from wire.codec import InvalidMessages
 
 log = logging.getLogger("falconet.agent")
 
@@ -70,9 +86,9 @@ class AgentNode:
     """One agent of a run on an open session (module docstring)."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, agent: str, stop: StopFlag,
-                 join_timeout: float = 60.0, predict_timeout: float = 10.0) -> None:
+                 join_timeout: float = 60.0, predict_timeout: float = 10.0, store_wait: float = 0.0) -> None:
         self.session, self.keys, self.agent, self.stop = session, keys, agent, stop
-        self.join_timeout, self.predict_timeout = join_timeout, predict_timeout
+        self.join_timeout, self.predict_timeout, self.store_wait = join_timeout, predict_timeout, store_wait
         self.learner: TDFalconLearner | None = None
         self.field: RemoteField | None = None
         self._answered: _AnsweredField | None = None
@@ -81,6 +97,7 @@ class AgentNode:
         self._last: tuple[int, int] | None = None
         self._trial: int | None = None   # the trial in progress (between start and finish)
         self.decisions = self.trials = self.dropped = 0
+        self.invalid = InvalidMessages(log)   # observations and control messages rejected by the codec
         self._lock = threading.RLock()   # the learner's state; RLock: an error may be reported inside a call
         self._backlog: collections.deque[Obs] = collections.deque()
         self._in_flight = False          # a predict is out; later observations wait in the backlog
@@ -94,8 +111,10 @@ class AgentNode:
                 s.declare_subscriber(k.control, callback(self._on_control))]
         self._act_pub = s.declare_publisher(k.act(agent),
                                             congestion_control=zenoh.CongestionControl.BLOCK)
-        self.field = RemoteField(s, k, agent, None, self.predict_timeout, defer_learns=True)
+        self.field = RemoteField(s, k, agent, None, self.predict_timeout, defer_learns=True,
+                                 store_wait=self.store_wait)
         self._answered = _AnsweredField(self.field)
+        world = Membership(s, k.alive_world, self._on_world)
         members = Membership(s, k.alive_store)
         self.stop.on_set(members.wake)
         try:
@@ -125,13 +144,15 @@ class AgentNode:
             return code
         finally:
             token.undeclare()
+            world.close()
             for sub in subs:
                 sub.undeclare()
             with self._lock:   # from now on callbacks leave the field alone
                 if self._exit is None:
                     self._exit = EXIT_OK
             self.field.close()   # not under the lock: a callback waiting for it would hold Zenoh's only thread
-            log.info("%d trials, %d decisions, %d dropped observations", self.trials, self.decisions, self.dropped)
+            log.info("%d trials, %d decisions, %d dropped observations, %d invalid messages", self.trials,
+                     self.decisions, self.dropped, self.invalid.count)
 
     def _finish(self, code: int, reason: str) -> None:
         """End the agent with exit status `code` (the first call wins)."""
@@ -142,11 +163,19 @@ class AgentNode:
 
     # ------------------------------------------------------------------ callbacks (Zenoh's network thread)
 
+    def _on_world(self, _key: str, alive: bool) -> None:
+        """The world's token came (back): its next (trial, step) may be lower than the last one handled."""
+        if alive:
+            with self._lock:
+                if self._last is not None:
+                    log.info("the world is (back) up; the duplicate filter restarts after %s", self._last)
+                self._last = None
+
     def _on_control(self, sample: zenoh.Sample) -> None:
         try:
             msg = Control.decode(payload_bytes(sample.payload), self.keys.control)
         except WireError as exc:
-            log.warning("control message dropped: %s", exc)
+            self.invalid.record("control message", self.keys.control, exc)
             return
         if msg.command == "abort":
             log.warning("the world aborted the run: %s", msg.reason)
@@ -158,7 +187,7 @@ class AgentNode:
         try:
             obs = Obs.decode(payload_bytes(sample.payload), self._obs_key)
         except WireError as exc:
-            log.warning("observation dropped: %s", exc)
+            self.invalid.record("observation", self._obs_key, exc)
             return
         with self._lock:
             if self._exit is not None:
@@ -197,7 +226,8 @@ class AgentNode:
                 self.trials += 1
             self._trial = None
             self.field.flush()   # before the ack: the world's stats query after the trial must see these learns
-            self._act_pub.put(Act(obs.trial, obs.step, None, learner.epsilon, done=True).encode())
+            self._act_pub.put(Act(obs.trial, obs.step, None, learner.epsilon, done=True,
+                                  invalid=self.invalid.count).encode())
             return
         self._in_flight = True
         self.field.predict_async(obs.state, lambda q: self._decide(obs, q), self._on_predict_error)
@@ -219,7 +249,8 @@ class AgentNode:
             try:
                 if obs.step == 0 or self._trial != obs.trial:
                     if self._trial is not None and self._trial != obs.trial:
-                        log.warning("trial %d never finished; trial %d begins", self._trial, obs.trial)
+                        log.warning("trial %d never finished (voided by the world); trial %d begins", self._trial,
+                                    obs.trial)
                     action = learner.start(obs.state, obs.mask)
                     self._trial = obs.trial
                 else:
@@ -234,20 +265,37 @@ class AgentNode:
     def _learner(self, obs: Obs) -> TDFalconLearner:
         if self.learner is None:
             self.field.n_actions = obs.n_actions
-            self.learner = TDFalconLearner(self._answered, obs.n_actions, self.params,
-                                           agent_rng(obs.seed, obs.index))
+            joining = obs.trial > 1 or obs.step > 0   # restarted or late: recompute the state (module docstring)
+            rng = rejoin_rng(obs.seed, obs.index, obs.trial) if joining else agent_rng(obs.seed, obs.index)
+            self.learner = TDFalconLearner(self._answered, obs.n_actions, self.params, rng)
+            if joining:
+                self.learner.epsilon = scheduled_epsilon(self.params, obs.trial - 1)
             self.seed = obs.seed
-            log.info("learner: seed %d, index %d, state_dim %d, %d actions", obs.seed, obs.index, obs.state_dim,
-                     obs.n_actions)
+            log.info("learner: seed %d, index %d, state_dim %d, %d actions%s", obs.seed, obs.index, obs.state_dim,
+                     obs.n_actions, f"; joined at trial {obs.trial} step {obs.step}, epsilon "
+                     f"{self.learner.epsilon:.4f} from the schedule" if joining else "")
         elif obs.seed != self.seed:
             log.warning("observation of seed %d, but this learner was seeded for seed %d", obs.seed, self.seed)
         return self.learner
 
 
+def rejoin_rng(seed: int, index: int, trial: int) -> np.random.Generator:
+    """The exploration RNG of an agent (re)joining at `trial`: child `trial` of agent_rng(seed, index)'s seed
+    sequence (reproducible, and distinct from the stream a fault-free run uses)."""
+    parent = agent_rng(seed, index).bit_generator.seed_seq
+    return np.random.default_rng(np.random.SeedSequence(parent.entropy, spawn_key=(*parent.spawn_key, trial)))
+
+
+def scheduled_epsilon(params, finished: int) -> float:
+    """Epsilon after `finished` end-of-trial decays (FieldParams' schedule, as TDFalconLearner.finish applies it)."""
+    return max(params.epsilon_start - finished * params.epsilon_decay, params.epsilon_min)
+
+
 def run(conf: zenoh.Config, args: argparse.Namespace, stop: StopFlag) -> int:
     """The agent process: one session, one agent."""
     with open_session(conf) as session:
-        return AgentNode(session, Keys(args.run), args.id, stop, args.join_timeout, args.predict_timeout).run()
+        return AgentNode(session, Keys(args.run), args.id, stop, args.join_timeout, args.predict_timeout,
+                         args.store_wait).run()
 
 
 def add_agent_args(p: argparse.ArgumentParser) -> None:
@@ -256,6 +304,9 @@ def add_agent_args(p: argparse.ArgumentParser) -> None:
                    help="seconds to wait for the policy store's liveliness token (default 60)")
     p.add_argument("--predict-timeout", type=float, default=10.0,
                    help="seconds a predict waits for the store (default 10)")
+    p.add_argument("--store-wait", type=float, default=0.0, metavar="S",
+                   help="seconds a predict that found no store waits for it to come back, then is sent again "
+                        "(default 0: the agent exits 1 at once; the launcher passes 30)")
     add_zenoh_args(p)
 
 
@@ -267,6 +318,8 @@ def main(argv: list[str] | None = None, prog: str = "python -m agent_node") -> i
     try:
         check_name("agent id", args.id)
         Keys(args.run)
+        if args.store_wait < 0:
+            raise ValueError(f"--store-wait must be >= 0, got {args.store_wait}")
         conf = config_from_args(args)
     except ValueError as exc:
         log.error("%s", exc)

@@ -1,4 +1,5 @@
-"""The `falconet` command (also `python -m launch`): run, sweep, replay, bench, router, agent."""
+"""The `falconet` command (also `python -m launch`): run, figures, sweep, replay, bench, router, agent,
+secure-config."""
 
 from __future__ import annotations
 
@@ -34,14 +35,21 @@ def _add_run_options(p: argparse.ArgumentParser, default_mode: str = "distribute
     p.add_argument("--out", default=None, help="output directory (default results/DOMAIN)")
 
 
-def _config(args: argparse.Namespace) -> RunConfig:
+def _domain_options(args: argparse.Namespace) -> dict:
     options = _key_values(args.option, "option")
     if args.vehicles is not None:
         if args.domain != "traffic":
             raise ValueError("--vehicles is a traffic option")
         options["vehicles"] = args.vehicles
+    return options
+
+
+def _config(args: argparse.Namespace) -> RunConfig:
+    options = _domain_options(args)
     if args.record and args.mode != "inprocess":
         raise ValueError("--record needs --mode inprocess (replays are not recorded over the bus yet)")
+    if (getattr(args, "secure", False) or getattr(args, "secure_dir", None)) and args.mode != "distributed":
+        raise ValueError("--secure and --secure-dir need --mode distributed")
     return RunConfig(
         domain=args.domain, trials=args.trials, seeds=args.seeds, first_seed=args.first_seed,
         mode=args.mode, sharing=args.sharing, team=args.team, workers=args.workers, record=args.record,
@@ -76,18 +84,46 @@ def _add_distributed_options(p: argparse.ArgumentParser) -> None:
                    help="seconds the world waits for the store and every agent (default 60)")
     g.add_argument("--action-timeout", type=float, default=5.0,
                    help="seconds the world waits for one step's actions (default 5)")
+    g.add_argument("--max-restarts", type=int, default=3, metavar="N",
+                   help="restarts allowed per child process that crashed or was killed (default 3)")
+    g.add_argument("--restart-backoff", type=float, default=0.5, metavar="S",
+                   help="seconds before a child's first restart, doubled for each further one (default 0.5)")
+    g.add_argument("--rejoin-timeout", type=float, default=30.0, metavar="S",
+                   help="seconds the world waits, before a trial, for the store and agents that left (default 30)")
+    g.add_argument("--store-wait", type=float, default=30.0, metavar="S",
+                   help="seconds an agent waits for the store to come back before a failed predict goes again "
+                        "(default 30)")
+    g.add_argument("--secure", action="store_true",
+                   help="secured mode: fresh credentials per process and a router ACL with default deny, written "
+                        "to OUT/secure/ (docs/secure.md)")
+    g.add_argument("--secure-dir", default=None, metavar="DIR",
+                   help="secured mode with the files `falconet secure-config` wrote into DIR (e.g. for a router "
+                        "and agents on other hosts); --run defaults to the run name they were made for")
 
 
 def _run_distributed(config: RunConfig, args: argparse.Namespace) -> list:
     import logging
 
     from launch.processes import DistributedOptions, run_distributed
+    from launch.secure import load, setup_for_run
 
     logging.basicConfig(level=logging.WARNING, format="falconet: %(levelname)s %(message)s")
 
+    secure = args.secure or args.secure_dir is not None
+    if secure and args.zenoh_config:
+        raise ValueError("--secure and --secure-dir write each process's own Zenoh config; leave out "
+                         "--zenoh-config (add settings to the files of `falconet secure-config` instead)")
+    if args.secure and args.connect and not args.secure_dir:
+        raise ValueError("--secure makes credentials for a router of its own; to join a router elsewhere make the "
+                         "files with `falconet secure-config` and pass --secure-dir DIR")
+    run = args.run or (load(args.secure_dir).base_run if args.secure_dir else None)
     options = DistributedOptions(connect=args.connect, listen=args.listen, zenoh_config=args.zenoh_config,
-                                 run=args.run, join_timeout=args.join_timeout, action_timeout=args.action_timeout,
-                                 remote_agents=[a.strip() for a in args.remote_agents.split(",") if a.strip()])
+                                 run=run, join_timeout=args.join_timeout, action_timeout=args.action_timeout,
+                                 remote_agents=[a.strip() for a in args.remote_agents.split(",") if a.strip()],
+                                 max_restarts=args.max_restarts, restart_backoff=args.restart_backoff,
+                                 rejoin_timeout=args.rejoin_timeout, store_wait=args.store_wait)
+    if secure:
+        options.secure = setup_for_run(config, options.run, args.secure_dir)
     if config.workers > 1:
         print("falconet: note: distributed mode runs seeds one after another (--workers ignored)", file=sys.stderr)
     results, summaries = run_distributed(config, options)
@@ -100,6 +136,13 @@ def _run_distributed(config: RunConfig, args: argparse.Namespace) -> list:
 def cmd_run(args: argparse.Namespace) -> int:
     from launch.results import write_results
 
+    if args.resume is not None:
+        if args.out is not None and Path(args.out) != Path(args.resume):
+            raise ValueError(f"--resume {args.resume} continues the run in that directory; --out {args.out} "
+                             f"contradicts it (leave --out out)")
+        if args.mode != "inprocess":
+            raise ValueError("--resume needs --mode inprocess: the distributed mode cannot resume a run yet")
+        args.out = args.resume
     config = _config(args)
     start = time.perf_counter()
     if config.mode == "distributed":
@@ -111,9 +154,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"falconet: error: {exc}", file=sys.stderr)
             return 1
     else:
+        from launch.checkpoint import Checkpointing
         from launch.inprocess import run_inprocess
 
-        results = run_inprocess(config)
+        results = run_inprocess(config, Checkpointing(args.checkpoint_every, resume=args.resume is not None))
     info = {**config.to_dict(), "params": config.params.to_dict()}
     summary = write_results(Path(config.out), info, results, time.perf_counter() - start)
     print(f"final_success {summary['final_success']:.3f} | trials_to_80 {summary['trials_to_80']} | "
@@ -131,6 +175,36 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise ValueError("sweep runs in-process only; use --mode inprocess")
     config = _config(args)
     run_sweep(config, parse_axes(args.vary), Path(args.out or f"results/sweep-{args.domain}"))
+    return 0
+
+
+def cmd_figures(args: argparse.Namespace) -> int:
+    from launch.figures import run_figures
+
+    for name in ("trials", "seeds", "workers"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name} must be a positive integer, got {getattr(args, name)}")
+    report = run_figures(args.trials, args.seeds, args.mode, Path(args.out), args.workers)
+    print((Path(args.out) / "results.md").read_text())
+    held = sum(1 for c in report["claims"] if c["holds"])
+    print(f"{held}/{len(report['claims'])} claims hold | wall {report['wall_s']:.0f}s | figures in {args.out}/")
+    return 0
+
+
+def cmd_secure_config(args: argparse.Namespace) -> int:
+    from launch.secure import generate, team_agents
+
+    config = RunConfig(domain=args.domain, seeds=args.seeds, first_seed=args.first_seed, team=args.team,
+                       domain_options=_domain_options(args))
+    setup = generate(args.out, args.run, config.seed_list, team_agents(config))
+    d = setup.directory
+    print(f"secure files for run(s) {', '.join(setup.runs)} and agents {', '.join(setup.agents)} in {d}/ "
+          f"(mode 0600; users.txt and router.json5 stay on the router host)\n"
+          f"  router:   falconet router --listen tcp/0.0.0.0:7447 --zenoh-config {d}/router.json5\n"
+          f"  launcher: falconet run {args.domain} --connect tcp/ROUTER:7447 --secure-dir {d} "
+          f"[--remote-agents ID,ID] ...\n"
+          f"  agent ID: copy {d}/agent-ID.json5 to its host, then falconet agent --connect tcp/ROUTER:7447 "
+          f"--run {setup.runs[0]} --id ID --zenoh-config agent-ID.json5")
     return 0
 
 
@@ -165,6 +239,12 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Train TD-FALCON agents on a domain; writes trials.csv, summary.json, "
                                      "success.png and nodes.png into --out.")
     _add_run_options(run)
+    run.add_argument("--checkpoint-every", type=int, default=100, metavar="N",
+                     help="in-process: checkpoint each seed into OUT/checkpoint/ every N trials, after its last "
+                          "trial and on Ctrl-C/SIGTERM (default 100)")
+    run.add_argument("--resume", default=None, metavar="DIR",
+                     help="in-process: continue the interrupted run in DIR (its --out) from its checkpoints; "
+                          "give the run's own command, --trials may grow")
     _add_distributed_options(run)
     sweep = sub.add_parser("sweep", help="run a grid of parameter settings, one CSV of summaries",
                            description="Every --vary KEY=V1|V2|... adds an axis; the grid is their product. "
@@ -172,6 +252,27 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(sweep, default_mode="inprocess")
     sweep.add_argument("--vary", action="append", default=[], metavar="KEY=V1|V2",
                        help="a FieldParams axis, e.g. --vary 'rho=0.2,0.2,0.8|0.2,0.2,0.9' (repeatable)")
+    figures = sub.add_parser("figures", help="the paper's four experiments: PNGs, CSVs and a results table",
+                             description="Traffic shared vs individual (Figures 2, 3) and herding CAT vs NAM vs "
+                                         "joint action (Figures 5, 6); writes PNGs, CSVs, results.md and "
+                                         "figures.json into --out, and each run's results under --out/runs/.")
+    figures.add_argument("--trials", type=int, default=3000, help="trials per seed (default 3000)")
+    figures.add_argument("--seeds", type=int, default=5, help="seeds per experiment (default 5)")
+    figures.add_argument("--mode", choices=MODES, default="inprocess",
+                         help="inprocess (default) or distributed (every agent its own process)")
+    figures.add_argument("--workers", type=int, default=2, help="inprocess: parallel processes (default 2)")
+    figures.add_argument("--out", default="results/figures", help="output directory (default results/figures)")
+    sc = sub.add_parser("secure-config", help="credentials and router ACL for a secured run on several hosts",
+                        description="Write fresh per-process credentials, the router's ACL (default deny) and one "
+                                    "Zenoh config per process into --out (docs/secure.md).")
+    sc.add_argument("domain", help="minefield, herding, traffic or echo (its agents get identities)")
+    sc.add_argument("--run", required=True, metavar="NAME", help="base run name (seed s runs as NAME-s<s>)")
+    sc.add_argument("--seeds", type=int, default=1, help="number of seeds (default 1)")
+    sc.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
+    sc.add_argument("--team", choices=TEAMS, default="nam", help="herding sensing mechanism (default nam)")
+    sc.add_argument("--vehicles", type=int, default=None, help="traffic: team size (default 4)")
+    sc.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="domain option (repeatable)")
+    sc.add_argument("--out", required=True, metavar="DIR", help="directory for the files (made 0700)")
     replay = sub.add_parser("replay", help="turn a recorded trial into an animated GIF or a PNG strip",
                             description="Render a recording written by `falconet run --record N` "
                                         "(OUT/replays/seedS_trialT.json).")
@@ -206,6 +307,10 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"unrecognized arguments: {' '.join(rest)}")
         if args.command == "replay":
             return cmd_replay(args)
+        if args.command == "secure-config":
+            return cmd_secure_config(args)
+        if args.command == "figures":
+            return cmd_figures(args)
         return cmd_sweep(args) if args.command == "sweep" else cmd_run(args)
     except ValueError as exc:
         print(f"falconet: error: {exc}", file=sys.stderr)

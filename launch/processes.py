@@ -10,19 +10,41 @@ state per seed), one seed after another:
    (`env.possible_agents`, minus `remote_agents` that join from elsewhere), and the world server;
 3. progress lines from the world's trial rows (trial, moving success, nodes, epsilon, ETA);
 4. when the world has finished, the agents (told by the world's control message) and then the store
-   (SIGTERM: final snapshot) exit; every child must exit 0.
+   (SIGTERM: final snapshot) exit; every child (its last incarnation) must exit 0.
 On an error, Ctrl-C or SIGTERM everything is stopped in order: agents, world, store, then the router; each
 with SIGTERM, a bounded wait, then SIGKILL of its process group, so no process is left behind. Children also
 stop by themselves when this process disappears (`--exit-with-parent`).
 
-Each child's log is in OUT/logs/<run>/<name>.log; the world also appends its rows to OUT/logs/<run>/rows.jsonl,
-from which the seed's SeedResult is built (the bus rows drive the progress lines and are cross-checked).
+Each child's log is in OUT/logs/<run>/<name>.log and its pid in OUT/logs/<run>/<name>.pid while it runs; the
+world also appends its rows to OUT/logs/<run>/rows.jsonl, from which the seed's SeedResult is built (the bus
+rows drive the progress lines and are cross-checked).
+
+Supervision (Supervisor). A child that exits 0 is done and stays so. One that exits otherwise (a crash, a
+kill, an error) is started again with the same arguments (the same agent id and so the same field), up to
+`max_restarts` times per child (default 3), the k-th restart after `restart_backoff * 2**(k-1)` seconds
+(0.5, 1, 2 s by default), each logged at WARNING with the exit status and the tail of its log (the new
+incarnation appends to the same log, after a marker line). Two changes of arguments: a restarted store
+drops `--fresh`, so it loads its snapshots and write-ahead log, and a restarted world gets `--resume`, so it
+continues after the trials of its rows file. Not restarted, the run fails at once: exit status 2 (bad
+arguments) and 3 (what it waited for never came), which a restart would only repeat; and a child out of
+restarts. The children are told to wait for what may be restarting: the world waits up to `rejoin_timeout`
+(default 30 s) for the store and for agents that left, voiding and replaying the trial such an agent left
+(world_server.server), and each agent waits up to `store_wait` (default 30 s) for the store to come back
+before a failed predict goes again (policy_store.client). Zenoh clients reconnect to a restarted router by
+themselves, with Zenoh's default config (a retry every 1 s, backing off to 4 s), and declare their
+subscribers, queryables and liveliness tokens again (measured with eclipse-zenoh 1.10.2: the tokens were seen
+again 0.5-2 s after the router was back), so a router restart looks to the world like every process leaving
+and coming back: the trial under way is voided and played again. The embedded router lives in this process
+and is not restarted; run `falconet router` and pass `--connect` to keep the router apart. Each seed's
+summary (and SeedResult) gets `faults`: voided trials (with the void events of the rows file), restarts per
+local agent, of the store and of the world, and missing actions (of the trials that count).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import queue
 import secrets
@@ -40,9 +62,12 @@ import zenoh
 from launch.config import RunConfig
 from launch.results import Progress, SeedResult, TrialRow
 from launch.router import Router, local_router
+from launch.secure import SecureSetup
 from wire import (Control, Keys, TrialRecord, WireError, callback, check_name, configure_runtime, make_config,
                   payload_bytes)
+from wire.codec import MAX_NUMBER, MAX_SEED, InvalidMessages
 from world_server.domains import make
+from world_server.server import check_wire_limits
 
 log = logging.getLogger("falconet.launch")
 
@@ -53,12 +78,20 @@ class RunFailed(RuntimeError):
     """A distributed run did not complete; the message says which process failed and how."""
 
 
+NO_RESTART = {2: "bad arguments", 3: "what it waited for never came"}   # exit statuses a restart would repeat
+
+
 @dataclass
 class Child:
+    """One incarnation of a child process; `restarts` counts the incarnations before it."""
+
     name: str
     role: str
     popen: subprocess.Popen
     log_path: Path
+    module: str = ""
+    args: list[str] = field(default_factory=list)
+    restarts: int = 0
     exited: threading.Event = field(default_factory=threading.Event)
 
     @property
@@ -82,21 +115,37 @@ class ProcessGroup:
         self.children: list[Child] = []
         log_dir.mkdir(parents=True, exist_ok=True)
 
-    def spawn(self, name: str, role: str, module: str, args: list[str]) -> Child:
-        log_path = self.log_dir / f"{name}.log"
-        with open(log_path, "wb") as log_file:
+    def spawn(self, name: str, role: str, module: str, args: list[str], restarts: int = 0,
+              note: str = "") -> Child:
+        """Start `python -m module args`; a restart (restarts > 0) replaces the child of that name and appends
+        to its log after a marker line (`note`)."""
+        log_path, pid_path = self.log_dir / f"{name}.log", self.log_dir / f"{name}.pid"
+        with open(log_path, "ab" if restarts else "wb") as log_file:
+            if restarts:
+                log_file.write(f"--- falconet launcher: restart {restarts} of {name}{note} ---\n".encode())
+                log_file.flush()
             popen = subprocess.Popen([sys.executable, "-m", module, *args, "--exit-with-parent", str(os.getpid())],
                                      stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT,
                                      start_new_session=True, close_fds=True)
-        child = Child(name, role, popen, log_path)
-        self.children.append(child)
+        pid_path.write_text(f"{popen.pid}\n")
+        child = Child(name, role, popen, log_path, module, list(args), restarts)
+        self.children = [c for c in self.children if c.name != name] + [child]
 
         def wait() -> None:
             popen.wait()
+            try:   # the pid file names running processes only (a restart writes its own)
+                if pid_path.read_text().strip() == str(popen.pid):
+                    pid_path.unlink()
+            except OSError:
+                pass
             child.exited.set()
             self.events.put(("exit", child))
         threading.Thread(target=wait, name=f"wait-{name}", daemon=True).start()
         return child
+
+    def current(self, name: str) -> Child | None:
+        """The latest incarnation of the child `name`."""
+        return next((c for c in self.children if c.name == name), None)
 
     def of_role(self, role: str) -> list[Child]:
         return [c for c in self.children if c.role == role]
@@ -127,6 +176,80 @@ class ProcessGroup:
         return [c for c in children if not c.exited.is_set()]
 
 
+class Supervisor:
+    """The restart policy of a ProcessGroup (module docstring): `on_exit` decides, `start_due` restarts.
+
+    Args:
+        group: the children.
+        max_restarts: restarts allowed per child (>= 0).
+        backoff: seconds before a child's first restart; doubled for each further one (> 0).
+    """
+
+    def __init__(self, group: ProcessGroup, max_restarts: int = 3, backoff: float = 0.5) -> None:
+        if max_restarts < 0 or backoff <= 0:
+            raise ValueError(f"max_restarts must be >= 0 and restart_backoff > 0, got {max_restarts} and {backoff}")
+        self.group, self.max_restarts, self.backoff = group, int(max_restarts), float(backoff)
+        self._due: dict[str, tuple[float, Child]] = {}   # name -> (monotonic time of the restart, exited child)
+
+    def on_exit(self, child: Child) -> str | None:
+        """A child exited: None when it is done (status 0) or an older incarnation, "" when its restart is
+        scheduled, else why it is not restarted (the run fails)."""
+        if child is not self.group.current(child.name):
+            return None
+        code = child.popen.returncode
+        if code == 0:
+            return None
+        what = f"{child.name} (pid {child.pid}) exited with status {_status(code)}"
+        if code in NO_RESTART:
+            return f"{what}; not restarted ({NO_RESTART[code]})"
+        if child.restarts >= self.max_restarts:
+            return f"{what}; not restarted: it was restarted {child.restarts} time(s) already, the limit"
+        delay = self.backoff * 2 ** child.restarts
+        self._due[child.name] = (time.monotonic() + delay, child)
+        log.warning("%s; restart %d of %d in %g s (log %s):\n%s", what, child.restarts + 1, self.max_restarts,
+                    delay, child.log_path, child.tail())
+        return ""
+
+    def timeout(self) -> float | None:
+        """Seconds until the next scheduled restart (None: none scheduled)."""
+        if not self._due:
+            return None
+        return max(0.0, min(t for t, _ in self._due.values()) - time.monotonic())
+
+    def start_due(self) -> list[Child]:
+        """Start the restarts whose time has come; returns the new incarnations."""
+        now, started = time.monotonic(), []
+        for name, (when, old) in list(self._due.items()):
+            if when <= now:
+                del self._due[name]
+                note = f" (previous exit status {_status(old.popen.returncode)})"
+                started.append(self.group.spawn(name, old.role, old.module, restart_args(old.role, old.args),
+                                                old.restarts + 1, note))
+        return started
+
+    def pending(self) -> list[str]:
+        """Names of children whose restart is scheduled and not yet started."""
+        return sorted(self._due)
+
+    def restarts(self) -> dict[str, int]:
+        """Restarts so far per child name."""
+        return {c.name: c.restarts for c in self.group.children}
+
+
+def _status(code: int) -> str:
+    """An exit status, with the signal's name when a signal ended the process (-9 (SIGKILL))."""
+    return f"{code} ({signal.Signals(-code).name})" if code < 0 and -code in signal.valid_signals() else str(code)
+
+
+def restart_args(role: str, args: list[str]) -> list[str]:
+    """A restarted child's arguments: a store keeps its state (no --fresh), a world resumes (--resume)."""
+    if role == "store":
+        return [a for a in args if a != "--fresh"]
+    if role == "world" and "--resume" not in args:
+        return [*args, "--resume"]
+    return list(args)
+
+
 def _signal(child: Child, sig: int, group: bool = False, quiet: bool = False) -> None:
     try:
         if group:
@@ -147,14 +270,36 @@ class DistributedOptions:
     connect: list[str] = field(default_factory=list)   # join this router instead of embedding one
     listen: list[str] = field(default_factory=list)    # endpoints of the embedded router (default: free port)
     zenoh_config: str | None = None
+    secure: SecureSetup | None = None                  # per-role credentials and ACL (launch.secure)
     run: str | None = None                             # base run name (default falconet-<random>)
     remote_agents: list[str] = field(default_factory=list)
     join_timeout: float = 60.0
     action_timeout: float = 5.0
     log_level: str = "INFO"                            # of the children (their logs are files)
+    max_restarts: int = 3                              # per child (Supervisor)
+    restart_backoff: float = 0.5                       # seconds before a first restart, doubled for each further one
+    rejoin_timeout: float = 30.0                       # the world waits this long for the store / agents that left
+    store_wait: float = 30.0                           # an agent waits this long for the store to come back
 
     def __post_init__(self) -> None:
         self.run = check_name("--run", self.run or f"falconet-{secrets.token_hex(3)}")
+        if isinstance(self.max_restarts, bool) or not isinstance(self.max_restarts, int) or self.max_restarts < 0:
+            raise ValueError(f"--max-restarts must be an integer >= 0, got {self.max_restarts!r}")
+        for flag, value, positive in (("--restart-backoff", self.restart_backoff, True),
+                                      ("--rejoin-timeout", self.rejoin_timeout, False),
+                                      ("--store-wait", self.store_wait, False)):
+            if not math.isfinite(value) or value < 0 or (positive and value == 0):
+                raise ValueError(f"{flag} must be a finite number of seconds {'> 0' if positive else '>= 0'}, "
+                                 f"got {value!r}")
+
+    def config_args(self, role: str, agent: str | None = None) -> list[str]:
+        """The `--zenoh-config FILE` of a child: its own identity when secured, else the common file."""
+        path = self.secure.config_path(role, agent) if self.secure else self.zenoh_config
+        return ["--zenoh-config", path] if path else []
+
+    def config_file(self, role: str) -> str | None:
+        """The Zenoh config of the launcher's own session or of the embedded router."""
+        return self.secure.config_path(role) if self.secure else self.zenoh_config
 
 
 def run_distributed(config: RunConfig, options: DistributedOptions | None = None,
@@ -162,9 +307,7 @@ def run_distributed(config: RunConfig, options: DistributedOptions | None = None
     """Every seed of `config` over the bus, one after another; returns (results, the world's run summaries)."""
     options = options or DistributedOptions()
     world_options = getattr(config, "world_options", config.domain_options)
-    env = make(config.domain, **world_options)
-    agents = list(env.possible_agents)
-    env.close()
+    agents = check_wire(config, world_options)
     unknown = sorted(set(options.remote_agents) - set(agents))
     if unknown:
         raise ValueError(f"--remote-agents names agents the domain does not have: {', '.join(unknown)} "
@@ -175,11 +318,11 @@ def run_distributed(config: RunConfig, options: DistributedOptions | None = None
     try:
         if options.connect:
             configure_runtime()   # the launcher's own session: callbacks that only enqueue
-            session = zenoh.open(make_config("client", options.connect, [], options.zenoh_config, 10.0))
+            session = zenoh.open(make_config("client", options.connect, [], options.config_file("launcher"), 10.0))
             endpoints = list(options.connect)
         else:
-            router = (Router(options.listen, config_file=options.zenoh_config).open() if options.listen
-                      else local_router(config_file=options.zenoh_config))
+            router = (Router(options.listen, config_file=options.config_file("router")).open() if options.listen
+                      else local_router(config_file=options.config_file("router")))
             session, endpoints = router.session, [router.endpoint]
             log.info("router listening on %s", ", ".join(router.listen))
         try:
@@ -197,6 +340,27 @@ def run_distributed(config: RunConfig, options: DistributedOptions | None = None
         if router is not None:
             router.close()
         signal.signal(signal.SIGTERM, previous)
+
+
+def check_wire(config: RunConfig, world_options: dict) -> list[str]:
+    """The domain's agents; ValueError, naming the problem, unless the run fits the wire's limits (the world's
+    own check, world_server.server: state size and action count; trial numbers up to MAX_NUMBER, seeds up to
+    MAX_SEED). Called before anything starts, so a run the world would refuse (exit 2) fails at once."""
+    env = make(config.domain, **world_options)
+    agents = list(env.possible_agents)
+    try:
+        check_wire_limits(env)   # closes env
+    except ValueError as exc:
+        raise ValueError(f"domain {config.domain} with options {world_options} cannot run distributed: "
+                         f"{exc}") from None
+    if config.trials > MAX_NUMBER:
+        raise ValueError(f"--trials must be at most {MAX_NUMBER} in distributed mode (the wire's trial numbers), "
+                         f"got {config.trials}")
+    last_seed = config.seed_list[-1]
+    if last_seed > MAX_SEED:
+        raise ValueError(f"--first-seed + --seeds - 1 must be at most {MAX_SEED} in distributed mode (the wire's "
+                         f"seeds), got {last_seed}")
+    return agents
 
 
 def _raise_interrupt(signum: int, _frame: Any) -> None:
@@ -219,36 +383,45 @@ def _run_seed(session: zenoh.Session, endpoints: list[str], config: RunConfig, w
     common = ["--run", run, "--log-level", options.log_level]
     for ep in endpoints:
         common += ["--connect", ep]
-    if options.zenoh_config:
-        common += ["--zenoh-config", options.zenoh_config]
     progress = Progress(f"{config.domain} seed {seed} (distributed)", config.trials, stream=stream)
     bus_rows: list[TrialRecord] = []
     summary: dict = {}
+    invalid = InvalidMessages(log)   # trial rows and control messages this launcher rejected
+    supervisor = Supervisor(group, options.max_restarts, options.restart_backoff)
     try:
         group.spawn("store", "store", "policy_store", [
-            *common, "--agents", ",".join(agents), "--sharing", config.sharing,
+            *common, *options.config_args("store"), "--agents", ",".join(agents), "--sharing", config.sharing,
             "--params", json.dumps(config.params.to_dict()), "--snapshot-dir", str(out / "snapshots" / run),
             "--fresh"])
         for agent in agents:
             if agent not in options.remote_agents:
                 group.spawn(f"agent-{agent}", "agent", "agent_node",
-                            [*common, "--id", agent, "--join-timeout", str(options.join_timeout)])
+                            [*common, *options.config_args("agent", agent), "--id", agent,
+                             "--join-timeout", str(options.join_timeout), "--store-wait", str(options.store_wait)])
         if options.remote_agents:
             print(f"waiting for remote agents {', '.join(options.remote_agents)} of run {run!r}: start each "
-                  f"with `falconet agent --connect <router> --run {run} --id ID`", file=stream, flush=True)
+                  f"with `falconet agent --connect <router> --run {run} --id ID"
+                  f"{' --zenoh-config ' + str(options.secure.directory / 'agent-ID.json5') if options.secure else ''}`",
+                  file=stream, flush=True)
         world = group.spawn("world", "world", "world_server", [
-            *common, "--domain", config.domain, "--options", json.dumps(world_options), "--seed", str(seed),
+            *common, *options.config_args("world"), "--domain", config.domain, "--options", json.dumps(world_options),
+            "--seed", str(seed),
             "--trials", str(config.trials), "--rows", str(rows_path), "--join-timeout", str(options.join_timeout),
-            "--action-timeout", str(options.action_timeout)])
+            "--action-timeout", str(options.action_timeout), "--rejoin-timeout", str(options.rejoin_timeout)])
         log.info("run %s: store, world and %d agent process(es) started; logs in %s", run,
                  len(group.of_role("agent")), log_dir)
-        while not (world.exited.is_set() and events.empty()):
-            kind, item = events.get()
+        world_over, world_failed = False, ""   # the world exited 0, or for good (why)
+        while not (world_over and events.empty()):
+            try:
+                kind, item = events.get(timeout=supervisor.timeout())
+            except queue.Empty:
+                kind, item = "due", None
+            supervisor.start_due()
             if kind == "row":
                 try:
                     rec = TrialRecord.decode(item, keys.trials)
                 except WireError as exc:
-                    log.warning("%s", exc)
+                    invalid.record("trial row", keys.trials, exc)
                     continue
                 bus_rows.append(rec)
                 progress.update(_trial_row(rec))
@@ -256,52 +429,69 @@ def _run_seed(session: zenoh.Session, endpoints: list[str], config: RunConfig, w
                 try:
                     msg = Control.decode(item, keys.control)
                 except WireError as exc:
-                    log.warning("%s", exc)
+                    invalid.record("control message", keys.control, exc)
                     continue
                 summary = msg.summary
                 if msg.command == "abort":
                     summary = {**summary, "abort": msg.reason}
-            elif kind == "exit" and item is not world and item.popen.returncode != 0:
-                raise RunFailed(_failure(item, f"{item.name} exited with status {item.popen.returncode} "
-                                               f"during the run"))
+            elif kind == "exit":
+                why = supervisor.on_exit(item)
+                if item.role == "world" and item is group.current("world") and why != "":
+                    world, world_over, world_failed = item, True, why or ""
+                elif why:
+                    raise RunFailed(_failure(item, why))
         progress.close()
-        if world.popen.returncode != 0:
-            reason = summary.get("abort") or f"status {world.popen.returncode}"
-            raise RunFailed(_failure(world, f"the world server failed: {reason}"))
+        if world_failed:
+            reason = summary.get("abort")
+            raise RunFailed(_failure(world, f"the world server failed: {reason + '; ' if reason else ''}"
+                                            f"{world_failed}"))
+        pending = supervisor.pending()   # crashed near the end: no restart needed any more
+        if pending:
+            log.warning("the world has finished; %s not restarted", ", ".join(pending))
         # the world published 'done': the agents exit by themselves, then the store is stopped
         late = group.wait_exit(group.of_role("agent"), timeout=15.0)
         if late:
             log.warning("agents still running after the world finished: %s", ", ".join(c.name for c in late))
         group.stop_all()
-        bad = [c for c in group.children if c.popen.returncode != 0]
+        bad = [c for c in group.children if c.popen.returncode != 0 and c.name not in pending]
         if bad:
             raise RunFailed("; ".join(_failure(c, f"{c.name} exited with status {c.popen.returncode}") for c in bad))
     finally:
         group.stop_all()
         for sub in subs:
             sub.undeclare()
-    records = _read_rows(rows_path) if rows_path.exists() else bus_rows
+    records, voids = _read_rows(rows_path) if rows_path.exists() else (bus_rows, [])
     if len(records) != config.trials:
         raise RunFailed(f"run {run}: the world reported {len(records)} of {config.trials} trials")
     if len(bus_rows) != len(records):
         log.warning("run %s: %d of %d trial rows came over the bus", run, len(bus_rows), len(records))
     rows = [_trial_row(r) for r in records]
+    # the world's summary has its own, the store's and the agents' counts (world_server.server); this one's too
+    counts = {**summary.get("invalid_messages", {}), "launcher": invalid.count}
+    restarts = supervisor.restarts()
+    faults = {"voided_trials": len(voids), "voids": voids,
+              "agent_restarts": {a: restarts.get(f"agent-{a}", 0) for a in agents if a not in options.remote_agents},
+              "store_restarts": restarts.get("store", 0), "world_restarts": restarts.get("world", 0),
+              "missing_actions": sum(r.missing for r in records)}
     result = SeedResult(seed, rows, dict(records[-1].field_nodes), sum(r.steps for r in records),
-                        sum(r.decisions for r in records), records[-1].wall_s)
-    return result, {"run": run, "seed": seed, **summary}
+                        sum(r.decisions for r in records), records[-1].wall_s, counts, faults=faults)
+    return result, {"run": run, "seed": seed, **summary, "invalid_messages": counts, "faults": faults}
 
 
 def _trial_row(rec: TrialRecord) -> TrialRow:
     return TrialRow(rec.seed, rec.trial, rec.success, rec.steps, rec.nodes, rec.epsilon, rec.wall_s)
 
 
-def _read_rows(path: Path) -> list[TrialRecord]:
-    records = []
+def _read_rows(path: Path) -> tuple[list[TrialRecord], list[dict]]:
+    """The world's rows file: its trial records and the void events written with them (world_server.server)."""
+    records, voids = [], []
     with open(path) as fh:
         for n, line in enumerate(fh, 1):
             if line.strip():
-                records.append(TrialRecord.from_dict(json.loads(line), f"{path}:{n}"))
-    return records
+                data = json.loads(line)
+                records.append(TrialRecord.from_dict(data, f"{path}:{n}"))
+                voids.extend(data.get("voided", []))
+    return records, voids
 
 
 def _failure(child: Child, what: str) -> str:
@@ -309,4 +499,5 @@ def _failure(child: Child, what: str) -> str:
     return f"{what} (log {child.log_path})" + (f":\n{tail}" if tail else "")
 
 
-__all__ = ["run_distributed", "DistributedOptions", "ProcessGroup", "RunFailed", "STOP_ORDER"]
+__all__ = ["run_distributed", "check_wire", "DistributedOptions", "ProcessGroup", "Supervisor", "RunFailed",
+           "STOP_ORDER", "NO_RESTART", "restart_args"]

@@ -43,6 +43,8 @@ class SeedResult:
     env_steps: int
     decisions: int
     wall_s: float
+    invalid_messages: dict[str, Any] | None = None   # distributed: invalid messages each process received
+    faults: dict[str, Any] | None = None             # distributed: voided trials, restarts, missing actions
 
 
 class Progress:
@@ -83,14 +85,18 @@ def trials_to_threshold(success: np.ndarray, threshold: float = 0.8, window: int
 
 
 def summarize(config: dict[str, Any], results: list[SeedResult], wall_s: float) -> dict[str, Any]:
-    """summary.json of SPEC §6. trials_to_80 is null unless every seed reaches 0.8 (per-seed values kept)."""
+    """summary.json of SPEC §6. trials_to_80 is null unless every seed reaches 0.8 (per-seed values kept).
+    Distributed runs add `invalid_messages` ({"world", "store", "launcher": n, "agents": {id: n}}, summed over
+    seeds) and `invalid_messages_per_seed`, and `faults` ({"voided_trials", "store_restarts", "world_restarts",
+    "missing_actions": n, "agent_restarts": {id: n}}, summed over seeds) and `faults_per_seed` (with each
+    seed's void events, "voids": trial, attempt, step, agents; launch.processes)."""
     tail = max(1, config["trials"] // 10)
     finals = [float(np.mean([r.success for r in res.rows[-tail:]])) for res in results]
     t80 = [trials_to_threshold(np.array([r.success for r in res.rows])) for res in results]
     steps = sum(r.env_steps for r in results)
     decisions = sum(r.decisions for r in results)
     busy = sum(r.wall_s for r in results)
-    return {
+    summary = {
         "domain": config["domain"],
         "team": config["team"],
         "sharing": config["sharing"],
@@ -110,6 +116,27 @@ def summarize(config: dict[str, Any], results: list[SeedResult], wall_s: float) 
         "env_steps_per_s": steps / busy if busy > 0 else 0.0,
         "decisions_per_s": decisions / busy if busy > 0 else 0.0,
     }
+    counted = [r.invalid_messages for r in results if r.invalid_messages is not None]
+    if counted:   # distributed runs: summed over seeds, and per seed
+        summary["invalid_messages"] = _sum_counts(counted)
+        summary["invalid_messages_per_seed"] = counted
+    faults = [r.faults for r in results if r.faults is not None]
+    if faults:
+        summary["faults"] = _sum_counts([{k: v for k, v in f.items() if k != "voids"} for f in faults])
+        summary["faults_per_seed"] = faults
+    return summary
+
+
+def _sum_counts(counts: list[dict[str, Any]]) -> dict[str, Any]:
+    """Key-wise sum of count maps whose values are counts or maps of counts (e.g. {"agents": {id: n}})."""
+    total: dict[str, Any] = {}
+    for c in counts:
+        for key, value in c.items():
+            if isinstance(value, dict):
+                total[key] = _sum_counts([total.get(key, {}), value])
+            else:
+                total[key] = total.get(key, 0) + value
+    return total
 
 
 def write_results(out: Path, config: dict[str, Any], results: list[SeedResult], wall_s: float) -> dict:
@@ -140,35 +167,47 @@ def read_trials(path: Path) -> dict[int, dict[str, np.ndarray]]:
     return {s: {c: np.array(v) for c, v in cols.items()} for s, cols in by_seed.items()}
 
 
+def curve_stats(results: list[SeedResult], column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(trial, mean, min, max) over seeds of one TrialRow column; success is the WINDOW-trial moving average
+    (the first point is the trial where the first full window ends)."""
+    series = [np.array([getattr(r, column) for r in res.rows], float) for res in results]
+    if column == "success":
+        series = [moving_average(s, min(WINDOW, len(s))) for s in series]
+    n = min(len(s) for s in series)
+    data = np.stack([s[:n] for s in series])
+    x = np.arange(1, n + 1) + (len(results[0].rows) - n)
+    return x, data.mean(axis=0), data.min(axis=0), data.max(axis=0)
+
+
 def plot_curves(curves: dict[str, list[SeedResult]], success_png: Path, nodes_png: Path,
                 title_prefix: str = "") -> None:
     """Success (100-trial moving average) and total nodes vs trial: mean over seeds, min-max band."""
+    plot_curve(curves, "success", success_png, title_prefix)
+    plot_curve(curves, "nodes", nodes_png, title_prefix)
+
+
+def plot_curve(curves: dict[str, list[SeedResult]], column: str, path: Path, title_prefix: str = "") -> None:
+    """One figure of `column` ("success" or "nodes") vs trial, a line per label, mean over seeds, min-max band."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    for path, column, ylabel in ((success_png, "success", f"success rate ({WINDOW}-trial moving average)"),
-                                 (nodes_png, "nodes", "cognitive nodes (total)")):
-        fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
-        for label, results in curves.items():
-            series = [np.array([getattr(r, column) for r in res.rows], float) for res in results]
-            if column == "success":
-                series = [moving_average(s, min(WINDOW, len(s))) for s in series]
-            n = min(len(s) for s in series)
-            data = np.stack([s[:n] for s in series])
-            x = np.arange(1, n + 1) + (len(results[0].rows) - n)
-            ax.plot(x, data.mean(axis=0), label=label)
-            if len(series) > 1:
-                ax.fill_between(x, data.min(axis=0), data.max(axis=0), alpha=0.2)
-        ax.set_xlabel("trial")
-        ax.set_ylabel(ylabel)
-        if column == "success":
-            ax.set_ylim(0, 1.02)
-        seeds = len(next(iter(curves.values())))
-        ax.set_title(f"{title_prefix}{ylabel.split(' (')[0]}, mean of {seeds} seed(s), band = min-max")
-        ax.grid(alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
-        fig.tight_layout()
-        fig.savefig(path)
-        plt.close(fig)
+    ylabel = f"success rate ({WINDOW}-trial moving average)" if column == "success" else "cognitive nodes (total)"
+    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
+    for label, results in curves.items():
+        x, mean, lo, hi = curve_stats(results, column)
+        ax.plot(x, mean, label=label)
+        if len(results) > 1:
+            ax.fill_between(x, lo, hi, alpha=0.2)
+    ax.set_xlabel("trial")
+    ax.set_ylabel(ylabel)
+    if column == "success":
+        ax.set_ylim(0, 1.02)
+    seeds = len(next(iter(curves.values())))
+    ax.set_title(f"{title_prefix}{ylabel.split(' (')[0]}, mean of {seeds} seed(s), band = min-max")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -10,24 +10,59 @@ sent them, so a predict always sees the learns sent before it.
 
 `predict_async` is the same request without blocking: the reply is handed to a callback in Zenoh's network
 thread (direct callbacks, wire.callback), which is how an agent node decides without any thread hand-off.
+
+Retries (`store_wait` > 0). A predict that no store answers (none serves the key: the store is gone or
+restarting, or the router link is down) is sent again, the very same request with the same learns, once the
+store's liveliness token is back (a new appearance: the restarted store, or the old one after a reconnection);
+one whose reply timed out while the store stayed up is sent again at once. At most `retries` times and within
+`store_wait` seconds of the first failure (a timer, not a sleep, ends the wait); then the failure is reported
+as before. An error reply of the store is never retried. Learns inside a retried request may so be applied
+twice (if the store applied them and lost the reply): at least once, not exactly once. While the store's
+token is gone, `flush()` keeps the learns for the next predict instead of putting them to no subscriber
+(learns put just before a crash is noticed are lost).
 """
 
 from __future__ import annotations
 
 import logging
+import threading
+import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import zenoh
 
 from policy_store.params import FieldParams
-from wire import ErrorReply, Info, Keys, Learn, PredictReply, PredictRequest, Stats, WireError
+from wire import ErrorReply, Info, Keys, Learn, Membership, PredictReply, PredictRequest, Stats, WireError
 
 log = logging.getLogger("falconet.client")
 
 
 class RemoteFieldError(RuntimeError):
     """The store did not answer, or answered with an error."""
+
+
+class StoreUnavailable(RemoteFieldError):
+    """No store answered: none serves the key (`timed_out` False) or the reply timed out (True); retryable."""
+
+    def __init__(self, message: str, timed_out: bool) -> None:
+        super().__init__(message)
+        self.timed_out = timed_out
+
+
+@dataclass(eq=False)   # compared by identity
+class _Retry:
+    """A predict waiting to be sent again: its request, callbacks, failures so far and deadline (monotonic s)."""
+
+    payload: bytes
+    on_q: Callable[[np.ndarray], None]
+    on_error: Callable[[RemoteFieldError], None]
+    failures: int
+    seen: int                       # the store's appearances when the failed attempt was sent
+    deadline: float
+    error: StoreUnavailable
+    timer: threading.Timer | None = None
 
 
 class RemoteField:
@@ -41,10 +76,15 @@ class RemoteField:
             later (attribute `n_actions`), before the first request.
         timeout: seconds a predict waits for the store's reply.
         defer_learns: keep learns and send them inside the next predict request (or as puts on flush()).
+        store_wait: seconds a failed predict waits for the store to come back (0: no retries; module docstring).
+        retries: at most this many retries per predict (with store_wait > 0).
     """
 
     def __init__(self, session: zenoh.Session, keys: Keys, agent: str, n_actions: int | None,
-                 timeout: float = 10.0, defer_learns: bool = False) -> None:
+                 timeout: float = 10.0, defer_learns: bool = False, store_wait: float = 0.0,
+                 retries: int = 5) -> None:
+        if store_wait < 0 or retries < 0:
+            raise ValueError(f"store_wait and retries must be >= 0, got {store_wait} and {retries}")
         self.agent, self.timeout = agent, float(timeout)
         self.n_actions = None if n_actions is None else int(n_actions)
         self._key = keys.predict(agent)
@@ -56,6 +96,13 @@ class RemoteField:
         self.field_name: str | None = None
         self.n_nodes = 0
         self.predicts = self.learns = self.piggybacked = 0
+        self.store_wait, self.retries = float(store_wait), int(retries)
+        self.retried = 0                 # predicts sent again after a failure
+        self._store_key = keys.alive_store
+        self._lock = threading.Lock()    # guards _waiting and _closed (Zenoh's thread, timers, the caller)
+        self._waiting: list[_Retry] = []
+        self._closed = False
+        self._members = Membership(session, keys.alive_store, self._on_store) if self.store_wait > 0 else None
 
     def _request(self, state: np.ndarray) -> bytes:
         if self.n_actions is None:
@@ -79,23 +126,52 @@ class RemoteField:
         self.predicts += 1
         return rep.q
 
-    def _no_reply(self) -> RemoteFieldError:
-        return RemoteFieldError(f"{self._key}: no reply from the policy store within {self.timeout:g} s")
+    def _no_reply(self) -> StoreUnavailable:
+        return StoreUnavailable(f"{self._key}: no reply from the policy store within {self.timeout:g} s", True)
 
-    def _no_store(self) -> RemoteFieldError:
-        return RemoteFieldError(f"{self._key}: no policy store answered (none serves this key, or it went away)")
+    def _no_store(self) -> StoreUnavailable:
+        return StoreUnavailable(f"{self._key}: no policy store answered (none serves this key, or it went away)",
+                                False)
+
+    def _seen(self) -> int:
+        return self._members.appearances(self._store_key) if self._members is not None else 0
+
+    def _gave_up(self, exc: StoreUnavailable, failures: int, why: str) -> RemoteFieldError:
+        if self._members is None:
+            return exc
+        return RemoteFieldError(f"{exc}; {why} (attempt {failures} of {self.retries + 1})")
 
     def predict(self, state: np.ndarray) -> np.ndarray:
-        """Q(state, a) for every action, from the store (one round trip; carries the deferred learns)."""
-        for reply in self._querier.get(payload=self._request(state)):
-            return self._answer(reply)
-        raise self._no_store()
+        """Q(state, a) for every action, from the store (one round trip; carries the deferred learns; retried
+        as the module docstring says)."""
+        payload, failures, deadline = self._request(state), 0, None
+        while True:
+            seen = self._seen()
+            try:
+                for reply in self._querier.get(payload=payload):
+                    return self._answer(reply)
+                raise self._no_store()
+            except StoreUnavailable as exc:
+                failures += 1
+                if self._members is None or failures > self.retries:
+                    raise self._gave_up(exc, failures, "no retry left") from None
+                deadline = deadline or time.monotonic() + self.store_wait
+                left = deadline - time.monotonic()
+                if left <= 0 or (not exc.timed_out and
+                                 not self._members.wait_reappeared(self._store_key, seen, left)):
+                    raise self._gave_up(exc, failures, self._late()) from None
+                self.retried += 1
 
     def predict_async(self, state: np.ndarray, on_q: Callable[[np.ndarray], None],
                       on_error: Callable[[RemoteFieldError], None]) -> None:
         """Send the predict (with the deferred learns) and return at once; exactly one of `on_q(q)` and
         `on_error(exc)` is called later, in Zenoh's network thread (keep them short)."""
+        self._send(self._request(state), on_q, on_error, 0, None)
+
+    def _send(self, payload: bytes, on_q: Callable[[np.ndarray], None],
+              on_error: Callable[[RemoteFieldError], None], failures: int, deadline: float | None) -> None:
         answered = False
+        seen = self._seen()
 
         def on_reply(reply: zenoh.Reply) -> None:
             nonlocal answered
@@ -104,6 +180,9 @@ class RemoteField:
             answered = True
             try:
                 q = self._answer(reply)
+            except StoreUnavailable as exc:
+                self._failed(payload, on_q, on_error, failures, seen, deadline, exc)
+                return
             except RemoteFieldError as exc:
                 on_error(exc)
                 return
@@ -113,9 +192,69 @@ class RemoteField:
             nonlocal answered
             if not answered:
                 answered = True
-                on_error(self._no_store())
+                self._failed(payload, on_q, on_error, failures, seen, deadline, self._no_store())
 
-        self._querier.get(_direct(on_reply, on_drop), payload=self._request(state))
+        self._querier.get(_direct(on_reply, on_drop), payload=payload)
+
+    def _failed(self, payload: bytes, on_q: Callable[[np.ndarray], None],
+                on_error: Callable[[RemoteFieldError], None], failures: int, seen: int, deadline: float | None,
+                exc: StoreUnavailable) -> None:
+        """A predict_async attempt found no store: wait for it to come back (bounded), or report the failure."""
+        failures += 1
+        if self._members is None or failures > self.retries:
+            on_error(self._gave_up(exc, failures, "no retry left"))
+            return
+        retry = _Retry(payload, on_q, on_error, failures, seen, deadline or time.monotonic() + self.store_wait, exc)
+        if time.monotonic() >= retry.deadline:
+            on_error(self._gave_up(exc, failures, self._late()))
+            return
+        with self._lock:
+            if self._closed:
+                return
+            ready = self._ready(retry)
+            if not ready:
+                self._waiting.append(retry)
+                retry.timer = threading.Timer(max(0.0, retry.deadline - time.monotonic()), self._expire, (retry,))
+                retry.timer.daemon = True
+                retry.timer.start()
+        log.warning("%s; %s (retry %d of %d)", exc, "sending it again" if ready else
+                    f"waiting up to {self.store_wait:g} s for the store to come back", failures, self.retries)
+        if ready:
+            self._resend(retry)
+
+    def _ready(self, retry: _Retry) -> bool:
+        """Whether a failed predict may go again now: the store is up, and (unless the reply merely timed
+        out) it came back since the attempt was sent."""
+        members = self._members
+        return members.is_alive(self._store_key) and (retry.error.timed_out or
+                                                      members.appearances(self._store_key) > retry.seen)
+
+    def _resend(self, retry: _Retry) -> None:
+        self.retried += 1
+        self._send(retry.payload, retry.on_q, retry.on_error, retry.failures, retry.deadline)
+
+    def _on_store(self, _key: str, alive: bool) -> None:
+        """The store's token came or went (Zenoh's thread): send the waiting predicts that may go now."""
+        if not alive:
+            return
+        with self._lock:
+            ready = [r for r in self._waiting if self._ready(r)]
+            self._waiting = [r for r in self._waiting if r not in ready]
+        for retry in ready:
+            retry.timer.cancel()
+            log.info("%s: the policy store is back; sending the predict again", self._key)
+            self._resend(retry)
+
+    def _expire(self, retry: _Retry) -> None:
+        """The store did not come back in time (a timer thread): report the failure."""
+        with self._lock:
+            if retry not in self._waiting:
+                return
+            self._waiting.remove(retry)
+        retry.on_error(self._gave_up(retry.error, retry.failures, self._late()))
+
+    def _late(self) -> str:
+        return f"the store did not come back within {self.store_wait:g} s"
 
     def learn(self, state: np.ndarray, action: int, q: float) -> None:
         """Teach Q(state, action) = q without waiting (the node index is not known here)."""
@@ -128,13 +267,26 @@ class RemoteField:
         return None
 
     def flush(self) -> None:
-        """Put the deferred learns, in order, as standalone learn messages."""
+        """Put the deferred learns, in order, as standalone learn messages (kept for the next predict while
+        the store's token is gone, with store_wait > 0)."""
+        if self._members is not None and self._deferred and not self._members.is_alive(self._store_key):
+            log.info("%s: the policy store is gone; %d learn(s) wait for the next predict", self._key,
+                     len(self._deferred))
+            return
         pending, self._deferred = self._deferred, []
         for msg in pending:
             self._publisher.put(msg.encode())
 
     def close(self) -> None:
+        """Flush, drop the predicts still waiting for the store, undeclare everything."""
         self.flush()
+        with self._lock:
+            self._closed = True
+            waiting, self._waiting = self._waiting, []
+        for retry in waiting:
+            retry.timer.cancel()
+        if self._members is not None:
+            self._members.close()
         for entity in (self._querier, self._publisher):
             try:
                 entity.undeclare()
@@ -212,4 +364,4 @@ def fetch_stats(session: zenoh.Session, keys: Keys, timeout: float = 10.0) -> St
         raise RemoteFieldError(str(exc)) from None
 
 
-__all__ = ["RemoteField", "RemoteFieldError", "fetch_info", "fetch_params", "fetch_stats"]
+__all__ = ["RemoteField", "RemoteFieldError", "StoreUnavailable", "fetch_info", "fetch_params", "fetch_stats"]

@@ -75,7 +75,7 @@ class CognitiveField:
         With zero prediction vigilance (the default) this is one pass over the field: the state term of the
         choice is shared by all actions, so the winners of all actions come from one (N, n_actions) argmax.
         A state prediction vigilance of 1 is also one pass (`_vigilant_winners`); other nonzero prediction
-        vigilances run one resonance search per action.
+        vigilances run one resonance search per action (`_predict_search`), sharing the state term.
         """
         xs = self._check_state(state)
         p = self.params
@@ -86,11 +86,7 @@ class CognitiveField:
             return self._q[(self._act[:, :m] + state_term).argmax(axis=1)]
         if p.rho_predict[0] >= 1.0:
             return self.predict_many(xs[None, :])[0]
-        unknown = np.ones(2, _DTYPE)
-        gamma = (p.gamma[0], p.gamma[1], 0.0)
-        winners = [self._search(xs, self._eye[a], unknown, p.alpha, gamma, p.rho_predict)[0]
-                   for a in range(self.n_actions)]
-        return self._q[winners]
+        return self._q[self._predict_search(xs)]
 
     def predict_many(self, states: np.ndarray) -> np.ndarray:
         """predict() for a batch of states (K, state_dim) in one pass over the field; returns (K, n_actions).
@@ -107,29 +103,29 @@ class CognitiveField:
             return np.stack([self.predict(x) for x in xs]) if len(xs) else np.empty((0, self.n_actions))
         m = self._n + 1
         num_s = np.minimum(self._ws[None, :, :m], xs[:, :, None]).sum(axis=1)          # (K, m)
-        choice = self._act[None, :, :m] + (num_s * self._inv_s[:m])[:, None, :]          # (K, A, m)
         if any(rho):
-            choice = np.where(self._vigilant_winners(num_s), choice, -1.0)
+            return np.stack([self._q[self._vigilant_winners(row)] for row in num_s])
+        choice = self._act[None, :, :m] + (num_s * self._inv_s[:m])[:, None, :]          # (K, A, m)
         return self._q[choice.argmax(axis=2)]
 
     def _vigilant_winners(self, num_s: np.ndarray) -> np.ndarray:
-        """Which nodes a prediction search with state vigilance 1 can end on, per state and action: (K, A, m).
+        """The node where a prediction search with state vigilance 1 ends, per action: (A,) node indices.
 
-        With rho_S = 1 match tracking cannot raise the vigilance further, so the search (SPEC §1) ends on the
-        best node in choice order whose state match is 1 and that either resonates (action match >= rho_A and
-        reward match >= rho_R for R = (1, 1)) or stops the search as a perfect mismatch ('state' overwrite: any
-        such node; 'state_action': one whose action match is also 1). The uncommitted node always qualifies.
+        `num_s` is |x ^ w_S| of every node (the uncommitted node last, where it equals |x|). With rho_S = 1
+        match tracking cannot raise the vigilance further, so the search (SPEC §1) ends on the best node in
+        choice order whose state match is 1 and that either resonates (action match >= rho_A and reward match
+        >= rho_R for R = (1, 1)) or stops the search as a perfect mismatch ('state' overwrite: any such node;
+        'state_action': one whose action match is also 1). The uncommitted node always qualifies. Only the
+        nodes with state match 1 are scored, so the cost beyond |x ^ w_S| does not grow with the field.
         """
         p = self.params
-        m = self._n + 1
-        exact_state = num_s >= num_s[:, -1:]                                            # (K, m)
-        wa = self._wa[:, :m]                                                            # (A, m)
-        if p.overwrite == "state":
-            ends = np.ones_like(wa, dtype=bool)
-        else:
-            resonates = (wa >= p.rho_predict[1]) & (self._norm[2, :m] / 2.0 >= p.rho_predict[2])
-            ends = resonates | (wa >= 1.0)
-        return exact_state[:, None, :] & ends[None, :, :]
+        cand = np.flatnonzero(num_s >= num_s[-1])                                       # the last is uncommitted
+        wa = self._wa[:, cand]                                                          # (A, c)
+        choice = self._act[:, cand] + num_s[cand] * self._inv_s[cand]
+        if p.overwrite == "state_action":
+            resonates = (wa >= p.rho_predict[1]) & (self._norm[2, cand] / 2.0 >= p.rho_predict[2])
+            choice = np.where(resonates | (wa >= 1.0), choice, -1.0)
+        return cand[choice.argmax(axis=1)]
 
     def learn(self, state: np.ndarray, action: int, q: float) -> int:
         """Present (state, one-hot action, (q, 1-q)) with the learning vigilances and learn.
@@ -143,7 +139,7 @@ class CognitiveField:
         p = self.params
         xa = self._eye[a]
         xr = np.array([q, 1.0 - q], _DTYPE)
-        j, perfect_mismatch = self._search(xs, xa, xr, p.alpha, p.gamma, p.rho)
+        j, perfect_mismatch = self._search(xs, xa, xr, p.alpha, p.gamma, p.rho, action=a)
         if perfect_mismatch:
             self._set_row(j, xs, xa, xr)
         elif j == self._n:
@@ -236,18 +232,20 @@ class CognitiveField:
     # ------------------------------------------------------------------ internals
 
     def _search(self, xs: np.ndarray, xa: np.ndarray, xr: np.ndarray, alpha: tuple[float, float, float],
-                gamma: tuple[float, float, float], rho: tuple[float, float, float]) -> tuple[int, bool]:
+                gamma: tuple[float, float, float], rho: tuple[float, float, float],
+                action: int | None = None) -> tuple[int, bool]:
         """Resonance search with match tracking on the state channel (SPEC §1, field dynamics).
 
         Candidates are visited in choice order (first index on ties). Only events matter (a resonance, a
         perfect-state-match stop, a vigilance raise), so the walk jumps from one event to the next with one
         masked argmax each: no sort and no Python loop over nodes.
         Returns (winner, perfect_mismatch). The uncommitted node always resonates, so the walk ends.
+        `action` says that xa is one-hot on that action: then |xa ^ w_A| is row w_A[action], read, not reduced.
         """
         m = self._n + 1
         ws, wa, wr, norm = self._ws[:, :m], self._wa[:, :m], self._wr[:, :m], self._norm[:, :m]
         num_s = np.minimum(ws, xs[:, None]).sum(axis=0)
-        num_a = np.minimum(wa, xa[:, None]).sum(axis=0)
+        num_a = wa[action] if action is not None else np.minimum(wa, xa[:, None]).sum(axis=0)
         num_r = np.minimum(wr, xr[:, None]).sum(axis=0)
         choice = (gamma[0] * num_s / (alpha[0] + norm[0]) + gamma[1] * num_a / (alpha[1] + norm[1])
                   + gamma[2] * num_r / (alpha[2] + norm[2]))
@@ -260,8 +258,36 @@ class CognitiveField:
         perfect = num_s >= sum_s
         if self.params.overwrite == "state_action":
             perfect &= match_a >= 1.0
+        return self._walk(choice, match_s, fails_other, perfect, rho[0])
+
+    def _predict_search(self, xs: np.ndarray) -> np.ndarray:
+        """Per action, the node where the prediction search ends: A = one-hot a, R = (1, 1), gamma_R = 0 and the
+        prediction vigilances (SPEC §1 cycle step 1); |x ^ w_S| is computed once for all actions. (A,) indices."""
+        p = self.params
+        m = self._n + 1
+        norm = self._norm[:, :m]
+        num_s = np.minimum(self._ws[:, :m], xs[:, None]).sum(axis=0)
+        sum_s = num_s[-1]
+        match_s = num_s / sum_s if sum_s > 0 else np.ones(m)
+        state_choice = p.gamma[0] * num_s / (p.alpha[0] + norm[0])
+        reward_fails = norm[2] / 2.0 < p.rho_predict[2]          # R = (1, 1): |x ^ w_R| = |w_R|, |x| = 2
+        exact_state = num_s >= sum_s
+        winners = np.empty(self.n_actions, np.intp)
+        for a in range(self.n_actions):
+            wa = self._wa[a, :m]                                  # one-hot A: |x ^ w_A| = w_A[a], |x| = 1
+            choice = state_choice + p.gamma[1] * wa / (p.alpha[1] + norm[1])
+            perfect = exact_state & (wa >= 1.0) if p.overwrite == "state_action" else exact_state
+            winners[a] = self._walk(choice, match_s, (wa < p.rho_predict[1]) | reward_fails, perfect,
+                                    p.rho_predict[0])[0]
+        return winners
+
+    def _walk(self, choice: np.ndarray, match_s: np.ndarray, fails_other: np.ndarray, perfect: np.ndarray,
+              rho_s: float) -> tuple[int, bool]:
+        """The visit in choice order of `_search`, given per node its choice, state match, whether it fails
+        another channel's vigilance, and whether a failure stops the search (perfect match)."""
+        m = len(choice)
         stops = ~fails_other | perfect    # reaching one of these ends the search (if its state match passes)
-        rho_s, unvisited = rho[0], None
+        unvisited = None
         while True:
             # The next event in choice order (first index on ties) is the best candidate that either ends the
             # search or raises the vigilance; candidates in between fail silently and need no visit.

@@ -23,12 +23,33 @@ link's order, so an agent's predict always sees the learns it sent before.
 
 Fields are created lazily by the first predict or learn of an agent, with that request's state_dim and
 n_actions; a later request with other dimensions gets an error reply (predict) or is logged and dropped
-(learn). Every Query is finalised, on error too.
+(learn). Every Query is finalised, on error too. Every rejected request or learn (one the codec refuses, of
+an agent outside the mapping, with other dimensions; an info or stats request that carries a payload) is
+counted in `invalid` (reported as Stats.invalid) and logged, rate-limited (wire.codec.InvalidMessages).
 
-Persistence. With a snapshot directory every field that changed is written there every `snapshot_interval`
-seconds and on shutdown, as `<field>.field` (CognitiveField.to_bytes), atomically: a temporary file, fsync,
-os.replace. At start the snapshots of the mapping's fields are loaded (unless `fresh`); a corrupt snapshot
-stops the start with the SnapshotError's message.
+Persistence. With a snapshot directory every acknowledged learn survives a crash of the store, kill -9
+included. Every learn (and every field creation) is added to a write-ahead log (policy_store.wal) as it is
+applied; what is not written yet goes out in one os.write right before the store sends any reply, and at the
+end of every handled batch. A batch whose replies go out together (a request handled inline, predicts with
+their learns) costs one write; a field's predicts answered before one of its later learns is applied cost
+one more. (A write is ~3 µs here; holding every reply of a batch back to its end would save less than it
+delays them.) A learn is acknowledged once the store sends a reply after handling it:
+- a learn inside a predict, by that predict's reply;
+- a standalone learn (a put, which has no reply of its own), by the reply to the next query that reached the
+  store after it over the same link: the agent's next predict, and for the last learns of a trial the
+  world's stats query after it (the world sends it after the agents' done acks, which follow those puts).
+A written log is in the operating system's page cache, which a killed process cannot lose; only an OS crash
+or a power loss can, and `wal_fsync` (an fdatasync before each such reply) covers those too.
+Every `snapshot_interval` seconds, at start and at shutdown, the fields that changed are written as
+`<field>.field` (CognitiveField.to_bytes) atomically (temporary file, fsync, os.replace), and the log goes on
+in a new file (the rotation of policy_store.wal); a clean shutdown then removes the logs, whose learns are
+all in the snapshots. At start (unless `fresh`, which deletes the mapping's snapshots and the logs) the
+snapshots of the mapping's fields are loaded, the logged learns they miss are replayed in their order (which
+rebuilds exactly the same weights: CognitiveField.learn is deterministic), and a snapshot is taken. A torn
+last write (the crash interrupted it, so it was never acknowledged) is dropped with a warning; a corrupt
+snapshot or log, or logged learns of a field the mapping does not name, stop the start with a message naming
+the file (and the byte offset). If the log cannot be written, every reply is an error and the store stops
+(exit status 1).
 """
 
 from __future__ import annotations
@@ -36,11 +57,10 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import queue
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -50,9 +70,12 @@ import zenoh
 from policy_store.field import CognitiveField, SnapshotError
 from policy_store.mapping import policy_mapping
 from policy_store.params import FieldParams
+from policy_store.wal import (CREATE, WalError, WalWriter, list_logs, log_files, remove_logs, replay_entries,
+                               snapshot_hash, write_atomic)
 from wire import (ErrorReply, Info, Keys, Learn, PredictReply, PredictRequest, Stats, StopFlag, WireError,
                   add_zenoh_args, callback, check_name, config_from_args, open_session, payload_bytes, run_process,
                   setup_logging)
+from wire.codec import InvalidMessages, check_no_payload
 
 log = logging.getLogger("falconet.store")
 
@@ -71,14 +94,18 @@ class PolicyStore:
         params: FieldParams of fields created here.
         snapshot_dir: where fields are persisted (None: not persisted).
         snapshot_interval: seconds between snapshots of changed fields.
-        fresh: start empty even if snapshots exist (they are overwritten).
+        fresh: start empty: delete the mapping's snapshots and the write-ahead logs in snapshot_dir.
         inline_max_nodes: callbacks handle a request themselves while no field has more nodes (0: never;
             module docstring).
+        wal_fsync: fdatasync the write-ahead log before each reply that acknowledges learns (module
+            docstring, Persistence).
+
+    Raises ValueError when snapshot_dir holds a corrupt snapshot or log, or the log cannot be started.
     """
 
     def __init__(self, keys: Keys, mapping: Mapping[str, str], params: FieldParams,
                  snapshot_dir: str | Path | None = None, snapshot_interval: float = 30.0,
-                 fresh: bool = False, inline_max_nodes: int = INLINE_MAX_NODES) -> None:
+                 fresh: bool = False, inline_max_nodes: int = INLINE_MAX_NODES, wal_fsync: bool = False) -> None:
         self.keys = keys
         self.mapping = {check_name("agent id", a): check_name("field name", f) for a, f in mapping.items()}
         if not self.mapping:
@@ -88,6 +115,7 @@ class PolicyStore:
         self.snapshot_interval = float(snapshot_interval)
         self.fields: dict[str, CognitiveField] = {}
         self.learns = self.predicts = self.batches = self.piggybacked = self.inline = 0
+        self.invalid = InvalidMessages(log)   # requests and learns rejected (counted in Stats.invalid)
         self.inline_max_nodes = int(inline_max_nodes)
         self._dirty: set[str] = set()
         self._agent_keys: dict[str, str] = {}
@@ -97,8 +125,24 @@ class PolicyStore:
         self._mu = threading.Lock()      # guards _queued
         self._queued = 0                 # requests put on the queue and not handled yet
         self._small = True               # no field has more than inline_max_nodes nodes
-        if self.snapshot_dir is not None and not fresh:
-            self._load()
+        self.wal_fsync = bool(wal_fsync)
+        self.wal_error = ""              # why the log could not be written (then every reply is an error)
+        self.replayed = 0                # learns replayed from the log at start
+        self._wal: WalWriter | None = None
+        self._generation = 0             # of the current log file
+        self._snap_hash: dict[str, str] = {}   # field -> snapshot_hash of its snapshot file
+        self._params_dict = params.to_dict()
+        self._on_fatal: Callable[[str], None] = lambda reason: None
+        if self.snapshot_dir is not None:
+            try:
+                self.snapshot_dir.mkdir(parents=True, exist_ok=True)
+                if fresh:
+                    self._clear()
+                else:
+                    self._load()
+                self._rotate()   # the first log (and the replayed learns into snapshots)
+            except OSError as exc:
+                raise ValueError(f"cannot start persistence in {self.snapshot_dir}: {exc}") from None
         self._update_small()
 
     # ------------------------------------------------------------------ Zenoh side
@@ -115,6 +159,7 @@ class PolicyStore:
                 lambda s: arrive((_LEARN, str(s.key_expr), payload_bytes(s.payload))))),
         ]
         stop.on_set(lambda: self._queue.put((_STOP,)))
+        self._on_fatal = stop.set
         self._worker = threading.Thread(target=self._work, name="store-worker", daemon=True)
         self._worker.start()
         token = session.liveliness().declare_token(k.alive_store)
@@ -130,7 +175,7 @@ class PolicyStore:
                 entity.undeclare()
             with self._busy:
                 self._finalise_pending()
-                self.snapshot()
+                self.close()
             log.info("stopped (%s): %d learns (%d inside predicts), %d predicts; %d requests handled inline, "
                      "%d batches by the worker; nodes %s", stop.reason, self.learns, self.piggybacked,
                      self.predicts, self.inline, self.batches, self.node_counts())
@@ -212,19 +257,18 @@ class PolicyStore:
                     agent = self._agent_of(key, "store/predict")
                     req = PredictRequest.decode(query.payload, key)
                     name = self._field_for(agent, req.state_dim, req.n_actions)
-                    _check_state(req.state)
-                    for i, msg in enumerate(req.learns):
-                        _check_state(msg.state, f"learns[{i}]: ")
                 except Exception as exc:
-                    _log_drop("predict", exc)
-                    _reply_err(query, str(exc))
+                    self.invalid.record("predict", str(query.key_expr), exc)
+                    self._send_err(query, str(exc))
                     continue
                 if req.learns:   # the agent's learns since its last predict come first
                     if name in pending:
                         self._flush(name, pending.pop(name))
-                    field = self.fields[name]
+                    field, wal = self.fields[name], self._wal
                     for msg in req.learns:
                         field.learn(msg.state, msg.action, msg.q)
+                        if wal is not None:
+                            wal.learn(name, msg.state, msg.action, msg.q)
                     self.learns += len(req.learns)
                     self.piggybacked += len(req.learns)
                     self._dirty.add(name)
@@ -239,17 +283,19 @@ class PolicyStore:
                         self._flush(name, pending.pop(name))
                     self.fields[name].learn(msg.state, msg.action, msg.q)
                 except Exception as exc:
-                    _log_drop("learn", exc)
+                    self.invalid.record("learn", key, exc)
                     continue
+                if self._wal is not None:
+                    self._wal.learn(name, msg.state, msg.action, msg.q)
                 self.learns += 1
                 self._dirty.add(name)
             elif kind == _INFO:
                 self._info(item[1])
             elif kind == _STATS:
-                query = item[1]
-                _reply(query, Stats(self.node_counts(), self.learns, self.predicts).encode())
+                self._stats(item[1])
         for name, items in pending.items():
             self._flush(name, items)
+        self._durable()   # standalone learns after the last reply
         if self._small:
             self._update_small()
 
@@ -270,23 +316,59 @@ class PolicyStore:
         except Exception as exc:  # cannot happen for checked states; never leave a query unanswered
             log.exception("predict_many on %s failed", name)
             for query, _ in items:
-                _reply_err(query, f"predict failed: {exc}")
+                self._send_err(query, f"predict failed: {exc}")
             return
         n = field.n_nodes
         for (query, _), q in zip(items, qs):
-            _reply(query, PredictReply(q, name, n).encode())
+            self._send(query, PredictReply(q, name, n).encode())
         self.predicts += len(items)
 
+    def _durable(self) -> bool:
+        """Write the logged entries not written yet (one write); False once the log cannot be written (the
+        store then stops: module docstring)."""
+        wal = self._wal
+        if wal is not None and wal.pending and not self.wal_error:
+            try:
+                wal.commit()
+            except OSError as exc:
+                self.wal_error = f"the policy store cannot write its write-ahead log {wal.path}: {exc}"
+                log.error("%s; stopping (the learns of this write are not acknowledged)", self.wal_error)
+                self._on_fatal(self.wal_error)
+        return not self.wal_error
+
+    def _send(self, query: Any, payload: bytes) -> None:
+        """Reply once every learn applied so far is in the log (which acknowledges them), else an error."""
+        if self._durable():
+            _reply(query, payload)
+        else:
+            _reply_err(query, self.wal_error)
+
+    def _send_err(self, query: Any, message: str) -> None:
+        self._durable()
+        _reply_err(query, message)
+
     def _info(self, query: Any) -> None:
+        key = str(query.key_expr)
         try:
-            key = str(query.key_expr)
+            check_no_payload(query.payload, key, "info")
             agent = self.keys.agent_of(key, "store/info")
             name = self._field_name(agent)
         except ValueError as exc:
-            _reply_err(query, str(exc))
+            self.invalid.record("info request", key, exc)
+            self._send_err(query, str(exc))
             return
         params = self.fields[name].params if name in self.fields else self.params
-        _reply(query, Info(agent, name, params.to_dict()).encode())
+        self._send(query, Info(agent, name, params.to_dict()).encode())
+
+    def _stats(self, query: Any) -> None:
+        key = str(query.key_expr)
+        try:
+            check_no_payload(query.payload, key, "stats")
+        except WireError as exc:
+            self.invalid.record("stats request", key, exc)
+            self._send_err(query, str(exc))
+            return
+        self._send(query, Stats(self.node_counts(), self.learns, self.predicts, self.invalid.count).encode())
 
     def _field_name(self, agent: str) -> str:
         try:
@@ -301,6 +383,8 @@ class PolicyStore:
         if field is None:
             self.fields[name] = CognitiveField(state_dim, n_actions, self.params)
             self._dirty.add(name)
+            if self._wal is not None:
+                self._wal.create_field(name, state_dim, n_actions, self._params_dict)
             log.info("field %r created for agent %r: state_dim %d, n_actions %d", name, agent, state_dim, n_actions)
         elif (field.state_dim, field.n_actions) != (state_dim, n_actions):
             raise ValueError(f"field {name!r} has state_dim {field.state_dim} and n_actions {field.n_actions}; "
@@ -315,60 +399,125 @@ class PolicyStore:
     # ------------------------------------------------------------------ persistence
 
     def snapshot(self) -> list[Path]:
-        """Write every changed field atomically (tmp file, fsync, os.replace); returns the files written."""
+        """Write every changed field atomically and go on logging in a new file (module docstring); returns the
+        snapshot files written. A failure is logged; the older logs are then kept, so nothing is lost."""
         if self.snapshot_dir is None or not self._dirty:
             return []
-        self.snapshot_dir.mkdir(parents=True, exist_ok=True)
-        written = []
-        for name in sorted(self._dirty):
+        try:
+            return self._rotate()
+        except OSError as exc:
+            log.error("snapshot in %s failed: %s (learns are still logged to %s)", self.snapshot_dir, exc,
+                      self._wal.path if self._wal else "nothing")
+            return []
+
+    def close(self) -> None:
+        """The final snapshot; once every field is in its snapshot the logs are removed (nothing to replay)."""
+        if self.snapshot_dir is None:
+            return
+        self.snapshot()
+        if self._wal is not None and not self._dirty:
+            self._wal.close()
+            self._wal = None
+            remove_logs(self.snapshot_dir, self._generation + 1)
+
+    def _rotate(self) -> list[Path]:
+        """policy_store.wal's rotation: the next log (its base: every field's snapshot hash after this
+        snapshot), the changed fields' snapshots, then, if all were written, the older logs removed."""
+        self._durable()
+        blobs = {name: self.fields[name].to_bytes() for name in sorted(self._dirty)}
+        hashes = {name: snapshot_hash(blob) for name, blob in blobs.items()}
+        writer = WalWriter.start(self.snapshot_dir, self._generation + 1, {**self._snap_hash, **hashes},
+                                  self.wal_fsync)
+        if self._wal is not None:
+            self._wal.close()
+        self._wal, self._generation = writer, self._generation + 1
+        written, failed = [], set()
+        for name, blob in blobs.items():
             path = self.snapshot_dir / f"{name}{SNAPSHOT_SUFFIX}"
-            tmp = path.with_name(f".{path.name}.tmp")
             try:
-                with open(tmp, "wb") as fh:
-                    fh.write(self.fields[name].to_bytes())
-                    fh.flush()
-                    os.fsync(fh.fileno())
-                os.replace(tmp, path)
+                write_atomic(path, blob)
             except OSError as exc:
                 log.error("snapshot of field %r to %s failed: %s", name, path, exc)
+                failed.add(name)
                 continue
+            self._snap_hash[name] = hashes[name]
             written.append(path)
-        self._dirty.clear()
-        log.debug("snapshot: %s", [p.name for p in written])
+        self._dirty = failed
+        if not failed:
+            remove_logs(self.snapshot_dir, self._generation)
+        log.debug("snapshot: %s; logging to %s", [p.name for p in written], writer.path.name)
         return written
 
+    def _clear(self) -> None:
+        """`fresh`: delete the mapping's snapshots and every log, so no later start can see them."""
+        paths = [self.snapshot_dir / f"{name}{SNAPSHOT_SUFFIX}" for name in sorted(set(self.mapping.values()))]
+        removed = [p for p in paths if p.exists()] + [p for _, p in log_files(self.snapshot_dir)]
+        for path in removed:
+            path.unlink()
+        if removed:
+            log.info("fresh start: deleted %s", ", ".join(p.name for p in removed))
+
     def _load(self) -> None:
-        if not self.snapshot_dir.is_dir():
-            return
+        """The mapping's snapshots, then the logged entries they miss (policy_store.wal, Recovery)."""
         names = set(self.mapping.values())
+        others: dict[str, str] = {}   # hashes of the snapshots of other fields: which of their learns are in them
         for path in sorted(self.snapshot_dir.glob(f"*{SNAPSHOT_SUFFIX}")):
             name = path.name[: -len(SNAPSHOT_SUFFIX)]
             if name not in names:
                 log.warning("snapshot %s names no field of this mapping; not loaded", path)
+                others[name] = snapshot_hash(path.read_bytes())
                 continue
             try:
-                field = CognitiveField.from_bytes(path.read_bytes())
+                blob = path.read_bytes()
+                field = CognitiveField.from_bytes(blob)
             except (OSError, SnapshotError) as exc:
                 raise ValueError(f"cannot load snapshot {path}: {exc}") from None
             if field.params != self.params:
                 log.warning("field %r: the snapshot's FieldParams differ from the given ones; the snapshot's "
                             "are kept", name)
             self.fields[name] = field
+            self._snap_hash[name] = snapshot_hash(blob)
             log.info("field %r loaded from %s: %d nodes", name, path, field.n_nodes)
+        logs = list_logs(self.snapshot_dir)   # WalError is a ValueError naming file and offset
+        self._generation = max((lf.generation for lf in logs), default=0)
+        for lf in logs:
+            if lf.torn:
+                log.warning("write-ahead log %s: %s; dropped (a write the crash interrupted: never acknowledged)",
+                            lf.path, lf.torn)
+        entries = replay_entries(logs, {**others, **self._snap_hash})
+        foreign = sorted({entry[1] for _, _, entry in entries} - names)
+        if foreign:
+            raise WalError(f"write-ahead logs in {self.snapshot_dir} hold learns of field(s) {', '.join(foreign)}, "
+                           f"which this store's policy mapping does not name ({', '.join(sorted(names))}); start "
+                           f"with the mapping that wrote them, or with --fresh")
+        for lf, off, entry in entries:
+            try:
+                self._replay(entry)
+            except ValueError as exc:
+                raise WalError(f"write-ahead log {lf.path}: byte offset {off}: cannot replay {entry[:2]}: "
+                               f"{exc}") from None
+        if logs:
+            log.info("replayed %d learn(s) from %s: nodes %s", self.replayed, ", ".join(lf.path.name for lf in logs),
+                     self.node_counts())
 
-
-def _log_drop(what: str, exc: Exception) -> None:
-    if isinstance(exc, (WireError, ValueError)):
-        log.warning("%s dropped: %s", what, exc)
-    else:
-        log.exception("%s dropped: unexpected %s", what, type(exc).__name__)
-
-
-def _check_state(state: np.ndarray, where: str = "") -> None:
-    values = state.tolist()   # finite already (the codec checks); Python's min/max beat numpy's on short vectors
-    if values and (min(values) < 0.0 or max(values) > 1.0):
-        bad = next(i for i, v in enumerate(values) if not 0.0 <= v <= 1.0)
-        raise ValueError(f"{where}state values must lie in [0, 1]; index {bad} is {values[bad]}")
+    def _replay(self, entry: tuple) -> None:
+        kind, name = entry[0], entry[1]
+        if kind == CREATE:
+            _, _, state_dim, n_actions, params = entry
+            if name in self.fields:
+                raise ValueError(f"field {name!r} is created twice")
+            field_params = FieldParams.from_dict(params)
+            if field_params != self.params:
+                log.warning("field %r: the logged FieldParams differ from the given ones; the logged are kept", name)
+            self.fields[name] = CognitiveField(state_dim, n_actions, field_params)
+        else:
+            field = self.fields.get(name)
+            if field is None:
+                raise ValueError(f"a learn of field {name!r}, which no snapshot or earlier entry creates")
+            _, _, action, q, state = entry
+            field.learn(np.frombuffer(state, "<f8"), action, q)
+            self.replayed += 1
+        self._dirty.add(name)
 
 
 def _reply(query: Any, payload: bytes) -> None:
@@ -388,10 +537,10 @@ def _reply_err(query: Any, message: str) -> None:
 
 
 def run(conf: zenoh.Config, store: PolicyStore, stop: StopFlag) -> int:
-    """The store process: one session, served until `stop` is set."""
+    """The store process: one session, served until `stop` is set; 1 if the write-ahead log failed."""
     with open_session(conf) as session:
         store.serve(session, stop)
-    return 0
+    return 1 if store.wal_error else 0
 
 
 def parse_sharing(text: str) -> str | dict[str, list[str]]:
@@ -435,9 +584,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sharing", default="shared",
                    help='shared, individual, or JSON groups {"field": ["agent", ...]} (default shared)')
     p.add_argument("--params", default=None, metavar="JSON|@FILE", help="FieldParams as JSON (default: SPEC)")
-    p.add_argument("--snapshot-dir", default=None, help="persist fields here (default: not persisted)")
+    p.add_argument("--snapshot-dir", default=None,
+                   help="persist fields here: snapshots plus a write-ahead log of every learn, replayed at start "
+                        "(default: not persisted)")
     p.add_argument("--snapshot-interval", type=float, default=30.0, help="seconds between snapshots (default 30)")
-    p.add_argument("--fresh", action="store_true", help="ignore existing snapshots (they are overwritten)")
+    p.add_argument("--fresh", action="store_true",
+                   help="start empty: delete the mapping's snapshots and the write-ahead logs in --snapshot-dir")
+    p.add_argument("--wal-fsync", action="store_true",
+                   help="fdatasync the write-ahead log before each reply that acknowledges learns: survives an OS "
+                        "crash or power loss too (without it, a kill of the store loses no acknowledged learn)")
     p.add_argument("--inline-max-nodes", type=int, default=INLINE_MAX_NODES, metavar="N",
                    help=f"callbacks answer requests themselves while no field has more than N nodes (default "
                         f"{INLINE_MAX_NODES}; 0: always hand requests to the worker thread)")
@@ -453,7 +608,7 @@ def main(argv: list[str] | None = None) -> int:
         agents = [a.strip() for a in args.agents.split(",") if a.strip()]
         mapping = policy_mapping(agents, parse_sharing(args.sharing))
         store = PolicyStore(keys, mapping, parse_params(args.params), args.snapshot_dir, args.snapshot_interval,
-                            args.fresh, args.inline_max_nodes)
+                            args.fresh, args.inline_max_nodes, args.wal_fsync)
         conf = config_from_args(args)
     except ValueError as exc:
         log.error("%s", exc)

@@ -11,6 +11,8 @@ import pytest
 
 from wire import (PROTOCOL_VERSION, Act, Control, ErrorReply, Info, Keys, Learn, Obs, PredictReply, PredictRequest,
                   Stats, TrialRecord, WireError, check_name, make_config, peek_kind)
+from wire.codec import (MAX_ACTIONS, MAX_LEARNS, MAX_PAYLOAD, MAX_STATE_DIM, InvalidMessages,
+                        check_no_payload)
 from wire.liveliness import _common_prefix
 
 KEY = "falconet/r/obs/a"
@@ -145,8 +147,8 @@ def _obs_fields(**changes) -> bytes:
 
 @pytest.mark.parametrize("changes,problem", [
     ({"trial": ...}, "missing field 'trial'"),
-    ({"trial": "1"}, "field 'trial' must be an int >= 1, got '1'"),
-    ({"trial": 0}, "field 'trial' must be an int >= 1, got 0"),
+    ({"trial": "1"}, "field 'trial' must be an int in [1, 2147483647], got '1'"),
+    ({"trial": 0}, "field 'trial' must be an int in [1, 2147483647], got 0"),
     ({"trial": True}, "field 'trial' must be an int"),
     ({"state_dim": 4}, "field 'state' must be 4 float64 values (32 bytes), got 24 bytes"),
     ({"state": b"\x00" * 7}, "field 'state' must be 3 float64 values"),
@@ -289,3 +291,194 @@ def test_config_raises_the_tx_queue(tmp_path):
     conf = make_config("client", ["tcp/127.0.0.1:7999"], [], str(path))
     assert json.loads(conf.get_json("transport/link/tx/queue/size/data")) == TX_QUEUE_BATCHES   # raised
     assert json.loads(conf.get_json("transport/link/tx/queue/size/control")) == 3   # the rest passes through
+
+
+# ---------------------------------------------------------------------------------------------- limits (issue 6)
+
+
+def _valid_messages() -> dict[str, tuple[bytes, type]]:
+    """A valid payload of every kind, with its class."""
+    return {"obs": (_obs().encode(), Obs), "act": (Act(1, 0, 1, 0.5).encode(), Act),
+            "predict": (PredictRequest(np.ones(2), 3, [Learn(np.zeros(2), 3, 1, 0.5)]).encode(), PredictRequest),
+            "q": (PredictReply(np.array([0.5, 0.1]), "f", 3).encode(), PredictReply),
+            "learn": (Learn(np.ones(3), 2, 1, 0.5).encode(), Learn),
+            "info": (Info("a", "f", {"beta": 1.0}).encode(), Info), "stats": (Stats({"f": 1}).encode(), Stats),
+            "error": (ErrorReply("no").encode(), ErrorReply),
+            "trial": (TrialRecord(0, 1, 1.0, 1, 1, 0.1, 0.0).encode(), TrialRecord),
+            "control": (Control("done").encode(), Control)}
+
+
+def _padded(payload: bytes, size: int) -> bytes:
+    """`payload` with an extra (ignored) field that makes it exactly `size` bytes long."""
+    d = msgpack.unpackb(payload)
+    d["pad"] = b""
+    base = len(msgpack.packb(d, use_bin_type=True))
+    for header in (2, 3, 5):   # bin8, bin16, bin32 length headers
+        d["pad"] = bytes(max(0, size - base - header + 2))
+        out = msgpack.packb(d, use_bin_type=True)
+        if len(out) == size:
+            return out
+    raise AssertionError(f"cannot pad to {size} bytes")
+
+
+@pytest.mark.parametrize("kind", sorted(MAX_PAYLOAD))
+def test_payload_size_limit_of_every_kind(kind):
+    """At the limit a message decodes (extra fields are ignored); one byte more is refused before unpacking."""
+    payload, cls = _valid_messages()[kind]
+    limit = MAX_PAYLOAD[kind]
+    assert repr(cls.decode(_padded(payload, limit), "k")) == repr(cls.decode(payload, "k"))
+    with pytest.raises(WireError, match=f"payload of {limit + 1} bytes exceeds the {limit}-byte limit of a "
+                                        f"message of kind '{kind}'"):
+        cls.decode(_padded(payload, limit + 1), "k")
+    with pytest.raises(WireError, match="exceeds the"):
+        peek_kind(_padded(payload, limit + 1), "k")
+
+
+@pytest.mark.parametrize("cls,changes,problem", [
+    (Obs, {"trial": 2**31}, "field 'trial' must be an int in [1, 2147483647], got 2147483648"),
+    (Obs, {"step": 2**40}, "field 'step' must be an int in [0, 2147483647]"),
+    (Obs, {"step": -1}, "field 'step' must be an int in [0, 2147483647], got -1"),
+    (Obs, {"index": 2**31}, "field 'index' must be an int in [0, 2147483647]"),
+    (Obs, {"seed": 2**63}, "field 'seed' must be an int in [0, 9223372036854775807]"),
+    (Obs, {"state_dim": MAX_STATE_DIM + 1}, f"field 'state_dim' must be an int in [1, {MAX_STATE_DIM}]"),
+    (Obs, {"n_actions": MAX_ACTIONS + 1}, f"field 'n_actions' must be an int in [1, {MAX_ACTIONS}]"),
+    (Obs, {"state": np.array([0.0, 1.5, 1.0]).tobytes()}, "obs: state values must lie in [0, 1]; index 1 is 1.5"),
+    (Obs, {"state": np.array([0.0, 0.5, -0.25]).tobytes()}, "state values must lie in [0, 1]; index 2 is -0.25"),
+    (Obs, {"mask": bytes(4)}, "obs: field 'mask' allows no action"),
+    (Obs, {"v": 2.0}, "protocol version 2.0; this build speaks version 2"),
+    (Obs, {"v": True}, "protocol version True"),
+    (Obs, {"kind": "x" * 500}, "expected kind 'obs', got 'xxxxxxxx"),
+    (Act, {"trial": 2**31}, "field 'trial' must be an int in [1, 2147483647]"),
+    (Act, {"action": MAX_ACTIONS}, f"field 'action' must be an int in [0, {MAX_ACTIONS - 1}]"),
+    (Act, {"done": True}, "act: a done ack carries no action, got action 1"),
+    (Act, {"invalid": -1}, "field 'invalid' must be an int >= 0, got -1"),
+    (Act, {"invalid": "3"}, "field 'invalid' must be an int >= 0, got '3'"),
+    (Learn, {"state": np.array([2.0, 0.0, 0.0]).tobytes()}, "learn: state values must lie in [0, 1]; index 0 is 2.0"),
+    (Learn, {"n_actions": MAX_ACTIONS + 1}, f"field 'n_actions' must be an int in [1, {MAX_ACTIONS}]"),
+    (PredictRequest, {"state": np.array([0.5, 7.0]).tobytes()}, "predict: state values must lie in [0, 1]; index 1"),
+    (PredictRequest, {"learns": [[np.array([0.5, -1.0]).tobytes(), 0, 0.5]]},
+     "predict: learns[0]: state values must lie in [0, 1]; index 1 is -1.0"),
+    (PredictRequest, {"learns": [[np.zeros(2).tobytes(), 0, 0.5]] * (MAX_LEARNS + 1)},
+     f"predict: {MAX_LEARNS + 1} learns, at most {MAX_LEARNS} allowed"),
+    (PredictRequest, {"state_dim": MAX_STATE_DIM + 1}, f"field 'state_dim' must be an int in [1, {MAX_STATE_DIM}]"),
+    (Control, {"summary": {"a": b"\x00"}}, "control: field 'summary' must hold only strings, finite numbers"),
+    (Control, {"summary": {"a": float("nan")}}, "field 'summary' must hold only"),
+    (Control, {"summary": {"a": [[[[[1]]]]]}}, "at most 4 levels deep"),
+    (Control, {"summary": {1: 2}}, "not valid msgpack"),   # strict_map_key: map keys are strings
+    (Control, {"command": "x" * 1000}, "unknown command 'xxxx"),
+    (TrialRecord, {"field_nodes": {"a": "x"}}, "trial: field 'field_nodes' must map names to counts >= 0, got 'a': 'x'"),
+    (TrialRecord, {"field_nodes": {"a": None}}, "field 'field_nodes' must map names to counts"),
+    (TrialRecord, {"trial": 2**31}, "field 'trial' must be an int in [1, 2147483647]"),
+    (Stats, {"invalid": -2}, "field 'invalid' must be an int >= 0"),
+])
+def test_values_out_of_range_are_named(cls, changes, problem):
+    """Absurd numbers, states outside [0, 1], a mask that allows nothing, a done ack with an action, a float or
+    bool version, non-JSON summaries: each a WireError naming the field; shown values are clipped."""
+    payload = {Obs: _obs().encode(), Act: Act(1, 0, 1, 0.5).encode(), Learn: Learn(np.ones(3), 2, 1, 0.5).encode(),
+               PredictRequest: PredictRequest(np.ones(2), 3).encode(), Control: Control("done").encode(),
+               TrialRecord: TrialRecord(0, 1, 1.0, 1, 1, 0.1, 0.0).encode(), Stats: Stats({"f": 1}).encode()}[cls]
+    d = msgpack.unpackb(payload, strict_map_key=False)
+    d.update(changes)
+    raw = msgpack.packb(d, use_bin_type=True)
+    with pytest.raises(WireError) as info:
+        cls.decode(raw, "falconet/r/x")
+    assert problem in str(info.value), str(info.value)
+    assert len(str(info.value)) < 300
+
+
+def test_new_fields_and_boundaries_are_accepted():
+    """What the limits still let through: the largest numbers and dims, a done observation with no valid action,
+    the agent's count in a done ack, the store's count in stats (0 from a store that does not send it)."""
+    big = Obs(2**31 - 1, 2**31 - 1, 2**63 - 1, 2**31 - 1, np.zeros(MAX_STATE_DIM), np.ones(MAX_ACTIONS, bool), 0.0)
+    back = Obs.decode(big.encode(), KEY)
+    assert (back.trial, back.seed, back.state_dim, back.n_actions) == (2**31 - 1, 2**63 - 1, MAX_STATE_DIM, MAX_ACTIONS)
+    done = Obs.decode(_obs(done=True, terminal=0.0, mask=np.zeros(4)).encode(), KEY)
+    assert done.done and not done.mask.any()
+    ack = Act.decode(Act(3, 7, None, 0.1, done=True, invalid=12).encode(), "k")
+    assert ack.invalid == 12 and ack.action is None
+    assert Act.decode(Act(3, 7, 2, 0.1).encode(), "k").invalid is None
+    assert "invalid" not in msgpack.unpackb(Act(3, 7, 2, 0.1).encode())
+    assert Stats.decode(Stats({"f": 2}, 1, 2, 5).encode(), "k").invalid == 5
+    old = msgpack.unpackb(Stats({"f": 2}).encode())
+    del old["invalid"]
+    assert Stats.decode(msgpack.packb(old), "k").invalid == 0
+    nested = {"invalid_messages": {"world": 1, "agents": {"a": 2}}, "wall_s": 1.5, "abort": None}
+    assert Control.decode(Control("done", summary=nested).encode(), "k").summary == nested
+
+
+def test_requests_without_payload():
+    check_no_payload(b"", "k", "info")
+    check_no_payload(None, "k", "stats")
+    with pytest.raises(WireError, match="bad payload on falconet/r/store/stats: stats request carries no payload, "
+                                        "got 3 bytes"):
+        check_no_payload(b"abc", "falconet/r/store/stats", "stats")
+
+
+def test_random_mutants_raise_only_wire_errors_and_both_paths_agree(monkeypatch):
+    """Thousands of random corruptions of valid messages: each either decodes or raises WireError (never another
+    exception), and the fast path accepts exactly what the checked path accepts, with the same values."""
+    import random
+
+    import wire.codec
+
+    rng = random.Random(6)
+    wrong = ["x", [1], {"a": 1}, None, True, -1, 2**31, 2**63, 1.5, float("nan"), b"\x00\x02", b""]
+    cases = []
+    for kind, (payload, cls) in sorted(_valid_messages().items()):
+        for _ in range(300):
+            d = msgpack.unpackb(payload)
+            name = rng.choice(sorted(d))
+            d[name] = rng.choice(wrong) if rng.random() < 0.8 else _bytes_mutant(rng, d[name])
+            raw = msgpack.packb(d, use_bin_type=True)
+            cases.append((cls, raw[:rng.randrange(1, len(raw))] if rng.random() < 0.1 else raw))
+
+    def outcome(cls, raw):
+        try:
+            return repr(cls.decode(raw, "k"))
+        except WireError as exc:
+            return f"WireError: {exc}"
+
+    fast = [outcome(cls, raw) for cls, raw in cases]
+    assert sum(o.startswith("WireError") for o in fast) > 0.7 * len(cases)
+    monkeypatch.setattr(wire.codec, "_fast_map", lambda payload, kind: None)
+    assert [outcome(cls, raw) for cls, raw in cases] == fast
+
+
+def _bytes_mutant(rng, value):
+    if not isinstance(value, bytes) or not value:
+        return value
+    n = len(value)
+    return rng.choice([value[:-1], np.full(max(1, n // 8), 1.5).tobytes(), np.full(max(1, n // 8), np.nan).tobytes(),
+                       bytes(n), b"\x02" * n])
+
+
+def test_invalid_messages_are_counted_and_logged_rate_limited(caplog):
+    import logging
+    import threading
+
+    counter = InvalidMessages(logging.getLogger("falconet.test"), first=3, every=100)
+    exc = WireError("falconet/r/obs/a", "obs: missing field 'state'")
+    with caplog.at_level(logging.WARNING, "falconet.test"):
+        threads = [threading.Thread(target=lambda: [counter.record("observation", "falconet/r/obs/a", exc)
+                                                    for _ in range(250)]) for _ in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    assert counter.count == 1000
+    lines = {int(re.search(r"invalid message (\d+)", r.getMessage()).group(1)): r.getMessage()
+             for r in caplog.records}   # threads: in any order
+    assert sorted(lines) == [1, 2, 3, *range(100, 1001, 100)] and len(caplog.records) == 13
+    assert lines[1] == ("observation dropped: bad payload on falconet/r/obs/a: obs: missing field 'state' "
+                        "(invalid message 1)")
+    assert lines[3].endswith("(invalid message 3; from now on one in 100 is logged)")
+    assert lines[1000].endswith("(invalid message 1000)")
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, "falconet.test"):
+        other = InvalidMessages(logging.getLogger("falconet.test"))
+        other.record("predict", "falconet/r/store/predict/z", ValueError("agent 'z' is not in this store's mapping"))
+        other.record("learn", "falconet/r/store/learn/a", RuntimeError("boom"))
+    (first, second) = caplog.records
+    assert first.getMessage().startswith("predict dropped: falconet/r/store/predict/z: agent 'z' is not")
+    assert first.exc_info is None and second.exc_info is not None   # a bug, not a bad message: its traceback
+    assert "RuntimeError: boom" in second.getMessage()

@@ -4,6 +4,10 @@ A Membership is a liveliness subscriber with history on a key expression: it lea
 declared at once and every later appearance or disappearance, keeps the set of live keys under a Condition,
 and lets a thread wait for a set of keys with a timeout. SIGKILL of a client is seen in milliseconds; a frozen
 process only after the link lease (SPEC §5).
+
+It also counts every key's appearances, so a waiter can tell a process that came back (a restart, or the same
+session after its router link was re-established: Zenoh clients reconnect by themselves and declare their
+tokens again) from the one it saw before: `appearances(key)` and `wait_reappeared(key, seen, ...)`.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ class Membership:
     def __init__(self, session: zenoh.Session, key_expr: str,
                  on_change: Callable[[str, bool], None] | None = None) -> None:
         self._alive: set[str] = set()
+        self._appeared: dict[str, int] = {}   # key -> how many times it became alive
         self._cond = threading.Condition()
         self._on_change = on_change
         self._sub = session.liveliness().declare_subscriber(key_expr, callback(self._on_sample), history=True)
@@ -36,6 +41,8 @@ class Membership:
         alive = sample.kind == zenoh.SampleKind.PUT
         with self._cond:
             if alive:
+                if key not in self._alive:
+                    self._appeared[key] = self._appeared.get(key, 0) + 1
                 self._alive.add(key)
             else:
                 self._alive.discard(key)
@@ -50,6 +57,24 @@ class Membership:
     def is_alive(self, key: str) -> bool:
         with self._cond:
             return key in self._alive
+
+    def appearances(self, key: str) -> int:
+        """How many times `key` became alive since this Membership was created."""
+        with self._cond:
+            return self._appeared.get(key, 0)
+
+    def wait_reappeared(self, key: str, seen: int, timeout: float | None,
+                        stop: threading.Event | None = None) -> bool:
+        """Wait until `key` is alive after more than `seen` appearances (it came back); True when it did."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            while True:
+                if key in self._alive and self._appeared.get(key, 0) > seen:
+                    return True
+                left = None if deadline is None else deadline - time.monotonic()
+                if (left is not None and left <= 0) or (stop is not None and stop.is_set()):
+                    return False
+                self._cond.wait(left if left is not None else 1.0)
 
     def wait_for(self, keys: Iterable[str], timeout: float | None,
                  stop: threading.Event | None = None) -> set[str]:

@@ -13,10 +13,38 @@ Before the first trial the server waits for the store's and every agent's liveli
 naming the missing ones after `join_timeout`). At the end it publishes ``control`` done (with its totals)
 and waits, bounded, for the agents' tokens to go.
 
+Faults: trials are voided and played again. The team of a trial attempt is the agents alive when it begins.
+When one of them leaves (its liveliness token goes: a crash, or every token at once when the router link
+drops) before its own trial ended (its done observation sent), the attempt is voided once the step under way
+has been collected from the agents still there: it is abandoned, and the same trial (same world seed
+trial_seed(s, t)) is played again from its start, so every trial row comes from a complete attempt by a
+team that did not change, and a run with faults plays the same worlds as one without. Before every attempt
+the world waits up to `rejoin_timeout` seconds for the store and for every agent that left (the launcher
+restarts them); an agent that is not back by then is played without (its actions are missing, defaulted
+and counted) and not waited for again until it comes back; a store that is not back aborts the run. An agent
+that joins during an attempt plays from its next observation; a join never voids. What the agents learned
+in a voided attempt stays learned (the store applied it); agents whose own trial had ended in it also
+decayed their epsilon once more. The observations' and actions' `trial` number the world's attempts: the
+trial number plus the voided attempts before it (equal in a run without faults), so no message of a voided
+attempt can ever match one of its replay. The void events go into the rows file, on the row of the trial
+they preceded (`voided`: trial, attempt, step, agents), with each row's `attempt`, and their count into the
+summary (`voided`). A store that goes away during a trial does not void it: the agents' predicts wait for it
+(their `--store-wait`), the world's stats query waits for it to come back (up to `rejoin_timeout`), and
+actions that miss the action timeout meanwhile are missing as always. With `rejoin_timeout` 0 (the default
+of a world started alone) nothing is waited for: a store that is gone aborts the run, as does every agent
+being gone. `resume` continues a run after the trials of its rows file (a restarted world): their rows are
+kept (a partial last line is cut off), the attempts continue after the last row's, and the rows file is
+appended to.
+
 Callbacks stay O(µs) (direct): the action callback decodes the Act and appends it to an inbox, and wakes the
 main thread only when the step's last awaited action (or done ack) is in, or for a membership change or a
 stop; so a step costs the main thread one wake-up, not one per agent. The main thread does everything else.
 The world server imports nothing of policy_store or agent_node: it speaks to them through wire only.
+
+Invalid messages: an action the codec rejects, or one on the act key of no agent of this world, is counted
+and logged (rate-limited: wire.codec.InvalidMessages) by the callback and dropped. The run summary (in the
+control 'done' message) reports `invalid_messages`: this world's count, the store's (Stats.invalid of the
+last stats reply) and each agent's (Act.invalid of its latest done ack).
 """
 
 from __future__ import annotations
@@ -36,11 +64,12 @@ import zenoh
 
 from wire import (Act, Control, ErrorReply, Keys, Membership, Obs, Stats, StopFlag, TrialRecord, WireError,
                   add_zenoh_args, callback, config_from_args, open_session, payload_bytes, run_process, setup_logging)
+from wire.codec import MAX_ACTIONS, MAX_NUMBER, MAX_SEED, MAX_STATE_DIM, InvalidMessages
 from world_server.domains import DOMAINS, make, trial_seed
 
 log = logging.getLogger("falconet.world")
 
-_ACT, _BAD, _ALIVE, _STOP = range(4)
+_ACT, _ALIVE, _STOP = range(3)
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_JOIN = 0, 1, 2, 3
 
@@ -53,13 +82,26 @@ class RunAborted(Exception):
     """The run cannot go on (store gone, every agent gone, agents never came)."""
 
 
+class Voided(Exception):
+    """Agents of a trial attempt's team left before their trial ended; the attempt does not count."""
+
+    def __init__(self, agents: list[str], step: int) -> None:
+        super().__init__(f"{', '.join(repr(a) for a in agents)} left at step {step}")
+        self.agents, self.step = agents, step
+
+
+STATS_RETRIES = 3   # stats queries sent again after the store came back (with rejoin_timeout > 0)
+
+
 class WorldServer:
     """One domain, one seed, `trials` trials over the bus (module docstring)."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, domain: str, options: dict[str, Any], seed: int,
                  trials: int, stop: StopFlag, action_timeout: float = 5.0, join_timeout: float = 60.0,
-                 stats_timeout: float = 10.0, rows_path: str | Path | None = None) -> None:
+                 stats_timeout: float = 10.0, rows_path: str | Path | None = None, rejoin_timeout: float = 0.0,
+                 resume: bool = False) -> None:
         self.session, self.keys, self.stop = session, keys, stop
+        self.rejoin_timeout, self.resume = float(rejoin_timeout), resume
         self.env = make(domain, **options)
         self.domain, self.seed, self.trials = domain, int(seed), int(trials)
         self.action_timeout, self.join_timeout, self.stats_timeout = action_timeout, join_timeout, stats_timeout
@@ -76,8 +118,16 @@ class WorldServer:
         self._outbox: list[tuple[Any, bytes]] = []   # the step's encoded observations
         self.epsilon = {a: 0.0 for a in self.agents}
         self.env_steps = self.decisions = self.missing = self.dropped = 0
+        self.invalid = InvalidMessages(log)   # actions the codec rejects, or on the key of no agent of this world
+        self.agent_invalid = {a: 0 for a in self.agents}   # each agent's count, from its latest done ack
+        self.store_invalid = 0                             # the store's, from its latest stats
         self.step_latency: list[float] = []
         self.rows: list[TrialRecord] = []
+        self.attempt = 0                     # the last attempt number used on the wire
+        self.voids: list[dict[str, Any]] = []   # this process's void events (module docstring)
+        self._given_up: set[str] = set()     # agents not waited for until they come back
+        self._team: set[str] = set()         # the agents of the attempt under way
+        self._finished: set[str] = set()     # team members whose done observation went out in this attempt
 
     # ------------------------------------------------------------------ run
 
@@ -93,8 +143,10 @@ class WorldServer:
         self._control_pub = s.declare_publisher(k.control, congestion_control=block)
         token = s.liveliness().declare_token(k.alive_world)
         try:
+            if self.resume:
+                self._load_rows()
             self._join()
-            rows_file = open(self.rows_path, "w") if self.rows_path else None
+            rows_file = open(self.rows_path, "a" if self.resume else "w") if self.rows_path else None
             try:
                 self._play(rows_file)
             finally:
@@ -137,14 +189,81 @@ class WorldServer:
                              f"tokens under {self.keys.root}/alive/)")
         log.info("all %d agent(s) and the store are up", len(self.agents))
 
+    def _load_rows(self) -> None:
+        """--resume: the complete rows of the rows file (a partial last line, from a crash, is cut off)."""
+        path = self.rows_path
+        if path is None or not path.exists():
+            return
+        data = path.read_bytes()
+        end = data.rfind(b"\n") + 1
+        if end < len(data):
+            log.warning("%s: a partial last line (%d bytes) is cut off", path, len(data) - end)
+            with open(path, "r+b") as fh:
+                fh.truncate(end)
+        for n, line in enumerate(data[:end].decode().splitlines(), 1):
+            if not line.strip():
+                continue
+            d = json.loads(line)
+            row = TrialRecord.from_dict(d, f"{path}:{n}")
+            if row.seed != self.seed or row.trial != len(self.rows) + 1:
+                raise ValueError(f"{path}:{n}: a row of seed {row.seed} trial {row.trial}, expected seed "
+                                 f"{self.seed} trial {len(self.rows) + 1}: not this run's rows")
+            self.rows.append(row)
+            self.attempt = int(d.get("attempt", row.trial))
+        self.env_steps = sum(r.steps for r in self.rows)
+        self.decisions = sum(r.decisions for r in self.rows)
+        self.missing = sum(r.missing for r in self.rows)
+        log.info("resuming after trial %d (attempt %d) of %s", len(self.rows), self.attempt, path)
+
+    def _await_team(self, trial: int) -> None:
+        """Before an attempt: the store and the agents that left back (bounded by rejoin_timeout)."""
+        alive, store, wake = self.members.is_alive, self.keys.alive_store, self.stop.event
+        if not alive(store):
+            if self.rejoin_timeout > 0:
+                log.warning("before trial %d: waiting up to %g s for the policy store to come back", trial,
+                            self.rejoin_timeout)
+            self.members.wait_for([store], self.rejoin_timeout, wake)
+            if self.stop.is_set():
+                raise Stopped()
+            if not alive(store):
+                raise RunAborted(f"the policy store is gone (before trial {trial})" +
+                                 (f"; not back within {self.rejoin_timeout:g} s" if self.rejoin_timeout > 0 else ""))
+        away = [a for a in self.agents if not alive(self._alive_key[a]) and a not in self._given_up]
+        if away and self.rejoin_timeout > 0:
+            log.warning("before trial %d: waiting up to %g s for %s to come back", trial, self.rejoin_timeout,
+                        ", ".join(repr(a) for a in away))
+            self.members.wait_for([self._alive_key[a] for a in away], self.rejoin_timeout, wake)
+            if self.stop.is_set():
+                raise Stopped()
+        for agent in away:
+            if alive(self._alive_key[agent]):
+                log.info("agent %r is back", agent)
+            else:
+                self._given_up.add(agent)
+                log.warning("agent %r is not back (waited %g s): trial %d and later ones are played without it "
+                            "until it comes back", agent, self.rejoin_timeout, trial)
+        self._given_up = {a for a in self._given_up if not alive(self._alive_key[a])}
+        if not any(alive(k) for k in self._alive_key.values()):
+            raise RunAborted(f"every agent is gone (before trial {trial})")
+        with self._cv:   # membership events so far are in self.members; a stale one must not void the attempt
+            kept = [item for item in self._inbox if item[0] != _ALIVE]
+            self._inbox.clear()
+            self._inbox.extend(kept)
+
     def _play(self, rows_file) -> None:
-        start = time.perf_counter()
-        for trial in range(1, self.trials + 1):
-            if not self.members.is_alive(self.keys.alive_store):
-                raise RunAborted(f"the policy store is gone (before trial {trial})")
-            if not any(self.members.is_alive(k) for k in self._alive_key.values()):
-                raise RunAborted(f"every agent is gone (before trial {trial})")
-            success, steps, decisions, missing = self.play_trial(trial)
+        start = time.perf_counter() - (self.rows[-1].wall_s if self.rows else 0.0)
+        trial, voids = len(self.rows) + 1, []
+        while trial <= self.trials:
+            self._await_team(trial)
+            self.attempt += 1
+            try:
+                success, steps, decisions, missing = self.play_trial(trial, self.attempt)
+            except Voided as exc:
+                event = {"trial": trial, "attempt": self.attempt, "step": exc.step, "agents": exc.agents}
+                self.voids.append(event)
+                voids.append(event)
+                log.warning("trial %d (attempt %d) voided: %s; it is played again", trial, self.attempt, exc)
+                continue
             counts = self.node_counts()
             row = TrialRecord(self.seed, trial, success, steps, sum(counts.values()),
                               float(np.mean([self.epsilon[a] for a in self.agents])), time.perf_counter() - start,
@@ -152,16 +271,25 @@ class WorldServer:
             self.rows.append(row)
             self._trial_pub.put(row.encode())
             if rows_file:
-                rows_file.write(json.dumps(row.to_dict()) + "\n")
+                extra = {"attempt": self.attempt, **({"voided": voids} if voids else {})}
+                rows_file.write(json.dumps({**row.to_dict(), **extra}) + "\n")
                 rows_file.flush()
+            trial, voids = trial + 1, []
         self.wall_s = time.perf_counter() - start
 
     # ------------------------------------------------------------------ one trial
 
-    def play_trial(self, trial: int) -> tuple[float, int, int, int]:
-        """Mirror of launch.inprocess.play_trial over the bus: (success, env steps, decisions, missing)."""
+    def play_trial(self, trial: int, attempt: int | None = None) -> tuple[float, int, int, int]:
+        """Mirror of launch.inprocess.play_trial over the bus: (success, env steps, decisions, missing).
+
+        `attempt` (default `trial`) is the trial number the messages carry; raises Voided when the team
+        changes (module docstring).
+        """
         env = self.env
         obs, infos = env.reset(seed=trial_seed(self.seed, trial))
+        trial = trial if attempt is None else attempt   # from here on, the number on the wire
+        self._team = {a for a in self.agents if self.members.is_alive(self._alive_key[a])}
+        self._finished = set()
         for agent in env.agents:
             self._publish(agent, Obs(trial, 0, self.seed, self.index[agent], obs[agent],
                                      infos[agent]["action_mask"]))
@@ -169,6 +297,7 @@ class WorldServer:
         self._pending_acks: set[str] = set()
         self._send()
         actions, got = self._collect(trial, 0, masks)
+        self._check_team(0)
         decisions, missing, steps, outcomes = got, len(actions) - got, 0, []
         while actions:
             obs, rewards, terminations, truncations, infos = env.step(actions)
@@ -179,6 +308,7 @@ class WorldServer:
                     success = bool(infos[agent].get("success", False))
                     outcomes.append(success)
                     self._pending_acks.add(agent)
+                    self._finished.add(agent)
                     self._publish(agent, Obs(trial, steps, self.seed, self.index[agent], obs[agent],
                                              infos[agent]["action_mask"], reward, True, float(reward), success))
                 else:
@@ -187,13 +317,22 @@ class WorldServer:
                                              masks[agent], reward))
             self._send()
             actions, got = self._collect(trial, steps, masks)
+            self._check_team(steps)
             decisions += got
             missing += len(actions) - got
         self._collect(trial, steps, {}, wait_acks=True)   # the remaining done acks (their epsilons)
+        self._check_team(steps)
         self.env_steps += steps
         self.decisions += decisions
         self.missing += missing
         return float(np.mean(outcomes)), steps, decisions, missing
+
+    def _check_team(self, step: int) -> None:
+        """Raise Voided if a team member whose trial had not ended is gone."""
+        alive = self.members.alive()
+        left = sorted(a for a in self._team - self._finished if self._alive_key[a] not in alive)
+        if left:
+            raise Voided(left, step)
 
     def _publish(self, agent: str, obs: Obs) -> None:
         self._outbox.append((self._obs_pub[agent], obs.encode()))
@@ -221,8 +360,7 @@ class WorldServer:
                 raise WireError(key, f"{agent!r} is not an agent of this world")
             msg = Act.decode(payload_bytes(sample.payload), key)
         except (WireError, ValueError) as exc:
-            with self._cv:
-                self._inbox.append((_BAD, exc))
+            self.invalid.record("action", key, exc)
             return
         with self._cv:
             self._inbox.append((_ACT, agent, msg))
@@ -241,7 +379,7 @@ class WorldServer:
             for item in self._inbox:
                 if item[0] == _ACT and _matches(awaiting.get(item[1]), item[2]):
                     del awaiting[item[1]]
-                elif item[0] != _BAD and item[0] != _ACT:
+                elif item[0] != _ACT:
                     self._wake = True
             self._awaiting = awaiting
             if not awaiting:
@@ -302,14 +440,16 @@ class WorldServer:
                         waiting.discard(gone)
                         ack_waiting.discard(gone)
                     elif key == self.keys.alive_store:
-                        raise RunAborted(f"the policy store is gone (trial {trial}, step {step})")
-                continue
-            if kind == _BAD:
-                log.warning("action dropped: %s", item[1])
+                        if self.rejoin_timeout <= 0:
+                            raise RunAborted(f"the policy store is gone (trial {trial}, step {step})")
+                        log.warning("the policy store is gone (trial %d, step %d); the agents' predicts wait for "
+                                    "it", trial, step)
                 continue
             _, agent, msg = item
             self.epsilon[agent] = msg.epsilon
             if msg.done:
+                if msg.invalid is not None:
+                    self.agent_invalid[agent] = msg.invalid
                 if msg.trial == trial:
                     pending.discard(agent)
                     ack_waiting.discard(agent)
@@ -349,18 +489,29 @@ class WorldServer:
 
     def node_counts(self) -> dict[str, int]:
         """One get on the store's stats (after the trial's learns, which the store applies in order)."""
-        key = self.keys.stats
-        for reply in self.session.get(key, timeout=self.stats_timeout):
-            if reply.ok is not None:
+        key, store = self.keys.stats, self.keys.alive_store
+        for retry in range(STATS_RETRIES + 1):
+            seen = self.members.appearances(store)
+            for reply in self.session.get(key, timeout=self.stats_timeout):
+                if reply.ok is not None:
+                    try:
+                        stats = Stats.decode(reply.ok.payload, key)
+                    except WireError as exc:
+                        raise RunAborted(str(exc)) from None
+                    self.store_invalid = stats.invalid
+                    return dict(stats.fields)
                 try:
-                    return dict(Stats.decode(reply.ok.payload, key).fields)
+                    message = ErrorReply.decode(reply.err.payload, key).message
                 except WireError as exc:
-                    raise RunAborted(str(exc)) from None
-            try:
-                message = ErrorReply.decode(reply.err.payload, key).message
-            except WireError as exc:
-                message = str(exc)
-            raise RunAborted(f"{key}: the store answered: {message}")
+                    message = str(exc)
+                raise RunAborted(f"{key}: the store answered: {message}")
+            # no reply at all: no store serves the key; with rejoin_timeout, ask again once it is back
+            if self.rejoin_timeout <= 0 or retry == STATS_RETRIES or not self.members.wait_reappeared(
+                    store, seen, self.rejoin_timeout, self.stop.event):
+                break
+            log.warning("%s: no reply; the policy store is back, asking again", key)
+        if self.stop.is_set():
+            raise Stopped()
         raise RunAborted(f"{key}: no reply from the policy store within {self.stats_timeout:g} s")
 
     def summary(self) -> dict[str, Any]:
@@ -371,7 +522,10 @@ class WorldServer:
                 "step_p50_ms": float(np.percentile(lat, 50)) if lat.size else 0.0,
                 "step_p99_ms": float(np.percentile(lat, 99)) if lat.size else 0.0,
                 "env_steps_per_s": self.env_steps / wall if wall > 0 else 0.0,
-                "decisions_per_s": self.decisions / wall if wall > 0 else 0.0}
+                "decisions_per_s": self.decisions / wall if wall > 0 else 0.0,
+                "voided": len(self.voids),
+                "invalid_messages": {"world": self.invalid.count, "store": self.store_invalid,
+                                     "agents": dict(self.agent_invalid)}}
 
 
 def _matches(want: tuple | None, msg: Act) -> bool:
@@ -383,11 +537,24 @@ def _matches(want: tuple | None, msg: Act) -> bool:
     return not msg.done and msg.trial == want[1] and msg.step == want[2]
 
 
+def check_wire_limits(env: Any) -> None:
+    """ValueError unless every agent's state and action count fit the wire's limits (then closes `env`)."""
+    try:
+        for agent in env.possible_agents:
+            dim, n = int(np.prod(env.observation_space(agent).shape)), int(env.action_space(agent).n)
+            if dim > MAX_STATE_DIM or n > MAX_ACTIONS:
+                raise ValueError(f"agent {agent!r} has a state of {dim} values and {n} actions; the wire carries at "
+                                 f"most {MAX_STATE_DIM} and {MAX_ACTIONS}")
+    finally:
+        env.close()
+
+
 def run(conf: zenoh.Config, args: argparse.Namespace, options: dict[str, Any], stop: StopFlag) -> int:
     """The world process: one session, one seed's trials."""
     with open_session(conf) as session:
         server = WorldServer(session, Keys(args.run), args.domain, options, args.seed, args.trials, stop,
-                             args.action_timeout, args.join_timeout, args.stats_timeout, args.rows)
+                             args.action_timeout, args.join_timeout, args.stats_timeout, args.rows,
+                             args.rejoin_timeout, args.resume)
         return server.run()
 
 
@@ -404,6 +571,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds to wait for the store's and every agent's liveliness token (default 60)")
     p.add_argument("--stats-timeout", type=float, default=10.0, help="seconds to wait for the store's stats")
     p.add_argument("--rows", default=None, metavar="FILE", help="also append every trial row to FILE (JSON lines)")
+    p.add_argument("--rejoin-timeout", type=float, default=0.0, metavar="S",
+                   help="seconds to wait, before a trial, for the store and for agents that left (default 0: none; "
+                        "the launcher passes 30)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue after the trials already in the --rows file (a restarted world)")
     add_zenoh_args(p)
     return p
 
@@ -416,9 +588,13 @@ def main(argv: list[str] | None = None) -> int:
         options = json.loads(args.options)
         if not isinstance(options, dict):
             raise ValueError("--options must be a JSON object")
-        make(args.domain, **options).close()
-        if args.trials < 1 or args.seed < 0:
-            raise ValueError("--trials must be >= 1 and --seed >= 0")
+        check_wire_limits(make(args.domain, **options))
+        if not (1 <= args.trials <= MAX_NUMBER and 0 <= args.seed <= MAX_SEED):
+            raise ValueError(f"--trials must be in [1, {MAX_NUMBER}] and --seed in [0, {MAX_SEED}]")
+        if args.rejoin_timeout < 0:
+            raise ValueError(f"--rejoin-timeout must be >= 0, got {args.rejoin_timeout}")
+        if args.resume and not args.rows:
+            raise ValueError("--resume needs --rows (the rows file to continue after)")
         conf = config_from_args(args)
     except (ValueError, json.JSONDecodeError) as exc:
         log.error("%s", exc)

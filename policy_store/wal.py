@@ -1,0 +1,341 @@
+"""The policy store's write-ahead log: the files that make every acknowledged learn survive a crash of the store
+(policy_store.service says when a learn is acknowledged). Pure: files, msgpack and checksums, no Zenoh.
+
+Files. A snapshot directory holds the field snapshots `<field>.field` (CognitiveField.to_bytes) and log files
+`store.<generation>.wal`; the generation grows by one at every snapshot. A log file is MAGIC, then frames:
+
+    length u32 | crc32(payload) u32 | crc32(the 8 bytes before) u32 | payload (`length` bytes), little-endian
+
+The first frame is the header, msgpack {"format", "version", "generation", "base"}: `base` maps every field that
+exists when the log starts to the SHA-256 (hex) of the snapshot file that holds the field at that moment. Every
+later frame is one write of the store: a msgpack list of entries, oldest first, each [0, field, action, q,
+state] (a learn; state as raw little-endian float64) or [1, field, state_dim, n_actions, params] (a field
+created, with its FieldParams.to_dict()).
+
+Snapshot (the store's rotation, under its handling lock): serialise the changed fields, start the log of the
+next generation with their hashes in its base (file and directory fsynced), then replace each snapshot
+atomically (write_atomic), then delete the older logs. The link between a snapshot and the log that continues
+it is the snapshot's own hash, kept in the log, so the snapshot format stays CognitiveField's and a crash
+between any two of these steps is recoverable: a snapshot that was not replaced yet still matches the older
+log (still there), one that was matches the new one.
+
+Recovery (`replay_entries`): a field is its snapshot (or nothing, without one) plus its entries in the newest
+log whose base names that exact snapshot (without a snapshot: whose base does not name the field) and in
+every later log, in order. Because CognitiveField.learn is deterministic, this rebuilds exactly the weights the
+store had. A field whose entries no log continues from its snapshot (e.g. a snapshot copied in by hand) is an
+error, never a guess.
+
+Damage. The header checksum makes a frame's length trustworthy, so:
+- a frame cut short by the end of its file is a torn tail (the crash interrupted that write): it is dropped
+  and reported (LogFile.torn). It was never acknowledged, because the store replies only after the write
+  returned. A file cut inside its header frame holds nothing (LogFile.header is False).
+- anything else (a bad magic, a checksum mismatch, a header or entry that does not decode) is corruption:
+  WalError names the file and the byte offset, and the store refuses to start. A zero-filled tail, which
+  a power loss can leave on some file systems, is reported as corruption too: truncating the file at the
+  offset named (dropping what follows) is then the operator's decision.
+
+Durability. A write is one os.write of the whole frame before the store replies. The data is then in the
+operating system's page cache, which a killed process (even kill -9) cannot lose; only an OS crash or a power
+loss can. `fsync=True` adds an fdatasync after every write for those too (measured here: a write ~3 µs, a
+write plus fdatasync ~0.85 ms).
+Snapshots and log headers are always fsynced, file and directory.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import struct
+import zlib
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+MAGIC = b"FNETWAL\n"
+FORMAT = "falconet.store_wal"
+VERSION = 1
+LEARN, CREATE = 0, 1
+_HEAD = struct.Struct("<II")        # length, crc32(payload)
+_HCRC = struct.Struct("<I")         # crc32 of the _HEAD bytes
+FRAME_HEADER = _HEAD.size + _HCRC.size
+_FILE = re.compile(r"store\.(\d+)\.wal")
+
+Entry = tuple   # (LEARN, field, action, q, state bytes) or (CREATE, field, state_dim, n_actions, params dict)
+
+
+class WalError(ValueError):
+    """A log file is corrupt, or the logs do not continue the snapshots; the message names file and offset."""
+
+
+def log_path(directory: str | Path, generation: int) -> Path:
+    return Path(directory) / f"store.{generation:08d}.wal"
+
+
+def log_files(directory: str | Path) -> list[tuple[int, Path]]:
+    """(generation, path) of every log file in `directory`, oldest first."""
+    found = []
+    for path in Path(directory).glob("store.*.wal"):
+        m = _FILE.fullmatch(path.name)
+        if m:
+            found.append((int(m.group(1)), path))
+    return sorted(found)
+
+
+def snapshot_hash(blob: bytes) -> str:
+    """The SHA-256 (hex) that a log's base records for a snapshot file's bytes."""
+    return hashlib.sha256(blob).hexdigest()
+
+
+def frame(payload: bytes) -> bytes:
+    """One frame: length, payload checksum, checksum of those 8 bytes, payload."""
+    head = _HEAD.pack(len(payload), zlib.crc32(payload))
+    return head + _HCRC.pack(zlib.crc32(head)) + payload
+
+
+def read_frames(data: bytes, path: str | Path, start: int = 0) -> tuple[list[tuple[int, bytes]], str | None]:
+    """The frames of `data` from byte `start`: ([(offset, payload)], torn), torn saying why the last frame was
+    dropped (None: the data ends on a frame boundary). Raises WalError on a checksum mismatch."""
+    frames, off, end = [], start, len(data)
+    while off < end:
+        if end - off < FRAME_HEADER:
+            return frames, f"frame at byte offset {off} cut short ({end - off} of its {FRAME_HEADER} header bytes)"
+        head = data[off:off + _HEAD.size]
+        length, crc = _HEAD.unpack(head)
+        if zlib.crc32(head) != _HCRC.unpack_from(data, off + _HEAD.size)[0]:
+            raise WalError(f"write-ahead log {path}: byte offset {off}: frame header checksum mismatch (corrupt)")
+        body = off + FRAME_HEADER
+        if end - body < length:
+            return frames, f"frame at byte offset {off} cut short ({end - body} of its {length} payload bytes)"
+        payload = data[body:body + length]
+        if zlib.crc32(payload) != crc:
+            raise WalError(f"write-ahead log {path}: byte offset {off}: frame payload checksum mismatch (corrupt)")
+        frames.append((off, payload))
+        off = body + length
+    return frames, None
+
+
+@dataclass
+class LogFile:
+    """One log file as read back (read_log)."""
+
+    path: Path
+    generation: int
+    header: bool = True                       # False: the file was cut inside its header (it holds nothing)
+    base: dict[str, str] = field(default_factory=dict)
+    batches: list[tuple[int, list[Entry]]] = field(default_factory=list)   # (byte offset, entries) per write
+    torn: str | None = None                   # why the tail was dropped (None: nothing was)
+
+    @property
+    def fields(self) -> set[str]:
+        """Fields with entries in this file."""
+        return {e[1] for _, entries in self.batches for e in entries}
+
+
+def read_log(path: str | Path, generation: int) -> LogFile:
+    """Read and check one log file (module docstring, Damage); raises WalError naming file and offset."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise WalError(f"write-ahead log {path}: cannot read: {exc}") from None
+    where = f"write-ahead log {path}"
+    if not data.startswith(MAGIC):
+        if MAGIC.startswith(data):
+            return LogFile(path, generation, header=False, torn=f"file cut inside its magic ({len(data)} bytes)")
+        raise WalError(f"{where}: byte offset 0: not a falconet write-ahead log (bad magic)")
+    frames, torn = read_frames(data, path, len(MAGIC))
+    if not frames:
+        return LogFile(path, generation, header=False, torn=torn or "file ends after its magic (no header)")
+    (off, head), body = frames[0], frames[1:]
+    header = _unpack(head, where, off, "header")
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        raise WalError(f"{where}: byte offset {off}: not a falconet write-ahead log header")
+    if header.get("version") != VERSION:
+        raise WalError(f"{where}: byte offset {off}: unsupported log version {header.get('version')!r} "
+                       f"(this build reads version {VERSION})")
+    base = header.get("base")
+    if header.get("generation") != generation or not isinstance(base, dict) or not all(
+            isinstance(k, str) and isinstance(v, str) for k, v in base.items()):
+        raise WalError(f"{where}: byte offset {off}: malformed header (generation {header.get('generation')!r} "
+                       f"for a file of generation {generation}, base {base!r})")
+    batches = [(off, [_entry(e, where, off) for e in _entries(payload, where, off)]) for off, payload in body]
+    return LogFile(path, generation, True, base, batches, torn)
+
+
+def list_logs(directory: str | Path) -> list[LogFile]:
+    """Every log file of `directory`, read and checked, oldest first."""
+    return [read_log(path, gen) for gen, path in log_files(directory)]
+
+
+def replay_entries(logs: list[LogFile], snapshots: Mapping[str, str]) -> list[tuple[LogFile, int, Entry]]:
+    """The entries to apply on top of the snapshots, in order, as (file, byte offset, entry) (module docstring,
+    Recovery). `snapshots` maps each loaded field to snapshot_hash of its file; raises WalError when the logs
+    hold entries of a field but none continues from its snapshot (or from no snapshot)."""
+    start = {}
+    for name in sorted(set().union(*(lf.fields for lf in logs))):
+        target = snapshots.get(name)
+        matches = [i for i, lf in enumerate(logs) if lf.header and lf.base.get(name) == target]
+        if not matches:
+            state = f"its snapshot (SHA-256 {target})" if target else "no snapshot (the snapshot file is missing)"
+            raise WalError(f"write-ahead logs {', '.join(str(lf.path) for lf in logs)} hold learns of field "
+                           f"{name!r} but none continues from {state}; refusing to guess which are in the snapshot")
+        start[name] = max(matches)
+    return [(lf, off, e) for i, lf in enumerate(logs) for off, entries in lf.batches for e in entries
+            if i >= start[e[1]]]
+
+
+def remove_logs(directory: str | Path, below: int) -> list[Path]:
+    """Delete the log files of generations < `below`; returns them (a file that cannot be removed is kept:
+    recovery skips what a snapshot already holds)."""
+    removed = []
+    for gen, path in log_files(directory):
+        if gen < below:
+            try:
+                path.unlink()
+            except FileNotFoundError:
+                pass
+            except OSError:
+                continue
+            removed.append(path)
+    return removed
+
+
+def fsync_dir(directory: str | Path) -> None:
+    """Make the directory's entries (created, renamed files) durable."""
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_atomic(path: str | Path, blob: bytes) -> None:
+    """Replace `path` by `blob` atomically: a temporary file, fsync, os.replace, fsync of the directory."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(blob)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    fsync_dir(path.parent)
+
+
+class WalWriter:
+    """Appends to one log file: `learn` and `create_field` buffer entries, `commit` writes the buffer as one frame
+    with one os.write (then fdatasync with `fsync`). After an OSError the writer refuses further commits (the
+    file may end in a torn frame, which must stay its last)."""
+
+    def __init__(self, path: Path, fd: int, fsync: bool) -> None:
+        self.path, self._fd, self.fsync = path, fd, fsync
+        self._pending: list[list] = []
+        self._broken: OSError | None = None
+
+    @classmethod
+    def start(cls, directory: str | Path, generation: int, base: Mapping[str, str],
+               fsync: bool = False) -> "WalWriter":
+        """A new log file of `generation` (it must not exist) with its header, fsynced with its directory."""
+        path = log_path(directory, generation)
+        header = msgpack.packb({"format": FORMAT, "version": VERSION, "generation": int(generation),
+                                "base": dict(base)}, use_bin_type=True)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
+        try:
+            _write_all(fd, MAGIC + frame(header))
+            os.fsync(fd)
+            fsync_dir(path.parent)
+        except BaseException:
+            os.close(fd)
+            path.unlink(missing_ok=True)   # else the next rotation would find it in its way
+            raise
+        return cls(path, fd, fsync)
+
+    @property
+    def pending(self) -> bool:
+        """True while entries wait for `commit`."""
+        return bool(self._pending)
+
+    def learn(self, name: str, state: np.ndarray, action: int, q: float) -> None:
+        """Buffer a learn (state: float64 vector in [0, 1], as the field learned it)."""
+        self._pending.append([LEARN, name, int(action), float(q), np.asarray(state, "<f8").tobytes()])
+
+    def create_field(self, name: str, state_dim: int, n_actions: int, params: dict[str, Any]) -> None:
+        """Buffer the creation of a field (params: FieldParams.to_dict())."""
+        self._pending.append([CREATE, name, int(state_dim), int(n_actions), params])
+
+    def commit(self) -> int:
+        """Write the buffered entries as one frame; returns the bytes written (0: nothing was buffered)."""
+        if self._broken is not None:
+            raise OSError(f"{self.path}: an earlier write failed ({self._broken})")
+        if not self._pending:
+            return 0
+        entries, self._pending = self._pending, []
+        data = frame(msgpack.packb(entries, use_bin_type=True))
+        try:
+            _write_all(self._fd, data)
+            if self.fsync:
+                os.fdatasync(self._fd)
+        except OSError as exc:
+            self._broken = exc
+            raise
+        return len(data)
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
+def _unpack(payload: bytes, where: str, off: int, what: str) -> Any:
+    try:
+        return msgpack.unpackb(payload, raw=False)
+    except Exception as exc:  # msgpack raises several unrelated types on garbage
+        raise WalError(f"{where}: byte offset {off}: {what} is not valid msgpack ({type(exc).__name__})") from None
+
+
+def _entries(payload: bytes, where: str, off: int) -> Iterable[Any]:
+    entries = _unpack(payload, where, off, "frame")
+    if not isinstance(entries, list):
+        raise WalError(f"{where}: byte offset {off}: a frame must hold a list of entries, got "
+                       f"{type(entries).__name__}")
+    return entries
+
+
+def _entry(e: Any, where: str, off: int) -> Entry:
+    """A checked entry as a tuple (module docstring); raises WalError naming what is wrong."""
+    def bad(problem: str) -> WalError:
+        return WalError(f"{where}: byte offset {off}: malformed entry {e!r:.120}: {problem}")
+
+    def count(v: Any, low: int) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and v >= low
+
+    if not (isinstance(e, list) and len(e) == 5 and e[0] in (LEARN, CREATE) and isinstance(e[1], str)):
+        raise bad("expected [kind 0|1, field, ...] of 5 items")
+    if e[0] == LEARN:
+        _, name, action, q, state = e
+        if not count(action, 0):
+            raise bad("action must be an int >= 0")
+        if not (isinstance(q, float) and 0.0 <= q <= 1.0):
+            raise bad("q must be a float in [0, 1]")
+        if not (isinstance(state, bytes) and state and len(state) % 8 == 0):
+            raise bad("state must be float64 bytes")
+        return LEARN, name, action, q, state
+    _, name, state_dim, n_actions, params = e
+    if not (count(state_dim, 1) and count(n_actions, 1) and isinstance(params, dict)):
+        raise bad("expected state_dim >= 1, n_actions >= 1 and a params map")
+    return CREATE, name, state_dim, n_actions, params
+
+
+__all__ = ["WalError", "WalWriter", "LogFile", "read_log", "list_logs", "log_files", "log_path", "replay_entries",
+           "remove_logs", "write_atomic", "fsync_dir", "snapshot_hash", "frame", "read_frames", "MAGIC", "LEARN",
+           "CREATE"]

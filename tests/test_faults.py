@@ -1,0 +1,343 @@
+"""Fault tolerance of distributed runs (issue 6): real routers, real processes, SIGKILL mid-run.
+
+Each whole-run test starts `falconet run echo` (3 agents) as a subprocess against a router this test also
+uses, waits for observable progress (trial rows over the bus, liveliness tokens coming and going, process
+exits; always bounded, never a sleep), kills one child with SIGKILL by the pid the launcher keeps in
+OUT/logs/<run>/<name>.pid, and checks that the run completes with every trial once, that the restarted
+process is back, and that summary.json's `faults` says what happened. The restart policy itself is checked
+on short-lived children that crash or exit on their own.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import os
+import queue
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from launch.processes import NO_RESTART, ProcessGroup, Supervisor, restart_args
+from launch.router import free_port, local_router
+from policy_store.client import RemoteField, RemoteFieldError
+from policy_store.params import FieldParams
+from wire import Keys, Membership, TrialRecord, callback, configure_runtime, make_config, payload_bytes
+
+pytestmark = pytest.mark.timeout(120)
+
+PY = sys.executable
+AGENTS = ("agent_0", "agent_1", "agent_2")
+TRIALS = 60
+
+
+@pytest.fixture(scope="module")
+def router():
+    r = local_router()
+    yield r
+    r.close()
+
+
+class Run:
+    """`falconet run echo` with 3 agents against `endpoint`, watched through `session` (rows, liveliness)."""
+
+    def __init__(self, session: zenoh.Session, endpoint: str, tmp: Path, name: str) -> None:
+        self.out, self.name = tmp / "out", name
+        self.keys = Keys(f"{name}-s0")
+        self.logs = self.out / "logs" / f"{name}-s0"
+        self.rows: queue.SimpleQueue = queue.SimpleQueue()
+        self.seen: dict[int, TrialRecord] = {}   # rows taken from the bus so far, by trial
+        self.sub = session.declare_subscriber(self.keys.trials, callback(
+            lambda s: self.rows.put(TrialRecord.decode(payload_bytes(s.payload), self.keys.trials))))
+        self.members = Membership(session, self.keys.alive_all)
+        self.stderr_path = tmp / "launcher.err"
+        with open(self.stderr_path, "wb") as err:
+            self.proc = subprocess.Popen(
+                [PY, "-m", "launch", "run", "echo", "--option", "n_agents=3", "--trials", str(TRIALS),
+                 "--out", str(self.out), "--run", name, "--connect", endpoint],
+                stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL)
+
+    def wait_row(self, trial: int, timeout: float = 60.0) -> None:
+        """Until the world has published the row of `trial` (or a later one)."""
+        while True:
+            row = self.rows.get(timeout=timeout)
+            self.seen[row.trial] = row
+            if row.trial >= trial:
+                return
+
+    def token(self, name: str) -> str:
+        return {"store": self.keys.alive_store, "world": self.keys.alive_world}.get(name) or \
+            self.keys.alive_agent(name.removeprefix("agent-"))
+
+    def kill(self, name: str) -> int:
+        """SIGKILL the child `name` (store, world, agent-ID); returns its pid once its token is gone."""
+        pid = int((self.logs / f"{name}.pid").read_text())
+        os.kill(pid, signal.SIGKILL)
+        assert not self.members.wait_gone([self.token(name)], 10), f"{name}'s token outlived SIGKILL"
+        return pid
+
+    def finish(self, timeout: float = 90.0) -> dict:
+        """The launcher's exit (status 0), the trials (each once) and summary.json's faults."""
+        try:
+            code = self.proc.wait(timeout)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait(10)
+            self.sub.undeclare()
+            self.members.close()
+        err = self.stderr_path.read_text(errors="replace")
+        assert code == 0, err
+        with open(self.out / "trials.csv", newline="") as fh:
+            assert [int(r["trial"]) for r in csv.DictReader(fh)] == list(range(1, TRIALS + 1))
+        summary = json.loads((self.out / "summary.json").read_text())
+        (per_seed,) = summary["faults_per_seed"]
+        assert per_seed["voided_trials"] == len(per_seed["voids"])
+        assert {k: v for k, v in per_seed.items() if k != "voids"} == summary["faults"]
+        return per_seed
+
+    def log(self, name: str) -> str:
+        return (self.logs / f"{name}.log").read_text(errors="replace")
+
+    def records(self) -> list[dict]:
+        return [json.loads(line) for line in (self.logs / "rows.jsonl").read_text().splitlines()]
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+
+
+def _check_voids(faults: dict, agents: set[str]) -> None:
+    """At most one trial is voided by one fault (none if it struck between two trials), by the agents that
+    left; its replay is the trial's only row."""
+    assert faults["voided_trials"] <= 1, faults
+    for void in faults["voids"]:
+        assert set(void["agents"]) <= agents and void["attempt"] >= void["trial"], void
+
+
+# ---------------------------------------------------------------------------------------------- agents
+
+
+def test_killed_agent_is_restarted_rejoins_and_the_run_completes(router, tmp_path):
+    run = Run(router.session, router.endpoint, tmp_path, "fa")
+    run.wait_row(20)
+    key = run.token("agent-agent_1")
+    seen = run.members.appearances(key)
+    pid = run.kill("agent-agent_1")
+    assert run.members.wait_reappeared(key, seen, 30), "the restarted agent never rejoined"
+    faults = run.finish()
+    assert _gone(pid)
+    assert faults["agent_restarts"] == {"agent_0": 0, "agent_1": 1, "agent_2": 0}, faults
+    assert faults["store_restarts"] == 0 and faults["world_restarts"] == 0
+    _check_voids(faults, {"agent_1"})
+    text = run.log("agent-agent_1")
+    assert "--- falconet launcher: restart 1 of agent-agent_1 (previous exit status -9 (SIGKILL)) ---" in text
+    assert "joined at trial" in text   # a new learner, its state recomputed from the trial number
+    world = run.log("world")
+    assert "agent 'agent_1' is back" in world
+    if faults["voids"]:   # killed during a trial: that attempt is void, and its replay is the trial's row
+        (void,) = faults["voids"]
+        (replay,) = [r for r in run.records() if r["trial"] == void["trial"]]
+        assert replay["voided"] == faults["voids"] and replay["attempt"] == void["attempt"] + 1
+    else:                 # killed between two trials: the world waited before the next one
+        assert "to come back" in world
+    # every trial that counts was played by the whole team: the world waited for the restarted agent
+    assert all(r["decisions"] == 3 * r["steps"] and r["missing"] == 0 for r in run.records())
+
+
+# ---------------------------------------------------------------------------------------------- store
+
+
+def test_remote_field_retries_once_the_store_is_back_within_its_bound(router, tmp_path):
+    """Predicts (blocking and async) that find no store are sent again when a store is back; without one
+    they fail after store_wait seconds, naming the reason."""
+    keys = Keys("rf-retry")
+    s = router.session
+    members = Membership(s, keys.alive_store)
+
+    def spawn_store(n: int) -> subprocess.Popen:   # its token comes some 0.3-1 s later (imports, session)
+        with open(tmp_path / f"store{n}.log", "wb") as log_file:
+            return subprocess.Popen([PY, "-m", "policy_store", "--connect", router.endpoint, "--run", keys.run,
+                                     "--agents", "a", "--params", json.dumps(FieldParams().to_dict())],
+                                    stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+
+    def kill(store: subprocess.Popen) -> None:
+        store.kill()
+        store.wait(10)
+        assert not members.wait_gone([keys.alive_store], 10)
+
+    state = np.full(4, 0.5)
+    field = RemoteField(s, keys, "a", 3, store_wait=30)
+    store = spawn_store(1)
+    try:
+        assert members.wait_for([keys.alive_store], 30) == set()
+        assert field.predict(state).shape == (3,)
+        kill(store)
+        answers: queue.SimpleQueue = queue.SimpleQueue()
+        field.predict_async(state, answers.put, answers.put)   # no store: it waits
+        store = spawn_store(2)
+        assert field.predict(state).shape == (3,)   # sent before the new store is up, then again once it is
+        assert answers.get(timeout=30).shape == (3,) and field.retried == 2
+        kill(store)
+        short = RemoteField(s, keys, "a", 3, store_wait=0.3)
+        with pytest.raises(RemoteFieldError, match=r"no policy store answered .*the store did not come back "
+                                                   r"within 0.3 s \(attempt 1 of 6\)"):
+            short.predict(state)
+        short.predict_async(state, answers.put, answers.put)
+        error = answers.get(timeout=10)
+        assert isinstance(error, RemoteFieldError) and "did not come back within 0.3 s" in str(error)
+        short.close()
+    finally:
+        field.close()
+        members.close()
+        if store.poll() is None:
+            store.kill()
+            store.wait(10)
+
+
+def test_killed_store_is_restarted_and_predicts_are_retried(router, tmp_path):
+    run = Run(router.session, router.endpoint, tmp_path, "fs")
+    run.wait_row(20)
+    key = run.token("store")
+    seen = run.members.appearances(key)
+    run.kill("store")
+    assert run.members.wait_reappeared(key, seen, 30), "the store never came back"
+    faults = run.finish()
+    assert faults["store_restarts"] == 1 and faults["world_restarts"] == 0
+    assert set(faults["agent_restarts"].values()) == {0} and faults["voided_trials"] == 0, faults
+    store = run.log("store")
+    assert "--- falconet launcher: restart 1 of store (previous exit status -9 (SIGKILL)) ---" in store
+    # the outage was ridden out: agents sent their failed predicts again, or the world its stats query
+    retried = [a for a in AGENTS if "sending the predict again" in run.log(f"agent-{a}")]
+    assert retried or "the policy store is back, asking again" in run.log("world")
+    print(f"store restart: agents that retried a predict: {retried}; missing actions {faults['missing_actions']}")
+
+
+# ---------------------------------------------------------------------------------------------- world
+
+
+def test_killed_world_resumes_after_its_last_row(router, tmp_path):
+    run = Run(router.session, router.endpoint, tmp_path, "fw")
+    run.wait_row(20)
+    key = run.token("world")
+    seen = run.members.appearances(key)
+    run.kill("world")
+    assert run.members.wait_reappeared(key, seen, 30), "the world never came back"
+    faults = run.finish()
+    assert faults["world_restarts"] == 1 and faults["store_restarts"] == 0
+    assert set(faults["agent_restarts"].values()) == {0}, faults
+    assert "resuming after trial" in run.log("world")
+    records = run.records()
+    attempts = [r["attempt"] for r in records]
+    assert attempts == sorted(set(attempts))   # one row per trial, attempts increasing across the restart
+    # the trials played before the crash were kept, not played again
+    assert all(records[t - 1]["wall_s"] == row.wall_s for t, row in run.seen.items())
+
+
+# ---------------------------------------------------------------------------------------------- router
+
+
+def test_router_restart_clients_reconnect_and_the_run_completes(tmp_path):
+    """A separate `falconet router` killed and started again on the same port: every client (store, world,
+    agents, launcher, this test) reconnects by itself and declares its liveliness token again."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+
+    def start_router(n: int) -> subprocess.Popen:
+        with open(tmp_path / f"router{n}.log", "wb") as log_file:
+            return subprocess.Popen([PY, "-m", "launch", "router", "--listen", endpoint], stdout=log_file,
+                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+
+    routers = [start_router(1)]
+    configure_runtime()
+    try:
+        with zenoh.open(make_config("client", [endpoint], [], None, 30.0)) as session:   # waits for the router
+            run = Run(session, endpoint, tmp_path, "fr")
+            run.wait_row(20)
+            tokens = [run.token(n) for n in ("store", "world", *(f"agent-{a}" for a in AGENTS))]
+            seen = {k: run.members.appearances(k) for k in tokens}
+            routers[0].kill()
+            routers[0].wait(10)
+            assert not run.members.wait_gone(tokens, 10)   # this session lost the router: every token with it
+            routers.append(start_router(2))
+            for k in tokens:
+                assert run.members.wait_reappeared(k, seen[k], 30), f"{k} never came back"
+            faults = run.finish()
+            assert set(faults["agent_restarts"].values()) == {0} and faults["store_restarts"] == 0
+            assert faults["world_restarts"] == 0, faults
+            _check_voids(faults, set(AGENTS))
+    finally:
+        for r in routers:
+            if r.poll() is None:
+                r.kill()
+                r.wait(10)
+
+
+# ---------------------------------------------------------------------------------------------- policy
+
+
+def _exits(group: ProcessGroup, events: queue.SimpleQueue, supervisor: Supervisor, timeout: float = 30.0):
+    """Yield (child, decision) for every exit, starting the restarts that fall due in between."""
+    while True:
+        try:
+            kind, child = events.get(timeout=supervisor.timeout() if supervisor.pending() else timeout)
+        except queue.Empty:
+            assert supervisor.pending(), "no child exited in time"
+            supervisor.start_due()
+            continue
+        yield child, supervisor.on_exit(child)
+
+
+def test_restarts_are_bounded_with_backoff_then_the_run_fails(tmp_path, caplog):
+    events: queue.SimpleQueue = queue.SimpleQueue()
+    group = ProcessGroup(tmp_path, events)
+    supervisor = Supervisor(group, max_restarts=2, backoff=0.05)
+    group.spawn("crash", "agent", "falconet_no_such_module", ["--id", "x"])
+    decisions = []
+    with caplog.at_level(logging.WARNING, logger="falconet.launch"):
+        for child, decision in _exits(group, events, supervisor):
+            decisions.append(decision)
+            if decision:
+                break
+    assert decisions[:2] == ["", ""]   # two restarts scheduled, then none left
+    assert decisions[2].endswith("exited with status 1; not restarted: it was restarted 2 time(s) already, the limit")
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 2 and "restart 1 of 2 in 0.05 s" in warnings[0] and "in 0.1 s" in warnings[1]
+    assert "exited with status 1" in warnings[0] and "No module named falconet_no_such_module" in warnings[0]
+    text = (tmp_path / "crash.log").read_text()
+    assert text.count("--- falconet launcher: restart") == 2 and "restart 2 of crash" in text
+    assert group.current("crash").args == ["--id", "x"] and not (tmp_path / "crash.pid").exists()
+
+
+def test_exit_0_is_done_and_bad_arguments_are_not_restarted(tmp_path):
+    events: queue.SimpleQueue = queue.SimpleQueue()
+    group = ProcessGroup(tmp_path, events)
+    supervisor = Supervisor(group)
+    group.spawn("done", "agent", "this", [])            # prints the Zen of Python, exits 0
+    group.spawn("usage", "agent", "json.tool", [])     # --exit-with-parent is a bad argument: exit 2
+    got = {}
+    for child, decision in _exits(group, events, supervisor):
+        got[child.name] = decision
+        if len(got) == 2:
+            break
+    assert got["done"] is None and supervisor.pending() == []
+    assert got["usage"].endswith(f"exited with status 2; not restarted ({NO_RESTART[2]})")
+    assert supervisor.restarts() == {"done": 0, "usage": 0}
+
+
+def test_restart_arguments():
+    """A restarted store keeps its state (no --fresh); a restarted world resumes; an agent is the same."""
+    assert restart_args("store", ["--run", "r", "--fresh", "--snapshot-dir", "d"]) == \
+        ["--run", "r", "--snapshot-dir", "d"]
+    assert restart_args("world", ["--rows", "f"]) == ["--rows", "f", "--resume"]
+    assert restart_args("world", ["--rows", "f", "--resume"]) == ["--rows", "f", "--resume"]
+    assert restart_args("agent", ["--id", "a"]) == ["--id", "a"]

@@ -1,0 +1,233 @@
+"""Checkpoint and resume (launch/checkpoint.py): an interrupted in-process run, resumed with the same command
+plus --resume, gives the trials of one uninterrupted run bit for bit (every trials.csv column but wall_s);
+corrupt checkpoints and contradicting commands are refused with errors that name them."""
+
+import csv
+import io
+import os
+import signal
+import subprocess
+import sys
+import time
+from contextlib import redirect_stderr
+from dataclasses import astuple
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent_node.learner import TDFalconLearner
+from launch.checkpoint import CheckpointError, Checkpointing
+from launch.config import RunConfig
+from launch.inprocess import run_inprocess
+from policy_store.params import FieldParams
+
+CLI = [sys.executable, "-m", "launch", "run"]
+
+
+def _columns(path: Path) -> tuple[list[list[str]], list[float]]:
+    """trials.csv as (its rows without wall_s, exactly as written; the wall_s column)."""
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0][-1] == "wall_s"
+    return [r[:-1] for r in rows], [float(r[-1]) for r in rows[1:]]
+
+
+def _wait_for_files(paths: list[Path], proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    """Until every file exists (bounded); fails at once if the process ends first."""
+    deadline = time.monotonic() + timeout
+    while not all(p.exists() for p in paths):
+        assert proc.poll() is None, f"the run ended before its first checkpoint: {proc.stderr.read()}"
+        assert time.monotonic() < deadline, f"no checkpoint {paths} within {timeout} s"
+        time.sleep(0.005)
+
+
+@pytest.mark.parametrize("domain,trials,seeds,workers", [
+    ("herding", 80, 1, 1),      # three shepherds on one shared field
+    ("minefield", 600, 2, 2),  # two seeds in two worker processes: Ctrl-C reaches both
+])
+def test_interrupted_run_resumes_to_the_same_trials(tmp_path, domain, trials, seeds, workers):
+    """Ctrl-C (SIGINT to the process group, as a terminal sends it) once every seed has checkpointed; the same
+    command with --resume finishes the run; trials.csv equals an uninterrupted run's but for wall_s."""
+    command = [*CLI, domain, "--mode", "inprocess", "--trials", str(trials), "--seeds", str(seeds),
+               "--workers", str(workers), "--checkpoint-every", "10"]
+    part = tmp_path / "part"
+    proc = subprocess.Popen([*command, "--out", str(part)], stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        _wait_for_files([part / "checkpoint" / f"seed{s}" / "state.ckpt" for s in range(seeds)], proc)
+        os.killpg(proc.pid, signal.SIGINT)
+        err = proc.communicate(timeout=60)[1]
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, err
+    stopped = [int(line.split("stopped after trial ")[1].split(";")[0]) for line in err.splitlines()
+               if "stopped after trial" in line]
+    assert len(stopped) == seeds and all(t < trials for t in stopped), err
+    assert not (part / "trials.csv").exists()
+
+    resumed = subprocess.run([*command, "--out", str(part), "--resume", str(part)], capture_output=True,
+                             text=True, timeout=120)
+    assert resumed.returncode == 0, resumed.stderr
+    assert resumed.stderr.count("resuming after trial") == seeds
+    full = tmp_path / "full"
+    proc = subprocess.run([*command, "--out", str(full)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+
+    (ours, wall), (theirs, _) = _columns(part / "trials.csv"), _columns(full / "trials.csv")
+    assert len(ours) == 1 + trials * seeds
+    assert ours == theirs
+    # wall_s continues from the checkpoint: per seed it never goes back across the interruption
+    for s in range(seeds):
+        per_seed = wall[s * trials:(s + 1) * trials]
+        assert all(b >= a for a, b in zip(per_seed, per_seed[1:])), s
+
+
+def _run(config: RunConfig, checkpointing: Checkpointing | None = None) -> list:
+    with redirect_stderr(io.StringIO()):
+        return run_inprocess(config, checkpointing)
+
+
+def _trials(results) -> list[tuple]:
+    return [astuple(r)[:-1] for res in results for r in res.rows]
+
+
+def test_resume_with_more_trials_and_leftover_rows(tmp_path):
+    """A run of 150 trials resumed to 400 equals one 400-trial run (minus wall_s), even when rows.csv holds
+    rows past the checkpoint (a crash between appending rows and writing state.ckpt); traffic, 4 vehicles on
+    a shared field, whose fields need exact cached sums to resume bit for bit."""
+    out = tmp_path / "run"
+    _run(RunConfig("traffic", trials=150, out=str(out)), Checkpointing(50))
+    with open(out / "checkpoint" / "seed0" / "rows.csv", "a") as fh:
+        fh.write("0,151,0.5,40,999,0.1,9.9\n0,152,0.5,4")  # and a torn last line
+    resumed = _run(RunConfig("traffic", trials=300, out=str(out)), Checkpointing(50, resume=True))
+    whole = _run(RunConfig("traffic", trials=300, out=str(tmp_path / "whole")))
+    assert _trials(resumed) == _trials(whole)
+    assert resumed[0].field_nodes == whole[0].field_nodes
+    assert (resumed[0].env_steps, resumed[0].decisions) == (whole[0].env_steps, whole[0].decisions)
+    with open(out / "checkpoint" / "seed0" / "rows.csv", newline="") as fh:
+        assert len(list(csv.reader(fh))) == 1 + 300  # the leftover rows are gone
+
+
+def _damage(path: Path, how: str) -> None:
+    data = path.read_bytes()
+    if how == "flip":
+        i = len(data) // 2
+        path.write_bytes(data[:i] + bytes([data[i] ^ 0xFF]) + data[i + 1:])
+    else:
+        path.write_bytes(data[: len(data) // 2])
+
+
+@pytest.mark.parametrize("file,how,message", [
+    ("state.ckpt", "flip", "checksum mismatch, the file is corrupt or truncated"),
+    ("state.ckpt", "truncate", "is corrupt or truncated"),
+    ("rows.csv", "truncate", "the file is truncated"),
+])
+def test_corrupt_checkpoint_is_refused_naming_the_file(tmp_path, file, how, message):
+    out = tmp_path / "run"
+    config = RunConfig("minefield", trials=60, out=str(out))
+    _run(config, Checkpointing(20))
+    path = out / "checkpoint" / "seed0" / file
+    _damage(path, how)
+    with pytest.raises(CheckpointError, match=message) as err:
+        _run(config, Checkpointing(20, resume=True))
+    assert str(path) in str(err.value)
+
+
+def test_cli_reports_a_corrupt_checkpoint(tmp_path):
+    out = tmp_path / "run"
+    command = [*CLI, "minefield", "--mode", "inprocess", "--trials", "30", "--out", str(out)]
+    assert subprocess.run(command, capture_output=True, timeout=60).returncode == 0
+    state = out / "checkpoint" / "seed0" / "state.ckpt"
+    _damage(state, "flip")
+    proc = subprocess.run([*command, "--resume", str(out)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert f"falconet: error: checkpoint {state}: checksum mismatch" in proc.stderr
+
+
+HERDING = [*CLI, "herding", "--mode", "inprocess", "--trials", "20"]
+
+
+@pytest.fixture(scope="module")
+def herding_run(tmp_path_factory) -> Path:
+    """A finished 20-trial herding run (refused resumes leave it as it is, so the tests share it)."""
+    out = tmp_path_factory.mktemp("herding") / "run"
+    proc = subprocess.run([*HERDING, "--out", str(out)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--sharing", "individual"], "--sharing is 'individual' here, 'shared' in the run"),
+    (["--param", "eta=0.3"], "--param eta is 0.3 here, 0.5 in the run"),
+    (["--team", "cat"], "--team is 'cat' here, 'nam' in the run"),
+    (["--seeds", "2"], "--seeds is 2 here, 1 in the run"),
+    (["--trials", "10"], "seed 0 has already played 20 trials, more than --trials 10"),
+    (["--mode", "distributed"], "--resume needs --mode inprocess"),
+    (["--out", "elsewhere"], "contradicts it"),
+])
+def test_cli_refuses_a_contradicting_resume(herding_run, args, message):
+    out = herding_run
+    before = (out / "trials.csv").read_bytes(), (out / "run.json").read_bytes()
+    proc = subprocess.run([*HERDING, *args, "--resume", str(out)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr
+    assert ((out / "trials.csv").read_bytes(), (out / "run.json").read_bytes()) == before
+
+
+def test_resume_needs_a_run_directory(tmp_path):
+    with pytest.raises(CheckpointError, match="no .*run.json; the directory holds no in-process run"):
+        _run(RunConfig("minefield", trials=5, out=str(tmp_path)), Checkpointing(5, resume=True))
+
+
+def test_a_fresh_run_replaces_an_earlier_runs_checkpoints(tmp_path):
+    """Without --resume the run starts from trial 1, and a later --resume continues the new run, not the old."""
+    out = str(tmp_path / "run")
+    _run(RunConfig("minefield", trials=40, seeds=2, out=out), Checkpointing(10))
+    _run(RunConfig("minefield", trials=30, seeds=1, out=out), Checkpointing(10))
+    assert not (tmp_path / "run" / "checkpoint" / "seed1").exists()
+    resumed = _run(RunConfig("minefield", trials=50, seeds=1, out=out), Checkpointing(10, resume=True))
+    assert _trials(resumed) == _trials(_run(RunConfig("minefield", trials=50, out=str(tmp_path / "w"))))
+
+
+def test_learner_state_round_trip():
+    """load_state continues epsilon and the RNG stream exactly; state() is refused mid-trial; bad states are
+    ValueErrors naming the entry."""
+    params = FieldParams(epsilon_start=0.6, epsilon_decay=0.01)
+
+    class Flat:
+        def predict(self, state):
+            return np.full(5, 0.5)
+
+        def learn(self, state, action, q):
+            return 0
+
+    def play(learner, n):
+        actions = []
+        for _ in range(n):
+            actions.append(learner.start(np.zeros(2)))
+            actions += [learner.step(0.0, np.zeros(2)) for _ in range(3)]
+            learner.finish(0.0)
+        return actions
+
+    a = TDFalconLearner(Flat(), 5, params, np.random.default_rng(1))
+    play(a, 10)
+    b = TDFalconLearner(Flat(), 5, params, np.random.default_rng(99))
+    b.load_state(a.state())
+    assert b.epsilon == a.epsilon == pytest.approx(0.5)
+    assert play(a, 20) == play(b, 20) and a.epsilon == b.epsilon
+    a.start(np.zeros(2))
+    with pytest.raises(RuntimeError, match="between trials"):
+        a.state()
+    for bad, message in (({"rng": b.state()["rng"]}, "needs 'epsilon'"),
+                         ({"epsilon": 1.5, "rng": b.state()["rng"]}, "epsilon must lie in"),
+                         ({"epsilon": 0.1, "rng": {"bit_generator": "MT19937"}}, "not a PCG64 state")):
+        with pytest.raises(ValueError, match=message):
+            b.load_state(bad)
+
+
+def test_checkpoint_interval_must_be_positive():
+    for bad in (0, -5, True, 2.5):
+        with pytest.raises(ValueError, match="--checkpoint-every must be a positive integer"):
+            Checkpointing(bad)
