@@ -1,0 +1,177 @@
+"""`falconet figures`: the paper's four experiments in one command.
+
+Five runs, each a normal `falconet run` (its own directory under OUT/runs/ with the results contract):
+traffic with a shared and with individual fields (the paper's Figures 2 and 3), and herding with the NAM, CAT
+and joint-action teams on a shared field (Figures 5 and 6). Then, in OUT/:
+- fig2_traffic_success.png, fig3_traffic_nodes.png, fig5_herding_success.png, fig6_herding_nodes.png: mean
+  over seeds with a min-max band; beside each PNG a CSV of the plotted numbers (trial, then mean/min/max per
+  curve);
+- results.md: the headline numbers of every run and each claim of the paper checked against them;
+- figures.json: the same in machine-readable form.
+
+In-process runs put every (run, seed) task into one worker pool; distributed runs go one after another.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from launch.config import RunConfig
+from launch.results import SeedResult, curve_stats, plot_curve, write_results
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One run of the figures: a name, a label for the plots, and what differs from a plain run."""
+
+    name: str
+    label: str
+    domain: str
+    sharing: str = "shared"
+    team: str = "nam"
+
+
+EXPERIMENTS = (
+    Experiment("traffic-shared", "policy sharing", "traffic", sharing="shared"),
+    Experiment("traffic-individual", "no policy sharing", "traffic", sharing="individual"),
+    Experiment("herding-nam", "NAM", "herding", team="nam"),
+    Experiment("herding-cat", "CAT", "herding", team="cat"),
+    Experiment("herding-joint", "joint action", "herding", team="joint"),
+)
+
+FIGURES = (  # file stem, column, experiments in the figure
+    ("fig2_traffic_success", "success", ("traffic-shared", "traffic-individual")),
+    ("fig3_traffic_nodes", "nodes", ("traffic-shared", "traffic-individual")),
+    ("fig5_herding_success", "success", ("herding-cat", "herding-nam", "herding-joint")),
+    ("fig6_herding_nodes", "nodes", ("herding-cat", "herding-nam", "herding-joint")),
+)
+
+
+def configs(trials: int, seeds: int, mode: str, out: Path, workers: int, vehicles: int = 4) -> dict[str, RunConfig]:
+    """The RunConfig of every experiment, with the domain defaults (launch.config.DOMAIN_PARAMS)."""
+    return {e.name: RunConfig(domain=e.domain, trials=trials, seeds=seeds, mode=mode, sharing=e.sharing,
+                              team=e.team, workers=workers, out=str(out / "runs" / e.name),
+                              domain_options={"vehicles": vehicles} if e.domain == "traffic" else {})
+            for e in EXPERIMENTS}
+
+
+def run_figures(trials: int, seeds: int, mode: str, out: Path, workers: int = 2) -> dict[str, Any]:
+    """Run the five experiments, write the figures, their CSVs, results.md and figures.json; return the latter."""
+    runs = configs(trials, seeds, mode, out, workers)
+    start = time.perf_counter()
+    results = _run_all(runs, workers)
+    summaries = {}
+    for name, config in runs.items():
+        info = {**config.to_dict(), "params": config.params.to_dict()}
+        summaries[name] = write_results(Path(config.out), info, results[name],
+                                        sum(r.wall_s for r in results[name]))
+    labels = {e.name: e.label for e in EXPERIMENTS}
+    for stem, column, names in FIGURES:
+        curves = {labels[n]: results[n] for n in names}
+        plot_curve(curves, column, out / f"{stem}.png", title_prefix=f"{stem.split('_')[0]}: ")
+        _write_curve_csv(out / f"{stem}.csv", curves, column)
+    claims = check_claims(summaries)
+    report = {"trials": trials, "seeds": seeds, "mode": mode, "wall_s": time.perf_counter() - start,
+              "runs": {n: _headline(s) for n, s in summaries.items()}, "claims": claims}
+    (out / "figures.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out / "results.md").write_text(markdown(report))
+    return report
+
+
+def _run_all(runs: dict[str, RunConfig], workers: int) -> dict[str, list[SeedResult]]:
+    if next(iter(runs.values())).mode == "inprocess":
+        from launch.inprocess import run_tasks
+
+        tasks = [(c, s) for c in runs.values() for s in c.seed_list]
+        flat = run_tasks(tasks, workers)
+        out, i = {}, 0
+        for name, config in runs.items():
+            out[name], i = flat[i:i + config.seeds], i + config.seeds
+        return out
+    from launch.processes import DistributedOptions, run_distributed
+
+    out = {}
+    for name, config in runs.items():
+        print(f"falconet figures: {name} over the bus", file=sys.stderr, flush=True)
+        out[name] = run_distributed(config, DistributedOptions())[0]
+    return out
+
+
+def _write_curve_csv(path: Path, curves: dict[str, list[SeedResult]], column: str) -> None:
+    stats = {label: curve_stats(res, column) for label, res in curves.items()}
+    x = next(iter(stats.values()))[0]
+    with open(path, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["trial"] + [f"{label} {k}" for label in stats for k in ("mean", "min", "max")])
+        for i, t in enumerate(x):
+            writer.writerow([int(t)] + [f"{stats[label][k][i]:.4f}" for label in stats for k in (1, 2, 3)])
+
+
+def _headline(summary: dict[str, Any]) -> dict[str, Any]:
+    keys = ("final_success", "final_success_per_seed", "trials_to_80", "trials_to_80_per_seed",
+            "nodes_total_final", "nodes_max_field_final", "wall_s")
+    return {k: summary[k] for k in keys}
+
+
+def check_claims(s: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """The paper's claims as the acceptance of issue 5 states them, each with the measured numbers."""
+    nam, cat, joint = (s[f"herding-{t}"] for t in ("nam", "cat", "joint"))
+    shared, indiv = s["traffic-shared"], s["traffic-individual"]
+    t80_s, t80_i = shared["trials_to_80"], indiv["trials_to_80"]
+
+    def claim(text: str, holds: bool | None, measured: str) -> dict[str, Any]:
+        return {"claim": text, "holds": holds, "measured": measured}
+
+    return [
+        claim("herding: NAM final success >= 0.80", nam["final_success"] >= 0.80, f"{nam['final_success']:.3f}"),
+        claim("herding: CAT learns (>= 0.5) but ends below NAM",
+              0.5 <= cat["final_success"] < nam["final_success"],
+              f"CAT {cat['final_success']:.3f}, NAM {nam['final_success']:.3f}"),
+        claim("herding: joint action ends below NAM and CAT",
+              joint["final_success"] < min(nam["final_success"], cat["final_success"]),
+              f"joint {joint['final_success']:.3f}"),
+        claim("herding: nodes NAM < CAT < joint",
+              nam["nodes_total_final"] < cat["nodes_total_final"] < joint["nodes_total_final"],
+              f"{nam['nodes_total_final']:.0f} < {cat['nodes_total_final']:.0f} < {joint['nodes_total_final']:.0f}"),
+        claim("traffic: trials_to_80 shared <= 0.6 x individual",
+              None if t80_s is None or t80_i is None else t80_s <= 0.6 * t80_i,
+              f"shared {_fmt(t80_s)}, individual {_fmt(t80_i)}"
+              + ("" if t80_s is None or t80_i is None else f" (ratio {t80_s / t80_i:.2f})")),
+        claim("traffic: total nodes individual >= 1.3 x shared",
+              indiv["nodes_total_final"] >= 1.3 * shared["nodes_total_final"],
+              f"individual {indiv['nodes_total_final']:.0f}, shared {shared['nodes_total_final']:.0f} "
+              f"(ratio {indiv['nodes_total_final'] / max(shared['nodes_total_final'], 1):.2f})"),
+        claim("traffic: the shared field is larger than the largest individual field",
+              shared["nodes_max_field_final"] > indiv["nodes_max_field_final"],
+              f"shared {shared['nodes_max_field_final']:.0f}, largest individual "
+              f"{indiv['nodes_max_field_final']:.0f}"),
+    ]
+
+
+def _fmt(v: float | None) -> str:
+    return "never" if v is None else f"{v:.0f}"
+
+
+def markdown(report: dict[str, Any]) -> str:
+    """results.md: one table of headline numbers, one of the paper's claims."""
+    lines = [f"# falconet figures: {report['trials']} trials x {report['seeds']} seed(s), {report['mode']}",
+             "", "| run | final_success | trials_to_80 | nodes (total) | nodes (largest field) |",
+             "|---|---|---|---|---|"]
+    for name, h in report["runs"].items():
+        lines.append(f"| {name} | {h['final_success']:.3f} | {_fmt(h['trials_to_80'])} | "
+                     f"{h['nodes_total_final']:.0f} | {h['nodes_max_field_final']:.0f} |")
+    lines += ["", "| claim (issue 5) | holds | measured |", "|---|---|---|"]
+    for c in report["claims"]:
+        verdict = {True: "yes", False: "no", None: "n/a"}[c["holds"]]
+        lines.append(f"| {c['claim']} | {verdict} | {c['measured']} |")
+    lines += ["", f"wall time {report['wall_s']:.0f} s. final_success: mean success over the last 10% of trials, "
+              "averaged over seeds; trials_to_80: first trial where the 100-trial moving average reaches 0.8 "
+              "(mean over seeds; never if a seed does not reach it).", ""]
+    return "\n".join(lines)
+
