@@ -58,6 +58,11 @@ class CognitiveField:
         self._inv_s = np.empty(0, _DTYPE)          # gamma_S / (alpha_S + |w_S|)
         self._act = np.empty((self.n_actions, 0), _DTYPE)  # gamma_A * w_A / (alpha_A + |w_A|)
         self._q = np.empty(0, _DTYPE)              # value readout per node
+        # Support of w_S (which entries are > 0) as bit words, one column per node: w_S >= x needs
+        # support(x) within support(w_S), so searches with state vigilance 1 score only those nodes.
+        self._words = (self.state_dim + 63) // 64
+        self._support = np.empty((self._words, 0), np.uint64)
+        self._bit = np.uint64(1) << np.arange(64, dtype=np.uint64)
         self._grow(int(capacity))
         self._reset_row(0)
         self._eye = np.eye(self.n_actions, dtype=_DTYPE)
@@ -101,27 +106,32 @@ class CognitiveField:
         rho = self.params.rho_predict
         if any(rho) and rho[0] < 1.0:
             return np.stack([self.predict(x) for x in xs]) if len(xs) else np.empty((0, self.n_actions))
+        if any(rho):
+            return np.stack([self._q[self._vigilant_winners(x)] for x in xs]) if len(xs) else \
+                np.empty((0, self.n_actions))
         m = self._n + 1
         num_s = np.minimum(self._ws[None, :, :m], xs[:, :, None]).sum(axis=1)          # (K, m)
-        if any(rho):
-            return np.stack([self._q[self._vigilant_winners(row)] for row in num_s])
         choice = self._act[None, :, :m] + (num_s * self._inv_s[:m])[:, None, :]          # (K, A, m)
         return self._q[choice.argmax(axis=2)]
 
-    def _vigilant_winners(self, num_s: np.ndarray) -> np.ndarray:
+    def _vigilant_winners(self, xs: np.ndarray) -> np.ndarray:
         """The node where a prediction search with state vigilance 1 ends, per action: (A,) node indices.
 
-        `num_s` is |x ^ w_S| of every node (the uncommitted node last, where it equals |x|). With rho_S = 1
-        match tracking cannot raise the vigilance further, so the search (SPEC §1) ends on the best node in
-        choice order whose state match is 1 and that either resonates (action match >= rho_A and reward match
-        >= rho_R for R = (1, 1)) or stops the search as a perfect mismatch ('state' overwrite: any such node;
-        'state_action': one whose action match is also 1). The uncommitted node always qualifies. Only the
-        nodes with state match 1 are scored, so the cost beyond |x ^ w_S| does not grow with the field.
+        With rho_S = 1 match tracking cannot raise the vigilance further, so the search (SPEC §1) ends on the
+        best node in choice order whose state match is 1 and that either resonates (action match >= rho_A and
+        reward match >= rho_R for R = (1, 1)) or stops the search as a perfect mismatch ('state' overwrite: any
+        such node; 'state_action': one whose action match is also 1). The uncommitted node always qualifies.
+        Only the nodes whose support covers the state's are scored (`_covering`).
         """
         p = self.params
-        cand = np.flatnonzero(num_s >= num_s[-1])                                       # the last is uncommitted
+        cols = self._covering(xs)
+        if len(cols) == 1:                                        # only the uncommitted node
+            return np.full(self.n_actions, self._n, np.intp)
+        num_s = np.minimum(self._ws[:, cols], xs[:, None]).sum(axis=0)
+        exact = num_s >= num_s[-1]                                # state match 1; the last is uncommitted
+        cand, num_s = cols[exact], num_s[exact]
         wa = self._wa[:, cand]                                                          # (A, c)
-        choice = self._act[:, cand] + num_s[cand] * self._inv_s[cand]
+        choice = self._act[:, cand] + num_s * self._inv_s[cand]
         if p.overwrite == "state_action":
             resonates = (wa >= p.rho_predict[1]) & (self._norm[2, cand] / 2.0 >= p.rho_predict[2])
             choice = np.where(resonates | (wa >= 1.0), choice, -1.0)
@@ -241,9 +251,17 @@ class CognitiveField:
         masked argmax each: no sort and no Python loop over nodes.
         Returns (winner, perfect_mismatch). The uncommitted node always resonates, so the walk ends.
         `action` says that xa is one-hot on that action: then |xa ^ w_A| is row w_A[action], read, not reduced.
+        With state vigilance 1 only nodes whose support covers the input's can match (`_covering`), so only
+        they are scored; match tracking cannot raise a vigilance of 1, so the walk is the same.
         """
-        m = self._n + 1
-        ws, wa, wr, norm = self._ws[:, :m], self._wa[:, :m], self._wr[:, :m], self._norm[:, :m]
+        if rho[0] >= 1.0:
+            cols = self._covering(xs)
+            if len(cols) == 1:
+                return self._n, False                 # only the uncommitted node: it resonates
+        else:
+            cols = slice(0, self._n + 1)
+        ws, wa, wr, norm = self._ws[:, cols], self._wa[:, cols], self._wr[:, cols], self._norm[:, cols]
+        m = ws.shape[1]
         num_s = np.minimum(ws, xs[:, None]).sum(axis=0)
         num_a = wa[action] if action is not None else np.minimum(wa, xa[:, None]).sum(axis=0)
         num_r = np.minimum(wr, xr[:, None]).sum(axis=0)
@@ -258,7 +276,23 @@ class CognitiveField:
         perfect = num_s >= sum_s
         if self.params.overwrite == "state_action":
             perfect &= match_a >= 1.0
-        return self._walk(choice, match_s, fails_other, perfect, rho[0])
+        k, perfect_mismatch = self._walk(choice, match_s, fails_other, perfect, rho[0])
+        return (int(cols[k]) if isinstance(cols, np.ndarray) else k), perfect_mismatch
+
+    def _covering(self, xs: np.ndarray) -> np.ndarray:
+        """Indices (ascending, the uncommitted node last) of the nodes whose w_S is > 0 wherever xs is: the only
+        ones that can have state match 1 (w_S >= xs)."""
+        need = self._support_of(xs[:, None])                          # (words, 1)
+        have = self._support[:, : self._n + 1]
+        return np.flatnonzero(((have & need) == need).all(axis=0))
+
+    def _support_of(self, w: np.ndarray) -> np.ndarray:
+        """Bit words of the entries > 0 of each column of w (state_dim, r): (words, r) uint64."""
+        out = np.zeros((self._words, w.shape[1]), np.uint64)
+        for k in range(self._words):
+            bits = w[64 * k: 64 * (k + 1)] > 0
+            out[k] = (bits * self._bit[: len(bits), None]).sum(axis=0, dtype=np.uint64)
+        return out
 
     def _predict_search(self, xs: np.ndarray) -> np.ndarray:
         """Per action, the node where the prediction search ends: A = one-hot a, R = (1, 1), gamma_R = 0 and the
@@ -332,6 +366,7 @@ class CognitiveField:
         self._act[:, rows] = p.gamma[1] * self._wa[:, rows] / (p.alpha[1] + self._norm[1, rows])
         wr = self._wr[:, rows]
         self._q[rows] = wr[0] if p.readout == "lower" else (wr[0] + 1.0 - wr[1]) / 2.0
+        self._support[:, rows] = self._support_of(self._ws[:, rows])
 
     def _grow(self, capacity: int) -> None:
         def grown(a: np.ndarray) -> np.ndarray:
@@ -341,6 +376,9 @@ class CognitiveField:
         self._ws, self._wa, self._wr = grown(self._ws), grown(self._wa), grown(self._wr)
         self._norm, self._inv_s, self._act, self._q = (grown(self._norm), grown(self._inv_s),
                                                        grown(self._act), grown(self._q))
+        support = np.zeros((self._words, capacity), np.uint64)
+        support[:, : self._support.shape[1]] = self._support
+        self._support = support
         self._cap = capacity
 
     def _check_state(self, state: Any) -> np.ndarray:
