@@ -296,23 +296,26 @@ class CognitiveField:
 
     def _predict_search(self, xs: np.ndarray) -> np.ndarray:
         """Per action, the node where the prediction search ends: A = one-hot a, R = (1, 1), gamma_R = 0 and the
-        prediction vigilances (SPEC §1 cycle step 1); |x ^ w_S| is computed once for all actions. (A,) indices."""
+        prediction vigilances (SPEC §1 cycle step 1). |x ^ w_S| is computed once for all actions, and the walks
+        visit only the nodes whose state match reaches rho_S (vigilance only rises during a search, so no other
+        node can be an event). (A,) node indices."""
         p = self.params
         m = self._n + 1
-        norm = self._norm[:, :m]
         num_s = np.minimum(self._ws[:, :m], xs[:, None]).sum(axis=0)
         sum_s = num_s[-1]
         match_s = num_s / sum_s if sum_s > 0 else np.ones(m)
+        keep = np.flatnonzero(match_s >= p.rho_predict[0])                 # ascending; the uncommitted node last
+        num_s, match_s, norm = num_s[keep], match_s[keep], self._norm[:, keep]
         state_choice = p.gamma[0] * num_s / (p.alpha[0] + norm[0])
         reward_fails = norm[2] / 2.0 < p.rho_predict[2]          # R = (1, 1): |x ^ w_R| = |w_R|, |x| = 2
         exact_state = num_s >= sum_s
         winners = np.empty(self.n_actions, np.intp)
         for a in range(self.n_actions):
-            wa = self._wa[a, :m]                                  # one-hot A: |x ^ w_A| = w_A[a], |x| = 1
+            wa = self._wa[a, keep]                                # one-hot A: |x ^ w_A| = w_A[a], |x| = 1
             choice = state_choice + p.gamma[1] * wa / (p.alpha[1] + norm[1])
             perfect = exact_state & (wa >= 1.0) if p.overwrite == "state_action" else exact_state
-            winners[a] = self._walk(choice, match_s, (wa < p.rho_predict[1]) | reward_fails, perfect,
-                                    p.rho_predict[0])[0]
+            winners[a] = keep[self._walk(choice, match_s, (wa < p.rho_predict[1]) | reward_fails, perfect,
+                                         p.rho_predict[0])[0]]
         return winners
 
     def _walk(self, choice: np.ndarray, match_s: np.ndarray, fails_other: np.ndarray, perfect: np.ndarray,
