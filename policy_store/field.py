@@ -308,14 +308,37 @@ class CognitiveField:
         num_s, match_s, norm = num_s[keep], match_s[keep], self._norm[:, keep]
         state_choice = p.gamma[0] * num_s / (p.alpha[0] + norm[0])
         reward_fails = norm[2] / 2.0 < p.rho_predict[2]          # R = (1, 1): |x ^ w_R| = |w_R|, |x| = 2
-        exact_state = num_s >= sum_s
-        winners = np.empty(self.n_actions, np.intp)
-        for a in range(self.n_actions):
-            wa = self._wa[a, keep]                                # one-hot A: |x ^ w_A| = w_A[a], |x| = 1
-            choice = state_choice + p.gamma[1] * wa / (p.alpha[1] + norm[1])
-            perfect = exact_state & (wa >= 1.0) if p.overwrite == "state_action" else exact_state
-            winners[a] = keep[self._walk(choice, match_s, (wa < p.rho_predict[1]) | reward_fails, perfect,
-                                         p.rho_predict[0])[0]]
+        wa = self._wa[:, keep]                                    # (A, c); one-hot A: |x ^ w_A| = w_A[a], |x| = 1
+        choice = state_choice[None, :] + p.gamma[1] * wa / (p.alpha[1] + norm[1])
+        fails_other = (wa < p.rho_predict[1]) | reward_fails[None, :]
+        perfect = np.broadcast_to(num_s >= sum_s, wa.shape)
+        if p.overwrite == "state_action":
+            perfect = perfect & (wa >= 1.0)
+        return keep[self._walk_all(choice, match_s, fails_other, perfect, p.rho_predict[0])]
+
+    def _walk_all(self, choice: np.ndarray, match_s: np.ndarray, fails_other: np.ndarray, perfect: np.ndarray,
+                  rho_s: float) -> np.ndarray:
+        """`_walk` for every action at once: choice, fails_other and perfect are (A, c), match_s is (c,); each
+        row walks on its own vigilance until it resonates or stops. Returns the (A,) winners."""
+        n_rows, c = choice.shape
+        stops = ~fails_other | perfect
+        rho = np.full(n_rows, rho_s)
+        unvisited = np.ones((n_rows, c), bool)
+        winners = np.full(n_rows, -1, np.intp)
+        rows = np.arange(n_rows)
+        index = np.arange(c)
+        while rows.size:
+            r = rho[rows, None]
+            events = (match_s >= r) & (stops[rows] | (match_s > r)) & unvisited[rows]
+            ch = choice[rows]
+            k = np.argmax(np.where(events, ch, -1.0), axis=1)
+            ends = ~fails_other[rows, k] | perfect[rows, k]
+            winners[rows[ends]] = k[ends]
+            go, k = rows[~ends], k[~ends]                             # match tracking for the others
+            rho[go] = np.minimum(match_s[k] + self.params.psi, 1.0)
+            ck = choice[go, k][:, None]
+            unvisited[go] &= (choice[go] < ck) | ((choice[go] == ck) & (index > k[:, None]))
+            rows = go
         return winners
 
     def _walk(self, choice: np.ndarray, match_s: np.ndarray, fails_other: np.ndarray, perfect: np.ndarray,

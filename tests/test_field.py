@@ -525,6 +525,10 @@ CONFIGS = [
                                                   overwrite="state_action")),
     ("exact-predict-reward-vigilance", 6, 3, "discrete", dict(rho=(0.8, 0.5, 0.7), rho_predict=(1.0, 0.5, 0.6),
                                                               overwrite="state_action")),
+    ("exact-wide-state", 70, 3, "discrete", dict(rho=(1.0, 1.0, 1.0), rho_predict=(1.0, 1.0, 0.0),
+                                                 overwrite="state_action")),       # support in two words
+    ("exact-learn-vigilant-predict", 8, 4, "discrete", dict(rho=(1.0, 1.0, 1.0), rho_predict=(0.7, 1.0, 0.0),
+                                                            overwrite="state_action")),
 ]
 CONFIG_IDS = [c[0] for c in CONFIGS]
 

@@ -23,6 +23,16 @@ def test_minefield_learns():
     assert result.field_nodes["shared"] == result.rows[-1].nodes > 100
 
 
+def test_herding_nam_team_learns():
+    """Herding, NAM, shared field, herding defaults, seed 0, 1,000 trials: the last 100 trials succeed far more
+    often than the first 200 (measured 0.84 against 0.025), on a field of one node per visited pair."""
+    (result,) = run_inprocess(RunConfig("herding", trials=1000, seeds=1))
+    success = np.array([r.success for r in result.rows])
+    first, last = success[:200].mean(), success[-100:].mean()
+    assert first <= 0.1 and last >= 0.5, (first, last)
+    assert 300 < result.field_nodes["shared"] < 3000
+
+
 def test_same_seed_same_run():
     """Two in-process runs with the same seed give the same trials (wall time aside)."""
     runs = [run_inprocess(RunConfig("minefield", trials=60, seeds=1, first_seed=4))[0] for _ in range(2)]
