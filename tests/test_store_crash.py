@@ -13,9 +13,12 @@ waits are on a condition, liveliness tokens and process exits, all bounded.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import re
 import signal
+import subprocess
 import threading
 import time
 
@@ -128,7 +131,15 @@ def test_kill_9_mid_run_keeps_every_acknowledged_learn(router, procs, tmp_path):
     again = procs.start("store2", "policy_store", *args, run=run)
     assert not members.wait_for([keys.alive_store], 30), _log(again)
     members.close()
-    replayed = int(re.search(r"replayed (\d+) learn", _log(again)).group(1))
+    # The token can be seen before the log line is readable under load; the line is written before the
+    # token is declared, so wait (bounded) for it, watching that the store stays up.
+    deadline = time.monotonic() + 30
+    while not (found := re.search(r"replayed (\d+) learn", _log(again))) and time.monotonic() < deadline:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            again.wait(timeout=0.05)
+            break                                   # it exited: the assertion below shows its log
+    assert found, _log(again) + "\n--- the killed store:\n" + _log(store) + "\n" + str(sorted(os.listdir(snap)))
+    replayed = int(found.group(1))
     assert replayed >= 20, _log(again)   # the learns after the last snapshot came from the log
     locals_ = {}
     for c in clients:   # the restart's own snapshot holds the recovered field
