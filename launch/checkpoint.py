@@ -2,8 +2,9 @@
 
 What a run keeps under its output directory OUT:
 
-- `OUT/run.json`: the run's configuration, written when a fresh run starts. `--resume` refuses a command
-  whose configuration contradicts it (`check_resume`).
+- `OUT/run.json`: the run's configuration, written when a fresh run starts (a distributed run adds its base
+  run name, `run`). `--resume` refuses a command whose configuration contradicts it (`read_run`,
+  `check_resume`; the distributed launcher checks its seeds' rows files itself, launch.processes).
 - `OUT/checkpoint/seed<k>/state.ckpt`: all that seed k's run carries from one trial to the next, taken at a
   trial boundary: trials done, env step and decision totals, the seconds elapsed, every learner's
   `TDFalconLearner.state()` (epsilon, RNG state) and every field's `CognitiveField.to_bytes()`. One msgpack
@@ -185,25 +186,26 @@ def run_identity(config: RunConfig) -> dict[str, Any]:
     return json.loads(json.dumps(identity, sort_keys=True))
 
 
-def start_run(config: RunConfig) -> None:
-    """A fresh run in config.out: drop any earlier run's checkpoints, write run.json."""
+def start_run(config: RunConfig, run: str | None = None) -> None:
+    """A fresh run in config.out: drop any earlier run's checkpoints, write run.json (with the distributed
+    base run name `run`, if given)."""
     out = Path(config.out)
     if (out / CHECKPOINT_DIR).exists():
         shutil.rmtree(out / CHECKPOINT_DIR)
-    _write_run(config)
+    write_run(config, run)
 
 
-def check_resume(config: RunConfig) -> None:
-    """Refuse to resume config.out with a contradicting configuration, or past a seed's --trials; on success
-    record the (possibly longer) --trials in run.json. Every seed's checkpoint is validated here, before any
-    work; a seed without one starts from trial 1."""
+def read_run(config: RunConfig) -> dict[str, Any]:
+    """config.out's run.json, checked against config: CheckpointError when it is missing or malformed,
+    ValueError naming every option that contradicts it."""
     out = Path(config.out)
     path = out / RUN_FILE
     try:
         saved = json.loads(path.read_text())
         identity = saved["identity"]
     except FileNotFoundError:
-        raise CheckpointError(f"--resume {out}: no {path}; the directory holds no in-process run to resume "
+        what = "in-process" if config.mode == "inprocess" else config.mode
+        raise CheckpointError(f"--resume {out}: no {path}; the directory holds no {what} run to resume "
                               f"(a run writes it when it starts)") from None
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise CheckpointError(f"--resume {out}: {path} is unreadable or malformed ({exc!r})") from None
@@ -211,19 +213,29 @@ def check_resume(config: RunConfig) -> None:
     if diffs:
         raise ValueError(f"--resume {out}: this command contradicts the run it resumes ({path}): "
                          + "; ".join(diffs) + ". Resume with the run's own options.")
+    return saved
+
+
+def check_resume(config: RunConfig) -> None:
+    """Refuse to resume config.out with a contradicting configuration, or past a seed's --trials; on success
+    record the (possibly longer) --trials in run.json. Every seed's checkpoint is validated here, before any
+    work; a seed without one starts from trial 1."""
+    read_run(config)
+    out = Path(config.out)
     for seed in config.seed_list:
         state = SeedCheckpoint(seed_dir(out, seed), seed).load()
         if state is not None and state.trial > config.trials:
             raise ValueError(f"--resume {out}: seed {seed} has already played {state.trial} trials, more than "
                              f"--trials {config.trials}")
-    _write_run(config)
+    write_run(config)
 
 
-def _write_run(config: RunConfig) -> None:
+def write_run(config: RunConfig, run: str | None = None) -> None:
+    """Write config.out/run.json: the run's identity and configuration, and its distributed base run name."""
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     record = {"format": "falconet.run", "version": VERSION, "identity": run_identity(config),
-              "config": config.to_dict()}
+              "config": config.to_dict(), **({"run": run} if run is not None else {})}
     write_atomic(out / RUN_FILE, json.dumps(record, indent=2) + "\n")
 
 

@@ -104,7 +104,7 @@ def _add_distributed_options(p: argparse.ArgumentParser) -> None:
 def _run_distributed(config: RunConfig, args: argparse.Namespace) -> list:
     import logging
 
-    from launch.processes import DistributedOptions, run_distributed
+    from launch.processes import DistributedOptions, resume_run, run_distributed
     from launch.secure import load, setup_for_run
 
     logging.basicConfig(level=logging.WARNING, format="falconet: %(levelname)s %(message)s")
@@ -117,11 +117,14 @@ def _run_distributed(config: RunConfig, args: argparse.Namespace) -> list:
         raise ValueError("--secure makes credentials for a router of its own; to join a router elsewhere make the "
                          "files with `falconet secure-config` and pass --secure-dir DIR")
     run = args.run or (load(args.secure_dir).base_run if args.secure_dir else None)
+    if args.resume is not None:
+        run = resume_run(config, run)
     options = DistributedOptions(connect=args.connect, listen=args.listen, zenoh_config=args.zenoh_config,
                                  run=run, join_timeout=args.join_timeout, action_timeout=args.action_timeout,
                                  remote_agents=[a.strip() for a in args.remote_agents.split(",") if a.strip()],
                                  max_restarts=args.max_restarts, restart_backoff=args.restart_backoff,
-                                 rejoin_timeout=args.rejoin_timeout, store_wait=args.store_wait)
+                                 rejoin_timeout=args.rejoin_timeout, store_wait=args.store_wait,
+                                 resume=args.resume is not None)
     if secure:
         options.secure = setup_for_run(config, options.run, args.secure_dir)
     if config.workers > 1:
@@ -140,8 +143,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.out is not None and Path(args.out) != Path(args.resume):
             raise ValueError(f"--resume {args.resume} continues the run in that directory; --out {args.out} "
                              f"contradicts it (leave --out out)")
-        if args.mode != "inprocess":
-            raise ValueError("--resume needs --mode inprocess: the distributed mode cannot resume a run yet")
         args.out = args.resume
     config = _config(args)
     start = time.perf_counter()
@@ -243,8 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="in-process: checkpoint each seed into OUT/checkpoint/ every N trials, after its last "
                           "trial and on Ctrl-C/SIGTERM (default 100)")
     run.add_argument("--resume", default=None, metavar="DIR",
-                     help="in-process: continue the interrupted run in DIR (its --out) from its checkpoints; "
-                          "give the run's own command, --trials may grow")
+                     help="continue the interrupted run in DIR (its --out): in-process from its checkpoints, "
+                          "distributed from its rows files and store snapshots; give the run's own command, "
+                          "--trials may grow")
     _add_distributed_options(run)
     sweep = sub.add_parser("sweep", help="run a grid of parameter settings, one CSV of summaries",
                            description="Every --vary KEY=V1|V2|... adds an axis; the grid is their product. "

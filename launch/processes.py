@@ -38,6 +38,18 @@ and coming back: the trial under way is voided and played again. The embedded ro
 and is not restarted; run `falconet router` and pass `--connect` to keep the router apart. Each seed's
 summary (and SeedResult) gets `faults`: voided trials (with the void events of the rows file), restarts per
 local agent, of the store and of the world, and missing actions (of the trials that count).
+
+Resume (`falconet run ... --mode distributed --resume OUT`, `resume_run`). A fresh run writes OUT/run.json
+(launch.checkpoint) with its base run name; a resumed one is refused, as in-process, when its command
+contradicts it, or when a seed's rows file holds more trials than --trials, and it reuses that name, so
+each seed finds its own rows file, logs and snapshots. Per seed, after the complete rows of its rows file
+(a partial last line does not count): all --trials of them, the seed is done and its SeedResult is rebuilt
+from the file, nothing is started; some, the store starts without --fresh (its snapshots and write-ahead log:
+the field as the interrupted store left it) and the world with --resume (it continues after the last row), the
+agents as always (a joining agent recomputes epsilon and reseeds its RNG from the trial it is asked,
+agent_node.node, so the trials after the resume point are not those of an uninterrupted run); none, the seed
+starts afresh. Its children's logs are appended to, after a marker line. Restarts and invalid-message counts
+in `faults` are those of this launch; the voids are all of the rows file's.
 """
 
 from __future__ import annotations
@@ -59,8 +71,9 @@ from typing import Any
 
 import zenoh
 
+from launch.checkpoint import read_run, start_run, write_run
 from launch.config import RunConfig
-from launch.results import Progress, SeedResult, TrialRow
+from launch.results import WINDOW, Progress, SeedResult, TrialRow
 from launch.router import Router, local_router
 from launch.secure import SecureSetup
 from wire import (Control, Keys, TrialRecord, WireError, callback, check_name, configure_runtime, make_config,
@@ -109,20 +122,22 @@ class Child:
 class ProcessGroup:
     """The child processes of one run; `events` receives ("exit", child) when a child ends."""
 
-    def __init__(self, log_dir: Path, events: queue.SimpleQueue) -> None:
+    def __init__(self, log_dir: Path, events: queue.SimpleQueue, append: bool = False) -> None:
         self.log_dir = log_dir
         self.events = events
+        self.append = append   # a resumed run: first incarnations append to the logs too, after a marker
         self.children: list[Child] = []
         log_dir.mkdir(parents=True, exist_ok=True)
 
     def spawn(self, name: str, role: str, module: str, args: list[str], restarts: int = 0,
               note: str = "") -> Child:
         """Start `python -m module args`; a restart (restarts > 0) replaces the child of that name and appends
-        to its log after a marker line (`note`)."""
+        to its log after a marker line (`note`), as does every start of a resumed run (`append`)."""
         log_path, pid_path = self.log_dir / f"{name}.log", self.log_dir / f"{name}.pid"
-        with open(log_path, "ab" if restarts else "wb") as log_file:
-            if restarts:
-                log_file.write(f"--- falconet launcher: restart {restarts} of {name}{note} ---\n".encode())
+        with open(log_path, "ab" if restarts or self.append else "wb") as log_file:
+            if restarts or self.append:
+                what = f"restart {restarts}" if restarts else "resumed run: start"
+                log_file.write(f"--- falconet launcher: {what} of {name}{note} ---\n".encode())
                 log_file.flush()
             popen = subprocess.Popen([sys.executable, "-m", module, *args, "--exit-with-parent", str(os.getpid())],
                                      stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT,
@@ -280,6 +295,7 @@ class DistributedOptions:
     restart_backoff: float = 0.5                       # seconds before a first restart, doubled for each further one
     rejoin_timeout: float = 30.0                       # the world waits this long for the store / agents that left
     store_wait: float = 30.0                           # an agent waits this long for the store to come back
+    resume: bool = False                               # continue the run in config.out (run: from resume_run)
 
     def __post_init__(self) -> None:
         self.run = check_name("--run", self.run or f"falconet-{secrets.token_hex(3)}")
@@ -313,6 +329,8 @@ def run_distributed(config: RunConfig, options: DistributedOptions | None = None
         raise ValueError(f"--remote-agents names agents the domain does not have: {', '.join(unknown)} "
                          f"(agents: {', '.join(agents)})")
     out = Path(config.out)
+    if not options.resume:
+        start_run(config, options.run)
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     router: Router | None = None
     try:
@@ -340,6 +358,31 @@ def run_distributed(config: RunConfig, options: DistributedOptions | None = None
         if router is not None:
             router.close()
         signal.signal(signal.SIGTERM, previous)
+
+
+def resume_run(config: RunConfig, run: str | None = None) -> str:
+    """`--resume config.out` of a distributed run (module docstring): the base run name in its run.json, after
+    refusing (ValueError, CheckpointError) a contradicting command, a `run` (--run) other than the recorded one,
+    or a seed with more complete rows than --trials; records the (possibly longer) --trials in run.json."""
+    saved = read_run(config)
+    base = saved.get("run")
+    if not isinstance(base, str):
+        raise ValueError(f"--resume {config.out}: its run.json names no distributed run (no 'run' entry)")
+    if run is not None and run != base:
+        raise ValueError(f"--resume {config.out}: --run is {run!r} here, {base!r} in the run (leave --run out)")
+    for seed in config.seed_list:
+        path = rows_path(Path(config.out), f"{base}-s{seed}")
+        played = len(_read_rows(path, seed)[0]) if path.exists() else 0
+        if played > config.trials:
+            raise ValueError(f"--resume {config.out}: seed {seed} has already played {played} trials ({path}), "
+                             f"more than --trials {config.trials}")
+    write_run(config, base)
+    return base
+
+
+def rows_path(out: Path, run: str) -> Path:
+    """The world's rows file of run `run` (one seed's) in the output directory `out`."""
+    return out / "logs" / run / "rows.jsonl"
 
 
 def check_wire(config: RunConfig, world_options: dict) -> list[str]:
@@ -372,18 +415,23 @@ def _run_seed(session: zenoh.Session, endpoints: list[str], config: RunConfig, w
               stream) -> tuple[SeedResult, dict]:
     run = f"{options.run}-s{seed}"
     keys = Keys(run)
-    log_dir = out / "logs" / run
-    rows_path = log_dir / "rows.jsonl"
+    log_dir, rows = out / "logs" / run, rows_path(out, run)
+    played = _read_rows(rows, seed) if options.resume and rows.exists() else ([], [])
+    done = played[0]   # the trials played before this launch
+    if len(done) == config.trials:
+        log.info("run %s: all %d trials are in %s already", run, config.trials, rows)
+        return _seed_result(run, seed, played, agents, options, [], {}, 0, {}, len(done))
     events: queue.SimpleQueue = queue.SimpleQueue()
     subs = [session.declare_subscriber(keys.trials, callback(
                 lambda s: events.put(("row", payload_bytes(s.payload))))),
             session.declare_subscriber(keys.control, callback(
                 lambda s: events.put(("control", payload_bytes(s.payload)))))]
-    group = ProcessGroup(log_dir, events)
+    group = ProcessGroup(log_dir, events, append=bool(done))
     common = ["--run", run, "--log-level", options.log_level]
     for ep in endpoints:
         common += ["--connect", ep]
     progress = Progress(f"{config.domain} seed {seed} (distributed)", config.trials, stream=stream)
+    progress.recent = [r.success for r in done[-WINDOW:]]   # the moving success continues across a resume
     bus_rows: list[TrialRecord] = []
     summary: dict = {}
     invalid = InvalidMessages(log)   # trial rows and control messages this launcher rejected
@@ -392,7 +440,7 @@ def _run_seed(session: zenoh.Session, endpoints: list[str], config: RunConfig, w
         group.spawn("store", "store", "policy_store", [
             *common, *options.config_args("store"), "--agents", ",".join(agents), "--sharing", config.sharing,
             "--params", json.dumps(config.params.to_dict()), "--snapshot-dir", str(out / "snapshots" / run),
-            "--fresh"])
+            *([] if done else ["--fresh"])])
         for agent in agents:
             if agent not in options.remote_agents:
                 group.spawn(f"agent-{agent}", "agent", "agent_node",
@@ -406,10 +454,11 @@ def _run_seed(session: zenoh.Session, endpoints: list[str], config: RunConfig, w
         world = group.spawn("world", "world", "world_server", [
             *common, *options.config_args("world"), "--domain", config.domain, "--options", json.dumps(world_options),
             "--seed", str(seed),
-            "--trials", str(config.trials), "--rows", str(rows_path), "--join-timeout", str(options.join_timeout),
-            "--action-timeout", str(options.action_timeout), "--rejoin-timeout", str(options.rejoin_timeout)])
-        log.info("run %s: store, world and %d agent process(es) started; logs in %s", run,
-                 len(group.of_role("agent")), log_dir)
+            "--trials", str(config.trials), "--rows", str(rows), "--join-timeout", str(options.join_timeout),
+            "--action-timeout", str(options.action_timeout), "--rejoin-timeout", str(options.rejoin_timeout),
+            *(["--resume"] if done else [])])
+        log.info("run %s: store, world and %d agent process(es) started%s; logs in %s", run,
+                 len(group.of_role("agent")), f", resuming after trial {len(done)}" if done else "", log_dir)
         world_over, world_failed = False, ""   # the world exited 0, or for good (why)
         while not (world_over and events.empty()):
             try:
@@ -460,37 +509,54 @@ def _run_seed(session: zenoh.Session, endpoints: list[str], config: RunConfig, w
         group.stop_all()
         for sub in subs:
             sub.undeclare()
-    records, voids = _read_rows(rows_path) if rows_path.exists() else (bus_rows, [])
-    if len(records) != config.trials:
-        raise RunFailed(f"run {run}: the world reported {len(records)} of {config.trials} trials")
-    if len(bus_rows) != len(records):
-        log.warning("run %s: %d of %d trial rows came over the bus", run, len(bus_rows), len(records))
-    rows = [_trial_row(r) for r in records]
+    records = _read_rows(rows, seed) if rows.exists() else (bus_rows, [])
+    if len(records[0]) != config.trials:
+        raise RunFailed(f"run {run}: the world reported {len(records[0])} of {config.trials} trials")
+    return _seed_result(run, seed, records, agents, options, bus_rows, summary, invalid.count,
+                        supervisor.restarts(), len(done))
+
+
+def _seed_result(run: str, seed: int, played: tuple[list[TrialRecord], list[dict]], agents: list[str],
+                 options: DistributedOptions, bus_rows: list[TrialRecord], summary: dict, invalid: int,
+                 restarts: dict[str, int], resumed: int) -> tuple[SeedResult, dict]:
+    """A seed's SeedResult and summary from its (>= 1) trial records and void events (`played`: its rows file's),
+    the rows that came over the bus, the world's summary, this launcher's invalid-message count and the restarts;
+    `resumed`: the trials played before this launch."""
+    records, voids = played
+    if len(bus_rows) != len(records) - resumed:
+        log.warning("run %s: %d of %d trial rows came over the bus", run, len(bus_rows), len(records) - resumed)
     # the world's summary has its own, the store's and the agents' counts (world_server.server); this one's too
-    counts = {**summary.get("invalid_messages", {}), "launcher": invalid.count}
-    restarts = supervisor.restarts()
+    counts = {**summary.get("invalid_messages", {}), "launcher": invalid}
     faults = {"voided_trials": len(voids), "voids": voids,
               "agent_restarts": {a: restarts.get(f"agent-{a}", 0) for a in agents if a not in options.remote_agents},
               "store_restarts": restarts.get("store", 0), "world_restarts": restarts.get("world", 0),
               "missing_actions": sum(r.missing for r in records)}
-    result = SeedResult(seed, rows, dict(records[-1].field_nodes), sum(r.steps for r in records),
-                        sum(r.decisions for r in records), records[-1].wall_s, counts, faults=faults)
-    return result, {"run": run, "seed": seed, **summary, "invalid_messages": counts, "faults": faults}
+    result = SeedResult(seed, [_trial_row(r) for r in records], dict(records[-1].field_nodes),
+                        sum(r.steps for r in records), sum(r.decisions for r in records), records[-1].wall_s, counts,
+                        faults=faults)
+    return result, {"run": run, "seed": seed, **summary, "invalid_messages": counts, "faults": faults,
+                    **({"resumed_after_trial": resumed} if resumed else {})}
 
 
 def _trial_row(rec: TrialRecord) -> TrialRow:
     return TrialRow(rec.seed, rec.trial, rec.success, rec.steps, rec.nodes, rec.epsilon, rec.wall_s)
 
 
-def _read_rows(path: Path) -> tuple[list[TrialRecord], list[dict]]:
-    """The world's rows file: its trial records and the void events written with them (world_server.server)."""
+def _read_rows(path: Path, seed: int) -> tuple[list[TrialRecord], list[dict]]:
+    """The world's rows file: its trial records and the void events written with them (world_server.server);
+    only complete lines count (a partial last line, of a crash, does not); ValueError naming the line unless
+    they are trials 1..k of `seed`."""
     records, voids = [], []
-    with open(path) as fh:
-        for n, line in enumerate(fh, 1):
-            if line.strip():
-                data = json.loads(line)
-                records.append(TrialRecord.from_dict(data, f"{path}:{n}"))
-                voids.extend(data.get("voided", []))
+    data = path.read_bytes()
+    for n, line in enumerate(data[:data.rfind(b"\n") + 1].decode().splitlines(), 1):
+        if line.strip():
+            row = json.loads(line)
+            rec = TrialRecord.from_dict(row, f"{path}:{n}")
+            if (rec.seed, rec.trial) != (seed, len(records) + 1):
+                raise ValueError(f"{path}:{n}: a row of seed {rec.seed} trial {rec.trial}, expected seed {seed} "
+                                 f"trial {len(records) + 1}: not this run's rows")
+            records.append(rec)
+            voids.extend(row.get("voided", []))
     return records, voids
 
 
@@ -499,5 +565,5 @@ def _failure(child: Child, what: str) -> str:
     return f"{what} (log {child.log_path})" + (f":\n{tail}" if tail else "")
 
 
-__all__ = ["run_distributed", "check_wire", "DistributedOptions", "ProcessGroup", "Supervisor", "RunFailed",
-           "STOP_ORDER", "NO_RESTART", "restart_args"]
+__all__ = ["run_distributed", "resume_run", "rows_path", "check_wire", "DistributedOptions", "ProcessGroup",
+           "Supervisor", "RunFailed", "STOP_ORDER", "NO_RESTART", "restart_args"]

@@ -4,6 +4,7 @@ corrupt checkpoints and contradicting commands are refused with errors that name
 
 import csv
 import io
+import json
 import os
 import signal
 import subprocess
@@ -164,7 +165,7 @@ def herding_run(tmp_path_factory) -> Path:
     (["--team", "cat"], "--team is 'cat' here, 'nam' in the run"),
     (["--seeds", "2"], "--seeds is 2 here, 1 in the run"),
     (["--trials", "10"], "seed 0 has already played 20 trials, more than --trials 10"),
-    (["--mode", "distributed"], "--resume needs --mode inprocess"),
+    (["--mode", "distributed"], "--mode is 'distributed' here, 'inprocess' in the run"),
     (["--out", "elsewhere"], "contradicts it"),
 ])
 def test_cli_refuses_a_contradicting_resume(herding_run, args, message):
@@ -174,6 +175,59 @@ def test_cli_refuses_a_contradicting_resume(herding_run, args, message):
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr
     assert ((out / "trials.csv").read_bytes(), (out / "run.json").read_bytes()) == before
+
+
+def _rows(path: Path) -> list[dict]:
+    """The complete lines of a world's rows file (JSON lines)."""
+    data = path.read_bytes()
+    return [json.loads(line) for line in data[:data.rfind(b"\n") + 1].decode().splitlines() if line.strip()]
+
+
+def test_interrupted_distributed_run_resumes(tmp_path):
+    """Ctrl-C to a distributed minefield run once its world has written 40 rows; the same command with
+    --resume finishes it: the rows before the interruption are kept as they were, trials.csv has trials
+    1..N once each, the store comes back with the field of its shutdown snapshot (nodes never go back), and
+    every process of the resumed run exits 0. The trials after the resume point are not compared with an
+    uninterrupted run: a rejoining agent recomputes its epsilon and reseeds its RNG (agent_node.node)."""
+    trials, out = 150, tmp_path / "run"
+    command = [*CLI, "minefield", "--mode", "distributed", "--trials", str(trials), "--run", "rs", "--out", str(out)]
+    logs, snapshots = out / "logs" / "rs-s0", out / "snapshots" / "rs-s0"
+    proc = subprocess.Popen(command, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 30.0
+        while not ((logs / "rows.jsonl").exists() and len(_rows(logs / "rows.jsonl")) >= 40):
+            assert proc.poll() is None, f"the run ended before 40 trials: {proc.stderr.read()}"
+            assert time.monotonic() < deadline, "fewer than 40 rows within 30 s"
+            time.sleep(0.005)
+        os.killpg(proc.pid, signal.SIGINT)
+        err = proc.communicate(timeout=30)[1]
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, err
+    before = _rows(logs / "rows.jsonl")
+    assert 40 <= len(before) < trials, "interrupted too late to test a resume"
+    assert not list(logs.glob("*.pid")), "a child outlived the interrupted launcher"
+    assert not list(snapshots.glob("store.*.wal")), "no shutdown snapshot: the store's write-ahead log is left"
+    assert json.loads((out / "run.json").read_text())["run"] == "rs"
+
+    resumed = subprocess.run([*command, "--resume", str(out)], capture_output=True, text=True, timeout=60)
+    assert resumed.returncode == 0, resumed.stderr   # RunFailed (exit 1) unless every child exited 0
+    after = _rows(logs / "rows.jsonl")
+    assert after[:len(before)] == before
+    assert [r["trial"] for r in after] == list(range(1, trials + 1))
+    with open(out / "trials.csv", newline="") as fh:
+        table = list(csv.DictReader(fh))
+    assert [(int(r["seed"]), int(r["trial"])) for r in table] == [(0, t) for t in range(1, trials + 1)]
+    assert [int(r["steps"]) for r in table[:len(before)]] == [r["steps"] for r in before]
+    assert int(table[len(before)]["nodes"]) >= before[-1]["nodes"]
+    store_log = (logs / "store.log").read_text()
+    assert "resumed run: start of store" in store_log
+    loaded = int(store_log.rsplit("field 'shared' loaded from ", 1)[1].split(": ")[1].split(" nodes")[0])
+    assert loaded >= before[-1]["nodes"]
+    assert f"resuming after trial {len(before)}" in (logs / "world.log").read_text()
+    worlds = json.loads((out / "distributed.json").read_text())["worlds"]
+    assert worlds[0]["resumed_after_trial"] == len(before) and worlds[0]["trials"] == trials
 
 
 def test_resume_needs_a_run_directory(tmp_path):
