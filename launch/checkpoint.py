@@ -37,6 +37,7 @@ import msgpack
 from launch.config import RunConfig
 from launch.results import TRIAL_COLUMNS, TrialRow
 from policy_store.field import CognitiveField, SnapshotError
+from policy_store.wal import write_atomic
 
 RUN_FILE = "run.json"
 CHECKPOINT_DIR = "checkpoint"
@@ -97,7 +98,7 @@ class SeedCheckpoint:
         """Write `state`: the new rows first (append + fsync), then state.ckpt atomically."""
         self.directory.mkdir(parents=True, exist_ok=True)
         if not self._rows_on_disk:  # fresh, or the file may hold rows past the loaded checkpoint
-            write_atomic(self.rows_path, _csv_text(state.rows, header=True))
+            write_atomic(self.rows_path, _csv_text(state.rows, header=True).encode())
         elif len(state.rows) > self._rows_on_disk:
             with open(self.rows_path, "a", newline="") as fh:
                 fh.write(_csv_text(state.rows[self._rows_on_disk:], header=False))
@@ -157,21 +158,6 @@ class SeedCheckpoint:
             raise CheckpointError(f"checkpoint rows {self.rows_path} are not trials 1..{trial} of seed {self.seed}")
         self._rows_on_disk = None if extra else trial
         return rows
-
-
-def write_atomic(path: Path, data: bytes | str) -> None:
-    """Write `path` so that it holds the old or the new content, never part of it (tmp, fsync, replace)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data.encode() if isinstance(data, str) else data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
 
 
 # ---------------------------------------------------------------------- the run: run.json
@@ -236,7 +222,7 @@ def write_run(config: RunConfig, run: str | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     record = {"format": "falconet.run", "version": VERSION, "identity": run_identity(config),
               "config": config.to_dict(), **({"run": run} if run is not None else {})}
-    write_atomic(out / RUN_FILE, json.dumps(record, indent=2) + "\n")
+    write_atomic(out / RUN_FILE, (json.dumps(record, indent=2) + "\n").encode())
 
 
 def _differences(ours: dict[str, Any], theirs: dict[str, Any]) -> list[str]:
