@@ -22,7 +22,6 @@ no randomness across trials), and a learner holds nothing between trials besides
 from __future__ import annotations
 
 import csv
-import hashlib
 import io
 import json
 import os
@@ -32,11 +31,10 @@ from itertools import islice
 from pathlib import Path
 from typing import Any
 
-import msgpack
 
 from launch.config import RunConfig
 from launch.results import TRIAL_COLUMNS, TrialRow
-from policy_store.field import CognitiveField, SnapshotError
+from policy_store.field import CognitiveField, SnapshotError, seal, unseal
 from policy_store.wal import write_atomic
 
 RUN_FILE = "run.json"
@@ -251,33 +249,21 @@ def _option(key: str, sub: str | None = None) -> str:
 
 
 def _encode(state: SeedState) -> bytes:
-    payload = msgpack.packb({
+    return seal(FORMAT, VERSION, {
         "seed": state.seed, "trial": state.trial, "env_steps": state.env_steps, "decisions": state.decisions,
         "wall_s": state.wall_s,
         "learners": json.dumps(state.learners),  # JSON: RNG states hold integers wider than msgpack's 64 bits
         "fields": {name: f.to_bytes() for name, f in state.fields.items()},
-    }, use_bin_type=True)
-    return msgpack.packb({"format": FORMAT, "version": VERSION, "sha256": hashlib.sha256(payload).hexdigest(),
-                          "payload": payload}, use_bin_type=True)
+    })
 
 
 def _decode(path: Path) -> dict[str, Any]:
     try:
-        blob = path.read_bytes()
-        envelope = msgpack.unpackb(blob, raw=False)
+        body = unseal(path.read_bytes(), FORMAT, VERSION, "checkpoint", "falconet checkpoint")
     except OSError as exc:
         raise CheckpointError(f"checkpoint {path} cannot be read: {exc}") from None
-    except Exception as exc:  # msgpack raises several unrelated types on garbage
-        raise CheckpointError(f"checkpoint {path} is corrupt or truncated ({type(exc).__name__}: {exc})") from None
-    if not isinstance(envelope, dict) or envelope.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not a falconet checkpoint (expected format {FORMAT!r})")
-    if envelope.get("version") != VERSION:
-        raise CheckpointError(f"checkpoint {path} has version {envelope.get('version')!r}; this build reads "
-                              f"version {VERSION}")
-    payload = envelope.get("payload")
-    if not isinstance(payload, bytes) or hashlib.sha256(payload).hexdigest() != envelope.get("sha256"):
-        raise CheckpointError(f"checkpoint {path}: checksum mismatch, the file is corrupt or truncated")
-    body = msgpack.unpackb(payload, raw=False)
+    except SnapshotError as exc:
+        raise CheckpointError(f"checkpoint {path}: {exc}") from None
     if not isinstance(body, dict):
         raise CheckpointError(f"checkpoint {path} is malformed: its payload is not a map")
     return body

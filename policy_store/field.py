@@ -190,7 +190,7 @@ class CognitiveField:
     def to_bytes(self) -> bytes:
         """A msgpack snapshot with format name, version and a SHA-256 checksum of the payload."""
         n = self._n
-        payload = msgpack.packb({
+        return seal(SNAPSHOT_FORMAT, SNAPSHOT_VERSION, {
             "state_dim": self.state_dim,
             "n_actions": self.n_actions,
             "n_nodes": n,
@@ -199,26 +199,14 @@ class CognitiveField:
             "w_state": np.ascontiguousarray(self._ws[:, :n].T, "<f8").tobytes(),
             "w_action": np.ascontiguousarray(self._wa[:, :n].T, "<f8").tobytes(),
             "w_reward": np.ascontiguousarray(self._wr[:, :n].T, "<f8").tobytes(),
-        }, use_bin_type=True)
-        return msgpack.packb({"format": SNAPSHOT_FORMAT, "version": SNAPSHOT_VERSION,
-                              "sha256": hashlib.sha256(payload).hexdigest(), "payload": payload},
-                             use_bin_type=True)
+        })
 
     @classmethod
     def from_bytes(cls, blob: bytes) -> "CognitiveField":
         """Rebuild a field from to_bytes(); raises SnapshotError naming what is wrong."""
         if not isinstance(blob, (bytes, bytearray, memoryview)):
             raise SnapshotError(f"snapshot must be bytes, got {type(blob).__name__}")
-        envelope = _unpack(bytes(blob), "snapshot envelope")
-        if not isinstance(envelope, dict) or envelope.get("format") != SNAPSHOT_FORMAT:
-            raise SnapshotError(f"not a falconet field snapshot (expected format {SNAPSHOT_FORMAT!r})")
-        if envelope.get("version") != SNAPSHOT_VERSION:
-            raise SnapshotError(f"unsupported snapshot version {envelope.get('version')!r} "
-                                f"(this build reads version {SNAPSHOT_VERSION})")
-        payload = envelope.get("payload")
-        if not isinstance(payload, bytes) or hashlib.sha256(payload).hexdigest() != envelope.get("sha256"):
-            raise SnapshotError("snapshot checksum mismatch: the file is corrupt or truncated")
-        body = _unpack(payload, "snapshot payload")
+        body = unseal(bytes(blob), SNAPSHOT_FORMAT, SNAPSHOT_VERSION, "snapshot", "falconet field snapshot")
         try:
             s, a, n = int(body["state_dim"]), int(body["n_actions"]), int(body["n_nodes"])
             if s < 1 or a < 1 or n < 0:
@@ -437,8 +425,32 @@ def _check_unit(name: str, value: Any) -> float:
     return v
 
 
+def seal(fmt: str, version: int, body: dict[str, Any]) -> bytes:
+    """A msgpack envelope {format, version, sha256, payload} around msgpack(body): the file format of field
+    snapshots and of run checkpoints."""
+    payload = msgpack.packb(body, use_bin_type=True)
+    return msgpack.packb({"format": fmt, "version": version, "sha256": hashlib.sha256(payload).hexdigest(),
+                          "payload": payload}, use_bin_type=True)
+
+
+def unseal(blob: bytes, fmt: str, version: int, what: str, kind: str) -> Any:
+    """The body of a seal() envelope of format `fmt` and version `version`; raises SnapshotError naming what is
+    wrong (`what`: the noun in messages, e.g. "snapshot"; `kind`: what a foreign file is not)."""
+    envelope = _unpack(blob, f"{what} envelope")
+    if not isinstance(envelope, dict) or envelope.get("format") != fmt:
+        raise SnapshotError(f"not a {kind} (expected format {fmt!r})")
+    if envelope.get("version") != version:
+        raise SnapshotError(f"unsupported {what} version {envelope.get('version')!r} "
+                            f"(this build reads version {version})")
+    payload = envelope.get("payload")
+    if not isinstance(payload, bytes) or hashlib.sha256(payload).hexdigest() != envelope.get("sha256"):
+        raise SnapshotError("checksum mismatch, the file is corrupt or truncated")
+    return _unpack(payload, f"{what} payload")
+
+
 def _unpack(blob: bytes, what: str) -> Any:
     try:
         return msgpack.unpackb(blob, raw=False)
     except Exception as exc:  # msgpack raises several unrelated types on garbage
-        raise SnapshotError(f"{what} is not valid msgpack ({type(exc).__name__}: {exc})") from exc
+        raise SnapshotError(f"{what} is corrupt or truncated: not valid msgpack ({type(exc).__name__}: {exc})") \
+            from exc
