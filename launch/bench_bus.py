@@ -4,8 +4,14 @@ Raw (this process hosts the router, as the launcher does; a helper subprocess an
 - pub -> sub one way: this process puts a ping carrying time.monotonic_ns() (CLOCK_MONOTONIC, shared by all
   processes of the machine); the helper's subscriber answers with a pong carrying its receive time. One way
   = receive - send; the next ping goes once the pong is back (no queueing).
-- get round trip: a get to the helper's queryable, which replies at once; timed from the call to the reply.
-Both use direct callbacks (wire.callback), as every falconet process does.
+- get round trip from the router's own session to the helper's queryable, which replies at once (2 link
+  crossings), and R: the same get from a second client process (client -> router -> helper -> router ->
+  client, 4 crossings), the cheapest round trip any two falconet processes (all clients) can make.
+All use direct callbacks (wire.callback), as every falconet process does.
+
+Floor: the bare step of the system's shape with no falconet code (bench_floor): a world process and N agent
+processes exchange tiny observations and actions through the same router; no store, learner, codec or domain.
+It bounds from below what any design of this shape (one process per agent, one world, a router) can reach.
 
 System: `falconet run echo --mode distributed` with N agents (world_server.domains.echo: the learners' fields
 stay tiny, so a step costs the bus, not the engine): the world's step latency (observations out -> every
@@ -13,7 +19,7 @@ action in) p50/p99, env steps/s and decisions/s over the seed's trials, and the 
 the run used per env step (from /proc, between the first and the last trial row; "router" is this process:
 the embedded router and the launcher's bookkeeping), summed, with the cores that kept busy on average.
 
-Targets (3 agents), against R = the raw get round trip p50 measured in the same run:
+Targets (3 agents), against R = the raw client-to-client get round trip p50 measured in the same run:
 - step ratio: world step p50 / R <= 2.5;
 - rate ratio: env steps/s / (1 / R) >= 40%, where 1 / R is the rate that raw round trips allow: the env steps
   per second of a loop doing nothing but one get round trip after another.
@@ -48,9 +54,14 @@ RATE_TARGET = 0.4
 
 
 def _helper(argv: list[str]) -> int:
-    """The answering side of the raw measurements (python -m launch.bench_bus --helper ...)."""
+    """The answering side of the raw measurements (python -m launch.bench_bus --helper ...): the echo of the
+    raw figures, or with --bare-agent I one bare agent of the floor, or with --bare-world N its bare world."""
     p = argparse.ArgumentParser()
     p.add_argument("--helper", action="store_true")
+    p.add_argument("--bare-agent", type=int, default=None)
+    p.add_argument("--bare-world", type=int, default=None)
+    p.add_argument("--get-client", action="store_true")
+    p.add_argument("--seconds", type=float, default=2.0)
     add_zenoh_args(p)
     args = p.parse_args(argv)
     stop = StopFlag()
@@ -58,6 +69,12 @@ def _helper(argv: list[str]) -> int:
     configure_runtime()   # like the processes it stands in for
     root = f"bench/{args.run}"
     with zenoh.open(make_config("client", args.connect, [], args.zenoh_config, args.connect_timeout)) as session:
+        if args.bare_agent is not None:
+            return _bare_agent(session, root, args.bare_agent, stop)
+        if args.bare_world is not None:
+            return _bare_world(session, root, args.bare_world, args.seconds)
+        if args.get_client:
+            return _get_client(session, root, args.seconds)
         pong = session.declare_publisher(f"{root}/pong", express=True)
 
         def on_ping(sample: zenoh.Sample) -> None:
@@ -74,6 +91,132 @@ def _helper(argv: list[str]) -> int:
         stop.wait(60.0)
         token.undeclare()
     return 0
+
+
+def _get_client(session: zenoh.Session, root: str, seconds: float) -> int:
+    """Client-to-client get round trips (client -> router -> helper -> router -> client) for `seconds`, to the
+    echo helper's queryable; puts the latencies (s) to <root>/client_rtt as JSON."""
+    members = Membership(session, f"{root}/alive")
+    missing = members.wait_for([f"{root}/alive"], 30.0)
+    members.close()
+    rtt: list[float] = []
+    if not missing:
+        querier = session.declare_querier(f"{root}/rtt", timeout=2.0)
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            t0 = time.perf_counter()
+            if not list(querier.get()):
+                break
+            rtt.append(time.perf_counter() - t0)
+    session.put(f"{root}/client_rtt", json.dumps(rtt))
+    return 0 if rtt else 1
+
+
+def _bare_agent(session: zenoh.Session, root: str, index: int, stop: StopFlag) -> int:
+    """A floor agent: answers every observation on obs/<index> with an 8-byte action on act/<index>, from the
+    callback (like agent_node, with no decoding, learner or store)."""
+    act = session.declare_publisher(f"{root}/act/{index}")
+    session.declare_subscriber(f"{root}/obs/{index}", callback(lambda _s: act.put(b"a" * 8)))
+    session.declare_subscriber(f"{root}/quit", callback(lambda _s: stop.set("quit")))
+    token = session.liveliness().declare_token(f"{root}/bare/{index}")
+    stop.wait(120.0)
+    token.undeclare()
+    return 0
+
+
+def _bare_world(session: zenoh.Session, root: str, n_agents: int, seconds: float) -> int:
+    """The floor world: puts a 64-byte observation to each of n bare agents, waits for all n actions, repeats
+    for `seconds`; puts the step latencies (s) to <root>/floor as JSON."""
+    obs = [session.declare_publisher(f"{root}/obs/{i}") for i in range(n_agents)]
+    got = threading.Condition()
+    count = [0]
+
+    def on_act(_sample: zenoh.Sample) -> None:
+        with got:
+            count[0] += 1
+            got.notify()
+    session.declare_subscriber(f"{root}/act/*", callback(on_act))
+    members = Membership(session, f"{root}/bare/*")
+    missing = members.wait_for([f"{root}/bare/{i}" for i in range(n_agents)], 30.0)
+    members.close()
+    steps: list[float] = []
+    if not missing:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            with got:
+                count[0] = 0
+                t0 = time.perf_counter()
+                for pub in obs:
+                    pub.put(b"o" * 64)
+                if not got.wait_for(lambda: count[0] >= n_agents, timeout=2.0):
+                    break
+                steps.append(time.perf_counter() - t0)
+    session.put(f"{root}/floor", json.dumps(steps))
+    return 0 if steps else 1
+
+
+def _run_get_client(session: zenoh.Session, endpoint: str, run: str, seconds: float) -> list[float]:
+    """Client-to-client get round trips from a subprocess (_get_client), warm-up (first 10%) dropped."""
+    root = f"bench/{run}"
+    result: list[bytes] = []
+    done = threading.Event()
+
+    def on_result(sample: zenoh.Sample) -> None:
+        result.append(sample.payload.to_bytes())
+        done.set()
+    sub = session.declare_subscriber(f"{root}/client_rtt", callback(on_result))
+    proc = subprocess.Popen([sys.executable, "-m", "launch.bench_bus", "--helper", "--get-client", "--connect",
+                             endpoint, "--run", run, "--seconds", str(seconds)], stdin=subprocess.DEVNULL)
+    try:
+        if not done.wait(seconds + 60.0):
+            raise RuntimeError("the get client did not report")
+        rtt = json.loads(result[0])
+        if not rtt:
+            raise RuntimeError("the get client got no reply")
+        return rtt[len(rtt) // 10:]
+    finally:
+        sub.undeclare()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def bench_floor(session: zenoh.Session, endpoint: str, n_agents: int, seconds: float) -> dict[str, Any]:
+    """The bare step of the system's shape, without falconet code: a world process puts one observation to each
+    of n agent processes through the router and waits for their n actions (no store, no learner, no codec).
+    The first 10% of steps are dropped as warm-up."""
+    run = f"floor{n_agents}-{int(time.time() * 1e3) % 10**8}"
+    root = f"bench/{run}"
+    base = [sys.executable, "-m", "launch.bench_bus", "--helper", "--connect", endpoint, "--run", run]
+    result: list[bytes] = []
+    done = threading.Event()
+
+    def on_floor(sample: zenoh.Sample) -> None:
+        result.append(sample.payload.to_bytes())
+        done.set()
+    sub = session.declare_subscriber(f"{root}/floor", callback(on_floor))
+    procs = [subprocess.Popen(base + ["--bare-agent", str(i)], stdin=subprocess.DEVNULL) for i in range(n_agents)]
+    try:
+        procs.append(subprocess.Popen(base + ["--bare-world", str(n_agents), "--seconds", str(seconds)],
+                                      stdin=subprocess.DEVNULL))
+        if not done.wait(seconds + 60.0):
+            raise RuntimeError(f"the bare floor run with {n_agents} agent(s) did not report")
+        steps = json.loads(result[0])
+        if not steps:
+            raise RuntimeError(f"the bare floor run with {n_agents} agent(s) timed out on a step")
+        steps = steps[len(steps) // 10:]
+        return {"agents": n_agents, **_pct(steps), "steps_per_s": len(steps) / sum(steps)}
+    finally:
+        session.put(f"{root}/quit", b"q")
+        sub.undeclare()
+        for proc in procs:
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
 
 
 def _pct(values: list[float]) -> dict[str, float]:
@@ -125,11 +268,13 @@ def bench_raw(session: zenoh.Session, endpoint: str, seconds: float) -> dict[str
             if not replies:
                 raise RuntimeError("get without reply")
         cpu1 = (_cpu_s("self"), _cpu_s(helper.pid))
+        client_rtt = _run_get_client(session, endpoint, run, seconds)
         session.put(f"{root}/quit", b"q")
         result = {"pubsub_one_way": _pct(one_way), "pubsub_round_trip": _pct(pubsub_rtt),
-                  "get_round_trip": _pct(get_rtt)}
+                  "router_get_round_trip": _pct(get_rtt), "get_round_trip": _pct(client_rtt)}
         if None not in cpu0 + cpu1:   # CPU of one get round trip: querier + router (this process) and helper
-            result["get_round_trip"]["cpu_ms"] = 1e3 * (cpu1[0] - cpu0[0] + cpu1[1] - cpu0[1]) / len(get_rtt)
+            result["router_get_round_trip"]["cpu_ms"] = (1e3 * (cpu1[0] - cpu0[0] + cpu1[1] - cpu0[1])
+                                                         / len(get_rtt))
         return result
     finally:
         try:
@@ -241,6 +386,7 @@ def bench_bus(agents: tuple[int, ...] = DEFAULT_AGENTS, seconds: float = 2.0, tr
     router = local_router()
     try:
         raw = bench_raw(router.session, router.endpoint, seconds)
+        floor = [bench_floor(router.session, router.endpoint, n, seconds) for n in agents]
         with tempfile.TemporaryDirectory(prefix="falconet-bench-") as tmp:
             system = [bench_system(n, trials, Path(tmp), router.endpoint, router.session) for n in agents]
     finally:
@@ -257,7 +403,11 @@ def bench_bus(agents: tuple[int, ...] = DEFAULT_AGENTS, seconds: float = 2.0, tr
                    "env_steps_per_s": three["env_steps_per_s"], "raw_rate_per_s": rate_limit,
                    "rate_ratio": rate_ratio, "rate_ratio_min": RATE_TARGET, "rate_ok": rate_ratio >= RATE_TARGET,
                    "env_steps_per_s_floor": RATE_TARGET * rate_limit}
-    return {"raw": raw, "system": system, "targets": targets, "machine": machine}
+        bare = next((f for f in floor if f["agents"] == 3), None)
+        if bare is not None:
+            targets.update(bare_step_p50_ms=bare["p50_ms"], bare_step_ratio=bare["p50_ms"] / rtt,
+                           bare_rate_ratio=bare["steps_per_s"] / rate_limit)
+    return {"raw": raw, "floor": floor, "system": system, "targets": targets, "machine": machine}
 
 
 def _machine() -> str:
@@ -272,11 +422,18 @@ def _machine() -> str:
 def format_bus(result: dict[str, Any]) -> str:
     raw, lines = result["raw"], []
     lines.append("raw Zenoh through the Python router (ms)      p50      p99")
-    for name, label in (("pubsub_one_way", "pub -> sub, one way"),
-                        ("pubsub_round_trip", "pub -> sub -> pub, round trip"), ("get_round_trip", "get round trip")):
+    for name, label in (("pubsub_one_way", "router -> client pub -> sub, one way"),
+                        ("pubsub_round_trip", "router -> client -> router pub/sub"),
+                        ("router_get_round_trip", "get, router -> client -> router"),
+                        ("get_round_trip", "get, client -> router -> client (R)")):
         lines.append(f"  {label:<40} {raw[name]['p50_ms']:7.3f}  {raw[name]['p99_ms']:7.3f}")
-    if "cpu_ms" in raw["get_round_trip"]:
-        lines.append(f"  CPU of one get round trip, all processes: {raw['get_round_trip']['cpu_ms']:.3f} ms")
+    if "cpu_ms" in raw["router_get_round_trip"]:
+        lines.append(f"  CPU of one router -> client get, all processes: {raw['router_get_round_trip']['cpu_ms']:.3f} ms")
+    lines.append("")
+    lines.append("bare step, no falconet code: world -> N agents -> world   step p50 ms | step p99 ms | steps/s")
+    for f in result.get("floor", []):
+        lines.append(f"  {f['agents']:>2} agent(s){'':<44} {f['p50_ms']:11.3f} | {f['p99_ms']:11.3f} | "
+                     f"{f['steps_per_s']:7,.0f}")
     lines.append("")
     lines.append("system: echo domain, distributed   step p50 ms | step p99 ms | env steps/s | decisions/s | missing")
     for s in result["system"]:
@@ -302,6 +459,9 @@ def format_bus(result: dict[str, Any]) -> str:
         lines.append(f"  rate ratio: env steps/s / (1 / R) = {t['env_steps_per_s']:,.0f} / "
                      f"{t['raw_rate_per_s']:,.0f} = {100 * t['rate_ratio']:.1f}%  "
                      f"(target >= {100 * t['rate_ratio_min']:.0f}%): {ok(t['rate_ok'])}")
+        if "bare_step_ratio" in t:
+            lines.append(f"  the bare 3-agent step alone (no store, no learner, no world logic): "
+                         f"{t['bare_step_ratio']:.2f}x R and {100 * t['bare_rate_ratio']:.1f}% of 1 / R")
     lines.append(f"machine: {result['machine']}")
     return "\n".join(lines)
 

@@ -557,9 +557,12 @@ def test_bench_bus_smoke():
 
     result = bench_bus((1,), seconds=0.2, trials=3)
     raw = result["raw"]
-    for name in ("pubsub_one_way", "pubsub_round_trip", "get_round_trip"):
+    for name in ("pubsub_one_way", "pubsub_round_trip", "router_get_round_trip", "get_round_trip"):
         assert raw[name]["n"] > 10 and 0 < raw[name]["p50_ms"] <= raw[name]["p99_ms"]
+    (floor,) = result["floor"]
+    assert floor["agents"] == 1 and floor["n"] > 10 and 0 < floor["p50_ms"] <= floor["p99_ms"]
     (system,) = result["system"]
     assert system["agents"] == 1 and system["env_steps"] == 30 and system["env_steps_per_s"] > 0
     assert result["targets"] == {}   # no 3-agent row
-    assert "get round trip" in format_bus(result)
+    text = format_bus(result)
+    assert "client -> router -> client (R)" in text and "bare step, no falconet code" in text
