@@ -140,6 +140,7 @@ def _bare_world(session: zenoh.Session, root: str, n_agents: int, seconds: float
     missing = members.wait_for([f"{root}/bare/{i}" for i in range(n_agents)], 30.0)
     members.close()
     steps: list[float] = []
+    cpu0 = time.process_time()
     if not missing:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
@@ -151,7 +152,7 @@ def _bare_world(session: zenoh.Session, root: str, n_agents: int, seconds: float
                 if not got.wait_for(lambda: count[0] >= n_agents, timeout=2.0):
                     break
                 steps.append(time.perf_counter() - t0)
-    session.put(f"{root}/floor", json.dumps(steps))
+    session.put(f"{root}/floor", json.dumps({"steps": steps, "cpu_s": time.process_time() - cpu0}))
     return 0 if steps else 1
 
 
@@ -186,7 +187,8 @@ def _run_get_client(session: zenoh.Session, endpoint: str, run: str, seconds: fl
 def bench_floor(session: zenoh.Session, endpoint: str, n_agents: int, seconds: float) -> dict[str, Any]:
     """The bare step of the system's shape, without falconet code: a world process puts one observation to each
     of n agent processes through the router and waits for their n actions (no store, no learner, no codec).
-    The first 10% of steps are dropped as warm-up."""
+    The first 10% of steps are dropped as warm-up. On Linux, also the CPU time per step of all its processes
+    (world, agents and this process, the router), over every step."""
     run = f"floor{n_agents}-{int(time.time() * 1e3) % 10**8}"
     root = f"bench/{run}"
     base = [sys.executable, "-m", "launch.bench_bus", "--helper", "--connect", endpoint, "--run", run]
@@ -199,15 +201,26 @@ def bench_floor(session: zenoh.Session, endpoint: str, n_agents: int, seconds: f
     sub = session.declare_subscriber(f"{root}/floor", callback(on_floor))
     procs = [subprocess.Popen(base + ["--bare-agent", str(i)], stdin=subprocess.DEVNULL) for i in range(n_agents)]
     try:
+        members = Membership(session, f"{root}/bare/*")
+        missing = members.wait_for([f"{root}/bare/{i}" for i in range(n_agents)], 30.0)
+        members.close()
+        if missing:
+            raise RuntimeError(f"bare agents did not come up within 30 s: {sorted(missing)}")
+        cpu0 = [_cpu_s("self")] + [_cpu_s(p.pid) for p in procs]   # the agents are idle until the world starts
         procs.append(subprocess.Popen(base + ["--bare-world", str(n_agents), "--seconds", str(seconds)],
                                       stdin=subprocess.DEVNULL))
         if not done.wait(seconds + 60.0):
             raise RuntimeError(f"the bare floor run with {n_agents} agent(s) did not report")
-        steps = json.loads(result[0])
-        if not steps:
+        cpu1 = [_cpu_s("self")] + [_cpu_s(p.pid) for p in procs[:-1]]
+        report = json.loads(result[0])
+        all_steps = report["steps"]
+        if not all_steps:
             raise RuntimeError(f"the bare floor run with {n_agents} agent(s) timed out on a step")
-        steps = steps[len(steps) // 10:]
-        return {"agents": n_agents, **_pct(steps), "steps_per_s": len(steps) / sum(steps)}
+        steps = all_steps[len(all_steps) // 10:]
+        out = {"agents": n_agents, **_pct(steps), "steps_per_s": len(steps) / sum(steps)}
+        if None not in cpu0 + cpu1:
+            out["cpu_per_step_ms"] = 1e3 * (sum(cpu1) - sum(cpu0) + report["cpu_s"]) / len(all_steps)
+        return out
     finally:
         session.put(f"{root}/quit", b"q")
         sub.undeclare()
@@ -430,10 +443,12 @@ def format_bus(result: dict[str, Any]) -> str:
     if "cpu_ms" in raw["router_get_round_trip"]:
         lines.append(f"  CPU of one router -> client get, all processes: {raw['router_get_round_trip']['cpu_ms']:.3f} ms")
     lines.append("")
-    lines.append("bare step, no falconet code: world -> N agents -> world   step p50 ms | step p99 ms | steps/s")
+    lines.append("bare step, no falconet code: world -> N agents -> world   step p50 ms | step p99 ms | steps/s | "
+                 "CPU/step ms")
     for f in result.get("floor", []):
+        cpu = f"{f['cpu_per_step_ms']:11.3f}" if "cpu_per_step_ms" in f else f"{'':>11}"
         lines.append(f"  {f['agents']:>2} agent(s){'':<44} {f['p50_ms']:11.3f} | {f['p99_ms']:11.3f} | "
-                     f"{f['steps_per_s']:7,.0f}")
+                     f"{f['steps_per_s']:7,.0f} | {cpu}")
     lines.append("")
     lines.append("system: echo domain, distributed   step p50 ms | step p99 ms | env steps/s | decisions/s | missing")
     for s in result["system"]:
