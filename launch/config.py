@@ -29,9 +29,11 @@ DOMAIN_PARAMS: dict[str, dict[str, Any]] = {
     # overwriting only within the same action, keep one node per visited (state, action) with its exact value,
     # and an untried pair reads the optimistic initial Q. Rewards are scaled by 1 - g so that closeness paid
     # every step cannot saturate the bounded Q. The generalising settings above peak and collapse here, and a
-    # prediction vigilance of 0.9 learns less steadily (README "Herding learnability").
+    # prediction vigilance of 0.9 learns less steadily. A TD learning rate of 0.2 instead of 0.5 keeps the
+    # learnt policy: with 0.5 it reached 0.8 and then fell back in two of five seeds (README "Herding
+    # learnability").
     "herding": {"rho": (1.0, 1.0, 1.0), "rho_predict": (1.0, 1.0, 0.0), "overwrite": "state_action",
-                "reward_scale": 0.1, "alpha": (0.5, 0.5, 0.5), "readout": "midpoint"},
+                "reward_scale": 0.1, "alpha": (0.5, 0.5, 0.5), "readout": "midpoint", "eta": 0.2},
 }
 
 
