@@ -156,32 +156,50 @@ def _bare_world(session: zenoh.Session, root: str, n_agents: int, seconds: float
     return 0 if steps else 1
 
 
-def _run_get_client(session: zenoh.Session, endpoint: str, run: str, seconds: float) -> list[float]:
-    """Client-to-client get round trips from a subprocess (_get_client), warm-up (first 10%) dropped."""
-    root = f"bench/{run}"
-    result: list[bytes] = []
-    done = threading.Event()
+class _Report:
+    """The one JSON message a helper puts to `key` when it is done (subscribed before the helper starts)."""
 
-    def on_result(sample: zenoh.Sample) -> None:
-        result.append(sample.payload.to_bytes())
-        done.set()
-    sub = session.declare_subscriber(f"{root}/client_rtt", callback(on_result))
-    proc = subprocess.Popen([sys.executable, "-m", "launch.bench_bus", "--helper", "--get-client", "--connect",
-                             endpoint, "--run", run, "--seconds", str(seconds)], stdin=subprocess.DEVNULL)
-    try:
-        if not done.wait(seconds + 60.0):
-            raise RuntimeError("the get client did not report")
-        rtt = json.loads(result[0])
-        if not rtt:
-            raise RuntimeError("the get client got no reply")
-        return rtt[len(rtt) // 10:]
-    finally:
-        sub.undeclare()
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self._payloads: list[bytes] = []
+        self._done = threading.Event()
+        self._sub = session.declare_subscriber(key, callback(self._on_sample))
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self._payloads.append(sample.payload.to_bytes())
+        self._done.set()
+
+    def wait(self, timeout: float, what: str) -> Any:
+        if not self._done.wait(timeout):
+            raise RuntimeError(f"{what} did not report within {timeout:.0f} s")
+        return json.loads(self._payloads[0])
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def _reap(procs: list[subprocess.Popen]) -> None:
+    """Wait for helper processes to exit (they were told to quit); kill any still there after 10 s."""
+    for proc in procs:
         try:
             proc.wait(10)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(5)
+
+
+def _run_get_client(session: zenoh.Session, endpoint: str, run: str, seconds: float) -> list[float]:
+    """Client-to-client get round trips from a subprocess (_get_client), warm-up (first 10%) dropped."""
+    report = _Report(session, f"bench/{run}/client_rtt")
+    proc = subprocess.Popen([sys.executable, "-m", "launch.bench_bus", "--helper", "--get-client", "--connect",
+                             endpoint, "--run", run, "--seconds", str(seconds)], stdin=subprocess.DEVNULL)
+    try:
+        rtt = report.wait(seconds + 60.0, "the get client")
+        if not rtt:
+            raise RuntimeError("the get client got no reply")
+        return rtt[len(rtt) // 10:]
+    finally:
+        report.close()
+        _reap([proc])
 
 
 def bench_floor(session: zenoh.Session, endpoint: str, n_agents: int, seconds: float) -> dict[str, Any]:
@@ -192,13 +210,7 @@ def bench_floor(session: zenoh.Session, endpoint: str, n_agents: int, seconds: f
     run = f"floor{n_agents}-{int(time.time() * 1e3) % 10**8}"
     root = f"bench/{run}"
     base = [sys.executable, "-m", "launch.bench_bus", "--helper", "--connect", endpoint, "--run", run]
-    result: list[bytes] = []
-    done = threading.Event()
-
-    def on_floor(sample: zenoh.Sample) -> None:
-        result.append(sample.payload.to_bytes())
-        done.set()
-    sub = session.declare_subscriber(f"{root}/floor", callback(on_floor))
+    report = _Report(session, f"{root}/floor")
     procs = [subprocess.Popen(base + ["--bare-agent", str(i)], stdin=subprocess.DEVNULL) for i in range(n_agents)]
     try:
         members = Membership(session, f"{root}/bare/*")
@@ -209,27 +221,20 @@ def bench_floor(session: zenoh.Session, endpoint: str, n_agents: int, seconds: f
         cpu0 = [_cpu_s("self")] + [_cpu_s(p.pid) for p in procs]   # the agents are idle until the world starts
         procs.append(subprocess.Popen(base + ["--bare-world", str(n_agents), "--seconds", str(seconds)],
                                       stdin=subprocess.DEVNULL))
-        if not done.wait(seconds + 60.0):
-            raise RuntimeError(f"the bare floor run with {n_agents} agent(s) did not report")
+        floor = report.wait(seconds + 60.0, f"the bare floor run with {n_agents} agent(s)")
         cpu1 = [_cpu_s("self")] + [_cpu_s(p.pid) for p in procs[:-1]]
-        report = json.loads(result[0])
-        all_steps = report["steps"]
+        all_steps = floor["steps"]
         if not all_steps:
             raise RuntimeError(f"the bare floor run with {n_agents} agent(s) timed out on a step")
         steps = all_steps[len(all_steps) // 10:]
         out = {"agents": n_agents, **_pct(steps), "steps_per_s": len(steps) / sum(steps)}
         if None not in cpu0 + cpu1:
-            out["cpu_per_step_ms"] = 1e3 * (sum(cpu1) - sum(cpu0) + report["cpu_s"]) / len(all_steps)
+            out["cpu_per_step_ms"] = 1e3 * (sum(cpu1) - sum(cpu0) + floor["cpu_s"]) / len(all_steps)
         return out
     finally:
         session.put(f"{root}/quit", b"q")
-        sub.undeclare()
-        for proc in procs:
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
+        report.close()
+        _reap(procs)
 
 
 def _pct(values: list[float]) -> dict[str, float]:
@@ -290,11 +295,7 @@ def bench_raw(session: zenoh.Session, endpoint: str, seconds: float) -> dict[str
                                                          / len(get_rtt))
         return result
     finally:
-        try:
-            helper.wait(10)
-        except subprocess.TimeoutExpired:
-            helper.kill()
-            helper.wait(5)
+        _reap([helper])
 
 
 _CLOCK_TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
