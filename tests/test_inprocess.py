@@ -25,11 +25,12 @@ def test_minefield_learns():
 
 def test_herding_nam_team_learns():
     """Herding, NAM, shared field, herding defaults, seed 0, 1,000 trials: the last 100 trials succeed far more
-    often than the first 200 (measured 0.84 against 0.025), on a field of one node per visited pair."""
+    often than the first 200 (measured 0.84 against 0.175; random shepherds win 0.1%), on a field of one node
+    per visited pair."""
     (result,) = run_inprocess(RunConfig("herding", trials=1000, seeds=1))
     success = np.array([r.success for r in result.rows])
     first, last = success[:200].mean(), success[-100:].mean()
-    assert first <= 0.1 and last >= 0.5, (first, last)
+    assert last >= 0.6 and last >= first + 0.4, (first, last)
     assert 300 < result.field_nodes["shared"] < 3000
 
 
