@@ -185,7 +185,8 @@ def cmd_figures(args: argparse.Namespace) -> int:
     for name in ("trials", "seeds", "workers"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name} must be a positive integer, got {getattr(args, name)}")
-    report = run_figures(args.trials, args.seeds, args.mode, Path(args.out), args.workers)
+    report = run_figures(args.trials, args.seeds, args.mode, Path(args.out), args.workers,
+                         Path(args.reuse) if args.reuse else None)
     print((Path(args.out) / "results.md").read_text())
     held = sum(1 for c in report["claims"] if c["holds"])
     print(f"{held}/{len(report['claims'])} claims hold | wall {report['wall_s']:.0f}s | figures in {args.out}/")
@@ -264,6 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
                          help="inprocess (default) or distributed (every agent its own process)")
     figures.add_argument("--workers", type=int, default=2, help="inprocess: parallel processes (default 2)")
     figures.add_argument("--out", default="results/figures", help="output directory (default results/figures)")
+    figures.add_argument("--reuse", default=None, metavar="DIR",
+                         help="the --out of an earlier figures run: runs there with exactly this configuration "
+                              "are copied, not run again")
     sc = sub.add_parser("secure-config", help="credentials and router ACL for a secured run on several hosts",
                         description="Write fresh per-process credentials, the router's ACL (default deny) and one "
                                     "Zenoh config per process into --out (docs/secure.md).")

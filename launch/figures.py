@@ -10,12 +10,19 @@ and joint-action teams on a shared field (Figures 5 and 6). Then, in OUT/:
 - figures.json: the same in machine-readable form.
 
 In-process runs put every (run, seed) task into one worker pool; distributed runs go one after another.
+
+`reuse`: a run whose OUT2/runs/NAME/summary.json (of an earlier `falconet figures --out OUT2`) records the very
+configuration this command would run (domain, team, sharing, mode, trials, seeds, every learning parameter
+and domain option) is not run again: its trials.csv and summary.json are copied and its curves read back.
+Runs are deterministic given their seeds (in-process), so this changes nothing but the time; a run whose
+configuration differs in anything is run afresh. figures.json lists the reused runs.
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -23,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from launch.config import RunConfig
-from launch.results import SeedResult, curve_stats, plot_curve, write_results
+from launch.results import TrialRow, SeedResult, curve_stats, plot_curve, read_trials, write_results
 
 
 @dataclass(frozen=True)
@@ -61,13 +68,22 @@ def configs(trials: int, seeds: int, mode: str, out: Path, workers: int, vehicle
             for e in EXPERIMENTS}
 
 
-def run_figures(trials: int, seeds: int, mode: str, out: Path, workers: int = 2) -> dict[str, Any]:
-    """Run the five experiments, write the figures, their CSVs, results.md and figures.json; return the latter."""
+def run_figures(trials: int, seeds: int, mode: str, out: Path, workers: int = 2,
+                reuse: Path | None = None) -> dict[str, Any]:
+    """Run the five experiments (or reuse identical earlier runs, see the module docstring), write the figures,
+    their CSVs, results.md and figures.json; return the latter."""
     runs = configs(trials, seeds, mode, out, workers)
     start = time.perf_counter()
-    results = _run_all(runs, workers)
-    summaries = {}
+    summaries, results = {}, {}
     for name, config in runs.items():
+        earlier = _reusable(reuse / "runs" / name, config) if reuse is not None else None
+        if earlier is not None:
+            summaries[name], results[name] = earlier
+            _copy_run(reuse / "runs" / name, Path(config.out))
+    fresh = {name: config for name, config in runs.items() if name not in results}
+    if fresh:
+        results.update(_run_all(fresh, workers))
+    for name, config in fresh.items():
         info = {**config.to_dict(), "params": config.params.to_dict()}
         summaries[name] = write_results(Path(config.out), info, results[name],
                                         sum(r.wall_s for r in results[name]))
@@ -78,10 +94,46 @@ def run_figures(trials: int, seeds: int, mode: str, out: Path, workers: int = 2)
         _write_curve_csv(out / f"{stem}.csv", curves, column)
     claims = check_claims(summaries)
     report = {"trials": trials, "seeds": seeds, "mode": mode, "wall_s": time.perf_counter() - start,
-              "runs": {n: _headline(s) for n, s in summaries.items()}, "claims": claims}
+              "runs": {n: _headline(summaries[n]) for n in runs}, "claims": claims,
+              "reused": {n: str(reuse / "runs" / n) for n in runs if n not in fresh}}
     (out / "figures.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "results.md").write_text(markdown(report))
     return report
+
+
+REUSE_KEYS = ("domain", "team", "sharing", "mode", "trials", "seeds", "params", "domain_options")
+
+
+def _reusable(run_dir: Path, config: RunConfig) -> tuple[dict[str, Any], list[SeedResult]] | None:
+    """The summary and per-seed results of an earlier run in `run_dir` if it ran exactly `config`, else None."""
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+        trials = read_trials(run_dir / "trials.csv")
+    except (OSError, ValueError, KeyError):
+        return None
+    wanted = {"domain": config.domain, "team": config.team, "sharing": config.sharing, "mode": config.mode,
+              "trials": config.trials, "seeds": config.seed_list, "params": config.params.to_dict(),
+              "domain_options": config.domain_options}
+    if any(summary.get(k) != wanted[k] for k in REUSE_KEYS) or sorted(trials) != config.seed_list:
+        return None
+    if any(len(trials[s]["trial"]) != config.trials for s in config.seed_list):
+        return None
+    results = []
+    for seed, nodes in zip(config.seed_list, summary["field_nodes_final"]):
+        cols = trials[seed]
+        rows = [TrialRow(seed, int(t), float(su), int(st), int(n), float(e), float(w))
+                for t, su, st, n, e, w in zip(cols["trial"], cols["success"], cols["steps"], cols["nodes"],
+                                              cols["epsilon"], cols["wall_s"])]
+        results.append(SeedResult(seed, rows, dict(nodes), int(cols["steps"].sum()), 0, float(cols["wall_s"][-1])))
+    return summary, results
+
+
+def _copy_run(src: Path, dst: Path) -> None:
+    """The results contract of a reused run, copied into this command's output."""
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in ("trials.csv", "summary.json", "success.png", "nodes.png"):
+        if (src / name).exists() and (src / name).resolve() != (dst / name).resolve():
+            shutil.copyfile(src / name, dst / name)
 
 
 def _run_all(runs: dict[str, RunConfig], workers: int) -> dict[str, list[SeedResult]]:
@@ -170,6 +222,9 @@ def markdown(report: dict[str, Any]) -> str:
     for c in report["claims"]:
         verdict = {True: "yes", False: "no", None: "n/a"}[c["holds"]]
         lines.append(f"| {c['claim']} | {verdict} | {c['measured']} |")
+    if report.get("reused"):
+        lines += ["", "Reused from an identical earlier run (not run again): "
+                  + ", ".join(f"{n} ({path})" for n, path in report["reused"].items()) + "."]
     lines += ["", f"wall time {report['wall_s']:.0f} s. final_success: mean success over the last 10% of trials, "
               "averaged over seeds; trials_to_80: first trial where the 100-trial moving average reaches 0.8 "
               "(mean over seeds; never if a seed does not reach it).", ""]

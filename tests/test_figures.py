@@ -78,3 +78,28 @@ def test_figures_command_writes_pngs_csvs_table_and_runs(tmp_path, capsys) -> No
 def test_figures_rejects_bad_counts(capsys) -> None:
     assert main(["figures", "--trials", "0"]) == 2
     assert "--trials must be a positive integer" in capsys.readouterr().err
+
+
+def test_figures_reuse_copies_identical_runs_and_reruns_changed_ones(tmp_path, capsys) -> None:
+    """--reuse: a run recorded with exactly this configuration is copied, one whose recorded configuration
+    differs (here herding-nam's eta) is run again; the curves come out the same either way."""
+    first, second = tmp_path / "first", tmp_path / "second"
+    args = ["figures", "--trials", "12", "--seeds", "1", "--workers", "1"]
+    assert main(args + ["--out", str(first)]) == 0
+    changed = first / "runs" / "herding-nam" / "summary.json"
+    summary = json.loads(changed.read_text())
+    summary["params"]["eta"] = 0.99
+    changed.write_text(json.dumps(summary))
+    assert main(args + ["--out", str(second), "--reuse", str(first)]) == 0
+    report = json.loads((second / "figures.json").read_text())
+    assert set(report["reused"]) == {e.name for e in EXPERIMENTS} - {"herding-nam"}
+    def trials(out, name, strip_wall):
+        with open(out / "runs" / name / "trials.csv", newline="") as fh:
+            return [row[:-1] if strip_wall else row for row in csv.reader(fh)]   # wall_s is the last column
+    for e in EXPERIMENTS:   # copied byte for byte, or (deterministic) rerun to the same trials but wall time
+        rerun = e.name == "herding-nam"
+        assert trials(second, e.name, rerun) == trials(first, e.name, rerun)
+    assert json.loads((second / "runs" / "herding-nam" / "summary.json").read_text())["params"]["eta"] != 0.99
+    for stem, _column, _names in FIGURES:
+        assert (second / f"{stem}.csv").read_text() == (first / f"{stem}.csv").read_text()
+    assert "Reused from an identical earlier run" in (second / "results.md").read_text()
