@@ -30,10 +30,13 @@ DOMAIN_PARAMS: dict[str, dict[str, Any]] = {
     # and an untried pair reads the optimistic initial Q. Rewards are scaled by 1 - g so that closeness paid
     # every step cannot saturate the bounded Q. The generalising settings above peak and collapse here, and a
     # prediction vigilance of 0.9 learns less steadily. A TD learning rate of 0.2 instead of 0.5 keeps the
-    # learnt policy: with 0.5 it reached 0.8 and then fell back in two of five seeds (README "Herding
+    # learnt policy: with 0.5 it reached 0.8 and then fell back in two of five seeds. An initial Q of 0.2
+    # instead of 0.5 (less optimism about untried pairs) is what lets CAT learn: its state distinguishes every
+    # distance, and with 0.5 every new state sends the team to try all five moves (README "Herding
     # learnability").
     "herding": {"rho": (1.0, 1.0, 1.0), "rho_predict": (1.0, 1.0, 0.0), "overwrite": "state_action",
-                "reward_scale": 0.1, "alpha": (0.5, 0.5, 0.5), "readout": "midpoint", "eta": 0.2},
+                "reward_scale": 0.1, "alpha": (0.5, 0.5, 0.5), "readout": "midpoint", "eta": 0.2,
+                "initial_q": 0.2},
 }
 
 

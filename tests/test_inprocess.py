@@ -25,7 +25,7 @@ def test_minefield_learns():
 
 def test_herding_nam_team_learns():
     """Herding, NAM, shared field, herding defaults, seed 0, 1,000 trials: the last 100 trials succeed far more
-    often than the first 200 (measured 0.84 against 0.175; random shepherds win 0.1%), on a field of one node
+    often than the first 200 (measured 0.92 against 0.125; random shepherds win 0.1%), on a field of one node
     per visited pair."""
     (result,) = run_inprocess(RunConfig("herding", trials=1000, seeds=1))
     success = np.array([r.success for r in result.rows])
