@@ -14,8 +14,9 @@ In-process runs put every (run, seed) task into one worker pool; distributed run
 `reuse`: a run whose OUT2/runs/NAME/summary.json (of an earlier `falconet figures --out OUT2`) records the very
 configuration this command would run (domain, team, sharing, mode, trials, seeds, every learning parameter
 and domain option) is not run again: its trials.csv and summary.json are copied and its curves read back.
-Runs are deterministic given their seeds (in-process), so this changes nothing but the time; a run whose
-configuration differs in anything is run afresh. figures.json lists the reused runs.
+In-process runs are deterministic given their seeds, so this changes nothing but the time (a distributed run is
+copied as it was measured); a run whose configuration differs in anything is run afresh. figures.json lists
+the reused runs.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from launch.config import RunConfig
-from launch.results import TrialRow, SeedResult, curve_stats, plot_curve, read_trials, write_results
+from launch.results import SeedResult, TrialRow, curve_stats, plot_curve, read_trials, write_results
 
 
 @dataclass(frozen=True)
