@@ -126,7 +126,7 @@ def _bare_agent(session: zenoh.Session, root: str, index: int, stop: StopFlag) -
 
 def _bare_world(session: zenoh.Session, root: str, n_agents: int, seconds: float) -> int:
     """The floor world: puts a 64-byte observation to each of n bare agents, waits for all n actions, repeats
-    for `seconds`; puts the step latencies (s) to <root>/floor as JSON."""
+    for `seconds`; puts {"steps": latencies (s), "cpu_s": its own CPU time over them} to <root>/floor as JSON."""
     obs = [session.declare_publisher(f"{root}/obs/{i}") for i in range(n_agents)]
     got = threading.Condition()
     count = [0]
