@@ -442,7 +442,8 @@ def format_bus(result: dict[str, Any]) -> str:
                         ("get_round_trip", "get, client -> router -> client (R)")):
         lines.append(f"  {label:<40} {raw[name]['p50_ms']:7.3f}  {raw[name]['p99_ms']:7.3f}")
     if "cpu_ms" in raw["router_get_round_trip"]:
-        lines.append(f"  CPU of one router -> client get, all processes: {raw['router_get_round_trip']['cpu_ms']:.3f} ms")
+        cpu = raw["router_get_round_trip"]["cpu_ms"]
+        lines.append(f"  CPU of one router -> client get, all processes: {cpu:.3f} ms")
     lines.append("")
     lines.append("bare step, no falconet code: world -> N agents -> world   step p50 ms | step p99 ms | steps/s | "
                  "CPU/step ms")

@@ -31,7 +31,6 @@ from itertools import islice
 from pathlib import Path
 from typing import Any
 
-
 from launch.config import RunConfig
 from launch.results import TRIAL_COLUMNS, TrialRow
 from policy_store.field import CognitiveField, SnapshotError, seal, unseal

@@ -52,5 +52,6 @@ def test_max_cycles(name):
         for i, agent in enumerate(world.possible_agents):
             world.action_space(agent).seed(i)
         return world
-    module = types.SimpleNamespace(parallel_env=make_world, env=lambda max_cycles: parallel_to_aec(make_world(max_cycles)))
+    module = types.SimpleNamespace(parallel_env=make_world,
+                                   env=lambda max_cycles: parallel_to_aec(make_world(max_cycles)))
     max_cycles_test(module)

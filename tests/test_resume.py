@@ -34,13 +34,22 @@ def _columns(path: Path) -> tuple[list[list[str]], list[float]]:
     return [r[:-1] for r in rows], [float(r[-1]) for r in rows[1:]]
 
 
-def _wait_for_files(paths: list[Path], proc: subprocess.Popen, timeout: float = 60.0) -> None:
-    """Until every file exists (bounded); fails at once if the process ends first."""
-    deadline = time.monotonic() + timeout
-    while not all(p.exists() for p in paths):
-        assert proc.poll() is None, f"the run ended before its first checkpoint: {proc.stderr.read()}"
-        assert time.monotonic() < deadline, f"no checkpoint {paths} within {timeout} s"
-        time.sleep(0.005)
+def _interrupt_when(command: list[str], ready, what: str, timeout: float = 60.0) -> tuple[int, str]:
+    """Start `command` in a process group of its own and, once ready() holds (polled, bounded; fails at once if
+    the run ends first), send the group SIGINT as a terminal's Ctrl-C does; (exit status, stderr)."""
+    proc = subprocess.Popen(command, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + timeout
+        while not ready():
+            assert proc.poll() is None, f"the run ended before {what}: {proc.stderr.read()}"
+            assert time.monotonic() < deadline, f"not {what} within {timeout} s"
+            time.sleep(0.005)
+        os.killpg(proc.pid, signal.SIGINT)
+        err = proc.communicate(timeout=60)[1]
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    return proc.returncode, err
 
 
 @pytest.mark.parametrize("domain,trials,seeds,workers", [
@@ -53,16 +62,10 @@ def test_interrupted_run_resumes_to_the_same_trials(tmp_path, domain, trials, se
     command = [*CLI, domain, "--mode", "inprocess", "--trials", str(trials), "--seeds", str(seeds),
                "--workers", str(workers), "--checkpoint-every", "10"]
     part = tmp_path / "part"
-    proc = subprocess.Popen([*command, "--out", str(part)], stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
-    try:
-        _wait_for_files([part / "checkpoint" / f"seed{s}" / "state.ckpt" for s in range(seeds)], proc)
-        os.killpg(proc.pid, signal.SIGINT)
-        err = proc.communicate(timeout=60)[1]
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-    assert proc.returncode == 130, err
+    checkpoints = [part / "checkpoint" / f"seed{s}" / "state.ckpt" for s in range(seeds)]
+    status, err = _interrupt_when([*command, "--out", str(part)], lambda: all(p.exists() for p in checkpoints),
+                                  "every seed's first checkpoint")
+    assert status == 130, err
     stopped = [int(line.split("stopped after trial ")[1].split(";")[0]) for line in err.splitlines()
                if "stopped after trial" in line]
     assert len(stopped) == seeds and all(t < trials for t in stopped), err
@@ -192,19 +195,10 @@ def test_interrupted_distributed_run_resumes(tmp_path):
     trials, out = 150, tmp_path / "run"
     command = [*CLI, "minefield", "--mode", "distributed", "--trials", str(trials), "--run", "rs", "--out", str(out)]
     logs, snapshots = out / "logs" / "rs-s0", out / "snapshots" / "rs-s0"
-    proc = subprocess.Popen(command, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    try:
-        deadline = time.monotonic() + 30.0
-        while not ((logs / "rows.jsonl").exists() and len(_rows(logs / "rows.jsonl")) >= 40):
-            assert proc.poll() is None, f"the run ended before 40 trials: {proc.stderr.read()}"
-            assert time.monotonic() < deadline, "fewer than 40 rows within 30 s"
-            time.sleep(0.005)
-        os.killpg(proc.pid, signal.SIGINT)
-        err = proc.communicate(timeout=30)[1]
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-    assert proc.returncode == 130, err
+    status, err = _interrupt_when(
+        command, lambda: (logs / "rows.jsonl").exists() and len(_rows(logs / "rows.jsonl")) >= 40, "40 trial rows",
+        timeout=30.0)
+    assert status == 130, err
     before = _rows(logs / "rows.jsonl")
     assert 40 <= len(before) < trials, "interrupted too late to test a resume"
     assert not list(logs.glob("*.pid")), "a child outlived the interrupted launcher"
