@@ -22,9 +22,10 @@ DOMAIN_PARAMS: dict[str, dict[str, Any]] = {
     "minefield": {"rho": (0.2, 0.2, 0.9), "alpha": (0.5, 0.5, 0.5), "readout": "midpoint"},
     # Traffic: a sweep of reward vigilance 0.5 / 0.9 / 0.95 and alpha 0.1 / 0.5 found only these learning
     # (reward vigilance 0.5 learns nothing); rewards scaled by 1 - g (no saturation of the bounded Q by the
-    # per-step distance reward) and epsilon at its floor after 500 trials; README "Defaults".
+    # per-step distance reward). SARSA with epsilon at its floor after about 80 trials learns faster and ends
+    # higher than Q-learning with the floor at 500 trials, shared and individual alike; README "Defaults".
     "traffic": {"rho": (0.2, 0.2, 0.9), "alpha": (0.5, 0.5, 0.5), "readout": "midpoint", "reward_scale": 0.1,
-                "epsilon_decay": 0.001},
+                "td_rule": "sarsa", "epsilon_decay": 0.006},
     # Herding: vigilance 1 on every channel when learning and on state and action when predicting, and
     # overwriting only within the same action, keep one node per visited (state, action) with its exact value,
     # and an untried pair reads the optimistic initial Q. Rewards are scaled by 1 - g so that closeness paid

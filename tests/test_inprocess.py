@@ -34,6 +34,20 @@ def test_herding_nam_team_learns():
     assert 300 < result.field_nodes["shared"] < 3000
 
 
+def test_traffic_policy_sharing_speeds_learning():
+    """Traffic, 4 vehicles, traffic defaults, seeds 0-1, 600 trials: over trials 301-600 the team on one shared
+    field succeeds far more often than the team with a field per vehicle (measured 0.59 against 0.20), and
+    each individual field is smaller than the shared one."""
+    def run(sharing):
+        results = run_inprocess(RunConfig("traffic", trials=600, seeds=2, sharing=sharing))
+        return np.mean([[r.success for r in res.rows[300:]] for res in results]), results
+    shared, shared_runs = run("shared")
+    individual, individual_runs = run("individual")
+    assert shared >= 0.4 and shared >= individual + 0.2, (shared, individual)
+    for one, many in zip(shared_runs, individual_runs):
+        assert set(many.field_nodes) == {"A", "B", "C", "D"} and set(one.field_nodes) == {"shared"}
+        assert max(many.field_nodes.values()) < one.field_nodes["shared"]
+
 def test_same_seed_same_run():
     """Two in-process runs with the same seed give the same trials (wall time aside)."""
     runs = [run_inprocess(RunConfig("minefield", trials=60, seeds=1, first_seed=4))[0] for _ in range(2)]
