@@ -331,7 +331,9 @@ def run_distributed(config: RunConfig, options: DistributedOptions | None = None
     out = Path(config.out)
     if not options.resume:
         start_run(config, options.run)
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    # SIGINT too, explicitly: a launcher started in the background by a shell inherits SIGINT ignored, and
+    # Ctrl-C (or `kill -INT`) must still stop it so that --resume can continue, as in the in-process runner.
+    previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     router: Router | None = None
     try:
         if options.connect:
@@ -357,7 +359,8 @@ def run_distributed(config: RunConfig, options: DistributedOptions | None = None
     finally:
         if router is not None:
             router.close()
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def resume_run(config: RunConfig, run: str | None = None) -> str:

@@ -34,10 +34,18 @@ def _columns(path: Path) -> tuple[list[list[str]], list[float]]:
     return [r[:-1] for r in rows], [float(r[-1]) for r in rows[1:]]
 
 
+# Runs `exec` of its arguments with SIGINT ignored, as a shell starts a background job: the launcher must take
+# SIGINT itself rather than rely on the interpreter's default KeyboardInterrupt handler.
+_SIGINT_IGNORED = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+                   "os.execv(sys.argv[1], sys.argv[1:])")
+
+
 def _interrupt_when(command: list[str], ready, what: str, timeout: float = 60.0) -> tuple[int, str]:
-    """Start `command` in a process group of its own and, once ready() holds (polled, bounded; fails at once if
-    the run ends first), send the group SIGINT as a terminal's Ctrl-C does; (exit status, stderr)."""
-    proc = subprocess.Popen(command, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    """Start `command` in a process group of its own, with SIGINT inherited as ignored (a background job), and,
+    once ready() holds (polled, bounded; fails at once if the run ends first), send the group SIGINT as a
+    terminal's Ctrl-C does; (exit status, stderr)."""
+    proc = subprocess.Popen([sys.executable, "-c", _SIGINT_IGNORED, *command], stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
     try:
         deadline = time.monotonic() + timeout
         while not ready():
