@@ -22,8 +22,9 @@ DOMAIN_PARAMS: dict[str, dict[str, Any]] = {
     "minefield": {"rho": (0.2, 0.2, 0.9), "alpha": (0.5, 0.5, 0.5), "readout": "midpoint"},
     # Traffic: a sweep of reward vigilance 0.5 / 0.9 / 0.95 and alpha 0.1 / 0.5 found only these learning
     # (reward vigilance 0.5 learns nothing); rewards scaled by 1 - g (no saturation of the bounded Q by the
-    # per-step distance reward). SARSA with epsilon at its floor after about 80 trials learns faster and ends
-    # higher than Q-learning with the floor at 500 trials, shared and individual alike; README "Defaults".
+    # per-step distance reward). SARSA with epsilon at its floor after 83 trials, against Q-learning with the
+    # floor after 500: about the same final success, every seed of both teams reaches 0.8, and the shared team
+    # gets there at 0.64x the individual team's trials over ten seeds; README "Defaults".
     "traffic": {"rho": (0.2, 0.2, 0.9), "alpha": (0.5, 0.5, 0.5), "readout": "midpoint", "reward_scale": 0.1,
                 "td_rule": "sarsa", "epsilon_decay": 0.006},
     # Herding: vigilance 1 on every channel when learning and on state and action when predicting, and
