@@ -102,9 +102,6 @@ def run_figures(trials: int, seeds: int, mode: str, out: Path, workers: int = 2,
     return report
 
 
-REUSE_KEYS = ("domain", "team", "sharing", "mode", "trials", "seeds", "params", "domain_options")
-
-
 def _reusable(run_dir: Path, config: RunConfig) -> tuple[dict[str, Any], list[SeedResult]] | None:
     """The summary and per-seed results of an earlier run in `run_dir` if it ran exactly `config`, else None."""
     try:
@@ -115,7 +112,7 @@ def _reusable(run_dir: Path, config: RunConfig) -> tuple[dict[str, Any], list[Se
     wanted = {"domain": config.domain, "team": config.team, "sharing": config.sharing, "mode": config.mode,
               "trials": config.trials, "seeds": config.seed_list, "params": config.params.to_dict(),
               "domain_options": config.domain_options}
-    if any(summary.get(k) != wanted[k] for k in REUSE_KEYS) or sorted(trials) != config.seed_list:
+    if any(summary.get(k) != v for k, v in wanted.items()) or sorted(trials) != config.seed_list:
         return None
     if any(len(trials[s]["trial"]) != config.trials for s in config.seed_list):
         return None

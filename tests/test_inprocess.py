@@ -48,6 +48,7 @@ def test_traffic_policy_sharing_speeds_learning():
         assert set(many.field_nodes) == {"A", "B", "C", "D"} and set(one.field_nodes) == {"shared"}
         assert max(many.field_nodes.values()) < one.field_nodes["shared"]
 
+
 def test_same_seed_same_run():
     """Two in-process runs with the same seed give the same trials (wall time aside)."""
     runs = [run_inprocess(RunConfig("minefield", trials=60, seeds=1, first_seed=4))[0] for _ in range(2)]
