@@ -4,7 +4,7 @@ What a run keeps under its output directory OUT:
 
 - `OUT/run.json`: the run's configuration, written when a fresh run starts (a distributed run adds its base
   run name, `run`). `--resume` refuses a command whose configuration contradicts it (`read_run`,
-  `check_resume`; the distributed launcher checks its seeds' rows files itself, launch.processes).
+  `check_resume`; the distributed launcher checks its seeds' rows files itself, launch.distributed).
 - `OUT/checkpoint/seed<k>/state.ckpt`: all that seed k's run carries from one trial to the next, taken at a
   trial boundary: trials done, env step and decision totals, the seconds elapsed, every learner's
   `TDFalconLearner.state()` (epsilon, RNG state) and every field's `CognitiveField.to_bytes()`. One msgpack

@@ -104,7 +104,7 @@ def _add_distributed_options(p: argparse.ArgumentParser) -> None:
 def _run_distributed(config: RunConfig, args: argparse.Namespace) -> list:
     import logging
 
-    from launch.processes import DistributedOptions, resume_run, run_distributed
+    from launch.distributed import DistributedOptions, resume_run, run_distributed
     from launch.secure import load, setup_for_run
 
     logging.basicConfig(level=logging.WARNING, format="falconet: %(levelname)s %(message)s")
@@ -147,7 +147,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     config = _config(args)
     start = time.perf_counter()
     if config.mode == "distributed":
-        from launch.processes import RunFailed
+        from launch.distributed import RunFailed
 
         try:
             results = _run_distributed(config, args)
@@ -168,7 +168,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from launch.sweep import parse_axes, run_sweep
+    from launch.tools.sweep import parse_axes, run_sweep
 
     if not args.vary:
         raise ValueError("sweep needs at least one --vary KEY=V1|V2")
@@ -180,7 +180,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_figures(args: argparse.Namespace) -> int:
-    from launch.figures import run_figures
+    from launch.tools.figures import run_figures
 
     for name in ("trials", "seeds", "workers"):
         if getattr(args, name) < 1:
@@ -211,7 +211,7 @@ def cmd_secure_config(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from launch.replay import load, render
+    from launch.tools.replay import load, render
 
     if args.every < 1:
         raise ValueError(f"--every must be >= 1, got {args.every}")
@@ -224,11 +224,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace, rest: list[str]) -> int:
     if args.what == "engine":
-        from launch.bench import engine_main
+        from launch.tools.bench_engine import engine_main
 
         return engine_main(rest)
     if args.what == "bus":
-        from launch.bench_bus import bus_main
+        from launch.tools.bench_bus import bus_main
 
         return bus_main(rest)
     raise ValueError(f"unknown benchmark {args.what!r}")

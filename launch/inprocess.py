@@ -25,7 +25,7 @@ from agent_node.learner import TDFalconLearner, agent_rng
 from launch.checkpoint import (CheckpointError, Checkpointing, SeedCheckpoint, SeedState, check_resume, seed_dir,
                                start_run)
 from launch.config import RunConfig
-from launch.replay import recording
+from launch.tools.replay import recording
 from launch.results import WINDOW, Progress, SeedResult, TrialRow
 from policy_store.field import CognitiveField
 from policy_store.mapping import policy_mapping

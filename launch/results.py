@@ -89,7 +89,7 @@ def summarize(config: dict[str, Any], results: list[SeedResult], wall_s: float) 
     Distributed runs add `invalid_messages` ({"world", "store", "launcher": n, "agents": {id: n}}, summed over
     seeds) and `invalid_messages_per_seed`, and `faults` ({"voided_trials", "store_restarts", "world_restarts",
     "missing_actions": n, "agent_restarts": {id: n}}, summed over seeds) and `faults_per_seed` (with each
-    seed's void events, "voids": trial, attempt, step, agents; launch.processes)."""
+    seed's void events, "voids": trial, attempt, step, agents; launch.distributed)."""
     tail = max(1, config["trials"] // 10)
     finals = [float(np.mean([r.success for r in res.rows[-tail:]])) for res in results]
     t80 = [trials_to_threshold(np.array([r.success for r in res.rows])) for res in results]

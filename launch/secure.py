@@ -68,7 +68,7 @@ ROLE_RULES: dict[str, tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]] = {
 
 
 def run_names(base_run: str, seeds: Iterable[int]) -> list[str]:
-    """The run name of each seed, as launch.processes names them: ``<base>-s<seed>``."""
+    """The run name of each seed, as launch.distributed names them: ``<base>-s<seed>``."""
     return [check_name("run name", f"{base_run}-s{int(seed)}") for seed in seeds]
 
 

@@ -11,7 +11,7 @@ import argparse
 import ast
 from pathlib import Path
 
-from launch.replay import recording, render
+from launch.tools.replay import recording, render
 
 from world_server.domains import herding_policies as policies
 

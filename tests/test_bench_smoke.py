@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from launch.bench import N_ACTIONS, STATE_DIM, Nodes, _falcon_holding, bench_engine, format_engine_table
+from launch.tools.bench_engine import N_ACTIONS, STATE_DIM, Nodes, _falcon_holding, bench_engine, format_engine_table
 
 
 def test_bench_engine_rows_have_positive_rates() -> None:

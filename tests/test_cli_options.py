@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-import launch.processes
+import launch.distributed
 from launch.cli import main
 from launch.config import RunConfig
 from wire.codec import MAX_NUMBER, MAX_SEED, MAX_STATE_DIM
@@ -30,7 +30,7 @@ def test_supervision_flags_reach_the_distributed_options(tmp_path, monkeypatch):
         seen["options"] = options
         raise Captured
 
-    monkeypatch.setattr(launch.processes, "run_distributed", capture)
+    monkeypatch.setattr(launch.distributed, "run_distributed", capture)
     with pytest.raises(Captured):
         main(_run(tmp_path, "--max-restarts", "0", "--restart-backoff", "0.25", "--rejoin-timeout", "7",
                   "--store-wait", "0"))

@@ -21,7 +21,7 @@ import pytest
 
 from launch.config import RunConfig
 from launch.inprocess import run_inprocess
-from launch.processes import DistributedOptions, run_distributed
+from launch.distributed import DistributedOptions, run_distributed
 from launch.results import TRIAL_COLUMNS
 from launch.router import local_router
 from policy_store.client import RemoteField, RemoteFieldError, fetch_info, fetch_stats
@@ -553,7 +553,7 @@ def test_control_done_ends_an_agent(router, procs):
 
 def test_bench_bus_smoke():
     """`falconet bench bus` in miniature: raw latencies and one system run, positive and formatted."""
-    from launch.bench_bus import bench_bus, format_bus
+    from launch.tools.bench_bus import bench_bus, format_bus
 
     result = bench_bus((1,), seconds=0.2, trials=3)
     raw = result["raw"]

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from launch.processes import NO_RESTART, ProcessGroup, Supervisor, restart_args
+from launch.distributed import NO_RESTART, ProcessGroup, Supervisor, restart_args
 from launch.router import free_port, local_router
 from policy_store.client import RemoteField, RemoteFieldError
 from policy_store.params import FieldParams

@@ -8,7 +8,7 @@ import json
 import pytest
 
 from launch.cli import main
-from launch.figures import EXPERIMENTS, FIGURES, check_claims
+from launch.tools.figures import EXPERIMENTS, FIGURES, check_claims
 
 
 def _summary(final: float, t80: float | None, total: float, largest: float) -> dict:

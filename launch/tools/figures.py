@@ -144,7 +144,7 @@ def _run_all(runs: dict[str, RunConfig], workers: int) -> dict[str, list[SeedRes
         for name, config in runs.items():
             out[name], i = flat[i:i + config.seeds], i + config.seeds
         return out
-    from launch.processes import DistributedOptions, run_distributed
+    from launch.distributed import DistributedOptions, run_distributed
 
     out = {}
     for name, config in runs.items():

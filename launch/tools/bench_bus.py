@@ -54,7 +54,7 @@ RATE_TARGET = 0.4
 
 
 def _helper(argv: list[str]) -> int:
-    """The answering side of the raw measurements (python -m launch.bench_bus --helper ...): the echo of the
+    """The answering side of the raw measurements (python -m launch.tools.bench_bus --helper ...): the echo of the
     raw figures, or with --bare-agent I one bare agent of the floor, or with --bare-world N its bare world."""
     p = argparse.ArgumentParser()
     p.add_argument("--helper", action="store_true")
@@ -190,7 +190,7 @@ def _reap(procs: list[subprocess.Popen]) -> None:
 def _run_get_client(session: zenoh.Session, endpoint: str, run: str, seconds: float) -> list[float]:
     """Client-to-client get round trips from a subprocess (_get_client), warm-up (first 10%) dropped."""
     report = _Report(session, f"bench/{run}/client_rtt")
-    proc = subprocess.Popen([sys.executable, "-m", "launch.bench_bus", "--helper", "--get-client", "--connect",
+    proc = subprocess.Popen([sys.executable, "-m", "launch.tools.bench_bus", "--helper", "--get-client", "--connect",
                              endpoint, "--run", run, "--seconds", str(seconds)], stdin=subprocess.DEVNULL)
     try:
         rtt = report.wait(seconds + 60.0, "the get client")
@@ -209,7 +209,7 @@ def bench_floor(session: zenoh.Session, endpoint: str, n_agents: int, seconds: f
     (world, agents and this process, the router), over every step."""
     run = f"floor{n_agents}-{int(time.time() * 1e3) % 10**8}"
     root = f"bench/{run}"
-    base = [sys.executable, "-m", "launch.bench_bus", "--helper", "--connect", endpoint, "--run", run]
+    base = [sys.executable, "-m", "launch.tools.bench_bus", "--helper", "--connect", endpoint, "--run", run]
     report = _Report(session, f"{root}/floor")
     procs = [subprocess.Popen(base + ["--bare-agent", str(i)], stdin=subprocess.DEVNULL) for i in range(n_agents)]
     try:
@@ -246,7 +246,7 @@ def bench_raw(session: zenoh.Session, endpoint: str, seconds: float) -> dict[str
     """pub->sub one way and get round trip against a helper subprocess, `seconds` each."""
     run = f"raw{int(time.time() * 1e3) % 10**8}"
     root = f"bench/{run}"
-    helper = subprocess.Popen([sys.executable, "-m", "launch.bench_bus", "--helper", "--connect", endpoint,
+    helper = subprocess.Popen([sys.executable, "-m", "launch.tools.bench_bus", "--helper", "--connect", endpoint,
                                "--run", run], stdin=subprocess.DEVNULL)
     try:
         members = Membership(session, f"{root}/alive")
@@ -380,7 +380,7 @@ def bench_system(n_agents: int, trials: int, out: Path, endpoint: str,
     """One distributed echo run with n agents through the given router; the world's step figures (and, given
     the router's session on Linux, the CPU per env step of every process)."""
     from launch.config import RunConfig
-    from launch.processes import DistributedOptions, run_distributed
+    from launch.distributed import DistributedOptions, run_distributed
 
     config = RunConfig("echo", trials=trials, seeds=1, mode="distributed", out=str(out / f"echo-{n_agents}"),
                        domain_options={"n_agents": n_agents})

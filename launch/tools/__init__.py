@@ -1,0 +1,1 @@
+"""Tools around runs: the paper's figures, sweeps, replays and benchmarks."""
