@@ -41,8 +41,7 @@ class TDFalconLearner:
     decays epsilon. Masks are boolean arrays of valid actions (None: all valid).
     """
 
-    def __init__(self, field: FieldInterface, n_actions: int, params: FieldParams,
-                 rng: np.random.Generator) -> None:
+    def __init__(self, field: FieldInterface, n_actions: int, params: FieldParams, rng: np.random.Generator) -> None:
         if n_actions < 1:
             raise ValueError(f"n_actions must be >= 1, got {n_actions}")
         self.field = field
@@ -101,8 +100,9 @@ class TDFalconLearner:
         try:
             self.rng.bit_generator.state = rng_state
         except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"learner state: 'rng' is not a {type(self.rng.bit_generator).__name__} state "
-                             f"({exc})") from None
+            raise ValueError(
+                f"learner state: 'rng' is not a {type(self.rng.bit_generator).__name__} state ({exc})"
+            ) from None
         self.epsilon = epsilon
         self._prev = None
 

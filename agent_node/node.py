@@ -54,8 +54,23 @@ import zenoh
 
 from agent_node.learner import TDFalconLearner, agent_rng
 from policy_store.client import RemoteField, RemoteFieldError, fetch_params
-from wire import (Act, Control, Keys, Membership, Obs, StopFlag, WireError, add_zenoh_args, callback, check_name,
-                  config_from_args, open_session, payload_bytes, run_process, setup_logging)
+from wire import (
+    Act,
+    Control,
+    Keys,
+    Membership,
+    Obs,
+    StopFlag,
+    WireError,
+    add_zenoh_args,
+    callback,
+    check_name,
+    config_from_args,
+    open_session,
+    payload_bytes,
+    run_process,
+    setup_logging,
+)
 from wire.codec import InvalidMessages
 
 log = logging.getLogger("falconet.agent")
@@ -70,7 +85,7 @@ class _AnsweredField:
 
     def __init__(self, remote: RemoteField) -> None:
         self.remote = remote
-        self.answer: tuple[np.ndarray, np.ndarray] | None = None   # (state, q)
+        self.answer: tuple[np.ndarray, np.ndarray] | None = None  # (state, q)
 
     def predict(self, state: np.ndarray) -> np.ndarray:
         answer, self.answer = self.answer, None
@@ -85,34 +100,42 @@ class _AnsweredField:
 class AgentNode:
     """One agent of a run on an open session (module docstring)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, agent: str, stop: StopFlag,
-                 join_timeout: float = 60.0, predict_timeout: float = 10.0, store_wait: float = 0.0) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        agent: str,
+        stop: StopFlag,
+        join_timeout: float = 60.0,
+        predict_timeout: float = 10.0,
+        store_wait: float = 0.0,
+    ) -> None:
         self.session, self.keys, self.agent, self.stop = session, keys, agent, stop
         self.join_timeout, self.predict_timeout, self.store_wait = join_timeout, predict_timeout, store_wait
         self.learner: TDFalconLearner | None = None
         self.field: RemoteField | None = None
         self._answered: _AnsweredField | None = None
-        self.params = None   # FieldParams, from the store
+        self.params = None  # FieldParams, from the store
         self.seed: int | None = None
         self._last: tuple[int, int] | None = None
-        self._trial: int | None = None   # the trial in progress (between start and finish)
+        self._trial: int | None = None  # the trial in progress (between start and finish)
         self.decisions = self.trials = self.dropped = 0
-        self.invalid = InvalidMessages(log)   # observations and control messages rejected by the codec
-        self._lock = threading.RLock()   # the learner's state; RLock: an error may be reported inside a call
+        self.invalid = InvalidMessages(log)  # observations and control messages rejected by the codec
+        self._lock = threading.RLock()  # the learner's state; RLock: an error may be reported inside a call
         self._backlog: collections.deque[Obs] = collections.deque()
-        self._in_flight = False          # a predict is out; later observations wait in the backlog
-        self._ready = False              # observations before the learner's params are known wait too
+        self._in_flight = False  # a predict is out; later observations wait in the backlog
+        self._ready = False  # observations before the learner's params are known wait too
         self._exit: int | None = None
 
     def run(self) -> int:
         k, s, agent = self.keys, self.session, self.agent
         self._obs_key = k.obs(agent)
-        subs = [s.declare_subscriber(self._obs_key, callback(self._on_obs)),
-                s.declare_subscriber(k.control, callback(self._on_control))]
-        self._act_pub = s.declare_publisher(k.act(agent),
-                                            congestion_control=zenoh.CongestionControl.BLOCK)
-        self.field = RemoteField(s, k, agent, None, self.predict_timeout, defer_learns=True,
-                                 store_wait=self.store_wait)
+        subs = [
+            s.declare_subscriber(self._obs_key, callback(self._on_obs)),
+            s.declare_subscriber(k.control, callback(self._on_control)),
+        ]
+        self._act_pub = s.declare_publisher(k.act(agent), congestion_control=zenoh.CongestionControl.BLOCK)
+        self.field = RemoteField(s, k, agent, None, self.predict_timeout, defer_learns=True, store_wait=self.store_wait)
         self._answered = _AnsweredField(self.field)
         world = Membership(s, k.alive_world, self._on_world)
         members = Membership(s, k.alive_store)
@@ -138,7 +161,7 @@ class AgentNode:
             self.stop.wait(None)
             with self._lock:
                 code = EXIT_OK if self._exit is None else self._exit
-                self._exit = code   # callbacks from now on do nothing
+                self._exit = code  # callbacks from now on do nothing
             if code == EXIT_OK and not self.stop.reason.startswith("control"):
                 log.info("stopped (%s)", self.stop.reason)
             return code
@@ -147,12 +170,17 @@ class AgentNode:
             world.close()
             for sub in subs:
                 sub.undeclare()
-            with self._lock:   # from now on callbacks leave the field alone
+            with self._lock:  # from now on callbacks leave the field alone
                 if self._exit is None:
                     self._exit = EXIT_OK
-            self.field.close()   # not under the lock: a callback waiting for it would hold Zenoh's only thread
-            log.info("%d trials, %d decisions, %d dropped observations, %d invalid messages", self.trials,
-                     self.decisions, self.dropped, self.invalid.count)
+            self.field.close()  # not under the lock: a callback waiting for it would hold Zenoh's only thread
+            log.info(
+                "%d trials, %d decisions, %d dropped observations, %d invalid messages",
+                self.trials,
+                self.decisions,
+                self.dropped,
+                self.invalid.count,
+            )
 
     def _finish(self, code: int, reason: str) -> None:
         """End the agent with exit status `code` (the first call wins)."""
@@ -225,9 +253,10 @@ class AgentNode:
                 learner.finish(obs.terminal)
                 self.trials += 1
             self._trial = None
-            self.field.flush()   # before the ack: the world's stats query after the trial must see these learns
-            self._act_pub.put(Act(obs.trial, obs.step, None, learner.epsilon, done=True,
-                                  invalid=self.invalid.count).encode())
+            self.field.flush()  # before the ack: the world's stats query after the trial must see these learns
+            self._act_pub.put(
+                Act(obs.trial, obs.step, None, learner.epsilon, done=True, invalid=self.invalid.count).encode()
+            )
             return
         self._in_flight = True
         self.field.predict_async(obs.state, lambda q: self._decide(obs, q), self._on_predict_error)
@@ -249,8 +278,9 @@ class AgentNode:
             try:
                 if obs.step == 0 or self._trial != obs.trial:
                     if self._trial is not None and self._trial != obs.trial:
-                        log.warning("trial %d never finished (voided by the world); trial %d begins", self._trial,
-                                    obs.trial)
+                        log.warning(
+                            "trial %d never finished (voided by the world); trial %d begins", self._trial, obs.trial
+                        )
                     action = learner.start(obs.state, obs.mask)
                     self._trial = obs.trial
                 else:
@@ -265,15 +295,22 @@ class AgentNode:
     def _learner(self, obs: Obs) -> TDFalconLearner:
         if self.learner is None:
             self.field.n_actions = obs.n_actions
-            joining = obs.trial > 1 or obs.step > 0   # restarted or late: recompute the state (module docstring)
+            joining = obs.trial > 1 or obs.step > 0  # restarted or late: recompute the state (module docstring)
             rng = rejoin_rng(obs.seed, obs.index, obs.trial) if joining else agent_rng(obs.seed, obs.index)
             self.learner = TDFalconLearner(self._answered, obs.n_actions, self.params, rng)
             if joining:
                 self.learner.epsilon = scheduled_epsilon(self.params, obs.trial - 1)
             self.seed = obs.seed
-            log.info("learner: seed %d, index %d, state_dim %d, %d actions%s", obs.seed, obs.index, obs.state_dim,
-                     obs.n_actions, f"; joined at trial {obs.trial} step {obs.step}, epsilon "
-                     f"{self.learner.epsilon:.4f} from the schedule" if joining else "")
+            log.info(
+                "learner: seed %d, index %d, state_dim %d, %d actions%s",
+                obs.seed,
+                obs.index,
+                obs.state_dim,
+                obs.n_actions,
+                f"; joined at trial {obs.trial} step {obs.step}, epsilon {self.learner.epsilon:.4f} from the schedule"
+                if joining
+                else "",
+            )
         elif obs.seed != self.seed:
             log.warning("observation of seed %d, but this learner was seeded for seed %d", obs.seed, self.seed)
         return self.learner
@@ -294,19 +331,30 @@ def scheduled_epsilon(params, finished: int) -> float:
 def run(conf: zenoh.Config, args: argparse.Namespace, stop: StopFlag) -> int:
     """The agent process: one session, one agent."""
     with open_session(conf) as session:
-        return AgentNode(session, Keys(args.run), args.id, stop, args.join_timeout, args.predict_timeout,
-                         args.store_wait).run()
+        return AgentNode(
+            session, Keys(args.run), args.id, stop, args.join_timeout, args.predict_timeout, args.store_wait
+        ).run()
 
 
 def add_agent_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", required=True, help="the agent id (one of the world's possible_agents)")
-    p.add_argument("--join-timeout", type=float, default=60.0,
-                   help="seconds to wait for the policy store's liveliness token (default 60)")
-    p.add_argument("--predict-timeout", type=float, default=10.0,
-                   help="seconds a predict waits for the store (default 10)")
-    p.add_argument("--store-wait", type=float, default=0.0, metavar="S",
-                   help="seconds a predict that found no store waits for it to come back, then is sent again "
-                        "(default 0: the agent exits 1 at once; the launcher passes 30)")
+    p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=60.0,
+        help="seconds to wait for the policy store's liveliness token (default 60)",
+    )
+    p.add_argument(
+        "--predict-timeout", type=float, default=10.0, help="seconds a predict waits for the store (default 10)"
+    )
+    p.add_argument(
+        "--store-wait",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="seconds a predict that found no store waits for it to come back, then is sent again "
+        "(default 0: the agent exits 1 at once; the launcher passes 30)",
+    )
     add_zenoh_args(p)
 
 

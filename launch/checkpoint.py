@@ -98,7 +98,7 @@ class SeedCheckpoint:
             write_atomic(self.rows_path, _csv_text(state.rows, header=True).encode())
         elif len(state.rows) > self._rows_on_disk:
             with open(self.rows_path, "a", newline="") as fh:
-                fh.write(_csv_text(state.rows[self._rows_on_disk:], header=False))
+                fh.write(_csv_text(state.rows[self._rows_on_disk :], header=False))
                 fh.flush()
                 os.fsync(fh.fileno())
         self._rows_on_disk = len(state.rows)
@@ -119,8 +119,9 @@ class SeedCheckpoint:
         if seed != self.seed:
             raise CheckpointError(f"checkpoint {self.state_path} is of seed {seed}, not {self.seed}")
         if trial < 1 or not isinstance(learners, dict):
-            raise CheckpointError(f"checkpoint {self.state_path} is malformed: trial {trial}, learners "
-                                  f"{type(learners).__name__}")
+            raise CheckpointError(
+                f"checkpoint {self.state_path} is malformed: trial {trial}, learners {type(learners).__name__}"
+            )
         fields = {}
         for name, blob in blobs.items():
             try:
@@ -141,14 +142,19 @@ class SeedCheckpoint:
         except OSError as exc:
             raise CheckpointError(f"checkpoint rows {self.rows_path} cannot be read: {exc}") from None
         if header != TRIAL_COLUMNS:
-            raise CheckpointError(f"checkpoint rows {self.rows_path} do not start with the header "
-                                  f"{','.join(TRIAL_COLUMNS)}")
+            raise CheckpointError(
+                f"checkpoint rows {self.rows_path} do not start with the header {','.join(TRIAL_COLUMNS)}"
+            )
         if len(raw) < trial:
-            raise CheckpointError(f"checkpoint rows {self.rows_path} hold {len(raw)} rows, the checkpoint needs "
-                                  f"{trial}: the file is truncated")
+            raise CheckpointError(
+                f"checkpoint rows {self.rows_path} hold {len(raw)} rows, the checkpoint needs "
+                f"{trial}: the file is truncated"
+            )
         try:
-            rows = [TrialRow(int(s), int(t), float(ok), int(st), int(n), float(eps), float(w))
-                    for s, t, ok, st, n, eps, w in raw]
+            rows = [
+                TrialRow(int(s), int(t), float(ok), int(st), int(n), float(eps), float(w))
+                for s, t, ok, st, n, eps, w in raw
+            ]
         except ValueError as exc:
             raise CheckpointError(f"checkpoint rows {self.rows_path} are malformed: {exc}") from None
         if [(r.seed, r.trial) for r in rows] != [(self.seed, t) for t in range(1, trial + 1)]:
@@ -163,9 +169,15 @@ class SeedCheckpoint:
 def run_identity(config: RunConfig) -> dict[str, Any]:
     """What a resumed run must share with the run it continues (plain JSON data): everything that changes
     the trials. Not in it: --trials (it may grow), --workers, --record, --out, the checkpoint interval."""
-    identity = {"domain": config.domain, "mode": config.mode, "sharing": config.sharing,
-                "first_seed": config.first_seed, "seeds": config.seeds, "world_options": config.world_options,
-                "params": config.params.to_dict()}
+    identity = {
+        "domain": config.domain,
+        "mode": config.mode,
+        "sharing": config.sharing,
+        "first_seed": config.first_seed,
+        "seeds": config.seeds,
+        "world_options": config.world_options,
+        "params": config.params.to_dict(),
+    }
     return json.loads(json.dumps(identity, sort_keys=True))
 
 
@@ -188,14 +200,18 @@ def read_run(config: RunConfig) -> dict[str, Any]:
         identity = saved["identity"]
     except FileNotFoundError:
         what = "in-process" if config.mode == "inprocess" else config.mode
-        raise CheckpointError(f"--resume {out}: no {path}; the directory holds no {what} run to resume "
-                              f"(a run writes it when it starts)") from None
+        raise CheckpointError(
+            f"--resume {out}: no {path}; the directory holds no {what} run to resume (a run writes it when it starts)"
+        ) from None
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise CheckpointError(f"--resume {out}: {path} is unreadable or malformed ({exc!r})") from None
     diffs = _differences(run_identity(config), identity)
     if diffs:
-        raise ValueError(f"--resume {out}: this command contradicts the run it resumes ({path}): "
-                         + "; ".join(diffs) + ". Resume with the run's own options.")
+        raise ValueError(
+            f"--resume {out}: this command contradicts the run it resumes ({path}): "
+            + "; ".join(diffs)
+            + ". Resume with the run's own options."
+        )
     return saved
 
 
@@ -208,8 +224,10 @@ def check_resume(config: RunConfig) -> None:
     for seed in config.seed_list:
         state = SeedCheckpoint(seed_dir(out, seed), seed).load()
         if state is not None and state.trial > config.trials:
-            raise ValueError(f"--resume {out}: seed {seed} has already played {state.trial} trials, more than "
-                             f"--trials {config.trials}")
+            raise ValueError(
+                f"--resume {out}: seed {seed} has already played {state.trial} trials, more than "
+                f"--trials {config.trials}"
+            )
     write_run(config)
 
 
@@ -217,8 +235,13 @@ def write_run(config: RunConfig, run: str | None = None) -> None:
     """Write config.out/run.json: the run's identity and configuration, and its distributed base run name."""
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    record = {"format": "falconet.run", "version": VERSION, "identity": run_identity(config),
-              "config": config.to_dict(), **({"run": run} if run is not None else {})}
+    record = {
+        "format": "falconet.run",
+        "version": VERSION,
+        "identity": run_identity(config),
+        "config": config.to_dict(),
+        **({"run": run} if run is not None else {}),
+    }
     write_atomic(out / RUN_FILE, (json.dumps(record, indent=2) + "\n").encode())
 
 
@@ -248,12 +271,19 @@ def _option(key: str, sub: str | None = None) -> str:
 
 
 def _encode(state: SeedState) -> bytes:
-    return seal(FORMAT, VERSION, {
-        "seed": state.seed, "trial": state.trial, "env_steps": state.env_steps, "decisions": state.decisions,
-        "wall_s": state.wall_s,
-        "learners": json.dumps(state.learners),  # JSON: RNG states hold integers wider than msgpack's 64 bits
-        "fields": {name: f.to_bytes() for name, f in state.fields.items()},
-    })
+    return seal(
+        FORMAT,
+        VERSION,
+        {
+            "seed": state.seed,
+            "trial": state.trial,
+            "env_steps": state.env_steps,
+            "decisions": state.decisions,
+            "wall_s": state.wall_s,
+            "learners": json.dumps(state.learners),  # JSON: RNG states hold integers wider than msgpack's 64 bits
+            "fields": {name: f.to_bytes() for name, f in state.fields.items()},
+        },
+    )
 
 
 def _decode(path: Path) -> dict[str, Any]:

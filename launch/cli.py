@@ -17,21 +17,43 @@ def _add_run_options(p: argparse.ArgumentParser, default_mode: str = "distribute
     p.add_argument("--trials", type=int, default=1000, help="trials per seed (default 1000)")
     p.add_argument("--seeds", type=int, default=1, help="number of seeds (default 1)")
     p.add_argument("--first-seed", type=int, default=0, help="first seed; seeds are consecutive (default 0)")
-    p.add_argument("--mode", choices=MODES, default=default_mode,
-                   help=f"distributed: every agent its own process over Zenoh; inprocess: one process, no bus "
-                        f"(default {default_mode})")
+    p.add_argument(
+        "--mode",
+        choices=MODES,
+        default=default_mode,
+        help=f"distributed: every agent its own process over Zenoh; inprocess: one process, no bus "
+        f"(default {default_mode})",
+    )
     p.add_argument("--sharing", choices=SHARINGS, default="shared", help="policy mapping (default shared)")
     p.add_argument("--team", choices=TEAMS, default="nam", help="herding sensing mechanism (default nam)")
-    p.add_argument("--workers", type=int, default=1,
-                   help="inprocess: seeds run in parallel processes (default 1); distributed runs seeds one "
-                        "after another")
-    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a FieldParams value, e.g. --param rho=0.2,0.2,0.9 (repeatable)")
-    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
-                   help="domain option, e.g. --option n_mines=10 (repeatable)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="inprocess: seeds run in parallel processes (default 1); distributed runs seeds one after another",
+    )
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a FieldParams value, e.g. --param rho=0.2,0.2,0.9 (repeatable)",
+    )
+    p.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="domain option, e.g. --option n_mines=10 (repeatable)",
+    )
     p.add_argument("--vehicles", type=int, default=None, help="traffic: team size (default 4)")
-    p.add_argument("--record", type=int, default=0, metavar="N",
-                   help="in-process: save every N-th trial (and the last) as a replay in OUT/replays/")
+    p.add_argument(
+        "--record",
+        type=int,
+        default=0,
+        metavar="N",
+        help="in-process: save every N-th trial (and the last) as a replay in OUT/replays/",
+    )
     p.add_argument("--out", default=None, help="output directory (default results/DOMAIN)")
 
 
@@ -51,9 +73,17 @@ def _config(args: argparse.Namespace) -> RunConfig:
     if (getattr(args, "secure", False) or getattr(args, "secure_dir", None)) and args.mode != "distributed":
         raise ValueError("--secure and --secure-dir need --mode distributed")
     return RunConfig(
-        domain=args.domain, trials=args.trials, seeds=args.seeds, first_seed=args.first_seed,
-        mode=args.mode, sharing=args.sharing, team=args.team, workers=args.workers, record=args.record,
-        out=args.out or f"results/{args.domain}", domain_options=options,
+        domain=args.domain,
+        trials=args.trials,
+        seeds=args.seeds,
+        first_seed=args.first_seed,
+        mode=args.mode,
+        sharing=args.sharing,
+        team=args.team,
+        workers=args.workers,
+        record=args.record,
+        out=args.out or f"results/{args.domain}",
+        domain_options=options,
         param_overrides=dict(parse_param(p) for p in args.param),
     )
 
@@ -64,41 +94,89 @@ def _key_values(items: list[str], what: str) -> dict:
         if "=" not in item:
             raise ValueError(f"--{what} takes KEY=VALUE, got {item!r}")
         key, value = item.split("=", 1)
-        out[key.strip()] = json.loads(value) if value.strip()[:1] in "[{0123456789-tfn\"" else value
+        out[key.strip()] = json.loads(value) if value.strip()[:1] in '[{0123456789-tfn"' else value
     return out
 
 
 def _add_distributed_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("distributed mode")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="join this router (e.g. tcp/HOST:7447) instead of embedding one")
-    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint of the embedded router (default: a free port on 127.0.0.1)")
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="join this router (e.g. tcp/HOST:7447) instead of embedding one",
+    )
+    g.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint of the embedded router (default: a free port on 127.0.0.1)",
+    )
     g.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config for every process")
-    g.add_argument("--run", default=None, metavar="NAME",
-                   help="run name; seed s runs as NAME-s<s> under falconet/NAME-s<s>/ (default falconet-<random>)")
-    g.add_argument("--remote-agents", default="", metavar="ID,ID",
-                   help="agents not started here: they join with `falconet agent --connect ... --run NAME-s<s> "
-                        "--id ID`")
-    g.add_argument("--join-timeout", type=float, default=60.0,
-                   help="seconds the world waits for the store and every agent (default 60)")
-    g.add_argument("--action-timeout", type=float, default=5.0,
-                   help="seconds the world waits for one step's actions (default 5)")
-    g.add_argument("--max-restarts", type=int, default=3, metavar="N",
-                   help="restarts allowed per child process that crashed or was killed (default 3)")
-    g.add_argument("--restart-backoff", type=float, default=0.5, metavar="S",
-                   help="seconds before a child's first restart, doubled for each further one (default 0.5)")
-    g.add_argument("--rejoin-timeout", type=float, default=30.0, metavar="S",
-                   help="seconds the world waits, before a trial, for the store and agents that left (default 30)")
-    g.add_argument("--store-wait", type=float, default=30.0, metavar="S",
-                   help="seconds an agent waits for the store to come back before a failed predict goes again "
-                        "(default 30)")
-    g.add_argument("--secure", action="store_true",
-                   help="secured mode: fresh credentials per process and a router ACL with default deny, written "
-                        "to OUT/secure/ (docs/secure.md)")
-    g.add_argument("--secure-dir", default=None, metavar="DIR",
-                   help="secured mode with the files `falconet secure-config` wrote into DIR (e.g. for a router "
-                        "and agents on other hosts); --run defaults to the run name they were made for")
+    g.add_argument(
+        "--run",
+        default=None,
+        metavar="NAME",
+        help="run name; seed s runs as NAME-s<s> under falconet/NAME-s<s>/ (default falconet-<random>)",
+    )
+    g.add_argument(
+        "--remote-agents",
+        default="",
+        metavar="ID,ID",
+        help="agents not started here: they join with `falconet agent --connect ... --run NAME-s<s> --id ID`",
+    )
+    g.add_argument(
+        "--join-timeout",
+        type=float,
+        default=60.0,
+        help="seconds the world waits for the store and every agent (default 60)",
+    )
+    g.add_argument(
+        "--action-timeout", type=float, default=5.0, help="seconds the world waits for one step's actions (default 5)"
+    )
+    g.add_argument(
+        "--max-restarts",
+        type=int,
+        default=3,
+        metavar="N",
+        help="restarts allowed per child process that crashed or was killed (default 3)",
+    )
+    g.add_argument(
+        "--restart-backoff",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="seconds before a child's first restart, doubled for each further one (default 0.5)",
+    )
+    g.add_argument(
+        "--rejoin-timeout",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="seconds the world waits, before a trial, for the store and agents that left (default 30)",
+    )
+    g.add_argument(
+        "--store-wait",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="seconds an agent waits for the store to come back before a failed predict goes again (default 30)",
+    )
+    g.add_argument(
+        "--secure",
+        action="store_true",
+        help="secured mode: fresh credentials per process and a router ACL with default deny, written "
+        "to OUT/secure/ (docs/secure.md)",
+    )
+    g.add_argument(
+        "--secure-dir",
+        default=None,
+        metavar="DIR",
+        help="secured mode with the files `falconet secure-config` wrote into DIR (e.g. for a router "
+        "and agents on other hosts); --run defaults to the run name they were made for",
+    )
 
 
 def _run_distributed(config: RunConfig, args: argparse.Namespace) -> list:
@@ -111,20 +189,32 @@ def _run_distributed(config: RunConfig, args: argparse.Namespace) -> list:
 
     secure = args.secure or args.secure_dir is not None
     if secure and args.zenoh_config:
-        raise ValueError("--secure and --secure-dir write each process's own Zenoh config; leave out "
-                         "--zenoh-config (add settings to the files of `falconet secure-config` instead)")
+        raise ValueError(
+            "--secure and --secure-dir write each process's own Zenoh config; leave out "
+            "--zenoh-config (add settings to the files of `falconet secure-config` instead)"
+        )
     if args.secure and args.connect and not args.secure_dir:
-        raise ValueError("--secure makes credentials for a router of its own; to join a router elsewhere make the "
-                         "files with `falconet secure-config` and pass --secure-dir DIR")
+        raise ValueError(
+            "--secure makes credentials for a router of its own; to join a router elsewhere make the "
+            "files with `falconet secure-config` and pass --secure-dir DIR"
+        )
     run = args.run or (load(args.secure_dir).base_run if args.secure_dir else None)
     if args.resume is not None:
         run = resume_run(config, run)
-    options = DistributedOptions(connect=args.connect, listen=args.listen, zenoh_config=args.zenoh_config,
-                                 run=run, join_timeout=args.join_timeout, action_timeout=args.action_timeout,
-                                 remote_agents=[a.strip() for a in args.remote_agents.split(",") if a.strip()],
-                                 max_restarts=args.max_restarts, restart_backoff=args.restart_backoff,
-                                 rejoin_timeout=args.rejoin_timeout, store_wait=args.store_wait,
-                                 resume=args.resume is not None)
+    options = DistributedOptions(
+        connect=args.connect,
+        listen=args.listen,
+        zenoh_config=args.zenoh_config,
+        run=run,
+        join_timeout=args.join_timeout,
+        action_timeout=args.action_timeout,
+        remote_agents=[a.strip() for a in args.remote_agents.split(",") if a.strip()],
+        max_restarts=args.max_restarts,
+        restart_backoff=args.restart_backoff,
+        rejoin_timeout=args.rejoin_timeout,
+        store_wait=args.store_wait,
+        resume=args.resume is not None,
+    )
     if secure:
         options.secure = setup_for_run(config, options.run, args.secure_dir)
     if config.workers > 1:
@@ -141,8 +231,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     if args.resume is not None:
         if args.out is not None and Path(args.out) != Path(args.resume):
-            raise ValueError(f"--resume {args.resume} continues the run in that directory; --out {args.out} "
-                             f"contradicts it (leave --out out)")
+            raise ValueError(
+                f"--resume {args.resume} continues the run in that directory; --out {args.out} "
+                f"contradicts it (leave --out out)"
+            )
         args.out = args.resume
     config = _config(args)
     start = time.perf_counter()
@@ -161,9 +253,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         results = run_inprocess(config, Checkpointing(args.checkpoint_every, resume=args.resume is not None))
     info = {**config.to_dict(), "params": config.params.to_dict()}
     summary = write_results(Path(config.out), info, results, time.perf_counter() - start)
-    print(f"final_success {summary['final_success']:.3f} | trials_to_80 {summary['trials_to_80']} | "
-          f"nodes_total_final {summary['nodes_total_final']:.0f} | wall {summary['wall_s']:.1f}s | "
-          f"results in {config.out}/")
+    print(
+        f"final_success {summary['final_success']:.3f} | trials_to_80 {summary['trials_to_80']} | "
+        f"nodes_total_final {summary['nodes_total_final']:.0f} | wall {summary['wall_s']:.1f}s | "
+        f"results in {config.out}/"
+    )
     return 0
 
 
@@ -185,8 +279,9 @@ def cmd_figures(args: argparse.Namespace) -> int:
     for name in ("trials", "seeds", "workers"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name} must be a positive integer, got {getattr(args, name)}")
-    report = run_figures(args.trials, args.seeds, args.mode, Path(args.out), args.workers,
-                         Path(args.reuse) if args.reuse else None)
+    report = run_figures(
+        args.trials, args.seeds, args.mode, Path(args.out), args.workers, Path(args.reuse) if args.reuse else None
+    )
     print((Path(args.out) / "results.md").read_text())
     held = sum(1 for c in report["claims"] if c["holds"])
     print(f"{held}/{len(report['claims'])} claims hold | wall {report['wall_s']:.0f}s | figures in {args.out}/")
@@ -196,17 +291,24 @@ def cmd_figures(args: argparse.Namespace) -> int:
 def cmd_secure_config(args: argparse.Namespace) -> int:
     from launch.secure import generate, team_agents
 
-    config = RunConfig(domain=args.domain, seeds=args.seeds, first_seed=args.first_seed, team=args.team,
-                       domain_options=_domain_options(args))
+    config = RunConfig(
+        domain=args.domain,
+        seeds=args.seeds,
+        first_seed=args.first_seed,
+        team=args.team,
+        domain_options=_domain_options(args),
+    )
     setup = generate(args.out, args.run, config.seed_list, team_agents(config))
     d = setup.directory
-    print(f"secure files for run(s) {', '.join(setup.runs)} and agents {', '.join(setup.agents)} in {d}/ "
-          f"(mode 0600; users.txt and router.json5 stay on the router host)\n"
-          f"  router:   falconet router --listen tcp/0.0.0.0:7447 --zenoh-config {d}/router.json5\n"
-          f"  launcher: falconet run {args.domain} --connect tcp/ROUTER:7447 --secure-dir {d} "
-          f"[--remote-agents ID,ID] ...\n"
-          f"  agent ID: copy {d}/agent-ID.json5 to its host, then falconet agent --connect tcp/ROUTER:7447 "
-          f"--run {setup.runs[0]} --id ID --zenoh-config agent-ID.json5")
+    print(
+        f"secure files for run(s) {', '.join(setup.runs)} and agents {', '.join(setup.agents)} in {d}/ "
+        f"(mode 0600; users.txt and router.json5 stay on the router host)\n"
+        f"  router:   falconet router --listen tcp/0.0.0.0:7447 --zenoh-config {d}/router.json5\n"
+        f"  launcher: falconet run {args.domain} --connect tcp/ROUTER:7447 --secure-dir {d} "
+        f"[--remote-agents ID,ID] ...\n"
+        f"  agent ID: copy {d}/agent-ID.json5 to its host, then falconet agent --connect tcp/ROUTER:7447 "
+        f"--run {setup.runs[0]} --id ID --zenoh-config agent-ID.json5"
+    )
     return 0
 
 
@@ -217,8 +319,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise ValueError(f"--every must be >= 1, got {args.every}")
     record = load(Path(args.recording))
     out = render(record, Path(args.out or Path(args.recording).with_suffix(".gif")), every=args.every)
-    print(f"{len(record['frames'])} frames of {record['domain']} seed {record['seed']} trial {record['trial']} "
-          f"({record['outcome']}) -> {out}")
+    print(
+        f"{len(record['frames'])} frames of {record['domain']} seed {record['seed']} trial {record['trial']} "
+        f"({record['outcome']}) -> {out}"
+    )
     return 0
 
 
@@ -237,40 +341,74 @@ def cmd_bench(args: argparse.Namespace, rest: list[str]) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="falconet", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="train a team on a domain and write the results contract",
-                         description="Train TD-FALCON agents on a domain; writes trials.csv, summary.json, "
-                                     "success.png and nodes.png into --out.")
+    run = sub.add_parser(
+        "run",
+        help="train a team on a domain and write the results contract",
+        description="Train TD-FALCON agents on a domain; writes trials.csv, summary.json, "
+        "success.png and nodes.png into --out.",
+    )
     _add_run_options(run)
-    run.add_argument("--checkpoint-every", type=int, default=100, metavar="N",
-                     help="in-process: checkpoint each seed into OUT/checkpoint/ every N trials, after its last "
-                          "trial and on Ctrl-C/SIGTERM (default 100)")
-    run.add_argument("--resume", default=None, metavar="DIR",
-                     help="continue the interrupted run in DIR (its --out): in-process from its checkpoints, "
-                          "distributed from its rows files and store snapshots; give the run's own command, "
-                          "--trials may grow")
+    run.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=100,
+        metavar="N",
+        help="in-process: checkpoint each seed into OUT/checkpoint/ every N trials, after its last "
+        "trial and on Ctrl-C/SIGTERM (default 100)",
+    )
+    run.add_argument(
+        "--resume",
+        default=None,
+        metavar="DIR",
+        help="continue the interrupted run in DIR (its --out): in-process from its checkpoints, "
+        "distributed from its rows files and store snapshots; give the run's own command, "
+        "--trials may grow",
+    )
     _add_distributed_options(run)
-    sweep = sub.add_parser("sweep", help="run a grid of parameter settings, one CSV of summaries",
-                           description="Every --vary KEY=V1|V2|... adds an axis; the grid is their product. "
-                                       "Writes sweep.csv and sweep.json into --out.")
+    sweep = sub.add_parser(
+        "sweep",
+        help="run a grid of parameter settings, one CSV of summaries",
+        description="Every --vary KEY=V1|V2|... adds an axis; the grid is their product. "
+        "Writes sweep.csv and sweep.json into --out.",
+    )
     _add_run_options(sweep, default_mode="inprocess")
-    sweep.add_argument("--vary", action="append", default=[], metavar="KEY=V1|V2",
-                       help="a FieldParams axis, e.g. --vary 'rho=0.2,0.2,0.8|0.2,0.2,0.9' (repeatable)")
-    figures = sub.add_parser("figures", help="the paper's four experiments: PNGs, CSVs and a results table",
-                             description="Traffic shared vs individual (Figures 2, 3) and herding CAT vs NAM vs "
-                                         "joint action (Figures 5, 6); writes PNGs, CSVs, results.md and "
-                                         "figures.json into --out, and each run's results under --out/runs/.")
+    sweep.add_argument(
+        "--vary",
+        action="append",
+        default=[],
+        metavar="KEY=V1|V2",
+        help="a FieldParams axis, e.g. --vary 'rho=0.2,0.2,0.8|0.2,0.2,0.9' (repeatable)",
+    )
+    figures = sub.add_parser(
+        "figures",
+        help="the paper's four experiments: PNGs, CSVs and a results table",
+        description="Traffic shared vs individual (Figures 2, 3) and herding CAT vs NAM vs "
+        "joint action (Figures 5, 6); writes PNGs, CSVs, results.md and "
+        "figures.json into --out, and each run's results under --out/runs/.",
+    )
     figures.add_argument("--trials", type=int, default=3000, help="trials per seed (default 3000)")
     figures.add_argument("--seeds", type=int, default=5, help="seeds per experiment (default 5)")
-    figures.add_argument("--mode", choices=MODES, default="inprocess",
-                         help="inprocess (default) or distributed (every agent its own process)")
+    figures.add_argument(
+        "--mode",
+        choices=MODES,
+        default="inprocess",
+        help="inprocess (default) or distributed (every agent its own process)",
+    )
     figures.add_argument("--workers", type=int, default=2, help="inprocess: parallel processes (default 2)")
     figures.add_argument("--out", default="results/figures", help="output directory (default results/figures)")
-    figures.add_argument("--reuse", default=None, metavar="DIR",
-                         help="the --out of an earlier figures run: runs there with exactly this configuration "
-                              "are copied, not run again")
-    sc = sub.add_parser("secure-config", help="credentials and router ACL for a secured run on several hosts",
-                        description="Write fresh per-process credentials, the router's ACL (default deny) and one "
-                                    "Zenoh config per process into --out (docs/secure.md).")
+    figures.add_argument(
+        "--reuse",
+        default=None,
+        metavar="DIR",
+        help="the --out of an earlier figures run: runs there with exactly this configuration "
+        "are copied, not run again",
+    )
+    sc = sub.add_parser(
+        "secure-config",
+        help="credentials and router ACL for a secured run on several hosts",
+        description="Write fresh per-process credentials, the router's ACL (default deny) and one "
+        "Zenoh config per process into --out (docs/secure.md).",
+    )
     sc.add_argument("domain", help="minefield, herding, traffic or echo (its agents get identities)")
     sc.add_argument("--run", required=True, metavar="NAME", help="base run name (seed s runs as NAME-s<s>)")
     sc.add_argument("--seeds", type=int, default=1, help="number of seeds (default 1)")
@@ -279,17 +417,19 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--vehicles", type=int, default=None, help="traffic: team size (default 4)")
     sc.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="domain option (repeatable)")
     sc.add_argument("--out", required=True, metavar="DIR", help="directory for the files (made 0700)")
-    replay = sub.add_parser("replay", help="turn a recorded trial into an animated GIF or a PNG strip",
-                            description="Render a recording written by `falconet run --record N` "
-                                        "(OUT/replays/seedS_trialT.json).")
+    replay = sub.add_parser(
+        "replay",
+        help="turn a recorded trial into an animated GIF or a PNG strip",
+        description="Render a recording written by `falconet run --record N` (OUT/replays/seedS_trialT.json).",
+    )
     replay.add_argument("recording", help="a replay JSON file")
-    replay.add_argument("--out", default=None, help="FILE.gif (animation) or FILE.png (strip); default: "
-                                                    "the recording's name with .gif")
+    replay.add_argument(
+        "--out", default=None, help="FILE.gif (animation) or FILE.png (strip); default: the recording's name with .gif"
+    )
     replay.add_argument("--every", type=int, default=1, help="keep every K-th frame (default 1)")
     b = sub.add_parser("bench", help="benchmarks that print numbers (engine, bus)", add_help=False)
     b.add_argument("what", choices=["engine", "bus"], help="which benchmark; `falconet bench engine --help`")
-    sub.add_parser("router", help="a Zenoh router for falconet processes; `falconet router --help`",
-                   add_help=False)
+    sub.add_parser("router", help="a Zenoh router for falconet processes; `falconet router --help`", add_help=False)
     sub.add_parser("agent", help="one agent process that joins a run; `falconet agent --help`", add_help=False)
     return parser
 

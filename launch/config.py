@@ -25,8 +25,14 @@ DOMAIN_PARAMS: dict[str, dict[str, Any]] = {
     # per-step distance reward). SARSA with epsilon at its floor after 83 trials, against Q-learning with the
     # floor after 500: about the same final success, every seed of both teams reaches 0.8, and the shared team
     # gets there at 0.64x the individual team's trials over ten seeds; README "Defaults".
-    "traffic": {"rho": (0.2, 0.2, 0.9), "alpha": (0.5, 0.5, 0.5), "readout": "midpoint", "reward_scale": 0.1,
-                "td_rule": "sarsa", "epsilon_decay": 0.006},
+    "traffic": {
+        "rho": (0.2, 0.2, 0.9),
+        "alpha": (0.5, 0.5, 0.5),
+        "readout": "midpoint",
+        "reward_scale": 0.1,
+        "td_rule": "sarsa",
+        "epsilon_decay": 0.006,
+    },
     # Herding: vigilance 1 on every channel when learning and on state and action when predicting, and
     # overwriting only within the same action, keep one node per visited (state, action) with its exact value,
     # and an untried pair reads the optimistic initial Q. Rewards are scaled by 1 - g so that closeness paid
@@ -36,9 +42,16 @@ DOMAIN_PARAMS: dict[str, dict[str, Any]] = {
     # instead of 0.5 (less optimism about untried pairs) is what lets CAT learn: its state distinguishes every
     # distance, and with 0.5 every new state sends the team to try all five moves (README "Herding
     # learnability").
-    "herding": {"rho": (1.0, 1.0, 1.0), "rho_predict": (1.0, 1.0, 0.0), "overwrite": "state_action",
-                "reward_scale": 0.1, "alpha": (0.5, 0.5, 0.5), "readout": "midpoint", "eta": 0.2,
-                "initial_q": 0.2},
+    "herding": {
+        "rho": (1.0, 1.0, 1.0),
+        "rho_predict": (1.0, 1.0, 0.0),
+        "overwrite": "state_action",
+        "reward_scale": 0.1,
+        "alpha": (0.5, 0.5, 0.5),
+        "readout": "midpoint",
+        "eta": 0.2,
+        "initial_q": 0.2,
+    },
 }
 
 

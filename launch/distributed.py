@@ -76,8 +76,17 @@ from launch.config import RunConfig
 from launch.results import WINDOW, Progress, SeedResult, TrialRow
 from launch.router import Router, local_router
 from launch.secure import SecureSetup
-from wire import (Control, Keys, TrialRecord, WireError, callback, check_name, configure_runtime, make_config,
-                  payload_bytes)
+from wire import (
+    Control,
+    Keys,
+    TrialRecord,
+    WireError,
+    callback,
+    check_name,
+    configure_runtime,
+    make_config,
+    payload_bytes,
+)
 from wire.codec import MAX_NUMBER, MAX_SEED, InvalidMessages
 from world_server.domains import make
 from world_server.server import check_wire_limits
@@ -91,7 +100,7 @@ class RunFailed(RuntimeError):
     """A distributed run did not complete; the message says which process failed and how."""
 
 
-NO_RESTART = {2: "bad arguments", 3: "what it waited for never came"}   # exit statuses a restart would repeat
+NO_RESTART = {2: "bad arguments", 3: "what it waited for never came"}  # exit statuses a restart would repeat
 
 
 @dataclass
@@ -125,12 +134,11 @@ class ProcessGroup:
     def __init__(self, log_dir: Path, events: queue.SimpleQueue, append: bool = False) -> None:
         self.log_dir = log_dir
         self.events = events
-        self.append = append   # a resumed run: first incarnations append to the logs too, after a marker
+        self.append = append  # a resumed run: first incarnations append to the logs too, after a marker
         self.children: list[Child] = []
         log_dir.mkdir(parents=True, exist_ok=True)
 
-    def spawn(self, name: str, role: str, module: str, args: list[str], restarts: int = 0,
-              note: str = "") -> Child:
+    def spawn(self, name: str, role: str, module: str, args: list[str], restarts: int = 0, note: str = "") -> Child:
         """Start `python -m module args`; a restart (restarts > 0) replaces the child of that name and appends
         to its log after a marker line (`note`), as does every start of a resumed run (`append`)."""
         log_path, pid_path = self.log_dir / f"{name}.log", self.log_dir / f"{name}.pid"
@@ -139,22 +147,28 @@ class ProcessGroup:
                 what = f"restart {restarts}" if restarts else "resumed run: start"
                 log_file.write(f"--- falconet launcher: {what} of {name}{note} ---\n".encode())
                 log_file.flush()
-            popen = subprocess.Popen([sys.executable, "-m", module, *args, "--exit-with-parent", str(os.getpid())],
-                                     stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT,
-                                     start_new_session=True, close_fds=True)
+            popen = subprocess.Popen(
+                [sys.executable, "-m", module, *args, "--exit-with-parent", str(os.getpid())],
+                stdin=subprocess.DEVNULL,
+                stdout=log_file,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+                close_fds=True,
+            )
         pid_path.write_text(f"{popen.pid}\n")
         child = Child(name, role, popen, log_path, module, list(args), restarts)
         self.children = [c for c in self.children if c.name != name] + [child]
 
         def wait() -> None:
             popen.wait()
-            try:   # the pid file names running processes only (a restart writes its own)
+            try:  # the pid file names running processes only (a restart writes its own)
                 if pid_path.read_text().strip() == str(popen.pid):
                     pid_path.unlink()
             except OSError:
                 pass
             child.exited.set()
             self.events.put(("exit", child))
+
         threading.Thread(target=wait, name=f"wait-{name}", daemon=True).start()
         return child
 
@@ -176,7 +190,7 @@ class ProcessGroup:
                 log.warning("%s (pid %d) did not stop within %g s: SIGKILL", c.name, c.pid, timeout)
                 _signal(c, signal.SIGKILL, group=True)
                 c.exited.wait(5.0)
-        for c in children:   # a child's own children (none expected) go with its process group
+        for c in children:  # a child's own children (none expected) go with its process group
             _signal(c, signal.SIGKILL, group=True, quiet=True)
 
     def stop_all(self, timeout: float = 10.0) -> None:
@@ -204,7 +218,7 @@ class Supervisor:
         if max_restarts < 0 or backoff <= 0:
             raise ValueError(f"max_restarts must be >= 0 and restart_backoff > 0, got {max_restarts} and {backoff}")
         self.group, self.max_restarts, self.backoff = group, int(max_restarts), float(backoff)
-        self._due: dict[str, tuple[float, Child]] = {}   # name -> (monotonic time of the restart, exited child)
+        self._due: dict[str, tuple[float, Child]] = {}  # name -> (monotonic time of the restart, exited child)
 
     def on_exit(self, child: Child) -> str | None:
         """A child exited: None when it is done (status 0) or an older incarnation, "" when its restart is
@@ -219,10 +233,17 @@ class Supervisor:
             return f"{what}; not restarted ({NO_RESTART[code]})"
         if child.restarts >= self.max_restarts:
             return f"{what}; not restarted: it was restarted {child.restarts} time(s) already, the limit"
-        delay = self.backoff * 2 ** child.restarts
+        delay = self.backoff * 2**child.restarts
         self._due[child.name] = (time.monotonic() + delay, child)
-        log.warning("%s; restart %d of %d in %g s (log %s):\n%s", what, child.restarts + 1, self.max_restarts,
-                    delay, child.log_path, child.tail())
+        log.warning(
+            "%s; restart %d of %d in %g s (log %s):\n%s",
+            what,
+            child.restarts + 1,
+            self.max_restarts,
+            delay,
+            child.log_path,
+            child.tail(),
+        )
         return ""
 
     def timeout(self) -> float | None:
@@ -238,8 +259,11 @@ class Supervisor:
             if when <= now:
                 del self._due[name]
                 note = f" (previous exit status {_status(old.popen.returncode)})"
-                started.append(self.group.spawn(name, old.role, old.module, restart_args(old.role, old.args),
-                                                old.restarts + 1, note))
+                started.append(
+                    self.group.spawn(
+                        name, old.role, old.module, restart_args(old.role, old.args), old.restarts + 1, note
+                    )
+                )
         return started
 
     def pending(self) -> list[str]:
@@ -268,7 +292,7 @@ def restart_args(role: str, args: list[str]) -> list[str]:
 def _signal(child: Child, sig: int, group: bool = False, quiet: bool = False) -> None:
     try:
         if group:
-            os.killpg(child.pid, sig)   # start_new_session: the child's pid is its process group id
+            os.killpg(child.pid, sig)  # start_new_session: the child's pid is its process group id
         else:
             child.popen.send_signal(sig)
     except (ProcessLookupError, PermissionError):
@@ -282,31 +306,34 @@ def _signal(child: Child, sig: int, group: bool = False, quiet: bool = False) ->
 class DistributedOptions:
     """How a distributed run reaches its processes (the `falconet run` flags of the distributed mode)."""
 
-    connect: list[str] = field(default_factory=list)   # join this router instead of embedding one
-    listen: list[str] = field(default_factory=list)    # endpoints of the embedded router (default: free port)
+    connect: list[str] = field(default_factory=list)  # join this router instead of embedding one
+    listen: list[str] = field(default_factory=list)  # endpoints of the embedded router (default: free port)
     zenoh_config: str | None = None
-    secure: SecureSetup | None = None                  # per-role credentials and ACL (launch.secure)
-    run: str | None = None                             # base run name (default falconet-<random>)
+    secure: SecureSetup | None = None  # per-role credentials and ACL (launch.secure)
+    run: str | None = None  # base run name (default falconet-<random>)
     remote_agents: list[str] = field(default_factory=list)
     join_timeout: float = 60.0
     action_timeout: float = 5.0
-    log_level: str = "INFO"                            # of the children (their logs are files)
-    max_restarts: int = 3                              # per child (Supervisor)
-    restart_backoff: float = 0.5                       # seconds before a first restart, doubled for each further one
-    rejoin_timeout: float = 30.0                       # the world waits this long for the store / agents that left
-    store_wait: float = 30.0                           # an agent waits this long for the store to come back
-    resume: bool = False                               # continue the run in config.out (run: from resume_run)
+    log_level: str = "INFO"  # of the children (their logs are files)
+    max_restarts: int = 3  # per child (Supervisor)
+    restart_backoff: float = 0.5  # seconds before a first restart, doubled for each further one
+    rejoin_timeout: float = 30.0  # the world waits this long for the store / agents that left
+    store_wait: float = 30.0  # an agent waits this long for the store to come back
+    resume: bool = False  # continue the run in config.out (run: from resume_run)
 
     def __post_init__(self) -> None:
         self.run = check_name("--run", self.run or f"falconet-{secrets.token_hex(3)}")
         if isinstance(self.max_restarts, bool) or not isinstance(self.max_restarts, int) or self.max_restarts < 0:
             raise ValueError(f"--max-restarts must be an integer >= 0, got {self.max_restarts!r}")
-        for flag, value, positive in (("--restart-backoff", self.restart_backoff, True),
-                                      ("--rejoin-timeout", self.rejoin_timeout, False),
-                                      ("--store-wait", self.store_wait, False)):
+        for flag, value, positive in (
+            ("--restart-backoff", self.restart_backoff, True),
+            ("--rejoin-timeout", self.rejoin_timeout, False),
+            ("--store-wait", self.store_wait, False),
+        ):
             if not math.isfinite(value) or value < 0 or (positive and value == 0):
-                raise ValueError(f"{flag} must be a finite number of seconds {'> 0' if positive else '>= 0'}, "
-                                 f"got {value!r}")
+                raise ValueError(
+                    f"{flag} must be a finite number of seconds {'> 0' if positive else '>= 0'}, got {value!r}"
+                )
 
     def config_args(self, role: str, agent: str | None = None) -> list[str]:
         """The `--zenoh-config FILE` of a child: its own identity when secured, else the common file."""
@@ -318,16 +345,18 @@ class DistributedOptions:
         return self.secure.config_path(role) if self.secure else self.zenoh_config
 
 
-def run_distributed(config: RunConfig, options: DistributedOptions | None = None,
-                    stream=sys.stderr) -> tuple[list[SeedResult], list[dict]]:
+def run_distributed(
+    config: RunConfig, options: DistributedOptions | None = None, stream=sys.stderr
+) -> tuple[list[SeedResult], list[dict]]:
     """Every seed of `config` over the bus, one after another; returns (results, the world's run summaries)."""
     options = options or DistributedOptions()
     world_options = getattr(config, "world_options", config.domain_options)
     agents = check_wire(config, world_options)
     unknown = sorted(set(options.remote_agents) - set(agents))
     if unknown:
-        raise ValueError(f"--remote-agents names agents the domain does not have: {', '.join(unknown)} "
-                         f"(agents: {', '.join(agents)})")
+        raise ValueError(
+            f"--remote-agents names agents the domain does not have: {', '.join(unknown)} (agents: {', '.join(agents)})"
+        )
     out = Path(config.out)
     if not options.resume:
         start_run(config, options.run)
@@ -337,19 +366,23 @@ def run_distributed(config: RunConfig, options: DistributedOptions | None = None
     router: Router | None = None
     try:
         if options.connect:
-            configure_runtime()   # the launcher's own session: callbacks that only enqueue
+            configure_runtime()  # the launcher's own session: callbacks that only enqueue
             session = zenoh.open(make_config("client", options.connect, [], options.config_file("launcher"), 10.0))
             endpoints = list(options.connect)
         else:
-            router = (Router(options.listen, config_file=options.config_file("router")).open() if options.listen
-                      else local_router(config_file=options.config_file("router")))
+            router = (
+                Router(options.listen, config_file=options.config_file("router")).open()
+                if options.listen
+                else local_router(config_file=options.config_file("router"))
+            )
             session, endpoints = router.session, [router.endpoint]
             log.info("router listening on %s", ", ".join(router.listen))
         try:
             results, summaries = [], []
             for seed in config.seed_list:
-                result, summary = _run_seed(session, endpoints, config, world_options, agents, seed, options,
-                                            out, stream)
+                result, summary = _run_seed(
+                    session, endpoints, config, world_options, agents, seed, options, out, stream
+                )
                 results.append(result)
                 summaries.append(summary)
             return results, summaries
@@ -377,8 +410,10 @@ def resume_run(config: RunConfig, run: str | None = None) -> str:
         path = rows_path(Path(config.out), f"{base}-s{seed}")
         played = len(_read_rows(path, seed)[0]) if path.exists() else 0
         if played > config.trials:
-            raise ValueError(f"--resume {config.out}: seed {seed} has already played {played} trials ({path}), "
-                             f"more than --trials {config.trials}")
+            raise ValueError(
+                f"--resume {config.out}: seed {seed} has already played {played} trials ({path}), "
+                f"more than --trials {config.trials}"
+            )
     write_run(config, base)
     return base
 
@@ -395,17 +430,19 @@ def check_wire(config: RunConfig, world_options: dict) -> list[str]:
     env = make(config.domain, **world_options)
     agents = list(env.possible_agents)
     try:
-        check_wire_limits(env)   # closes env
+        check_wire_limits(env)  # closes env
     except ValueError as exc:
-        raise ValueError(f"domain {config.domain} with options {world_options} cannot run distributed: "
-                         f"{exc}") from None
+        raise ValueError(f"domain {config.domain} with options {world_options} cannot run distributed: {exc}") from None
     if config.trials > MAX_NUMBER:
-        raise ValueError(f"--trials must be at most {MAX_NUMBER} in distributed mode (the wire's trial numbers), "
-                         f"got {config.trials}")
+        raise ValueError(
+            f"--trials must be at most {MAX_NUMBER} in distributed mode (the wire's trial numbers), got {config.trials}"
+        )
     last_seed = config.seed_list[-1]
     if last_seed > MAX_SEED:
-        raise ValueError(f"--first-seed + --seeds - 1 must be at most {MAX_SEED} in distributed mode (the wire's "
-                         f"seeds), got {last_seed}")
+        raise ValueError(
+            f"--first-seed + --seeds - 1 must be at most {MAX_SEED} in distributed mode (the wire's "
+            f"seeds), got {last_seed}"
+        )
     return agents
 
 
@@ -413,56 +450,118 @@ def _raise_interrupt(signum: int, _frame: Any) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def _run_seed(session: zenoh.Session, endpoints: list[str], config: RunConfig, world_options: dict,
-              agents: list[str], seed: int, options: DistributedOptions, out: Path,
-              stream) -> tuple[SeedResult, dict]:
+def _run_seed(
+    session: zenoh.Session,
+    endpoints: list[str],
+    config: RunConfig,
+    world_options: dict,
+    agents: list[str],
+    seed: int,
+    options: DistributedOptions,
+    out: Path,
+    stream,
+) -> tuple[SeedResult, dict]:
     run = f"{options.run}-s{seed}"
     keys = Keys(run)
     log_dir, rows = out / "logs" / run, rows_path(out, run)
     played = _read_rows(rows, seed) if options.resume and rows.exists() else ([], [])
-    done = played[0]   # the trials played before this launch
+    done = played[0]  # the trials played before this launch
     if len(done) == config.trials:
         log.info("run %s: all %d trials are in %s already", run, config.trials, rows)
         return _seed_result(run, seed, played, agents, options, [], {}, 0, {}, len(done))
     events: queue.SimpleQueue = queue.SimpleQueue()
-    subs = [session.declare_subscriber(keys.trials, callback(
-                lambda s: events.put(("row", payload_bytes(s.payload))))),
-            session.declare_subscriber(keys.control, callback(
-                lambda s: events.put(("control", payload_bytes(s.payload)))))]
+    subs = [
+        session.declare_subscriber(keys.trials, callback(lambda s: events.put(("row", payload_bytes(s.payload))))),
+        session.declare_subscriber(keys.control, callback(lambda s: events.put(("control", payload_bytes(s.payload))))),
+    ]
     group = ProcessGroup(log_dir, events, append=bool(done))
     common = ["--run", run, "--log-level", options.log_level]
     for ep in endpoints:
         common += ["--connect", ep]
     progress = Progress(f"{config.domain} seed {seed} (distributed)", config.trials, stream=stream)
-    progress.recent = [r.success for r in done[-WINDOW:]]   # the moving success continues across a resume
+    progress.recent = [r.success for r in done[-WINDOW:]]  # the moving success continues across a resume
     bus_rows: list[TrialRecord] = []
     summary: dict = {}
-    invalid = InvalidMessages(log)   # trial rows and control messages this launcher rejected
+    invalid = InvalidMessages(log)  # trial rows and control messages this launcher rejected
     supervisor = Supervisor(group, options.max_restarts, options.restart_backoff)
     try:
-        group.spawn("store", "store", "policy_store", [
-            *common, *options.config_args("store"), "--agents", ",".join(agents), "--sharing", config.sharing,
-            "--params", json.dumps(config.params.to_dict()), "--snapshot-dir", str(out / "snapshots" / run),
-            *([] if done else ["--fresh"])])
+        group.spawn(
+            "store",
+            "store",
+            "policy_store",
+            [
+                *common,
+                *options.config_args("store"),
+                "--agents",
+                ",".join(agents),
+                "--sharing",
+                config.sharing,
+                "--params",
+                json.dumps(config.params.to_dict()),
+                "--snapshot-dir",
+                str(out / "snapshots" / run),
+                *([] if done else ["--fresh"]),
+            ],
+        )
         for agent in agents:
             if agent not in options.remote_agents:
-                group.spawn(f"agent-{agent}", "agent", "agent_node",
-                            [*common, *options.config_args("agent", agent), "--id", agent,
-                             "--join-timeout", str(options.join_timeout), "--store-wait", str(options.store_wait)])
+                group.spawn(
+                    f"agent-{agent}",
+                    "agent",
+                    "agent_node",
+                    [
+                        *common,
+                        *options.config_args("agent", agent),
+                        "--id",
+                        agent,
+                        "--join-timeout",
+                        str(options.join_timeout),
+                        "--store-wait",
+                        str(options.store_wait),
+                    ],
+                )
         if options.remote_agents:
-            print(f"waiting for remote agents {', '.join(options.remote_agents)} of run {run!r}: start each "
-                  f"with `falconet agent --connect <router> --run {run} --id ID"
-                  f"{' --zenoh-config ' + str(options.secure.directory / 'agent-ID.json5') if options.secure else ''}`",
-                  file=stream, flush=True)
-        world = group.spawn("world", "world", "world_server", [
-            *common, *options.config_args("world"), "--domain", config.domain, "--options", json.dumps(world_options),
-            "--seed", str(seed),
-            "--trials", str(config.trials), "--rows", str(rows), "--join-timeout", str(options.join_timeout),
-            "--action-timeout", str(options.action_timeout), "--rejoin-timeout", str(options.rejoin_timeout),
-            *(["--resume"] if done else [])])
-        log.info("run %s: store, world and %d agent process(es) started%s; logs in %s", run,
-                 len(group.of_role("agent")), f", resuming after trial {len(done)}" if done else "", log_dir)
-        world_over, world_failed = False, ""   # the world exited 0, or for good (why)
+            print(
+                f"waiting for remote agents {', '.join(options.remote_agents)} of run {run!r}: start each "
+                f"with `falconet agent --connect <router> --run {run} --id ID"
+                f"{' --zenoh-config ' + str(options.secure.directory / 'agent-ID.json5') if options.secure else ''}`",
+                file=stream,
+                flush=True,
+            )
+        world = group.spawn(
+            "world",
+            "world",
+            "world_server",
+            [
+                *common,
+                *options.config_args("world"),
+                "--domain",
+                config.domain,
+                "--options",
+                json.dumps(world_options),
+                "--seed",
+                str(seed),
+                "--trials",
+                str(config.trials),
+                "--rows",
+                str(rows),
+                "--join-timeout",
+                str(options.join_timeout),
+                "--action-timeout",
+                str(options.action_timeout),
+                "--rejoin-timeout",
+                str(options.rejoin_timeout),
+                *(["--resume"] if done else []),
+            ],
+        )
+        log.info(
+            "run %s: store, world and %d agent process(es) started%s; logs in %s",
+            run,
+            len(group.of_role("agent")),
+            f", resuming after trial {len(done)}" if done else "",
+            log_dir,
+        )
+        world_over, world_failed = False, ""  # the world exited 0, or for good (why)
         while not (world_over and events.empty()):
             try:
                 kind, item = events.get(timeout=supervisor.timeout())
@@ -495,9 +594,10 @@ def _run_seed(session: zenoh.Session, endpoints: list[str], config: RunConfig, w
         progress.close()
         if world_failed:
             reason = summary.get("abort")
-            raise RunFailed(_failure(world, f"the world server failed: {reason + '; ' if reason else ''}"
-                                            f"{world_failed}"))
-        pending = supervisor.pending()   # crashed near the end: no restart needed any more
+            raise RunFailed(
+                _failure(world, f"the world server failed: {reason + '; ' if reason else ''}{world_failed}")
+            )
+        pending = supervisor.pending()  # crashed near the end: no restart needed any more
         if pending:
             log.warning("the world has finished; %s not restarted", ", ".join(pending))
         # the world published 'done': the agents exit by themselves, then the store is stopped
@@ -515,13 +615,23 @@ def _run_seed(session: zenoh.Session, endpoints: list[str], config: RunConfig, w
     records = _read_rows(rows, seed) if rows.exists() else (bus_rows, [])
     if len(records[0]) != config.trials:
         raise RunFailed(f"run {run}: the world reported {len(records[0])} of {config.trials} trials")
-    return _seed_result(run, seed, records, agents, options, bus_rows, summary, invalid.count,
-                        supervisor.restarts(), len(done))
+    return _seed_result(
+        run, seed, records, agents, options, bus_rows, summary, invalid.count, supervisor.restarts(), len(done)
+    )
 
 
-def _seed_result(run: str, seed: int, played: tuple[list[TrialRecord], list[dict]], agents: list[str],
-                 options: DistributedOptions, bus_rows: list[TrialRecord], summary: dict, invalid: int,
-                 restarts: dict[str, int], resumed: int) -> tuple[SeedResult, dict]:
+def _seed_result(
+    run: str,
+    seed: int,
+    played: tuple[list[TrialRecord], list[dict]],
+    agents: list[str],
+    options: DistributedOptions,
+    bus_rows: list[TrialRecord],
+    summary: dict,
+    invalid: int,
+    restarts: dict[str, int],
+    resumed: int,
+) -> tuple[SeedResult, dict]:
     """A seed's SeedResult and summary from its (>= 1) trial records and void events (`played`: its rows file's),
     the rows that came over the bus, the world's summary, this launcher's invalid-message count and the restarts;
     `resumed`: the trials played before this launch."""
@@ -530,15 +640,32 @@ def _seed_result(run: str, seed: int, played: tuple[list[TrialRecord], list[dict
         log.warning("run %s: %d of %d trial rows came over the bus", run, len(bus_rows), len(records) - resumed)
     # the world's summary has its own, the store's and the agents' counts (world_server.server); this one's too
     counts = {**summary.get("invalid_messages", {}), "launcher": invalid}
-    faults = {"voided_trials": len(voids), "voids": voids,
-              "agent_restarts": {a: restarts.get(f"agent-{a}", 0) for a in agents if a not in options.remote_agents},
-              "store_restarts": restarts.get("store", 0), "world_restarts": restarts.get("world", 0),
-              "missing_actions": sum(r.missing for r in records)}
-    result = SeedResult(seed, [_trial_row(r) for r in records], dict(records[-1].field_nodes),
-                        sum(r.steps for r in records), sum(r.decisions for r in records), records[-1].wall_s, counts,
-                        faults=faults)
-    return result, {"run": run, "seed": seed, **summary, "invalid_messages": counts, "faults": faults,
-                    **({"resumed_after_trial": resumed} if resumed else {})}
+    faults = {
+        "voided_trials": len(voids),
+        "voids": voids,
+        "agent_restarts": {a: restarts.get(f"agent-{a}", 0) for a in agents if a not in options.remote_agents},
+        "store_restarts": restarts.get("store", 0),
+        "world_restarts": restarts.get("world", 0),
+        "missing_actions": sum(r.missing for r in records),
+    }
+    result = SeedResult(
+        seed,
+        [_trial_row(r) for r in records],
+        dict(records[-1].field_nodes),
+        sum(r.steps for r in records),
+        sum(r.decisions for r in records),
+        records[-1].wall_s,
+        counts,
+        faults=faults,
+    )
+    return result, {
+        "run": run,
+        "seed": seed,
+        **summary,
+        "invalid_messages": counts,
+        "faults": faults,
+        **({"resumed_after_trial": resumed} if resumed else {}),
+    }
 
 
 def _trial_row(rec: TrialRecord) -> TrialRow:
@@ -551,13 +678,15 @@ def _read_rows(path: Path, seed: int) -> tuple[list[TrialRecord], list[dict]]:
     they are trials 1..k of `seed`."""
     records, voids = [], []
     data = path.read_bytes()
-    for n, line in enumerate(data[:data.rfind(b"\n") + 1].decode().splitlines(), 1):
+    for n, line in enumerate(data[: data.rfind(b"\n") + 1].decode().splitlines(), 1):
         if line.strip():
             row = json.loads(line)
             rec = TrialRecord.from_dict(row, f"{path}:{n}")
             if (rec.seed, rec.trial) != (seed, len(records) + 1):
-                raise ValueError(f"{path}:{n}: a row of seed {rec.seed} trial {rec.trial}, expected seed {seed} "
-                                 f"trial {len(records) + 1}: not this run's rows")
+                raise ValueError(
+                    f"{path}:{n}: a row of seed {rec.seed} trial {rec.trial}, expected seed {seed} "
+                    f"trial {len(records) + 1}: not this run's rows"
+                )
             records.append(rec)
             voids.extend(row.get("voided", []))
     return records, voids
@@ -568,5 +697,16 @@ def _failure(child: Child, what: str) -> str:
     return f"{what} (log {child.log_path})" + (f":\n{tail}" if tail else "")
 
 
-__all__ = ["run_distributed", "resume_run", "rows_path", "check_wire", "DistributedOptions", "ProcessGroup",
-           "Supervisor", "RunFailed", "STOP_ORDER", "NO_RESTART", "restart_args"]
+__all__ = [
+    "run_distributed",
+    "resume_run",
+    "rows_path",
+    "check_wire",
+    "DistributedOptions",
+    "ProcessGroup",
+    "Supervisor",
+    "RunFailed",
+    "STOP_ORDER",
+    "NO_RESTART",
+    "restart_args",
+]

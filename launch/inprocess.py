@@ -22,11 +22,18 @@ from pathlib import Path
 import numpy as np
 
 from agent_node.learner import TDFalconLearner, agent_rng
-from launch.checkpoint import (CheckpointError, Checkpointing, SeedCheckpoint, SeedState, check_resume, seed_dir,
-                               start_run)
+from launch.checkpoint import (
+    CheckpointError,
+    Checkpointing,
+    SeedCheckpoint,
+    SeedState,
+    check_resume,
+    seed_dir,
+    start_run,
+)
 from launch.config import RunConfig
-from launch.tools.replay import recording
 from launch.results import WINDOW, Progress, SeedResult, TrialRow
+from launch.tools.replay import recording
 from policy_store.field import CognitiveField
 from policy_store.mapping import policy_mapping
 from world_server.domains import make, trial_seed
@@ -61,8 +68,10 @@ def build_team(config: RunConfig, env, seed: int, restored: dict[str, CognitiveF
         if name not in fields:
             fields[name] = restored[name] if name in restored else CognitiveField(state_dim, n_actions, params)
         if (fields[name].state_dim, fields[name].n_actions) != (state_dim, n_actions):
-            raise ValueError(f"field {name!r} has state_dim {fields[name].state_dim} and n_actions "
-                             f"{fields[name].n_actions}; agent {agent!r} needs {state_dim} and {n_actions}")
+            raise ValueError(
+                f"field {name!r} has state_dim {fields[name].state_dim} and n_actions "
+                f"{fields[name].n_actions}; agent {agent!r} needs {state_dim} and {n_actions}"
+            )
         learners[agent] = TDFalconLearner(fields[name], n_actions, params, agent_rng(seed, index))
     return Team(learners, fields)
 
@@ -126,21 +135,33 @@ def run_seed(config: RunConfig, seed: int, checkpointing: Checkpointing | None =
             steps_total += steps
             decisions_total += decisions
             counts = team.node_counts()
-            rows.append(TrialRow(seed, trial, success, steps, sum(counts.values()), team.epsilon(),
-                                 time.perf_counter() - start))
+            rows.append(
+                TrialRow(seed, trial, success, steps, sum(counts.values()), team.epsilon(), time.perf_counter() - start)
+            )
             progress.update(rows[-1])
             if store is not None and (trial % checkpointing.every == 0 or trial == config.trials or stop.requested):
-                store.save(SeedState(seed, trial, steps_total, decisions_total, time.perf_counter() - start,
-                                     {a: learner.state() for a, learner in team.learners.items()}, team.fields,
-                                     rows))
+                store.save(
+                    SeedState(
+                        seed,
+                        trial,
+                        steps_total,
+                        decisions_total,
+                        time.perf_counter() - start,
+                        {a: learner.state() for a, learner in team.learners.items()},
+                        team.fields,
+                        rows,
+                    )
+                )
             if stop.requested:
-                where = (f"; checkpoint in {store.directory}, continue with the same command and --resume "
-                         f"{config.out}" if store is not None else "")
+                where = (
+                    f"; checkpoint in {store.directory}, continue with the same command and --resume {config.out}"
+                    if store is not None
+                    else ""
+                )
                 _say(f"[{label}] stopped after trial {trial}{where}")
                 raise KeyboardInterrupt
     progress.close()
-    return SeedResult(seed, rows, team.node_counts(), steps_total, decisions_total,
-                      time.perf_counter() - start)
+    return SeedResult(seed, rows, team.node_counts(), steps_total, decisions_total, time.perf_counter() - start)
 
 
 def _say(line: str) -> None:
@@ -154,8 +175,10 @@ def _resumed_team(config: RunConfig, env, saved: SeedState, path: Path) -> Team:
     try:
         team = build_team(config, env, saved.seed, saved.fields)
         if set(team.fields) != set(saved.fields) or set(team.learners) != set(saved.learners):
-            raise ValueError(f"it holds fields {sorted(saved.fields)} and agents {sorted(saved.learners)}, this "
-                             f"run has {sorted(team.fields)} and {sorted(team.learners)}")
+            raise ValueError(
+                f"it holds fields {sorted(saved.fields)} and agents {sorted(saved.learners)}, this "
+                f"run has {sorted(team.fields)} and {sorted(team.learners)}"
+            )
         for name, field in team.fields.items():
             if field.params != config.params:
                 raise ValueError(f"field {name!r} has other parameters than this run")
@@ -216,8 +239,9 @@ def run_tasks(tasks: list[tuple], workers: int) -> list[SeedResult]:
     those under way stop at their next trial boundary (Ctrl-C reaches the workers too)."""
     if workers == 1 or len(tasks) == 1:
         return [run_seed(*task) for task in tasks]
-    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=get_context("spawn"),
-                             initializer=_ignore_sigint) as pool:
+    with ProcessPoolExecutor(
+        max_workers=min(workers, len(tasks)), mp_context=get_context("spawn"), initializer=_ignore_sigint
+    ) as pool:
         futures = [pool.submit(run_seed, *task) for task in tasks]
         try:
             return [f.result() for f in futures]

@@ -43,8 +43,8 @@ class SeedResult:
     env_steps: int
     decisions: int
     wall_s: float
-    invalid_messages: dict[str, Any] | None = None   # distributed: invalid messages each process received
-    faults: dict[str, Any] | None = None             # distributed: voided trials, restarts, missing actions
+    invalid_messages: dict[str, Any] | None = None  # distributed: invalid messages each process received
+    faults: dict[str, Any] | None = None  # distributed: voided trials, restarts, missing actions
 
 
 class Progress:
@@ -61,9 +61,13 @@ class Progress:
         if now - self.last >= self.every_s or row.trial == self.total:
             self.last = now
             eta = (now - self.start) / row.trial * (self.total - row.trial)
-            print(f"[{self.label}] trial {row.trial}/{self.total} | success({len(self.recent)}) "
-                  f"{np.mean(self.recent):.3f} | nodes {row.nodes} | eps {row.epsilon:.3f} | "
-                  f"ETA {eta:5.0f}s", file=self.stream, flush=True)
+            print(
+                f"[{self.label}] trial {row.trial}/{self.total} | success({len(self.recent)}) "
+                f"{np.mean(self.recent):.3f} | nodes {row.nodes} | eps {row.epsilon:.3f} | "
+                f"ETA {eta:5.0f}s",
+                file=self.stream,
+                flush=True,
+            )
 
     def close(self) -> None:
         self.stream.flush()
@@ -117,7 +121,7 @@ def summarize(config: dict[str, Any], results: list[SeedResult], wall_s: float) 
         "decisions_per_s": decisions / busy if busy > 0 else 0.0,
     }
     counted = [r.invalid_messages for r in results if r.invalid_messages is not None]
-    if counted:   # distributed runs: summed over seeds, and per seed
+    if counted:  # distributed runs: summed over seeds, and per seed
         summary["invalid_messages"] = _sum_counts(counted)
         summary["invalid_messages_per_seed"] = counted
     faults = [r.faults for r in results if r.faults is not None]
@@ -179,8 +183,9 @@ def curve_stats(results: list[SeedResult], column: str) -> tuple[np.ndarray, np.
     return x, data.mean(axis=0), data.min(axis=0), data.max(axis=0)
 
 
-def plot_curves(curves: dict[str, list[SeedResult]], success_png: Path, nodes_png: Path,
-                title_prefix: str = "") -> None:
+def plot_curves(
+    curves: dict[str, list[SeedResult]], success_png: Path, nodes_png: Path, title_prefix: str = ""
+) -> None:
     """Success (100-trial moving average) and total nodes vs trial: mean over seeds, min-max band."""
     plot_curve(curves, "success", success_png, title_prefix)
     plot_curve(curves, "nodes", nodes_png, title_prefix)

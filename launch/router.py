@@ -13,8 +13,15 @@ import sys
 
 import zenoh
 
-from wire import (Membership, StopFlag, add_zenoh_args, configure_runtime, install_signal_handlers, make_config,
-                  setup_logging)
+from wire import (
+    Membership,
+    StopFlag,
+    add_zenoh_args,
+    configure_runtime,
+    install_signal_handlers,
+    make_config,
+    setup_logging,
+)
 
 log = logging.getLogger("falconet.router")
 
@@ -53,9 +60,9 @@ class Router:
         """Where local clients connect."""
         return client_endpoint(self.listen[0])
 
-    def open(self) -> "Router":
+    def open(self) -> Router:
         conf = make_config("router", self.connect, self.listen, self.config_file)
-        configure_runtime()   # no effect if this process already opened a session
+        configure_runtime()  # no effect if this process already opened a session
         try:
             self.session = zenoh.open(conf)
         except Exception as exc:
@@ -69,7 +76,7 @@ class Router:
             finally:
                 self.session = None
 
-    def __enter__(self) -> "Router":
+    def __enter__(self) -> Router:
         return self.open() if self.session is None else self
 
     def __exit__(self, *_exc) -> None:
@@ -89,8 +96,9 @@ def local_router(host: str = "127.0.0.1", attempts: int = 5, config_file: str | 
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="falconet router",
-                                description="A Zenoh router for falconet processes (runs until SIGINT/SIGTERM).")
+    p = argparse.ArgumentParser(
+        prog="falconet router", description="A Zenoh router for falconet processes (runs until SIGINT/SIGTERM)."
+    )
     add_zenoh_args(p, run_required=False)
     p.set_defaults(run=None)
     args = p.parse_args(argv)
@@ -105,8 +113,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2 if isinstance(exc, ValueError) else 1
     with router:
         prefix = f"falconet/{args.run}/alive/**" if args.run else "falconet/*/alive/**"
-        members = Membership(router.session, prefix,
-                             lambda key, alive: log.info("%s %s", "up  " if alive else "gone", key))
+        members = Membership(
+            router.session, prefix, lambda key, alive: log.info("%s %s", "up  " if alive else "gone", key)
+        )
         log.info("router listening on %s (clients: --connect %s)", ", ".join(listen), router.endpoint)
         stop.wait(None)
         members.close()

@@ -43,27 +43,44 @@ VERSION = 1
 ROLES = ("router", "launcher", "store", "world", "agent")
 
 # Zenoh 1.x access-control message types.
-MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
-            "declare_liveliness_subscriber", "liveliness_query")
+MESSAGES = (
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "reply",
+    "declare_queryable",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+)
 _WATCH = ("declare_liveliness_subscriber", "liveliness_query")
 
 # What each role may send to the router (ingress), as (messages, keys under falconet/<run>/); "{agent}" is
 # the agent's own id. Every role may watch liveliness tokens and subscribe to the control message.
 ROLE_RULES: dict[str, tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]] = {
-    "launcher": ((("put",), ("control",)),
-                 (("declare_subscriber",), ("world/trials", "control")),
-                 (("query",), ("store/stats",))),
-    "store": ((("declare_queryable", "reply"), ("store/predict/*", "store/info/*", "store/stats")),
-              (("declare_subscriber",), ("store/learn/*", "control")),
-              (("liveliness_token",), ("alive/store",))),
-    "world": ((("put",), ("obs/*", "world/trials", "control")),
-              (("declare_subscriber",), ("act/*", "control")),
-              (("query",), ("store/stats",)),
-              (("liveliness_token",), ("alive/world",))),
-    "agent": ((("put",), ("act/{agent}", "store/learn/{agent}")),
-              (("declare_subscriber",), ("obs/{agent}", "control")),
-              (("query",), ("store/predict/{agent}", "store/info/{agent}")),
-              (("liveliness_token",), ("alive/agent/{agent}",))),
+    "launcher": (
+        (("put",), ("control",)),
+        (("declare_subscriber",), ("world/trials", "control")),
+        (("query",), ("store/stats",)),
+    ),
+    "store": (
+        (("declare_queryable", "reply"), ("store/predict/*", "store/info/*", "store/stats")),
+        (("declare_subscriber",), ("store/learn/*", "control")),
+        (("liveliness_token",), ("alive/store",)),
+    ),
+    "world": (
+        (("put",), ("obs/*", "world/trials", "control")),
+        (("declare_subscriber",), ("act/*", "control")),
+        (("query",), ("store/stats",)),
+        (("liveliness_token",), ("alive/world",)),
+    ),
+    "agent": (
+        (("put",), ("act/{agent}", "store/learn/{agent}")),
+        (("declare_subscriber",), ("obs/{agent}", "control")),
+        (("query",), ("store/predict/{agent}", "store/info/{agent}")),
+        (("liveliness_token",), ("alive/agent/{agent}",)),
+    ),
 }
 
 
@@ -93,11 +110,25 @@ def access_control(runs: list[str], agents: list[str]) -> dict[str, Any]:
         entries = [*role_rules, (_WATCH, ("alive/**",))]
         for n, (messages, keys) in enumerate(entries):
             ids.append(f"{user}/in{n}")
-            rules.append({"id": ids[-1], "permission": "allow", "flows": ["ingress"], "messages": list(messages),
-                          "key_exprs": [f"{root}/{key.format(agent=agent)}" for root in roots for key in keys]})
+            rules.append(
+                {
+                    "id": ids[-1],
+                    "permission": "allow",
+                    "flows": ["ingress"],
+                    "messages": list(messages),
+                    "key_exprs": [f"{root}/{key.format(agent=agent)}" for root in roots for key in keys],
+                }
+            )
         ids.append(f"{user}/out")
-        rules.append({"id": ids[-1], "permission": "allow", "flows": ["egress"], "messages": list(MESSAGES),
-                      "key_exprs": [f"{root}/**" for root in roots]})
+        rules.append(
+            {
+                "id": ids[-1],
+                "permission": "allow",
+                "flows": ["egress"],
+                "messages": list(MESSAGES),
+                "key_exprs": [f"{root}/**" for root in roots],
+            }
+        )
         subjects.append({"id": user, "usernames": [user]})
         policies.append({"id": user, "rules": ids, "subjects": [user]})
 
@@ -105,8 +136,7 @@ def access_control(runs: list[str], agents: list[str]) -> dict[str, Any]:
         identity(username(role), ROLE_RULES[role], None)
     for agent in agents:
         identity(username("agent", agent), ROLE_RULES["agent"], agent)
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-            "policies": policies}
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
 @dataclass(frozen=True)
@@ -122,8 +152,7 @@ class SecureSetup:
         """The Zenoh config file of a role (``agent`` needs the agent id)."""
         user = username(role, agent)
         if agent is not None and agent not in self.agents:
-            raise ValueError(f"agent {agent!r} has no identity in {self.directory} (agents: "
-                             f"{', '.join(self.agents)})")
+            raise ValueError(f"agent {agent!r} has no identity in {self.directory} (agents: {', '.join(self.agents)})")
         return str(self.directory / f"{user}.json5")
 
     def check(self, runs: list[str], agents: list[str]) -> None:
@@ -133,9 +162,11 @@ class SecureSetup:
         if missing_runs or missing_agents:
             what = [f"run(s) {', '.join(missing_runs)}"] if missing_runs else []
             what += [f"agent(s) {', '.join(missing_agents)}"] if missing_agents else []
-            raise ValueError(f"the secure files in {self.directory} do not cover {' and '.join(what)} (they "
-                             f"cover runs {', '.join(self.runs)} and agents {', '.join(self.agents)}); make "
-                             f"them with `falconet secure-config` for this run")
+            raise ValueError(
+                f"the secure files in {self.directory} do not cover {' and '.join(what)} (they "
+                f"cover runs {', '.join(self.runs)} and agents {', '.join(self.agents)}); make "
+                f"them with `falconet secure-config` for this run"
+            )
 
 
 def generate(directory: str | Path, base_run: str, seeds: Iterable[int], agents: Iterable[str]) -> SecureSetup:
@@ -146,8 +177,13 @@ def generate(directory: str | Path, base_run: str, seeds: Iterable[int], agents:
         raise ValueError("a secured deployment needs at least one seed and one agent")
     directory.mkdir(parents=True, exist_ok=True)
     os.chmod(directory, 0o700)
-    identities = [("router", None), ("launcher", None), ("store", None), ("world", None),
-                  *(("agent", a) for a in agents)]
+    identities = [
+        ("router", None),
+        ("launcher", None),
+        ("store", None),
+        ("world", None),
+        *(("agent", a) for a in agents),
+    ]
     passwords = {username(role, agent): secrets.token_urlsafe(24) for role, agent in identities}
     _write(directory / DICTIONARY, "".join(f"{user}:{pw}\n" for user, pw in passwords.items()))
     for user, pw in passwords.items():
@@ -156,8 +192,14 @@ def generate(directory: str | Path, base_run: str, seeds: Iterable[int], agents:
             conf["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(directory / DICTIONARY)
             conf["access_control"] = access_control(runs, agents)
         _write(directory / f"{user}.json5", json.dumps(conf, indent=2) + "\n")
-    manifest = {"format": FORMAT, "version": VERSION, "base_run": base_run, "runs": runs, "agents": agents,
-                "users": list(passwords)}
+    manifest = {
+        "format": FORMAT,
+        "version": VERSION,
+        "base_run": base_run,
+        "runs": runs,
+        "agents": agents,
+        "users": list(passwords),
+    }
     _write(directory / MANIFEST, json.dumps(manifest, indent=2) + "\n")
     return SecureSetup(directory, base_run, tuple(runs), tuple(agents))
 
@@ -169,14 +211,18 @@ def load(directory: str | Path) -> SecureSetup:
     try:
         manifest = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
-        raise ValueError(f"{path}: not a falconet secure manifest ({exc}); make one with "
-                         f"`falconet secure-config`") from None
+        raise ValueError(
+            f"{path}: not a falconet secure manifest ({exc}); make one with `falconet secure-config`"
+        ) from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
         raise ValueError(f"{path}: not a version-{VERSION} {FORMAT} manifest")
     try:
-        setup = SecureSetup(directory, check_name("run name", manifest["base_run"]),
-                            tuple(check_name("run name", r) for r in manifest["runs"]),
-                            tuple(check_name("agent id", a) for a in manifest["agents"]))
+        setup = SecureSetup(
+            directory,
+            check_name("run name", manifest["base_run"]),
+            tuple(check_name("run name", r) for r in manifest["runs"]),
+            tuple(check_name("agent id", a) for a in manifest["agents"]),
+        )
     except (KeyError, TypeError) as exc:
         raise ValueError(f"{path}: malformed manifest ({exc!r})") from None
     for role in ("router", "launcher", "store", "world"):
@@ -220,5 +266,15 @@ def _must_exist(path: str) -> None:
         raise ValueError(f"{path} is missing; make the secure files with `falconet secure-config`")
 
 
-__all__ = ["SecureSetup", "generate", "load", "access_control", "run_names", "username", "team_agents",
-           "setup_for_run", "ROLE_RULES", "MESSAGES"]
+__all__ = [
+    "SecureSetup",
+    "generate",
+    "load",
+    "access_control",
+    "run_names",
+    "username",
+    "team_agents",
+    "setup_for_run",
+    "ROLE_RULES",
+    "MESSAGES",
+]

@@ -51,7 +51,7 @@ class StoreUnavailable(RemoteFieldError):
         self.timed_out = timed_out
 
 
-@dataclass(eq=False)   # compared by identity
+@dataclass(eq=False)  # compared by identity
 class _Retry:
     """A predict waiting to be sent again: its request, callbacks, failures so far and deadline (monotonic s)."""
 
@@ -59,7 +59,7 @@ class _Retry:
     on_q: Callable[[np.ndarray], None]
     on_error: Callable[[RemoteFieldError], None]
     failures: int
-    seen: int                       # the store's appearances when the failed attempt was sent
+    seen: int  # the store's appearances when the failed attempt was sent
     deadline: float
     error: StoreUnavailable
     timer: threading.Timer | None = None
@@ -80,26 +80,33 @@ class RemoteField:
         retries: at most this many retries per predict (with store_wait > 0).
     """
 
-    def __init__(self, session: zenoh.Session, keys: Keys, agent: str, n_actions: int | None,
-                 timeout: float = 10.0, defer_learns: bool = False, store_wait: float = 0.0,
-                 retries: int = 5) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        agent: str,
+        n_actions: int | None,
+        timeout: float = 10.0,
+        defer_learns: bool = False,
+        store_wait: float = 0.0,
+        retries: int = 5,
+    ) -> None:
         if store_wait < 0 or retries < 0:
             raise ValueError(f"store_wait and retries must be >= 0, got {store_wait} and {retries}")
         self.agent, self.timeout = agent, float(timeout)
         self.n_actions = None if n_actions is None else int(n_actions)
         self._key = keys.predict(agent)
         self._querier = session.declare_querier(self._key, timeout=self.timeout)
-        self._publisher = session.declare_publisher(keys.learn(agent),
-                                                    congestion_control=zenoh.CongestionControl.BLOCK)
+        self._publisher = session.declare_publisher(keys.learn(agent), congestion_control=zenoh.CongestionControl.BLOCK)
         self.defer_learns = defer_learns
         self._deferred: list[Learn] = []
         self.field_name: str | None = None
         self.n_nodes = 0
         self.predicts = self.learns = self.piggybacked = 0
         self.store_wait, self.retries = float(store_wait), int(retries)
-        self.retried = 0                 # predicts sent again after a failure
+        self.retried = 0  # predicts sent again after a failure
         self._store_key = keys.alive_store
-        self._lock = threading.Lock()    # guards _waiting and _closed (Zenoh's thread, timers, the caller)
+        self._lock = threading.Lock()  # guards _waiting and _closed (Zenoh's thread, timers, the caller)
         self._waiting: list[_Retry] = []
         self._closed = False
         self._members = Membership(session, keys.alive_store, self._on_store) if self.store_wait > 0 else None
@@ -130,8 +137,7 @@ class RemoteField:
         return StoreUnavailable(f"{self._key}: no reply from the policy store within {self.timeout:g} s", True)
 
     def _no_store(self) -> StoreUnavailable:
-        return StoreUnavailable(f"{self._key}: no policy store answered (none serves this key, or it went away)",
-                                False)
+        return StoreUnavailable(f"{self._key}: no policy store answered (none serves this key, or it went away)", False)
 
     def _seen(self) -> int:
         return self._members.appearances(self._store_key) if self._members is not None else 0
@@ -157,19 +163,25 @@ class RemoteField:
                     raise self._gave_up(exc, failures, "no retry left") from None
                 deadline = deadline or time.monotonic() + self.store_wait
                 left = deadline - time.monotonic()
-                if left <= 0 or (not exc.timed_out and
-                                 not self._members.wait_reappeared(self._store_key, seen, left)):
+                if left <= 0 or (not exc.timed_out and not self._members.wait_reappeared(self._store_key, seen, left)):
                     raise self._gave_up(exc, failures, self._late()) from None
                 self.retried += 1
 
-    def predict_async(self, state: np.ndarray, on_q: Callable[[np.ndarray], None],
-                      on_error: Callable[[RemoteFieldError], None]) -> None:
+    def predict_async(
+        self, state: np.ndarray, on_q: Callable[[np.ndarray], None], on_error: Callable[[RemoteFieldError], None]
+    ) -> None:
         """Send the predict (with the deferred learns) and return at once; exactly one of `on_q(q)` and
         `on_error(exc)` is called later, in Zenoh's network thread (keep them short)."""
         self._send(self._request(state), on_q, on_error, 0, None)
 
-    def _send(self, payload: bytes, on_q: Callable[[np.ndarray], None],
-              on_error: Callable[[RemoteFieldError], None], failures: int, deadline: float | None) -> None:
+    def _send(
+        self,
+        payload: bytes,
+        on_q: Callable[[np.ndarray], None],
+        on_error: Callable[[RemoteFieldError], None],
+        failures: int,
+        deadline: float | None,
+    ) -> None:
         answered = False
         seen = self._seen()
 
@@ -188,7 +200,7 @@ class RemoteField:
                 return
             on_q(q)
 
-        def on_drop() -> None:   # after the last reply (a timeout comes as an error reply first)
+        def on_drop() -> None:  # after the last reply (a timeout comes as an error reply first)
             nonlocal answered
             if not answered:
                 answered = True
@@ -196,9 +208,16 @@ class RemoteField:
 
         self._querier.get(_direct(on_reply, on_drop), payload=payload)
 
-    def _failed(self, payload: bytes, on_q: Callable[[np.ndarray], None],
-                on_error: Callable[[RemoteFieldError], None], failures: int, seen: int, deadline: float | None,
-                exc: StoreUnavailable) -> None:
+    def _failed(
+        self,
+        payload: bytes,
+        on_q: Callable[[np.ndarray], None],
+        on_error: Callable[[RemoteFieldError], None],
+        failures: int,
+        seen: int,
+        deadline: float | None,
+        exc: StoreUnavailable,
+    ) -> None:
         """A predict_async attempt found no store: wait for it to come back (bounded), or report the failure."""
         failures += 1
         if self._members is None or failures > self.retries:
@@ -217,8 +236,13 @@ class RemoteField:
                 retry.timer = threading.Timer(max(0.0, retry.deadline - time.monotonic()), self._expire, (retry,))
                 retry.timer.daemon = True
                 retry.timer.start()
-        log.warning("%s; %s (retry %d of %d)", exc, "sending it again" if ready else
-                    f"waiting up to {self.store_wait:g} s for the store to come back", failures, self.retries)
+        log.warning(
+            "%s; %s (retry %d of %d)",
+            exc,
+            "sending it again" if ready else f"waiting up to {self.store_wait:g} s for the store to come back",
+            failures,
+            self.retries,
+        )
         if ready:
             self._resend(retry)
 
@@ -226,8 +250,9 @@ class RemoteField:
         """Whether a failed predict may go again now: the store is up, and (unless the reply merely timed
         out) it came back since the attempt was sent."""
         members = self._members
-        return members.is_alive(self._store_key) and (retry.error.timed_out or
-                                                      members.appearances(self._store_key) > retry.seen)
+        return members.is_alive(self._store_key) and (
+            retry.error.timed_out or members.appearances(self._store_key) > retry.seen
+        )
 
     def _resend(self, retry: _Retry) -> None:
         self.retried += 1
@@ -270,8 +295,9 @@ class RemoteField:
         """Put the deferred learns, in order, as standalone learn messages (kept for the next predict while
         the store's token is gone, with store_wait > 0)."""
         if self._members is not None and self._deferred and not self._members.is_alive(self._store_key):
-            log.info("%s: the policy store is gone; %d learn(s) wait for the next predict", self._key,
-                     len(self._deferred))
+            log.info(
+                "%s: the policy store is gone; %d learn(s) wait for the next predict", self._key, len(self._deferred)
+            )
             return
         pending, self._deferred = self._deferred, []
         for msg in pending:
@@ -296,6 +322,7 @@ class RemoteField:
 
 def _direct(fn: Callable[[zenoh.Reply], None], drop: Callable[[], None]) -> zenoh.handlers.Callback:
     """A direct reply callback (run in Zenoh's network thread) whose exceptions are logged, never raised."""
+
     def safe(reply: zenoh.Reply) -> None:
         try:
             fn(reply)
@@ -307,6 +334,7 @@ def _direct(fn: Callable[[zenoh.Reply], None], drop: Callable[[], None]) -> zeno
             drop()
         except Exception:
             log.exception("reply drop callback failed")
+
     return zenoh.handlers.Callback(safe, safe_drop, indirect=False)
 
 
@@ -346,8 +374,7 @@ def fetch_info(session: zenoh.Session, keys: Keys, agent: str, timeout: float = 
         raise RemoteFieldError(str(exc)) from None
 
 
-def fetch_params(session: zenoh.Session, keys: Keys, agent: str,
-                 timeout: float = 10.0) -> tuple[str, FieldParams]:
+def fetch_params(session: zenoh.Session, keys: Keys, agent: str, timeout: float = 10.0) -> tuple[str, FieldParams]:
     """(field name, FieldParams) of the agent, from the store's info queryable."""
     info = fetch_info(session, keys, agent, timeout)
     try:

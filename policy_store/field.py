@@ -37,8 +37,7 @@ class CognitiveField:
         capacity: initial row capacity of the weight arrays (grows by doubling).
     """
 
-    def __init__(self, state_dim: int, n_actions: int, params: FieldParams | None = None,
-                 capacity: int = 64) -> None:
+    def __init__(self, state_dim: int, n_actions: int, params: FieldParams | None = None, capacity: int = 64) -> None:
         for name, value in (("state_dim", state_dim), ("n_actions", n_actions), ("capacity", capacity)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
@@ -54,10 +53,10 @@ class CognitiveField:
         self._ws = np.empty((self.state_dim, 0), _DTYPE)
         self._wa = np.empty((self.n_actions, 0), _DTYPE)
         self._wr = np.empty((2, 0), _DTYPE)
-        self._norm = np.empty((3, 0), _DTYPE)      # |w_S|, |w_A|, |w_R| per node
-        self._inv_s = np.empty(0, _DTYPE)          # gamma_S / (alpha_S + |w_S|)
+        self._norm = np.empty((3, 0), _DTYPE)  # |w_S|, |w_A|, |w_R| per node
+        self._inv_s = np.empty(0, _DTYPE)  # gamma_S / (alpha_S + |w_S|)
         self._act = np.empty((self.n_actions, 0), _DTYPE)  # gamma_A * w_A / (alpha_A + |w_A|)
-        self._q = np.empty(0, _DTYPE)              # value readout per node
+        self._q = np.empty(0, _DTYPE)  # value readout per node
         # Support of w_S (which entries are > 0) as bit words, one column per node: w_S >= x needs
         # support(x) within support(w_S), so searches with state vigilance 1 score only those nodes.
         self._words = (self.state_dim + 63) // 64
@@ -107,11 +106,12 @@ class CognitiveField:
         if any(rho) and rho[0] < 1.0:
             return np.stack([self.predict(x) for x in xs]) if len(xs) else np.empty((0, self.n_actions))
         if any(rho):
-            return np.stack([self._q[self._vigilant_winners(x)] for x in xs]) if len(xs) else \
-                np.empty((0, self.n_actions))
+            return (
+                np.stack([self._q[self._vigilant_winners(x)] for x in xs]) if len(xs) else np.empty((0, self.n_actions))
+            )
         m = self._n + 1
-        num_s = np.minimum(self._ws[None, :, :m], xs[:, :, None]).sum(axis=1)          # (K, m)
-        choice = self._act[None, :, :m] + (num_s * self._inv_s[:m])[:, None, :]          # (K, A, m)
+        num_s = np.minimum(self._ws[None, :, :m], xs[:, :, None]).sum(axis=1)  # (K, m)
+        choice = self._act[None, :, :m] + (num_s * self._inv_s[:m])[:, None, :]  # (K, A, m)
         return self._q[choice.argmax(axis=2)]
 
     def _vigilant_winners(self, xs: np.ndarray) -> np.ndarray:
@@ -125,12 +125,12 @@ class CognitiveField:
         """
         p = self.params
         cols = self._covering(xs)
-        if len(cols) == 1:                                        # only the uncommitted node
+        if len(cols) == 1:  # only the uncommitted node
             return np.full(self.n_actions, self._n, np.intp)
         num_s = np.minimum(self._ws[:, cols], xs[:, None]).sum(axis=0)
-        exact = num_s >= num_s[-1]                                # state match 1; the last is uncommitted
+        exact = num_s >= num_s[-1]  # state match 1; the last is uncommitted
         cand, num_s = cols[exact], num_s[exact]
-        wa = self._wa[:, cand]                                                          # (A, c)
+        wa = self._wa[:, cand]  # (A, c)
         choice = self._act[:, cand] + num_s * self._inv_s[cand]
         if p.overwrite == "state_action":
             resonates = (wa >= p.rho_predict[1]) & (self._norm[2, cand] / 2.0 >= p.rho_predict[2])
@@ -157,8 +157,12 @@ class CognitiveField:
         else:
             b = p.beta
             ws, wa, wr = self._ws[:, j], self._wa[:, j], self._wr[:, j]
-            self._set_row(j, (1 - b) * ws + b * np.minimum(xs, ws), (1 - b) * wa + b * np.minimum(xa, wa),
-                          (1 - b) * wr + b * np.minimum(xr, wr))
+            self._set_row(
+                j,
+                (1 - b) * ws + b * np.minimum(xs, ws),
+                (1 - b) * wa + b * np.minimum(xa, wa),
+                (1 - b) * wr + b * np.minimum(xr, wr),
+            )
         return j
 
     def direct_access(self, state: np.ndarray) -> int | None:
@@ -170,8 +174,9 @@ class CognitiveField:
         xs = self._check_state(state)
         p = self.params
         alpha = (p.direct_alpha,) * 3
-        j, perfect_mismatch = self._search(xs, np.ones(self.n_actions, _DTYPE), np.array([1.0, 0.0]),
-                                           alpha, p.gamma, p.direct_rho)
+        j, perfect_mismatch = self._search(
+            xs, np.ones(self.n_actions, _DTYPE), np.array([1.0, 0.0]), alpha, p.gamma, p.direct_rho
+        )
         if perfect_mismatch or j == self._n:
             return None
         return int(np.argmax(self._wa[:, j]))
@@ -190,19 +195,23 @@ class CognitiveField:
     def to_bytes(self) -> bytes:
         """A msgpack snapshot with format name, version and a SHA-256 checksum of the payload."""
         n = self._n
-        return seal(SNAPSHOT_FORMAT, SNAPSHOT_VERSION, {
-            "state_dim": self.state_dim,
-            "n_actions": self.n_actions,
-            "n_nodes": n,
-            "params": self.params.to_dict(),
-            "dtype": "<f8",
-            "w_state": np.ascontiguousarray(self._ws[:, :n].T, "<f8").tobytes(),
-            "w_action": np.ascontiguousarray(self._wa[:, :n].T, "<f8").tobytes(),
-            "w_reward": np.ascontiguousarray(self._wr[:, :n].T, "<f8").tobytes(),
-        })
+        return seal(
+            SNAPSHOT_FORMAT,
+            SNAPSHOT_VERSION,
+            {
+                "state_dim": self.state_dim,
+                "n_actions": self.n_actions,
+                "n_nodes": n,
+                "params": self.params.to_dict(),
+                "dtype": "<f8",
+                "w_state": np.ascontiguousarray(self._ws[:, :n].T, "<f8").tobytes(),
+                "w_action": np.ascontiguousarray(self._wa[:, :n].T, "<f8").tobytes(),
+                "w_reward": np.ascontiguousarray(self._wr[:, :n].T, "<f8").tobytes(),
+            },
+        )
 
     @classmethod
-    def from_bytes(cls, blob: bytes) -> "CognitiveField":
+    def from_bytes(cls, blob: bytes) -> CognitiveField:
         """Rebuild a field from to_bytes(); raises SnapshotError naming what is wrong."""
         if not isinstance(blob, (bytes, bytearray, memoryview)):
             raise SnapshotError(f"snapshot must be bytes, got {type(blob).__name__}")
@@ -229,9 +238,16 @@ class CognitiveField:
 
     # ------------------------------------------------------------------ internals
 
-    def _search(self, xs: np.ndarray, xa: np.ndarray, xr: np.ndarray, alpha: tuple[float, float, float],
-                gamma: tuple[float, float, float], rho: tuple[float, float, float],
-                action: int | None = None) -> tuple[int, bool]:
+    def _search(
+        self,
+        xs: np.ndarray,
+        xa: np.ndarray,
+        xr: np.ndarray,
+        alpha: tuple[float, float, float],
+        gamma: tuple[float, float, float],
+        rho: tuple[float, float, float],
+        action: int | None = None,
+    ) -> tuple[int, bool]:
         """Resonance search with match tracking on the state channel (SPEC §1, field dynamics).
 
         Candidates are visited in choice order (first index on ties). Only events matter (a resonance, a
@@ -245,7 +261,7 @@ class CognitiveField:
         if rho[0] >= 1.0:
             cols = self._covering(xs)
             if len(cols) == 1:
-                return self._n, False                 # only the uncommitted node: it resonates
+                return self._n, False  # only the uncommitted node: it resonates
         else:
             cols = slice(0, self._n + 1)
         ws, wa, wr, norm = self._ws[:, cols], self._wa[:, cols], self._wr[:, cols], self._norm[:, cols]
@@ -253,8 +269,11 @@ class CognitiveField:
         num_s = np.minimum(ws, xs[:, None]).sum(axis=0)
         num_a = wa[action] if action is not None else np.minimum(wa, xa[:, None]).sum(axis=0)
         num_r = np.minimum(wr, xr[:, None]).sum(axis=0)
-        choice = (gamma[0] * num_s / (alpha[0] + norm[0]) + gamma[1] * num_a / (alpha[1] + norm[1])
-                  + gamma[2] * num_r / (alpha[2] + norm[2]))
+        choice = (
+            gamma[0] * num_s / (alpha[0] + norm[0])
+            + gamma[1] * num_a / (alpha[1] + norm[1])
+            + gamma[2] * num_r / (alpha[2] + norm[2])
+        )
         # |x| per channel from the uncommitted node's column (all ones: |x ^ 1| = |x|), reduced exactly like the
         # other columns, so a node with w >= x matches exactly 1, the uncommitted node included.
         sum_s, sum_a, sum_r = num_s[-1], num_a[-1], num_r[-1]
@@ -270,7 +289,7 @@ class CognitiveField:
     def _covering(self, xs: np.ndarray) -> np.ndarray:
         """Indices (ascending, the uncommitted node last) of the nodes whose w_S is > 0 wherever xs is: the only
         ones that can have state match 1 (w_S >= xs)."""
-        need = self._support_of(xs[:, None])                          # (words, 1)
+        need = self._support_of(xs[:, None])  # (words, 1)
         have = self._support[:, : self._n + 1]
         return np.flatnonzero(((have & need) == need).all(axis=0))
 
@@ -278,7 +297,7 @@ class CognitiveField:
         """Bit words of the entries > 0 of each column of w (state_dim, r): (words, r) uint64."""
         out = np.zeros((self._words, w.shape[1]), np.uint64)
         for k in range(self._words):
-            bits = w[64 * k: 64 * (k + 1)] > 0
+            bits = w[64 * k : 64 * (k + 1)] > 0
             out[k] = (bits * self._bit[: len(bits), None]).sum(axis=0, dtype=np.uint64)
         return out
 
@@ -292,11 +311,11 @@ class CognitiveField:
         num_s = np.minimum(self._ws[:, :m], xs[:, None]).sum(axis=0)
         sum_s = num_s[-1]
         match_s = num_s / sum_s if sum_s > 0 else np.ones(m)
-        keep = np.flatnonzero(match_s >= p.rho_predict[0])                 # ascending; the uncommitted node last
+        keep = np.flatnonzero(match_s >= p.rho_predict[0])  # ascending; the uncommitted node last
         num_s, match_s, norm = num_s[keep], match_s[keep], self._norm[:, keep]
         state_choice = p.gamma[0] * num_s / (p.alpha[0] + norm[0])
-        reward_fails = norm[2] / 2.0 < p.rho_predict[2]          # R = (1, 1): |x ^ w_R| = |w_R|, |x| = 2
-        wa = self._wa[:, keep]                                    # (A, c); one-hot A: |x ^ w_A| = w_A[a], |x| = 1
+        reward_fails = norm[2] / 2.0 < p.rho_predict[2]  # R = (1, 1): |x ^ w_R| = |w_R|, |x| = 2
+        wa = self._wa[:, keep]  # (A, c); one-hot A: |x ^ w_A| = w_A[a], |x| = 1
         choice = state_choice[None, :] + p.gamma[1] * wa / (p.alpha[1] + norm[1])
         fails_other = (wa < p.rho_predict[1]) | reward_fails[None, :]
         perfect = np.broadcast_to(num_s >= sum_s, wa.shape)
@@ -304,8 +323,9 @@ class CognitiveField:
             perfect = perfect & (wa >= 1.0)
         return keep[self._walk_all(choice, match_s, fails_other, perfect, p.rho_predict[0])]
 
-    def _walk_all(self, choice: np.ndarray, match_s: np.ndarray, fails_other: np.ndarray, perfect: np.ndarray,
-                  rho_s: float) -> np.ndarray:
+    def _walk_all(
+        self, choice: np.ndarray, match_s: np.ndarray, fails_other: np.ndarray, perfect: np.ndarray, rho_s: float
+    ) -> np.ndarray:
         """`_walk` for every action at once: choice, fails_other and perfect are (A, c), match_s is (c,); each
         row walks on its own vigilance until it resonates or stops. Returns the (A,) winners."""
         n_rows, c = choice.shape
@@ -322,19 +342,20 @@ class CognitiveField:
             k = np.argmax(np.where(events, ch, -1.0), axis=1)
             ends = ~fails_other[rows, k] | perfect[rows, k]
             winners[rows[ends]] = k[ends]
-            go, k = rows[~ends], k[~ends]                             # match tracking for the others
+            go, k = rows[~ends], k[~ends]  # match tracking for the others
             rho[go] = np.minimum(match_s[k] + self.params.psi, 1.0)
             ck = choice[go, k][:, None]
             unvisited[go] &= (choice[go] < ck) | ((choice[go] == ck) & (index > k[:, None]))
             rows = go
         return winners
 
-    def _walk(self, choice: np.ndarray, match_s: np.ndarray, fails_other: np.ndarray, perfect: np.ndarray,
-              rho_s: float) -> tuple[int, bool]:
+    def _walk(
+        self, choice: np.ndarray, match_s: np.ndarray, fails_other: np.ndarray, perfect: np.ndarray, rho_s: float
+    ) -> tuple[int, bool]:
         """The visit in choice order of `_search`, given per node its choice, state match, whether it fails
         another channel's vigilance, and whether a failure stops the search (perfect match)."""
         m = len(choice)
-        stops = ~fails_other | perfect    # reaching one of these ends the search (if its state match passes)
+        stops = ~fails_other | perfect  # reaching one of these ends the search (if its state match passes)
         unvisited = None
         while True:
             # The next event in choice order (first index on ties) is the best candidate that either ends the
@@ -344,10 +365,10 @@ class CognitiveField:
                 events &= unvisited
             k = int(np.argmax(np.where(events, choice, -1.0)))
             if not fails_other[k]:
-                return k, False                      # resonance
+                return k, False  # resonance
             if perfect[k]:
-                return k, True                       # fails with state match exactly 1: stop, overwrite
-            rho_s = min(match_s[k] + self.params.psi, 1.0)     # match tracking
+                return k, True  # fails with state match exactly 1: stop, overwrite
+            rho_s = min(match_s[k] + self.params.psi, 1.0)  # match tracking
             after = (choice < choice[k]) | ((choice == choice[k]) & (np.arange(m) > k))
             unvisited = after if unvisited is None else unvisited & after
 
@@ -387,9 +408,14 @@ class CognitiveField:
             out = np.ones(a.shape[:-1] + (capacity,), _DTYPE)
             out[..., : a.shape[-1]] = a
             return out
+
         self._ws, self._wa, self._wr = grown(self._ws), grown(self._wa), grown(self._wr)
-        self._norm, self._inv_s, self._act, self._q = (grown(self._norm), grown(self._inv_s),
-                                                       grown(self._act), grown(self._q))
+        self._norm, self._inv_s, self._act, self._q = (
+            grown(self._norm),
+            grown(self._inv_s),
+            grown(self._act),
+            grown(self._q),
+        )
         support = np.zeros((self._words, capacity), np.uint64)
         support[:, : self._support.shape[1]] = self._support
         self._support = support
@@ -429,8 +455,10 @@ def seal(fmt: str, version: int, body: dict[str, Any]) -> bytes:
     """A msgpack envelope {format, version, sha256, payload} around msgpack(body): the file format of field
     snapshots and of run checkpoints."""
     payload = msgpack.packb(body, use_bin_type=True)
-    return msgpack.packb({"format": fmt, "version": version, "sha256": hashlib.sha256(payload).hexdigest(),
-                          "payload": payload}, use_bin_type=True)
+    return msgpack.packb(
+        {"format": fmt, "version": version, "sha256": hashlib.sha256(payload).hexdigest(), "payload": payload},
+        use_bin_type=True,
+    )
 
 
 def unseal(blob: bytes, fmt: str, version: int, what: str, kind: str) -> Any:
@@ -440,8 +468,9 @@ def unseal(blob: bytes, fmt: str, version: int, what: str, kind: str) -> Any:
     if not isinstance(envelope, dict) or envelope.get("format") != fmt:
         raise SnapshotError(f"not a {kind} (expected format {fmt!r})")
     if envelope.get("version") != version:
-        raise SnapshotError(f"unsupported {what} version {envelope.get('version')!r} "
-                            f"(this build reads version {version})")
+        raise SnapshotError(
+            f"unsupported {what} version {envelope.get('version')!r} (this build reads version {version})"
+        )
     payload = envelope.get("payload")
     if not isinstance(payload, bytes) or hashlib.sha256(payload).hexdigest() != envelope.get("sha256"):
         raise SnapshotError("checksum mismatch, the file is corrupt or truncated")
@@ -452,5 +481,4 @@ def _unpack(blob: bytes, what: str) -> Any:
     try:
         return msgpack.unpackb(blob, raw=False)
     except Exception as exc:  # msgpack raises several unrelated types on garbage
-        raise SnapshotError(f"{what} is corrupt or truncated: not valid msgpack ({type(exc).__name__}: {exc})") \
-            from exc
+        raise SnapshotError(f"{what} is corrupt or truncated: not valid msgpack ({type(exc).__name__}: {exc})") from exc

@@ -72,12 +72,26 @@ class FieldParams:
             if not (isinstance(value, (tuple, list)) and len(value) == 3):
                 raise ValueError(f"FieldParams.{name} must be a (state, action, reward) triple, got {value!r}")
             object.__setattr__(self, name, tuple(_real(f"{name}[{i}]", v) for i, v in enumerate(value)))
-        for name in ("beta", "psi", "initial_q", "direct_alpha", "eta", "discount", "reward_scale", "epsilon_start",
-                     "epsilon_decay", "epsilon_min"):
+        for name in (
+            "beta",
+            "psi",
+            "initial_q",
+            "direct_alpha",
+            "eta",
+            "discount",
+            "reward_scale",
+            "epsilon_start",
+            "epsilon_decay",
+            "epsilon_min",
+        ):
             object.__setattr__(self, name, _real(name, getattr(self, name)))
         _check(all(a > 0 for a in self.alpha), "alpha", self.alpha, "every entry > 0")
-        _check(all(g >= 0 for g in self.gamma) and sum(self.gamma[:2]) > 0, "gamma", self.gamma,
-               "entries >= 0 with gamma_S + gamma_A > 0")
+        _check(
+            all(g >= 0 for g in self.gamma) and sum(self.gamma[:2]) > 0,
+            "gamma",
+            self.gamma,
+            "entries >= 0 with gamma_S + gamma_A > 0",
+        )
         for name in ("rho", "rho_predict", "direct_rho"):
             _check(all(0 <= r <= 1 for r in getattr(self, name)), name, getattr(self, name), "entries in [0, 1]")
         _check(0 < self.beta <= 1, "beta", self.beta, "in (0, 1]")
@@ -100,7 +114,7 @@ class FieldParams:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "FieldParams":
+    def from_dict(cls, data: dict[str, Any]) -> FieldParams:
         """Inverse of to_dict; unknown keys are an error naming them."""
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
@@ -108,7 +122,7 @@ class FieldParams:
             raise ValueError(f"unknown FieldParams key(s): {', '.join(unknown)}")
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
-    def replace(self, **changes: Any) -> "FieldParams":
+    def replace(self, **changes: Any) -> FieldParams:
         """A copy with some values changed (validated like the constructor)."""
         data = self.to_dict()
         data.update(changes)

@@ -70,11 +70,36 @@ import zenoh
 from policy_store.field import CognitiveField, SnapshotError
 from policy_store.mapping import policy_mapping
 from policy_store.params import FieldParams
-from policy_store.wal import (CREATE, WalError, WalWriter, list_logs, log_files, remove_logs, replay_entries,
-                               snapshot_hash, write_atomic)
-from wire import (ErrorReply, Info, Keys, Learn, PredictReply, PredictRequest, Stats, StopFlag, WireError,
-                  add_zenoh_args, callback, check_name, config_from_args, open_session, payload_bytes, run_process,
-                  setup_logging)
+from policy_store.wal import (
+    CREATE,
+    WalError,
+    WalWriter,
+    list_logs,
+    log_files,
+    remove_logs,
+    replay_entries,
+    snapshot_hash,
+    write_atomic,
+)
+from wire import (
+    ErrorReply,
+    Info,
+    Keys,
+    Learn,
+    PredictReply,
+    PredictRequest,
+    Stats,
+    StopFlag,
+    WireError,
+    add_zenoh_args,
+    callback,
+    check_name,
+    config_from_args,
+    open_session,
+    payload_bytes,
+    run_process,
+    setup_logging,
+)
 from wire.codec import InvalidMessages, check_no_payload
 
 log = logging.getLogger("falconet.store")
@@ -103,9 +128,17 @@ class PolicyStore:
     Raises ValueError when snapshot_dir holds a corrupt snapshot or log, or the log cannot be started.
     """
 
-    def __init__(self, keys: Keys, mapping: Mapping[str, str], params: FieldParams,
-                 snapshot_dir: str | Path | None = None, snapshot_interval: float = 30.0,
-                 fresh: bool = False, inline_max_nodes: int = INLINE_MAX_NODES, wal_fsync: bool = False) -> None:
+    def __init__(
+        self,
+        keys: Keys,
+        mapping: Mapping[str, str],
+        params: FieldParams,
+        snapshot_dir: str | Path | None = None,
+        snapshot_interval: float = 30.0,
+        fresh: bool = False,
+        inline_max_nodes: int = INLINE_MAX_NODES,
+        wal_fsync: bool = False,
+    ) -> None:
         self.keys = keys
         self.mapping = {check_name("agent id", a): check_name("field name", f) for a, f in mapping.items()}
         if not self.mapping:
@@ -115,22 +148,22 @@ class PolicyStore:
         self.snapshot_interval = float(snapshot_interval)
         self.fields: dict[str, CognitiveField] = {}
         self.learns = self.predicts = self.batches = self.piggybacked = self.inline = 0
-        self.invalid = InvalidMessages(log)   # requests and learns rejected (counted in Stats.invalid)
+        self.invalid = InvalidMessages(log)  # requests and learns rejected (counted in Stats.invalid)
         self.inline_max_nodes = int(inline_max_nodes)
         self._dirty: set[str] = set()
         self._agent_keys: dict[str, str] = {}
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._worker: threading.Thread | None = None
-        self._busy = threading.Lock()    # held by whoever handles requests: a callback inline, or the worker
-        self._mu = threading.Lock()      # guards _queued
-        self._queued = 0                 # requests put on the queue and not handled yet
-        self._small = True               # no field has more than inline_max_nodes nodes
+        self._busy = threading.Lock()  # held by whoever handles requests: a callback inline, or the worker
+        self._mu = threading.Lock()  # guards _queued
+        self._queued = 0  # requests put on the queue and not handled yet
+        self._small = True  # no field has more than inline_max_nodes nodes
         self.wal_fsync = bool(wal_fsync)
-        self.wal_error = ""              # why the log could not be written (then every reply is an error)
-        self.replayed = 0                # learns replayed from the log at start
+        self.wal_error = ""  # why the log could not be written (then every reply is an error)
+        self.replayed = 0  # learns replayed from the log at start
         self._wal: WalWriter | None = None
-        self._generation = 0             # of the current log file
-        self._snap_hash: dict[str, str] = {}   # field -> snapshot_hash of its snapshot file
+        self._generation = 0  # of the current log file
+        self._snap_hash: dict[str, str] = {}  # field -> snapshot_hash of its snapshot file
         self._params_dict = params.to_dict()
         self._on_fatal: Callable[[str], None] = lambda reason: None
         if self.snapshot_dir is not None:
@@ -140,7 +173,7 @@ class PolicyStore:
                     self._clear()
                 else:
                     self._load()
-                self._rotate()   # the first log (and the replayed learns into snapshots)
+                self._rotate()  # the first log (and the replayed learns into snapshots)
             except OSError as exc:
                 raise ValueError(f"cannot start persistence in {self.snapshot_dir}: {exc}") from None
         self._update_small()
@@ -155,16 +188,22 @@ class PolicyStore:
             session.declare_queryable(k.predict_all, callback(lambda q: arrive((_PREDICT, q)))),
             session.declare_queryable(k.info_all, callback(lambda q: arrive((_INFO, q)))),
             session.declare_queryable(k.stats, callback(lambda q: arrive((_STATS, q)))),
-            session.declare_subscriber(k.learn_all, callback(
-                lambda s: arrive((_LEARN, str(s.key_expr), payload_bytes(s.payload))))),
+            session.declare_subscriber(
+                k.learn_all, callback(lambda s: arrive((_LEARN, str(s.key_expr), payload_bytes(s.payload))))
+            ),
         ]
         stop.on_set(lambda: self._queue.put((_STOP,)))
         self._on_fatal = stop.set
         self._worker = threading.Thread(target=self._work, name="store-worker", daemon=True)
         self._worker.start()
         token = session.liveliness().declare_token(k.alive_store)
-        log.info("serving %d agent(s) on %d field name(s) under %s/store/ (fields loaded: %s)",
-                 len(self.mapping), len(set(self.mapping.values())), k.root, sorted(self.fields) or "none")
+        log.info(
+            "serving %d agent(s) on %d field name(s) under %s/store/ (fields loaded: %s)",
+            len(self.mapping),
+            len(set(self.mapping.values())),
+            k.root,
+            sorted(self.fields) or "none",
+        )
         try:
             stop.wait(None)
         finally:
@@ -176,9 +215,17 @@ class PolicyStore:
             with self._busy:
                 self._finalise_pending()
                 self.close()
-            log.info("stopped (%s): %d learns (%d inside predicts), %d predicts; %d requests handled inline, "
-                     "%d batches by the worker; nodes %s", stop.reason, self.learns, self.piggybacked,
-                     self.predicts, self.inline, self.batches, self.node_counts())
+            log.info(
+                "stopped (%s): %d learns (%d inside predicts), %d predicts; %d requests handled inline, "
+                "%d batches by the worker; nodes %s",
+                stop.reason,
+                self.learns,
+                self.piggybacked,
+                self.predicts,
+                self.inline,
+                self.batches,
+                self.node_counts(),
+            )
 
     def _arrive(self, item: tuple) -> None:
         """A direct callback's request: handled here when cheap and in order (module docstring), else queued."""
@@ -261,7 +308,7 @@ class PolicyStore:
                     self.invalid.record("predict", str(query.key_expr), exc)
                     self._send_err(query, str(exc))
                     continue
-                if req.learns:   # the agent's learns since its last predict come first
+                if req.learns:  # the agent's learns since its last predict come first
                     if name in pending:
                         self._flush(name, pending.pop(name))
                     field, wal = self.fields[name], self._wal
@@ -295,7 +342,7 @@ class PolicyStore:
                 self._stats(item[1])
         for name, items in pending.items():
             self._flush(name, items)
-        self._durable()   # standalone learns after the last reply
+        self._durable()  # standalone learns after the last reply
         if self._small:
             self._update_small()
 
@@ -310,9 +357,12 @@ class PolicyStore:
 
     def _flush(self, name: str, items: list[tuple[Any, np.ndarray]]) -> None:
         field = self.fields[name]
-        try:   # one request alone (the usual case): predict, the in-process runner's own call; else one pass
-            qs = ([field.predict(items[0][1])] if len(items) == 1 else
-                  field.predict_many(np.stack([state for _, state in items])))
+        try:  # one request alone (the usual case): predict, the in-process runner's own call; else one pass
+            qs = (
+                [field.predict(items[0][1])]
+                if len(items) == 1
+                else field.predict_many(np.stack([state for _, state in items]))
+            )
         except Exception as exc:  # cannot happen for checked states; never leave a query unanswered
             log.exception("predict_many on %s failed", name)
             for query, _ in items:
@@ -374,8 +424,9 @@ class PolicyStore:
         try:
             return self.mapping[agent]
         except KeyError:
-            raise ValueError(f"agent {agent!r} is not in this store's policy mapping "
-                             f"({', '.join(sorted(self.mapping))})") from None
+            raise ValueError(
+                f"agent {agent!r} is not in this store's policy mapping ({', '.join(sorted(self.mapping))})"
+            ) from None
 
     def _field_for(self, agent: str, state_dim: int, n_actions: int) -> str:
         name = self._field_name(agent)
@@ -387,14 +438,18 @@ class PolicyStore:
                 self._wal.create_field(name, state_dim, n_actions, self._params_dict)
             log.info("field %r created for agent %r: state_dim %d, n_actions %d", name, agent, state_dim, n_actions)
         elif (field.state_dim, field.n_actions) != (state_dim, n_actions):
-            raise ValueError(f"field {name!r} has state_dim {field.state_dim} and n_actions {field.n_actions}; "
-                             f"agent {agent!r} sent state_dim {state_dim} and n_actions {n_actions}")
+            raise ValueError(
+                f"field {name!r} has state_dim {field.state_dim} and n_actions {field.n_actions}; "
+                f"agent {agent!r} sent state_dim {state_dim} and n_actions {n_actions}"
+            )
         return name
 
     def node_counts(self) -> dict[str, int]:
         """Committed nodes of every field the mapping names (0 for a field not created yet)."""
-        return {name: (self.fields[name].n_nodes if name in self.fields else 0)
-                for name in sorted(set(self.mapping.values()))}
+        return {
+            name: (self.fields[name].n_nodes if name in self.fields else 0)
+            for name in sorted(set(self.mapping.values()))
+        }
 
     # ------------------------------------------------------------------ persistence
 
@@ -406,8 +461,12 @@ class PolicyStore:
         try:
             return self._rotate()
         except OSError as exc:
-            log.error("snapshot in %s failed: %s (learns are still logged to %s)", self.snapshot_dir, exc,
-                      self._wal.path if self._wal else "nothing")
+            log.error(
+                "snapshot in %s failed: %s (learns are still logged to %s)",
+                self.snapshot_dir,
+                exc,
+                self._wal.path if self._wal else "nothing",
+            )
             return []
 
     def close(self) -> None:
@@ -426,8 +485,7 @@ class PolicyStore:
         self._durable()
         blobs = {name: self.fields[name].to_bytes() for name in sorted(self._dirty)}
         hashes = {name: snapshot_hash(blob) for name, blob in blobs.items()}
-        writer = WalWriter.start(self.snapshot_dir, self._generation + 1, {**self._snap_hash, **hashes},
-                                  self.wal_fsync)
+        writer = WalWriter.start(self.snapshot_dir, self._generation + 1, {**self._snap_hash, **hashes}, self.wal_fsync)
         if self._wal is not None:
             self._wal.close()
         self._wal, self._generation = writer, self._generation + 1
@@ -460,7 +518,7 @@ class PolicyStore:
     def _load(self) -> None:
         """The mapping's snapshots, then the logged entries they miss (policy_store.wal, Recovery)."""
         names = set(self.mapping.values())
-        others: dict[str, str] = {}   # hashes of the snapshots of other fields: which of their learns are in them
+        others: dict[str, str] = {}  # hashes of the snapshots of other fields: which of their learns are in them
         for path in sorted(self.snapshot_dir.glob(f"*{SNAPSHOT_SUFFIX}")):
             name = path.name[: -len(SNAPSHOT_SUFFIX)]
             if name not in names:
@@ -473,32 +531,43 @@ class PolicyStore:
             except (OSError, SnapshotError) as exc:
                 raise ValueError(f"cannot load snapshot {path}: {exc}") from None
             if field.params != self.params:
-                log.warning("field %r: the snapshot's FieldParams differ from the given ones; the snapshot's "
-                            "are kept", name)
+                log.warning(
+                    "field %r: the snapshot's FieldParams differ from the given ones; the snapshot's are kept", name
+                )
             self.fields[name] = field
             self._snap_hash[name] = snapshot_hash(blob)
             log.info("field %r loaded from %s: %d nodes", name, path, field.n_nodes)
-        logs = list_logs(self.snapshot_dir)   # WalError is a ValueError naming file and offset
+        logs = list_logs(self.snapshot_dir)  # WalError is a ValueError naming file and offset
         self._generation = max((lf.generation for lf in logs), default=0)
         for lf in logs:
             if lf.torn:
-                log.warning("write-ahead log %s: %s; dropped (a write the crash interrupted: never acknowledged)",
-                            lf.path, lf.torn)
+                log.warning(
+                    "write-ahead log %s: %s; dropped (a write the crash interrupted: never acknowledged)",
+                    lf.path,
+                    lf.torn,
+                )
         entries = replay_entries(logs, {**others, **self._snap_hash})
         foreign = sorted({entry[1] for _, _, entry in entries} - names)
         if foreign:
-            raise WalError(f"write-ahead logs in {self.snapshot_dir} hold learns of field(s) {', '.join(foreign)}, "
-                           f"which this store's policy mapping does not name ({', '.join(sorted(names))}); start "
-                           f"with the mapping that wrote them, or with --fresh")
+            raise WalError(
+                f"write-ahead logs in {self.snapshot_dir} hold learns of field(s) {', '.join(foreign)}, "
+                f"which this store's policy mapping does not name ({', '.join(sorted(names))}); start "
+                f"with the mapping that wrote them, or with --fresh"
+            )
         for lf, off, entry in entries:
             try:
                 self._replay(entry)
             except ValueError as exc:
-                raise WalError(f"write-ahead log {lf.path}: byte offset {off}: cannot replay {entry[:2]}: "
-                               f"{exc}") from None
+                raise WalError(
+                    f"write-ahead log {lf.path}: byte offset {off}: cannot replay {entry[:2]}: {exc}"
+                ) from None
         if logs:
-            log.info("replayed %d learn(s) from %s: nodes %s", self.replayed, ", ".join(lf.path.name for lf in logs),
-                     self.node_counts())
+            log.info(
+                "replayed %d learn(s) from %s: nodes %s",
+                self.replayed,
+                ", ".join(lf.path.name for lf in logs),
+                self.node_counts(),
+            )
 
     def _replay(self, entry: tuple) -> None:
         kind, name = entry[0], entry[1]
@@ -576,26 +645,44 @@ def parse_params(text: str | None) -> FieldParams:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m policy_store",
-                                description="The policy store: hosts the cognitive fields of a run and serves "
-                                            "predict, learn, info and stats over Zenoh.")
-    p.add_argument("--agents", required=True,
-                   help="comma-separated agent ids, in the world's possible_agents order")
-    p.add_argument("--sharing", default="shared",
-                   help='shared, individual, or JSON groups {"field": ["agent", ...]} (default shared)')
+    p = argparse.ArgumentParser(
+        prog="python -m policy_store",
+        description="The policy store: hosts the cognitive fields of a run and serves "
+        "predict, learn, info and stats over Zenoh.",
+    )
+    p.add_argument("--agents", required=True, help="comma-separated agent ids, in the world's possible_agents order")
+    p.add_argument(
+        "--sharing",
+        default="shared",
+        help='shared, individual, or JSON groups {"field": ["agent", ...]} (default shared)',
+    )
     p.add_argument("--params", default=None, metavar="JSON|@FILE", help="FieldParams as JSON (default: SPEC)")
-    p.add_argument("--snapshot-dir", default=None,
-                   help="persist fields here: snapshots plus a write-ahead log of every learn, replayed at start "
-                        "(default: not persisted)")
+    p.add_argument(
+        "--snapshot-dir",
+        default=None,
+        help="persist fields here: snapshots plus a write-ahead log of every learn, replayed at start "
+        "(default: not persisted)",
+    )
     p.add_argument("--snapshot-interval", type=float, default=30.0, help="seconds between snapshots (default 30)")
-    p.add_argument("--fresh", action="store_true",
-                   help="start empty: delete the mapping's snapshots and the write-ahead logs in --snapshot-dir")
-    p.add_argument("--wal-fsync", action="store_true",
-                   help="fdatasync the write-ahead log before each reply that acknowledges learns: survives an OS "
-                        "crash or power loss too (without it, a kill of the store loses no acknowledged learn)")
-    p.add_argument("--inline-max-nodes", type=int, default=INLINE_MAX_NODES, metavar="N",
-                   help=f"callbacks answer requests themselves while no field has more than N nodes (default "
-                        f"{INLINE_MAX_NODES}; 0: always hand requests to the worker thread)")
+    p.add_argument(
+        "--fresh",
+        action="store_true",
+        help="start empty: delete the mapping's snapshots and the write-ahead logs in --snapshot-dir",
+    )
+    p.add_argument(
+        "--wal-fsync",
+        action="store_true",
+        help="fdatasync the write-ahead log before each reply that acknowledges learns: survives an OS "
+        "crash or power loss too (without it, a kill of the store loses no acknowledged learn)",
+    )
+    p.add_argument(
+        "--inline-max-nodes",
+        type=int,
+        default=INLINE_MAX_NODES,
+        metavar="N",
+        help=f"callbacks answer requests themselves while no field has more than N nodes (default "
+        f"{INLINE_MAX_NODES}; 0: always hand requests to the worker thread)",
+    )
     add_zenoh_args(p)
     return p
 
@@ -607,8 +694,16 @@ def main(argv: list[str] | None = None) -> int:
         keys = Keys(args.run)
         agents = [a.strip() for a in args.agents.split(",") if a.strip()]
         mapping = policy_mapping(agents, parse_sharing(args.sharing))
-        store = PolicyStore(keys, mapping, parse_params(args.params), args.snapshot_dir, args.snapshot_interval,
-                            args.fresh, args.inline_max_nodes, args.wal_fsync)
+        store = PolicyStore(
+            keys,
+            mapping,
+            parse_params(args.params),
+            args.snapshot_dir,
+            args.snapshot_interval,
+            args.fresh,
+            args.inline_max_nodes,
+            args.wal_fsync,
+        )
         conf = config_from_args(args)
     except ValueError as exc:
         log.error("%s", exc)

@@ -60,12 +60,12 @@ MAGIC = b"FNETWAL\n"
 FORMAT = "falconet.store_wal"
 VERSION = 1
 LEARN, CREATE = 0, 1
-_HEAD = struct.Struct("<II")        # length, crc32(payload)
-_HCRC = struct.Struct("<I")         # crc32 of the _HEAD bytes
+_HEAD = struct.Struct("<II")  # length, crc32(payload)
+_HCRC = struct.Struct("<I")  # crc32 of the _HEAD bytes
 FRAME_HEADER = _HEAD.size + _HCRC.size
 _FILE = re.compile(r"store\.(\d+)\.wal")
 
-Entry = tuple   # (LEARN, field, action, q, state bytes) or (CREATE, field, state_dim, n_actions, params dict)
+Entry = tuple  # (LEARN, field, action, q, state bytes) or (CREATE, field, state_dim, n_actions, params dict)
 
 
 class WalError(ValueError):
@@ -104,14 +104,14 @@ def read_frames(data: bytes, path: str | Path, start: int = 0) -> tuple[list[tup
     while off < end:
         if end - off < FRAME_HEADER:
             return frames, f"frame at byte offset {off} cut short ({end - off} of its {FRAME_HEADER} header bytes)"
-        head = data[off:off + _HEAD.size]
+        head = data[off : off + _HEAD.size]
         length, crc = _HEAD.unpack(head)
         if zlib.crc32(head) != _HCRC.unpack_from(data, off + _HEAD.size)[0]:
             raise WalError(f"write-ahead log {path}: byte offset {off}: frame header checksum mismatch (corrupt)")
         body = off + FRAME_HEADER
         if end - body < length:
             return frames, f"frame at byte offset {off} cut short ({end - body} of its {length} payload bytes)"
-        payload = data[body:body + length]
+        payload = data[body : body + length]
         if zlib.crc32(payload) != crc:
             raise WalError(f"write-ahead log {path}: byte offset {off}: frame payload checksum mismatch (corrupt)")
         frames.append((off, payload))
@@ -125,10 +125,10 @@ class LogFile:
 
     path: Path
     generation: int
-    header: bool = True                       # False: the file was cut inside its header (it holds nothing)
+    header: bool = True  # False: the file was cut inside its header (it holds nothing)
     base: dict[str, str] = field(default_factory=dict)
-    batches: list[tuple[int, list[Entry]]] = field(default_factory=list)   # (byte offset, entries) per write
-    torn: str | None = None                   # why the tail was dropped (None: nothing was)
+    batches: list[tuple[int, list[Entry]]] = field(default_factory=list)  # (byte offset, entries) per write
+    torn: str | None = None  # why the tail was dropped (None: nothing was)
 
     @property
     def fields(self) -> set[str]:
@@ -156,13 +156,20 @@ def read_log(path: str | Path, generation: int) -> LogFile:
     if not isinstance(header, dict) or header.get("format") != FORMAT:
         raise WalError(f"{where}: byte offset {off}: not a falconet write-ahead log header")
     if header.get("version") != VERSION:
-        raise WalError(f"{where}: byte offset {off}: unsupported log version {header.get('version')!r} "
-                       f"(this build reads version {VERSION})")
+        raise WalError(
+            f"{where}: byte offset {off}: unsupported log version {header.get('version')!r} "
+            f"(this build reads version {VERSION})"
+        )
     base = header.get("base")
-    if header.get("generation") != generation or not isinstance(base, dict) or not all(
-            isinstance(k, str) and isinstance(v, str) for k, v in base.items()):
-        raise WalError(f"{where}: byte offset {off}: malformed header (generation {header.get('generation')!r} "
-                       f"for a file of generation {generation}, base {base!r})")
+    if (
+        header.get("generation") != generation
+        or not isinstance(base, dict)
+        or not all(isinstance(k, str) and isinstance(v, str) for k, v in base.items())
+    ):
+        raise WalError(
+            f"{where}: byte offset {off}: malformed header (generation {header.get('generation')!r} "
+            f"for a file of generation {generation}, base {base!r})"
+        )
     batches = [(off, [_entry(e, where, off) for e in _entries(payload, where, off)]) for off, payload in body]
     return LogFile(path, generation, True, base, batches, torn)
 
@@ -182,11 +189,14 @@ def replay_entries(logs: list[LogFile], snapshots: Mapping[str, str]) -> list[tu
         matches = [i for i, lf in enumerate(logs) if lf.header and lf.base.get(name) == target]
         if not matches:
             state = f"its snapshot (SHA-256 {target})" if target else "no snapshot (the snapshot file is missing)"
-            raise WalError(f"write-ahead logs {', '.join(str(lf.path) for lf in logs)} hold learns of field "
-                           f"{name!r} but none continues from {state}; refusing to guess which are in the snapshot")
+            raise WalError(
+                f"write-ahead logs {', '.join(str(lf.path) for lf in logs)} hold learns of field "
+                f"{name!r} but none continues from {state}; refusing to guess which are in the snapshot"
+            )
         start[name] = max(matches)
-    return [(lf, off, e) for i, lf in enumerate(logs) for off, entries in lf.batches for e in entries
-            if i >= start[e[1]]]
+    return [
+        (lf, off, e) for i, lf in enumerate(logs) for off, entries in lf.batches for e in entries if i >= start[e[1]]
+    ]
 
 
 def remove_logs(directory: str | Path, below: int) -> list[Path]:
@@ -237,12 +247,12 @@ class WalWriter:
         self._broken: OSError | None = None
 
     @classmethod
-    def start(cls, directory: str | Path, generation: int, base: Mapping[str, str],
-               fsync: bool = False) -> "WalWriter":
+    def start(cls, directory: str | Path, generation: int, base: Mapping[str, str], fsync: bool = False) -> WalWriter:
         """A new log file of `generation` (it must not exist) with its header, fsynced with its directory."""
         path = log_path(directory, generation)
-        header = msgpack.packb({"format": FORMAT, "version": VERSION, "generation": int(generation),
-                                "base": dict(base)}, use_bin_type=True)
+        header = msgpack.packb(
+            {"format": FORMAT, "version": VERSION, "generation": int(generation), "base": dict(base)}, use_bin_type=True
+        )
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
         try:
             _write_all(fd, MAGIC + frame(header))
@@ -250,7 +260,7 @@ class WalWriter:
             fsync_dir(path.parent)
         except BaseException:
             os.close(fd)
-            path.unlink(missing_ok=True)   # else the next rotation would find it in its way
+            path.unlink(missing_ok=True)  # else the next rotation would find it in its way
             raise
         return cls(path, fd, fsync)
 
@@ -293,7 +303,7 @@ class WalWriter:
 def _write_all(fd: int, data: bytes) -> None:
     view = memoryview(data)
     while view:
-        view = view[os.write(fd, view):]
+        view = view[os.write(fd, view) :]
 
 
 def _unpack(payload: bytes, where: str, off: int, what: str) -> Any:
@@ -306,13 +316,13 @@ def _unpack(payload: bytes, where: str, off: int, what: str) -> Any:
 def _entries(payload: bytes, where: str, off: int) -> Iterable[Any]:
     entries = _unpack(payload, where, off, "frame")
     if not isinstance(entries, list):
-        raise WalError(f"{where}: byte offset {off}: a frame must hold a list of entries, got "
-                       f"{type(entries).__name__}")
+        raise WalError(f"{where}: byte offset {off}: a frame must hold a list of entries, got {type(entries).__name__}")
     return entries
 
 
 def _entry(e: Any, where: str, off: int) -> Entry:
     """A checked entry as a tuple (module docstring); raises WalError naming what is wrong."""
+
     def bad(problem: str) -> WalError:
         return WalError(f"{where}: byte offset {off}: malformed entry {e!r:.120}: {problem}")
 
@@ -336,6 +346,22 @@ def _entry(e: Any, where: str, off: int) -> Entry:
     return CREATE, name, state_dim, n_actions, params
 
 
-__all__ = ["WalError", "WalWriter", "LogFile", "read_log", "list_logs", "log_files", "log_path", "replay_entries",
-           "remove_logs", "write_atomic", "fsync_dir", "snapshot_hash", "frame", "read_frames", "MAGIC", "LEARN",
-           "CREATE"]
+__all__ = [
+    "WalError",
+    "WalWriter",
+    "LogFile",
+    "read_log",
+    "list_logs",
+    "log_files",
+    "log_path",
+    "replay_entries",
+    "remove_logs",
+    "write_atomic",
+    "fsync_dir",
+    "snapshot_hash",
+    "frame",
+    "read_frames",
+    "MAGIC",
+    "LEARN",
+    "CREATE",
+]

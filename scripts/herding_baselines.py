@@ -12,17 +12,22 @@ import ast
 from pathlib import Path
 
 from launch.tools.replay import recording, render
-
 from world_server.domains import herding_policies as policies
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--trials", type=int, default=1000)
-    parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
-                        help="HerdingWorld option, e.g. --option sheep_model=\"'flee'\"")
-    parser.add_argument("--replay", default=None, metavar="FILE",
-                        help="also render the hand policy's first trial (GIF, or PNG strip)")
+    parser.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="HerdingWorld option, e.g. --option sheep_model=\"'flee'\"",
+    )
+    parser.add_argument(
+        "--replay", default=None, metavar="FILE", help="also render the hand policy's first trial (GIF, or PNG strip)"
+    )
     args = parser.parse_args()
     options = {k: ast.literal_eval(v) for k, v in (o.split("=", 1) for o in args.option)}
     for name in ("stay_policy", "random_policy", "nam_policy"):

@@ -28,8 +28,11 @@ def measure(world: TrafficWorld, name: str, trials: int, first_seed: int = 0) ->
         crashed_trials += "collision" in outcomes
         longest = max(longest, world.steps)
     vehicles = trials * len(world.possible_agents)
-    return {**{k: v / vehicles for k, v in counts.items()}, "trials_with_collision": crashed_trials / trials,
-            "longest_trial": longest}
+    return {
+        **{k: v / vehicles for k, v in counts.items()},
+        "trials_with_collision": crashed_trials / trials,
+        "longest_trial": longest,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,9 +52,11 @@ def main(argv: list[str] | None = None) -> int:
     for label, w in runs:
         start = time.perf_counter()
         r = measure(w, label.split()[0], args.trials, args.first_seed)
-        print(f"  {label:17s} success {r['success']:.3f} | collided {r['collision']:.3f} | "
-              f"timed out {r['timeout']:.3f} | trials with a collision {r['trials_with_collision']:.3f} | "
-              f"longest trial {r['longest_trial']} steps | {time.perf_counter() - start:.1f}s")
+        print(
+            f"  {label:17s} success {r['success']:.3f} | collided {r['collision']:.3f} | "
+            f"timed out {r['timeout']:.3f} | trials with a collision {r['trials_with_collision']:.3f} | "
+            f"longest trial {r['longest_trial']} steps | {time.perf_counter() - start:.1f}s"
+        )
     return 0
 
 

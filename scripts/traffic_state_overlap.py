@@ -45,8 +45,10 @@ def main() -> None:
         total, union = sum(len(s) for s in seen.values()), len(set.union(*seen.values()))
         per = ", ".join(f"{a} {len(s)}" for a, s in seen.items())
         pairs = ", ".join(f"{a}&{b} {len(seen[a] & seen[b])}" for a, b in itertools.combinations(seen, 2))
-        print(f"{name:<9} states per vehicle: {per} | sum {total} | union {union} | sum / union "
-              f"{total / union:.2f}\n          shared by each pair: {pairs}")
+        print(
+            f"{name:<9} states per vehicle: {per} | sum {total} | union {union} | sum / union "
+            f"{total / union:.2f}\n          shared by each pair: {pairs}"
+        )
 
 
 if __name__ == "__main__":

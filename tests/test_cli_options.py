@@ -32,8 +32,19 @@ def test_supervision_flags_reach_the_distributed_options(tmp_path, monkeypatch):
 
     monkeypatch.setattr(launch.distributed, "run_distributed", capture)
     with pytest.raises(Captured):
-        main(_run(tmp_path, "--max-restarts", "0", "--restart-backoff", "0.25", "--rejoin-timeout", "7",
-                  "--store-wait", "0"))
+        main(
+            _run(
+                tmp_path,
+                "--max-restarts",
+                "0",
+                "--restart-backoff",
+                "0.25",
+                "--rejoin-timeout",
+                "7",
+                "--store-wait",
+                "0",
+            )
+        )
     o = seen["options"]
     assert (o.max_restarts, o.restart_backoff, o.rejoin_timeout, o.store_wait) == (0, 0.25, 7.0, 0.0)
     with pytest.raises(Captured):
@@ -42,10 +53,19 @@ def test_supervision_flags_reach_the_distributed_options(tmp_path, monkeypatch):
     assert (o.max_restarts, o.restart_backoff, o.rejoin_timeout, o.store_wait) == (3, 0.5, 30.0, 30.0)
 
 
-@pytest.mark.parametrize("flag, value", [
-    ("--max-restarts", "-1"), ("--restart-backoff", "0"), ("--restart-backoff", "-0.5"),
-    ("--restart-backoff", "nan"), ("--rejoin-timeout", "-1"), ("--rejoin-timeout", "inf"),
-    ("--store-wait", "-0.1"), ("--store-wait", "nan")])
+@pytest.mark.parametrize(
+    "flag, value",
+    [
+        ("--max-restarts", "-1"),
+        ("--restart-backoff", "0"),
+        ("--restart-backoff", "-0.5"),
+        ("--restart-backoff", "nan"),
+        ("--rejoin-timeout", "-1"),
+        ("--rejoin-timeout", "inf"),
+        ("--store-wait", "-0.1"),
+        ("--store-wait", "nan"),
+    ],
+)
 def test_bad_supervision_values_are_refused_before_anything_starts(tmp_path, capsys, flag, value):
     assert main(_run(tmp_path, flag, value)) == 2
     err = capsys.readouterr().err
@@ -53,13 +73,22 @@ def test_bad_supervision_values_are_refused_before_anything_starts(tmp_path, cap
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("extra, words", [
-    # echo's state is n_actions floats: one more than the wire carries
-    (["--option", f"n_actions={MAX_STATE_DIM + 1}"], ["cannot run distributed", f"state of {MAX_STATE_DIM + 1}",
-                                                     f"at most {MAX_STATE_DIM}"]),
-    (["--trials", str(MAX_NUMBER + 1)], ["--trials must be at most", str(MAX_NUMBER)]),
-    (["--first-seed", str(MAX_SEED), "--seeds", "2"], ["--first-seed + --seeds - 1 must be at most", str(MAX_SEED)]),
-], ids=["state-too-large", "trials-too-many", "seed-too-large"])
+@pytest.mark.parametrize(
+    "extra, words",
+    [
+        # echo's state is n_actions floats: one more than the wire carries
+        (
+            ["--option", f"n_actions={MAX_STATE_DIM + 1}"],
+            ["cannot run distributed", f"state of {MAX_STATE_DIM + 1}", f"at most {MAX_STATE_DIM}"],
+        ),
+        (["--trials", str(MAX_NUMBER + 1)], ["--trials must be at most", str(MAX_NUMBER)]),
+        (
+            ["--first-seed", str(MAX_SEED), "--seeds", "2"],
+            ["--first-seed + --seeds - 1 must be at most", str(MAX_SEED)],
+        ),
+    ],
+    ids=["state-too-large", "trials-too-many", "seed-too-large"],
+)
 def test_runs_beyond_the_wire_limits_fail_before_any_process_starts(tmp_path, capsys, extra, words):
     assert main(_run(tmp_path, *extra)) == 2
     err = capsys.readouterr().err

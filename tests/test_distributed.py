@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 from launch.config import RunConfig
-from launch.inprocess import run_inprocess
 from launch.distributed import DistributedOptions, run_distributed
+from launch.inprocess import run_inprocess
 from launch.results import TRIAL_COLUMNS
 from launch.router import local_router
 from policy_store.client import RemoteField, RemoteFieldError, fetch_info, fetch_stats
@@ -33,8 +33,22 @@ from world_server.domains import DOMAINS
 pytestmark = pytest.mark.timeout(120)
 
 PY = sys.executable
-SUMMARY_KEYS = ("domain", "team", "sharing", "mode", "trials", "seeds", "params", "final_success", "trials_to_80",
-                "nodes_total_final", "nodes_max_field_final", "wall_s", "env_steps_per_s", "decisions_per_s")
+SUMMARY_KEYS = (
+    "domain",
+    "team",
+    "sharing",
+    "mode",
+    "trials",
+    "seeds",
+    "params",
+    "final_success",
+    "trials_to_80",
+    "nodes_total_final",
+    "nodes_max_field_final",
+    "wall_s",
+    "env_steps_per_s",
+    "decisions_per_s",
+)
 
 
 @pytest.fixture(scope="module")
@@ -52,8 +66,13 @@ class Procs:
 
     def start(self, name: str, module: str, *args: str, run: str) -> subprocess.Popen:
         log = open(self.tmp / f"{name}.log", "wb")
-        p = subprocess.Popen([PY, "-m", module, "--connect", self.endpoint, "--run", run, *args],
-                             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+        p = subprocess.Popen(
+            [PY, "-m", module, "--connect", self.endpoint, "--run", run, *args],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
         log.close()
         p.log_path = self.tmp / f"{name}.log"
         self.started.append(p)
@@ -154,11 +173,12 @@ def test_remote_field_equals_a_local_field(router, procs):
         deferred.learn(state, action, q)
         local.learn(state, action, q)
     assert deferred.piggybacked == 99 and deferred.learns == 100
-    deferred.flush()   # the last one as a standalone learn
+    deferred.flush()  # the last one as a standalone learn
     assert fetch_stats(s, keys).fields == {"shared": local.n_nodes}
     assert np.array_equal(remote.predict(np.full(18, 0.25)), local.predict(np.full(18, 0.25)))
-    with pytest.raises(RemoteFieldError, match="has state_dim 18 and n_actions 5; agent 'b' sent state_dim 18 "
-                                               "and n_actions 4"):
+    with pytest.raises(
+        RemoteFieldError, match="has state_dim 18 and n_actions 5; agent 'b' sent state_dim 18 and n_actions 4"
+    ):
         RemoteField(s, keys, "b", 4).predict(np.zeros(18))
     with pytest.raises(RemoteFieldError, match="agent 'zz' is not in this store's policy mapping"):
         RemoteField(s, keys, "zz", 5).predict(np.zeros(18))
@@ -169,7 +189,7 @@ def test_remote_field_equals_a_local_field(router, procs):
     assert len(replies) == 1 and replies[0].err is not None
     assert b"foreign payload" in payload_bytes(replies[0].err.payload)
     s.put(keys.learn("a"), b"not msgpack \xc1")
-    with pytest.raises(RemoteFieldError, match="no policy store answered"):   # nobody serves another run's keys
+    with pytest.raises(RemoteFieldError, match="no policy store answered"):  # nobody serves another run's keys
         RemoteField(s, Keys("rf-nobody"), "a", 5).predict(np.zeros(18))
     assert np.array_equal(remote.predict(np.full(18, 0.5)), local.predict(np.full(18, 0.5)))  # still serving
     store.send_signal(signal.SIGTERM)
@@ -203,17 +223,19 @@ def test_store_batches_predicts_between_learns(monkeypatch, tmp_path):
     from wire import Learn, PredictReply, PredictRequest
 
     keys = Keys("batch")
-    store = service.PolicyStore(keys, {"a": "shared", "b": "shared", "c": "solo"}, FieldParams(),
-                                snapshot_dir=tmp_path / "snap")
+    store = service.PolicyStore(
+        keys, {"a": "shared", "b": "shared", "c": "solo"}, FieldParams(), snapshot_dir=tmp_path / "snap"
+    )
     reference = CognitiveField(3, 2, FieldParams())
     calls = []
     real, real_one = CognitiveField.predict_many, CognitiveField.predict
     monkeypatch.setattr(CognitiveField, "predict_many", lambda self, xs: calls.append(len(xs)) or real(self, xs))
 
-    def predict_one(self, x):   # the store predicts a request alone with predict (reference: not counted)
+    def predict_one(self, x):  # the store predicts a request alone with predict (reference: not counted)
         if self is not reference:
             calls.append(1)
         return real_one(self, x)
+
     monkeypatch.setattr(CognitiveField, "predict", predict_one)
     s1, s2 = np.array([1.0, 0.0, 0.5]), np.array([0.0, 1.0, 0.5])
 
@@ -223,8 +245,15 @@ def test_store_batches_predicts_between_learns(monkeypatch, tmp_path):
     def learn(agent, state, action, q):
         return (service._LEARN, keys.learn(agent), Learn(state, 2, action, q).encode())
 
-    batch = [predict("a", s1), predict("b", s2), predict("c", s1), learn("a", s1, 0, 0.9), predict("b", s1),
-             predict("a", s1, n_actions=3), (service._STATS, _FakeQuery(keys.stats, b""))]
+    batch = [
+        predict("a", s1),
+        predict("b", s2),
+        predict("c", s1),
+        learn("a", s1, 0, 0.9),
+        predict("b", s1),
+        predict("a", s1, n_actions=3),
+        (service._STATS, _FakeQuery(keys.stats, b"")),
+    ]
     store.handle(batch)
     queries = [item[1] for item in batch if item[0] != service._LEARN]
     assert all(q.finalised and len(q.replies) == 1 for q in queries)
@@ -234,12 +263,12 @@ def test_store_batches_predicts_between_learns(monkeypatch, tmp_path):
     assert np.array_equal(answers[2].q, reference.predict(s1)) and answers[2].field == "solo"
     reference.learn(s1, 0, 0.9)
     assert np.array_equal(answers[3].q, reference.predict(s1)) and answers[3].n_nodes == 1
-    assert sorted(calls) == [1, 1, 2]   # a+b before the learn in one pass, c alone, b after the learn (predict)
+    assert sorted(calls) == [1, 1, 2]  # a+b before the learn in one pass, c alone, b after the learn (predict)
     kind, payload = queries[4].replies[0]
     assert kind == "err" and b"has state_dim 3 and n_actions 2; agent 'a' sent state_dim 3 and n_actions 3" in payload
     assert queries[5].replies[0][0] == "ok" and store.node_counts() == {"shared": 1, "solo": 0}
     assert sorted(p.name for p in store.snapshot()) == ["shared.field", "solo.field"]
-    assert store.snapshot() == []   # nothing changed since
+    assert store.snapshot() == []  # nothing changed since
 
 
 def test_store_applies_piggybacked_learns_before_the_predict():
@@ -253,10 +282,16 @@ def test_store_applies_piggybacked_learns_before_the_predict():
     reference = CognitiveField(3, 2, FieldParams())
     s1, s2, s3 = np.array([1.0, 0.0, 0.5]), np.array([0.0, 1.0, 0.5]), np.array([0.5, 0.5, 0.5])
     learns = [Learn(s1, 2, 0, 0.9), Learn(s2, 2, 1, 0.2)]
-    batch = [(service._PREDICT, _FakeQuery(keys.predict("b"), PredictRequest(s3, 2).encode())),
-             (service._PREDICT, _FakeQuery(keys.predict("a"), PredictRequest(s3, 2, learns).encode())),
-             (service._PREDICT, _FakeQuery(keys.predict("a"), PredictRequest(
-                 s1, 2, [Learn(np.array([2.0, 0.0, 0.0]), 2, 0, 0.5)]).encode()))]   # a bad learn state
+    batch = [
+        (service._PREDICT, _FakeQuery(keys.predict("b"), PredictRequest(s3, 2).encode())),
+        (service._PREDICT, _FakeQuery(keys.predict("a"), PredictRequest(s3, 2, learns).encode())),
+        (
+            service._PREDICT,
+            _FakeQuery(
+                keys.predict("a"), PredictRequest(s1, 2, [Learn(np.array([2.0, 0.0, 0.0]), 2, 0, 0.5)]).encode()
+            ),
+        ),
+    ]  # a bad learn state
     store.handle(batch)
     before = reference.predict(s3)
     for m in learns:
@@ -267,7 +302,7 @@ def test_store_applies_piggybacked_learns_before_the_predict():
     assert np.array_equal(PredictReply.decode(a, "k").q, reference.predict(s3))
     assert PredictReply.decode(a, "k").n_nodes == reference.n_nodes == 2
     assert b"learns[0]: state values must lie in [0, 1]" in bad
-    assert store.learns == store.piggybacked == 2 and store.node_counts() == {"shared": 2}   # nothing of the bad one
+    assert store.learns == store.piggybacked == 2 and store.node_counts() == {"shared": 2}  # nothing of the bad one
 
 
 def test_store_callbacks_answer_inline_only_in_order():
@@ -292,18 +327,18 @@ def test_store_callbacks_answer_inline_only_in_order():
 
     store._arrive((service._PREDICT, query("inline1")))
     assert order == ["inline1"] and store.inline == 1
-    with store._busy:   # the worker is busy (e.g. a snapshot): callbacks queue
+    with store._busy:  # the worker is busy (e.g. a snapshot): callbacks queue
         store._arrive((service._PREDICT, query("queued1")))
         store._arrive((service._PREDICT, query("queued2")))
         assert order == ["inline1"] and store._queued == 2
-    store._arrive((service._PREDICT, query("queued3")))   # idle now, but the queue comes first
+    store._arrive((service._PREDICT, query("queued3")))  # idle now, but the queue comes first
     assert order == ["inline1"] and store._queued == 3
     store._queue.put((service._STOP,))
-    store._work()   # one drained batch, then the stop
+    store._work()  # one drained batch, then the stop
     assert order == ["inline1", "queued1", "queued2", "queued3"] and store._queued == 0 and store.batches == 1
     store._arrive((service._PREDICT, query("inline2")))
     assert order[-1] == "inline2" and store.inline == 2
-    big = service.PolicyStore(keys, {"a": "f"}, FieldParams(), inline_max_nodes=0)   # 0: always the worker
+    big = service.PolicyStore(keys, {"a": "f"}, FieldParams(), inline_max_nodes=0)  # 0: always the worker
     big._arrive((service._PREDICT, query("worker")))
     assert big._queued == 1 and big.inline == 0
 
@@ -338,11 +373,11 @@ def test_store_persists_and_reloads(router, procs, tmp_path):
     rng = np.random.default_rng(1)
     for _ in range(50):
         field.learn(rng.random(4), int(rng.integers(3)), float(rng.random()))
-    nodes = fetch_stats(s, keys).fields   # answered after the 50 learns, which came first on the same link
+    nodes = fetch_stats(s, keys).fields  # answered after the 50 learns, which came first on the same link
     assert nodes["a"] > 0 and nodes["b"] == 0
     store.send_signal(signal.SIGTERM)
     assert store.wait(20) == 0, _log(store)
-    assert sorted(p.name for p in snap.iterdir()) == ["a.field"]   # no temporary file left
+    assert sorted(p.name for p in snap.iterdir()) == ["a.field"]  # no temporary file left
     assert CognitiveField.from_bytes((snap / "a.field").read_bytes()).n_nodes == nodes["a"]
     members = Membership(s, keys.alive_store)
     assert not members.wait_gone([keys.alive_store], 10)
@@ -378,15 +413,19 @@ def _check_contract(out: Path, trials: int, seeds: list[int], mode: str = "distr
 def test_cli_minefield_run_writes_the_contract(tmp_path):
     """`falconet run minefield` (distributed is the default) completes; every process exits 0."""
     out = tmp_path / "mf"
-    proc = subprocess.run([PY, "-m", "launch", "run", "minefield", "--trials", "25", "--seeds", "2",
-                           "--out", str(out), "--run", "cli"], capture_output=True, text=True, timeout=110)
+    proc = subprocess.run(
+        [PY, "-m", "launch", "run", "minefield", "--trials", "25", "--seeds", "2", "--out", str(out), "--run", "cli"],
+        capture_output=True,
+        text=True,
+        timeout=110,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "trial 25/25" in proc.stderr and "(distributed)" in proc.stderr
     summary = _check_contract(out, 25, [0, 1])
     assert summary["params"]["rho"] == [0.2, 0.2, 0.9] and summary["env_steps_per_s"] > 0
     worlds = json.loads((out / "distributed.json").read_text())["worlds"]
     assert [w["run"] for w in worlds] == ["cli-s0", "cli-s1"] and all(w["missing"] == 0 for w in worlds)
-    for seed in (0, 1):   # each seed is its own run, with its own logs, rows and store snapshot
+    for seed in (0, 1):  # each seed is its own run, with its own logs, rows and store snapshot
         logs = out / "logs" / f"cli-s{seed}"
         assert {"store.log", "world.log", "agent-vehicle.log", "rows.jsonl"} <= {p.name for p in logs.iterdir()}
         assert (out / "snapshots" / f"cli-s{seed}" / "shared.field").exists()
@@ -405,10 +444,15 @@ def test_three_agent_domain_runs(router, tmp_path):
 @pytest.mark.parametrize("sharing", ["shared", "individual"])
 def test_policy_mapping_on_three_agents(router, tmp_path, sharing):
     """shared: every agent's learns land in one field; individual: one field per agent."""
-    config = RunConfig("echo", trials=15, mode="distributed", sharing=sharing, out=str(tmp_path / sharing),
-                       domain_options={"n_agents": 3})
-    (result,), (summary,) = run_distributed(config, DistributedOptions(connect=[router.endpoint],
-                                                                        run=f"map-{sharing}"))
+    config = RunConfig(
+        "echo",
+        trials=15,
+        mode="distributed",
+        sharing=sharing,
+        out=str(tmp_path / sharing),
+        domain_options={"n_agents": 3},
+    )
+    (result,), (summary,) = run_distributed(config, DistributedOptions(connect=[router.endpoint], run=f"map-{sharing}"))
     if sharing == "shared":
         assert list(result.field_nodes) == ["shared"] and result.field_nodes["shared"] > 0
     else:
@@ -435,6 +479,7 @@ def test_distributed_learns_like_inprocess(router, tmp_path):
         assert strip(dist) == strip(local)
         assert dist.field_nodes == local.field_nodes and dist.decisions == local.decisions
     from launch.results import write_results
+
     write_results(tmp_path / "d", {**config.to_dict(), "params": config.params.to_dict()}, [dist], 1.0)
     assert list(_read_csv(tmp_path / "d" / "trials.csv")[0]) == TRIAL_COLUMNS
 
@@ -450,8 +495,9 @@ def test_world_waits_for_a_late_agent(router, procs):
     sub = s.declare_subscriber(keys.trials, callback(lambda smp: rows.put(payload_bytes(smp.payload))))
     params = RunConfig("minefield").params
     procs.start("store", "policy_store", *_store_args("vehicle", params), run=run)
-    world = procs.start("world", "world_server", "--domain", "minefield", "--trials", "5", "--join-timeout", "60",
-                        run=run)
+    world = procs.start(
+        "world", "world_server", "--domain", "minefield", "--trials", "5", "--join-timeout", "60", run=run
+    )
     _wait_tokens(s, [keys.alive_store, keys.alive_world])
     # the world is up and the store too, but no agent: nothing is played
     assert world.poll() is None and rows.empty()
@@ -473,9 +519,20 @@ def test_world_stops_waiting_for_an_agent_that_is_gone(router, procs):
     sub = s.declare_subscriber(keys.trials, callback(lambda smp: rows.put(payload_bytes(smp.payload))))
     procs.start("store", "policy_store", *_store_args("agent_0,agent_1"), run=run)
     agents = [procs.start(f"agent{i}", "agent_node", "--id", f"agent_{i}", run=run) for i in range(2)]
-    world = procs.start("world", "world_server", "--domain", "echo", "--options", '{"n_agents": 2}',
-                        "--trials", "200", "--action-timeout", "30", run=run)
-    rows.get(timeout=60)   # under way
+    world = procs.start(
+        "world",
+        "world_server",
+        "--domain",
+        "echo",
+        "--options",
+        '{"n_agents": 2}',
+        "--trials",
+        "200",
+        "--action-timeout",
+        "30",
+        run=run,
+    )
+    rows.get(timeout=60)  # under way
     agents[1].kill()
     start = time.monotonic()
     assert world.wait(60) == 0, _log(world)
@@ -483,7 +540,7 @@ def test_world_stops_waiting_for_an_agent_that_is_gone(router, procs):
     assert agents[0].wait(20) == 0, _log(agents[0])
     assert "agent 'agent_1' is gone" in _log(world)
     got = [TrialRecord.decode(rows.get(timeout=10), keys.trials) for _ in range(199)]
-    assert got[-1].trial == 200 and got[-1].missing == 10   # agent_1's ten actions of the last trial
+    assert got[-1].trial == 200 and got[-1].missing == 10  # agent_1's ten actions of the last trial
     sub.undeclare()
 
 
@@ -491,9 +548,28 @@ def test_agent_that_never_comes_is_a_clear_error(tmp_path):
     """The launcher's world waits --join-timeout for a remote agent that never joins, then everything stops."""
     out = tmp_path / "never"
     start = time.monotonic()
-    proc = subprocess.run([PY, "-m", "launch", "run", "minefield", "--trials", "5", "--out", str(out),
-                           "--run", "never", "--remote-agents", "vehicle", "--join-timeout", "3"],
-                          capture_output=True, text=True, timeout=90)
+    proc = subprocess.run(
+        [
+            PY,
+            "-m",
+            "launch",
+            "run",
+            "minefield",
+            "--trials",
+            "5",
+            "--out",
+            str(out),
+            "--run",
+            "never",
+            "--remote-agents",
+            "vehicle",
+            "--join-timeout",
+            "3",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=90,
+    )
     assert proc.returncode == 1, proc.stderr
     assert "agent 'vehicle' never came (waited 3 s" in proc.stderr, proc.stderr
     assert time.monotonic() - start < 60
@@ -502,8 +578,9 @@ def test_agent_that_never_comes_is_a_clear_error(tmp_path):
 
 def test_world_aborts_when_the_store_never_comes(router, procs):
     run = "nostore"
-    world = procs.start("world", "world_server", "--domain", "echo", "--options", '{"n_agents": 2}',
-                        "--join-timeout", "2", run=run)
+    world = procs.start(
+        "world", "world_server", "--domain", "echo", "--options", '{"n_agents": 2}', "--join-timeout", "2", run=run
+    )
     assert world.wait(30) == 3
     text = _log(world)
     assert "the policy store, agent 'agent_0', agent 'agent_1' never came (waited 2 s" in text, text
@@ -515,11 +592,30 @@ def test_sigterm_to_the_launcher_leaves_no_process(router, tmp_path):
     s = router.session
     rows: queue.SimpleQueue = queue.SimpleQueue()
     sub = s.declare_subscriber(keys.trials, callback(lambda smp: rows.put(payload_bytes(smp.payload))))
-    launcher = subprocess.Popen([PY, "-m", "launch", "run", "echo", "--trials", "100000", "--option", "n_agents=3",
-                                 "--out", str(tmp_path / "t"), "--run", run, "--connect", router.endpoint],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    launcher = subprocess.Popen(
+        [
+            PY,
+            "-m",
+            "launch",
+            "run",
+            "echo",
+            "--trials",
+            "100000",
+            "--option",
+            "n_agents=3",
+            "--out",
+            str(tmp_path / "t"),
+            "--run",
+            run,
+            "--connect",
+            router.endpoint,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
-        rows.get(timeout=60)   # the run is under way: store, world and 3 agents are up
+        rows.get(timeout=60)  # the run is under way: store, world and 3 agents are up
         children = _children(launcher.pid)
         assert len(children) == 5, children
         launcher.send_signal(signal.SIGTERM)
@@ -563,6 +659,6 @@ def test_bench_bus_smoke():
     assert floor["agents"] == 1 and floor["n"] > 10 and 0 < floor["p50_ms"] <= floor["p99_ms"]
     (system,) = result["system"]
     assert system["agents"] == 1 and system["env_steps"] == 30 and system["env_steps_per_s"] > 0
-    assert result["targets"] == {}   # no 3-agent row
+    assert result["targets"] == {}  # no 3-agent row
     text = format_bus(result)
     assert "client -> router -> client (R)" in text and "bare step, no falconet code" in text

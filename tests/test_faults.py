@@ -52,16 +52,36 @@ class Run:
         self.keys = Keys(f"{name}-s0")
         self.logs = self.out / "logs" / f"{name}-s0"
         self.rows: queue.SimpleQueue = queue.SimpleQueue()
-        self.seen: dict[int, TrialRecord] = {}   # rows taken from the bus so far, by trial
-        self.sub = session.declare_subscriber(self.keys.trials, callback(
-            lambda s: self.rows.put(TrialRecord.decode(payload_bytes(s.payload), self.keys.trials))))
+        self.seen: dict[int, TrialRecord] = {}  # rows taken from the bus so far, by trial
+        self.sub = session.declare_subscriber(
+            self.keys.trials,
+            callback(lambda s: self.rows.put(TrialRecord.decode(payload_bytes(s.payload), self.keys.trials))),
+        )
         self.members = Membership(session, self.keys.alive_all)
         self.stderr_path = tmp / "launcher.err"
         with open(self.stderr_path, "wb") as err:
             self.proc = subprocess.Popen(
-                [PY, "-m", "launch", "run", "echo", "--option", "n_agents=3", "--trials", str(TRIALS),
-                 "--out", str(self.out), "--run", name, "--connect", endpoint],
-                stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL)
+                [
+                    PY,
+                    "-m",
+                    "launch",
+                    "run",
+                    "echo",
+                    "--option",
+                    "n_agents=3",
+                    "--trials",
+                    str(TRIALS),
+                    "--out",
+                    str(self.out),
+                    "--run",
+                    name,
+                    "--connect",
+                    endpoint,
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=err,
+                stdin=subprocess.DEVNULL,
+            )
 
     def wait_row(self, trial: int, timeout: float = 60.0) -> None:
         """Until the world has published the row of `trial` (or a later one)."""
@@ -72,8 +92,9 @@ class Run:
                 return
 
     def token(self, name: str) -> str:
-        return {"store": self.keys.alive_store, "world": self.keys.alive_world}.get(name) or \
-            self.keys.alive_agent(name.removeprefix("agent-"))
+        return {"store": self.keys.alive_store, "world": self.keys.alive_world}.get(name) or self.keys.alive_agent(
+            name.removeprefix("agent-")
+        )
 
     def kill(self, name: str) -> int:
         """SIGKILL the child `name` (store, world, agent-ID); returns its pid once its token is gone."""
@@ -142,14 +163,14 @@ def test_killed_agent_is_restarted_rejoins_and_the_run_completes(router, tmp_pat
     _check_voids(faults, {"agent_1"})
     text = run.log("agent-agent_1")
     assert "--- falconet launcher: restart 1 of agent-agent_1 (previous exit status -9 (SIGKILL)) ---" in text
-    assert "joined at trial" in text   # a new learner, its state recomputed from the trial number
+    assert "joined at trial" in text  # a new learner, its state recomputed from the trial number
     world = run.log("world")
     assert "agent 'agent_1' is back" in world
-    if faults["voids"]:   # killed during a trial: that attempt is void, and its replay is the trial's row
+    if faults["voids"]:  # killed during a trial: that attempt is void, and its replay is the trial's row
         (void,) = faults["voids"]
         (replay,) = [r for r in run.records() if r["trial"] == void["trial"]]
         assert replay["voided"] == faults["voids"] and replay["attempt"] == void["attempt"] + 1
-    else:                 # killed between two trials: the world waited before the next one
+    else:  # killed between two trials: the world waited before the next one
         assert "to come back" in world
     # every trial that counts was played by the whole team: the world waited for the restarted agent
     assert all(r["decisions"] == 3 * r["steps"] and r["missing"] == 0 for r in run.records())
@@ -165,11 +186,26 @@ def test_remote_field_retries_once_the_store_is_back_within_its_bound(router, tm
     s = router.session
     members = Membership(s, keys.alive_store)
 
-    def spawn_store(n: int) -> subprocess.Popen:   # its token comes some 0.3-1 s later (imports, session)
+    def spawn_store(n: int) -> subprocess.Popen:  # its token comes some 0.3-1 s later (imports, session)
         with open(tmp_path / f"store{n}.log", "wb") as log_file:
-            return subprocess.Popen([PY, "-m", "policy_store", "--connect", router.endpoint, "--run", keys.run,
-                                     "--agents", "a", "--params", json.dumps(FieldParams().to_dict())],
-                                    stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+            return subprocess.Popen(
+                [
+                    PY,
+                    "-m",
+                    "policy_store",
+                    "--connect",
+                    router.endpoint,
+                    "--run",
+                    keys.run,
+                    "--agents",
+                    "a",
+                    "--params",
+                    json.dumps(FieldParams().to_dict()),
+                ],
+                stdout=log_file,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+            )
 
     def kill(store: subprocess.Popen) -> None:
         store.kill()
@@ -184,14 +220,17 @@ def test_remote_field_retries_once_the_store_is_back_within_its_bound(router, tm
         assert field.predict(state).shape == (3,)
         kill(store)
         answers: queue.SimpleQueue = queue.SimpleQueue()
-        field.predict_async(state, answers.put, answers.put)   # no store: it waits
+        field.predict_async(state, answers.put, answers.put)  # no store: it waits
         store = spawn_store(2)
-        assert field.predict(state).shape == (3,)   # sent before the new store is up, then again once it is
+        assert field.predict(state).shape == (3,)  # sent before the new store is up, then again once it is
         assert answers.get(timeout=30).shape == (3,) and field.retried == 2
         kill(store)
         short = RemoteField(s, keys, "a", 3, store_wait=0.3)
-        with pytest.raises(RemoteFieldError, match=r"no policy store answered .*the store did not come back "
-                                                   r"within 0.3 s \(attempt 1 of 6\)"):
+        with pytest.raises(
+            RemoteFieldError,
+            match=r"no policy store answered .*the store did not come back "
+            r"within 0.3 s \(attempt 1 of 6\)",
+        ):
             short.predict(state)
         short.predict_async(state, answers.put, answers.put)
         error = answers.get(timeout=10)
@@ -239,7 +278,7 @@ def test_killed_world_resumes_after_its_last_row(router, tmp_path):
     assert "resuming after trial" in run.log("world")
     records = run.records()
     attempts = [r["attempt"] for r in records]
-    assert attempts == sorted(set(attempts))   # one row per trial, attempts increasing across the restart
+    assert attempts == sorted(set(attempts))  # one row per trial, attempts increasing across the restart
     # the trials played before the crash were kept, not played again
     assert all(records[t - 1]["wall_s"] == row.wall_s for t, row in run.seen.items())
 
@@ -254,20 +293,25 @@ def test_router_restart_clients_reconnect_and_the_run_completes(tmp_path):
 
     def start_router(n: int) -> subprocess.Popen:
         with open(tmp_path / f"router{n}.log", "wb") as log_file:
-            return subprocess.Popen([PY, "-m", "launch", "router", "--listen", endpoint], stdout=log_file,
-                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+            return subprocess.Popen(
+                [PY, "-m", "launch", "router", "--listen", endpoint],
+                stdout=log_file,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
+            )
 
     routers = [start_router(1)]
     configure_runtime()
     try:
-        with zenoh.open(make_config("client", [endpoint], [], None, 30.0)) as session:   # waits for the router
+        with zenoh.open(make_config("client", [endpoint], [], None, 30.0)) as session:  # waits for the router
             run = Run(session, endpoint, tmp_path, "fr")
             run.wait_row(20)
             tokens = [run.token(n) for n in ("store", "world", *(f"agent-{a}" for a in AGENTS))]
             seen = {k: run.members.appearances(k) for k in tokens}
             routers[0].kill()
             routers[0].wait(10)
-            assert not run.members.wait_gone(tokens, 10)   # this session lost the router: every token with it
+            assert not run.members.wait_gone(tokens, 10)  # this session lost the router: every token with it
             routers.append(start_router(2))
             for k in tokens:
                 assert run.members.wait_reappeared(k, seen[k], 30), f"{k} never came back"
@@ -304,11 +348,11 @@ def test_restarts_are_bounded_with_backoff_then_the_run_fails(tmp_path, caplog):
     group.spawn("crash", "agent", "falconet_no_such_module", ["--id", "x"])
     decisions = []
     with caplog.at_level(logging.WARNING, logger="falconet.launch"):
-        for child, decision in _exits(group, events, supervisor):
+        for _child, decision in _exits(group, events, supervisor):
             decisions.append(decision)
             if decision:
                 break
-    assert decisions[:2] == ["", ""]   # two restarts scheduled, then none left
+    assert decisions[:2] == ["", ""]  # two restarts scheduled, then none left
     assert decisions[2].endswith("exited with status 1; not restarted: it was restarted 2 time(s) already, the limit")
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 2 and "restart 1 of 2 in 0.05 s" in warnings[0] and "in 0.1 s" in warnings[1]
@@ -322,8 +366,8 @@ def test_exit_0_is_done_and_bad_arguments_are_not_restarted(tmp_path):
     events: queue.SimpleQueue = queue.SimpleQueue()
     group = ProcessGroup(tmp_path, events)
     supervisor = Supervisor(group)
-    group.spawn("done", "agent", "this", [])            # prints the Zen of Python, exits 0
-    group.spawn("usage", "agent", "json.tool", [])     # --exit-with-parent is a bad argument: exit 2
+    group.spawn("done", "agent", "this", [])  # prints the Zen of Python, exits 0
+    group.spawn("usage", "agent", "json.tool", [])  # --exit-with-parent is a bad argument: exit 2
     got = {}
     for child, decision in _exits(group, events, supervisor):
         got[child.name] = decision
@@ -336,8 +380,12 @@ def test_exit_0_is_done_and_bad_arguments_are_not_restarted(tmp_path):
 
 def test_restart_arguments():
     """A restarted store keeps its state (no --fresh); a restarted world resumes; an agent is the same."""
-    assert restart_args("store", ["--run", "r", "--fresh", "--snapshot-dir", "d"]) == \
-        ["--run", "r", "--snapshot-dir", "d"]
+    assert restart_args("store", ["--run", "r", "--fresh", "--snapshot-dir", "d"]) == [
+        "--run",
+        "r",
+        "--snapshot-dir",
+        "d",
+    ]
     assert restart_args("world", ["--rows", "f"]) == ["--rows", "f", "--resume"]
     assert restart_args("world", ["--rows", "f", "--resume"]) == ["--rows", "f", "--resume"]
     assert restart_args("agent", ["--id", "a"]) == ["--id", "a"]

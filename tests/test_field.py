@@ -68,7 +68,7 @@ def reference_search(templates, x, alpha, gamma, rho, psi, overwrite: str = "sta
         return _norm(_and(x[k], w)) / size if size > 0 else 1.0
 
     rho_s = rho[0]
-    remaining = list(range(len(nodes)))           # ascending index, so a strict '>' keeps the first on ties
+    remaining = list(range(len(nodes)))  # ascending index, so a strict '>' keeps the first on ties
     while remaining:
         J = remaining[0]
         for j in remaining:
@@ -76,12 +76,12 @@ def reference_search(templates, x, alpha, gamma, rho, psi, overwrite: str = "sta
                 J = j
         m = [match(k, nodes[J][k]) for k in range(3)]
         if m[0] >= rho_s and m[1] >= rho[1] and m[2] >= rho[2]:
-            return J, False                       # resonance
-        remaining.remove(J)                       # reset
+            return J, False  # resonance
+        remaining.remove(J)  # reset
         if m[0] == 1.0 and (overwrite == "state" or m[1] == 1.0):
-            return J, True                        # perfect state match: stop (and overwrite when learning)
+            return J, True  # perfect state match: stop (and overwrite when learning)
         if m[0] > rho_s:
-            rho_s = min(m[0] + psi, 1.0)          # match tracking on the state channel only
+            rho_s = min(m[0] + psi, 1.0)  # match tracking on the state channel only
     raise AssertionError("the uncommitted node always resonates; the search cannot run out of nodes")
 
 
@@ -94,8 +94,9 @@ def reference_learn(templates, xs, action: int, q: float, params: FieldParams):
     xs = np.asarray(xs, float)
     xa = np.eye(wa.shape[1])[action]
     xr = np.array([q, 1.0 - q])
-    J, perfect = reference_search((ws, wa, wr), (xs, xa, xr), params.alpha, params.gamma, params.rho, params.psi,
-                                  params.overwrite)
+    J, perfect = reference_search(
+        (ws, wa, wr), (xs, xa, xr), params.alpha, params.gamma, params.rho, params.psi, params.overwrite
+    )
     n = len(ws)
     if perfect:
         ws[J], wa[J], wr[J] = xs, xa, xr
@@ -135,14 +136,16 @@ def reference_predict(field: CognitiveField, state) -> np.ndarray:
         if not any(p.rho_predict):
             best, best_t = 0, -np.inf
             for j, (w_s, w_a, _) in enumerate(nodes):
-                t = (p.gamma[0] * _norm(_and(xs, w_s)) / (p.alpha[0] + _norm(w_s))
-                     + p.gamma[1] * w_a[a] / (p.alpha[1] + _norm(w_a)))
+                t = p.gamma[0] * _norm(_and(xs, w_s)) / (p.alpha[0] + _norm(w_s)) + p.gamma[1] * w_a[a] / (
+                    p.alpha[1] + _norm(w_a)
+                )
                 if t > best_t:
                     best, best_t = j, t
         else:
             x = (xs, np.eye(field.n_actions)[a], np.ones(2))
-            best, _ = reference_search(tpl, x, p.alpha, (p.gamma[0], p.gamma[1], 0.0), p.rho_predict, p.psi,
-                                       p.overwrite)
+            best, _ = reference_search(
+                tpl, x, p.alpha, (p.gamma[0], p.gamma[1], 0.0), p.rho_predict, p.psi, p.overwrite
+            )
         out[a] = p.initial_q if best == n else _readout(tpl[2][best], p)
     return out
 
@@ -151,8 +154,9 @@ def reference_direct_access(field: CognitiveField, state) -> int | None:
     """Direct code access by the reference search: A = all ones, R = (1, 0), direct vigilance and alpha."""
     p = field.params
     x = (np.asarray(state, float), np.ones(field.n_actions), np.array([1.0, 0.0]))
-    J, perfect = reference_search(field.templates(), x, (p.direct_alpha,) * 3, p.gamma, p.direct_rho, p.psi,
-                                  p.overwrite)
+    J, perfect = reference_search(
+        field.templates(), x, (p.direct_alpha,) * 3, p.gamma, p.direct_rho, p.psi, p.overwrite
+    )
     if perfect or J == field.n_nodes:
         return None
     return int(np.argmax(field.templates()[1][J]))
@@ -216,12 +220,14 @@ def test_choice_state_term_dominates_with_small_gamma_a():
 
 def test_choice_ties_go_to_the_first_index():
     """Equal choice values: predict and learn both take the lower node index."""
+
     def build(order):
         f = _field(2, 2)
         for s, q in order:
             f.learn(s, 0, q)
         assert f.n_nodes == 2
         return f
+
     a, b = ([0.25, 0.75], 0.875), ([0.75, 0.25], 0.125)
     # Second learn: T_0 = 0.5/1.1 + 1/1.1 = 1.364 > T_unc = 0.952; m_S = 1/2, m_R = 1/8 + 1/8 = 1/4 < 0.5 -> reset,
     # vigilance to 0.501, uncommitted commits node 1.
@@ -254,7 +260,7 @@ def test_reward_match_is_one_minus_value_gap(rho_r, perfect_overwrite):
     # m_R = min(3/8, 7/8) + min(5/8, 1/8) = 3/8 + 1/8 = 1/2
     assert f.learn([0.25, 0.75], 0, 0.375) == 0
     assert f.n_nodes == 1
-    expected_wr = [0.375, 0.625] if perfect_overwrite else [0.375, 0.125]   # input vs x_R ^ w_R
+    expected_wr = [0.375, 0.625] if perfect_overwrite else [0.375, 0.125]  # input vs x_R ^ w_R
     _assert_templates(f, [[0.25, 0.75]], [[1, 0]], [expected_wr])
 
 
@@ -264,7 +270,7 @@ def test_action_match_is_template_entry_of_the_action(rho_a, expected_node):
     only at rho_A = 0 (and its action template becomes e_1 ^ e_0 = 0); at rho_A = 0.2 it is reset and, its
     state match 15/16 being above rho_S, the vigilance rises and the uncommitted node commits."""
     f = _field(8, 3, rho=(0.2, rho_a, 0.5))
-    w = [0.5] * 8                                   # four features at 1/2, complement-coded
+    w = [0.5] * 8  # four features at 1/2, complement-coded
     x = [0.75, 0.5, 0.5, 0.5, 0.25, 0.5, 0.5, 0.5]  # first feature 3/4
     f.learn(w, 0, 0.875)
     # |x ^ w| = 7 * 1/2 + 1/4 = 3.75, |x| = |w| = 4 -> m_S = 15/16
@@ -315,8 +321,12 @@ def test_match_tracking_skips_lower_state_match_and_resonates_later():
     assert f.learn([1, 1, 0, 0], 0, 0.875) == 2
     assert f.n_nodes == 3
     # beta = 1: w_C <- P ^ w_C = (1, 3/4, 0, 0); the other nodes are untouched
-    _assert_templates(f, [[0.5, 0.5, 0, 0], [1, 0.5, 0, 0], [1, 0.75, 0, 0]], [[1, 0]] * 3,
-                      [[0.875, 0.125], [0.125, 0.875], [0.875, 0.125]])
+    _assert_templates(
+        f,
+        [[0.5, 0.5, 0, 0], [1, 0.5, 0, 0], [1, 0.75, 0, 0]],
+        [[1, 0]] * 3,
+        [[0.875, 0.125], [0.125, 0.875], [0.875, 0.125]],
+    )
 
 
 def test_match_tracking_can_end_on_a_new_node():
@@ -398,11 +408,14 @@ def test_uncommitted_node_resonates_after_vigilance_reaches_one():
     assert g.direct_access(ROUNDING_STATE) is None
 
 
-@pytest.mark.parametrize("beta, w_s, w_r", [
-    (1.0, [0.5, 0.5, 0.25], [0.5, 0.25]),        # w = x ^ w
-    (0.5, [0.625, 0.5, 0.25], [0.625, 0.25]),    # w = 0.5 w + 0.5 (x ^ w)
-    (0.25, [0.6875, 0.5, 0.25], [0.6875, 0.25]),  # w = 0.75 w + 0.25 (x ^ w)
-])
+@pytest.mark.parametrize(
+    "beta, w_s, w_r",
+    [
+        (1.0, [0.5, 0.5, 0.25], [0.5, 0.25]),  # w = x ^ w
+        (0.5, [0.625, 0.5, 0.25], [0.625, 0.25]),  # w = 0.5 w + 0.5 (x ^ w)
+        (0.25, [0.6875, 0.5, 0.25], [0.6875, 0.25]),  # w = 0.75 w + 0.25 (x ^ w)
+    ],
+)
 def test_learning_at_resonance(beta, w_s, w_r):
     """w <- (1 - beta) w + beta (x ^ w) on every channel of the resonating node."""
     f = _field(3, 2, beta=beta)
@@ -420,7 +433,7 @@ def test_resonance_never_raises_the_value():
     leaves the value where it was (only the perfect-match overwrite can raise it)."""
     f = _field(3, 2)
     f.learn([0.75, 0.5, 0.25], 0, 0.75)
-    f.learn([0.5, 0.75, 0.25], 0, 0.5)            # w_R = (1/2, 1/4), see test_learning_at_resonance
+    f.learn([0.5, 0.75, 0.25], 0, 0.5)  # w_R = (1/2, 1/4), see test_learning_at_resonance
     # x = (3/4, 1/2, 1/4) vs w_S = (1/2, 1/2, 1/4): m_S = 1.25/1.5 < 1; x_R = (3/4, 1/4): m_R = 1/2 + 1/4 = 3/4
     assert f.learn([0.75, 0.5, 0.25], 0, 0.75) == 0
     np.testing.assert_array_equal(f.node_values(), [0.5])
@@ -438,7 +451,7 @@ def test_commitment_and_growth(beta):
     _assert_templates(f, [[0.25, 0.75]], [[0, 1]], [[0.625, 0.375]])
     # x = (7/8, 1/8): |x ^ w_0| = 1/4 + 1/8 = 3/8 -> m_S = 3/8 < 0.5; T_0 = 0.375/1.1 + 1/1.1 = 1.25 > T_unc = 0.952,
     # so node 0 is visited first and fails on state; the uncommitted node commits node 1
-    assert f.learn([0.875, 0.125], 1, 0.625) == 1   # past the initial capacity of 1 (the arrays grew)
+    assert f.learn([0.875, 0.125], 1, 0.625) == 1  # past the initial capacity of 1 (the arrays grew)
     assert f.n_nodes == 2
     _assert_templates(f, [[0.25, 0.75], [0.875, 0.125]], [[0, 1], [0, 1]], [[0.625, 0.375]] * 2)
 
@@ -457,7 +470,7 @@ def test_value_readouts(readout, expected):
     reward template is (1/2, 1/4): lower 1/2, midpoint (1/2 + 3/4) / 2 = 5/8."""
     f = _field(3, 2, readout=readout)
     f.learn([0.75, 0.5, 0.25], 0, 0.75)
-    assert f.node_values()[0] == 0.75               # a fresh node (q, 1-q) reads q either way
+    assert f.node_values()[0] == 0.75  # a fresh node (q, 1-q) reads q either way
     f.learn([0.5, 0.75, 0.25], 0, 0.5)
     np.testing.assert_array_equal(f.templates()[2], [[0.5, 0.25]])
     np.testing.assert_array_equal(f.node_values(), [expected])
@@ -482,7 +495,7 @@ def test_direct_access_returns_action_of_high_value_node():
     # s = (1/2, 1/2): T_0 = 0.75/1.001 + 1/1.001 = 1.748, T_1 = 1/1.001 + 1/1.001 = 1.998,
     # T_unc = 1/2.001 + 3/3.001 = 1.500 -> node 1; m_S = 1, m_A = 1/3 >= 0.1, m_R = 7/8 >= 0.5 -> action 2
     assert f.direct_access([0.5, 0.5]) == 2
-    for got, want in zip(f.templates(), before):   # direct access does not learn
+    for got, want in zip(f.templates(), before):  # direct access does not learn
         np.testing.assert_array_equal(got, want)
 
 
@@ -512,8 +525,7 @@ CONFIGS = [
     ("defaults", 8, 4, "complement", {}),
     ("raw-high-vigilance", 6, 3, "uniform", dict(rho=(0.5, 0.2, 0.8))),
     ("beta-half", 10, 5, "complement", dict(beta=0.5, rho=(0.7, 0.5, 0.9))),
-    ("beta-quarter-midpoint", 7, 2, "uniform", dict(beta=0.25, rho=(0.3, 0.2, 0.6), readout="midpoint",
-                                                     initial_q=0.3)),
+    ("beta-quarter-midpoint", 7, 2, "uniform", dict(beta=0.25, rho=(0.3, 0.2, 0.6), readout="midpoint", initial_q=0.3)),
     ("gamma-reward-rho-a-zero", 6, 3, "uniform", dict(gamma=(1.0, 0.5, 0.3), rho=(0.5, 0.0, 0.8), psi=0.05)),
     ("discrete-ties", 6, 3, "discrete", dict(rho=(0.3, 0.2, 0.75))),
     ("discrete-beta-half", 8, 4, "discrete", dict(beta=0.5, rho=(0.4, 0.2, 0.5), psi=0.0)),
@@ -521,14 +533,34 @@ CONFIGS = [
     ("predict-vigilance-reward", 6, 3, "uniform", dict(rho=(0.3, 0.2, 0.6), rho_predict=(0.2, 0.0, 0.6))),
     ("state-action-overwrite", 8, 3, "discrete", dict(rho=(0.6, 0.5, 0.8), overwrite="state_action")),
     ("exact-predict-state-overwrite", 6, 3, "discrete", dict(rho=(0.5, 0.2, 0.7), rho_predict=(1.0, 0.0, 0.0))),
-    ("exact-state-action", 8, 4, "discrete", dict(rho=(1.0, 1.0, 1.0), rho_predict=(1.0, 1.0, 0.0),
-                                                  overwrite="state_action")),
-    ("exact-predict-reward-vigilance", 6, 3, "discrete", dict(rho=(0.8, 0.5, 0.7), rho_predict=(1.0, 0.5, 0.6),
-                                                              overwrite="state_action")),
-    ("exact-wide-state", 70, 3, "discrete", dict(rho=(1.0, 1.0, 1.0), rho_predict=(1.0, 1.0, 0.0),
-                                                 overwrite="state_action")),       # support in two words
-    ("exact-learn-vigilant-predict", 8, 4, "discrete", dict(rho=(1.0, 1.0, 1.0), rho_predict=(0.7, 1.0, 0.0),
-                                                            overwrite="state_action")),
+    (
+        "exact-state-action",
+        8,
+        4,
+        "discrete",
+        dict(rho=(1.0, 1.0, 1.0), rho_predict=(1.0, 1.0, 0.0), overwrite="state_action"),
+    ),
+    (
+        "exact-predict-reward-vigilance",
+        6,
+        3,
+        "discrete",
+        dict(rho=(0.8, 0.5, 0.7), rho_predict=(1.0, 0.5, 0.6), overwrite="state_action"),
+    ),
+    (
+        "exact-wide-state",
+        70,
+        3,
+        "discrete",
+        dict(rho=(1.0, 1.0, 1.0), rho_predict=(1.0, 1.0, 0.0), overwrite="state_action"),
+    ),  # support in two words
+    (
+        "exact-learn-vigilant-predict",
+        8,
+        4,
+        "discrete",
+        dict(rho=(1.0, 1.0, 1.0), rho_predict=(0.7, 1.0, 0.0), overwrite="state_action"),
+    ),
 ]
 CONFIG_IDS = [c[0] for c in CONFIGS]
 
@@ -675,8 +707,12 @@ def _blob() -> bytes:
 def _reseal(body: dict, **envelope) -> bytes:
     """An envelope around a (possibly malformed) payload with a correct checksum."""
     payload = msgpack.packb(body, use_bin_type=True)
-    env = {"format": "falconet.cognitive_field", "version": 1, "sha256": hashlib.sha256(payload).hexdigest(),
-           "payload": payload}
+    env = {
+        "format": "falconet.cognitive_field",
+        "version": 1,
+        "sha256": hashlib.sha256(payload).hexdigest(),
+        "payload": payload,
+    }
     env.update(envelope)
     return msgpack.packb(env, use_bin_type=True)
 
@@ -711,12 +747,15 @@ def test_snapshot_random_garbage(seed):
     assert isinstance(info.value, SnapshotError)
 
 
-@pytest.mark.parametrize("foreign", [
-    {"format": "someone.else", "version": 1, "payload": b""},
-    {"version": 1, "payload": b""},
-    [1, 2, 3],
-    42,
-])
+@pytest.mark.parametrize(
+    "foreign",
+    [
+        {"format": "someone.else", "version": 1, "payload": b""},
+        {"version": 1, "payload": b""},
+        [1, 2, 3],
+        42,
+    ],
+)
 def test_snapshot_foreign_format(foreign):
     """Valid msgpack that is not a falconet field snapshot is rejected as such."""
     with pytest.raises(SnapshotError, match="not a falconet field snapshot"):
@@ -753,10 +792,13 @@ def test_snapshot_malformed_payload_with_valid_checksum():
         CognitiveField.from_bytes(_reseal(body, sha256="0" * 64))
 
 
-@pytest.mark.parametrize("change", [
-    dict(n_nodes=-1),
-    dict(state_dim=0, n_nodes=0, w_state=b"", w_action=b"", w_reward=b""),
-])
+@pytest.mark.parametrize(
+    "change",
+    [
+        dict(n_nodes=-1),
+        dict(state_dim=0, n_nodes=0, w_state=b"", w_action=b"", w_reward=b""),
+    ],
+)
 def test_snapshot_impossible_dimensions_with_valid_checksum(change):
     """A checksummed payload with impossible dimensions should be a SnapshotError like other malformed ones."""
     f = _field(8, 3)
@@ -778,14 +820,17 @@ def test_snapshot_not_bytes():
 
 
 @pytest.mark.parametrize("method", ["predict", "direct_access", "learn"])
-@pytest.mark.parametrize("state, message", [
-    ([0.5, 0.5], r"state must have shape \(3,\), got \(2,\)"),
-    ([[0.5, 0.5, 0.5]], r"state must have shape \(3,\), got \(1, 3\)"),
-    ([0.5, np.nan, 0.5], "state contains NaN at index 1"),
-    ([0.5, 0.5, 1.5], r"state values must lie in \[0, 1\]; index 2 is .*1\.5"),
-    ([-0.1, 0.5, 0.5], r"state values must lie in \[0, 1\]; index 0 is .*-0\.1"),
-    ([0.5, np.inf, 0.5], r"state values must lie in \[0, 1\]; index 1 is .*inf"),
-])
+@pytest.mark.parametrize(
+    "state, message",
+    [
+        ([0.5, 0.5], r"state must have shape \(3,\), got \(2,\)"),
+        ([[0.5, 0.5, 0.5]], r"state must have shape \(3,\), got \(1, 3\)"),
+        ([0.5, np.nan, 0.5], "state contains NaN at index 1"),
+        ([0.5, 0.5, 1.5], r"state values must lie in \[0, 1\]; index 2 is .*1\.5"),
+        ([-0.1, 0.5, 0.5], r"state values must lie in \[0, 1\]; index 0 is .*-0\.1"),
+        ([0.5, np.inf, 0.5], r"state values must lie in \[0, 1\]; index 1 is .*inf"),
+    ],
+)
 def test_bad_state_rejected(method, state, message):
     """predict, direct_access and learn reject a state of the wrong shape, with NaN or outside [0, 1]."""
     f = _field(3, 2)
@@ -796,13 +841,16 @@ def test_bad_state_rejected(method, state, message):
     assert f.n_nodes == 1
 
 
-@pytest.mark.parametrize("action, message", [
-    (2, r"action 2 out of range \[0, 2\)"),
-    (-1, r"action -1 out of range \[0, 2\)"),
-    (1.0, "action must be an int, got float"),
-    (True, "action must be an int, got bool"),
-    ("0", "action must be an int, got str"),
-])
+@pytest.mark.parametrize(
+    "action, message",
+    [
+        (2, r"action 2 out of range \[0, 2\)"),
+        (-1, r"action -1 out of range \[0, 2\)"),
+        (1.0, "action must be an int, got float"),
+        (True, "action must be an int, got bool"),
+        ("0", "action must be an int, got str"),
+    ],
+)
 def test_bad_action_rejected(action, message):
     """learn rejects an action out of range or not an int (bools included)."""
     with pytest.raises(ValueError, match=message):
@@ -823,12 +871,15 @@ def test_bad_q_rejected(q):
     assert f.n_nodes == 0
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    (dict(state_dim=0), "state_dim must be a positive int"),
-    (dict(n_actions=2.0), "n_actions must be a positive int"),
-    (dict(capacity=0), "capacity must be a positive int"),
-    (dict(params={"beta": 1.0}), "params must be a FieldParams"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(state_dim=0), "state_dim must be a positive int"),
+        (dict(n_actions=2.0), "n_actions must be a positive int"),
+        (dict(capacity=0), "capacity must be a positive int"),
+        (dict(params={"beta": 1.0}), "params must be a FieldParams"),
+    ],
+)
 def test_bad_field_construction_rejected(kwargs, message):
     """The constructor names a bad dimension, capacity or params object."""
     args = dict(state_dim=3, n_actions=2) | kwargs
@@ -836,23 +887,26 @@ def test_bad_field_construction_rejected(kwargs, message):
         CognitiveField(**args)
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    (dict(alpha=(-0.1, 0.1, 0.1)), r"FieldParams\.alpha must be every entry > 0"),
-    (dict(alpha=(0.1, 0.1)), r"FieldParams\.alpha must be a \(state, action, reward\) triple"),
-    (dict(gamma=(0.0, 0.0, 1.0)), r"FieldParams\.gamma"),
-    (dict(rho=(0.2, 1.1, 0.5)), r"FieldParams\.rho must be entries in \[0, 1\]"),
-    (dict(rho_predict=(-0.1, 0, 0)), r"FieldParams\.rho_predict"),
-    (dict(direct_rho=(0.25, 0.1, 2)), r"FieldParams\.direct_rho"),
-    (dict(beta=0.0), r"FieldParams\.beta must be in \(0, 1\]"),
-    (dict(psi=1.0), r"FieldParams\.psi must be in \[0, 1\)"),
-    (dict(initial_q=1.5), r"FieldParams\.initial_q"),
-    (dict(readout="upper"), r"FieldParams\.readout must be one of"),
-    (dict(td_rule="td_lambda"), r"FieldParams\.td_rule must be one of \('q_learning', 'sarsa'\)"),
-    (dict(eta=float("nan")), r"FieldParams\.eta must be a finite number"),
-    (dict(discount="0.9"), r"FieldParams\.discount must be a finite number"),
-    (dict(bounded=1), r"FieldParams\.bounded must be a bool"),
-    (dict(epsilon_decay=-0.1), r"FieldParams\.epsilon_decay"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(alpha=(-0.1, 0.1, 0.1)), r"FieldParams\.alpha must be every entry > 0"),
+        (dict(alpha=(0.1, 0.1)), r"FieldParams\.alpha must be a \(state, action, reward\) triple"),
+        (dict(gamma=(0.0, 0.0, 1.0)), r"FieldParams\.gamma"),
+        (dict(rho=(0.2, 1.1, 0.5)), r"FieldParams\.rho must be entries in \[0, 1\]"),
+        (dict(rho_predict=(-0.1, 0, 0)), r"FieldParams\.rho_predict"),
+        (dict(direct_rho=(0.25, 0.1, 2)), r"FieldParams\.direct_rho"),
+        (dict(beta=0.0), r"FieldParams\.beta must be in \(0, 1\]"),
+        (dict(psi=1.0), r"FieldParams\.psi must be in \[0, 1\)"),
+        (dict(initial_q=1.5), r"FieldParams\.initial_q"),
+        (dict(readout="upper"), r"FieldParams\.readout must be one of"),
+        (dict(td_rule="td_lambda"), r"FieldParams\.td_rule must be one of \('q_learning', 'sarsa'\)"),
+        (dict(eta=float("nan")), r"FieldParams\.eta must be a finite number"),
+        (dict(discount="0.9"), r"FieldParams\.discount must be a finite number"),
+        (dict(bounded=1), r"FieldParams\.bounded must be a bool"),
+        (dict(epsilon_decay=-0.1), r"FieldParams\.epsilon_decay"),
+    ],
+)
 def test_bad_field_params_rejected(kwargs, message):
     """FieldParams rejects out-of-range or mistyped values with a message naming the parameter."""
     with pytest.raises(ValueError, match=message):
@@ -890,7 +944,7 @@ def test_exact_prediction_vigilance_reads_initial_q_for_unseen_pairs():
     f = _field(2, 3, rho_predict=(1.0, 1.0, 0.0), **exact)
     f.learn([0.25, 0.75], 0, 0.875)
     f.learn([0.25, 0.75], 1, 0.125)
-    f.learn([0.25, 0.75], 0, 0.75)          # same pair, other value: overwritten in place, no new node
+    f.learn([0.25, 0.75], 0, 0.75)  # same pair, other value: overwritten in place, no new node
     assert f.n_nodes == 2
     np.testing.assert_array_equal(f.predict([0.25, 0.75]), [0.75, 0.125, 0.5])
     np.testing.assert_array_equal(f.predict([0.5, 0.5]), [0.5, 0.5, 0.5])
@@ -909,9 +963,9 @@ def test_snapshot_reload_keeps_the_cached_sums_bit_for_bit():
         v = rng.random(10)
         f.learn(np.concatenate([v, 1 - v, [rng.random()]]), int(rng.integers(5)), float(rng.random()))
     g = CognitiveField.from_bytes(f.to_bytes())
-    assert np.array_equal(g._norm[:, :g.n_nodes], f._norm[:, :f.n_nodes])
-    assert np.array_equal(g._inv_s[:g.n_nodes], f._inv_s[:f.n_nodes])
-    assert np.array_equal(g._act[:, :g.n_nodes], f._act[:, :f.n_nodes])
+    assert np.array_equal(g._norm[:, : g.n_nodes], f._norm[:, : f.n_nodes])
+    assert np.array_equal(g._inv_s[: g.n_nodes], f._inv_s[: f.n_nodes])
+    assert np.array_equal(g._act[:, : g.n_nodes], f._act[:, : f.n_nodes])
     for _ in range(50):
         s = rng.random(21)
         assert np.array_equal(f.predict(s), g.predict(s))

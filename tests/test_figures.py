@@ -12,14 +12,17 @@ from launch.tools.figures import EXPERIMENTS, FIGURES, check_claims
 
 
 def _summary(final: float, t80: float | None, total: float, largest: float) -> dict:
-    return {"final_success": final, "trials_to_80": t80, "nodes_total_final": total,
-            "nodes_max_field_final": largest}
+    return {"final_success": final, "trials_to_80": t80, "nodes_total_final": total, "nodes_max_field_final": largest}
 
 
 def _paper_like() -> dict[str, dict]:
-    return {"herding-nam": _summary(0.9, 500, 900, 900), "herding-cat": _summary(0.6, None, 1500, 1500),
-            "herding-joint": _summary(0.1, None, 5000, 5000),
-            "traffic-shared": _summary(0.95, 300, 1000, 1000), "traffic-individual": _summary(0.9, 600, 1600, 420)}
+    return {
+        "herding-nam": _summary(0.9, 500, 900, 900),
+        "herding-cat": _summary(0.6, None, 1500, 1500),
+        "herding-joint": _summary(0.1, None, 5000, 5000),
+        "traffic-shared": _summary(0.95, 300, 1000, 1000),
+        "traffic-individual": _summary(0.9, 600, 1600, 420),
+    }
 
 
 def test_claims_hold_on_paper_like_numbers() -> None:
@@ -28,16 +31,19 @@ def test_claims_hold_on_paper_like_numbers() -> None:
     assert all(c["holds"] for c in claims), [c for c in claims if not c["holds"]]
 
 
-@pytest.mark.parametrize("run, change, claim_index", [
-    ("herding-nam", {"final_success": 0.79}, 0),
-    ("herding-cat", {"final_success": 0.95}, 1),            # CAT above NAM
-    ("herding-cat", {"final_success": 0.45}, 1),            # CAT does not learn
-    ("herding-joint", {"final_success": 0.7}, 2),           # joint above CAT
-    ("herding-cat", {"nodes_total_final": 800}, 3),         # CAT smaller than NAM
-    ("traffic-shared", {"trials_to_80": 400}, 4),           # 400 / 600 = 0.67 > 0.6
-    ("traffic-individual", {"nodes_total_final": 1200}, 5),  # 1.2 x shared
-    ("traffic-individual", {"nodes_max_field_final": 1000}, 6),
-])
+@pytest.mark.parametrize(
+    "run, change, claim_index",
+    [
+        ("herding-nam", {"final_success": 0.79}, 0),
+        ("herding-cat", {"final_success": 0.95}, 1),  # CAT above NAM
+        ("herding-cat", {"final_success": 0.45}, 1),  # CAT does not learn
+        ("herding-joint", {"final_success": 0.7}, 2),  # joint above CAT
+        ("herding-cat", {"nodes_total_final": 800}, 3),  # CAT smaller than NAM
+        ("traffic-shared", {"trials_to_80": 400}, 4),  # 400 / 600 = 0.67 > 0.6
+        ("traffic-individual", {"nodes_total_final": 1200}, 5),  # 1.2 x shared
+        ("traffic-individual", {"nodes_max_field_final": 1000}, 6),
+    ],
+)
 def test_each_claim_fails_when_its_numbers_do_not_hold(run, change, claim_index) -> None:
     summaries = _paper_like()
     summaries[run] = {**summaries[run], **change}
@@ -62,7 +68,7 @@ def test_figures_command_writes_pngs_csvs_table_and_runs(tmp_path, capsys) -> No
             rows = list(csv.reader(fh))
         labels = {e.name: e.label for e in EXPERIMENTS}
         assert rows[0] == ["trial"] + [f"{labels[n]} {k}" for n in names for k in ("mean", "min", "max")]
-        expected_rows = 1 if column == "success" else 12   # 12 trials: one full moving-average window
+        expected_rows = 1 if column == "success" else 12  # 12 trials: one full moving-average window
         assert len(rows) - 1 == expected_rows
     report = json.loads((out / "figures.json").read_text())
     assert set(report["runs"]) == {e.name for e in EXPERIMENTS} and len(report["claims"]) == 7
@@ -93,10 +99,12 @@ def test_figures_reuse_copies_identical_runs_and_reruns_changed_ones(tmp_path, c
     assert main(args + ["--out", str(second), "--reuse", str(first)]) == 0
     report = json.loads((second / "figures.json").read_text())
     assert set(report["reused"]) == {e.name for e in EXPERIMENTS} - {"herding-nam"}
+
     def trials(out, name, strip_wall):
         with open(out / "runs" / name / "trials.csv", newline="") as fh:
-            return [row[:-1] if strip_wall else row for row in csv.reader(fh)]   # wall_s is the last column
-    for e in EXPERIMENTS:   # copied byte for byte, or (deterministic) rerun to the same trials but wall time
+            return [row[:-1] if strip_wall else row for row in csv.reader(fh)]  # wall_s is the last column
+
+    for e in EXPERIMENTS:  # copied byte for byte, or (deterministic) rerun to the same trials but wall time
         rerun = e.name == "herding-nam"
         assert trials(second, e.name, rerun) == trials(first, e.name, rerun)
     assert json.loads((second / "runs" / "herding-nam" / "summary.json").read_text())["params"]["eta"] != 0.99

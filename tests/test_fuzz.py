@@ -32,8 +32,9 @@ import random
 import re
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -41,8 +42,19 @@ import pytest
 import zenoh
 
 from launch.router import local_router
-from wire import (Act, Control, ErrorReply, Keys, Learn, Obs, PredictRequest, TrialRecord, WireError, callback,
-                  payload_bytes)
+from wire import (
+    Act,
+    Control,
+    ErrorReply,
+    Keys,
+    Learn,
+    Obs,
+    PredictRequest,
+    TrialRecord,
+    WireError,
+    callback,
+    payload_bytes,
+)
 from wire.codec import LOG_EVERY, LOG_FIRST, MAX_PAYLOAD, check_no_payload
 
 pytestmark = pytest.mark.timeout(150)
@@ -50,13 +62,33 @@ pytestmark = pytest.mark.timeout(150)
 PY = sys.executable
 RUN = "fuzz"
 AGENTS = ["agent_0", "agent_1", "agent_2"]
-DIM = N_ACTIONS = 3          # echo's defaults: a one-hot cue of 3 symbols, 3 actions
-TRIALS = 150                 # long enough that the fuzz ends with trials to spare (it took ~30 here; asserted)
+DIM = N_ACTIONS = 3  # echo's defaults: a one-hot cue of 3 symbols, 3 actions
+TRIALS = 150  # long enough that the fuzz ends with trials to spare (it took ~30 here; asserted)
 SEED = 20240606
 BLOCK = zenoh.CongestionControl.BLOCK
 
-WRONG: list[Any] = ["x", "", [1, 2], [], {"a": 1}, {}, None, True, False, -1, 0, 2**31, 2**40, 2**63, 1.5, -0.5,
-                    float("nan"), float("inf"), b"\x00" * 5, b""]
+WRONG: list[Any] = [
+    "x",
+    "",
+    [1, 2],
+    [],
+    {"a": 1},
+    {},
+    None,
+    True,
+    False,
+    -1,
+    0,
+    2**31,
+    2**40,
+    2**63,
+    1.5,
+    -0.5,
+    float("nan"),
+    float("inf"),
+    b"\x00" * 5,
+    b"",
+]
 ABSURD = [-1, -(2**40), 2**31, 2**40, 2**63, 2**64 - 1]
 KINDS = ["obs", "act", "predict", "q", "learn", "info", "stats", "error", "trial", "control", "", "OBS"]
 
@@ -68,22 +100,33 @@ def _state(hot: int) -> np.ndarray:
 def _templates() -> dict[str, bytes]:
     """One valid message of every kind that a process of the run receives."""
     learn = Learn(_state(1), N_ACTIONS, 2, 0.5)
-    return {"obs": Obs(4, 2, 0, 1, _state(0), np.ones(N_ACTIONS, bool), 1.0).encode(),
-            "act": Act(4, 2, 1, 0.25).encode(),
-            "predict": PredictRequest(_state(2), N_ACTIONS, [learn]).encode(),
-            "learn": learn.encode(),
-            "control": Control("done", summary={"env_steps": 5}).encode(),
-            "trial": TrialRecord(0, 4, 1.0, 10, 9, 0.4, 1.5, 30, 0, {"agent_0": 3}).encode()}
+    return {
+        "obs": Obs(4, 2, 0, 1, _state(0), np.ones(N_ACTIONS, bool), 1.0).encode(),
+        "act": Act(4, 2, 1, 0.25).encode(),
+        "predict": PredictRequest(_state(2), N_ACTIONS, [learn]).encode(),
+        "learn": learn.encode(),
+        "control": Control("done", summary={"env_steps": 5}).encode(),
+        "trial": TrialRecord(0, 4, 1.0, 10, 9, 0.4, 1.5, 30, 0, {"agent_0": 3}).encode(),
+    }
 
 
 def _mutate_value(rng: random.Random, value: Any) -> Any:
     """A wrong replacement for one field value: another type, an absurd number, or a bad vector."""
     if isinstance(value, bytes) and value and rng.random() < 0.7:
         n = len(value)
-        return rng.choice([value[:-1], value + b"\x00", b"\x02" * n, bytes(n),
-                           np.full(max(1, n // 8), np.nan).tobytes(), np.full(max(1, n // 8), 1.5).tobytes(),
-                           np.full(max(1, n // 8), -0.25).tobytes(), np.full(max(1, n // 8), np.inf).tobytes()])
-    if isinstance(value, list) and value and rng.random() < 0.7:   # a piggybacked learn, inside
+        return rng.choice(
+            [
+                value[:-1],
+                value + b"\x00",
+                b"\x02" * n,
+                bytes(n),
+                np.full(max(1, n // 8), np.nan).tobytes(),
+                np.full(max(1, n // 8), 1.5).tobytes(),
+                np.full(max(1, n // 8), -0.25).tobytes(),
+                np.full(max(1, n // 8), np.inf).tobytes(),
+            ]
+        )
+    if isinstance(value, list) and value and rng.random() < 0.7:  # a piggybacked learn, inside
         inner = [list(x) if isinstance(x, list) else x for x in value]
         i = rng.randrange(len(inner))
         if isinstance(inner[i], list) and inner[i] and rng.random() < 0.8:
@@ -93,8 +136,10 @@ def _mutate_value(rng: random.Random, value: Any) -> Any:
             inner[i] = rng.choice(WRONG)
         return inner
     if isinstance(value, dict) and rng.random() < 0.7:
-        return {**value, rng.choice(["env_steps", "x", "agent_0"]): rng.choice([b"\x01", float("nan"), -1, "n",
-                                                                                 [[[[[1]]]]]])}
+        return {
+            **value,
+            rng.choice(["env_steps", "x", "agent_0"]): rng.choice([b"\x01", float("nan"), -1, "n", [[[[[1]]]]]]),
+        }
     if isinstance(value, int) and not isinstance(value, bool) and rng.random() < 0.5:
         return rng.choice(ABSURD)
     return rng.choice(WRONG)
@@ -103,14 +148,15 @@ def _mutate_value(rng: random.Random, value: Any) -> Any:
 def _mutant(rng: random.Random, kind: str, valid: bytes) -> bytes:
     """One payload derived from `valid` (of `kind`) by one of the fuzz families; possibly still valid (the
     caller checks)."""
-    family = rng.choice(["random", "truncated", "oversized", "field", "field", "field", "missing", "version",
-                         "kind", "not_map"])
+    family = rng.choice(
+        ["random", "truncated", "oversized", "field", "field", "field", "missing", "version", "kind", "not_map"]
+    )
     if family == "oversized" and MAX_PAYLOAD[kind] > 64 * 1024 and rng.random() < 0.8:
-        family = "field"   # fewer of the megabyte ones: they cost the bus, not the decoder
+        family = "field"  # fewer of the megabyte ones: they cost the bus, not the decoder
     if family == "random":
         return rng.randbytes(rng.randrange(1, 300))
     if family == "truncated":
-        return valid[:rng.randrange(0, len(valid))]
+        return valid[: rng.randrange(0, len(valid))]
     d = msgpack.unpackb(valid, raw=False)
     if family == "oversized":
         d["pad"] = bytes(MAX_PAYLOAD[kind] - len(valid) + rng.randrange(16, 4096))
@@ -134,7 +180,7 @@ def _is_invalid(decode: Callable[[bytes], Any], payload: bytes) -> bool:
         decode(payload)
     except WireError:
         return True
-    except Exception as exc:   # pragma: no cover - what this test is for
+    except Exception as exc:  # pragma: no cover - what this test is for
         pytest.fail(f"the decoder raised {type(exc).__name__} instead of WireError on {payload[:80]!r}: {exc}")
     return False
 
@@ -172,11 +218,18 @@ def _plan(keys: Keys) -> Plan:
     for agent in AGENTS:
         plan.fuzz("put", k.obs(agent), "obs", lambda p, key=k.obs(agent): Obs.decode(p, key), 250, [agent])
         plan.fuzz("put", k.act(agent), "act", lambda p, key=k.act(agent): Act.decode(p, key), 150, ["world"])
-        plan.fuzz("get", k.predict(agent), "predict",
-                  lambda p, key=k.predict(agent): PredictRequest.decode(p, key), 150, ["store"])
+        plan.fuzz(
+            "get",
+            k.predict(agent),
+            "predict",
+            lambda p, key=k.predict(agent): PredictRequest.decode(p, key),
+            150,
+            ["store"],
+        )
         plan.fuzz("put", k.learn(agent), "learn", lambda p, key=k.learn(agent): Learn.decode(p, key), 150, ["store"])
-        plan.fuzz("get", k.info(agent), "info", lambda p, key=k.info(agent): check_no_payload(p, key, "info"), 50,
-                  ["store"])
+        plan.fuzz(
+            "get", k.info(agent), "info", lambda p, key=k.info(agent): check_no_payload(p, key, "info"), 50, ["store"]
+        )
     plan.fuzz("get", k.stats, "stats", lambda p: check_no_payload(p, k.stats, "stats"), 150, ["store"])
     plan.fuzz("put", k.control, "control", lambda p: Control.decode(p, k.control), 250, [*AGENTS, "launcher"])
     plan.fuzz("put", k.trials, "trial", lambda p: TrialRecord.decode(p, k.trials), 200, ["launcher"])
@@ -231,16 +284,31 @@ def _rows(path: Path) -> list[dict]:
 
 
 def _cli(out: Path, *extra: str) -> list[str]:
-    return [PY, "-m", "launch", "run", "echo", "--trials", str(TRIALS), "--sharing", "individual",
-            "--option", f"n_agents={len(AGENTS)}", "--out", str(out), *extra]
+    return [
+        PY,
+        "-m",
+        "launch",
+        "run",
+        "echo",
+        "--trials",
+        str(TRIALS),
+        "--sharing",
+        "individual",
+        "--option",
+        f"n_agents={len(AGENTS)}",
+        "--out",
+        str(out),
+        *extra,
+    ]
 
 
 def test_fuzz_on_every_key_of_a_live_run(tmp_path):
     keys = Keys(f"{RUN}-s0")
     plan = _plan(keys)
     assert len(plan.items) > 3000
-    reference = subprocess.run(_cli(tmp_path / "ref", "--mode", "inprocess"), capture_output=True, text=True,
-                               timeout=60)
+    reference = subprocess.run(
+        _cli(tmp_path / "ref", "--mode", "inprocess"), capture_output=True, text=True, timeout=60
+    )
     assert reference.returncode == 0, reference.stderr
     router = local_router()
     session = router.session
@@ -249,12 +317,16 @@ def test_fuzz_on_every_key_of_a_live_run(tmp_path):
     out = tmp_path / "fuzzed"
     stderr_path = tmp_path / "launcher.err"
     with open(stderr_path, "w") as err:
-        launcher = subprocess.Popen(_cli(out, "--run", RUN, "--connect", router.endpoint),
-                                    stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL)
+        launcher = subprocess.Popen(
+            _cli(out, "--run", RUN, "--connect", router.endpoint),
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+            stdin=subprocess.DEVNULL,
+        )
     try:
-        rows.get(timeout=60)   # trial 1 is done: every process is up and serving
+        rows.get(timeout=60)  # trial 1 is done: every process is up and serving
         errors = _send(session, plan)
-        while True:   # rows that came while fuzzing; the next one is routed after the last fuzzed message
+        while True:  # rows that came while fuzzing; the next one is routed after the last fuzzed message
             try:
                 rows.get_nowait()
             except queue.Empty:
@@ -263,7 +335,7 @@ def test_fuzz_on_every_key_of_a_live_run(tmp_path):
         assert after.trial < TRIALS, "the run ended before the fuzz was counted: raise TRIALS"
         assert launcher.wait(120) == 0, stderr_path.read_text()
     finally:
-        if launcher.poll() is None:   # SIGTERM: the launcher stops its children, in order
+        if launcher.poll() is None:  # SIGTERM: the launcher stops its children, in order
             launcher.terminate()
             launcher.wait(60)
         sub.undeclare()
@@ -272,14 +344,22 @@ def test_fuzz_on_every_key_of_a_live_run(tmp_path):
     # the run's results are those of the same run without fuzz (in-process: same seed, same trials)
     assert _rows(out / "trials.csv") == _rows(tmp_path / "ref" / "trials.csv")
     summary = json.loads((out / "summary.json").read_text())
-    want = {"world": plan.expected["world"], "store": plan.expected["store"], "launcher": plan.expected["launcher"],
-            "agents": {a: plan.expected[a] for a in AGENTS}}
+    want = {
+        "world": plan.expected["world"],
+        "store": plan.expected["store"],
+        "launcher": plan.expected["launcher"],
+        "agents": {a: plan.expected[a] for a in AGENTS},
+    }
     assert summary["invalid_messages"] == want, (summary["invalid_messages"], want)
     assert summary["invalid_messages_per_seed"] == [want]
     # rate-limited logs: the first LOG_FIRST invalid messages, then one in LOG_EVERY
     logs = out / "logs" / keys.run
-    texts = {"world": (logs / "world.log").read_text(), "store": (logs / "store.log").read_text(),
-             "launcher": stderr_path.read_text(), **{a: (logs / f"agent-{a}.log").read_text() for a in AGENTS}}
+    texts = {
+        "world": (logs / "world.log").read_text(),
+        "store": (logs / "store.log").read_text(),
+        "launcher": stderr_path.read_text(),
+        **{a: (logs / f"agent-{a}.log").read_text() for a in AGENTS},
+    }
     for name, text in texts.items():
         lines = [line for line in text.splitlines() if re.search(r" dropped: .*\(invalid message \d+", line)]
         assert len(lines) == _expected_log_lines(plan.expected[name]), (name, len(lines), lines[:3])

@@ -9,7 +9,7 @@ from world_server.domains.herding import SHEPHERDS, HerdingWorld
 STAY, N, E, S, W = range(5)
 
 
-NEAREST = dict(sheep_model="nearest", alert_radius=4)   # the rules below are easiest to see with this sheep
+NEAREST = dict(sheep_model="nearest", alert_radius=4)  # the rules below are easiest to see with this sheep
 
 
 def world_at(sheep, shepherds, steps=0, **kw) -> HerdingWorld:
@@ -37,12 +37,12 @@ def test_shepherd_moves_and_masks():
     """Moves are one square; off the field, into the sheep or into another shepherd is masked and a no-op."""
     w = world_at((7, 7), [(0, 5), (7, 6), (8, 8)])
     masks = w.action_masks()
-    assert masks[0].tolist() == [1, 1, 1, 1, 0]        # west border: W invalid
-    assert masks[1].tolist() == [1, 1, 1, 0, 1]        # S is the sheep
+    assert masks[0].tolist() == [1, 1, 1, 1, 0]  # west border: W invalid
+    assert masks[1].tolist() == [1, 1, 1, 0, 1]  # S is the sheep
     act(w, E, N, W)
     assert w.shepherds == [(1, 5), (7, 5), (7, 8)]
     w = world_at((7, 7), [(0, 5), (7, 6), (8, 8)])
-    act(w, W, S, STAY)                                 # invalid moves do nothing
+    act(w, W, S, STAY)  # invalid moves do nothing
     assert w.shepherds == [(0, 5), (7, 6), (8, 8)]
 
 
@@ -76,7 +76,7 @@ def test_sheep_takes_the_one_open_way():
 
 def test_sheep_blocked_everywhere_stays():
     """Shepherds west, east and south-ish within reach, and one north: every way is blocked."""
-    w = world_at((7, 7), [(5, 7), (9, 6), (8, 9)], steps=1, **NEAREST)   # W; NE blocks N, E; SE blocks S, E
+    w = world_at((7, 7), [(5, 7), (9, 6), (8, 9)], steps=1, **NEAREST)  # W; NE blocks N, E; SE blocks S, E
     act(w, STAY, STAY, STAY)
     assert w.sheep == (7, 7)
 
@@ -102,10 +102,13 @@ def test_corral_success_rewards_everyone():
     assert w.agents == []
 
 
-@pytest.mark.parametrize("sheep,shepherds,end", [
-    ((2, 14), [(1, 12), (3, 12), (2, 13)], (2, 15)),    # south border outside the corral
-    ((1, 7), [(2, 6), (2, 7), (2, 8)], (0, 7)),          # west border
-])
+@pytest.mark.parametrize(
+    "sheep,shepherds,end",
+    [
+        ((2, 14), [(1, 12), (3, 12), (2, 13)], (2, 15)),  # south border outside the corral
+        ((1, 7), [(2, 6), (2, 7), (2, 8)], (0, 7)),  # west border
+    ],
+)
 def test_border_escape_fails(sheep, shepherds, end):
     w = world_at(sheep, shepherds, steps=1, corral=(4, 11))
     _, rew, term, _, info = act(w, STAY, STAY, STAY)
@@ -129,9 +132,12 @@ def test_joint_team_one_agent_125_actions():
     assert w.agents == ["team"] and obs["team"].shape == (30,)
     assert w.action_space("team").n == 125 and infos["team"]["action_mask"].shape == (125,)
     before = list(w.shepherds)
-    w.step({"team": 2 * 25 + 3 * 5 + 4})             # E, S, W
-    assert w.shepherds == [(before[0][0] + 1, before[0][1]), (before[1][0], before[1][1] + 1),
-                           (before[2][0] - 1, before[2][1])]
+    w.step({"team": 2 * 25 + 3 * 5 + 4})  # E, S, W
+    assert w.shepherds == [
+        (before[0][0] + 1, before[0][1]),
+        (before[1][0], before[1][1] + 1),
+        (before[2][0] - 1, before[2][1]),
+    ]
 
 
 def test_determinism():
@@ -143,13 +149,18 @@ def test_determinism():
             obs, *_ = w.step({a: int(rng.integers(5)) for a in w.agents})
             out.append((w.sheep, tuple(w.shepherds)))
         return out
+
     assert trajectory(5) == trajectory(5)
     assert trajectory(5) != trajectory(6)
 
 
 def test_bad_configuration():
-    for kw, msg in ((dict(team="x"), "team"), (dict(corral=(0, 3)), "corral"), (dict(max_steps=0), "max_steps"),
-                    (dict(alert_radius=0), "alert_radius")):
+    for kw, msg in (
+        (dict(team="x"), "team"),
+        (dict(corral=(0, 3)), "corral"),
+        (dict(max_steps=0), "max_steps"),
+        (dict(alert_radius=0), "alert_radius"),
+    ):
         with pytest.raises(ValueError, match=msg):
             HerdingWorld(**kw)
 

@@ -38,9 +38,11 @@ def test_traffic_policy_sharing_speeds_learning():
     """Traffic, 4 vehicles, traffic defaults, seeds 0-1, 600 trials: over trials 301-600 the team on one shared
     field succeeds far more often than the team with a field per vehicle (measured 0.59 against 0.20), and
     each individual field is smaller than the shared one."""
+
     def run(sharing):
         results = run_inprocess(RunConfig("traffic", trials=600, seeds=2, sharing=sharing))
         return np.mean([[r.success for r in res.rows[300:]] for res in results]), results
+
     shared, shared_runs = run("shared")
     individual, individual_runs = run("individual")
     assert shared >= 0.4 and shared >= individual + 0.2, (shared, individual)
@@ -68,8 +70,26 @@ def test_trials_to_threshold_uses_full_windows():
 
 def test_cli_writes_the_results_contract(tmp_path):
     out = tmp_path / "mf"
-    proc = subprocess.run([sys.executable, "-m", "launch", "run", "minefield", "--trials", "40", "--seeds", "2",
-                           "--mode", "inprocess", "--out", str(out)], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "launch",
+            "run",
+            "minefield",
+            "--trials",
+            "40",
+            "--seeds",
+            "2",
+            "--mode",
+            "inprocess",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "trial 40/40" in proc.stderr
     with open(out / "trials.csv", newline="") as fh:
@@ -77,24 +97,44 @@ def test_cli_writes_the_results_contract(tmp_path):
     assert list(rows[0]) == TRIAL_COLUMNS
     assert len(rows) == 80 and {r["seed"] for r in rows} == {"0", "1"}
     summary = json.loads((out / "summary.json").read_text())
-    for key in ("domain", "team", "sharing", "mode", "trials", "seeds", "params", "final_success",
-                "trials_to_80", "nodes_total_final", "nodes_max_field_final", "wall_s", "env_steps_per_s",
-                "decisions_per_s"):
+    for key in (
+        "domain",
+        "team",
+        "sharing",
+        "mode",
+        "trials",
+        "seeds",
+        "params",
+        "final_success",
+        "trials_to_80",
+        "nodes_total_final",
+        "nodes_max_field_final",
+        "wall_s",
+        "env_steps_per_s",
+        "decisions_per_s",
+    ):
         assert key in summary, key
     assert summary["domain"] == "minefield" and summary["trials"] == 40 and summary["seeds"] == [0, 1]
     assert summary["params"]["rho"] == [0.2, 0.2, 0.9]
     assert (out / "success.png").stat().st_size > 1000 and (out / "nodes.png").stat().st_size > 1000
 
 
-@pytest.mark.parametrize("args,message", [
-    (["--trials", "0"], "--trials must be a positive integer"),
-    (["--param", "rho=0.2,0.2,1.5"], "FieldParams.rho must be entries in"),
-    (["--param", "nonsense=1"], "unknown parameter 'nonsense'"),
-    (["--option", "n_mines=999"], "n_mines"),
-])
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--trials", "0"], "--trials must be a positive integer"),
+        (["--param", "rho=0.2,0.2,1.5"], "FieldParams.rho must be entries in"),
+        (["--param", "nonsense=1"], "unknown parameter 'nonsense'"),
+        (["--option", "n_mines=999"], "n_mines"),
+    ],
+)
 def test_cli_reports_bad_configuration(tmp_path, args, message):
-    proc = subprocess.run([sys.executable, "-m", "launch", "run", "minefield", "--out", str(tmp_path), *args],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "launch", "run", "minefield", "--out", str(tmp_path), *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2
     assert message in proc.stderr
     assert not (tmp_path / "trials.csv").exists()
@@ -103,16 +143,49 @@ def test_cli_reports_bad_configuration(tmp_path, args, message):
 def test_record_and_replay(tmp_path):
     """--record 5 saves trials 5, 10 and the last (12); `falconet replay` turns one into a GIF and a PNG strip."""
     out = tmp_path / "h"
-    proc = subprocess.run([sys.executable, "-m", "launch", "run", "herding", "--mode", "inprocess", "--trials", "12",
-                           "--record", "5", "--out", str(out)], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "launch",
+            "run",
+            "herding",
+            "--mode",
+            "inprocess",
+            "--trials",
+            "12",
+            "--record",
+            "5",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     assert sorted(p.name for p in (out / "replays").iterdir()) == [
-        "seed0_trial10.json", "seed0_trial12.json", "seed0_trial5.json"]
+        "seed0_trial10.json",
+        "seed0_trial12.json",
+        "seed0_trial5.json",
+    ]
     record = json.loads((out / "replays" / "seed0_trial5.json").read_text())
     assert record["domain"] == "herding" and record["trial"] == 5 and len(record["frames"]) >= 2
     for name in ("t5.gif", "t5.png"):
-        proc = subprocess.run([sys.executable, "-m", "launch", "replay", str(out / "replays" / "seed0_trial5.json"),
-                               "--out", str(tmp_path / name)], capture_output=True, text=True, timeout=60)
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "launch",
+                "replay",
+                str(out / "replays" / "seed0_trial5.json"),
+                "--out",
+                str(tmp_path / name),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert proc.returncode == 0, proc.stderr
         assert (tmp_path / name).stat().st_size > 1000
     from PIL import Image
@@ -121,16 +194,19 @@ def test_record_and_replay(tmp_path):
         assert gif.n_frames == len(record["frames"])
     bad = tmp_path / "bad.json"
     bad.write_text("{}")
-    proc = subprocess.run([sys.executable, "-m", "launch", "replay", str(bad)], capture_output=True, text=True,
-                          timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "launch", "replay", str(bad)], capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 2 and "has no 'domain'" in proc.stderr
 
 
 def test_traffic_runs_differ_by_seed_only_through_the_agents():
     """The traffic world has no randomness, so the run seed acts through the agents' exploration: the same
     seed repeats a run exactly, another seed gives another run."""
+
     def run(seed):
         (res,) = run_inprocess(RunConfig("traffic", trials=30, seeds=1, first_seed=seed))
         return [(r.success, r.steps, r.nodes) for r in res.rows]
+
     assert run(3) == run(3)
     assert run(3) != run(4)

@@ -52,10 +52,13 @@ def test_reaching_target_succeeds_with_reward_one():
     assert w.agents == []
 
 
-@pytest.mark.parametrize("pos,heading,mines,outcome", [
-    ((5, 5), 2, [(6, 5)], "crash"),       # into a mine
-    ((15, 5), 2, [], "crash"),            # off the east border
-])
+@pytest.mark.parametrize(
+    "pos,heading,mines,outcome",
+    [
+        ((5, 5), 2, [(6, 5)], "crash"),  # into a mine
+        ((15, 5), 2, [], "crash"),  # off the east border
+    ],
+)
 def test_mines_and_borders_end_the_trial(pos, heading, mines, outcome):
     w = world_at(pos, heading, (0, 0), mines=mines)
     _, rew, term, _, info = w.step({AGENT: 2})
@@ -65,8 +68,8 @@ def test_mines_and_borders_end_the_trial(pos, heading, mines, outcome):
 
 def test_timeout_is_a_truncated_failure():
     w = world_at((5, 5), 0, (12, 12), max_steps=2)
-    w.step({AGENT: 4})             # east
-    _, rew, term, trunc, info = w.step({AGENT: 0})   # back north
+    w.step({AGENT: 4})  # east
+    _, rew, term, trunc, info = w.step({AGENT: 0})  # back north
     assert trunc[AGENT] and not term[AGENT] and rew[AGENT] == 0.0
     assert info[AGENT]["outcome"] == "timeout"
 

@@ -45,6 +45,7 @@ def test_aec_seed(make_world):
 def test_max_cycles(name):
     """max_cycles_test needs trials that cannot end before the step limit under random actions; a random
     minefield vehicle crashes within a few steps, so minefield's limit is tested in test_minefield.py."""
+
     def make_world(max_cycles: int):
         # max_cycles_test draws actions with action_space(agent).sample(): seed the spaces, or an unlucky draw
         # (two traffic vehicles colliding) ends a trial before the limit and the test flakes
@@ -52,6 +53,8 @@ def test_max_cycles(name):
         for i, agent in enumerate(world.possible_agents):
             world.action_space(agent).seed(i)
         return world
-    module = types.SimpleNamespace(parallel_env=make_world,
-                                   env=lambda max_cycles: parallel_to_aec(make_world(max_cycles)))
+
+    module = types.SimpleNamespace(
+        parallel_env=make_world, env=lambda max_cycles: parallel_to_aec(make_world(max_cycles))
+    )
     max_cycles_test(module)

@@ -36,16 +36,18 @@ def _columns(path: Path) -> tuple[list[list[str]], list[float]]:
 
 # Runs `exec` of its arguments with SIGINT ignored, as a shell starts a background job: the launcher must take
 # SIGINT itself rather than rely on the interpreter's default KeyboardInterrupt handler.
-_SIGINT_IGNORED = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
-                   "os.execv(sys.argv[1], sys.argv[1:])")
+_SIGINT_IGNORED = (
+    "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); os.execv(sys.argv[1], sys.argv[1:])"
+)
 
 
 def _interrupt_when(command: list[str], ready, what: str, timeout: float = 60.0) -> tuple[int, str]:
     """Start `command` in a process group of its own, with SIGINT inherited as ignored (a background job), and,
     once ready() holds (polled, bounded; fails at once if the run ends first), send the group SIGINT as a
     terminal's Ctrl-C does; (exit status, stderr)."""
-    proc = subprocess.Popen([sys.executable, "-c", _SIGINT_IGNORED, *command], stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _SIGINT_IGNORED, *command], stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
     try:
         deadline = time.monotonic() + timeout
         while not ready():
@@ -60,27 +62,47 @@ def _interrupt_when(command: list[str], ready, what: str, timeout: float = 60.0)
     return proc.returncode, err
 
 
-@pytest.mark.parametrize("domain,trials,seeds,workers", [
-    ("herding", 80, 1, 1),      # three shepherds on one shared field
-    ("minefield", 600, 2, 2),  # two seeds in two worker processes: Ctrl-C reaches both
-])
+@pytest.mark.parametrize(
+    "domain,trials,seeds,workers",
+    [
+        ("herding", 80, 1, 1),  # three shepherds on one shared field
+        ("minefield", 600, 2, 2),  # two seeds in two worker processes: Ctrl-C reaches both
+    ],
+)
 def test_interrupted_run_resumes_to_the_same_trials(tmp_path, domain, trials, seeds, workers):
     """Ctrl-C (SIGINT to the process group, as a terminal sends it) once every seed has checkpointed; the same
     command with --resume finishes the run; trials.csv equals an uninterrupted run's but for wall_s."""
-    command = [*CLI, domain, "--mode", "inprocess", "--trials", str(trials), "--seeds", str(seeds),
-               "--workers", str(workers), "--checkpoint-every", "10"]
+    command = [
+        *CLI,
+        domain,
+        "--mode",
+        "inprocess",
+        "--trials",
+        str(trials),
+        "--seeds",
+        str(seeds),
+        "--workers",
+        str(workers),
+        "--checkpoint-every",
+        "10",
+    ]
     part = tmp_path / "part"
     checkpoints = [part / "checkpoint" / f"seed{s}" / "state.ckpt" for s in range(seeds)]
-    status, err = _interrupt_when([*command, "--out", str(part)], lambda: all(p.exists() for p in checkpoints),
-                                  "every seed's first checkpoint")
+    status, err = _interrupt_when(
+        [*command, "--out", str(part)], lambda: all(p.exists() for p in checkpoints), "every seed's first checkpoint"
+    )
     assert status == 130, err
-    stopped = [int(line.split("stopped after trial ")[1].split(";")[0]) for line in err.splitlines()
-               if "stopped after trial" in line]
+    stopped = [
+        int(line.split("stopped after trial ")[1].split(";")[0])
+        for line in err.splitlines()
+        if "stopped after trial" in line
+    ]
     assert len(stopped) == seeds and all(t < trials for t in stopped), err
     assert not (part / "trials.csv").exists()
 
-    resumed = subprocess.run([*command, "--out", str(part), "--resume", str(part)], capture_output=True,
-                             text=True, timeout=120)
+    resumed = subprocess.run(
+        [*command, "--out", str(part), "--resume", str(part)], capture_output=True, text=True, timeout=120
+    )
     assert resumed.returncode == 0, resumed.stderr
     assert resumed.stderr.count("resuming after trial") == seeds
     full = tmp_path / "full"
@@ -92,7 +114,7 @@ def test_interrupted_run_resumes_to_the_same_trials(tmp_path, domain, trials, se
     assert ours == theirs
     # wall_s continues from the checkpoint: per seed it never goes back across the interruption
     for s in range(seeds):
-        per_seed = wall[s * trials:(s + 1) * trials]
+        per_seed = wall[s * trials : (s + 1) * trials]
         assert all(b >= a for a, b in zip(per_seed, per_seed[1:])), s
 
 
@@ -126,16 +148,19 @@ def _damage(path: Path, how: str) -> None:
     data = path.read_bytes()
     if how == "flip":
         i = len(data) // 2
-        path.write_bytes(data[:i] + bytes([data[i] ^ 0xFF]) + data[i + 1:])
+        path.write_bytes(data[:i] + bytes([data[i] ^ 0xFF]) + data[i + 1 :])
     else:
         path.write_bytes(data[: len(data) // 2])
 
 
-@pytest.mark.parametrize("file,how,message", [
-    ("state.ckpt", "flip", "checksum mismatch, the file is corrupt or truncated"),
-    ("state.ckpt", "truncate", "is corrupt or truncated"),
-    ("rows.csv", "truncate", "the file is truncated"),
-])
+@pytest.mark.parametrize(
+    "file,how,message",
+    [
+        ("state.ckpt", "flip", "checksum mismatch, the file is corrupt or truncated"),
+        ("state.ckpt", "truncate", "is corrupt or truncated"),
+        ("rows.csv", "truncate", "the file is truncated"),
+    ],
+)
 def test_corrupt_checkpoint_is_refused_naming_the_file(tmp_path, file, how, message):
     out = tmp_path / "run"
     config = RunConfig("minefield", trials=60, out=str(out))
@@ -170,15 +195,18 @@ def herding_run(tmp_path_factory) -> Path:
     return out
 
 
-@pytest.mark.parametrize("args,message", [
-    (["--sharing", "individual"], "--sharing is 'individual' here, 'shared' in the run"),
-    (["--param", "eta=0.3"], "--param eta is 0.3 here, 0.2 in the run"),
-    (["--team", "cat"], "--team is 'cat' here, 'nam' in the run"),
-    (["--seeds", "2"], "--seeds is 2 here, 1 in the run"),
-    (["--trials", "10"], "seed 0 has already played 20 trials, more than --trials 10"),
-    (["--mode", "distributed"], "--mode is 'distributed' here, 'inprocess' in the run"),
-    (["--out", "elsewhere"], "contradicts it"),
-])
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--sharing", "individual"], "--sharing is 'individual' here, 'shared' in the run"),
+        (["--param", "eta=0.3"], "--param eta is 0.3 here, 0.2 in the run"),
+        (["--team", "cat"], "--team is 'cat' here, 'nam' in the run"),
+        (["--seeds", "2"], "--seeds is 2 here, 1 in the run"),
+        (["--trials", "10"], "seed 0 has already played 20 trials, more than --trials 10"),
+        (["--mode", "distributed"], "--mode is 'distributed' here, 'inprocess' in the run"),
+        (["--out", "elsewhere"], "contradicts it"),
+    ],
+)
 def test_cli_refuses_a_contradicting_resume(herding_run, args, message):
     out = herding_run
     before = (out / "trials.csv").read_bytes(), (out / "run.json").read_bytes()
@@ -191,7 +219,7 @@ def test_cli_refuses_a_contradicting_resume(herding_run, args, message):
 def _rows(path: Path) -> list[dict]:
     """The complete lines of a world's rows file (JSON lines)."""
     data = path.read_bytes()
-    return [json.loads(line) for line in data[:data.rfind(b"\n") + 1].decode().splitlines() if line.strip()]
+    return [json.loads(line) for line in data[: data.rfind(b"\n") + 1].decode().splitlines() if line.strip()]
 
 
 def test_interrupted_distributed_run_resumes(tmp_path):
@@ -204,8 +232,11 @@ def test_interrupted_distributed_run_resumes(tmp_path):
     command = [*CLI, "minefield", "--mode", "distributed", "--trials", str(trials), "--run", "rs", "--out", str(out)]
     logs, snapshots = out / "logs" / "rs-s0", out / "snapshots" / "rs-s0"
     status, err = _interrupt_when(
-        command, lambda: (logs / "rows.jsonl").exists() and len(_rows(logs / "rows.jsonl")) >= 40, "40 trial rows",
-        timeout=30.0)
+        command,
+        lambda: (logs / "rows.jsonl").exists() and len(_rows(logs / "rows.jsonl")) >= 40,
+        "40 trial rows",
+        timeout=30.0,
+    )
     assert status == 130, err
     before = _rows(logs / "rows.jsonl")
     assert 40 <= len(before) < trials, "interrupted too late to test a resume"
@@ -214,14 +245,14 @@ def test_interrupted_distributed_run_resumes(tmp_path):
     assert json.loads((out / "run.json").read_text())["run"] == "rs"
 
     resumed = subprocess.run([*command, "--resume", str(out)], capture_output=True, text=True, timeout=60)
-    assert resumed.returncode == 0, resumed.stderr   # RunFailed (exit 1) unless every child exited 0
+    assert resumed.returncode == 0, resumed.stderr  # RunFailed (exit 1) unless every child exited 0
     after = _rows(logs / "rows.jsonl")
-    assert after[:len(before)] == before
+    assert after[: len(before)] == before
     assert [r["trial"] for r in after] == list(range(1, trials + 1))
     with open(out / "trials.csv", newline="") as fh:
         table = list(csv.DictReader(fh))
     assert [(int(r["seed"]), int(r["trial"])) for r in table] == [(0, t) for t in range(1, trials + 1)]
-    assert [int(r["steps"]) for r in table[:len(before)]] == [r["steps"] for r in before]
+    assert [int(r["steps"]) for r in table[: len(before)]] == [r["steps"] for r in before]
     assert int(table[len(before)]["nodes"]) >= before[-1]["nodes"]
     store_log = (logs / "store.log").read_text()
     assert "resumed run: start of store" in store_log
@@ -276,9 +307,11 @@ def test_learner_state_round_trip():
     a.start(np.zeros(2))
     with pytest.raises(RuntimeError, match="between trials"):
         a.state()
-    for bad, message in (({"rng": b.state()["rng"]}, "needs 'epsilon'"),
-                         ({"epsilon": 1.5, "rng": b.state()["rng"]}, "epsilon must lie in"),
-                         ({"epsilon": 0.1, "rng": {"bit_generator": "MT19937"}}, "not a PCG64 state")):
+    for bad, message in (
+        ({"rng": b.state()["rng"]}, "needs 'epsilon'"),
+        ({"epsilon": 1.5, "rng": b.state()["rng"]}, "epsilon must lie in"),
+        ({"epsilon": 0.1, "rng": {"bit_generator": "MT19937"}}, "not a PCG64 state"),
+    ):
         with pytest.raises(ValueError, match=message):
             b.load_state(bad)
 

@@ -28,7 +28,7 @@ pytestmark = pytest.mark.timeout(120)
 
 PY = sys.executable
 AGENTS = ["agent-0", "agent-1"]
-WAIT = 10.0   # seconds: upper bound of every wait for a message that must arrive
+WAIT = 10.0  # seconds: upper bound of every wait for a message that must arrive
 
 
 @pytest.fixture(scope="module")
@@ -54,9 +54,13 @@ def as_role(setup, router):
     opened: list[zenoh.Session] = []
 
     def open_as(role: str, agent: str | None = None) -> zenoh.Session:
-        opened.append(open_session(make_config("client", [router.endpoint], [], setup.config_path(role, agent),
-                                               connect_timeout=5.0)))
+        opened.append(
+            open_session(
+                make_config("client", [router.endpoint], [], setup.config_path(role, agent), connect_timeout=5.0)
+            )
+        )
         return opened[-1]
+
     yield open_as
     for s in opened:
         s.close()
@@ -68,8 +72,9 @@ class Inbox:
     def __init__(self, session: zenoh.Session, key_expr: str) -> None:
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.seen: list[tuple[str, bytes]] = []
-        self.sub = session.declare_subscriber(key_expr, callback(
-            lambda s: self.q.put((str(s.key_expr), payload_bytes(s.payload)))))
+        self.sub = session.declare_subscriber(
+            key_expr, callback(lambda s: self.q.put((str(s.key_expr), payload_bytes(s.payload))))
+        )
 
     def wait_for(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
         """Wait until (key, payload) arrives; returns everything received so far."""
@@ -99,6 +104,7 @@ def _serve(session: zenoh.Session, key_expr: str, answer: bytes, asked: list[str
         asked.append(str(q.key_expr))
         with q:
             q.reply(q.key_expr, answer)
+
     return session.declare_queryable(key_expr, callback(on_query))
 
 
@@ -109,8 +115,18 @@ def test_files_are_private_and_each_holds_one_identity(setup):
     d = setup.directory
     assert stat.S_IMODE(d.stat().st_mode) == 0o700
     files = sorted(p.name for p in d.iterdir())
-    assert files == sorted(["users.txt", "secure.json", "router.json5", "launcher.json5", "store.json5",
-                            "world.json5", "agent-agent-0.json5", "agent-agent-1.json5"])
+    assert files == sorted(
+        [
+            "users.txt",
+            "secure.json",
+            "router.json5",
+            "launcher.json5",
+            "store.json5",
+            "world.json5",
+            "agent-agent-0.json5",
+            "agent-agent-1.json5",
+        ]
+    )
     assert all(stat.S_IMODE((d / f).stat().st_mode) == 0o600 for f in files)
     users = dict(line.split(":", 1) for line in (d / "users.txt").read_text().splitlines())
     assert set(users) == {"router", "launcher", "store", "world", "agent-agent-0", "agent-agent-1"}
@@ -132,8 +148,11 @@ def test_files_are_private_and_each_holds_one_identity(setup):
 # ------------------------------------------------------------------------------------------ authentication
 
 
-@pytest.mark.parametrize("auth", [None, ("agent-agent-0", "not-the-password"), ("mallory", "x")],
-                         ids=["no-credentials", "wrong-password", "unknown-user"])
+@pytest.mark.parametrize(
+    "auth",
+    [None, ("agent-agent-0", "not-the-password"), ("mallory", "x")],
+    ids=["no-credentials", "wrong-password", "unknown-user"],
+)
 def test_client_without_valid_credentials_cannot_connect(setup, router, tmp_path, auth):
     """The router refuses the link: the session never opens (open fails at the connect timeout)."""
     path = tmp_path / "client.json5"
@@ -157,14 +176,15 @@ def test_a_put_outside_the_role_is_refused(as_role, router, keys, case):
         "obs": (keys.obs("agent-1"), ("agent", "agent-1"), ("world",)),
         "control": (keys.control, ("agent", "agent-1"), ("world",)),
         "learn": (keys.learn("agent-1"), ("store",), ("agent", "agent-1")),
-        "trials": (keys.trials, None, ("world",)),   # the launcher's session in the router
+        "trials": (keys.trials, None, ("world",)),  # the launcher's session in the router
     }[case]
     sessions: dict[tuple, zenoh.Session] = {}
 
-    def role(r: tuple) -> zenoh.Session:   # one session per role
+    def role(r: tuple) -> zenoh.Session:  # one session per role
         if r not in sessions:
             sessions[r] = as_role(*r)
         return sessions[r]
+
     world, agent0, rightful = role(("world",)), role(("agent", "agent-0")), role(rightful_role)
     listener = router.session if listener_role is None else role(listener_role)
     world_acts, inbox = Inbox(world, keys.act_all), Inbox(listener, key)
@@ -190,7 +210,7 @@ def test_an_agent_queries_only_its_own_store_keys(as_role, keys):
     served = [_serve(store, k, b"store", asked) for k in (keys.predict_all, keys.info_all, keys.stats)]
     token = store.liveliness().declare_token(keys.alive_store)
     assert not wait_for_tokens(agent0, [keys.alive_store], WAIT)
-    assert _replies(agent1, keys.predict("agent-1")) == [b"store"]   # the store serves
+    assert _replies(agent1, keys.predict("agent-1")) == [b"store"]  # the store serves
     for key in (keys.predict("agent-1"), keys.info("agent-1"), keys.stats):
         assert _replies(agent0, key) == [], key
     assert _replies(agent0, keys.predict("agent-0")) == _replies(agent0, keys.info("agent-0")) == [b"store"]
@@ -238,8 +258,27 @@ def test_secure_run_completes(tmp_path):
     """`falconet run herding --secure` (2 seeds: 2 runs under one ACL): every process has its own identity;
     both runs finish."""
     out = tmp_path / "run"
-    proc = subprocess.run([PY, "-m", "launch", "run", "herding", "--trials", "3", "--seeds", "2", "--run", "sr",
-                           "--secure", "--out", str(out)], capture_output=True, text=True, timeout=90)
+    proc = subprocess.run(
+        [
+            PY,
+            "-m",
+            "launch",
+            "run",
+            "herding",
+            "--trials",
+            "3",
+            "--seeds",
+            "2",
+            "--run",
+            "sr",
+            "--secure",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=90,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert [(r["seed"], r["trial"]) for r in _trials(out)] == [(s, t) for s in "01" for t in "123"]
     setup = load(out / "secure")
@@ -251,24 +290,64 @@ def test_secure_config_for_separate_hosts(tmp_path):
     """The documented procedure: `falconet secure-config`, a standalone router with its file, the launcher
     joining it with --secure-dir, and one agent started on its own with only its file."""
     files = tmp_path / "secure"
-    made = subprocess.run([PY, "-m", "launch", "secure-config", "herding", "--run", "hosts", "--out", str(files)],
-                          capture_output=True, text=True, timeout=30)
+    made = subprocess.run(
+        [PY, "-m", "launch", "secure-config", "herding", "--run", "hosts", "--out", str(files)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert made.returncode == 0, made.stderr
     assert "falconet agent --connect" in made.stdout
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     started = []
     try:
-        for name, args in (("router", ["router", "--listen", endpoint, "--zenoh-config", str(files / "router.json5")]),
-                           ("agent", ["agent", "--connect", endpoint, "--run", "hosts-s0", "--id", "shepherd-1",
-                                      "--zenoh-config", str(files / "agent-shepherd-1.json5")])):
+        for name, args in (
+            ("router", ["router", "--listen", endpoint, "--zenoh-config", str(files / "router.json5")]),
+            (
+                "agent",
+                [
+                    "agent",
+                    "--connect",
+                    endpoint,
+                    "--run",
+                    "hosts-s0",
+                    "--id",
+                    "shepherd-1",
+                    "--zenoh-config",
+                    str(files / "agent-shepherd-1.json5"),
+                ],
+            ),
+        ):
             log = open(tmp_path / f"{name}.log", "wb")
-            started.append(subprocess.Popen([PY, "-m", "launch", *args], stdout=log, stderr=subprocess.STDOUT,
-                                            stdin=subprocess.DEVNULL))
+            started.append(
+                subprocess.Popen(
+                    [PY, "-m", "launch", *args], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL
+                )
+            )
             log.close()
         out = tmp_path / "run"
-        run = subprocess.run([PY, "-m", "launch", "run", "herding", "--trials", "3", "--connect", endpoint,
-                              "--secure-dir", str(files), "--remote-agents", "shepherd-1", "--out", str(out)],
-                             capture_output=True, text=True, timeout=90)
+        run = subprocess.run(
+            [
+                PY,
+                "-m",
+                "launch",
+                "run",
+                "herding",
+                "--trials",
+                "3",
+                "--connect",
+                endpoint,
+                "--secure-dir",
+                str(files),
+                "--remote-agents",
+                "shepherd-1",
+                "--out",
+                str(out),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=90,
+        )
         assert run.returncode == 0, run.stderr[-3000:]
         assert len(_trials(out)) == 3
         assert started[1].wait(20) == 0, (tmp_path / "agent.log").read_text()
@@ -280,10 +359,16 @@ def test_secure_config_for_separate_hosts(tmp_path):
 
 
 def test_secure_flags_are_checked(tmp_path):
-    for extra, message in ((["--zenoh-config", "x.json5"], "leave out --zenoh-config"),
-                           (["--mode", "inprocess"], "need --mode distributed"),
-                           (["--secure-dir", str(tmp_path)], "not a falconet secure manifest"),
-                           (["--connect", "tcp/127.0.0.1:9"], "pass --secure-dir DIR")):
-        proc = subprocess.run([PY, "-m", "launch", "run", "herding", "--trials", "1", "--secure", *extra,
-                               "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=30)
+    for extra, message in (
+        (["--zenoh-config", "x.json5"], "leave out --zenoh-config"),
+        (["--mode", "inprocess"], "need --mode distributed"),
+        (["--secure-dir", str(tmp_path)], "not a falconet secure manifest"),
+        (["--connect", "tcp/127.0.0.1:9"], "pass --secure-dir DIR"),
+    ):
+        proc = subprocess.run(
+            [PY, "-m", "launch", "run", "herding", "--trials", "1", "--secure", *extra, "--out", str(tmp_path / "o")],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
         assert proc.returncode == 2 and message in proc.stderr, proc.stderr

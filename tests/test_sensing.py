@@ -3,8 +3,15 @@
 import numpy as np
 import pytest
 
-from world_server.sensing import (NAM_DIM, cat_state, hybrid_reward, joint_action_index, joint_action_members,
-                                  joint_state, nam_state)
+from world_server.sensing import (
+    NAM_DIM,
+    cat_state,
+    hybrid_reward,
+    joint_action_index,
+    joint_action_members,
+    joint_state,
+    nam_state,
+)
 
 N, NE, E, SE, S, SW, W, NW, SAME = range(9)
 

@@ -35,14 +35,14 @@ PY = sys.executable
 RUN = "soak"
 AGENTS = ("agent_0", "agent_1", "agent_2")
 CHILDREN = ("store", "world", *(f"agent-{a}" for a in AGENTS))
-TRIALS = 4000        # the run's bound: ~80 s at ~50 trials/s (3 echo agents on an idle 2-core machine)
-BUDGET_S = 75.0      # seconds of sampling from the first trial row; then SIGTERM
-WARMUP = 0.25        # fraction of the run (of BUDGET_S or of TRIALS, whichever is reached first)
-EVERY = 10           # trial rows between two samples
-MIN_SAMPLES = 20     # samples after warm-up, at least
-GROWTH = 1.2         # max RSS after warm-up / RSS at the end of warm-up, at most
-FIRST_ROW_S = 60.0   # seconds for the processes to start and the first trial to end
-POLL_S = 0.05        # wait between two looks at the rows file
+TRIALS = 4000  # the run's bound: ~80 s at ~50 trials/s (3 echo agents on an idle 2-core machine)
+BUDGET_S = 75.0  # seconds of sampling from the first trial row; then SIGTERM
+WARMUP = 0.25  # fraction of the run (of BUDGET_S or of TRIALS, whichever is reached first)
+EVERY = 10  # trial rows between two samples
+MIN_SAMPLES = 20  # samples after warm-up, at least
+GROWTH = 1.2  # max RSS after warm-up / RSS at the end of warm-up, at most
+FIRST_ROW_S = 60.0  # seconds for the processes to start and the first trial to end
+POLL_S = 0.05  # wait between two looks at the rows file
 
 
 def _rss_kib(pid: int) -> int:
@@ -78,12 +78,29 @@ def test_no_process_memory_grows_after_warm_up(tmp_path):
     logs = out / "logs" / f"{RUN}-s0"
     err_path = tmp_path / "launcher.err"
     with open(err_path, "wb") as err:
-        proc = subprocess.Popen([PY, "-m", "launch", "run", "echo", "--option", "n_agents=3", "--trials",
-                                 str(TRIALS), "--out", str(out), "--run", RUN],
-                                stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL)
+        proc = subprocess.Popen(
+            [
+                PY,
+                "-m",
+                "launch",
+                "run",
+                "echo",
+                "--option",
+                "n_agents=3",
+                "--trials",
+                str(TRIALS),
+                "--out",
+                str(out),
+                "--run",
+                RUN,
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+            stdin=subprocess.DEVNULL,
+        )
     rows = RowCounter(logs / "rows.jsonl")
-    samples: list[tuple[int, float, dict[str, int]]] = []   # (rows, seconds since the first row, KiB per process)
-    warm: int | None = None                                 # index of the sample that ends warm-up
+    samples: list[tuple[int, float, dict[str, int]]] = []  # (rows, seconds since the first row, KiB per process)
+    warm: int | None = None  # index of the sample that ends warm-up
     pids: dict[str, int] = {}
     first_row_by = time.monotonic() + FIRST_ROW_S
     start, stopped, code = 0.0, False, None
@@ -105,8 +122,9 @@ def test_no_process_memory_grows_after_warm_up(tmp_path):
                 stopped, code = True, proc.wait(30)
                 break
             if n < TRIALS and (not samples or n >= samples[-1][0] + EVERY):
-                assert _pids(logs) == {k: v for k, v in pids.items() if k in CHILDREN}, \
+                assert _pids(logs) == {k: v for k, v in pids.items() if k in CHILDREN}, (
                     f"a child was restarted mid-run (pids {pids}, now {_pids(logs)}):\n{err_path.read_text()}"
+                )
                 samples.append((n, now - start, {name: _rss_kib(pid) for name, pid in pids.items()}))
                 if warm is None and (now - start >= WARMUP * BUDGET_S or n >= WARMUP * TRIALS):
                     warm = len(samples) - 1
@@ -116,15 +134,19 @@ def test_no_process_memory_grows_after_warm_up(tmp_path):
             proc.wait(10)
     err = err_path.read_text(errors="replace")
     assert code == (130 if stopped else 0), f"launcher exit status {code}:\n{err}"
-    after = samples[warm + 1:] if warm is not None else []
-    assert len(after) >= MIN_SAMPLES, (f"too little run to judge: {len(after)} samples after warm-up (at least "
-                                       f"{MIN_SAMPLES}); {samples[-1][0] if samples else 0} trials:\n{err}")
+    after = samples[warm + 1 :] if warm is not None else []
+    assert len(after) >= MIN_SAMPLES, (
+        f"too little run to judge: {len(after)} samples after warm-up (at least "
+        f"{MIN_SAMPLES}); {samples[-1][0] if samples else 0} trials:\n{err}"
+    )
     rows_w, t_w, at_warm = samples[warm]
     rows_end, t_end, _ = samples[-1]
-    table = [f"soak: echo, 3 agents; warm-up ends at trial {rows_w} ({t_w:.0f} s), last sample at trial "
-             f"{rows_end} ({t_end:.0f} s); {len(after)} samples after warm-up; "
-             f"{'stopped at the budget' if stopped else 'run complete'}",
-             f"{'process':<18} | {'RSS warm-up MiB':>15} | {'max after MiB':>13} | {'ratio':>6}"]
+    table = [
+        f"soak: echo, 3 agents; warm-up ends at trial {rows_w} ({t_w:.0f} s), last sample at trial "
+        f"{rows_end} ({t_end:.0f} s); {len(after)} samples after warm-up; "
+        f"{'stopped at the budget' if stopped else 'run complete'}",
+        f"{'process':<18} | {'RSS warm-up MiB':>15} | {'max after MiB':>13} | {'ratio':>6}",
+    ]
     ratios = {}
     for name, kib in at_warm.items():
         peak = max(s[2][name] for s in after)

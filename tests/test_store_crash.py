@@ -24,12 +24,12 @@ import time
 
 import numpy as np
 import pytest
+from test_distributed import _log, _wait_tokens, procs, router  # noqa: F401  (fixtures)
 
 from policy_store import wal
 from policy_store.client import RemoteField, RemoteFieldError, fetch_stats
 from policy_store.field import CognitiveField
 from policy_store.params import FieldParams
-from test_distributed import _log, _wait_tokens, procs, router  # noqa: F401  (fixtures)
 from wire import Keys, Membership
 
 pytestmark = pytest.mark.timeout(120)
@@ -47,7 +47,7 @@ class Client(threading.Thread):
         self.agent, self.progress = agent, progress
         self.field = RemoteField(session, keys, agent, N_ACTIONS, timeout=5.0, defer_learns=defer)
         self.rng = np.random.default_rng(seed)
-        self.acked: list[tuple[np.ndarray, int, float]] = []   # acknowledged learns, in order
+        self.acked: list[tuple[np.ndarray, int, float]] = []  # acknowledged learns, in order
         self.unacked: list[tuple[np.ndarray, int, float]] = []  # sent since the last acknowledgement
         self.error: RemoteFieldError | None = None
 
@@ -55,7 +55,7 @@ class Client(threading.Thread):
         try:
             while True:
                 state = self.rng.random(STATE_DIM)
-                self.field.predict(state)   # its reply acknowledges every learn sent before it
+                self.field.predict(state)  # its reply acknowledges every learn sent before it
                 with self.progress:
                     self.acked += self.unacked
                     self.unacked = []
@@ -87,7 +87,8 @@ def _matching(acked: list, unacked: list, restored: CognitiveField) -> Cognitive
         local.learn(*learn)
     for k in range(len(unacked) + 1):
         if local.n_nodes == restored.n_nodes and all(
-                np.array_equal(x, y) for x, y in zip(local.templates(), restored.templates())):
+            np.array_equal(x, y) for x, y in zip(local.templates(), restored.templates())
+        ):
             return local
         if k < len(unacked):
             local.learn(*unacked[k])
@@ -98,9 +99,19 @@ def test_kill_9_mid_run_keeps_every_acknowledged_learn(router, procs, tmp_path):
     run, snap = "crash", tmp_path / "snap"
     keys = Keys(run)
     s = router.session
-    args = ["--agents", "a,b", "--sharing", "individual", "--params", json.dumps(PARAMS.to_dict()),
-            "--snapshot-dir", str(snap), "--snapshot-interval", "0.3"]
-    store = procs.start("store1", "policy_store", *args, "--inline-max-nodes", "0", run=run)   # all via the worker
+    args = [
+        "--agents",
+        "a,b",
+        "--sharing",
+        "individual",
+        "--params",
+        json.dumps(PARAMS.to_dict()),
+        "--snapshot-dir",
+        str(snap),
+        "--snapshot-interval",
+        "0.3",
+    ]
+    store = procs.start("store1", "policy_store", *args, "--inline-max-nodes", "0", run=run)  # all via the worker
     _wait_tokens(s, [keys.alive_store])
     progress = threading.Condition()
     clients = [Client(s, keys, "a", True, 1, progress), Client(s, keys, "b", False, 2, progress)]
@@ -108,14 +119,16 @@ def test_kill_9_mid_run_keeps_every_acknowledged_learn(router, procs, tmp_path):
         c.start()
     deadline = time.monotonic() + 60
     target = 200
-    while True:   # freeze the store when both clients have progressed; kill it once its log is as wanted
+    while True:  # freeze the store when both clients have progressed; kill it once its log is as wanted
         with progress:
-            assert progress.wait_for(lambda: all(len(c.acked) >= target for c in clients) or
-                                     any(c.error for c in clients), deadline - time.monotonic()), "no progress"
+            assert progress.wait_for(
+                lambda: all(len(c.acked) >= target for c in clients) or any(c.error for c in clients),
+                deadline - time.monotonic(),
+            ), "no progress"
         assert not any(c.error for c in clients), [c.error for c in clients]
         store.send_signal(signal.SIGSTOP)
         generation, batches = _newest_log_batches(snap)
-        if generation >= 2 and batches >= 20:   # a snapshot was taken mid-run, and learns were logged after it
+        if generation >= 2 and batches >= 20:  # a snapshot was taken mid-run, and learns were logged after it
             break
         store.send_signal(signal.SIGCONT)
         target = max(len(c.acked) for c in clients) + 20
@@ -126,7 +139,7 @@ def test_kill_9_mid_run_keeps_every_acknowledged_learn(router, procs, tmp_path):
         assert not c.is_alive() and c.error is not None
     members = Membership(s, keys.alive_store)
     assert not members.wait_gone([keys.alive_store], 10)
-    assert (snap / "a.field").exists() and wal.log_files(snap)   # the crash left a snapshot and a log behind
+    assert (snap / "a.field").exists() and wal.log_files(snap)  # the crash left a snapshot and a log behind
 
     again = procs.start("store2", "policy_store", *args, run=run)
     assert not members.wait_for([keys.alive_store], 30), _log(again)
@@ -137,28 +150,30 @@ def test_kill_9_mid_run_keeps_every_acknowledged_learn(router, procs, tmp_path):
     while not (found := re.search(r"replayed (\d+) learn", _log(again))) and time.monotonic() < deadline:
         with contextlib.suppress(subprocess.TimeoutExpired):
             again.wait(timeout=0.05)
-            break                                   # it exited: the assertion below shows its log
+            break  # it exited: the assertion below shows its log
     assert found, _log(again) + "\n--- the killed store:\n" + _log(store) + "\n" + str(sorted(os.listdir(snap)))
     replayed = int(found.group(1))
-    assert replayed >= 20, _log(again)   # the learns after the last snapshot came from the log
+    assert replayed >= 20, _log(again)  # the learns after the last snapshot came from the log
     locals_ = {}
-    for c in clients:   # the restart's own snapshot holds the recovered field
+    for c in clients:  # the restart's own snapshot holds the recovered field
         restored = CognitiveField.from_bytes((snap / f"{c.agent}.field").read_bytes())
         assert len(c.acked) >= 200 and restored.n_nodes > 20
         local = _matching(c.acked, c.unacked, restored)
-        assert local is not None, (f"{c.agent}: the restarted store's field ({restored.n_nodes} nodes) is not "
-                                   f"the {len(c.acked)} acknowledged learns plus a prefix of the "
-                                   f"{len(c.unacked)} unacknowledged ones")
+        assert local is not None, (
+            f"{c.agent}: the restarted store's field ({restored.n_nodes} nodes) is not "
+            f"the {len(c.acked)} acknowledged learns plus a prefix of the "
+            f"{len(c.unacked)} unacknowledged ones"
+        )
         locals_[c.agent] = local
     assert fetch_stats(s, keys).fields == {name: f.n_nodes for name, f in locals_.items()}
     rng = np.random.default_rng(3)
-    for agent, local in locals_.items():   # a new client, and the one from before the crash, are served again
+    for agent, local in locals_.items():  # a new client, and the one from before the crash, are served again
         for field in (RemoteField(s, keys, agent, N_ACTIONS), next(c.field for c in clients if c.agent == agent)):
             state = rng.random(STATE_DIM)
             assert np.array_equal(field.predict(state), local.predict(state))
     again.send_signal(signal.SIGTERM)
     assert again.wait(20) == 0, _log(again)
-    assert sorted(p.name for p in snap.iterdir()) == ["a.field", "b.field"]   # clean stop: no log left
+    assert sorted(p.name for p in snap.iterdir()) == ["a.field", "b.field"]  # clean stop: no log left
     for agent, local in locals_.items():
         final = CognitiveField.from_bytes((snap / f"{agent}.field").read_bytes())
         assert all(np.array_equal(x, y) for x, y in zip(final.templates(), local.templates()))

@@ -51,10 +51,10 @@ def test_moves_at_speed_0_1_2(action, end):
 
 def test_road_masks():
     w = world_at({"A": (5, 0)})
-    assert w.map.masks[(5, 0)].tolist() == [1, 0, 1, 0, 1, 0, 1, 0, 1]     # top row: E/W only
-    assert w.map.masks[(2, 1)].tolist() == [1, 1, 0, 1, 0, 0, 0, 1, 0]     # N2 would leave the map
-    assert w.map.masks[(4, 4)].tolist() == [1] * 9                         # the four-way junction
-    assert w.map.masks[(10, 4)].tolist() == [1, 1, 0, 0, 1, 1, 0, 0, 1]    # the ring's bottom-right corner
+    assert w.map.masks[(5, 0)].tolist() == [1, 0, 1, 0, 1, 0, 1, 0, 1]  # top row: E/W only
+    assert w.map.masks[(2, 1)].tolist() == [1, 1, 0, 1, 0, 0, 0, 1, 0]  # N2 would leave the map
+    assert w.map.masks[(4, 4)].tolist() == [1] * 9  # the four-way junction
+    assert w.map.masks[(10, 4)].tolist() == [1, 1, 0, 0, 1, 1, 0, 0, 1]  # the ring's bottom-right corner
     _, _, _, _, infos = step(w, A=STAY)
     assert infos["A"]["action_mask"].tolist() == w.map.masks[(5, 0)].tolist()
 
@@ -89,18 +89,21 @@ def assert_collided(infos, rewards, terms, *agents):
         assert not infos[a]["success"] and infos[a]["outcome"] == "collision"
 
 
-@pytest.mark.parametrize("a_pos,a_act,b_pos,b_act", [
-    ((4, 0), E1, (6, 0), W1),     # head-on into the same square (a)
-    ((3, 0), E2, (7, 0), W2),     # head-on at speed 2 into the same square (a)
-    ((4, 0), E1, (5, 0), STAY),   # running into a standing vehicle (a)
-    ((4, 0), E2, (5, 0), STAY),   # driving through a standing vehicle at half-step (b)
-    ((4, 0), E2, (6, 0), W2),     # both on (5, 0) at half-step (b)
-    ((4, 0), E1, (5, 0), W1),     # swapping squares (c)
-    ((4, 0), E2, (5, 0), W1),     # passing through each other on edge (4,0)-(5,0) (c)
-    ((4, 0), E2, (5, 0), W2),     # passing through each other at speed 2 (c)
-    ((3, 4), E2, (4, 3), S2),     # crossing the junction (4, 4) at half-step (b)
-    ((4, 0), E2, (5, 0), E1),     # catching up into the same square (a)
-])
+@pytest.mark.parametrize(
+    "a_pos,a_act,b_pos,b_act",
+    [
+        ((4, 0), E1, (6, 0), W1),  # head-on into the same square (a)
+        ((3, 0), E2, (7, 0), W2),  # head-on at speed 2 into the same square (a)
+        ((4, 0), E1, (5, 0), STAY),  # running into a standing vehicle (a)
+        ((4, 0), E2, (5, 0), STAY),  # driving through a standing vehicle at half-step (b)
+        ((4, 0), E2, (6, 0), W2),  # both on (5, 0) at half-step (b)
+        ((4, 0), E1, (5, 0), W1),  # swapping squares (c)
+        ((4, 0), E2, (5, 0), W1),  # passing through each other on edge (4,0)-(5,0) (c)
+        ((4, 0), E2, (5, 0), W2),  # passing through each other at speed 2 (c)
+        ((3, 4), E2, (4, 3), S2),  # crossing the junction (4, 4) at half-step (b)
+        ((4, 0), E2, (5, 0), E1),  # catching up into the same square (a)
+    ],
+)
 def test_collisions(a_pos, a_act, b_pos, b_act):
     w = world_at({"A": a_pos, "B": b_pos, "C": (8, 4)})
     _, rewards, terms, _, infos = step(w, A=a_act, B=b_act, C=STAY)
@@ -108,15 +111,18 @@ def test_collisions(a_pos, a_act, b_pos, b_act):
     assert w.agents == ["C"] and not terms["C"]
 
 
-@pytest.mark.parametrize("a_pos,a_act,b_pos,b_act", [
-    ((4, 0), E1, (5, 0), E1),     # following closely
-    ((4, 0), E2, (5, 0), E2),     # following closely at speed 2
-    ((3, 4), E2, (4, 5), N1),     # A is on the junction (4, 4) at half-step, B only reaches it at the end
-    ((3, 4), E2, (4, 4), N1),     # B has just left the junction when A crosses it at half-step
-    ((9, 0), E1, (10, 1), N1),    # both arrive in city 2
-    ((5, 4), E2, (6, 4), STAY),   # A drives through city 3 where B waits
-    ((6, 4), W1, (6, 4), E1),     # both leave city 3, in opposite directions
-])
+@pytest.mark.parametrize(
+    "a_pos,a_act,b_pos,b_act",
+    [
+        ((4, 0), E1, (5, 0), E1),  # following closely
+        ((4, 0), E2, (5, 0), E2),  # following closely at speed 2
+        ((3, 4), E2, (4, 5), N1),  # A is on the junction (4, 4) at half-step, B only reaches it at the end
+        ((3, 4), E2, (4, 4), N1),  # B has just left the junction when A crosses it at half-step
+        ((9, 0), E1, (10, 1), N1),  # both arrive in city 2
+        ((5, 4), E2, (6, 4), STAY),  # A drives through city 3 where B waits
+        ((6, 4), W1, (6, 4), E1),  # both leave city 3, in opposite directions
+    ],
+)
 def test_no_collision(a_pos, a_act, b_pos, b_act):
     w = world_at({"A": a_pos, "B": b_pos})
     _, _, terms, _, _ = step(w, A=a_act, B=b_act)
@@ -140,7 +146,7 @@ def test_three_way_collision_at_a_junction():
 def test_crashed_vehicles_leave_the_road():
     w = world_at({"A": (4, 0), "B": (6, 0), "C": (3, 0)})
     step(w, A=E1, B=W1, C=STAY)
-    _, _, terms, _, _ = step(w, C=E2)       # onto the crash square (5, 0): nobody is there any more
+    _, _, terms, _, _ = step(w, C=E2)  # onto the crash square (5, 0): nobody is there any more
     assert w.pos["C"] == (5, 0) and not terms["C"] and w.agents == ["C"]
 
 
@@ -174,21 +180,21 @@ def test_passing_through_a_target_does_not_visit_it():
 
 def test_current_target_is_the_nearest_unvisited():
     w = world_at({"A": (9, 4), "B": (10, 0), "C": (6, 4), "D": (0, 2)})
-    assert w.current_target("A") == 3      # 3 squares to city 3, 5 to city 2
+    assert w.current_target("A") == 3  # 3 squares to city 3, 5 to city 2
     w.pos["A"] = (3, 0)
-    assert w.current_target("A") == 2      # 7 to city 2, 9 to city 3
+    assert w.current_target("A") == 2  # 7 to city 2, 9 to city 3
     w.pos["A"] = (2, 0)
-    assert w.current_target("A") == 2      # 8 and 8 from city 1: the first-listed target
-    assert w.current_target("B") == 3      # 8 and 8: first-listed, clockwise round the ring
+    assert w.current_target("A") == 2  # 8 and 8 from city 1: the first-listed target
+    assert w.current_target("B") == 3  # 8 and 8: first-listed, clockwise round the ring
     assert w.current_target("C") == 1
-    assert w.current_target("D") == 6      # 8 to city 6, 12 to city 5
+    assert w.current_target("D") == 6  # 8 to city 6, 12 to city 5
     w.visited["D"] = {6}
     assert w.current_target("D") == 5
 
 
 def test_reward_is_inverse_road_distance():
     w = world_at({"D": (0, 2)})
-    _, rewards, _, _, _ = step(w, D=E1)      # (1, 2): 7 squares to city 6
+    _, rewards, _, _, _ = step(w, D=E1)  # (1, 2): 7 squares to city 6
     assert rewards["D"] == pytest.approx(1 / 8)
 
 
@@ -223,10 +229,10 @@ def test_observation_layout():
     obs = w.observe("A")
     assert obs.shape == (OBS_DIM,) == (25,)
     assert obs[0] == pytest.approx(1 / 5) and obs[1] == pytest.approx(4 / 5)
-    assert obs[2:10].tolist() == [0, 0, 1, 0, 0, 0, 0, 0]                     # target due east
+    assert obs[2:10].tolist() == [0, 0, 1, 0, 0, 0, 0, 0]  # target due east
     assert obs[10] == pytest.approx(1 / 3) and obs[11] == pytest.approx(2 / 3)
-    assert obs[12:21].tolist() == [0, 0, 0, 0, 0, 0, 0, 1, 0]                 # A is NW of the centre
-    assert obs[21:].tolist() == [0, 1, 0, 1]                                  # road E and W
+    assert obs[12:21].tolist() == [0, 0, 0, 0, 0, 0, 0, 1, 0]  # A is NW of the centre
+    assert obs[21:].tolist() == [0, 1, 0, 1]  # road E and W
     expected = nam_state(0, np.array([(6, 0), (10, 2), (12, 2), (4, 2)]), (10, 0), 5.0, 0.001)
     assert np.array_equal(obs[:21], expected)
     assert w.observation_space("A").contains(obs)
@@ -250,6 +256,7 @@ def test_vehicles_that_ended_are_not_neighbours():
 
 def test_seed_is_unused_and_trajectories_repeat():
     """The world has no randomness: any seed gives the same start, and the same actions the same trial."""
+
     def trajectory(seed: int) -> list:
         w = TrafficWorld()
         obs, _ = w.reset(seed=seed)
@@ -258,9 +265,17 @@ def test_seed_is_unused_and_trajectories_repeat():
         while w.agents:
             acts = {a: int(rng.choice(np.flatnonzero(w.map.masks[w.pos[a]]))) for a in w.agents}
             obs, rewards, terms, truncs, infos = w.step(acts)
-            out.append((sorted((a, o.tolist()) for a, o in obs.items()), rewards, terms, truncs,
-                        {a: i.get("outcome") for a, i in infos.items()}))
+            out.append(
+                (
+                    sorted((a, o.tolist()) for a, o in obs.items()),
+                    rewards,
+                    terms,
+                    truncs,
+                    {a: i.get("outcome") for a, i in infos.items()},
+                )
+            )
         return out
+
     first = trajectory(1)
     assert len(first) > 2
     assert trajectory(1) == first == trajectory(2)
@@ -287,15 +302,18 @@ def test_custom_map_from_a_file(tmp_path):
     assert w.visited["A"] == {2} and rewards["A"] == pytest.approx(1 / 3)
 
 
-@pytest.mark.parametrize("text,message", [
-    ("1#2#3\n#.#.#\n4#5##\n", "missing city 6"),
-    ("1#2#3\n#.x.#\n4#5#6\n", "unknown character 'x'"),
-    ("1#2#3\n#.#.#\n4#5#7\n", "unknown character '7'"),
-    ("1#2#3\n#.#.#\n4#5#1\n", "city 1 appears twice"),
-    ("1#2#3\n#.#\n4#5#6\n", "same length"),
-    ("1#2#3\n#.#..\n4#5.6\n", "no road from city 1 to city 6"),
-    ("\n\n", "empty"),
-])
+@pytest.mark.parametrize(
+    "text,message",
+    [
+        ("1#2#3\n#.#.#\n4#5##\n", "missing city 6"),
+        ("1#2#3\n#.x.#\n4#5#6\n", "unknown character 'x'"),
+        ("1#2#3\n#.#.#\n4#5#7\n", "unknown character '7'"),
+        ("1#2#3\n#.#.#\n4#5#1\n", "city 1 appears twice"),
+        ("1#2#3\n#.#\n4#5#6\n", "same length"),
+        ("1#2#3\n#.#..\n4#5.6\n", "no road from city 1 to city 6"),
+        ("\n\n", "empty"),
+    ],
+)
 def test_bad_maps_are_rejected(tmp_path, text, message):
     path = tmp_path / "bad.txt"
     path.write_text(text)
@@ -303,11 +321,18 @@ def test_bad_maps_are_rejected(tmp_path, text, message):
         TrafficWorld(map_path=str(path))
 
 
-@pytest.mark.parametrize("options,message", [
-    ({"vehicles": 0}, "vehicles"), ({"vehicles": 7}, "vehicles"), ({"vehicles": 2.5}, "vehicles"),
-    ({"max_steps": 0}, "max_steps"), ({"sigma": 0}, "sigma"), ({"epsilon": 1.0}, "epsilon"),
-    ({"render_mode": "human"}, "render_mode"),
-])
+@pytest.mark.parametrize(
+    "options,message",
+    [
+        ({"vehicles": 0}, "vehicles"),
+        ({"vehicles": 7}, "vehicles"),
+        ({"vehicles": 2.5}, "vehicles"),
+        ({"max_steps": 0}, "max_steps"),
+        ({"sigma": 0}, "sigma"),
+        ({"epsilon": 1.0}, "epsilon"),
+        ({"render_mode": "human"}, "render_mode"),
+    ],
+)
 def test_bad_config_is_rejected(options, message):
     with pytest.raises(ValueError, match=message):
         TrafficWorld(**options)

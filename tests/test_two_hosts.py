@@ -63,18 +63,20 @@ def two_hosts():
         made_link = True
         x = _free_subnet()
         host_ip, ns_ip = f"10.203.{x}.1", f"10.203.{x}.2"
-        for cmd in (["link", "set", ns_if, "netns", ns],
-                    ["addr", "add", f"{host_ip}/30", "dev", host_if],
-                    ["link", "set", host_if, "up"],
-                    ["netns", "exec", ns, "ip", "addr", "add", f"{ns_ip}/30", "dev", ns_if],
-                    ["netns", "exec", ns, "ip", "link", "set", ns_if, "up"],
-                    ["netns", "exec", ns, "ip", "link", "set", "lo", "up"]):
+        for cmd in (
+            ["link", "set", ns_if, "netns", ns],
+            ["addr", "add", f"{host_ip}/30", "dev", host_if],
+            ["link", "set", host_if, "up"],
+            ["netns", "exec", ns, "ip", "addr", "add", f"{ns_ip}/30", "dev", ns_if],
+            ["netns", "exec", ns, "ip", "link", "set", ns_if, "up"],
+            ["netns", "exec", ns, "ip", "link", "set", "lo", "up"],
+        ):
             r = _ip(*cmd)
             assert r.returncode == 0, f"ip {' '.join(cmd)}: {r.stderr.strip()}"
         yield SimpleNamespace(ns=ns, host_ip=host_ip, ns_ip=ns_ip)
     finally:
         if made_link:
-            _ip("link", "del", host_if)   # removes both ends (the peer is in the namespace, if it got there)
+            _ip("link", "del", host_if)  # removes both ends (the peer is in the namespace, if it got there)
         if made_ns:
             _ip("netns", "del", ns)
         assert ns not in _ip("netns", "list").stdout, f"network namespace {ns} left behind"
@@ -87,8 +89,14 @@ class _Procs:
 
     def start(self, name: str, argv: list[str]) -> subprocess.Popen:
         log = open(self.tmp / f"{name}.log", "wb")
-        p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                             start_new_session=True, cwd=Path(__file__).resolve().parents[1])
+        p = subprocess.Popen(
+            argv,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+            cwd=Path(__file__).resolve().parents[1],
+        )
         log.close()
         p.name, p.log_path = name, self.tmp / f"{name}.log"
         self.started.append(p)
@@ -119,13 +127,52 @@ def test_herding_with_agents_on_another_host(two_hosts, tmp_path):
     try:
         # every client retries the router for --connect-timeout, so the start order needs no waiting
         router = procs.start("router", [PY, "-m", "launch", "router", "--listen", endpoint])
-        launcher = procs.start("launcher", [
-            PY, "-m", "launch", "run", "herding", "--trials", "3", "--remote-agents", ",".join(AGENTS),
-            "--connect", endpoint, "--run", run, "--out", str(out), "--join-timeout", "60"])
-        agents = [procs.start(agent, ["ip", "netns", "exec", two_hosts.ns, PY, "-m", "launch", "agent",
-                                      "--connect", endpoint, "--run", f"{run}-s0", "--id", agent,
-                                      "--connect-timeout", "30"])
-                  for agent in AGENTS]
+        launcher = procs.start(
+            "launcher",
+            [
+                PY,
+                "-m",
+                "launch",
+                "run",
+                "herding",
+                "--trials",
+                "3",
+                "--remote-agents",
+                ",".join(AGENTS),
+                "--connect",
+                endpoint,
+                "--run",
+                run,
+                "--out",
+                str(out),
+                "--join-timeout",
+                "60",
+            ],
+        )
+        agents = [
+            procs.start(
+                agent,
+                [
+                    "ip",
+                    "netns",
+                    "exec",
+                    two_hosts.ns,
+                    PY,
+                    "-m",
+                    "launch",
+                    "agent",
+                    "--connect",
+                    endpoint,
+                    "--run",
+                    f"{run}-s0",
+                    "--id",
+                    agent,
+                    "--connect-timeout",
+                    "30",
+                ],
+            )
+            for agent in AGENTS
+        ]
         assert launcher.wait(120) == 0, procs.log(launcher)
         for agent in agents:
             assert agent.wait(30) == 0, procs.log(agent)
@@ -137,7 +184,7 @@ def test_herding_with_agents_on_another_host(two_hosts, tmp_path):
     assert len(rows) == 1 + 3, rows
     world_log = (out / "logs" / f"{run}-s0" / "world.log").read_text()
     assert "all 3 agent(s) and the store are up" in world_log
-    for agent in AGENTS:   # the agents really were in the other namespace, talking to the host end
+    for agent in AGENTS:  # the agents really were in the other namespace, talking to the host end
         assert "the run is done" in (tmp_path / f"{agent}.log").read_text()
     text = procs.log(router)
     assert "up   falconet/" in text and f"alive/agent/{AGENTS[0]}" in text

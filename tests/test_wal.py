@@ -102,14 +102,16 @@ def test_frames_round_trip_and_every_cut_of_the_last_one_is_a_torn_tail(tmp_path
     assert [p for _, p in frames] == payloads and torn is None
     assert [off for off, _ in frames] == [8, 8 + 12, 8 + 12 + 13]
     last = frames[-1][0]
-    for cut in range(last + 1, len(data)):   # every length the crash may have left of the last write
+    for cut in range(last + 1, len(data)):  # every length the crash may have left of the last write
         frames, torn = wal.read_frames(data[:cut], "f", len(wal.MAGIC))
         assert [p for _, p in frames] == payloads[:2]
         assert torn.startswith(f"frame at byte offset {last} cut short")
 
 
-@pytest.mark.parametrize("where, problem", [(0, "header checksum"), (5, "header checksum"),
-                                            (12, "payload checksum"), (40, "payload checksum")])
+@pytest.mark.parametrize(
+    "where, problem",
+    [(0, "header checksum"), (5, "header checksum"), (12, "payload checksum"), (40, "payload checksum")],
+)
 def test_a_corrupt_frame_is_an_error_naming_file_and_offset(where, problem):
     data = bytearray(wal.MAGIC + wal.frame(b"a" * 50) + wal.frame(b"b" * 50) + wal.frame(b"c" * 50))
     second = 8 + 12 + 50
@@ -127,9 +129,11 @@ def test_read_log_checks_magic_header_and_entries(tmp_path):
     path = wal.log_path(tmp_path, 3)
     lf = wal.read_log(path, 3)
     assert lf.header and lf.base == {"fa": "ab" * 32} and lf.torn is None and lf.fields == {"fa"}
-    (off, entries), = lf.batches
-    assert entries == [(wal.CREATE, "fa", 2, 3, PARAMS.to_dict()),
-                       (wal.LEARN, "fa", 2, 0.5, np.array([0.25, 1.0]).tobytes())]
+    ((off, entries),) = lf.batches
+    assert entries == [
+        (wal.CREATE, "fa", 2, 3, PARAMS.to_dict()),
+        (wal.LEARN, "fa", 2, 0.5, np.array([0.25, 1.0]).tobytes()),
+    ]
     assert wal.log_files(tmp_path) == [(3, path)]
     with pytest.raises(wal.WalError, match="generation 3 for a file of generation 4"):
         wal.read_log(path, 4)
@@ -137,13 +141,17 @@ def test_read_log_checks_magic_header_and_entries(tmp_path):
     with pytest.raises(wal.WalError, match="byte offset 0: not a falconet write-ahead log"):
         wal.read_log(path, 3)
     header = wal.frame(msgpack.packb({"format": wal.FORMAT, "version": 1, "generation": 3, "base": {}}))
-    for entry, problem in [([0, "fa", -1, 0.5, b"\0" * 8], "action"), ([0, "fa", 1, 1.5, b"\0" * 8], "q must"),
-                           ([0, "fa", 1, 0.5, b"\0" * 7], "state must"), ([2, "fa", 1, 1, {}], "kind 0|1"),
-                           ([1, "fa", 0, 3, {}], "state_dim >= 1")]:
+    for entry, problem in [
+        ([0, "fa", -1, 0.5, b"\0" * 8], "action"),
+        ([0, "fa", 1, 1.5, b"\0" * 8], "q must"),
+        ([0, "fa", 1, 0.5, b"\0" * 7], "state must"),
+        ([2, "fa", 1, 1, {}], "kind 0|1"),
+        ([1, "fa", 0, 3, {}], "state_dim >= 1"),
+    ]:
         path.write_bytes(wal.MAGIC + header + wal.frame(msgpack.packb([entry])))
         with pytest.raises(wal.WalError, match=f"byte offset {8 + len(header)}: malformed entry .*{problem}"):
             wal.read_log(path, 3)
-    for cut in (4, 8, 8 + 11, 8 + len(header) - 1):   # cut inside the magic or the header frame: holds nothing
+    for cut in (4, 8, 8 + 11, 8 + len(header) - 1):  # cut inside the magic or the header frame: holds nothing
         path.write_bytes((wal.MAGIC + header)[:cut])
         lf = wal.read_log(path, 3)
         assert not lf.header and lf.batches == [] and lf.torn
@@ -161,13 +169,13 @@ def test_replay_after_a_crash_equals_the_learns_sent(tmp_path):
     assert sorted(p.name for p in store.snapshot()) == ["fa.field", "fb.field"]
     _run(store, driver, 40)
     path = store._wal.path
-    assert [p for _, p in wal.log_files(tmp_path)] == [path]   # the snapshot removed the older log
+    assert [p for _, p in wal.log_files(tmp_path)] == [path]  # the snapshot removed the older log
     # header + 2 writes per batch: a's predict is answered (1) before a's put after it is applied, b at the end (2)
     assert len(_frames(path)) == 1 + 2 * 40
     driver.check(store)
-    del store   # crash: no close, no final snapshot
+    del store  # crash: no close, no final snapshot
     again = _store(tmp_path)
-    assert again.replayed == sum(1 + i % 3 for i in range(40)) + 2 * 40   # after the snapshot
+    assert again.replayed == sum(1 + i % 3 for i in range(40)) + 2 * 40  # after the snapshot
     driver.check(again)
     _run(again, driver, 5)
     again.close()
@@ -180,8 +188,9 @@ def test_replay_after_a_crash_equals_the_learns_sent(tmp_path):
 def test_one_write_per_batch_when_its_replies_go_out_together(tmp_path):
     driver = Driver(10)
     store = _store(tmp_path)
-    store.handle([driver.put("a"), driver.put("b"), driver.predict("a", 3), driver.predict("b", 2),
-                  driver.predict("a", 0)])
+    store.handle(
+        [driver.put("a"), driver.put("b"), driver.predict("a", 3), driver.predict("b", 2), driver.predict("a", 0)]
+    )
     assert len(_frames(store._wal.path)) == 1 + 1
     driver.check(store)
 
@@ -212,7 +221,7 @@ def test_a_torn_last_write_is_dropped_with_a_warning(tmp_path, caplog):
     _run(store, driver, 10)
     path = store._wal.path
     acknowledged = {name: f.templates() for name, f in store.fields.items()}
-    store.handle([driver.predict("a", 3)])   # the write the crash interrupts
+    store.handle([driver.predict("a", 3)])  # the write the crash interrupts
     del store
     data = path.read_bytes()
     path.write_bytes(data[:-7])
@@ -243,7 +252,7 @@ def test_a_corrupt_log_or_snapshot_stops_the_start(tmp_path):
     path.write_bytes(bytes(data))
     with pytest.raises(ValueError, match=f"write-ahead log {path}: byte offset {third}: frame payload checksum"):
         _store(tmp_path)
-    assert path.read_bytes() == bytes(data)   # nothing was changed or removed
+    assert path.read_bytes() == bytes(data)  # nothing was changed or removed
     snap = tmp_path / "fa.field"
     snap.write_bytes(snap.read_bytes()[:-3])
     with pytest.raises(ValueError, match=f"cannot load snapshot {snap}: .*corrupt or truncated|not valid msgpack"):
@@ -257,12 +266,15 @@ def test_logs_that_do_not_continue_the_snapshot_or_the_mapping_stop_the_start(tm
     store.snapshot()
     _run(store, driver, 5)
     del store
-    with pytest.raises(ValueError, match=r"hold learns of field\(s\) fb, which this store's policy mapping does "
-                                         r"not name \(fa\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"hold learns of field\(s\) fb, which this store's policy mapping does "
+        r"not name \(fa\)",
+    ):
         service.PolicyStore(KEYS, {"a": "fa"}, PARAMS, snapshot_dir=tmp_path)
     other = CognitiveField(6, 3, PARAMS)
     other.learn(np.full(6, 0.5), 0, 0.5)
-    (tmp_path / "fa.field").write_bytes(other.to_bytes())   # a snapshot no log continues
+    (tmp_path / "fa.field").write_bytes(other.to_bytes())  # a snapshot no log continues
     with pytest.raises(ValueError, match="hold learns of field 'fa' but none continues from its snapshot"):
         _store(tmp_path)
     (tmp_path / "fa.field").unlink()
@@ -297,6 +309,7 @@ def test_a_crash_between_the_steps_of_a_snapshot_loses_and_repeats_nothing(tmp_p
 
     def crash(*_args):
         raise Crash()
+
     monkeypatch.setattr(service, step, crash)
     with pytest.raises(Crash):
         store.snapshot()
@@ -315,15 +328,16 @@ def test_a_failed_snapshot_keeps_the_older_log_until_one_succeeds(tmp_path, monk
 
     def full(path, _blob):
         raise OSError(28, "No space left on device", str(path))
+
     monkeypatch.setattr(service, "write_atomic", full)
     assert store.snapshot() == [] and store._dirty == {"fa", "fb"}
     monkeypatch.undo()
-    _run(store, driver, 6)   # logged to the new file, the older one is kept
+    _run(store, driver, 6)  # logged to the new file, the older one is kept
     assert len(wal.log_files(tmp_path)) == 2
     del store
     again = _store(tmp_path)
     driver.check(again)
-    assert len(wal.log_files(tmp_path)) == 1   # the start's snapshot succeeded
+    assert len(wal.log_files(tmp_path)) == 1  # the start's snapshot succeeded
 
 
 def test_a_log_that_cannot_be_written_makes_every_reply_an_error_and_stops_the_store(tmp_path):
@@ -332,7 +346,7 @@ def test_a_log_that_cannot_be_written_makes_every_reply_an_error_and_stops_the_s
     reasons = []
     store._on_fatal = reasons.append
     _run(store, driver, 2)
-    store._wal.close()   # the next write fails (EBADF)
+    store._wal.close()  # the next write fails (EBADF)
     item = driver.predict("a", 2)
     store.handle([item])
     kind, payload = item[1].replies[0]

@@ -9,18 +9,34 @@ import msgpack
 import numpy as np
 import pytest
 
-from wire import (PROTOCOL_VERSION, Act, Control, ErrorReply, Info, Keys, Learn, Obs, PredictReply, PredictRequest,
-                  Stats, TrialRecord, WireError, check_name, make_config, peek_kind)
-from wire.codec import (MAX_ACTIONS, MAX_LEARNS, MAX_PAYLOAD, MAX_STATE_DIM, InvalidMessages,
-                        check_no_payload)
+from wire import (
+    PROTOCOL_VERSION,
+    Act,
+    Control,
+    ErrorReply,
+    Info,
+    Keys,
+    Learn,
+    Obs,
+    PredictReply,
+    PredictRequest,
+    Stats,
+    TrialRecord,
+    WireError,
+    check_name,
+    make_config,
+    peek_kind,
+)
+from wire.codec import MAX_ACTIONS, MAX_LEARNS, MAX_PAYLOAD, MAX_STATE_DIM, InvalidMessages, check_no_payload
 from wire.liveliness import _common_prefix
 
 KEY = "falconet/r/obs/a"
 
 
 def _obs(**changes) -> Obs:
-    base = dict(trial=3, step=2, seed=7, index=1, state=np.array([0.0, 0.25, 1.0]), mask=np.array([1, 0, 1, 1]),
-                reward=0.5)
+    base = dict(
+        trial=3, step=2, seed=7, index=1, state=np.array([0.0, 0.25, 1.0]), mask=np.array([1, 0, 1, 1]), reward=0.5
+    )
     base.update(changes)
     return Obs(**base)
 
@@ -117,16 +133,19 @@ def test_unknown_extra_fields_are_ignored():
 # ---------------------------------------------------------------------------------------------- malformed
 
 
-@pytest.mark.parametrize("payload,problem", [
-    (b"", "empty payload"),
-    (None, "empty payload"),
-    (b"\xc1\xc1garbage", "not valid msgpack"),
-    (msgpack.packb([1, 2, 3]), "foreign payload: a msgpack list"),
-    (_raw(kind="obs", trial=1), "no protocol version field 'v'"),
-    (_raw(v=PROTOCOL_VERSION + 1, kind="obs"), f"protocol version {PROTOCOL_VERSION + 1}; this build speaks"),
-    (_raw(v=PROTOCOL_VERSION), "no message kind"),
-    (Act(1, 0, 1, 0.5).encode(), "expected kind 'obs', got 'act'"),
-])
+@pytest.mark.parametrize(
+    "payload,problem",
+    [
+        (b"", "empty payload"),
+        (None, "empty payload"),
+        (b"\xc1\xc1garbage", "not valid msgpack"),
+        (msgpack.packb([1, 2, 3]), "foreign payload: a msgpack list"),
+        (_raw(kind="obs", trial=1), "no protocol version field 'v'"),
+        (_raw(v=PROTOCOL_VERSION + 1, kind="obs"), f"protocol version {PROTOCOL_VERSION + 1}; this build speaks"),
+        (_raw(v=PROTOCOL_VERSION), "no message kind"),
+        (Act(1, 0, 1, 0.5).encode(), "expected kind 'obs', got 'act'"),
+    ],
+)
 def test_envelope_problems_are_named(payload, problem):
     with pytest.raises(WireError) as info:
         Obs.decode(payload, KEY)
@@ -145,22 +164,25 @@ def _obs_fields(**changes) -> bytes:
     return msgpack.packb(d, use_bin_type=True)
 
 
-@pytest.mark.parametrize("changes,problem", [
-    ({"trial": ...}, "missing field 'trial'"),
-    ({"trial": "1"}, "field 'trial' must be an int in [1, 2147483647], got '1'"),
-    ({"trial": 0}, "field 'trial' must be an int in [1, 2147483647], got 0"),
-    ({"trial": True}, "field 'trial' must be an int"),
-    ({"state_dim": 4}, "field 'state' must be 4 float64 values (32 bytes), got 24 bytes"),
-    ({"state": b"\x00" * 7}, "field 'state' must be 3 float64 values"),
-    ({"state": np.array([0.0, np.nan, 1.0]).tobytes()}, "non-finite value"),
-    ({"mask": b"\x01\x02\x00\x01"}, "a byte other than 0 or 1"),
-    ({"mask": b"\x01"}, "field 'mask' must be 4 bytes of 0/1"),
-    ({"reward": "high"}, "field 'reward' must be a finite number"),
-    ({"reward": float("inf")}, "field 'reward' must be a finite number"),
-    ({"done": 1}, "field 'done' must be a bool"),
-    ({"done": True}, "a done observation needs field 'terminal'"),
-    ({"done": True, "terminal": 2.0}, "field 'terminal' must be a finite number in [0.0, 1.0]"),
-])
+@pytest.mark.parametrize(
+    "changes,problem",
+    [
+        ({"trial": ...}, "missing field 'trial'"),
+        ({"trial": "1"}, "field 'trial' must be an int in [1, 2147483647], got '1'"),
+        ({"trial": 0}, "field 'trial' must be an int in [1, 2147483647], got 0"),
+        ({"trial": True}, "field 'trial' must be an int"),
+        ({"state_dim": 4}, "field 'state' must be 4 float64 values (32 bytes), got 24 bytes"),
+        ({"state": b"\x00" * 7}, "field 'state' must be 3 float64 values"),
+        ({"state": np.array([0.0, np.nan, 1.0]).tobytes()}, "non-finite value"),
+        ({"mask": b"\x01\x02\x00\x01"}, "a byte other than 0 or 1"),
+        ({"mask": b"\x01"}, "field 'mask' must be 4 bytes of 0/1"),
+        ({"reward": "high"}, "field 'reward' must be a finite number"),
+        ({"reward": float("inf")}, "field 'reward' must be a finite number"),
+        ({"done": 1}, "field 'done' must be a bool"),
+        ({"done": True}, "a done observation needs field 'terminal'"),
+        ({"done": True, "terminal": 2.0}, "field 'terminal' must be a finite number in [0.0, 1.0]"),
+    ],
+)
 def test_obs_field_problems_are_named(changes, problem):
     with pytest.raises(WireError) as info:
         Obs.decode(_obs_fields(**changes), KEY)
@@ -175,8 +197,12 @@ def test_other_message_problems_are_named():
     with pytest.raises(WireError, match=r"action 5 out of range \[0, 5\)"):
         Learn.decode(Learn(np.ones(3), 5, 4, 0.5).encode().replace(b"\xa6action\x04", b"\xa6action\x05"), "k")
     with pytest.raises(WireError, match="field 'q' must be a finite number in"):
-        Learn.decode(_raw(v=PROTOCOL_VERSION, kind="learn", state=np.ones(2).tobytes(), state_dim=2, n_actions=2,
-                          action=0, q=1.5), "k")
+        Learn.decode(
+            _raw(
+                v=PROTOCOL_VERSION, kind="learn", state=np.ones(2).tobytes(), state_dim=2, n_actions=2, action=0, q=1.5
+            ),
+            "k",
+        )
     with pytest.raises(WireError, match="must map names to counts"):
         Stats.decode(_raw(v=PROTOCOL_VERSION, kind="stats", fields={"a": -1}, learns=0, predicts=0), "k")
     with pytest.raises(WireError, match="unknown command 'explode'"):
@@ -218,7 +244,7 @@ def test_predict_request_carries_learns_in_order():
     assert back.state.tolist() == [0.1, 0.2, 0.3] and back.n_actions == 4 and len(back.learns) == 2
     for got, sent in zip(back.learns, learns):
         assert np.array_equal(got.state, sent.state) and (got.action, got.q, got.n_actions) == (sent.action, sent.q, 4)
-    assert "learns" not in msgpack.unpackb(PredictRequest(np.ones(3), 4).encode())   # none: left out
+    assert "learns" not in msgpack.unpackb(PredictRequest(np.ones(3), 4).encode())  # none: left out
     assert PredictRequest.decode(PredictRequest(np.ones(3), 4).encode(), "k").learns == []
     with pytest.raises(ValueError, match="piggybacked learn has state_dim 2"):
         PredictRequest(np.ones(3), 4, [Learn(np.ones(2), 4, 0, 0.5)]).encode()
@@ -230,15 +256,18 @@ def _predict_fields(**changes) -> bytes:
     return msgpack.packb(d, use_bin_type=True)
 
 
-@pytest.mark.parametrize("learns,problem", [
-    ({"a": 1}, "field 'learns' must be a list of [state, action, q] triples"),
-    ([[np.zeros(2).tobytes(), 1]], "field 'learns[0]' must be a [state, action, q] triple"),
-    ([[np.zeros(3).tobytes(), 1, 0.5]], "learns[0]: field 'state' must be 2 float64 values"),
-    ([[np.array([0.0, np.inf]).tobytes(), 1, 0.5]], "learns[0]: field 'state' holds a non-finite value"),
-    ([[np.zeros(2).tobytes(), 0, 0.5], [np.zeros(2).tobytes(), 3, 0.5]], r"learns\[1\]: action 3 out of range"),
-    ([[np.zeros(2).tobytes(), True, 0.5]], "learns[0]: field 'action' must be an int"),
-    ([[np.zeros(2).tobytes(), 1, 1.5]], "learns[0]: field 'q' must be a finite number in [0.0, 1.0]"),
-])
+@pytest.mark.parametrize(
+    "learns,problem",
+    [
+        ({"a": 1}, "field 'learns' must be a list of [state, action, q] triples"),
+        ([[np.zeros(2).tobytes(), 1]], "field 'learns[0]' must be a [state, action, q] triple"),
+        ([[np.zeros(3).tobytes(), 1, 0.5]], "learns[0]: field 'state' must be 2 float64 values"),
+        ([[np.array([0.0, np.inf]).tobytes(), 1, 0.5]], "learns[0]: field 'state' holds a non-finite value"),
+        ([[np.zeros(2).tobytes(), 0, 0.5], [np.zeros(2).tobytes(), 3, 0.5]], r"learns\[1\]: action 3 out of range"),
+        ([[np.zeros(2).tobytes(), True, 0.5]], "learns[0]: field 'action' must be an int"),
+        ([[np.zeros(2).tobytes(), 1, 1.5]], "learns[0]: field 'q' must be a finite number in [0.0, 1.0]"),
+    ],
+)
 def test_bad_piggybacked_learns_are_named(learns, problem):
     with pytest.raises(WireError) as info:
         PredictRequest.decode(_predict_fields(learns=learns), "falconet/r/store/predict/a")
@@ -251,18 +280,22 @@ def test_fast_and_checked_decoding_accept_the_same_payloads(monkeypatch):
     import wire.codec
 
     act = msgpack.unpackb(Act(2, 3, 1, 0.5).encode())
-    act["epsilon"] = 1   # an int where a float is expected: valid
+    act["epsilon"] = 1  # an int where a float is expected: valid
     assert Act.decode(msgpack.packb(act), "k").epsilon == 1.0
     obs = msgpack.unpackb(_obs().encode())
     obs["reward"] = 2
     assert Obs.decode(msgpack.packb(obs, use_bin_type=True), KEY).reward == 2.0
-    payloads = [(_obs().encode(), Obs), (_obs(done=True, terminal=0.0, success=False).encode(), Obs),
-                (Act(1, 0, None, 0.1, True).encode(), Act), (Act(1, 4, 2, 0.3).encode(), Act),
-                (PredictRequest(np.ones(2), 3, [Learn(np.zeros(2), 3, 2, 0.5)]).encode(), PredictRequest),
-                (PredictReply(np.array([0.25, 1.0]), "f", 3).encode(), PredictReply),
-                (Learn(np.zeros(3), 2, 1, 0.0).encode(), Learn)]
+    payloads = [
+        (_obs().encode(), Obs),
+        (_obs(done=True, terminal=0.0, success=False).encode(), Obs),
+        (Act(1, 0, None, 0.1, True).encode(), Act),
+        (Act(1, 4, 2, 0.3).encode(), Act),
+        (PredictRequest(np.ones(2), 3, [Learn(np.zeros(2), 3, 2, 0.5)]).encode(), PredictRequest),
+        (PredictReply(np.array([0.25, 1.0]), "f", 3).encode(), PredictReply),
+        (Learn(np.zeros(3), 2, 1, 0.0).encode(), Learn),
+    ]
     fast = [repr(cls.decode(p, "k")) for p, cls in payloads]
-    monkeypatch.setattr(wire.codec, "_fast_map", lambda payload, kind: None)   # every decode takes the checked path
+    monkeypatch.setattr(wire.codec, "_fast_map", lambda payload, kind: None)  # every decode takes the checked path
     assert [repr(cls.decode(p, "k")) for p, cls in payloads] == fast
 
 
@@ -272,9 +305,9 @@ def test_runtime_choice(monkeypatch):
     for var in ("ZENOH_RUNTIME", "FALCONET_ZENOH_RUNTIME", "FALCONET_ZENOH_RUNTIME_SET"):
         monkeypatch.delenv(var, raising=False)
     assert configure_runtime() == RUNTIME_PROFILES["single"] == os.environ["ZENOH_RUNTIME"]
-    monkeypatch.setenv("FALCONET_ZENOH_RUNTIME", "zenoh")   # a child of a falconet process may still choose
+    monkeypatch.setenv("FALCONET_ZENOH_RUNTIME", "zenoh")  # a child of a falconet process may still choose
     assert configure_runtime() is None and "ZENOH_RUNTIME" not in os.environ
-    monkeypatch.setenv("ZENOH_RUNTIME", "(app: (worker_threads: 2))")   # the user's own: kept
+    monkeypatch.setenv("ZENOH_RUNTIME", "(app: (worker_threads: 2))")  # the user's own: kept
     monkeypatch.setenv("FALCONET_ZENOH_RUNTIME", "single")
     assert configure_runtime() == "(app: (worker_threads: 2))"
 
@@ -289,8 +322,8 @@ def test_config_raises_the_tx_queue(tmp_path):
     path = tmp_path / "z.json5"
     path.write_text("{ transport: { link: { tx: { queue: { size: { data: 4, control: 3 } } } } } }")
     conf = make_config("client", ["tcp/127.0.0.1:7999"], [], str(path))
-    assert json.loads(conf.get_json("transport/link/tx/queue/size/data")) == TX_QUEUE_BATCHES   # raised
-    assert json.loads(conf.get_json("transport/link/tx/queue/size/control")) == 3   # the rest passes through
+    assert json.loads(conf.get_json("transport/link/tx/queue/size/data")) == TX_QUEUE_BATCHES  # raised
+    assert json.loads(conf.get_json("transport/link/tx/queue/size/control")) == 3  # the rest passes through
 
 
 # ---------------------------------------------------------------------------------------------- limits (issue 6)
@@ -298,14 +331,18 @@ def test_config_raises_the_tx_queue(tmp_path):
 
 def _valid_messages() -> dict[str, tuple[bytes, type]]:
     """A valid payload of every kind, with its class."""
-    return {"obs": (_obs().encode(), Obs), "act": (Act(1, 0, 1, 0.5).encode(), Act),
-            "predict": (PredictRequest(np.ones(2), 3, [Learn(np.zeros(2), 3, 1, 0.5)]).encode(), PredictRequest),
-            "q": (PredictReply(np.array([0.5, 0.1]), "f", 3).encode(), PredictReply),
-            "learn": (Learn(np.ones(3), 2, 1, 0.5).encode(), Learn),
-            "info": (Info("a", "f", {"beta": 1.0}).encode(), Info), "stats": (Stats({"f": 1}).encode(), Stats),
-            "error": (ErrorReply("no").encode(), ErrorReply),
-            "trial": (TrialRecord(0, 1, 1.0, 1, 1, 0.1, 0.0).encode(), TrialRecord),
-            "control": (Control("done").encode(), Control)}
+    return {
+        "obs": (_obs().encode(), Obs),
+        "act": (Act(1, 0, 1, 0.5).encode(), Act),
+        "predict": (PredictRequest(np.ones(2), 3, [Learn(np.zeros(2), 3, 1, 0.5)]).encode(), PredictRequest),
+        "q": (PredictReply(np.array([0.5, 0.1]), "f", 3).encode(), PredictReply),
+        "learn": (Learn(np.ones(3), 2, 1, 0.5).encode(), Learn),
+        "info": (Info("a", "f", {"beta": 1.0}).encode(), Info),
+        "stats": (Stats({"f": 1}).encode(), Stats),
+        "error": (ErrorReply("no").encode(), ErrorReply),
+        "trial": (TrialRecord(0, 1, 1.0, 1, 1, 0.1, 0.0).encode(), TrialRecord),
+        "control": (Control("done").encode(), Control),
+    }
 
 
 def _padded(payload: bytes, size: int) -> bytes:
@@ -313,7 +350,7 @@ def _padded(payload: bytes, size: int) -> bytes:
     d = msgpack.unpackb(payload)
     d["pad"] = b""
     base = len(msgpack.packb(d, use_bin_type=True))
-    for header in (2, 3, 5):   # bin8, bin16, bin32 length headers
+    for header in (2, 3, 5):  # bin8, bin16, bin32 length headers
         d["pad"] = bytes(max(0, size - base - header + 2))
         out = msgpack.packb(d, use_bin_type=True)
         if len(out) == size:
@@ -327,56 +364,84 @@ def test_payload_size_limit_of_every_kind(kind):
     payload, cls = _valid_messages()[kind]
     limit = MAX_PAYLOAD[kind]
     assert repr(cls.decode(_padded(payload, limit), "k")) == repr(cls.decode(payload, "k"))
-    with pytest.raises(WireError, match=f"payload of {limit + 1} bytes exceeds the {limit}-byte limit of a "
-                                        f"message of kind '{kind}'"):
+    with pytest.raises(
+        WireError, match=f"payload of {limit + 1} bytes exceeds the {limit}-byte limit of a message of kind '{kind}'"
+    ):
         cls.decode(_padded(payload, limit + 1), "k")
     with pytest.raises(WireError, match="exceeds the"):
         peek_kind(_padded(payload, limit + 1), "k")
 
 
-@pytest.mark.parametrize("cls,changes,problem", [
-    (Obs, {"trial": 2**31}, "field 'trial' must be an int in [1, 2147483647], got 2147483648"),
-    (Obs, {"step": 2**40}, "field 'step' must be an int in [0, 2147483647]"),
-    (Obs, {"step": -1}, "field 'step' must be an int in [0, 2147483647], got -1"),
-    (Obs, {"index": 2**31}, "field 'index' must be an int in [0, 2147483647]"),
-    (Obs, {"seed": 2**63}, "field 'seed' must be an int in [0, 9223372036854775807]"),
-    (Obs, {"state_dim": MAX_STATE_DIM + 1}, f"field 'state_dim' must be an int in [1, {MAX_STATE_DIM}]"),
-    (Obs, {"n_actions": MAX_ACTIONS + 1}, f"field 'n_actions' must be an int in [1, {MAX_ACTIONS}]"),
-    (Obs, {"state": np.array([0.0, 1.5, 1.0]).tobytes()}, "obs: state values must lie in [0, 1]; index 1 is 1.5"),
-    (Obs, {"state": np.array([0.0, 0.5, -0.25]).tobytes()}, "state values must lie in [0, 1]; index 2 is -0.25"),
-    (Obs, {"mask": bytes(4)}, "obs: field 'mask' allows no action"),
-    (Obs, {"v": 2.0}, "protocol version 2.0; this build speaks version 2"),
-    (Obs, {"v": True}, "protocol version True"),
-    (Obs, {"kind": "x" * 500}, "expected kind 'obs', got 'xxxxxxxx"),
-    (Act, {"trial": 2**31}, "field 'trial' must be an int in [1, 2147483647]"),
-    (Act, {"action": MAX_ACTIONS}, f"field 'action' must be an int in [0, {MAX_ACTIONS - 1}]"),
-    (Act, {"done": True}, "act: a done ack carries no action, got action 1"),
-    (Act, {"invalid": -1}, "field 'invalid' must be an int >= 0, got -1"),
-    (Act, {"invalid": "3"}, "field 'invalid' must be an int >= 0, got '3'"),
-    (Learn, {"state": np.array([2.0, 0.0, 0.0]).tobytes()}, "learn: state values must lie in [0, 1]; index 0 is 2.0"),
-    (Learn, {"n_actions": MAX_ACTIONS + 1}, f"field 'n_actions' must be an int in [1, {MAX_ACTIONS}]"),
-    (PredictRequest, {"state": np.array([0.5, 7.0]).tobytes()}, "predict: state values must lie in [0, 1]; index 1"),
-    (PredictRequest, {"learns": [[np.array([0.5, -1.0]).tobytes(), 0, 0.5]]},
-     "predict: learns[0]: state values must lie in [0, 1]; index 1 is -1.0"),
-    (PredictRequest, {"learns": [[np.zeros(2).tobytes(), 0, 0.5]] * (MAX_LEARNS + 1)},
-     f"predict: {MAX_LEARNS + 1} learns, at most {MAX_LEARNS} allowed"),
-    (PredictRequest, {"state_dim": MAX_STATE_DIM + 1}, f"field 'state_dim' must be an int in [1, {MAX_STATE_DIM}]"),
-    (Control, {"summary": {"a": b"\x00"}}, "control: field 'summary' must hold only strings, finite numbers"),
-    (Control, {"summary": {"a": float("nan")}}, "field 'summary' must hold only"),
-    (Control, {"summary": {"a": [[[[[1]]]]]}}, "at most 4 levels deep"),
-    (Control, {"summary": {1: 2}}, "not valid msgpack"),   # strict_map_key: map keys are strings
-    (Control, {"command": "x" * 1000}, "unknown command 'xxxx"),
-    (TrialRecord, {"field_nodes": {"a": "x"}}, "trial: field 'field_nodes' must map names to counts >= 0, got 'a': 'x'"),
-    (TrialRecord, {"field_nodes": {"a": None}}, "field 'field_nodes' must map names to counts"),
-    (TrialRecord, {"trial": 2**31}, "field 'trial' must be an int in [1, 2147483647]"),
-    (Stats, {"invalid": -2}, "field 'invalid' must be an int >= 0"),
-])
+@pytest.mark.parametrize(
+    "cls,changes,problem",
+    [
+        (Obs, {"trial": 2**31}, "field 'trial' must be an int in [1, 2147483647], got 2147483648"),
+        (Obs, {"step": 2**40}, "field 'step' must be an int in [0, 2147483647]"),
+        (Obs, {"step": -1}, "field 'step' must be an int in [0, 2147483647], got -1"),
+        (Obs, {"index": 2**31}, "field 'index' must be an int in [0, 2147483647]"),
+        (Obs, {"seed": 2**63}, "field 'seed' must be an int in [0, 9223372036854775807]"),
+        (Obs, {"state_dim": MAX_STATE_DIM + 1}, f"field 'state_dim' must be an int in [1, {MAX_STATE_DIM}]"),
+        (Obs, {"n_actions": MAX_ACTIONS + 1}, f"field 'n_actions' must be an int in [1, {MAX_ACTIONS}]"),
+        (Obs, {"state": np.array([0.0, 1.5, 1.0]).tobytes()}, "obs: state values must lie in [0, 1]; index 1 is 1.5"),
+        (Obs, {"state": np.array([0.0, 0.5, -0.25]).tobytes()}, "state values must lie in [0, 1]; index 2 is -0.25"),
+        (Obs, {"mask": bytes(4)}, "obs: field 'mask' allows no action"),
+        (Obs, {"v": 2.0}, "protocol version 2.0; this build speaks version 2"),
+        (Obs, {"v": True}, "protocol version True"),
+        (Obs, {"kind": "x" * 500}, "expected kind 'obs', got 'xxxxxxxx"),
+        (Act, {"trial": 2**31}, "field 'trial' must be an int in [1, 2147483647]"),
+        (Act, {"action": MAX_ACTIONS}, f"field 'action' must be an int in [0, {MAX_ACTIONS - 1}]"),
+        (Act, {"done": True}, "act: a done ack carries no action, got action 1"),
+        (Act, {"invalid": -1}, "field 'invalid' must be an int >= 0, got -1"),
+        (Act, {"invalid": "3"}, "field 'invalid' must be an int >= 0, got '3'"),
+        (
+            Learn,
+            {"state": np.array([2.0, 0.0, 0.0]).tobytes()},
+            "learn: state values must lie in [0, 1]; index 0 is 2.0",
+        ),
+        (Learn, {"n_actions": MAX_ACTIONS + 1}, f"field 'n_actions' must be an int in [1, {MAX_ACTIONS}]"),
+        (
+            PredictRequest,
+            {"state": np.array([0.5, 7.0]).tobytes()},
+            "predict: state values must lie in [0, 1]; index 1",
+        ),
+        (
+            PredictRequest,
+            {"learns": [[np.array([0.5, -1.0]).tobytes(), 0, 0.5]]},
+            "predict: learns[0]: state values must lie in [0, 1]; index 1 is -1.0",
+        ),
+        (
+            PredictRequest,
+            {"learns": [[np.zeros(2).tobytes(), 0, 0.5]] * (MAX_LEARNS + 1)},
+            f"predict: {MAX_LEARNS + 1} learns, at most {MAX_LEARNS} allowed",
+        ),
+        (PredictRequest, {"state_dim": MAX_STATE_DIM + 1}, f"field 'state_dim' must be an int in [1, {MAX_STATE_DIM}]"),
+        (Control, {"summary": {"a": b"\x00"}}, "control: field 'summary' must hold only strings, finite numbers"),
+        (Control, {"summary": {"a": float("nan")}}, "field 'summary' must hold only"),
+        (Control, {"summary": {"a": [[[[[1]]]]]}}, "at most 4 levels deep"),
+        (Control, {"summary": {1: 2}}, "not valid msgpack"),  # strict_map_key: map keys are strings
+        (Control, {"command": "x" * 1000}, "unknown command 'xxxx"),
+        (
+            TrialRecord,
+            {"field_nodes": {"a": "x"}},
+            "trial: field 'field_nodes' must map names to counts >= 0, got 'a': 'x'",
+        ),
+        (TrialRecord, {"field_nodes": {"a": None}}, "field 'field_nodes' must map names to counts"),
+        (TrialRecord, {"trial": 2**31}, "field 'trial' must be an int in [1, 2147483647]"),
+        (Stats, {"invalid": -2}, "field 'invalid' must be an int >= 0"),
+    ],
+)
 def test_values_out_of_range_are_named(cls, changes, problem):
     """Absurd numbers, states outside [0, 1], a mask that allows nothing, a done ack with an action, a float or
     bool version, non-JSON summaries: each a WireError naming the field; shown values are clipped."""
-    payload = {Obs: _obs().encode(), Act: Act(1, 0, 1, 0.5).encode(), Learn: Learn(np.ones(3), 2, 1, 0.5).encode(),
-               PredictRequest: PredictRequest(np.ones(2), 3).encode(), Control: Control("done").encode(),
-               TrialRecord: TrialRecord(0, 1, 1.0, 1, 1, 0.1, 0.0).encode(), Stats: Stats({"f": 1}).encode()}[cls]
+    payload = {
+        Obs: _obs().encode(),
+        Act: Act(1, 0, 1, 0.5).encode(),
+        Learn: Learn(np.ones(3), 2, 1, 0.5).encode(),
+        PredictRequest: PredictRequest(np.ones(2), 3).encode(),
+        Control: Control("done").encode(),
+        TrialRecord: TrialRecord(0, 1, 1.0, 1, 1, 0.1, 0.0).encode(),
+        Stats: Stats({"f": 1}).encode(),
+    }[cls]
     d = msgpack.unpackb(payload, strict_map_key=False)
     d.update(changes)
     raw = msgpack.packb(d, use_bin_type=True)
@@ -409,8 +474,9 @@ def test_new_fields_and_boundaries_are_accepted():
 def test_requests_without_payload():
     check_no_payload(b"", "k", "info")
     check_no_payload(None, "k", "stats")
-    with pytest.raises(WireError, match="bad payload on falconet/r/store/stats: stats request carries no payload, "
-                                        "got 3 bytes"):
+    with pytest.raises(
+        WireError, match="bad payload on falconet/r/store/stats: stats request carries no payload, got 3 bytes"
+    ):
         check_no_payload(b"abc", "falconet/r/store/stats", "stats")
 
 
@@ -424,13 +490,13 @@ def test_random_mutants_raise_only_wire_errors_and_both_paths_agree(monkeypatch)
     rng = random.Random(6)
     wrong = ["x", [1], {"a": 1}, None, True, -1, 2**31, 2**63, 1.5, float("nan"), b"\x00\x02", b""]
     cases = []
-    for kind, (payload, cls) in sorted(_valid_messages().items()):
+    for _kind, (payload, cls) in sorted(_valid_messages().items()):
         for _ in range(300):
             d = msgpack.unpackb(payload)
             name = rng.choice(sorted(d))
             d[name] = rng.choice(wrong) if rng.random() < 0.8 else _bytes_mutant(rng, d[name])
             raw = msgpack.packb(d, use_bin_type=True)
-            cases.append((cls, raw[:rng.randrange(1, len(raw))] if rng.random() < 0.1 else raw))
+            cases.append((cls, raw[: rng.randrange(1, len(raw))] if rng.random() < 0.1 else raw))
 
     def outcome(cls, raw):
         try:
@@ -448,8 +514,15 @@ def _bytes_mutant(rng, value):
     if not isinstance(value, bytes) or not value:
         return value
     n = len(value)
-    return rng.choice([value[:-1], np.full(max(1, n // 8), 1.5).tobytes(), np.full(max(1, n // 8), np.nan).tobytes(),
-                       bytes(n), b"\x02" * n])
+    return rng.choice(
+        [
+            value[:-1],
+            np.full(max(1, n // 8), 1.5).tobytes(),
+            np.full(max(1, n // 8), np.nan).tobytes(),
+            bytes(n),
+            b"\x02" * n,
+        ]
+    )
 
 
 def test_invalid_messages_are_counted_and_logged_rate_limited(caplog):
@@ -459,18 +532,24 @@ def test_invalid_messages_are_counted_and_logged_rate_limited(caplog):
     counter = InvalidMessages(logging.getLogger("falconet.test"), first=3, every=100)
     exc = WireError("falconet/r/obs/a", "obs: missing field 'state'")
     with caplog.at_level(logging.WARNING, "falconet.test"):
-        threads = [threading.Thread(target=lambda: [counter.record("observation", "falconet/r/obs/a", exc)
-                                                    for _ in range(250)]) for _ in range(4)]
+        threads = [
+            threading.Thread(
+                target=lambda: [counter.record("observation", "falconet/r/obs/a", exc) for _ in range(250)]
+            )
+            for _ in range(4)
+        ]
         for t in threads:
             t.start()
         for t in threads:
             t.join()
     assert counter.count == 1000
-    lines = {int(re.search(r"invalid message (\d+)", r.getMessage()).group(1)): r.getMessage()
-             for r in caplog.records}   # threads: in any order
+    lines = {
+        int(re.search(r"invalid message (\d+)", r.getMessage()).group(1)): r.getMessage() for r in caplog.records
+    }  # threads: in any order
     assert sorted(lines) == [1, 2, 3, *range(100, 1001, 100)] and len(caplog.records) == 13
-    assert lines[1] == ("observation dropped: bad payload on falconet/r/obs/a: obs: missing field 'state' "
-                        "(invalid message 1)")
+    assert lines[1] == (
+        "observation dropped: bad payload on falconet/r/obs/a: obs: missing field 'state' (invalid message 1)"
+    )
     assert lines[3].endswith("(invalid message 3; from now on one in 100 is logged)")
     assert lines[1000].endswith("(invalid message 1000)")
     caplog.clear()
@@ -480,5 +559,5 @@ def test_invalid_messages_are_counted_and_logged_rate_limited(caplog):
         other.record("learn", "falconet/r/store/learn/a", RuntimeError("boom"))
     (first, second) = caplog.records
     assert first.getMessage().startswith("predict dropped: falconet/r/store/predict/z: agent 'z' is not")
-    assert first.exc_info is None and second.exc_info is not None   # a bug, not a bad message: its traceback
+    assert first.exc_info is None and second.exc_info is not None  # a bug, not a bad message: its traceback
     assert "RuntimeError: boom" in second.getMessage()

@@ -43,16 +43,25 @@ import numpy as np
 PROTOCOL_VERSION = 2
 
 KIB, MIB = 1024, 1024 * 1024
-MAX_PAYLOAD: dict[str, int] = {"obs": 64 * KIB, "act": 1 * KIB, "predict": 1 * MIB, "q": 64 * KIB,
-                               "learn": 64 * KIB, "info": 64 * KIB, "stats": 1 * MIB, "error": 64 * KIB,
-                               "trial": 1 * MIB, "control": 256 * KIB}
-_MAX_ANY = max(MAX_PAYLOAD.values())   # before the kind is known (peek_kind)
-MAX_NUMBER = 2**31 - 1                 # trial, step, agent index
+MAX_PAYLOAD: dict[str, int] = {
+    "obs": 64 * KIB,
+    "act": 1 * KIB,
+    "predict": 1 * MIB,
+    "q": 64 * KIB,
+    "learn": 64 * KIB,
+    "info": 64 * KIB,
+    "stats": 1 * MIB,
+    "error": 64 * KIB,
+    "trial": 1 * MIB,
+    "control": 256 * KIB,
+}
+_MAX_ANY = max(MAX_PAYLOAD.values())  # before the kind is known (peek_kind)
+MAX_NUMBER = 2**31 - 1  # trial, step, agent index
 MAX_SEED = 2**63 - 1
 MAX_STATE_DIM = 4096
 MAX_ACTIONS = 4096
-MAX_LEARNS = 1024                      # learns inside one predict
-SHOW_MAX = 80                          # characters of an offending value shown in a problem's text
+MAX_LEARNS = 1024  # learns inside one predict
+SHOW_MAX = 80  # characters of an offending value shown in a problem's text
 
 _F64 = np.dtype("<f8")
 
@@ -77,7 +86,7 @@ def payload_bytes(payload: Any) -> bytes:
 
 
 def _pack(kind: str, body: dict[str, Any]) -> bytes:
-    body["v"], body["kind"] = PROTOCOL_VERSION, kind   # callers pass a fresh dict
+    body["v"], body["kind"] = PROTOCOL_VERSION, kind  # callers pass a fresh dict
     return msgpack.packb(body, use_bin_type=True)
 
 
@@ -86,7 +95,7 @@ def _show(value: Any) -> str:
     if isinstance(value, (bytes, bytearray)):
         return f"{len(value)} bytes"
     text = repr(value)
-    return text if len(text) <= SHOW_MAX else f"{text[:SHOW_MAX - 3]}..."
+    return text if len(text) <= SHOW_MAX else f"{text[: SHOW_MAX - 3]}..."
 
 
 def _fast_map(payload: Any, kind: str) -> dict | None:
@@ -99,8 +108,7 @@ def _fast_map(payload: Any, kind: str) -> dict | None:
         data = msgpack.unpackb(raw, raw=False, strict_map_key=True)
     except Exception:
         return None
-    if type(data) is dict and type(data.get("v")) is int and data["v"] == PROTOCOL_VERSION \
-            and data.get("kind") == kind:
+    if type(data) is dict and type(data.get("v")) is int and data["v"] == PROTOCOL_VERSION and data.get("kind") == kind:
         return data
     return None
 
@@ -112,13 +120,13 @@ def _fast_f64(v: Any, length: int, unit: bool = False) -> np.ndarray | None:
         return None
     arr = np.frombuffer(v, _F64)
     values = arr.tolist()
-    try:   # a finite exact sum means every value is finite; else (or on overflow) the exact, slower check
+    try:  # a finite exact sum means every value is finite; else (or on overflow) the exact, slower check
         finite = math.isfinite(math.fsum(values))
-    except (OverflowError, ValueError):   # huge values; inf + -inf
+    except (OverflowError, ValueError):  # huge values; inf + -inf
         finite = False
     if not finite and not np.isfinite(arr).all():
         return None
-    if unit and not (0.0 <= min(values) and max(values) <= 1.0):   # all finite: min and max are exact
+    if unit and not (0.0 <= min(values) and max(values) <= 1.0):  # all finite: min and max are exact
         return None
     return arr.copy()
 
@@ -170,7 +178,7 @@ class _Reader:
         self.data, self.key, self.kind = data, key, kind
 
     @classmethod
-    def open(cls, payload: Any, key: str, kind: str | None) -> "_Reader":
+    def open(cls, payload: Any, key: str, kind: str | None) -> _Reader:
         key = str(key)
         raw = payload_bytes(payload)
         if not raw:
@@ -214,8 +222,9 @@ class _Reader:
             raise self._bad(name, "an int" + rule, v)
         return v
 
-    def float(self, name: str, lo: float | None = None, hi: float | None = None,
-              optional: bool = False) -> float | None:
+    def float(
+        self, name: str, lo: float | None = None, hi: float | None = None, optional: bool = False
+    ) -> float | None:
         v = self._get(name, optional)
         if v is None:
             return None
@@ -280,8 +289,9 @@ class _Reader:
         v = self.dict(name, optional) or {}
         for k, n in v.items():
             if not isinstance(k, str) or isinstance(n, bool) or not isinstance(n, int) or n < 0:
-                raise WireError(self.key, f"{self.kind}: field {name!r} must map names to counts >= 0, got "
-                                          f"{_show(k)}: {_show(n)}")
+                raise WireError(
+                    self.key, f"{self.kind}: field {name!r} must map names to counts >= 0, got {_show(k)}: {_show(n)}"
+                )
         return v
 
 
@@ -334,43 +344,73 @@ class Obs:
         return int(len(self.mask))
 
     def encode(self) -> bytes:
-        return _pack(self.KIND, {
-            "trial": int(self.trial), "step": int(self.step), "seed": int(self.seed), "index": int(self.index),
-            "state": _f64_bytes(self.state), "state_dim": self.state_dim,
-            "mask": _mask_bytes(self.mask), "n_actions": self.n_actions,
-            "reward": None if self.reward is None else float(self.reward), "done": bool(self.done),
-            "terminal": None if self.terminal is None else float(self.terminal),
-            "success": None if self.success is None else bool(self.success)})
+        return _pack(
+            self.KIND,
+            {
+                "trial": int(self.trial),
+                "step": int(self.step),
+                "seed": int(self.seed),
+                "index": int(self.index),
+                "state": _f64_bytes(self.state),
+                "state_dim": self.state_dim,
+                "mask": _mask_bytes(self.mask),
+                "n_actions": self.n_actions,
+                "reward": None if self.reward is None else float(self.reward),
+                "done": bool(self.done),
+                "terminal": None if self.terminal is None else float(self.terminal),
+                "success": None if self.success is None else bool(self.success),
+            },
+        )
 
     @classmethod
-    def decode(cls, payload: Any, key: str) -> "Obs":
+    def decode(cls, payload: Any, key: str) -> Obs:
         d = _fast_map(payload, cls.KIND)
         if d is not None:
             g = d.get
-            trial, step, seed, index, sd, na = g("trial"), g("step"), g("seed"), g("index"), g("state_dim"), g(
-                "n_actions")
+            trial, step, seed, index, sd, na = (
+                g("trial"),
+                g("step"),
+                g("seed"),
+                g("index"),
+                g("state_dim"),
+                g("n_actions"),
+            )
             reward, done, terminal, success = g("reward"), g("done"), g("terminal"), g("success")
-            if (_is_int(trial, 1, MAX_NUMBER) and _is_int(step, 0, MAX_NUMBER) and _is_int(seed, 0, MAX_SEED)
-                    and _is_int(index, 0, MAX_NUMBER) and _is_int(sd, 1, MAX_STATE_DIM)
-                    and _is_int(na, 1, MAX_ACTIONS) and type(done) is bool
-                    and (reward is None or (type(reward) is float and math.isfinite(reward)))
-                    and (terminal is None or _is_unit(terminal)) and (success is None or type(success) is bool)
-                    and not (done and (terminal is None or step == 0))):
+            if (
+                _is_int(trial, 1, MAX_NUMBER)
+                and _is_int(step, 0, MAX_NUMBER)
+                and _is_int(seed, 0, MAX_SEED)
+                and _is_int(index, 0, MAX_NUMBER)
+                and _is_int(sd, 1, MAX_STATE_DIM)
+                and _is_int(na, 1, MAX_ACTIONS)
+                and type(done) is bool
+                and (reward is None or (type(reward) is float and math.isfinite(reward)))
+                and (terminal is None or _is_unit(terminal))
+                and (success is None or type(success) is bool)
+                and not (done and (terminal is None or step == 0))
+            ):
                 state, mask = _fast_f64(g("state"), sd, unit=True), _fast_mask(g("mask"), na, need_one=not done)
                 if state is not None and mask is not None:
                     return cls(trial, step, seed, index, state, mask, reward, done, terminal, success)
         return cls._decode_checked(payload, key)
 
     @classmethod
-    def _decode_checked(cls, payload: Any, key: str) -> "Obs":
+    def _decode_checked(cls, payload: Any, key: str) -> Obs:
         r = _Reader.open(payload, key, cls.KIND)
         state_dim, n_actions = r.int("state_dim", 1, hi=MAX_STATE_DIM), r.int("n_actions", 1, hi=MAX_ACTIONS)
         done = r.bool("done")
-        obs = cls(trial=r.int("trial", 1, hi=MAX_NUMBER), step=r.int("step", 0, hi=MAX_NUMBER),
-                  seed=r.int("seed", 0, hi=MAX_SEED), index=r.int("index", 0, hi=MAX_NUMBER),
-                  state=r.f64("state", state_dim, unit=True), mask=r.mask("mask", n_actions, need_one=not done),
-                  reward=r.float("reward", optional=True), done=done,
-                  terminal=r.float("terminal", 0.0, 1.0, optional=True), success=r.bool("success", optional=True))
+        obs = cls(
+            trial=r.int("trial", 1, hi=MAX_NUMBER),
+            step=r.int("step", 0, hi=MAX_NUMBER),
+            seed=r.int("seed", 0, hi=MAX_SEED),
+            index=r.int("index", 0, hi=MAX_NUMBER),
+            state=r.f64("state", state_dim, unit=True),
+            mask=r.mask("mask", n_actions, need_one=not done),
+            reward=r.float("reward", optional=True),
+            done=done,
+            terminal=r.float("terminal", 0.0, 1.0, optional=True),
+            success=r.bool("success", optional=True),
+        )
         if obs.done and obs.terminal is None:
             raise WireError(key, "obs: a done observation needs field 'terminal'")
         if obs.step == 0 and obs.done:
@@ -396,28 +436,42 @@ class Act:
     invalid: int | None = None
 
     def encode(self) -> bytes:
-        body = {"trial": int(self.trial), "step": int(self.step),
-                "action": None if self.action is None else int(self.action),
-                "epsilon": float(self.epsilon), "done": bool(self.done)}
+        body = {
+            "trial": int(self.trial),
+            "step": int(self.step),
+            "action": None if self.action is None else int(self.action),
+            "epsilon": float(self.epsilon),
+            "done": bool(self.done),
+        }
         if self.invalid is not None:
             body["invalid"] = int(self.invalid)
         return _pack(self.KIND, body)
 
     @classmethod
-    def decode(cls, payload: Any, key: str) -> "Act":
+    def decode(cls, payload: Any, key: str) -> Act:
         d = _fast_map(payload, cls.KIND)
         if d is not None:
             g = d.get
             trial, step, action, epsilon, done = g("trial"), g("step"), g("action"), g("epsilon"), g("done")
             invalid = g("invalid")
-            if (_is_int(trial, 1, MAX_NUMBER) and _is_int(step, 0, MAX_NUMBER) and _is_unit(epsilon)
-                    and type(done) is bool and (invalid is None or _is_int(invalid, 0))
-                    and ((action is None and done) or (not done and _is_int(action, 0, MAX_ACTIONS - 1)))):
+            if (
+                _is_int(trial, 1, MAX_NUMBER)
+                and _is_int(step, 0, MAX_NUMBER)
+                and _is_unit(epsilon)
+                and type(done) is bool
+                and (invalid is None or _is_int(invalid, 0))
+                and ((action is None and done) or (not done and _is_int(action, 0, MAX_ACTIONS - 1)))
+            ):
                 return cls(trial, step, action, epsilon, done, invalid)
         r = _Reader.open(payload, key, cls.KIND)
-        act = cls(trial=r.int("trial", 1, hi=MAX_NUMBER), step=r.int("step", 0, hi=MAX_NUMBER),
-                  action=r.int("action", 0, optional=True, hi=MAX_ACTIONS - 1),
-                  epsilon=r.float("epsilon", 0.0, 1.0), done=r.bool("done"), invalid=r.int("invalid", 0, optional=True))
+        act = cls(
+            trial=r.int("trial", 1, hi=MAX_NUMBER),
+            step=r.int("step", 0, hi=MAX_NUMBER),
+            action=r.int("action", 0, optional=True, hi=MAX_ACTIONS - 1),
+            epsilon=r.float("epsilon", 0.0, 1.0),
+            done=r.bool("done"),
+            invalid=r.int("invalid", 0, optional=True),
+        )
         if act.action is None and not act.done:
             raise WireError(key, "act: field 'action' is missing and the message is not a done ack")
         if act.action is not None and act.done:
@@ -440,7 +494,7 @@ class PredictRequest:
     KIND: ClassVar[str] = "predict"
     state: np.ndarray
     n_actions: int
-    learns: list["Learn"] = field(default_factory=list)
+    learns: list[Learn] = field(default_factory=list)
 
     @property
     def state_dim(self) -> int:
@@ -452,13 +506,15 @@ class PredictRequest:
             dim = self.state_dim
             for m in self.learns:
                 if m.state_dim != dim or int(m.n_actions) != int(self.n_actions):
-                    raise ValueError(f"a piggybacked learn has state_dim {m.state_dim} and n_actions {m.n_actions}; "
-                                     f"the request has {dim} and {self.n_actions}")
+                    raise ValueError(
+                        f"a piggybacked learn has state_dim {m.state_dim} and n_actions {m.n_actions}; "
+                        f"the request has {dim} and {self.n_actions}"
+                    )
             body["learns"] = [[_f64_bytes(m.state), int(m.action), float(m.q)] for m in self.learns]
         return _pack(self.KIND, body)
 
     @classmethod
-    def decode(cls, payload: Any, key: str) -> "PredictRequest":
+    def decode(cls, payload: Any, key: str) -> PredictRequest:
         d = _fast_map(payload, cls.KIND)
         if d is not None:
             sd, na, raw_learns = d.get("state_dim"), d.get("n_actions"), d.get("learns")
@@ -483,8 +539,9 @@ class PredictRequest:
             if type(item) is not list or len(item) != 3:
                 raise r._bad(name, "a [state, action, q] triple", item)
             sub = _Reader({"state": item[0], "action": item[1], "q": item[2]}, key, f"predict: {name}")
-            msg = Learn(sub.f64("state", state_dim, unit=True), n_actions, sub.int("action", 0),
-                        sub.float("q", 0.0, 1.0))
+            msg = Learn(
+                sub.f64("state", state_dim, unit=True), n_actions, sub.int("action", 0), sub.float("q", 0.0, 1.0)
+            )
             if msg.action >= n_actions:
                 raise WireError(key, f"predict: {name}: action {msg.action} out of range [0, {n_actions})")
             learns.append(msg)
@@ -516,11 +573,13 @@ class PredictReply:
     n_nodes: int
 
     def encode(self) -> bytes:
-        return _pack(self.KIND, {"q": _f64_bytes(self.q), "n_actions": int(len(self.q)), "field": self.field,
-                                 "n_nodes": int(self.n_nodes)})
+        return _pack(
+            self.KIND,
+            {"q": _f64_bytes(self.q), "n_actions": int(len(self.q)), "field": self.field, "n_nodes": int(self.n_nodes)},
+        )
 
     @classmethod
-    def decode(cls, payload: Any, key: str) -> "PredictReply":
+    def decode(cls, payload: Any, key: str) -> PredictReply:
         d = _fast_map(payload, cls.KIND)
         if d is not None:
             na, name, n = d.get("n_actions"), d.get("field"), d.get("n_nodes")
@@ -529,8 +588,9 @@ class PredictReply:
                 if q is not None:
                     return cls(q, name, n)
         r = _Reader.open(payload, key, cls.KIND)
-        return cls(q=r.f64("q", r.int("n_actions", 1, hi=MAX_ACTIONS)), field=r.str("field"),
-                   n_nodes=r.int("n_nodes", 0))
+        return cls(
+            q=r.f64("q", r.int("n_actions", 1, hi=MAX_ACTIONS)), field=r.str("field"), n_nodes=r.int("n_nodes", 0)
+        )
 
 
 @dataclass
@@ -548,23 +608,40 @@ class Learn:
         return int(len(self.state))
 
     def encode(self) -> bytes:
-        return _pack(self.KIND, {"state": _f64_bytes(self.state), "state_dim": self.state_dim,
-                                 "n_actions": int(self.n_actions), "action": int(self.action), "q": float(self.q)})
+        return _pack(
+            self.KIND,
+            {
+                "state": _f64_bytes(self.state),
+                "state_dim": self.state_dim,
+                "n_actions": int(self.n_actions),
+                "action": int(self.action),
+                "q": float(self.q),
+            },
+        )
 
     @classmethod
-    def decode(cls, payload: Any, key: str) -> "Learn":
+    def decode(cls, payload: Any, key: str) -> Learn:
         d = _fast_map(payload, cls.KIND)
         if d is not None:
             sd, na, action, q = d.get("state_dim"), d.get("n_actions"), d.get("action"), d.get("q")
-            if (_is_int(sd, 1, MAX_STATE_DIM) and _is_int(na, 1, MAX_ACTIONS) and _is_int(action, 0) and action < na
-                    and _is_unit(q)):
+            if (
+                _is_int(sd, 1, MAX_STATE_DIM)
+                and _is_int(na, 1, MAX_ACTIONS)
+                and _is_int(action, 0)
+                and action < na
+                and _is_unit(q)
+            ):
                 state = _fast_f64(d.get("state"), sd, unit=True)
                 if state is not None:
                     return cls(state, na, action, q)
         r = _Reader.open(payload, key, cls.KIND)
         state_dim, n_actions = r.int("state_dim", 1, hi=MAX_STATE_DIM), r.int("n_actions", 1, hi=MAX_ACTIONS)
-        msg = cls(state=r.f64("state", state_dim, unit=True), n_actions=n_actions, action=r.int("action", 0),
-                  q=r.float("q", 0.0, 1.0))
+        msg = cls(
+            state=r.f64("state", state_dim, unit=True),
+            n_actions=n_actions,
+            action=r.int("action", 0),
+            q=r.float("q", 0.0, 1.0),
+        )
         if msg.action >= n_actions:
             raise WireError(key, f"learn: action {msg.action} out of range [0, {n_actions})")
         return msg
@@ -583,7 +660,7 @@ class Info:
         return _pack(self.KIND, {"agent": self.agent, "field": self.field, "params": self.params})
 
     @classmethod
-    def decode(cls, payload: Any, key: str) -> "Info":
+    def decode(cls, payload: Any, key: str) -> Info:
         r = _Reader.open(payload, key, cls.KIND)
         return cls(agent=r.str("agent"), field=r.str("field"), params=r.dict("params"))
 
@@ -600,15 +677,25 @@ class Stats:
     invalid: int = 0
 
     def encode(self) -> bytes:
-        return _pack(self.KIND, {"fields": {str(k): int(v) for k, v in self.fields.items()},
-                                 "learns": int(self.learns), "predicts": int(self.predicts),
-                                 "invalid": int(self.invalid)})
+        return _pack(
+            self.KIND,
+            {
+                "fields": {str(k): int(v) for k, v in self.fields.items()},
+                "learns": int(self.learns),
+                "predicts": int(self.predicts),
+                "invalid": int(self.invalid),
+            },
+        )
 
     @classmethod
-    def decode(cls, payload: Any, key: str) -> "Stats":
+    def decode(cls, payload: Any, key: str) -> Stats:
         r = _Reader.open(payload, key, cls.KIND)
-        return cls(fields=r.counts("fields"), learns=r.int("learns", 0), predicts=r.int("predicts", 0),
-                   invalid=r.int("invalid", 0, optional=True) or 0)
+        return cls(
+            fields=r.counts("fields"),
+            learns=r.int("learns", 0),
+            predicts=r.int("predicts", 0),
+            invalid=r.int("invalid", 0, optional=True) or 0,
+        )
 
 
 @dataclass
@@ -622,7 +709,7 @@ class ErrorReply:
         return _pack(self.KIND, {"message": self.message})
 
     @classmethod
-    def decode(cls, payload: Any, key: str) -> "ErrorReply":
+    def decode(cls, payload: Any, key: str) -> ErrorReply:
         return cls(message=_Reader.open(payload, key, cls.KIND).str("message"))
 
 
@@ -652,24 +739,40 @@ class TrialRecord:
     field_nodes: dict[str, int] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"seed": self.seed, "trial": self.trial, "success": self.success, "steps": self.steps,
-                "nodes": self.nodes, "epsilon": self.epsilon, "wall_s": self.wall_s, "decisions": self.decisions,
-                "missing": self.missing, "field_nodes": dict(self.field_nodes)}
+        return {
+            "seed": self.seed,
+            "trial": self.trial,
+            "success": self.success,
+            "steps": self.steps,
+            "nodes": self.nodes,
+            "epsilon": self.epsilon,
+            "wall_s": self.wall_s,
+            "decisions": self.decisions,
+            "missing": self.missing,
+            "field_nodes": dict(self.field_nodes),
+        }
 
     def encode(self) -> bytes:
         return _pack(self.KIND, self.to_dict())
 
     @classmethod
-    def from_dict(cls, data: dict, key: str = "trial record") -> "TrialRecord":
+    def from_dict(cls, data: dict, key: str = "trial record") -> TrialRecord:
         r = _Reader(data, key, cls.KIND)
-        return cls(seed=r.int("seed", 0, hi=MAX_SEED), trial=r.int("trial", 1, hi=MAX_NUMBER),
-                   success=r.float("success", 0.0, 1.0), steps=r.int("steps", 0, hi=MAX_NUMBER),
-                   nodes=r.int("nodes", 0), epsilon=r.float("epsilon", 0.0, 1.0), wall_s=r.float("wall_s", 0.0),
-                   decisions=r.int("decisions", 0), missing=r.int("missing", 0),
-                   field_nodes=r.counts("field_nodes", optional=True))
+        return cls(
+            seed=r.int("seed", 0, hi=MAX_SEED),
+            trial=r.int("trial", 1, hi=MAX_NUMBER),
+            success=r.float("success", 0.0, 1.0),
+            steps=r.int("steps", 0, hi=MAX_NUMBER),
+            nodes=r.int("nodes", 0),
+            epsilon=r.float("epsilon", 0.0, 1.0),
+            wall_s=r.float("wall_s", 0.0),
+            decisions=r.int("decisions", 0),
+            missing=r.int("missing", 0),
+            field_nodes=r.counts("field_nodes", optional=True),
+        )
 
     @classmethod
-    def decode(cls, payload: Any, key: str) -> "TrialRecord":
+    def decode(cls, payload: Any, key: str) -> TrialRecord:
         r = _Reader.open(payload, key, cls.KIND)
         return cls.from_dict(r.data, key)
 
@@ -694,22 +797,28 @@ class Control:
         return _pack(self.KIND, {"command": self.command, "reason": self.reason, "summary": self.summary})
 
     @classmethod
-    def decode(cls, payload: Any, key: str) -> "Control":
+    def decode(cls, payload: Any, key: str) -> Control:
         r = _Reader.open(payload, key, cls.KIND)
-        msg = cls(command=r.str("command"), reason=r.str("reason", optional=True) or "",
-                  summary=r.dict("summary", optional=True) or {})
+        msg = cls(
+            command=r.str("command"),
+            reason=r.str("reason", optional=True) or "",
+            summary=r.dict("summary", optional=True) or {},
+        )
         if msg.command not in CONTROL_COMMANDS:
             raise WireError(key, f"control: unknown command {_show(msg.command)}; known: {', '.join(CONTROL_COMMANDS)}")
         if not _json_like(msg.summary):
-            raise WireError(key, "control: field 'summary' must hold only strings, finite numbers, bools, null, "
-                                 "lists and string-keyed maps (at most 4 levels deep)")
+            raise WireError(
+                key,
+                "control: field 'summary' must hold only strings, finite numbers, bools, null, "
+                "lists and string-keyed maps (at most 4 levels deep)",
+            )
         return msg
 
 
 # ---------------------------------------------------------------------------------------------- invalid messages
 
-LOG_FIRST = 10     # invalid messages a process logs in full
-LOG_EVERY = 1000   # after those, one in LOG_EVERY
+LOG_FIRST = 10  # invalid messages a process logs in full
+LOG_EVERY = 1000  # after those, one in LOG_EVERY
 
 
 class InvalidMessages:
@@ -731,14 +840,39 @@ class InvalidMessages:
             n = self.count
         if n > self.first and n % self.every:
             return
-        text = (str(exc) if isinstance(exc, WireError) else f"{key}: {exc}" if isinstance(exc, ValueError)
-                else f"{key}: {type(exc).__name__}: {exc}")
+        text = (
+            str(exc)
+            if isinstance(exc, WireError)
+            else f"{key}: {exc}"
+            if isinstance(exc, ValueError)
+            else f"{key}: {type(exc).__name__}: {exc}"
+        )
         note = f"invalid message {n}" + (f"; from now on one in {self.every} is logged" if n == self.first else "")
-        self.log.warning("%s dropped: %s (%s)", what, text, note,
-                         exc_info=None if isinstance(exc, ValueError) else exc)
+        self.log.warning("%s dropped: %s (%s)", what, text, note, exc_info=None if isinstance(exc, ValueError) else exc)
 
 
-__all__ = ["PROTOCOL_VERSION", "WireError", "payload_bytes", "peek_kind", "check_no_payload", "Obs", "Act",
-           "PredictRequest", "PredictReply", "Learn", "Info", "Stats", "ErrorReply", "TrialRecord", "Control",
-           "CONTROL_COMMANDS", "InvalidMessages", "MAX_PAYLOAD", "MAX_NUMBER", "MAX_SEED", "MAX_STATE_DIM",
-           "MAX_ACTIONS", "MAX_LEARNS"]
+__all__ = [
+    "PROTOCOL_VERSION",
+    "WireError",
+    "payload_bytes",
+    "peek_kind",
+    "check_no_payload",
+    "Obs",
+    "Act",
+    "PredictRequest",
+    "PredictReply",
+    "Learn",
+    "Info",
+    "Stats",
+    "ErrorReply",
+    "TrialRecord",
+    "Control",
+    "CONTROL_COMMANDS",
+    "InvalidMessages",
+    "MAX_PAYLOAD",
+    "MAX_NUMBER",
+    "MAX_SEED",
+    "MAX_STATE_DIM",
+    "MAX_ACTIONS",
+    "MAX_LEARNS",
+]

@@ -35,8 +35,10 @@ _CHUNK = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 def check_name(what: str, value: object) -> str:
     """A run name, agent id or field name usable as one key chunk (and as a file name); else ValueError."""
     if not isinstance(value, str) or not _CHUNK.match(value) or len(value) > 200:
-        raise ValueError(f"{what} must be 1-200 characters of letters, digits, '_', '.', '-' starting with a "
-                         f"letter or digit, got {value!r}")
+        raise ValueError(
+            f"{what} must be 1-200 characters of letters, digits, '_', '.', '-' starting with a "
+            f"letter or digit, got {value!r}"
+        )
     return value
 
 
@@ -122,7 +124,7 @@ class Keys:
         key = str(key)
         if not key.startswith(head):
             raise ValueError(f"key {key!r} is not under {head!r}")
-        return check_name("agent id", key[len(head):])
+        return check_name("agent id", key[len(head) :])
 
 
 __all__ = ["Keys", "PREFIX", "check_name"]

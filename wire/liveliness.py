@@ -28,10 +28,11 @@ class Membership:
     """The live liveliness tokens under `key_expr`; `on_change(key, alive)` runs in Zenoh's thread (keep it
     O(µs))."""
 
-    def __init__(self, session: zenoh.Session, key_expr: str,
-                 on_change: Callable[[str, bool], None] | None = None) -> None:
+    def __init__(
+        self, session: zenoh.Session, key_expr: str, on_change: Callable[[str, bool], None] | None = None
+    ) -> None:
         self._alive: set[str] = set()
-        self._appeared: dict[str, int] = {}   # key -> how many times it became alive
+        self._appeared: dict[str, int] = {}  # key -> how many times it became alive
         self._cond = threading.Condition()
         self._on_change = on_change
         self._sub = session.liveliness().declare_subscriber(key_expr, callback(self._on_sample), history=True)
@@ -63,8 +64,7 @@ class Membership:
         with self._cond:
             return self._appeared.get(key, 0)
 
-    def wait_reappeared(self, key: str, seen: int, timeout: float | None,
-                        stop: threading.Event | None = None) -> bool:
+    def wait_reappeared(self, key: str, seen: int, timeout: float | None, stop: threading.Event | None = None) -> bool:
         """Wait until `key` is alive after more than `seen` appearances (it came back); True when it did."""
         deadline = None if timeout is None else time.monotonic() + timeout
         with self._cond:
@@ -76,8 +76,7 @@ class Membership:
                     return False
                 self._cond.wait(left if left is not None else 1.0)
 
-    def wait_for(self, keys: Iterable[str], timeout: float | None,
-                 stop: threading.Event | None = None) -> set[str]:
+    def wait_for(self, keys: Iterable[str], timeout: float | None, stop: threading.Event | None = None) -> set[str]:
         """Wait until every key is alive; returns the keys still missing (empty: all there).
 
         Returns early (with what is missing) when `stop` is set; a waiter on `stop` must call wake().
@@ -118,8 +117,9 @@ class Membership:
             pass
 
 
-def wait_for_tokens(session: zenoh.Session, keys: Iterable[str], timeout: float,
-                    stop: threading.Event | None = None) -> set[str]:
+def wait_for_tokens(
+    session: zenoh.Session, keys: Iterable[str], timeout: float, stop: threading.Event | None = None
+) -> set[str]:
     """One-shot: wait for every key's liveliness token; returns the missing keys (empty: all there)."""
     keys = set(keys)
     prefix = _common_prefix(keys)

@@ -35,9 +35,9 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 # store) send at most a few small non-express messages, which fit in the link's current batch.
 RUNTIME_PROFILES = {
     "single": "(rx: (handover: app), tx: (handover: app), net: (handover: app), acc: (handover: app), "
-              "app: (worker_threads: 1))",
+    "app: (worker_threads: 1))",
 }
-_RUNTIME_MARK = "FALCONET_ZENOH_RUNTIME_SET"   # the ZENOH_RUNTIME value falconet set (a child may redo it)
+_RUNTIME_MARK = "FALCONET_ZENOH_RUNTIME_SET"  # the ZENOH_RUNTIME value falconet set (a child may redo it)
 # With one thread, what a callback sends waits in the link's queue until the callback returns; Zenoh's default
 # queue holds 2 batches of up to 64 KB for data, and an express message closes its batch, so a callback with
 # three express puts blocked (for the 5 s congestion timeout: measured). falconet's callbacks send no express
@@ -55,7 +55,7 @@ def configure_runtime() -> str | None:
     """
     current = os.environ.get("ZENOH_RUNTIME")
     if current is not None and current != os.environ.get(_RUNTIME_MARK):
-        return current   # the user's
+        return current  # the user's
     choice = os.environ.get("FALCONET_ZENOH_RUNTIME", "").strip() or "single"
     if choice == "zenoh":
         os.environ.pop("ZENOH_RUNTIME", None)
@@ -69,24 +69,55 @@ def configure_runtime() -> str | None:
 def add_zenoh_args(parser: argparse.ArgumentParser, run_required: bool = True) -> None:
     """The flags every process accepts (see the module docstring)."""
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help=f"router endpoint to connect to, e.g. tcp/HOST:7447 (repeatable; default "
-                        f"{DEFAULT_ENDPOINT} for clients unless --listen or the config file names endpoints)")
-    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
-    g.add_argument("--zenoh-config", metavar="FILE", default=None,
-                   help="Zenoh JSON5 configuration used as the base (mode and scouting are set by falconet)")
-    g.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
-                   help="seconds to keep trying to reach the router at start (default 10)")
-    g.add_argument("--run", required=run_required, default=None if run_required else "falconet",
-                   help="run name: every key is under falconet/<run>/")
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help=f"router endpoint to connect to, e.g. tcp/HOST:7447 (repeatable; default "
+        f"{DEFAULT_ENDPOINT} for clients unless --listen or the config file names endpoints)",
+    )
+    g.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)",
+    )
+    g.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        default=None,
+        help="Zenoh JSON5 configuration used as the base (mode and scouting are set by falconet)",
+    )
+    g.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="seconds to keep trying to reach the router at start (default 10)",
+    )
+    g.add_argument(
+        "--run",
+        required=run_required,
+        default=None if run_required else "falconet",
+        help="run name: every key is under falconet/<run>/",
+    )
     g.add_argument("--exit-with-parent", type=int, default=None, metavar="PID", help=argparse.SUPPRESS)
-    g.add_argument("--log-level", default=os.environ.get("FALCONET_LOG", "INFO"),
-                   help="logging level (default INFO, or $FALCONET_LOG)")
+    g.add_argument(
+        "--log-level",
+        default=os.environ.get("FALCONET_LOG", "INFO"),
+        help="logging level (default INFO, or $FALCONET_LOG)",
+    )
 
 
-def make_config(mode: str, connect: list[str] | None = None, listen: list[str] | None = None,
-                config_file: str | None = None, connect_timeout: float | None = None) -> zenoh.Config:
+def make_config(
+    mode: str,
+    connect: list[str] | None = None,
+    listen: list[str] | None = None,
+    config_file: str | None = None,
+    connect_timeout: float | None = None,
+) -> zenoh.Config:
     """A zenoh.Config for one falconet process (see the module docstring for what is set)."""
     if mode not in ("client", "router", "peer"):
         raise ValueError(f"mode must be client, router or peer, got {mode!r}")
@@ -154,17 +185,22 @@ def callback(fn: Callable[[Any], Any]) -> Any:
     loses it: measured here, 25-30% of an agent's predicts reached the store before the learn it had put
     just before, which would make a distributed run differ from the in-process one.
     """
+
     def safe(arg: Any) -> None:
         try:
             fn(arg)
         except Exception:  # an exception must never unwind into Zenoh's thread
             log.exception("callback %s failed", getattr(fn, "__qualname__", fn))
+
     return zenoh.handlers.Callback(safe, indirect=False)
 
 
 def setup_logging(level: str, name: str) -> None:
-    logging.basicConfig(level=getattr(logging, str(level).upper(), logging.INFO),
-                        format=f"%(asctime)s {name} %(levelname)s %(message)s", datefmt="%H:%M:%S")
+    logging.basicConfig(
+        level=getattr(logging, str(level).upper(), logging.INFO),
+        format=f"%(asctime)s {name} %(levelname)s %(message)s",
+        datefmt="%H:%M:%S",
+    )
 
 
 class StopFlag:
@@ -219,11 +255,13 @@ def watch_parent(pid: int | None, stop: StopFlag, every_s: float = 0.5) -> None:
             if os.getppid() != pid:
                 stop.set(f"parent {pid} is gone")
                 return
+
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
-def run_process(body: Callable[[StopFlag], int], parent_pid: int | None, log: logging.Logger,
-                error_status: int = 1) -> int:
+def run_process(
+    body: Callable[[StopFlag], int], parent_pid: int | None, log: logging.Logger, error_status: int = 1
+) -> int:
     """The common tail of every process's main: set the Zenoh runtime, install SIGTERM/SIGINT handlers and
     the parent watchdog, then run `body(stop)`; an exception is logged and becomes `error_status`."""
     configure_runtime()
@@ -237,6 +275,18 @@ def run_process(body: Callable[[StopFlag], int], parent_pid: int | None, log: lo
         return error_status
 
 
-__all__ = ["run_process", "add_zenoh_args", "make_config", "config_from_args", "open_session", "callback", "setup_logging",
-           "StopFlag", "install_signal_handlers", "watch_parent", "DEFAULT_ENDPOINT", "configure_runtime",
-           "RUNTIME_PROFILES"]
+__all__ = [
+    "run_process",
+    "add_zenoh_args",
+    "make_config",
+    "config_from_args",
+    "open_session",
+    "callback",
+    "setup_logging",
+    "StopFlag",
+    "install_signal_handlers",
+    "watch_parent",
+    "DEFAULT_ENDPOINT",
+    "configure_runtime",
+    "RUNTIME_PROFILES",
+]

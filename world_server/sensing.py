@@ -39,8 +39,9 @@ def target_features(offset: tuple[float, float], sigma: float | None, epsilon: f
     return out
 
 
-def _state(me: np.ndarray, target: tuple[float, float], sigma: float | None, epsilon: float,
-           centre_of: np.ndarray) -> np.ndarray:
+def _state(
+    me: np.ndarray, target: tuple[float, float], sigma: float | None, epsilon: float, centre_of: np.ndarray
+) -> np.ndarray:
     """Shared layout of NAM and CAT; centre_of: cells relative to `me` whose mean is A_I (empty: nobody)."""
     out = np.empty(NAM_DIM)
     out[:10] = target_features((target[0] - me[0], target[1] - me[1]), sigma, epsilon)
@@ -55,8 +56,9 @@ def _state(me: np.ndarray, target: tuple[float, float], sigma: float | None, eps
     return out
 
 
-def nam_state(i: int, team: np.ndarray, target: tuple[float, float], sigma: float = 2.0,
-              epsilon: float = 0.001) -> np.ndarray:
+def nam_state(
+    i: int, team: np.ndarray, target: tuple[float, float], sigma: float = 2.0, epsilon: float = 0.001
+) -> np.ndarray:
     """The neighbouring-agent state of agent i (layout in the module docstring)."""
     team = np.asarray(team, float)
     others = np.delete(team - team[i], i, axis=0)
@@ -86,8 +88,8 @@ def joint_action_index(actions: tuple[int, ...], n_actions: int) -> int:
 
 def joint_action_members(index: int, n_members: int, n_actions: int) -> tuple[int, ...]:
     """Inverse of joint_action_index."""
-    if not 0 <= index < n_actions ** n_members:
-        raise ValueError(f"joint action {index} out of range [0, {n_actions ** n_members})")
+    if not 0 <= index < n_actions**n_members:
+        raise ValueError(f"joint action {index} out of range [0, {n_actions**n_members})")
     out = []
     for _ in range(n_members):
         index, a = divmod(index, n_actions)
@@ -104,5 +106,14 @@ def hybrid_reward(i: int, team: np.ndarray, target: tuple[float, float]) -> floa
     return 1.0 / ((1.0 + d_i) * (1.0 + d_c))
 
 
-__all__ = ["NAM_DIM", "JOINT_MEMBER_DIM", "nam_state", "cat_state", "joint_state",
-           "joint_action_index", "joint_action_members", "hybrid_reward", "target_features"]
+__all__ = [
+    "NAM_DIM",
+    "JOINT_MEMBER_DIM",
+    "nam_state",
+    "cat_state",
+    "joint_state",
+    "joint_action_index",
+    "joint_action_members",
+    "hybrid_reward",
+    "target_features",
+]

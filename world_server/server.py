@@ -62,8 +62,25 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from wire import (Act, Control, ErrorReply, Keys, Membership, Obs, Stats, StopFlag, TrialRecord, WireError,
-                  add_zenoh_args, callback, config_from_args, open_session, payload_bytes, run_process, setup_logging)
+from wire import (
+    Act,
+    Control,
+    ErrorReply,
+    Keys,
+    Membership,
+    Obs,
+    Stats,
+    StopFlag,
+    TrialRecord,
+    WireError,
+    add_zenoh_args,
+    callback,
+    config_from_args,
+    open_session,
+    payload_bytes,
+    run_process,
+    setup_logging,
+)
 from wire.codec import MAX_ACTIONS, MAX_NUMBER, MAX_SEED, MAX_STATE_DIM, InvalidMessages
 from world_server.domains import DOMAINS, make, trial_seed
 
@@ -90,16 +107,28 @@ class Voided(Exception):
         self.agents, self.step = agents, step
 
 
-STATS_RETRIES = 3   # stats queries sent again after the store came back (with rejoin_timeout > 0)
+STATS_RETRIES = 3  # stats queries sent again after the store came back (with rejoin_timeout > 0)
 
 
 class WorldServer:
     """One domain, one seed, `trials` trials over the bus (module docstring)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, domain: str, options: dict[str, Any], seed: int,
-                 trials: int, stop: StopFlag, action_timeout: float = 5.0, join_timeout: float = 60.0,
-                 stats_timeout: float = 10.0, rows_path: str | Path | None = None, rejoin_timeout: float = 0.0,
-                 resume: bool = False) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        domain: str,
+        options: dict[str, Any],
+        seed: int,
+        trials: int,
+        stop: StopFlag,
+        action_timeout: float = 5.0,
+        join_timeout: float = 60.0,
+        stats_timeout: float = 10.0,
+        rows_path: str | Path | None = None,
+        rejoin_timeout: float = 0.0,
+        resume: bool = False,
+    ) -> None:
         self.session, self.keys, self.stop = session, keys, stop
         self.rejoin_timeout, self.resume = float(rejoin_timeout), resume
         self.env = make(domain, **options)
@@ -112,22 +141,22 @@ class WorldServer:
         self.n_actions = {a: int(self.env.action_space(a).n) for a in self.agents}
         self._alive_key = {a: keys.alive_agent(a) for a in self.agents}
         self._cv = threading.Condition()
-        self._inbox: collections.deque = collections.deque()   # what the callbacks received, in order
-        self._awaiting: dict[str, tuple] = {}   # agent -> ("act", trial, step) | ("ack", trial) not yet in
-        self._wake = False                      # set by a callback when the main thread has to look
-        self._outbox: list[tuple[Any, bytes]] = []   # the step's encoded observations
+        self._inbox: collections.deque = collections.deque()  # what the callbacks received, in order
+        self._awaiting: dict[str, tuple] = {}  # agent -> ("act", trial, step) | ("ack", trial) not yet in
+        self._wake = False  # set by a callback when the main thread has to look
+        self._outbox: list[tuple[Any, bytes]] = []  # the step's encoded observations
         self.epsilon = {a: 0.0 for a in self.agents}
         self.env_steps = self.decisions = self.missing = self.dropped = 0
-        self.invalid = InvalidMessages(log)   # actions the codec rejects, or on the key of no agent of this world
-        self.agent_invalid = {a: 0 for a in self.agents}   # each agent's count, from its latest done ack
-        self.store_invalid = 0                             # the store's, from its latest stats
+        self.invalid = InvalidMessages(log)  # actions the codec rejects, or on the key of no agent of this world
+        self.agent_invalid = {a: 0 for a in self.agents}  # each agent's count, from its latest done ack
+        self.store_invalid = 0  # the store's, from its latest stats
         self.step_latency: list[float] = []
         self.rows: list[TrialRecord] = []
-        self.attempt = 0                     # the last attempt number used on the wire
-        self.voids: list[dict[str, Any]] = []   # this process's void events (module docstring)
-        self._given_up: set[str] = set()     # agents not waited for until they come back
-        self._team: set[str] = set()         # the agents of the attempt under way
-        self._finished: set[str] = set()     # team members whose done observation went out in this attempt
+        self.attempt = 0  # the last attempt number used on the wire
+        self.voids: list[dict[str, Any]] = []  # this process's void events (module docstring)
+        self._given_up: set[str] = set()  # agents not waited for until they come back
+        self._team: set[str] = set()  # the agents of the attempt under way
+        self._finished: set[str] = set()  # team members whose done observation went out in this attempt
 
     # ------------------------------------------------------------------ run
 
@@ -137,8 +166,7 @@ class WorldServer:
         act_sub = s.declare_subscriber(k.act_all, callback(self._on_act))
         self.members = Membership(s, k.alive_all, lambda key, alive: self._post((_ALIVE, key, alive)))
         block = zenoh.CongestionControl.BLOCK
-        self._obs_pub = {a: s.declare_publisher(k.obs(a), congestion_control=block)
-                         for a in self.agents}
+        self._obs_pub = {a: s.declare_publisher(k.obs(a), congestion_control=block) for a in self.agents}
         self._trial_pub = s.declare_publisher(k.trials, congestion_control=block)
         self._control_pub = s.declare_publisher(k.control, congestion_control=block)
         token = s.liveliness().declare_token(k.alive_world)
@@ -153,8 +181,14 @@ class WorldServer:
                 if rows_file:
                     rows_file.close()
             self._control_pub.put(Control("done", summary=self.summary()).encode())
-            log.info("done: %d trials, %d env steps, %d decisions, %d missing actions; step p50 %.2f ms",
-                     len(self.rows), self.env_steps, self.decisions, self.missing, self.summary()["step_p50_ms"])
+            log.info(
+                "done: %d trials, %d env steps, %d decisions, %d missing actions; step p50 %.2f ms",
+                len(self.rows),
+                self.env_steps,
+                self.decisions,
+                self.missing,
+                self.summary()["step_p50_ms"],
+            )
             left = self.members.wait_gone(self._alive_key.values(), timeout=5.0)
             if left:
                 log.warning("agents still up 5 s after 'done': %s", ", ".join(sorted(left)))
@@ -165,8 +199,9 @@ class WorldServer:
             return EXIT_JOIN if "never came" in str(exc) else EXIT_ERROR
         except Stopped:
             log.info("stopped (%s) after %d trials", self.stop.reason, len(self.rows))
-            self._control_pub.put(Control("abort", reason=f"world server stopped ({self.stop.reason})",
-                                          summary=self.summary()).encode())
+            self._control_pub.put(
+                Control("abort", reason=f"world server stopped ({self.stop.reason})", summary=self.summary()).encode()
+            )
             return EXIT_OK
         finally:
             token.undeclare()
@@ -175,18 +210,25 @@ class WorldServer:
 
     def _join(self) -> None:
         want = {self.keys.alive_store, *self._alive_key.values()}
-        log.info("waiting up to %.0f s for the store and %d agent(s): %s", self.join_timeout, len(self.agents),
-                 ", ".join(self.agents))
+        log.info(
+            "waiting up to %.0f s for the store and %d agent(s): %s",
+            self.join_timeout,
+            len(self.agents),
+            ", ".join(self.agents),
+        )
         wake = self.stop.event
         self.stop.on_set(self.members.wake)
         missing = self.members.wait_for(want, self.join_timeout, wake)
         if self.stop.is_set():
             raise Stopped()
         if missing:
-            names = (["the policy store"] if self.keys.alive_store in missing else []) + \
-                [f"agent {a!r}" for a in self.agents if self._alive_key[a] in missing]
-            raise RunAborted(f"{', '.join(names)} never came (waited {self.join_timeout:g} s for liveliness "
-                             f"tokens under {self.keys.root}/alive/)")
+            names = (["the policy store"] if self.keys.alive_store in missing else []) + [
+                f"agent {a!r}" for a in self.agents if self._alive_key[a] in missing
+            ]
+            raise RunAborted(
+                f"{', '.join(names)} never came (waited {self.join_timeout:g} s for liveliness "
+                f"tokens under {self.keys.root}/alive/)"
+            )
         log.info("all %d agent(s) and the store are up", len(self.agents))
 
     def _load_rows(self) -> None:
@@ -206,8 +248,10 @@ class WorldServer:
             d = json.loads(line)
             row = TrialRecord.from_dict(d, f"{path}:{n}")
             if row.seed != self.seed or row.trial != len(self.rows) + 1:
-                raise ValueError(f"{path}:{n}: a row of seed {row.seed} trial {row.trial}, expected seed "
-                                 f"{self.seed} trial {len(self.rows) + 1}: not this run's rows")
+                raise ValueError(
+                    f"{path}:{n}: a row of seed {row.seed} trial {row.trial}, expected seed "
+                    f"{self.seed} trial {len(self.rows) + 1}: not this run's rows"
+                )
             self.rows.append(row)
             self.attempt = int(d.get("attempt", row.trial))
         self.env_steps = sum(r.steps for r in self.rows)
@@ -220,18 +264,25 @@ class WorldServer:
         alive, store, wake = self.members.is_alive, self.keys.alive_store, self.stop.event
         if not alive(store):
             if self.rejoin_timeout > 0:
-                log.warning("before trial %d: waiting up to %g s for the policy store to come back", trial,
-                            self.rejoin_timeout)
+                log.warning(
+                    "before trial %d: waiting up to %g s for the policy store to come back", trial, self.rejoin_timeout
+                )
             self.members.wait_for([store], self.rejoin_timeout, wake)
             if self.stop.is_set():
                 raise Stopped()
             if not alive(store):
-                raise RunAborted(f"the policy store is gone (before trial {trial})" +
-                                 (f"; not back within {self.rejoin_timeout:g} s" if self.rejoin_timeout > 0 else ""))
+                raise RunAborted(
+                    f"the policy store is gone (before trial {trial})"
+                    + (f"; not back within {self.rejoin_timeout:g} s" if self.rejoin_timeout > 0 else "")
+                )
         away = [a for a in self.agents if not alive(self._alive_key[a]) and a not in self._given_up]
         if away and self.rejoin_timeout > 0:
-            log.warning("before trial %d: waiting up to %g s for %s to come back", trial, self.rejoin_timeout,
-                        ", ".join(repr(a) for a in away))
+            log.warning(
+                "before trial %d: waiting up to %g s for %s to come back",
+                trial,
+                self.rejoin_timeout,
+                ", ".join(repr(a) for a in away),
+            )
             self.members.wait_for([self._alive_key[a] for a in away], self.rejoin_timeout, wake)
             if self.stop.is_set():
                 raise Stopped()
@@ -240,12 +291,17 @@ class WorldServer:
                 log.info("agent %r is back", agent)
             else:
                 self._given_up.add(agent)
-                log.warning("agent %r is not back (waited %g s): trial %d and later ones are played without it "
-                            "until it comes back", agent, self.rejoin_timeout, trial)
+                log.warning(
+                    "agent %r is not back (waited %g s): trial %d and later ones are played without it "
+                    "until it comes back",
+                    agent,
+                    self.rejoin_timeout,
+                    trial,
+                )
         self._given_up = {a for a in self._given_up if not alive(self._alive_key[a])}
         if not any(alive(k) for k in self._alive_key.values()):
             raise RunAborted(f"every agent is gone (before trial {trial})")
-        with self._cv:   # membership events so far are in self.members; a stale one must not void the attempt
+        with self._cv:  # membership events so far are in self.members; a stale one must not void the attempt
             kept = [item for item in self._inbox if item[0] != _ALIVE]
             self._inbox.clear()
             self._inbox.extend(kept)
@@ -265,9 +321,18 @@ class WorldServer:
                 log.warning("trial %d (attempt %d) voided: %s; it is played again", trial, self.attempt, exc)
                 continue
             counts = self.node_counts()
-            row = TrialRecord(self.seed, trial, success, steps, sum(counts.values()),
-                              float(np.mean([self.epsilon[a] for a in self.agents])), time.perf_counter() - start,
-                              decisions, missing, counts)
+            row = TrialRecord(
+                self.seed,
+                trial,
+                success,
+                steps,
+                sum(counts.values()),
+                float(np.mean([self.epsilon[a] for a in self.agents])),
+                time.perf_counter() - start,
+                decisions,
+                missing,
+                counts,
+            )
             self.rows.append(row)
             self._trial_pub.put(row.encode())
             if rows_file:
@@ -287,12 +352,11 @@ class WorldServer:
         """
         env = self.env
         obs, infos = env.reset(seed=trial_seed(self.seed, trial))
-        trial = trial if attempt is None else attempt   # from here on, the number on the wire
+        trial = trial if attempt is None else attempt  # from here on, the number on the wire
         self._team = {a for a in self.agents if self.members.is_alive(self._alive_key[a])}
         self._finished = set()
         for agent in env.agents:
-            self._publish(agent, Obs(trial, 0, self.seed, self.index[agent], obs[agent],
-                                     infos[agent]["action_mask"]))
+            self._publish(agent, Obs(trial, 0, self.seed, self.index[agent], obs[agent], infos[agent]["action_mask"]))
         masks = {a: infos[a]["action_mask"] for a in env.agents}
         self._pending_acks: set[str] = set()
         self._send()
@@ -309,18 +373,32 @@ class WorldServer:
                     outcomes.append(success)
                     self._pending_acks.add(agent)
                     self._finished.add(agent)
-                    self._publish(agent, Obs(trial, steps, self.seed, self.index[agent], obs[agent],
-                                             infos[agent]["action_mask"], reward, True, float(reward), success))
+                    self._publish(
+                        agent,
+                        Obs(
+                            trial,
+                            steps,
+                            self.seed,
+                            self.index[agent],
+                            obs[agent],
+                            infos[agent]["action_mask"],
+                            reward,
+                            True,
+                            float(reward),
+                            success,
+                        ),
+                    )
                 else:
                     masks[agent] = infos[agent]["action_mask"]
-                    self._publish(agent, Obs(trial, steps, self.seed, self.index[agent], obs[agent],
-                                             masks[agent], reward))
+                    self._publish(
+                        agent, Obs(trial, steps, self.seed, self.index[agent], obs[agent], masks[agent], reward)
+                    )
             self._send()
             actions, got = self._collect(trial, steps, masks)
             self._check_team(steps)
             decisions += got
             missing += len(actions) - got
-        self._collect(trial, steps, {}, wait_acks=True)   # the remaining done acks (their epsilons)
+        self._collect(trial, steps, {}, wait_acks=True)  # the remaining done acks (their epsilons)
         self._check_team(steps)
         self.env_steps += steps
         self.decisions += decisions
@@ -375,7 +453,7 @@ class WorldServer:
         awaiting: dict[str, tuple] = {a: ("act", trial, step) for a in waiting}
         awaiting.update((a, ("ack", trial)) for a in ack_waiting)
         with self._cv:
-            self._wake = False   # recomputed from what is in the inbox
+            self._wake = False  # recomputed from what is in the inbox
             for item in self._inbox:
                 if item[0] == _ACT and _matches(awaiting.get(item[1]), item[2]):
                     del awaiting[item[1]]
@@ -403,8 +481,9 @@ class WorldServer:
             self._inbox.clear()
             return items
 
-    def _collect(self, trial: int, step: int, masks: dict[str, np.ndarray],
-                 wait_acks: bool = False) -> tuple[dict[str, int], int]:
+    def _collect(
+        self, trial: int, step: int, masks: dict[str, np.ndarray], wait_acks: bool = False
+    ) -> tuple[dict[str, int], int]:
         """Actions for (trial, step) of the agents in `masks` (and, with wait_acks, the done acks still owed).
 
         Waits until every live agent answered or `action_timeout` passed; done acks that arrive meanwhile are
@@ -442,8 +521,11 @@ class WorldServer:
                     elif key == self.keys.alive_store:
                         if self.rejoin_timeout <= 0:
                             raise RunAborted(f"the policy store is gone (trial {trial}, step {step})")
-                        log.warning("the policy store is gone (trial %d, step %d); the agents' predicts wait for "
-                                    "it", trial, step)
+                        log.warning(
+                            "the policy store is gone (trial %d, step %d); the agents' predicts wait for it",
+                            trial,
+                            step,
+                        )
                 continue
             _, agent, msg = item
             self.epsilon[agent] = msg.epsilon
@@ -456,18 +538,25 @@ class WorldServer:
                 continue
             if msg.trial != trial or msg.step != step or agent not in waiting:
                 self.dropped += 1
-                log.debug("late or duplicate action of %r for (%d, %d) dropped at (%d, %d)", agent, msg.trial,
-                          msg.step, trial, step)
+                log.debug(
+                    "late or duplicate action of %r for (%d, %d) dropped at (%d, %d)",
+                    agent,
+                    msg.trial,
+                    msg.step,
+                    trial,
+                    step,
+                )
                 continue
             mask = masks[agent]
             if msg.action >= self.n_actions[agent] or not mask[msg.action]:
-                log.warning("invalid action %d of %r at (%d, %d) replaced by the default", msg.action, agent,
-                            trial, step)
+                log.warning(
+                    "invalid action %d of %r at (%d, %d) replaced by the default", msg.action, agent, trial, step
+                )
                 waiting.discard(agent)
                 continue
             actions[agent] = msg.action
             waiting.discard(agent)
-        if items:   # received after the last awaited one: for the next collect, in order
+        if items:  # received after the last awaited one: for the next collect, in order
             with self._cv:
                 self._inbox.extendleft(reversed(items))
         with self._cv:
@@ -478,13 +567,13 @@ class WorldServer:
         for agent in masks:
             if agent not in actions:
                 actions[agent] = self.default_action
-                log.debug("no action of %r at (%d, %d): default action %d", agent, trial, step,
-                          self.default_action)
+                log.debug("no action of %r at (%d, %d): default action %d", agent, trial, step, self.default_action)
         if wait_acks and ack_waiting:
             log.warning("trial %d: no done ack from %s", trial, ", ".join(sorted(ack_waiting)))
         if len(actions) > got:
-            log.warning("trial %d step %d: %d action(s) missing, default action played", trial, step,
-                        len(actions) - got)
+            log.warning(
+                "trial %d step %d: %d action(s) missing, default action played", trial, step, len(actions) - got
+            )
         return actions, got
 
     def node_counts(self) -> dict[str, int]:
@@ -506,8 +595,11 @@ class WorldServer:
                     message = str(exc)
                 raise RunAborted(f"{key}: the store answered: {message}")
             # no reply at all: no store serves the key; with rejoin_timeout, ask again once it is back
-            if self.rejoin_timeout <= 0 or retry == STATS_RETRIES or not self.members.wait_reappeared(
-                    store, seen, self.rejoin_timeout, self.stop.event):
+            if (
+                self.rejoin_timeout <= 0
+                or retry == STATS_RETRIES
+                or not self.members.wait_reappeared(store, seen, self.rejoin_timeout, self.stop.event)
+            ):
                 break
             log.warning("%s: no reply; the policy store is back, asking again", key)
         if self.stop.is_set():
@@ -517,15 +609,24 @@ class WorldServer:
     def summary(self) -> dict[str, Any]:
         lat = np.array(self.step_latency) * 1e3
         wall = getattr(self, "wall_s", self.rows[-1].wall_s if self.rows else 0.0)
-        return {"trials": len(self.rows), "env_steps": self.env_steps, "decisions": self.decisions,
-                "missing": self.missing, "dropped": self.dropped, "wall_s": wall,
-                "step_p50_ms": float(np.percentile(lat, 50)) if lat.size else 0.0,
-                "step_p99_ms": float(np.percentile(lat, 99)) if lat.size else 0.0,
-                "env_steps_per_s": self.env_steps / wall if wall > 0 else 0.0,
-                "decisions_per_s": self.decisions / wall if wall > 0 else 0.0,
-                "voided": len(self.voids),
-                "invalid_messages": {"world": self.invalid.count, "store": self.store_invalid,
-                                     "agents": dict(self.agent_invalid)}}
+        return {
+            "trials": len(self.rows),
+            "env_steps": self.env_steps,
+            "decisions": self.decisions,
+            "missing": self.missing,
+            "dropped": self.dropped,
+            "wall_s": wall,
+            "step_p50_ms": float(np.percentile(lat, 50)) if lat.size else 0.0,
+            "step_p99_ms": float(np.percentile(lat, 99)) if lat.size else 0.0,
+            "env_steps_per_s": self.env_steps / wall if wall > 0 else 0.0,
+            "decisions_per_s": self.decisions / wall if wall > 0 else 0.0,
+            "voided": len(self.voids),
+            "invalid_messages": {
+                "world": self.invalid.count,
+                "store": self.store_invalid,
+                "agents": dict(self.agent_invalid),
+            },
+        }
 
 
 def _matches(want: tuple | None, msg: Act) -> bool:
@@ -543,8 +644,10 @@ def check_wire_limits(env: Any) -> None:
         for agent in env.possible_agents:
             dim, n = int(np.prod(env.observation_space(agent).shape)), int(env.action_space(agent).n)
             if dim > MAX_STATE_DIM or n > MAX_ACTIONS:
-                raise ValueError(f"agent {agent!r} has a state of {dim} values and {n} actions; the wire carries at "
-                                 f"most {MAX_STATE_DIM} and {MAX_ACTIONS}")
+                raise ValueError(
+                    f"agent {agent!r} has a state of {dim} values and {n} actions; the wire carries at "
+                    f"most {MAX_STATE_DIM} and {MAX_ACTIONS}"
+                )
     finally:
         env.close()
 
@@ -552,30 +655,54 @@ def check_wire_limits(env: Any) -> None:
 def run(conf: zenoh.Config, args: argparse.Namespace, options: dict[str, Any], stop: StopFlag) -> int:
     """The world process: one session, one seed's trials."""
     with open_session(conf) as session:
-        server = WorldServer(session, Keys(args.run), args.domain, options, args.seed, args.trials, stop,
-                             args.action_timeout, args.join_timeout, args.stats_timeout, args.rows,
-                             args.rejoin_timeout, args.resume)
+        server = WorldServer(
+            session,
+            Keys(args.run),
+            args.domain,
+            options,
+            args.seed,
+            args.trials,
+            stop,
+            args.action_timeout,
+            args.join_timeout,
+            args.stats_timeout,
+            args.rows,
+            args.rejoin_timeout,
+            args.resume,
+        )
         return server.run()
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m world_server",
-                                description="The world server: runs one domain in lock-step with its agents.")
+    p = argparse.ArgumentParser(
+        prog="python -m world_server", description="The world server: runs one domain in lock-step with its agents."
+    )
     p.add_argument("--domain", required=True, help=f"one of {', '.join(sorted(DOMAINS))}")
     p.add_argument("--options", default="{}", help="domain options as a JSON object (default {})")
     p.add_argument("--seed", type=int, default=0, help="run seed: trial t plays world trial_seed(seed, t)")
     p.add_argument("--trials", type=int, default=1000, help="trials to play (default 1000)")
-    p.add_argument("--action-timeout", type=float, default=5.0,
-                   help="seconds to wait for the actions of one step (default 5)")
-    p.add_argument("--join-timeout", type=float, default=60.0,
-                   help="seconds to wait for the store's and every agent's liveliness token (default 60)")
+    p.add_argument(
+        "--action-timeout", type=float, default=5.0, help="seconds to wait for the actions of one step (default 5)"
+    )
+    p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=60.0,
+        help="seconds to wait for the store's and every agent's liveliness token (default 60)",
+    )
     p.add_argument("--stats-timeout", type=float, default=10.0, help="seconds to wait for the store's stats")
     p.add_argument("--rows", default=None, metavar="FILE", help="also append every trial row to FILE (JSON lines)")
-    p.add_argument("--rejoin-timeout", type=float, default=0.0, metavar="S",
-                   help="seconds to wait, before a trial, for the store and for agents that left (default 0: none; "
-                        "the launcher passes 30)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue after the trials already in the --rows file (a restarted world)")
+    p.add_argument(
+        "--rejoin-timeout",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="seconds to wait, before a trial, for the store and for agents that left (default 0: none; "
+        "the launcher passes 30)",
+    )
+    p.add_argument(
+        "--resume", action="store_true", help="continue after the trials already in the --rows file (a restarted world)"
+    )
     add_zenoh_args(p)
     return p
 

@@ -45,8 +45,18 @@ import numpy as np
 import zenoh
 
 from launch.router import local_router
-from wire import (Keys, Membership, StopFlag, TrialRecord, add_zenoh_args, callback, configure_runtime,
-                  install_signal_handlers, make_config, payload_bytes)
+from wire import (
+    Keys,
+    Membership,
+    StopFlag,
+    TrialRecord,
+    add_zenoh_args,
+    callback,
+    configure_runtime,
+    install_signal_handlers,
+    make_config,
+    payload_bytes,
+)
 
 DEFAULT_AGENTS = (1, 3, 8)
 STEP_TARGET_X = 2.5
@@ -66,7 +76,7 @@ def _helper(argv: list[str]) -> int:
     args = p.parse_args(argv)
     stop = StopFlag()
     install_signal_handlers(stop)
-    configure_runtime()   # like the processes it stands in for
+    configure_runtime()  # like the processes it stands in for
     root = f"bench/{args.run}"
     with zenoh.open(make_config("client", args.connect, [], args.zenoh_config, args.connect_timeout)) as session:
         if args.bare_agent is not None:
@@ -84,6 +94,7 @@ def _helper(argv: list[str]) -> int:
         def on_query(query: zenoh.Query) -> None:
             with query:
                 query.reply(query.key_expr, b"r")
+
         session.declare_subscriber(f"{root}/ping", callback(on_ping))
         session.declare_queryable(f"{root}/rtt", callback(on_query))
         session.declare_subscriber(f"{root}/quit", callback(lambda _s: stop.set("quit")))
@@ -135,6 +146,7 @@ def _bare_world(session: zenoh.Session, root: str, n_agents: int, seconds: float
         with got:
             count[0] += 1
             got.notify()
+
     session.declare_subscriber(f"{root}/act/*", callback(on_act))
     members = Membership(session, f"{root}/bare/*")
     missing = members.wait_for([f"{root}/bare/{i}" for i in range(n_agents)], 30.0)
@@ -190,13 +202,27 @@ def _reap(procs: list[subprocess.Popen]) -> None:
 def _run_get_client(session: zenoh.Session, endpoint: str, run: str, seconds: float) -> list[float]:
     """Client-to-client get round trips from a subprocess (_get_client), warm-up (first 10%) dropped."""
     report = _Report(session, f"bench/{run}/client_rtt")
-    proc = subprocess.Popen([sys.executable, "-m", "launch.tools.bench_bus", "--helper", "--get-client", "--connect",
-                             endpoint, "--run", run, "--seconds", str(seconds)], stdin=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "launch.tools.bench_bus",
+            "--helper",
+            "--get-client",
+            "--connect",
+            endpoint,
+            "--run",
+            run,
+            "--seconds",
+            str(seconds),
+        ],
+        stdin=subprocess.DEVNULL,
+    )
     try:
         rtt = report.wait(seconds + 60.0, "the get client")
         if not rtt:
             raise RuntimeError("the get client got no reply")
-        return rtt[len(rtt) // 10:]
+        return rtt[len(rtt) // 10 :]
     finally:
         report.close()
         _reap([proc])
@@ -218,15 +244,18 @@ def bench_floor(session: zenoh.Session, endpoint: str, n_agents: int, seconds: f
         members.close()
         if missing:
             raise RuntimeError(f"bare agents did not come up within 30 s: {sorted(missing)}")
-        cpu0 = [_cpu_s("self")] + [_cpu_s(p.pid) for p in procs]   # the agents are idle until the world starts
-        procs.append(subprocess.Popen(base + ["--bare-world", str(n_agents), "--seconds", str(seconds)],
-                                      stdin=subprocess.DEVNULL))
+        cpu0 = [_cpu_s("self")] + [_cpu_s(p.pid) for p in procs]  # the agents are idle until the world starts
+        procs.append(
+            subprocess.Popen(
+                base + ["--bare-world", str(n_agents), "--seconds", str(seconds)], stdin=subprocess.DEVNULL
+            )
+        )
         floor = report.wait(seconds + 60.0, f"the bare floor run with {n_agents} agent(s)")
         cpu1 = [_cpu_s("self")] + [_cpu_s(p.pid) for p in procs[:-1]]
         all_steps = floor["steps"]
         if not all_steps:
             raise RuntimeError(f"the bare floor run with {n_agents} agent(s) timed out on a step")
-        steps = all_steps[len(all_steps) // 10:]
+        steps = all_steps[len(all_steps) // 10 :]
         out = {"agents": n_agents, **_pct(steps), "steps_per_s": len(steps) / sum(steps)}
         if None not in cpu0 + cpu1:
             out["cpu_per_step_ms"] = 1e3 * (sum(cpu1) - sum(cpu0) + floor["cpu_s"]) / len(all_steps)
@@ -246,8 +275,10 @@ def bench_raw(session: zenoh.Session, endpoint: str, seconds: float) -> dict[str
     """pub->sub one way and get round trip against a helper subprocess, `seconds` each."""
     run = f"raw{int(time.time() * 1e3) % 10**8}"
     root = f"bench/{run}"
-    helper = subprocess.Popen([sys.executable, "-m", "launch.tools.bench_bus", "--helper", "--connect", endpoint,
-                               "--run", run], stdin=subprocess.DEVNULL)
+    helper = subprocess.Popen(
+        [sys.executable, "-m", "launch.tools.bench_bus", "--helper", "--connect", endpoint, "--run", run],
+        stdin=subprocess.DEVNULL,
+    )
     try:
         members = Membership(session, f"{root}/alive")
         if members.wait_for([f"{root}/alive"], 30.0):
@@ -260,6 +291,7 @@ def bench_raw(session: zenoh.Session, endpoint: str, seconds: float) -> dict[str
             with got:
                 pongs.append(sample.payload.to_bytes())
                 got.notify()
+
         sub = session.declare_subscriber(f"{root}/pong", callback(on_pong))
         ping = session.declare_publisher(f"{root}/ping", express=True)
         one_way, pubsub_rtt = [], []
@@ -288,11 +320,14 @@ def bench_raw(session: zenoh.Session, endpoint: str, seconds: float) -> dict[str
         cpu1 = (_cpu_s("self"), _cpu_s(helper.pid))
         client_rtt = _run_get_client(session, endpoint, run, seconds)
         session.put(f"{root}/quit", b"q")
-        result = {"pubsub_one_way": _pct(one_way), "pubsub_round_trip": _pct(pubsub_rtt),
-                  "router_get_round_trip": _pct(get_rtt), "get_round_trip": _pct(client_rtt)}
-        if None not in cpu0 + cpu1:   # CPU of one get round trip: querier + router (this process) and helper
-            result["router_get_round_trip"]["cpu_ms"] = (1e3 * (cpu1[0] - cpu0[0] + cpu1[1] - cpu0[1])
-                                                         / len(get_rtt))
+        result = {
+            "pubsub_one_way": _pct(one_way),
+            "pubsub_round_trip": _pct(pubsub_rtt),
+            "router_get_round_trip": _pct(get_rtt),
+            "get_round_trip": _pct(client_rtt),
+        }
+        if None not in cpu0 + cpu1:  # CPU of one get round trip: querier + router (this process) and helper
+            result["router_get_round_trip"]["cpu_ms"] = 1e3 * (cpu1[0] - cpu0[0] + cpu1[1] - cpu0[1]) / len(get_rtt)
         return result
     finally:
         _reap([helper])
@@ -344,8 +379,9 @@ class _CpuPerStep:
     def __init__(self, session: zenoh.Session, run: str, trials: int) -> None:
         self.trials, self.rows = trials, queue.SimpleQueue()
         self.result: dict[str, float] = {}
-        self._sub = session.declare_subscriber(Keys(run).trials, callback(
-            lambda smp: self.rows.put(payload_bytes(smp.payload))))
+        self._sub = session.declare_subscriber(
+            Keys(run).trials, callback(lambda smp: self.rows.put(payload_bytes(smp.payload)))
+        )
         self._thread = threading.Thread(target=self._watch, daemon=True)
         self._thread.start()
 
@@ -365,8 +401,12 @@ class _CpuPerStep:
                 end, wall = _cpu_snapshot(), time.perf_counter() - t0
                 used = {k: max(0.0, end.get(k, 0.0) - start.get(k, 0.0)) for k in end}
                 total = sum(used.values())
-                self.result = {**{f"{k}_ms": 1e3 * v / steps for k, v in used.items()},
-                               "total_ms": 1e3 * total / steps, "cores_busy": total / wall, "steps": steps}
+                self.result = {
+                    **{f"{k}_ms": 1e3 * v / steps for k, v in used.items()},
+                    "total_ms": 1e3 * total / steps,
+                    "cores_busy": total / wall,
+                    "steps": steps,
+                }
                 return
 
     def close(self) -> dict[str, float]:
@@ -375,28 +415,45 @@ class _CpuPerStep:
         return self.result
 
 
-def bench_system(n_agents: int, trials: int, out: Path, endpoint: str,
-                 session: zenoh.Session | None = None) -> dict[str, Any]:
+def bench_system(
+    n_agents: int, trials: int, out: Path, endpoint: str, session: zenoh.Session | None = None
+) -> dict[str, Any]:
     """One distributed echo run with n agents through the given router; the world's step figures (and, given
     the router's session on Linux, the CPU per env step of every process)."""
     from launch.config import RunConfig
     from launch.distributed import DistributedOptions, run_distributed
 
-    config = RunConfig("echo", trials=trials, seeds=1, mode="distributed", out=str(out / f"echo-{n_agents}"),
-                       domain_options={"n_agents": n_agents})
+    config = RunConfig(
+        "echo",
+        trials=trials,
+        seeds=1,
+        mode="distributed",
+        out=str(out / f"echo-{n_agents}"),
+        domain_options={"n_agents": n_agents},
+    )
     options = DistributedOptions(connect=[endpoint], run=f"bench{n_agents}", log_level="WARNING")
-    cpu = (_CpuPerStep(session, f"{options.run}-s0", trials)
-           if session is not None and trials >= 2 and Path("/proc/self/stat").exists() else None)
+    cpu = (
+        _CpuPerStep(session, f"{options.run}-s0", trials)
+        if session is not None and trials >= 2 and Path("/proc/self/stat").exists()
+        else None
+    )
     _, summaries = run_distributed(config, options, stream=io.StringIO())
     s = summaries[0]
-    return {"agents": n_agents, "trials": trials, "env_steps": s["env_steps"], "missing": s["missing"],
-            "step_p50_ms": s["step_p50_ms"], "step_p99_ms": s["step_p99_ms"],
-            "env_steps_per_s": s["env_steps_per_s"], "decisions_per_s": s["decisions_per_s"],
-            "cpu_per_step": cpu.close() if cpu is not None else {}}
+    return {
+        "agents": n_agents,
+        "trials": trials,
+        "env_steps": s["env_steps"],
+        "missing": s["missing"],
+        "step_p50_ms": s["step_p50_ms"],
+        "step_p99_ms": s["step_p99_ms"],
+        "env_steps_per_s": s["env_steps_per_s"],
+        "decisions_per_s": s["decisions_per_s"],
+        "cpu_per_step": cpu.close() if cpu is not None else {},
+    }
 
 
 def bench_bus(agents: tuple[int, ...] = DEFAULT_AGENTS, seconds: float = 2.0, trials: int = 200) -> dict[str, Any]:
-    machine = _machine()   # before the bench adds its own load
+    machine = _machine()  # before the bench adds its own load
     router = local_router()
     try:
         raw = bench_raw(router.session, router.endpoint, seconds)
@@ -409,18 +466,29 @@ def bench_bus(agents: tuple[int, ...] = DEFAULT_AGENTS, seconds: float = 2.0, tr
     targets = {}
     three = next((s for s in system if s["agents"] == 3), None)
     if three is not None:
-        rate_limit = 1e3 / rtt   # env steps/s of back-to-back raw get round trips
+        rate_limit = 1e3 / rtt  # env steps/s of back-to-back raw get round trips
         step_ratio, rate_ratio = three["step_p50_ms"] / rtt, three["env_steps_per_s"] / rate_limit
-        targets = {"get_p50_ms": rtt, "step_p50_ms": three["step_p50_ms"], "step_ratio": step_ratio,
-                   "step_ratio_max": STEP_TARGET_X, "step_ok": step_ratio <= STEP_TARGET_X,
-                   "step_p50_limit_ms": STEP_TARGET_X * rtt,
-                   "env_steps_per_s": three["env_steps_per_s"], "raw_rate_per_s": rate_limit,
-                   "rate_ratio": rate_ratio, "rate_ratio_min": RATE_TARGET, "rate_ok": rate_ratio >= RATE_TARGET,
-                   "env_steps_per_s_floor": RATE_TARGET * rate_limit}
+        targets = {
+            "get_p50_ms": rtt,
+            "step_p50_ms": three["step_p50_ms"],
+            "step_ratio": step_ratio,
+            "step_ratio_max": STEP_TARGET_X,
+            "step_ok": step_ratio <= STEP_TARGET_X,
+            "step_p50_limit_ms": STEP_TARGET_X * rtt,
+            "env_steps_per_s": three["env_steps_per_s"],
+            "raw_rate_per_s": rate_limit,
+            "rate_ratio": rate_ratio,
+            "rate_ratio_min": RATE_TARGET,
+            "rate_ok": rate_ratio >= RATE_TARGET,
+            "env_steps_per_s_floor": RATE_TARGET * rate_limit,
+        }
         bare = next((f for f in floor if f["agents"] == 3), None)
         if bare is not None:
-            targets.update(bare_step_p50_ms=bare["p50_ms"], bare_step_ratio=bare["p50_ms"] / rtt,
-                           bare_rate_ratio=bare["steps_per_s"] / rate_limit)
+            targets.update(
+                bare_step_p50_ms=bare["p50_ms"],
+                bare_step_ratio=bare["p50_ms"] / rtt,
+                bare_rate_ratio=bare["steps_per_s"] / rate_limit,
+            )
     return {"raw": raw, "floor": floor, "system": system, "targets": targets, "machine": machine}
 
 
@@ -429,63 +497,83 @@ def _machine() -> str:
     from importlib.metadata import version
 
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    return (f"{platform.platform()}; {os.cpu_count()} logical cores; load average {load:.1f} at start; "
-            f"Python {platform.python_version()}; eclipse-zenoh {version('eclipse-zenoh')}")
+    return (
+        f"{platform.platform()}; {os.cpu_count()} logical cores; load average {load:.1f} at start; "
+        f"Python {platform.python_version()}; eclipse-zenoh {version('eclipse-zenoh')}"
+    )
 
 
 def format_bus(result: dict[str, Any]) -> str:
     raw, lines = result["raw"], []
     lines.append("raw Zenoh through the Python router (ms)      p50      p99")
-    for name, label in (("pubsub_one_way", "router -> client pub -> sub, one way"),
-                        ("pubsub_round_trip", "router -> client -> router pub/sub"),
-                        ("router_get_round_trip", "get, router -> client -> router"),
-                        ("get_round_trip", "get, client -> router -> client (R)")):
+    for name, label in (
+        ("pubsub_one_way", "router -> client pub -> sub, one way"),
+        ("pubsub_round_trip", "router -> client -> router pub/sub"),
+        ("router_get_round_trip", "get, router -> client -> router"),
+        ("get_round_trip", "get, client -> router -> client (R)"),
+    ):
         lines.append(f"  {label:<40} {raw[name]['p50_ms']:7.3f}  {raw[name]['p99_ms']:7.3f}")
     if "cpu_ms" in raw["router_get_round_trip"]:
         cpu = raw["router_get_round_trip"]["cpu_ms"]
         lines.append(f"  CPU of one router -> client get, all processes: {cpu:.3f} ms")
     lines.append("")
-    lines.append("bare step, no falconet code: world -> N agents -> world   step p50 ms | step p99 ms | steps/s | "
-                 "CPU/step ms")
+    lines.append(
+        "bare step, no falconet code: world -> N agents -> world   step p50 ms | step p99 ms | steps/s | CPU/step ms"
+    )
     for f in result.get("floor", []):
         cpu = f"{f['cpu_per_step_ms']:11.3f}" if "cpu_per_step_ms" in f else f"{'':>11}"
-        lines.append(f"  {f['agents']:>2} agent(s){'':<44} {f['p50_ms']:11.3f} | {f['p99_ms']:11.3f} | "
-                     f"{f['steps_per_s']:7,.0f} | {cpu}")
+        lines.append(
+            f"  {f['agents']:>2} agent(s){'':<44} {f['p50_ms']:11.3f} | {f['p99_ms']:11.3f} | "
+            f"{f['steps_per_s']:7,.0f} | {cpu}"
+        )
     lines.append("")
     lines.append("system: echo domain, distributed   step p50 ms | step p99 ms | env steps/s | decisions/s | missing")
     for s in result["system"]:
-        lines.append(f"  {s['agents']:>2} agent(s){'':<23} {s['step_p50_ms']:11.3f} | {s['step_p99_ms']:11.3f} | "
-                     f"{s['env_steps_per_s']:11,.0f} | {s['decisions_per_s']:11,.0f} | {s['missing']:>7}")
+        lines.append(
+            f"  {s['agents']:>2} agent(s){'':<23} {s['step_p50_ms']:11.3f} | {s['step_p99_ms']:11.3f} | "
+            f"{s['env_steps_per_s']:11,.0f} | {s['decisions_per_s']:11,.0f} | {s['missing']:>7}"
+        )
     cpu_rows = [s for s in result["system"] if s.get("cpu_per_step")]
     if cpu_rows:
         lines.append("")
         lines.append("CPU per env step (ms)    world |  store | agents | router |  total | cores busy")
         for s in cpu_rows:
             c = s["cpu_per_step"]
-            lines.append(f"  {s['agents']:>2} agent(s){'':<12} {c.get('world_ms', 0):6.3f} | "
-                         f"{c.get('store_ms', 0):6.3f} | {c.get('agents_ms', 0):6.3f} | {c.get('router_ms', 0):6.3f} | "
-                         f"{c['total_ms']:6.3f} | {c['cores_busy']:5.2f} of {os.cpu_count()}")
+            lines.append(
+                f"  {s['agents']:>2} agent(s){'':<12} {c.get('world_ms', 0):6.3f} | "
+                f"{c.get('store_ms', 0):6.3f} | {c.get('agents_ms', 0):6.3f} | {c.get('router_ms', 0):6.3f} | "
+                f"{c['total_ms']:6.3f} | {c['cores_busy']:5.2f} of {os.cpu_count()}"
+            )
     t = result["targets"]
     if t:
         ok = lambda flag: "PASS" if flag else "FAIL"  # noqa: E731
         lines.append("")
-        lines.append(f"targets (3 agents), against R = raw get round trip p50 of this run = {t['get_p50_ms']:.3f} ms; "
-                     f"1 / R = {t['raw_rate_per_s']:,.0f} steps/s is the rate raw round trips allow")
-        lines.append(f"  step ratio: world step p50 / R = {t['step_p50_ms']:.3f} / {t['get_p50_ms']:.3f} = "
-                     f"{t['step_ratio']:.2f}x  (target <= {t['step_ratio_max']:g}x): {ok(t['step_ok'])}")
-        lines.append(f"  rate ratio: env steps/s / (1 / R) = {t['env_steps_per_s']:,.0f} / "
-                     f"{t['raw_rate_per_s']:,.0f} = {100 * t['rate_ratio']:.1f}%  "
-                     f"(target >= {100 * t['rate_ratio_min']:.0f}%): {ok(t['rate_ok'])}")
+        lines.append(
+            f"targets (3 agents), against R = raw get round trip p50 of this run = {t['get_p50_ms']:.3f} ms; "
+            f"1 / R = {t['raw_rate_per_s']:,.0f} steps/s is the rate raw round trips allow"
+        )
+        lines.append(
+            f"  step ratio: world step p50 / R = {t['step_p50_ms']:.3f} / {t['get_p50_ms']:.3f} = "
+            f"{t['step_ratio']:.2f}x  (target <= {t['step_ratio_max']:g}x): {ok(t['step_ok'])}"
+        )
+        lines.append(
+            f"  rate ratio: env steps/s / (1 / R) = {t['env_steps_per_s']:,.0f} / "
+            f"{t['raw_rate_per_s']:,.0f} = {100 * t['rate_ratio']:.1f}%  "
+            f"(target >= {100 * t['rate_ratio_min']:.0f}%): {ok(t['rate_ok'])}"
+        )
         if "bare_step_ratio" in t:
-            lines.append(f"  the bare 3-agent step alone (no store, no learner, no world logic): "
-                         f"{t['bare_step_ratio']:.2f}x R and {100 * t['bare_rate_ratio']:.1f}% of 1 / R")
+            lines.append(
+                f"  the bare 3-agent step alone (no store, no learner, no world logic): "
+                f"{t['bare_step_ratio']:.2f}x R and {100 * t['bare_rate_ratio']:.1f}% of 1 / R"
+            )
     lines.append(f"machine: {result['machine']}")
     return "\n".join(lines)
 
 
 def bus_main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="falconet bench bus",
-                                description="Raw Zenoh latencies and the distributed system's step rate.")
+    p = argparse.ArgumentParser(
+        prog="falconet bench bus", description="Raw Zenoh latencies and the distributed system's step rate."
+    )
     p.add_argument("--agents", type=int, nargs="+", default=list(DEFAULT_AGENTS), help="team sizes (default 1 3 8)")
     p.add_argument("--seconds", type=float, default=2.0, help="seconds per raw measurement (default 2)")
     p.add_argument("--trials", type=int, default=200, help="echo trials (10 steps each) per team size (default 200)")

@@ -41,13 +41,12 @@ import numpy as np
 from policy_store.field import CognitiveField
 from policy_store.params import FieldParams
 
-
 STATE_DIM = 21
 N_ACTIONS = 5
 PARAMS = FieldParams(rho=(0.999, 0.2, 0.5))  # both engines; state vigilance 0.999 keeps random states apart
-LEARN_Q_JITTER = 0.1                          # a timed learn presents q = node value +- this
-POOL = 4096                                   # distinct inputs cycled through by each timed loop
-REPEATS = 5                                   # timing windows per measurement
+LEARN_Q_JITTER = 0.1  # a timed learn presents q = node value +- this
+POOL = 4096  # distinct inputs cycled through by each timed loop
+REPEATS = 5  # timing windows per measurement
 ARTLIB_REQUIREMENT = "artlib==0.1.12"
 DEFAULT_NODES = (100, 1000, 10000)
 
@@ -60,8 +59,13 @@ class Nodes(NamedTuple):
     values: np.ndarray
 
 
-def bench_engine(node_counts: tuple[int, ...] = DEFAULT_NODES, seconds: float = 1.0, artlib: bool = True,
-                 install: bool = True, seed: int = 0) -> list[dict]:
+def bench_engine(
+    node_counts: tuple[int, ...] = DEFAULT_NODES,
+    seconds: float = 1.0,
+    artlib: bool = True,
+    install: bool = True,
+    seed: int = 0,
+) -> list[dict]:
     """Predicts/s and learns/s of falconet (and artlib) at each node count; one row per count.
 
     Args:
@@ -104,11 +108,19 @@ def bench_engine(node_counts: tuple[int, ...] = DEFAULT_NODES, seconds: float = 
 
 def format_engine_table(rows: list[dict]) -> str:
     """The rows of bench_engine as a plain-text table, with notes and a line naming the machine."""
-    header = ("nodes", "falconet predict/s", "artlib predict/s", "ratio",
-              "falconet learn/s", "artlib learn/s", "ratio")
-    body = [(f"{r['nodes']:,}", _fmt_rate(r["falconet_predict_per_s"]), _fmt_rate(r["artlib_predict_per_s"]),
-             _fmt_ratio(r["predict_ratio"]), _fmt_rate(r["falconet_learn_per_s"]),
-             _fmt_rate(r["artlib_learn_per_s"]), _fmt_ratio(r["learn_ratio"])) for r in rows]
+    header = ("nodes", "falconet predict/s", "artlib predict/s", "ratio", "falconet learn/s", "artlib learn/s", "ratio")
+    body = [
+        (
+            f"{r['nodes']:,}",
+            _fmt_rate(r["falconet_predict_per_s"]),
+            _fmt_rate(r["artlib_predict_per_s"]),
+            _fmt_ratio(r["predict_ratio"]),
+            _fmt_rate(r["falconet_learn_per_s"]),
+            _fmt_rate(r["artlib_learn_per_s"]),
+            _fmt_ratio(r["learn_ratio"]),
+        )
+        for r in rows
+    ]
     widths = [max(len(line[i]) for line in (header, *body)) for i in range(len(header))]
     lines = [" | ".join(cell.rjust(w) for cell, w in zip(line, widths)) for line in (header, *body)]
     lines.insert(1, "-+-".join("-" * w for w in widths))
@@ -123,28 +135,42 @@ def format_engine_table(rows: list[dict]) -> str:
     for reason, nodes in reasons.items():
         lines.append(f"artlib skipped at {', '.join(nodes)} nodes: {reason}")
     m = machine_info()
-    lines.append(f"machine: {m['platform']}; CPU {m['cpu']}, {m['cores']} logical cores; "
-                 f"numpy {m['numpy']}; Python {m['python']}")
+    lines.append(
+        f"machine: {m['platform']}; CPU {m['cpu']}, {m['cores']} logical cores; "
+        f"numpy {m['numpy']}; Python {m['python']}"
+    )
     return "\n".join(lines)
 
 
 def engine_main(argv: list[str] | None = None) -> int:
     """`falconet bench engine`: run bench_engine, print the table to stdout (progress to stderr)."""
-    parser = argparse.ArgumentParser(prog="falconet bench engine",
-                                     description="Predict and learn rates of falconet's field against artlib's "
-                                                 "TD_FALCON at equal node counts.")
-    parser.add_argument("--nodes", type=_positive_int, nargs="+", default=list(DEFAULT_NODES), metavar="N",
-                        help="node counts to measure (default: %(default)s)")
-    parser.add_argument("--seconds", type=_positive_float, default=1.0,
-                        help="time budget per measurement, in seconds (default: %(default)s)")
+    parser = argparse.ArgumentParser(
+        prog="falconet bench engine",
+        description="Predict and learn rates of falconet's field against artlib's TD_FALCON at equal node counts.",
+    )
+    parser.add_argument(
+        "--nodes",
+        type=_positive_int,
+        nargs="+",
+        default=list(DEFAULT_NODES),
+        metavar="N",
+        help="node counts to measure (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--seconds",
+        type=_positive_float,
+        default=1.0,
+        help="time budget per measurement, in seconds (default: %(default)s)",
+    )
     parser.add_argument("--no-artlib", action="store_true", help="measure falconet only")
     parser.add_argument("--no-install", action="store_true", help="do not pip-install artlib when it is missing")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random nodes (default: %(default)s)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="also write the rows to FILE as JSON")
     args = parser.parse_args(argv)
     start = time.perf_counter()
-    rows = bench_engine(tuple(args.nodes), args.seconds, artlib=not args.no_artlib,
-                        install=not args.no_install, seed=args.seed)
+    rows = bench_engine(
+        tuple(args.nodes), args.seconds, artlib=not args.no_artlib, install=not args.no_install, seed=args.seed
+    )
     print(format_engine_table(rows))
     _log(f"bench took {time.perf_counter() - start:.1f} s")
     if args.json is not None:
@@ -165,11 +191,17 @@ def machine_info() -> dict[str, Any]:
             cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
     except OSError:
         pass
-    return {"platform": platform.platform(), "cpu": cpu, "cores": os.cpu_count(), "numpy": np.__version__,
-            "python": platform.python_version()}
+    return {
+        "platform": platform.platform(),
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+    }
 
 
 # ---------------------------------------------------------------------------------------------------- falconet
+
 
 def _bench_falconet(n: int, seconds: float, rng: np.random.Generator) -> tuple[dict[str, Any], Nodes]:
     """Build a field of n nodes and time it: (the row entries, the nodes as built)."""
@@ -196,12 +228,18 @@ def _bench_falconet(n: int, seconds: float, rng: np.random.Generator) -> tuple[d
     predict_per_s, predict_calls = _rate(predict, seconds)
     learn_per_s, learn_calls = _rate(learn, seconds)
     _log(f"N={n:,} falconet: build {build_s:.2f} s, {predict_per_s:,.0f} predicts/s, {learn_per_s:,.0f} learns/s")
-    return {"falconet_build_s": build_s, "falconet_predict_per_s": predict_per_s,
-            "falconet_predict_calls": predict_calls, "falconet_learn_per_s": learn_per_s,
-            "falconet_learn_calls": learn_calls, "falconet_nodes_after_learn": field.n_nodes}, nodes
+    return {
+        "falconet_build_s": build_s,
+        "falconet_predict_per_s": predict_per_s,
+        "falconet_predict_calls": predict_calls,
+        "falconet_learn_per_s": learn_per_s,
+        "falconet_learn_calls": learn_calls,
+        "falconet_nodes_after_learn": field.n_nodes,
+    }, nodes
 
 
 # ---------------------------------------------------------------------------------------------------- artlib
+
 
 def _import_artlib(install: bool) -> tuple[ModuleType | None, str | None]:
     """(artlib, None), installing it with pip first when missing and allowed; or (None, why it is unavailable)."""
@@ -233,9 +271,10 @@ def _bench_artlib(art: ModuleType, nodes: Nodes, seconds: float, rng: np.random.
     build_s = time.perf_counter() - t0
     fusion = falcon.fusion_art
     picks = rng.integers(n, size=POOL)
-    s, a, r = falcon.prepare_data(nodes.states[picks], np.eye(N_ACTIONS)[nodes.actions[picks]],
-                                  _jittered(nodes.values[picks, None], rng))
-    learn_args = [(s[i:i + 1], a[i:i + 1], r[i:i + 1]) for i in range(POOL)]
+    s, a, r = falcon.prepare_data(
+        nodes.states[picks], np.eye(N_ACTIONS)[nodes.actions[picks]], _jittered(nodes.values[picks, None], rng)
+    )
+    learn_args = [(s[i : i + 1], a[i : i + 1], r[i : i + 1]) for i in range(POOL)]
     states = fusion.modules[0].prepare_data(rng.random((POOL, STATE_DIM)))
     action_space = np.eye(N_ACTIONS)
 
@@ -250,9 +289,15 @@ def _bench_artlib(art: ModuleType, nodes: Nodes, seconds: float, rng: np.random.
     predict_per_s, predict_calls = _rate(predict, seconds)
     learn_per_s, learn_calls = _rate(learn, seconds)
     _log(f"N={n:,} artlib:   build {build_s:.2f} s, {predict_per_s:,.1f} predicts/s, {learn_per_s:,.1f} learns/s")
-    return {"artlib_build_s": build_s, "artlib_predict_per_s": predict_per_s, "artlib_predict_calls": predict_calls,
-            "artlib_learn_per_s": learn_per_s, "artlib_learn_calls": learn_calls,
-            "artlib_nodes_after_learn": fusion.n_clusters, "artlib_skipped": None}
+    return {
+        "artlib_build_s": build_s,
+        "artlib_predict_per_s": predict_per_s,
+        "artlib_predict_calls": predict_calls,
+        "artlib_learn_per_s": learn_per_s,
+        "artlib_learn_calls": learn_calls,
+        "artlib_nodes_after_learn": fusion.n_clusters,
+        "artlib_skipped": None,
+    }
 
 
 def _falcon_holding(art: ModuleType, nodes: Nodes) -> Any:
@@ -267,13 +312,17 @@ def _falcon_holding(art: ModuleType, nodes: Nodes) -> Any:
     fitting N nodes O(N^3) (about 190 s for 1,000 nodes).
     """
     p = PARAMS
-    modules = [art.FuzzyART(rho=float(rho), alpha=float(alpha), beta=float(p.beta))
-               for rho, alpha in zip(p.rho, p.alpha)]
+    modules = [
+        art.FuzzyART(rho=float(rho), alpha=float(alpha), beta=float(p.beta)) for rho, alpha in zip(p.rho, p.alpha)
+    ]
     for module, dim in zip(modules, (STATE_DIM, N_ACTIONS, 1)):
         module.set_data_bounds(np.zeros(dim), np.ones(dim))
-    gamma_sa = p.gamma[0] + p.gamma[1]   # artlib wants gammas summing to 1; prediction ignores gamma_R anyway
-    falcon = art.TD_FALCON(*modules, gamma_values=[p.gamma[0] / gamma_sa, p.gamma[1] / gamma_sa, 0.0],
-                           channel_dims=[2 * STATE_DIM, 2 * N_ACTIONS, 2])
+    gamma_sa = p.gamma[0] + p.gamma[1]  # artlib wants gammas summing to 1; prediction ignores gamma_R anyway
+    falcon = art.TD_FALCON(
+        *modules,
+        gamma_values=[p.gamma[0] / gamma_sa, p.gamma[1] / gamma_sa, 0.0],
+        channel_dims=[2 * STATE_DIM, 2 * N_ACTIONS, 2],
+    )
     s, a, r = falcon.prepare_data(nodes.states, np.eye(N_ACTIONS)[nodes.actions], nodes.values[:, None])
     fusion = falcon.fusion_art
     falcon.partial_fit(s[:1], a[:1], r[:1])
@@ -289,6 +338,7 @@ def _skipped_artlib(reason: str | None) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------------------- helpers
+
 
 def _rate(call: Callable[[int], None], seconds: float) -> tuple[float, int]:
     """(median calls/s over the timing windows, total calls) of call(0), call(1), ... (see the module doc)."""

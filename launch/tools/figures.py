@@ -63,14 +63,25 @@ FIGURES = (  # file stem, column, experiments in the figure
 
 def configs(trials: int, seeds: int, mode: str, out: Path, workers: int, vehicles: int = 4) -> dict[str, RunConfig]:
     """The RunConfig of every experiment, with the domain defaults (launch.config.DOMAIN_PARAMS)."""
-    return {e.name: RunConfig(domain=e.domain, trials=trials, seeds=seeds, mode=mode, sharing=e.sharing,
-                              team=e.team, workers=workers, out=str(out / "runs" / e.name),
-                              domain_options={"vehicles": vehicles} if e.domain == "traffic" else {})
-            for e in EXPERIMENTS}
+    return {
+        e.name: RunConfig(
+            domain=e.domain,
+            trials=trials,
+            seeds=seeds,
+            mode=mode,
+            sharing=e.sharing,
+            team=e.team,
+            workers=workers,
+            out=str(out / "runs" / e.name),
+            domain_options={"vehicles": vehicles} if e.domain == "traffic" else {},
+        )
+        for e in EXPERIMENTS
+    }
 
 
-def run_figures(trials: int, seeds: int, mode: str, out: Path, workers: int = 2,
-                reuse: Path | None = None) -> dict[str, Any]:
+def run_figures(
+    trials: int, seeds: int, mode: str, out: Path, workers: int = 2, reuse: Path | None = None
+) -> dict[str, Any]:
     """Run the five experiments (or reuse identical earlier runs, see the module docstring), write the figures,
     their CSVs, results.md and figures.json; return the latter."""
     runs = configs(trials, seeds, mode, out, workers)
@@ -86,17 +97,22 @@ def run_figures(trials: int, seeds: int, mode: str, out: Path, workers: int = 2,
         results.update(_run_all(fresh, workers))
     for name, config in fresh.items():
         info = {**config.to_dict(), "params": config.params.to_dict()}
-        summaries[name] = write_results(Path(config.out), info, results[name],
-                                        sum(r.wall_s for r in results[name]))
+        summaries[name] = write_results(Path(config.out), info, results[name], sum(r.wall_s for r in results[name]))
     labels = {e.name: e.label for e in EXPERIMENTS}
     for stem, column, names in FIGURES:
         curves = {labels[n]: results[n] for n in names}
         plot_curve(curves, column, out / f"{stem}.png", title_prefix=f"{stem.split('_')[0]}: ")
         _write_curve_csv(out / f"{stem}.csv", curves, column)
     claims = check_claims(summaries)
-    report = {"trials": trials, "seeds": seeds, "mode": mode, "wall_s": time.perf_counter() - start,
-              "runs": {n: _headline(summaries[n]) for n in runs}, "claims": claims,
-              "reused": {n: str(reuse / "runs" / n) for n in runs if n not in fresh}}
+    report = {
+        "trials": trials,
+        "seeds": seeds,
+        "mode": mode,
+        "wall_s": time.perf_counter() - start,
+        "runs": {n: _headline(summaries[n]) for n in runs},
+        "claims": claims,
+        "reused": {n: str(reuse / "runs" / n) for n in runs if n not in fresh},
+    }
     (out / "figures.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "results.md").write_text(markdown(report))
     return report
@@ -109,9 +125,16 @@ def _reusable(run_dir: Path, config: RunConfig) -> tuple[dict[str, Any], list[Se
         trials = read_trials(run_dir / "trials.csv")
     except (OSError, ValueError, KeyError):
         return None
-    wanted = {"domain": config.domain, "team": config.team, "sharing": config.sharing, "mode": config.mode,
-              "trials": config.trials, "seeds": config.seed_list, "params": config.params.to_dict(),
-              "domain_options": config.domain_options}
+    wanted = {
+        "domain": config.domain,
+        "team": config.team,
+        "sharing": config.sharing,
+        "mode": config.mode,
+        "trials": config.trials,
+        "seeds": config.seed_list,
+        "params": config.params.to_dict(),
+        "domain_options": config.domain_options,
+    }
     if any(summary.get(k) != v for k, v in wanted.items()) or sorted(trials) != config.seed_list:
         return None
     if any(len(trials[s]["trial"]) != config.trials for s in config.seed_list):
@@ -119,9 +142,12 @@ def _reusable(run_dir: Path, config: RunConfig) -> tuple[dict[str, Any], list[Se
     results = []
     for seed, nodes in zip(config.seed_list, summary["field_nodes_final"]):
         cols = trials[seed]
-        rows = [TrialRow(seed, int(t), float(su), int(st), int(n), float(e), float(w))
-                for t, su, st, n, e, w in zip(cols["trial"], cols["success"], cols["steps"], cols["nodes"],
-                                              cols["epsilon"], cols["wall_s"])]
+        rows = [
+            TrialRow(seed, int(t), float(su), int(st), int(n), float(e), float(w))
+            for t, su, st, n, e, w in zip(
+                cols["trial"], cols["success"], cols["steps"], cols["nodes"], cols["epsilon"], cols["wall_s"]
+            )
+        ]
         results.append(SeedResult(seed, rows, dict(nodes), int(cols["steps"].sum()), 0, float(cols["wall_s"][-1])))
     return summary, results
 
@@ -142,7 +168,7 @@ def _run_all(runs: dict[str, RunConfig], workers: int) -> dict[str, list[SeedRes
         flat = run_tasks(tasks, workers)
         out, i = {}, 0
         for name, config in runs.items():
-            out[name], i = flat[i:i + config.seeds], i + config.seeds
+            out[name], i = flat[i : i + config.seeds], i + config.seeds
         return out
     from launch.distributed import DistributedOptions, run_distributed
 
@@ -164,8 +190,15 @@ def _write_curve_csv(path: Path, curves: dict[str, list[SeedResult]], column: st
 
 
 def _headline(summary: dict[str, Any]) -> dict[str, Any]:
-    keys = ("final_success", "final_success_per_seed", "trials_to_80", "trials_to_80_per_seed",
-            "nodes_total_final", "nodes_max_field_final", "wall_s")
+    keys = (
+        "final_success",
+        "final_success_per_seed",
+        "trials_to_80",
+        "trials_to_80_per_seed",
+        "nodes_total_final",
+        "nodes_max_field_final",
+        "wall_s",
+    )
     return {k: summary[k] for k in keys}
 
 
@@ -180,27 +213,38 @@ def check_claims(s: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
 
     return [
         claim("herding: NAM final success >= 0.80", nam["final_success"] >= 0.80, f"{nam['final_success']:.3f}"),
-        claim("herding: CAT learns (>= 0.5) but ends below NAM",
-              0.5 <= cat["final_success"] < nam["final_success"],
-              f"CAT {cat['final_success']:.3f}, NAM {nam['final_success']:.3f}"),
-        claim("herding: joint action ends below NAM and CAT",
-              joint["final_success"] < min(nam["final_success"], cat["final_success"]),
-              f"joint {joint['final_success']:.3f}"),
-        claim("herding: nodes NAM < CAT < joint",
-              nam["nodes_total_final"] < cat["nodes_total_final"] < joint["nodes_total_final"],
-              f"{nam['nodes_total_final']:.0f} < {cat['nodes_total_final']:.0f} < {joint['nodes_total_final']:.0f}"),
-        claim("traffic: trials_to_80 shared <= 0.6 x individual",
-              None if t80_s is None or t80_i is None else t80_s <= 0.6 * t80_i,
-              f"shared {_fmt(t80_s)}, individual {_fmt(t80_i)}"
-              + ("" if t80_s is None or t80_i is None else f" (ratio {t80_s / t80_i:.2f})")),
-        claim("traffic: total nodes individual >= 1.3 x shared",
-              indiv["nodes_total_final"] >= 1.3 * shared["nodes_total_final"],
-              f"individual {indiv['nodes_total_final']:.0f}, shared {shared['nodes_total_final']:.0f} "
-              f"(ratio {indiv['nodes_total_final'] / max(shared['nodes_total_final'], 1):.2f})"),
-        claim("traffic: the shared field is larger than the largest individual field",
-              shared["nodes_max_field_final"] > indiv["nodes_max_field_final"],
-              f"shared {shared['nodes_max_field_final']:.0f}, largest individual "
-              f"{indiv['nodes_max_field_final']:.0f}"),
+        claim(
+            "herding: CAT learns (>= 0.5) but ends below NAM",
+            0.5 <= cat["final_success"] < nam["final_success"],
+            f"CAT {cat['final_success']:.3f}, NAM {nam['final_success']:.3f}",
+        ),
+        claim(
+            "herding: joint action ends below NAM and CAT",
+            joint["final_success"] < min(nam["final_success"], cat["final_success"]),
+            f"joint {joint['final_success']:.3f}",
+        ),
+        claim(
+            "herding: nodes NAM < CAT < joint",
+            nam["nodes_total_final"] < cat["nodes_total_final"] < joint["nodes_total_final"],
+            f"{nam['nodes_total_final']:.0f} < {cat['nodes_total_final']:.0f} < {joint['nodes_total_final']:.0f}",
+        ),
+        claim(
+            "traffic: trials_to_80 shared <= 0.6 x individual",
+            None if t80_s is None or t80_i is None else t80_s <= 0.6 * t80_i,
+            f"shared {_fmt(t80_s)}, individual {_fmt(t80_i)}"
+            + ("" if t80_s is None or t80_i is None else f" (ratio {t80_s / t80_i:.2f})"),
+        ),
+        claim(
+            "traffic: total nodes individual >= 1.3 x shared",
+            indiv["nodes_total_final"] >= 1.3 * shared["nodes_total_final"],
+            f"individual {indiv['nodes_total_final']:.0f}, shared {shared['nodes_total_final']:.0f} "
+            f"(ratio {indiv['nodes_total_final'] / max(shared['nodes_total_final'], 1):.2f})",
+        ),
+        claim(
+            "traffic: the shared field is larger than the largest individual field",
+            shared["nodes_max_field_final"] > indiv["nodes_max_field_final"],
+            f"shared {shared['nodes_max_field_final']:.0f}, largest individual {indiv['nodes_max_field_final']:.0f}",
+        ),
     ]
 
 
@@ -210,21 +254,33 @@ def _fmt(v: float | None) -> str:
 
 def markdown(report: dict[str, Any]) -> str:
     """results.md: one table of headline numbers, one of the paper's claims."""
-    lines = [f"# falconet figures: {report['trials']} trials x {report['seeds']} seed(s), {report['mode']}",
-             "", "| run | final_success | trials_to_80 | nodes (total) | nodes (largest field) |",
-             "|---|---|---|---|---|"]
+    lines = [
+        f"# falconet figures: {report['trials']} trials x {report['seeds']} seed(s), {report['mode']}",
+        "",
+        "| run | final_success | trials_to_80 | nodes (total) | nodes (largest field) |",
+        "|---|---|---|---|---|",
+    ]
     for name, h in report["runs"].items():
-        lines.append(f"| {name} | {h['final_success']:.3f} | {_fmt(h['trials_to_80'])} | "
-                     f"{h['nodes_total_final']:.0f} | {h['nodes_max_field_final']:.0f} |")
+        lines.append(
+            f"| {name} | {h['final_success']:.3f} | {_fmt(h['trials_to_80'])} | "
+            f"{h['nodes_total_final']:.0f} | {h['nodes_max_field_final']:.0f} |"
+        )
     lines += ["", "| claim (issue 5) | holds | measured |", "|---|---|---|"]
     for c in report["claims"]:
         verdict = {True: "yes", False: "no", None: "n/a"}[c["holds"]]
         lines.append(f"| {c['claim']} | {verdict} | {c['measured']} |")
     if report.get("reused"):
-        lines += ["", "Reused from an identical earlier run (not run again): "
-                  + ", ".join(f"{n} ({path})" for n, path in report["reused"].items()) + "."]
-    lines += ["", f"wall time {report['wall_s']:.0f} s. final_success: mean success over the last 10% of trials, "
-              "averaged over seeds; trials_to_80: first trial where the 100-trial moving average reaches 0.8 "
-              "(mean over seeds; never if a seed does not reach it).", ""]
+        lines += [
+            "",
+            "Reused from an identical earlier run (not run again): "
+            + ", ".join(f"{n} ({path})" for n, path in report["reused"].items())
+            + ".",
+        ]
+    lines += [
+        "",
+        f"wall time {report['wall_s']:.0f} s. final_success: mean success over the last 10% of trials, "
+        "averaged over seeds; trials_to_80: first trial where the 100-trial moving average reaches 0.8 "
+        "(mean over seeds; never if a seed does not reach it).",
+        "",
+    ]
     return "\n".join(lines)
-

@@ -13,21 +13,30 @@ from typing import Any
 
 from PIL import Image, ImageDraw, ImageFont
 
-CELL = 22   # pixels per grid cell
+CELL = 22  # pixels per grid cell
 
 # char -> (fill colour, label drawn on top or None, shape)
 Style = tuple[tuple[int, int, int], str | None, str]
 GRASS, ROAD, EMPTY = (186, 220, 160), (150, 150, 150), (236, 236, 228)
 PALETTES: dict[str, dict[str, Style]] = {
-    "herding": {".": (GRASS, None, "cell"), "=": ((150, 105, 60), None, "cell"),
-                "o": ((255, 255, 255), None, "circle"),
-                **{str(i): ((40, 70, 170), str(i), "triangle") for i in range(10)}},
-    "traffic": {".": (EMPTY, None, "cell"), "#": (ROAD, None, "cell"),
-                **{str(i): ((230, 180, 60), str(i), "cell") for i in range(1, 10)},
-                **{c: ((200, 40, 40), c, "circle") for c in "ABCDEF*"}},
-    "minefield": {".": (EMPTY, None, "cell"), "*": ((60, 60, 60), None, "circle"),
-                  "T": ((40, 160, 60), "T", "cell"),
-                  **{c: ((200, 40, 40), c, "triangle") for c in "^/>\\v<"}},
+    "herding": {
+        ".": (GRASS, None, "cell"),
+        "=": ((150, 105, 60), None, "cell"),
+        "o": ((255, 255, 255), None, "circle"),
+        **{str(i): ((40, 70, 170), str(i), "triangle") for i in range(10)},
+    },
+    "traffic": {
+        ".": (EMPTY, None, "cell"),
+        "#": (ROAD, None, "cell"),
+        **{str(i): ((230, 180, 60), str(i), "cell") for i in range(1, 10)},
+        **{c: ((200, 40, 40), c, "circle") for c in "ABCDEF*"},
+    },
+    "minefield": {
+        ".": (EMPTY, None, "cell"),
+        "*": ((60, 60, 60), None, "circle"),
+        "T": ((40, 160, 60), "T", "cell"),
+        **{c: ((200, 40, 40), c, "triangle") for c in "^/>\\v<"},
+    },
 }
 
 
@@ -68,11 +77,15 @@ def draw_frame(domain: str, frame: str, title: str) -> Image.Image:
                 if shape == "circle":
                     pen.ellipse((box[0] + 3, box[1] + 3, box[2] - 3, box[3] - 3), fill=fill, outline=(0, 0, 0))
                 else:
-                    pen.polygon([((box[0] + box[2]) / 2, box[1] + 2), (box[0] + 2, box[3] - 2),
-                                 (box[2] - 2, box[3] - 2)], fill=fill, outline=(0, 0, 0))
+                    pen.polygon(
+                        [((box[0] + box[2]) / 2, box[1] + 2), (box[0] + 2, box[3] - 2), (box[2] - 2, box[3] - 2)],
+                        fill=fill,
+                        outline=(0, 0, 0),
+                    )
             if label:
-                pen.text((box[0] + 7, box[1] + 5), label, fill=(255, 255, 255) if shape != "cell" else (0, 0, 0),
-                         font=font)
+                pen.text(
+                    (box[0] + 7, box[1] + 5), label, fill=(255, 255, 255) if shape != "cell" else (0, 0, 0), font=font
+                )
     pen.text((4, 5), title, fill=(0, 0, 0), font=font)
     pen.text((4, height + CELL + 5), status, fill=(0, 0, 0), font=font)
     return image

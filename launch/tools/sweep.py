@@ -18,8 +18,15 @@ from launch.config import RunConfig, parse_param
 from launch.inprocess import run_tasks
 from launch.results import summarize
 
-SWEEP_COLUMNS = ["setting", "final_success", "final_success_min", "trials_to_80", "nodes_total_final",
-                 "nodes_max_field_final", "wall_s"]
+SWEEP_COLUMNS = [
+    "setting",
+    "final_success",
+    "final_success_min",
+    "trials_to_80",
+    "nodes_total_final",
+    "nodes_max_field_final",
+    "wall_s",
+]
 
 
 def parse_axes(items: list[str]) -> list[tuple[str, list[Any]]]:
@@ -42,12 +49,17 @@ def run_sweep(base: RunConfig, axes: list[tuple[str, list[Any]]], out: Path) -> 
     results = run_tasks(tasks, base.workers)
     rows = []
     for i, (setting, config) in enumerate(zip(settings, configs)):
-        mine = results[i * base.seeds:(i + 1) * base.seeds]
+        mine = results[i * base.seeds : (i + 1) * base.seeds]
         info = {**config.to_dict(), "params": config.params.to_dict()}
         summary = summarize(info, mine, sum(r.wall_s for r in mine))
-        rows.append({"setting": json.dumps(setting), **{c: summary[c] for c in SWEEP_COLUMNS[1:] if c in summary},
-                     "final_success_min": min(summary["final_success_per_seed"]),
-                     "summary": summary})
+        rows.append(
+            {
+                "setting": json.dumps(setting),
+                **{c: summary[c] for c in SWEEP_COLUMNS[1:] if c in summary},
+                "final_success_min": min(summary["final_success_per_seed"]),
+                "summary": summary,
+            }
+        )
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "sweep.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, SWEEP_COLUMNS, extrasaction="ignore")
@@ -56,6 +68,8 @@ def run_sweep(base: RunConfig, axes: list[tuple[str, list[Any]]], out: Path) -> 
     (out / "sweep.json").write_text(json.dumps([r["summary"] for r in rows], indent=2) + "\n")
     print(f"sweep of {len(settings)} setting(s) x {base.seeds} seed(s) in {time.perf_counter() - start:.0f}s")
     for row in sorted(rows, key=lambda r: -r["final_success"]):
-        print(f"  final_success {row['final_success']:.3f} (min {row['final_success_min']:.3f}) "
-              f"nodes {row['nodes_total_final']:.0f}  {row['setting']}")
+        print(
+            f"  final_success {row['final_success']:.3f} (min {row['final_success_min']:.3f}) "
+            f"nodes {row['nodes_total_final']:.0f}  {row['setting']}"
+        )
     return rows

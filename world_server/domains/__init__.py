@@ -11,7 +11,12 @@ from world_server.domains.herding import HerdingWorld
 from world_server.domains.minefield import MinefieldWorld
 from world_server.domains.traffic import TrafficWorld
 
-DOMAINS: dict[str, type] = {"minefield": MinefieldWorld, "herding": HerdingWorld, "traffic": TrafficWorld, "echo": EchoWorld}
+DOMAINS: dict[str, type] = {
+    "minefield": MinefieldWorld,
+    "herding": HerdingWorld,
+    "traffic": TrafficWorld,
+    "echo": EchoWorld,
+}
 
 
 def make(name: str, **options: Any) -> Any:

@@ -16,8 +16,9 @@ class ParallelWorld:
     metadata: dict = {"render_modes": ["ansi"], "is_parallelizable": True}
     possible_agents: list[str]
 
-    def __init__(self, observation_space: spaces.Space, action_space: spaces.Space,
-                 render_mode: str | None = None) -> None:
+    def __init__(
+        self, observation_space: spaces.Space, action_space: spaces.Space, render_mode: str | None = None
+    ) -> None:
         if render_mode not in (None, "ansi"):
             raise ValueError(f"render_mode must be None or 'ansi', got {render_mode!r}")
         self.render_mode = render_mode
@@ -32,7 +33,7 @@ class ParallelWorld:
         return self._action_space
 
     @property
-    def unwrapped(self) -> "ParallelWorld":
+    def unwrapped(self) -> ParallelWorld:
         return self
 
     def _seed(self, seed: int | None) -> None:

@@ -43,15 +43,15 @@ class EchoWorld(ParallelWorld):
         self._right = np.zeros(n_agents, np.int64)
         self.steps = 0
 
-    def reset(self, seed: int | None = None, options: dict | None = None
-              ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
+    def reset(
+        self, seed: int | None = None, options: dict | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
         self._seed(seed)
         self._cues = self._rng.integers(self.n_actions, size=(self.n_agents, self.max_steps + 1))
         self._right[:] = 0
         self.steps = 0
         self.agents = list(self.possible_agents)
-        return ({a: self._observe(i) for i, a in enumerate(self.agents)},
-                {a: self._info() for a in self.agents})
+        return ({a: self._observe(i) for i, a in enumerate(self.agents)}, {a: self._info() for a in self.agents})
 
     def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
         if not self.agents:
@@ -89,6 +89,8 @@ class EchoWorld(ParallelWorld):
 
     def text(self) -> str:
         """Text picture: each agent's current cue and right answers so far."""
-        rows = [f"{a}: cue {int(self._cues[i, min(self.steps, self.max_steps)])}, right {int(self._right[i])}"
-                for i, a in enumerate(self.possible_agents)]
+        rows = [
+            f"{a}: cue {int(self._cues[i, min(self.steps, self.max_steps)])}, right {int(self._right[i])}"
+            for i, a in enumerate(self.possible_agents)
+        ]
         return "\n".join(rows) + f"\nstep {self.steps}/{self.max_steps}"

@@ -41,11 +41,18 @@ import numpy as np
 from gymnasium import spaces
 
 from world_server.domains.base import ParallelWorld
-from world_server.sensing import (JOINT_MEMBER_DIM, NAM_DIM, cat_state, hybrid_reward, joint_action_members,
-                                  joint_state, nam_state)
+from world_server.sensing import (
+    JOINT_MEMBER_DIM,
+    NAM_DIM,
+    cat_state,
+    hybrid_reward,
+    joint_action_members,
+    joint_state,
+    nam_state,
+)
 
-MOVES: tuple[tuple[int, int], ...] = ((0, 0), (0, -1), (1, 0), (0, 1), (-1, 0))   # stay, N, E, S, W
-SHEPHERDS = ("shepherd-0", "shepherd-1", "shepherd-2")   # start on the west, north and east borders
+MOVES: tuple[tuple[int, int], ...] = ((0, 0), (0, -1), (1, 0), (0, 1), (-1, 0))  # stay, N, E, S, W
+SHEPHERDS = ("shepherd-0", "shepherd-1", "shepherd-2")  # start on the west, north and east borders
 TEAMS = ("nam", "cat", "joint")
 SHEEP_MODELS = ("nearest", "flee")
 JOINT_AGENT = "team"
@@ -66,12 +73,21 @@ class HerdingWorld(ParallelWorld):
     """
 
     metadata = {"name": "herding_v0", "render_modes": ["ansi"], "is_parallelizable": True}
-    default_action = 0   # stay
-    teams = TEAMS        # the world takes a `team` option (RunConfig passes --team through)
+    default_action = 0  # stay
+    teams = TEAMS  # the world takes a `team` option (RunConfig passes --team through)
 
-    def __init__(self, team: str = "nam", size: int = 16, corral: tuple[int, int] = (4, 11),
-                 max_steps: int = 60, alert_radius: int = 1, sheep_model: str = "flee", sigma: float = 2.0,
-                 epsilon: float = 0.001, render_mode: str | None = None) -> None:
+    def __init__(
+        self,
+        team: str = "nam",
+        size: int = 16,
+        corral: tuple[int, int] = (4, 11),
+        max_steps: int = 60,
+        alert_radius: int = 1,
+        sheep_model: str = "flee",
+        sigma: float = 2.0,
+        epsilon: float = 0.001,
+        render_mode: str | None = None,
+    ) -> None:
         if team not in TEAMS:
             raise ValueError(f"team must be one of {TEAMS}, got {team!r}")
         if size < 8:
@@ -100,8 +116,9 @@ class HerdingWorld(ParallelWorld):
 
     # ------------------------------------------------------------------ episode
 
-    def reset(self, seed: int | None = None, options: dict | None = None
-              ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
+    def reset(
+        self, seed: int | None = None, options: dict | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
         self._seed(seed)
         n = self.size
         y_w, x_n, y_e = (int(v) for v in self._rng.integers(1, n - 1, size=3))
@@ -140,8 +157,7 @@ class HerdingWorld(ParallelWorld):
             self.agents = []
         if self.team == "joint":
             rewards = [float(np.mean(rewards))]
-        return (obs, dict(zip(agents, rewards)), {a: terminated for a in agents},
-                {a: truncated for a in agents}, infos)
+        return (obs, dict(zip(agents, rewards)), {a: terminated for a in agents}, {a: truncated for a in agents}, infos)
 
     # ------------------------------------------------------------------ rules
 
@@ -154,10 +170,17 @@ class HerdingWorld(ParallelWorld):
             return self.sheep
         n = self.size - 1
         # (step, distance to that border, blocked by a shepherd on that side) for N, E, S, W
-        ways = (((0, -1), sy, any(dy < 0 for _, dy in near)), ((1, 0), n - sx, any(dx > 0 for dx, _ in near)),
-                ((0, 1), n - sy, any(dy > 0 for _, dy in near)), ((-1, 0), sx, any(dx < 0 for dx, _ in near)))
-        open_ways = [(dist, step) for step, dist, blocked in ways
-                     if not blocked and (sx + step[0], sy + step[1]) not in self.shepherds]
+        ways = (
+            ((0, -1), sy, any(dy < 0 for _, dy in near)),
+            ((1, 0), n - sx, any(dx > 0 for dx, _ in near)),
+            ((0, 1), n - sy, any(dy > 0 for _, dy in near)),
+            ((-1, 0), sx, any(dx < 0 for dx, _ in near)),
+        )
+        open_ways = [
+            (dist, step)
+            for step, dist, blocked in ways
+            if not blocked and (sx + step[0], sy + step[1]) not in self.shepherds
+        ]
         if not open_ways:
             return self.sheep
         if self.sheep_model == "flee":
@@ -175,9 +198,16 @@ class HerdingWorld(ParallelWorld):
         """Per shepherd, the valid moves (int8, 5): on the field and not into the sheep or another shepherd."""
         masks = []
         for i, pos in enumerate(self.shepherds):
-            others = set(self.shepherds[:i] + self.shepherds[i + 1:]) | {self.sheep}
-            masks.append(np.array([m == (0, 0) or (self._moved(pos, m) is not None and self._moved(pos, m)
-                                                   not in others) for m in MOVES], np.int8))
+            others = set(self.shepherds[:i] + self.shepherds[i + 1 :]) | {self.sheep}
+            masks.append(
+                np.array(
+                    [
+                        m == (0, 0) or (self._moved(pos, m) is not None and self._moved(pos, m) not in others)
+                        for m in MOVES
+                    ],
+                    np.int8,
+                )
+            )
         return masks
 
     def _moved(self, pos: tuple[int, int], move: int | tuple[int, int]) -> tuple[int, int] | None:

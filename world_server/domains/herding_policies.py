@@ -37,7 +37,7 @@ def nam_policy(obs: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> i
     - Sheep level with me or north of me (I would push it the wrong way): go north.
     - Sheep due north: sidestep east or west at random.
     """
-    bearing = int(np.argmax(obs[2:10]))   # from me to the sheep: 0 N, 1 NE, ... 7 NW
+    bearing = int(np.argmax(obs[2:10]))  # from me to the sheep: 0 N, 1 NE, ... 7 NW
     adjacent = obs[0] > 0.1
     if bearing == 4:
         wanted = [STAY] if adjacent else [S]
@@ -67,8 +67,7 @@ def measure(policy: Policy, trials: int, frames: list[str] | None = None, **opti
         if record is not None:
             record.append(world.text())
         while world.agents:
-            obs, _, _, _, infos = world.step({a: policy(obs[a], infos[a]["action_mask"], rng)
-                                              for a in world.agents})
+            obs, _, _, _, infos = world.step({a: policy(obs[a], infos[a]["action_mask"], rng) for a in world.agents})
             if record is not None:
                 record.append(world.text())
         outcomes[infos[SHEPHERDS[0]]["outcome"]] += 1

@@ -24,8 +24,8 @@ from world_server.domains.base import ParallelWorld
 from world_server.grid import DIRECTIONS, bearing8
 
 AGENT = "vehicle"
-TURNS = (-2, -1, 0, 1, 2)       # heading change per action, in eighths of a turn (-90 .. +90 degrees)
-SONAR = (-2, -1, 0, 1, 2)       # left, front-left, front, front-right, right, relative to the heading
+TURNS = (-2, -1, 0, 1, 2)  # heading change per action, in eighths of a turn (-90 .. +90 degrees)
+SONAR = (-2, -1, 0, 1, 2)  # left, front-left, front, front-right, right, relative to the heading
 
 
 class MinefieldWorld(ParallelWorld):
@@ -39,10 +39,9 @@ class MinefieldWorld(ParallelWorld):
     """
 
     metadata = {"name": "minefield_v0", "render_modes": ["ansi"], "is_parallelizable": True}
-    default_action = 2   # go straight: what the world server plays for an agent whose action is missing
+    default_action = 2  # go straight: what the world server plays for an agent whose action is missing
 
-    def __init__(self, size: int = 16, n_mines: int = 10, max_steps: int = 30,
-                 render_mode: str | None = None) -> None:
+    def __init__(self, size: int = 16, n_mines: int = 10, max_steps: int = 30, render_mode: str | None = None) -> None:
         if size < 4:
             raise ValueError(f"size must be >= 4, got {size}")
         if not 0 <= n_mines < size * size - 2:
@@ -53,14 +52,15 @@ class MinefieldWorld(ParallelWorld):
         self.size, self.n_mines, self.max_steps = size, n_mines, max_steps
         self.possible_agents = [AGENT]
         self._mask = np.ones(len(TURNS), np.int8)
-        self.mines = np.zeros((size, size), bool)   # indexed [y, x]
+        self.mines = np.zeros((size, size), bool)  # indexed [y, x]
         self.pos = (0, 0)
         self.target = (0, 0)
         self.heading = 0
         self.steps = 0
 
-    def reset(self, seed: int | None = None, options: dict | None = None
-              ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
+    def reset(
+        self, seed: int | None = None, options: dict | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
         """Place vehicle, target and mines on distinct random cells; random heading."""
         self._seed(seed)
         cells = self._rng.choice(self.size * self.size, self.n_mines + 2, replace=False)

@@ -84,12 +84,12 @@ Route = tuple[Cell, ...]
 """The squares a move passes, in order: (start,), (start, end) or (start, middle, end)."""
 
 AGENT_IDS = ("A", "B", "C", "D", "E", "F")
-TARGETS: dict[str, tuple[int, int]] = {"A": (2, 3), "B": (3, 1), "C": (1, 2), "D": (5, 6), "E": (6, 4),
-                                       "F": (4, 5)}
+TARGETS: dict[str, tuple[int, int]] = {"A": (2, 3), "B": (3, 1), "C": (1, 2), "D": (5, 6), "E": (6, 4), "F": (4, 5)}
 """The two target cities of each vehicle; vehicle number k (A = 1) starts at city k."""
-HEADINGS: tuple[Cell, ...] = ((0, -1), (1, 0), (0, 1), (-1, 0))   # N, E, S, W
+HEADINGS: tuple[Cell, ...] = ((0, -1), (1, 0), (0, 1), (-1, 0))  # N, E, S, W
 ACTIONS: tuple[tuple[int, int, int], ...] = ((0, 0, 0),) + tuple(
-    (dx, dy, speed) for speed in (1, 2) for dx, dy in HEADINGS)
+    (dx, dy, speed) for speed in (1, 2) for dx, dy in HEADINGS
+)
 """(dx, dy, speed) of actions 0..8: stay, N1, E1, S1, W1, N2, E2, S2, W2."""
 OBS_DIM = NAM_DIM + 4
 DEFAULT_MAP = Path(__file__).with_name("maps") / "traffic_default.txt"
@@ -118,8 +118,9 @@ class RoadMap:
         if not lines:
             raise ValueError(f"traffic map {source} is empty")
         if len({len(line) for line in lines}) != 1:
-            raise ValueError(f"traffic map {source}: rows must all have the same length, got "
-                             f"{sorted({len(line) for line in lines})}")
+            raise ValueError(
+                f"traffic map {source}: rows must all have the same length, got {sorted({len(line) for line in lines})}"
+            )
         self.rows = tuple(lines)
         self.width, self.height = len(lines[0]), len(lines)
         self.cities: dict[int, Cell] = {}
@@ -128,12 +129,15 @@ class RoadMap:
             for x, ch in enumerate(line):
                 if ch in CITY_CHARS:
                     if int(ch) in self.cities:
-                        raise ValueError(f"traffic map {source}: city {ch} appears twice, at "
-                                         f"{self.cities[int(ch)]} and {(x, y)}")
+                        raise ValueError(
+                            f"traffic map {source}: city {ch} appears twice, at {self.cities[int(ch)]} and {(x, y)}"
+                        )
                     self.cities[int(ch)] = (x, y)
                 elif ch not in "#.":
-                    raise ValueError(f"traffic map {source}: unknown character {ch!r} at (x={x}, y={y}); "
-                                     f"use '1'..'6' for cities, '#' for road, '.' for empty")
+                    raise ValueError(
+                        f"traffic map {source}: unknown character {ch!r} at (x={x}, y={y}); "
+                        f"use '1'..'6' for cities, '#' for road, '.' for empty"
+                    )
                 if ch != ".":
                     road.add((x, y))
         missing = [c for c in range(1, 7) if c not in self.cities]
@@ -143,8 +147,7 @@ class RoadMap:
         self.dist = {c: road_distances(cell, road) for c, cell in self.cities.items()}
         cut_off = [c for c in range(2, 7) if self.cities[c] not in self.dist[1]]
         if cut_off:
-            raise ValueError(f"traffic map {source}: no road from city 1 to city "
-                             f"{', '.join(map(str, cut_off))}")
+            raise ValueError(f"traffic map {source}: no road from city 1 to city {', '.join(map(str, cut_off))}")
         self.routes: dict[Cell, tuple[Route | None, ...]] = {}
         self.masks: dict[Cell, np.ndarray] = {}
         self.road_bits: dict[Cell, tuple[float, ...]] = {}
@@ -156,7 +159,7 @@ class RoadMap:
             self.road_bits[(x, y)] = tuple(float((x + dx, y + dy) in road) for dx, dy in HEADINGS)
 
     @classmethod
-    def from_file(cls, path: str | Path) -> "RoadMap":
+    def from_file(cls, path: str | Path) -> RoadMap:
         return cls(Path(path).read_text(), str(path))
 
     def is_road(self, cell: Cell) -> bool:
@@ -221,10 +224,17 @@ class TrafficWorld(ParallelWorld):
     """
 
     metadata = {"name": "traffic_v0", "render_modes": ["ansi"], "is_parallelizable": True}
-    default_action = 0   # stay: what the world server plays for an agent whose action is missing
+    default_action = 0  # stay: what the world server plays for an agent whose action is missing
 
-    def __init__(self, map_path: str | None = None, vehicles: int = 4, max_steps: int = 40,
-                 sigma: float = 5.0, epsilon: float = 0.001, render_mode: str | None = None) -> None:
+    def __init__(
+        self,
+        map_path: str | None = None,
+        vehicles: int = 4,
+        max_steps: int = 40,
+        sigma: float = 5.0,
+        epsilon: float = 0.001,
+        render_mode: str | None = None,
+    ) -> None:
         if isinstance(vehicles, bool) or not isinstance(vehicles, int) or not 1 <= vehicles <= 6:
             raise ValueError(f"vehicles must be an integer in 1..6, got {vehicles!r}")
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
@@ -244,21 +254,23 @@ class TrafficWorld(ParallelWorld):
         self.visited: dict[str, set[int]] = {a: set() for a in self.possible_agents}
         self.steps = 0
 
-    def reset(self, seed: int | None = None, options: dict | None = None
-              ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
+    def reset(
+        self, seed: int | None = None, options: dict | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
         """Every vehicle at its start city, nothing visited. The seed is accepted and unused (no randomness)."""
         self.agents = list(self.possible_agents)
         self.pos = dict(self.starts)
         self.visited = {a: set() for a in self.possible_agents}
         self.steps = 0
-        return ({a: self.observe(a) for a in self.agents},
-                {a: {"action_mask": self.map.masks[self.pos[a]]} for a in self.agents})
+        return (
+            {a: self.observe(a) for a in self.agents},
+            {a: {"action_mask": self.map.masks[self.pos[a]]} for a in self.agents},
+        )
 
     def current_target(self, agent: str) -> int:
         """The nearest unvisited target city of `agent` by road distance (ties: the first-listed target)."""
         dist, here = self.map.dist, self.pos[agent]
-        return min((dist[c][here], k, c) for k, c in enumerate(self.targets[agent])
-                   if c not in self.visited[agent])[2]
+        return min((dist[c][here], k, c) for k, c in enumerate(self.targets[agent]) if c not in self.visited[agent])[2]
 
     def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
         """Move every vehicle on the road at once, then judge collisions, visits, success and the step limit."""

@@ -17,7 +17,7 @@ rng)` builds one for a trial; `play(world, name, seed)` plays a trial and return
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -30,19 +30,20 @@ POLICIES = ("random", "shortest", "avoiding")
 def make_policy(name: str, rng: np.random.Generator) -> Policy:
     """A fresh policy of the named kind for one trial, drawing its randomness from `rng`."""
     if name == "random":
-        return lambda world: {a: int(rng.choice(np.flatnonzero(world.map.masks[world.pos[a]])))
-                              for a in world.agents}
+        return lambda world: {a: int(rng.choice(np.flatnonzero(world.map.masks[world.pos[a]]))) for a in world.agents}
     if name == "shortest":
-        return lambda world: {a: _greedy(world, a, world.map.dist[world.current_target(a)], {}, rng)[0]
-                              for a in world.agents}
+        return lambda world: {
+            a: _greedy(world, a, world.map.dist[world.current_target(a)], {}, rng)[0] for a in world.agents
+        }
     if name == "avoiding":
         rank = dict(zip(AGENT_IDS, rng.permutation(len(AGENT_IDS))))
         return lambda world: _avoiding(world, sorted(world.agents, key=rank.__getitem__), rng)
     raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
 
 
-def _greedy(world: TrafficWorld, agent: str, dist: dict[Cell, int], fixed: dict[str, Route],
-            rng: np.random.Generator) -> tuple[int, Route]:
+def _greedy(
+    world: TrafficWorld, agent: str, dist: dict[Cell, int], fixed: dict[str, Route], rng: np.random.Generator
+) -> tuple[int, Route]:
     """The move of `agent` whose end square is nearest by `dist` among those that do not collide with the
     routes in `fixed` (unknown squares count as unreachable); random among equal ones."""
     best: list[tuple[int, Route]] = []
