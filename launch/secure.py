@@ -1,26 +1,10 @@
 """Secured deployment: per-run credentials and a router ACL with default deny (docs/secure.md).
 
-`generate(directory, base_run, seeds, agents)` writes, into `directory` (mode 0700, every file 0600):
-
-- ``users.txt``: the router's user/password dictionary, one ``user:password`` line per identity;
-- ``router.json5``: the router's own credentials, the dictionary's path, and the access control;
-- ``launcher.json5``, ``store.json5``, ``world.json5``, ``agent-<id>.json5``: one identity each (its user name
-  and password, nothing else), loaded by that process with ``--zenoh-config``;
-- ``secure.json``: the manifest (base run, run names, agents, user names; no secrets).
-
-Every password is new (``secrets.token_urlsafe``, 192 bits). The router refuses a client whose user name and
-password are not in the dictionary (the session never opens), and its ACL allows each identity only what its
-role does (ROLE_RULES); everything else is denied. What each identity may send (flow ``ingress`` at the
-router) is the security boundary: an agent may publish only its own action and learn keys, query only its own
-predict and info keys, subscribe only to its own observations, declare only its own liveliness token; only the
-store may declare the store's queryables or reply; only the world may publish observations and trial rows;
-only the world and the launcher may publish the control message. What the router sends to an identity (flow
-``egress``) is allowed for the run's keys: it carries other processes' declarations, which a client's
-publishers and queriers need (measured: without them a declared publisher's puts and a querier's gets never
-leave the client), and data only reaches a client through a subscription or a query the ACL let in.
-
-The store maps the agent id in a key (``store/predict/<agent>``, ``store/learn/<agent>``) to that agent's
-field, so "an agent uses only its mapped fields" is "an agent uses only its own store keys".
+`generate` writes a fresh password per identity (router, launcher, store, world, every agent), the router's
+user dictionary and access control, and one Zenoh config per identity; `load` reads and checks such a
+directory. The ACL allows each identity only what its role does (ROLE_RULES) and denies everything else. The
+store maps the agent id in a key (``store/predict/<agent>``, ``store/learn/<agent>``) to that agent's field, so
+"an agent uses only its mapped fields" is "an agent uses only its own store keys".
 """
 
 from __future__ import annotations
@@ -57,7 +41,14 @@ MESSAGES = (
 _WATCH = ("declare_liveliness_subscriber", "liveliness_query")
 
 # What each role may send to the router (ingress), as (messages, keys under falconet/<run>/); "{agent}" is
-# the agent's own id. Every role may watch liveliness tokens and subscribe to the control message.
+# the agent's own id. Every role may watch liveliness tokens and subscribe to the control message. What an
+# identity sends is the security boundary: an agent may publish only its own action and learn keys, query only
+# its own predict and info keys, subscribe only to its own observations and declare only its own liveliness
+# token; only the store may declare the store's queryables or reply; only the world may publish observations
+# and trial rows; only the world and the launcher may publish the control message. What the router sends to an
+# identity (egress) is allowed for the run's keys (access_control): it carries other processes'
+# declarations, without which a client's declared publishers and queriers send nothing, and data only reaches
+# a client through a subscription or a query the ingress rules let in.
 ROLE_RULES: dict[str, tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]] = {
     "launcher": (
         (("put",), ("control",)),
@@ -141,7 +132,7 @@ def access_control(runs: list[str], agents: list[str]) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class SecureSetup:
-    """The files of one secured deployment (see the module docstring)."""
+    """The files of one secured deployment (written by `generate`)."""
 
     directory: Path
     base_run: str
@@ -170,7 +161,19 @@ class SecureSetup:
 
 
 def generate(directory: str | Path, base_run: str, seeds: Iterable[int], agents: Iterable[str]) -> SecureSetup:
-    """Write fresh credentials, the ACL and one config per identity into `directory` (replacing its files)."""
+    """Write fresh credentials, the ACL and one config per identity into `directory` (replacing its files).
+
+    `directory` gets mode 0700 and every file 0600:
+
+    - ``users.txt``: the router's user/password dictionary, one ``user:password`` line per identity;
+    - ``router.json5``: the router's own credentials, the dictionary's path, and the access control;
+    - ``launcher.json5``, ``store.json5``, ``world.json5``, ``agent-<id>.json5``: one identity each (its user
+      name and password, nothing else), loaded by that process with ``--zenoh-config``;
+    - ``secure.json``: the manifest (base run, run names, agents, user names; no secrets).
+
+    Every password is new (``secrets.token_urlsafe``, 192 bits). The router refuses a client whose user name and
+    password are not in the dictionary: the session never opens.
+    """
     directory = Path(directory).resolve()
     runs, agents = run_names(check_name("run name", base_run), seeds), [check_name("agent id", a) for a in agents]
     if not runs or not agents:

@@ -1,25 +1,9 @@
 """RemoteField: the field interface (predict, learn) of a field hosted by the policy store, over Zenoh.
 
-predict is one blocking get on ``store/predict/<agent>`` (the only round trip of a decision). learn either is
-a fire-and-forget put on ``store/learn/<agent>`` with CongestionControl.BLOCK (so no update is dropped under
-load and the next decision never waits for it), or, with `defer_learns`, is kept and travels inside the next
-predict request (PredictRequest.learns: the store applies it first, then predicts), so a decision costs the
-store one incoming message instead of two; `flush()` sends what is kept as puts (an agent does so before the
-done ack of a trial, which has no next predict). The store applies an agent's messages in the order the agent
-sent them, so a predict always sees the learns sent before it.
-
-`predict_async` is the same request without blocking: the reply is handed to a callback in Zenoh's network
-thread (direct callbacks, wire.callback), which is how an agent node decides without any thread hand-off.
-
-Retries (`store_wait` > 0). A predict that no store answers (none serves the key: the store is gone or
-restarting, or the router link is down) is sent again, the very same request with the same learns, once the
-store's liveliness token is back (a new appearance: the restarted store, or the old one after a reconnection);
-one whose reply timed out while the store stayed up is sent again at once. At most `retries` times and within
-`store_wait` seconds of the first failure (a timer, not a sleep, ends the wait); then the failure is reported
-as before. An error reply of the store is never retried. Learns inside a retried request may so be applied
-twice (if the store applied them and lost the reply): at least once, not exactly once. While the store's
-token is gone, `flush()` keeps the learns for the next predict instead of putting them to no subscriber
-(learns put just before a crash is noticed are lost).
+A predict is one get on ``store/predict/<agent>``, the only round trip of a decision, blocking (`predict`) or
+answered in Zenoh's network thread (`predict_async`); a learn is a put on ``store/learn/<agent>`` or travels
+inside the next predict request. With `store_wait` a predict that finds no store is sent again once the store
+is back. RemoteField's docstring gives the details.
 """
 
 from __future__ import annotations
@@ -68,6 +52,26 @@ class _Retry:
 class RemoteField:
     """The field that the store maps `agent` onto; same interface as CognitiveField for a learner.
 
+    predict is one blocking get on ``store/predict/<agent>`` (the only round trip of a decision). learn either is
+    a fire-and-forget put on ``store/learn/<agent>`` with CongestionControl.BLOCK (so no update is dropped under
+    load and the next decision never waits for it), or, with `defer_learns`, is kept and travels inside the next
+    predict request (PredictRequest.learns: the store applies it first, then predicts), so a decision costs the
+    store one incoming message instead of two; `flush()` sends what is kept as puts (an agent does so before the
+    done ack of a trial, which has no next predict). The store applies an agent's messages in the order the
+    agent sent them, so a predict always sees the learns sent before it. `predict_async` is the same request
+    without blocking: the reply is handed to a callback in Zenoh's network thread (direct callbacks,
+    wire.callback), which is how an agent node decides without any thread hand-off.
+
+    Retries (`store_wait` > 0). A predict that no store answers (none serves the key: the store is gone or
+    restarting, or the router link is down) is sent again, the very same request with the same learns, once the
+    store's liveliness token is back (a new appearance: the restarted store, or the old one after a
+    reconnection); one whose reply timed out while the store stayed up is sent again at once. At most `retries`
+    times and within `store_wait` seconds of the first failure (a timer, not a sleep, ends the wait); then the
+    failure is reported as without retries. An error reply of the store is never retried. Learns inside a
+    retried request may so be applied twice (if the store applied them and lost the reply): at least once, not
+    exactly once. While the store's token is gone, `flush()` keeps the learns for the next predict instead of
+    putting them to no subscriber (learns put just before a crash is noticed are lost).
+
     Args:
         session: an open Zenoh session.
         keys: the run's key expressions.
@@ -76,7 +80,7 @@ class RemoteField:
             later (attribute `n_actions`), before the first request.
         timeout: seconds a predict waits for the store's reply.
         defer_learns: keep learns and send them inside the next predict request (or as puts on flush()).
-        store_wait: seconds a failed predict waits for the store to come back (0: no retries; module docstring).
+        store_wait: seconds a failed predict waits for the store to come back (0: no retries; see Retries).
         retries: at most this many retries per predict (with store_wait > 0).
     """
 
@@ -149,7 +153,7 @@ class RemoteField:
 
     def predict(self, state: np.ndarray) -> np.ndarray:
         """Q(state, a) for every action, from the store (one round trip; carries the deferred learns; retried
-        as the module docstring says)."""
+        as the class docstring says)."""
         payload, failures, deadline = self._request(state), 0, None
         while True:
             seen = self._seen()

@@ -1,4 +1,4 @@
-"""Policy mapping: which cognitive field each agent reads and writes (SPEC §2, policy sharing)."""
+"""Policy mapping: which cognitive field each agent reads and writes (policy sharing; docs/model.md, section 4)."""
 
 from __future__ import annotations
 

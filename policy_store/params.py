@@ -1,4 +1,4 @@
-"""FieldParams: every TD-FALCON parameter of SPEC §1, validated.
+"""FieldParams: every TD-FALCON parameter, validated (meanings, ranges and defaults: docs/model.md, section 5).
 
 One record holds the network parameters (choice, vigilance, learning rate), the TD rule and the exploration
 schedule, so that a run can write down exactly what it used and agents that share a field share one rule.
@@ -22,6 +22,7 @@ class FieldParams:
     """Parameters of one TD-FALCON field and of the learners that use it.
 
     Per-channel triples are ordered (state, action, reward). All values are plain floats in the ranges given.
+    The defaults are the parameter set of the 2008 minefield simulator released with the TD-FALCON papers.
     """
 
     alpha: Triple = (0.1, 0.1, 0.1)
@@ -37,8 +38,8 @@ class FieldParams:
     psi: float = 0.001
     """Match-tracking step added to the state match on reset, in [0, 1)."""
     overwrite: Literal["state", "state_action"] = "state"
-    """When a failing winner is overwritten: its state match is exactly 1 ('state', SPEC §1), or its state and
-    action matches both are ('state_action': a node is never overwritten with another action)."""
+    """When a failing winner is overwritten: its state match is exactly 1 ('state', plain TD-FALCON), or its
+    state and action matches both are ('state_action': a node is never overwritten with another action)."""
     initial_q: float = 0.5
     """Value read from the uncommitted node, in [0, 1]."""
     readout: Literal["lower", "midpoint"] = "lower"
@@ -54,7 +55,7 @@ class FieldParams:
     reward_scale: float = 1.0
     """Factor on every non-terminal reward in the TD target, in [0, 1]. A per-step reward r kept up forever is
     worth r / (1 - g); scaling by about (1 - g) keeps such returns below the terminal success value 1, so a
-    bounded Q does not saturate (1 is the SPEC rule; see README, Defaults)."""
+    bounded Q does not saturate (1 is plain TD-FALCON; docs/model.md, section 2.3)."""
     td_rule: Literal["q_learning", "sarsa"] = "q_learning"
     """Bootstrap with max_a' Q(s', a') ('q_learning') or with Q of the next chosen action ('sarsa')."""
     bounded: bool = True

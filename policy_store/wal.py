@@ -1,44 +1,9 @@
 """The policy store's write-ahead log: the files that make every acknowledged learn survive a crash of the store
-(policy_store.service says when a learn is acknowledged). Pure: files, msgpack and checksums, no Zenoh.
-
-Files. A snapshot directory holds the field snapshots `<field>.field` (CognitiveField.to_bytes) and log files
-`store.<generation>.wal`; the generation grows by one at every snapshot. A log file is MAGIC, then frames:
-
-    length u32 | crc32(payload) u32 | crc32(the 8 bytes before) u32 | payload (`length` bytes), little-endian
-
-The first frame is the header, msgpack {"format", "version", "generation", "base"}: `base` maps every field that
-exists when the log starts to the SHA-256 (hex) of the snapshot file that holds the field at that moment. Every
-later frame is one write of the store: a msgpack list of entries, oldest first, each [0, field, action, q,
-state] (a learn; state as raw little-endian float64) or [1, field, state_dim, n_actions, params] (a field
-created, with its FieldParams.to_dict()).
-
-Snapshot (the store's rotation, under its handling lock): serialise the changed fields, start the log of the
-next generation with their hashes in its base (file and directory fsynced), then replace each snapshot
-atomically (write_atomic), then delete the older logs. The link between a snapshot and the log that continues
-it is the snapshot's own hash, kept in the log, so the snapshot format stays CognitiveField's and a crash
-between any two of these steps is recoverable: a snapshot that was not replaced yet still matches the older
-log (still there), one that was matches the new one.
-
-Recovery (`replay_entries`): a field is its snapshot (or nothing, without one) plus its entries in the newest
-log whose base names that exact snapshot (without a snapshot: whose base does not name the field) and in
-every later log, in order. Because CognitiveField.learn is deterministic, this rebuilds exactly the weights the
-store had. A field whose entries no log continues from its snapshot (e.g. a snapshot copied in by hand) is an
-error, never a guess.
-
-Damage. The header checksum makes a frame's length trustworthy, so:
-- a frame cut short by the end of its file is a torn tail (the crash interrupted that write): it is dropped
-  and reported (LogFile.torn). It was never acknowledged, because the store replies only after the write
-  returned. A file cut inside its header frame holds nothing (LogFile.header is False).
-- anything else (a bad magic, a checksum mismatch, a header or entry that does not decode) is corruption:
-  WalError names the file and the byte offset, and the store refuses to start. A zero-filled tail, which
-  a power loss can leave on some file systems, is reported as corruption too: truncating the file at the
-  offset named (dropping what follows) is then the operator's decision.
-
-Durability. A write is one os.write of the whole frame before the store replies. The data is then in the
-operating system's page cache, which a killed process (even kill -9) cannot lose; only an OS crash or a power
-loss can. `fsync=True` adds an fdatasync after every write for those too (measured here: a write ~3 µs, a
-write plus fdatasync ~0.85 ms).
-Snapshots and log headers are always fsynced, file and directory.
+(policy_store.service says when a learn is acknowledged; docs/failures.md, "Durable store", how the store uses
+them). A snapshot directory holds the field snapshots `<field>.field` (CognitiveField.to_bytes) and log files
+`store.<generation>.wal`, the generation growing by one at every snapshot; a log is MAGIC, a header frame
+(`WalWriter.start`) and one frame (`frame`) per write of the store (`WalWriter`). `read_log` tells a torn tail
+from corruption, `replay_entries` which entries rebuild each field. Pure: files, msgpack and checksums, no Zenoh.
 """
 
 from __future__ import annotations
@@ -92,7 +57,11 @@ def snapshot_hash(blob: bytes) -> str:
 
 
 def frame(payload: bytes) -> bytes:
-    """One frame: length, payload checksum, checksum of those 8 bytes, payload."""
+    """One frame, little-endian: length u32 | crc32(payload) u32 | crc32(the 8 bytes before) u32 | payload.
+
+    The header's own checksum makes the length trustworthy, so a frame cut short by the end of its file can be
+    told from a corrupt one (`read_frames`).
+    """
     head = _HEAD.pack(len(payload), zlib.crc32(payload))
     return head + _HCRC.pack(zlib.crc32(head)) + payload
 
@@ -137,7 +106,15 @@ class LogFile:
 
 
 def read_log(path: str | Path, generation: int) -> LogFile:
-    """Read and check one log file (module docstring, Damage); raises WalError naming file and offset."""
+    """Read and check one log file; raises WalError naming file and byte offset.
+
+    A frame cut short by the end of its file is a torn tail (the crash interrupted that write): it is dropped
+    and reported (LogFile.torn). It was never acknowledged, because the store replies only after the write
+    returned. A file cut inside its header frame holds nothing (LogFile.header is False). Anything else (a bad
+    magic, a checksum mismatch, a header or entry that does not decode) is corruption and raises WalError, and
+    the store refuses to start. A zero-filled tail, which a power loss can leave on some file systems, counts as
+    corruption too: truncating the file at the offset named (dropping what follows) is the operator's decision.
+    """
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -180,9 +157,22 @@ def list_logs(directory: str | Path) -> list[LogFile]:
 
 
 def replay_entries(logs: list[LogFile], snapshots: Mapping[str, str]) -> list[tuple[LogFile, int, Entry]]:
-    """The entries to apply on top of the snapshots, in order, as (file, byte offset, entry) (module docstring,
-    Recovery). `snapshots` maps each loaded field to snapshot_hash of its file; raises WalError when the logs
-    hold entries of a field but none continues from its snapshot (or from no snapshot)."""
+    """The entries to apply on top of the snapshots, in order, as (file, byte offset, entry).
+
+    A field is its snapshot (or nothing, without one) plus its entries in the newest log whose base names that
+    exact snapshot (without a snapshot: whose base does not name the field) and in every later log, in order.
+    Because CognitiveField.learn is deterministic, this rebuilds exactly the weights the store had.
+
+    The store's rotation (under its handling lock) serialises the changed fields, starts the log of the next
+    generation with their hashes in its base, replaces each snapshot atomically (write_atomic), then deletes the
+    older logs. The link between a snapshot and the log that continues it is the snapshot's own hash, kept in
+    the log, so the snapshot format stays CognitiveField's and a crash between any two of these steps is
+    recoverable: a snapshot not yet replaced still matches the older log (still there), a replaced one the new
+    log.
+
+    `snapshots` maps each loaded field to snapshot_hash of its file. A field whose entries no log continues from
+    its snapshot (e.g. a snapshot copied in by hand) raises WalError: an error, never a guess.
+    """
     start = {}
     for name in sorted(set().union(*(lf.fields for lf in logs))):
         target = snapshots.get(name)
@@ -239,7 +229,15 @@ def write_atomic(path: str | Path, blob: bytes) -> None:
 class WalWriter:
     """Appends to one log file: `learn` and `create_field` buffer entries, `commit` writes the buffer as one frame
     with one os.write (then fdatasync with `fsync`). After an OSError the writer refuses further commits (the
-    file may end in a torn frame, which must stay its last)."""
+    file may end in a torn frame, which must stay its last).
+
+    A frame's payload is a msgpack list of entries, oldest first, each [0, field, action, q, state] (a learn;
+    state as raw little-endian float64) or [1, field, state_dim, n_actions, params] (a field created, with its
+    FieldParams.to_dict()). Durability: the store commits before it replies, and what one os.write handed to
+    the operating system's page cache survives a killed process (even kill -9); only an OS crash or a power loss
+    can lose it, which `fsync=True` guards against too. Log headers (and snapshots) are always fsynced, file and
+    directory.
+    """
 
     def __init__(self, path: Path, fd: int, fsync: bool) -> None:
         self.path, self._fd, self.fsync = path, fd, fsync
@@ -248,7 +246,11 @@ class WalWriter:
 
     @classmethod
     def start(cls, directory: str | Path, generation: int, base: Mapping[str, str], fsync: bool = False) -> WalWriter:
-        """A new log file of `generation` (it must not exist) with its header, fsynced with its directory."""
+        """A new log file of `generation` (it must not exist) with its header, fsynced with its directory.
+
+        The header is msgpack {"format", "version", "generation", "base"}: `base` maps every field that exists
+        when the log starts to the SHA-256 (hex, snapshot_hash) of the snapshot file that holds it at that moment.
+        """
         path = log_path(directory, generation)
         header = msgpack.packb(
             {"format": FORMAT, "version": VERSION, "generation": int(generation), "base": dict(base)}, use_bin_type=True
@@ -321,7 +323,7 @@ def _entries(payload: bytes, where: str, off: int) -> Iterable[Any]:
 
 
 def _entry(e: Any, where: str, off: int) -> Entry:
-    """A checked entry as a tuple (module docstring); raises WalError naming what is wrong."""
+    """A checked entry as a tuple (layout: WalWriter); raises WalError naming what is wrong."""
 
     def bad(problem: str) -> WalError:
         return WalError(f"{where}: byte offset {off}: malformed entry {e!r:.120}: {problem}")

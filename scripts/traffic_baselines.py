@@ -1,8 +1,8 @@
 """Measure the traffic world with its baseline policies (world_server/domains/traffic_policies.py).
 
-Plays --trials trials of each policy and prints, per policy, the mean success fraction (the trial success rate
-of SPEC §3 averaged over trials), the fractions of vehicles that collided or timed out, the fraction of trials
-with at least one collision, and the longest trial. A lone random vehicle (A alone) is measured too, to show
+Plays --trials trials of each policy and prints, per policy, the mean success fraction (the fraction of vehicles
+that succeed in a trial, averaged over trials), the fractions of vehicles that collided or timed out and of
+trials with at least one collision, and the longest trial. A lone random vehicle (A alone) is measured too, to show
 what the step limit alone allows random driving.
 
     python scripts/traffic_baselines.py --trials 1000

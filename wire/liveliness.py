@@ -3,11 +3,9 @@
 A Membership is a liveliness subscriber with history on a key expression: it learns the tokens already
 declared at once and every later appearance or disappearance, keeps the set of live keys under a Condition,
 and lets a thread wait for a set of keys with a timeout. SIGKILL of a client is seen in milliseconds; a frozen
-process only after the link lease (SPEC §5).
-
-It also counts every key's appearances, so a waiter can tell a process that came back (a restart, or the same
-session after its router link was re-established: Zenoh clients reconnect by themselves and declare their
-tokens again) from the one it saw before: `appearances(key)` and `wait_reappeared(key, seen, ...)`.
+process only after the link lease. It also counts every key's appearances, so a waiter can tell a process that
+came back (a restart, or a Zenoh client that reconnected by itself and declared its tokens again) from the one
+it saw before: `appearances(key)` and `wait_reappeared(key, seen, ...)`.
 """
 
 from __future__ import annotations

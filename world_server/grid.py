@@ -1,4 +1,4 @@
-"""Grid geometry shared by the domains (SPEC §2): cells are (x, y), x to the east, y to the south.
+"""Grid geometry shared by the domains (docs/model.md, section 3.1): cells are (x, y), x east, y south.
 
 Bearings are the 8 compass directions N=0, NE=1, E=2, SE=3, S=4, SW=5, W=6, NW=7, from the signs of
 (dx, dy); index 8 is "same place" where a 9-way bearing is used. Distances are Chebyshev.

@@ -1,28 +1,10 @@
 """Bus benchmark (`falconet bench bus`): raw Zenoh latencies and the distributed system's step rate, one run.
 
-Raw (this process hosts the router, as the launcher does; a helper subprocess answers):
-- pub -> sub one way: this process puts a ping carrying time.monotonic_ns() (CLOCK_MONOTONIC, shared by all
-  processes of the machine); the helper's subscriber answers with a pong carrying its receive time. One way
-  = receive - send; the next ping goes once the pong is back (no queueing).
-- get round trip from the router's own session to the helper's queryable, which replies at once (2 link
-  crossings), and R: the same get from a second client process (client -> router -> helper -> router ->
-  client, 4 crossings), the cheapest round trip any two falconet processes (all clients) can make.
-All use direct callbacks (wire.callback), as every falconet process does.
-
-Floor: the bare step of the system's shape with no falconet code (bench_floor): a world process and N agent
-processes exchange tiny observations and actions through the same router; no store, learner, codec or domain.
-It bounds from below what any design of this shape (one process per agent, one world, a router) can reach.
-
-System: `falconet run echo --mode distributed` with N agents (world_server.domains.echo: the learners' fields
-stay tiny, so a step costs the bus, not the engine): the world's step latency (observations out -> every
-action in) p50/p99, env steps/s and decisions/s over the seed's trials, and the CPU time every process of
-the run used per env step (from /proc, between the first and the last trial row; "router" is this process:
-the embedded router and the launcher's bookkeeping), summed, with the cores that kept busy on average.
-
-Targets (3 agents), against R = the raw client-to-client get round trip p50 measured in the same run:
-- step ratio: world step p50 / R <= 2.5;
-- rate ratio: env steps/s / (1 / R) >= 40%, where 1 / R is the rate that raw round trips allow: the env steps
-  per second of a loop doing nothing but one get round trip after another.
+Three parts, each against a router that this process hosts as the launcher does: raw pub/sub and get latencies
+against a helper subprocess (`bench_raw`), the bare step of the system's shape with no falconet code
+(`bench_floor`), and real distributed echo runs (`bench_system`); `bench_bus` checks the 3-agent run against
+the raw client-to-client round trip R. All use direct callbacks (wire.callback), as every falconet process
+does. docs/performance.md explains the numbers.
 """
 
 from __future__ import annotations
@@ -60,7 +42,10 @@ from wire import (
 
 DEFAULT_AGENTS = (1, 3, 8)
 STEP_TARGET_X = 2.5
+"""Target for 3 agents: the world's step p50 at most this many times R (the raw client-to-client get p50)."""
 RATE_TARGET = 0.4
+"""Target for 3 agents: env steps/s at least this fraction of 1 / R, the rate of back-to-back raw get round
+trips (a loop doing nothing but one get round trip after another)."""
 
 
 def _helper(argv: list[str]) -> int:
@@ -231,6 +216,7 @@ def _run_get_client(session: zenoh.Session, endpoint: str, run: str, seconds: fl
 def bench_floor(session: zenoh.Session, endpoint: str, n_agents: int, seconds: float) -> dict[str, Any]:
     """The bare step of the system's shape, without falconet code: a world process puts one observation to each
     of n agent processes through the router and waits for their n actions (no store, no learner, no codec).
+    It bounds from below what any design of this shape (one process per agent, one world, a router) can reach.
     The first 10% of steps are dropped as warm-up. On Linux, also the CPU time per step of all its processes
     (world, agents and this process, the router), over every step."""
     run = f"floor{n_agents}-{int(time.time() * 1e3) % 10**8}"
@@ -272,7 +258,15 @@ def _pct(values: list[float]) -> dict[str, float]:
 
 
 def bench_raw(session: zenoh.Session, endpoint: str, seconds: float) -> dict[str, Any]:
-    """pub->sub one way and get round trip against a helper subprocess, `seconds` each."""
+    """pub->sub one way and get round trips against a helper subprocess, `seconds` each.
+
+    pub -> sub one way: this process puts a ping carrying time.monotonic_ns() (CLOCK_MONOTONIC, shared by all
+    processes of the machine); the helper's subscriber answers with a pong carrying its receive time. One way
+    = receive - send; the next ping goes once the pong is back (no queueing). Get round trips: from the router's
+    own session to the helper's queryable, which replies at once (2 link crossings), and R, the same get from a
+    second client process (client -> router -> helper -> router -> client, 4 crossings): the cheapest round
+    trip any two falconet processes (all clients) can make.
+    """
     run = f"raw{int(time.time() * 1e3) % 10**8}"
     root = f"bench/{run}"
     helper = subprocess.Popen(
@@ -419,7 +413,13 @@ def bench_system(
     n_agents: int, trials: int, out: Path, endpoint: str, session: zenoh.Session | None = None
 ) -> dict[str, Any]:
     """One distributed echo run with n agents through the given router; the world's step figures (and, given
-    the router's session on Linux, the CPU per env step of every process)."""
+    the router's session on Linux, the CPU per env step of every process).
+
+    The echo world keeps the learners' fields tiny, so a step costs the bus, not the engine. The figures are
+    the world's step latency (observations out -> every action in) p50/p99, env steps/s and decisions/s over
+    the seed's trials, and the CPU time every process used per env step (from /proc, between the first and the
+    last trial row; "router" is this process: the embedded router and the launcher's bookkeeping).
+    """
     from launch.config import RunConfig
     from launch.distributed import DistributedOptions, run_distributed
 
@@ -453,6 +453,7 @@ def bench_system(
 
 
 def bench_bus(agents: tuple[int, ...] = DEFAULT_AGENTS, seconds: float = 2.0, trials: int = 200) -> dict[str, Any]:
+    """The raw, floor and system measurements, and the 3-agent run against STEP_TARGET_X and RATE_TARGET."""
     machine = _machine()  # before the bench adds its own load
     router = local_router()
     try:

@@ -1,23 +1,8 @@
 """Engine benchmark (`falconet bench engine`): falconet's CognitiveField against artlib's TD_FALCON.
 
-For every node count N both engines hold the same N committed nodes: distinct random states (21 dims,
-uniform in [0, 1]), a random one-hot action out of 5 and a random value q in [0, 1]. falconet grows its field
-by learning such states with state vigilance 0.999 until it holds N nodes; artlib gets the templates of that
-field, which its FuzzyART modules complement-code (42 state, 10 action and 2 reward dims) as they require.
-
-What is timed (calls per second of one caller, one thread):
-- predict: Q for all 5 actions of a fresh random state. falconet: `CognitiveField.predict(state)`; artlib:
-  `TD_FALCON.get_actions_and_rewards(state, eye(5))`.
-- learn: one learning presentation that revisits a known state, the common TD-FALCON update: the state and
-  action of a random node, with q = that node's value +- 0.1. It runs the whole resonance search over the N
-  nodes and updates the resonating node, so the node count does not change (the rows record it after timing).
-  falconet: `CognitiveField.learn(state, action, q)`; artlib: `TD_FALCON.partial_fit` with one sample.
-Inputs are prepared beforehand in each engine's own format (artlib's complement coding is not timed).
-
-A measurement runs up to REPEATS windows of seconds / REPEATS each, each window making at least one call, and
-starts no window once `seconds` have passed; the reported rate is the median of the windows' rates.
-
-artlib is imported only when its rows are built, and installed with pip on demand.
+Both engines hold the same N committed nodes, and one caller in one thread times predicts and learns per
+second on each (`bench_engine` says what exactly is timed); artlib is imported only when its rows are built,
+and installed with pip on demand. docs/performance.md has the numbers.
 """
 
 from __future__ import annotations
@@ -67,6 +52,24 @@ def bench_engine(
     seed: int = 0,
 ) -> list[dict]:
     """Predicts/s and learns/s of falconet (and artlib) at each node count; one row per count.
+
+    For every node count N both engines hold the same N committed nodes: distinct random states (21 dims,
+    uniform in [0, 1]), a random one-hot action out of 5 and a random value q in [0, 1]. falconet grows its
+    field by learning such states with state vigilance 0.999 until it holds N nodes; artlib gets the templates
+    of that field, which its FuzzyART modules complement-code (42 state, 10 action and 2 reward dims) as they
+    require. What is timed (calls per second of one caller, one thread):
+
+    - predict: Q for all 5 actions of a fresh random state. falconet: `CognitiveField.predict(state)`; artlib:
+      `TD_FALCON.get_actions_and_rewards(state, eye(5))`.
+    - learn: one learning presentation that revisits a known state, the common TD-FALCON update: the state and
+      action of a random node, with q = that node's value +- 0.1. It runs the whole resonance search over the N
+      nodes and updates the resonating node, so the node count does not change (the rows record it after
+      timing). falconet: `CognitiveField.learn(state, action, q)`; artlib: `TD_FALCON.partial_fit` with one
+      sample.
+
+    Inputs are prepared beforehand in each engine's own format (artlib's complement coding is not timed). A
+    measurement runs up to REPEATS windows of seconds / REPEATS each, each window making at least one call, and
+    starts no window once `seconds` have passed; the reported rate is the median of the windows' rates.
 
     Args:
         node_counts: numbers of committed nodes, each >= 1.

@@ -1,22 +1,10 @@
-"""`falconet figures`: the paper's four experiments in one command.
+"""`falconet figures`: the paper's four experiments in one command (docs/results.md).
 
-Five runs, each a normal `falconet run` (its own directory under OUT/runs/ with the results contract):
-traffic with a shared and with individual fields (the paper's Figures 2 and 3), and herding with the NAM, CAT
-and joint-action teams on a shared field (Figures 5 and 6). Then, in OUT/:
-- fig2_traffic_success.png, fig3_traffic_nodes.png, fig5_herding_success.png, fig6_herding_nodes.png: mean
-  over seeds with a min-max band; beside each PNG a CSV of the plotted numbers (trial, then mean/min/max per
-  curve);
-- results.md: the headline numbers of every run and each claim of the paper checked against them;
-- figures.json: the same in machine-readable form.
-
-In-process runs put every (run, seed) task into one worker pool; distributed runs go one after another.
-
-`reuse`: a run whose OUT2/runs/NAME/summary.json (of an earlier `falconet figures --out OUT2`) records the very
-configuration this command would run (domain, team, sharing, mode, trials, seeds, every learning parameter
-and domain option) is not run again: its trials.csv and summary.json are copied and its curves read back.
-In-process runs are deterministic given their seeds, so this changes nothing but the time (a distributed run is
-copied as it was measured); a run whose configuration differs in anything is run afresh. figures.json lists
-the reused runs.
+Five normal `falconet run`s under OUT/runs/ (traffic with a shared and with individual fields, the paper's
+Figures 2 and 3; herding with the NAM, CAT and joint-action teams on a shared field, Figures 5 and 6), then in
+OUT/ the four figures as PNG (mean over seeds with a min-max band) with a CSV of the plotted numbers beside
+each, results.md (headline numbers and each claim of the paper checked against them) and figures.json (the
+same, machine-readable). In-process runs share one worker pool; distributed runs go one after another.
 """
 
 from __future__ import annotations
@@ -82,8 +70,16 @@ def configs(trials: int, seeds: int, mode: str, out: Path, workers: int, vehicle
 def run_figures(
     trials: int, seeds: int, mode: str, out: Path, workers: int = 2, reuse: Path | None = None
 ) -> dict[str, Any]:
-    """Run the five experiments (or reuse identical earlier runs, see the module docstring), write the figures,
-    their CSVs, results.md and figures.json; return the latter."""
+    """Run the five experiments (or reuse identical earlier runs), write the figures, their CSVs, results.md and
+    figures.json; return the latter.
+
+    `reuse`: a run whose reuse/runs/NAME/summary.json (of an earlier `falconet figures --out REUSE`) records the
+    very configuration this command would run (domain, team, sharing, mode, trials, seeds, every learning
+    parameter and domain option) is not run again: its trials.csv and summary.json are copied and its curves
+    read back. In-process runs are deterministic given their seeds, so this changes nothing but the time (a
+    distributed run is copied as it was measured); a run whose configuration differs in anything is run
+    afresh. figures.json lists the reused runs.
+    """
     runs = configs(trials, seeds, mode, out, workers)
     start = time.perf_counter()
     summaries, results = {}, {}
@@ -203,7 +199,7 @@ def _headline(summary: dict[str, Any]) -> dict[str, Any]:
 
 
 def check_claims(s: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
-    """The paper's claims as the acceptance of issue 5 states them, each with the measured numbers."""
+    """The paper's claims as testable thresholds, each with whether it holds and the measured numbers."""
     nam, cat, joint = (s[f"herding-{t}"] for t in ("nam", "cat", "joint"))
     shared, indiv = s["traffic-shared"], s["traffic-individual"]
     t80_s, t80_i = shared["trials_to_80"], indiv["trials_to_80"]
