@@ -1,4 +1,4 @@
-"""Fault tolerance of distributed runs (issue 6): real routers, real processes, SIGKILL mid-run.
+"""Fault tolerance of distributed runs: real routers, real processes, SIGKILL mid-run.
 
 Each whole-run test starts `falconet run echo` (3 agents) as a subprocess against a router this test also
 uses, waits for observable progress (trial rows over the bus, liveliness tokens coming and going, process

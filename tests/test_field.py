@@ -1,10 +1,10 @@
-"""Tests of CognitiveField (policy_store/field.py) against SPEC §1 (TD-FALCON field dynamics).
+"""Tests of CognitiveField (policy_store/field.py) against the TD-FALCON field dynamics of docs/model.md.
 
 Three groups:
   * hand-computed cases of each equation (choice, match, reset + match tracking, perfect-state-match
     overwrite, learning, commitment, readouts, direct code access);
   * properties over random inputs, checked against ``reference_search`` / ``reference_predict``: plain Python
-    loops over the nodes that implement SPEC §1 literally;
+    loops over the nodes that implement docs/model.md, section 1, literally;
   * snapshot round trip and corruption, and input / parameter validation.
 
 Hand-computed cases use dyadic numbers (multiples of 1/8) wherever a match value is compared with a vigilance,
@@ -23,7 +23,7 @@ import pytest
 from policy_store import CognitiveField, FieldParams, SnapshotError
 
 # ---------------------------------------------------------------------------------------------------------------
-# Reference model: SPEC §1 as plain Python loops
+# Reference model: the field dynamics (docs/model.md, section 1) as plain Python loops
 # ---------------------------------------------------------------------------------------------------------------
 
 
@@ -46,7 +46,7 @@ def _nodes_with_uncommitted(templates, state_dim: int, n_actions: int) -> list[t
 
 
 def reference_search(templates, x, alpha, gamma, rho, psi, overwrite: str = "state") -> tuple[int, bool]:
-    """Resonance search of SPEC §1, one Python iteration per visited node.
+    """Resonance search with match tracking, one Python iteration per visited node.
 
     templates: (w_S, w_A, w_R) of the committed nodes, as returned by CognitiveField.templates().
     x: the input (x_S, x_A, x_R). Returns (J, perfect_mismatch): the node where the search ends and whether it
@@ -86,7 +86,7 @@ def reference_search(templates, x, alpha, gamma, rho, psi, overwrite: str = "sta
 
 
 def reference_learn(templates, xs, action: int, q: float, params: FieldParams):
-    """Expected (J, kind, new templates) of CognitiveField.learn under SPEC §1.
+    """Expected (J, kind, new templates) of CognitiveField.learn under the rules of docs/model.md, section 1.7.
 
     kind is 'overwrite', 'commit' or 'resonance'.
     """
@@ -119,7 +119,7 @@ def _readout(w_r, params: FieldParams) -> float:
 
 
 def reference_predict(field: CognitiveField, state) -> np.ndarray:
-    """Q(state, a) for every action by a plain loop (SPEC §1 cycle step 1).
+    """Q(state, a) for every action by a plain loop (docs/model.md, section 1.9).
 
     With zero prediction vigilance: for each action a, argmax over all nodes (uncommitted included, first index
     on ties) of gamma_S |x ^ w_S| / (alpha_S + |w_S|) + gamma_A w_A[a] / (alpha_A + |w_A|); read the winner's value
@@ -604,8 +604,8 @@ def _trained(config, seed: int, n_learns: int = 300) -> CognitiveField:
 
 @pytest.mark.parametrize("config", CONFIGS, ids=CONFIG_IDS)
 def test_learn_matches_reference_search(config):
-    """Over 300 random learns, learn() returns the node the literal SPEC search picks (computed from templates()
-    before the learn) and leaves exactly the templates the SPEC update rule gives."""
+    """Over 300 random learns, learn() returns the node the literal reference search picks (computed from
+    templates() before the learn) and leaves exactly the templates the reference update rule gives."""
     f, stream = _make(config, seed=1)
     kinds = {"overwrite": 0, "commit": 0, "resonance": 0}
     for step in range(300):

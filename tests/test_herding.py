@@ -166,7 +166,7 @@ def test_bad_configuration():
 
 
 def test_baselines_make_it_a_real_game():
-    """Measured over 1,000 trials in the README (stay 0%, random 0.1%, NAM hand policy 99.2%); here 300
+    """Over 1,000 trials scripts/herding_baselines.py gives stay 0%, random 0.1%, NAM hand policy 99.2%; here 300
     trials with margin: staying never wins, random rarely does, the NAM-only hand policy mostly does."""
     assert policies.measure(policies.stay_policy, 100)["success"] == 0
     assert policies.measure(policies.random_policy, 300)["success"] < 15

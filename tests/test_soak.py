@@ -1,4 +1,4 @@
-"""Soak: a long distributed run in which no process's memory grows beyond 20% after warm-up (issue 6).
+"""Soak: a long distributed run in which no process's memory grows beyond 20% after warm-up.
 
 A real `falconet run echo` (3 agents, shared field, embedded router) runs as a subprocess. Echo's field
 saturates at a few nodes (3 here) within the first trials, so the learning state stops growing: what grows
@@ -8,8 +8,8 @@ each child found through OUT/logs/<run>/<name>.pid (store, world, three agents) 
 of OUT/logs/<run>/rows.jsonl: VmRSS from /proc/<pid>/status. The file is polled with a short bounded wait (the
 launcher's own exit), never a sleep.
 
-Bounds. The run's rate depends on the machine's load (measured here: ~50 trials/s idle, ~10 under a load
-average of 8), so one trial count cannot give the same duration everywhere: the run is bounded by TRIALS and
+Bounds. The run's rate depends on the machine and its load (several times slower on a loaded machine than
+on an idle one), so one trial count cannot give the same duration everywhere: the run is bounded by TRIALS and
 the sampling by BUDGET_S (from the first row), whichever ends first; at the budget the test stops the run
 with SIGTERM (the launcher's clean stop, exit status 130). Warm-up is the first WARMUP of the run, by time or
 by trials, whichever comes first. The test fails cleanly when fewer than MIN_SAMPLES samples follow warm-up.

@@ -1,4 +1,4 @@
-"""Separate hosts, simulated: the agents run in a network namespace of their own (SPEC §5).
+"""Separate hosts, simulated: the agents run in a network namespace of their own.
 
 The test creates a namespace `falconet-<random>` and a veth pair with a private /30 (10.203.<x>.0/30, x
 random and not in use here): the host end 10.203.<x>.1 stays in this namespace, the other end 10.203.<x>.2
