@@ -13,6 +13,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import zenoh
@@ -253,7 +254,7 @@ class RemoteField:
     def _ready(self, retry: _Retry) -> bool:
         """Whether a failed predict may go again now: the store is up, and (unless the reply merely timed
         out) it came back since the attempt was sent."""
-        members = self._members
+        members = cast(Membership, self._members)  # retries exist only with a Membership (store_wait > 0)
         return members.is_alive(self._store_key) and (
             retry.error.timed_out or members.appearances(self._store_key) > retry.seen
         )
@@ -270,7 +271,7 @@ class RemoteField:
             ready = [r for r in self._waiting if self._ready(r)]
             self._waiting = [r for r in self._waiting if r not in ready]
         for retry in ready:
-            retry.timer.cancel()
+            cast(threading.Timer, retry.timer).cancel()  # every waiting retry has its timer
             log.info("%s: the policy store is back; sending the predict again", self._key)
             self._resend(retry)
 
@@ -314,7 +315,7 @@ class RemoteField:
             self._closed = True
             waiting, self._waiting = self._waiting, []
         for retry in waiting:
-            retry.timer.cancel()
+            cast(threading.Timer, retry.timer).cancel()  # every waiting retry has its timer
         if self._members is not None:
             self._members.close()
         for entity in (self._querier, self._publisher):

@@ -121,7 +121,8 @@ class FieldParams:
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"unknown FieldParams key(s): {', '.join(unknown)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+        values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        return cls(**values)
 
     def replace(self, **changes: Any) -> FieldParams:
         """A copy with some values changed (validated like the constructor)."""

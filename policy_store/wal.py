@@ -69,7 +69,8 @@ def frame(payload: bytes) -> bytes:
 def read_frames(data: bytes, path: str | Path, start: int = 0) -> tuple[list[tuple[int, bytes]], str | None]:
     """The frames of `data` from byte `start`: ([(offset, payload)], torn), torn saying why the last frame was
     dropped (None: the data ends on a frame boundary). Raises WalError on a checksum mismatch."""
-    frames, off, end = [], start, len(data)
+    frames: list[tuple[int, bytes]] = []
+    off, end = start, len(data)
     while off < end:
         if end - off < FRAME_HEADER:
             return frames, f"frame at byte offset {off} cut short ({end - off} of its {FRAME_HEADER} header bytes)"

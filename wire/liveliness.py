@@ -129,10 +129,10 @@ def wait_for_tokens(
 
 
 def _common_prefix(keys: set[str]) -> str:
-    keys = sorted(keys)
-    if len(keys) == 1:
-        return keys[0]
-    first, last = keys[0], keys[-1]
+    ordered = sorted(keys)
+    if len(ordered) == 1:
+        return ordered[0]
+    first, last = ordered[0], ordered[-1]
     i = 0
     while i < min(len(first), len(last)) and first[i] == last[i]:
         i += 1

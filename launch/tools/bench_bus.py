@@ -21,7 +21,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import zenoh
@@ -244,7 +244,8 @@ def bench_floor(session: zenoh.Session, endpoint: str, n_agents: int, seconds: f
         steps = all_steps[len(all_steps) // 10 :]
         out = {"agents": n_agents, **_pct(steps), "steps_per_s": len(steps) / sum(steps)}
         if None not in cpu0 + cpu1:
-            out["cpu_per_step_ms"] = 1e3 * (sum(cpu1) - sum(cpu0) + floor["cpu_s"]) / len(all_steps)
+            used = sum(cast(list[float], cpu1)) - sum(cast(list[float], cpu0))
+            out["cpu_per_step_ms"] = 1e3 * (used + floor["cpu_s"]) / len(all_steps)
         return out
     finally:
         session.put(f"{root}/quit", b"q")
@@ -306,9 +307,9 @@ def bench_raw(session: zenoh.Session, endpoint: str, seconds: float) -> dict[str
         cpu0 = (_cpu_s("self"), _cpu_s(helper.pid))
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            t0 = time.perf_counter()
+            sent = time.perf_counter()
             replies = list(querier.get())
-            get_rtt.append(time.perf_counter() - t0)
+            get_rtt.append(time.perf_counter() - sent)
             if not replies:
                 raise RuntimeError("get without reply")
         cpu1 = (_cpu_s("self"), _cpu_s(helper.pid))
@@ -321,7 +322,8 @@ def bench_raw(session: zenoh.Session, endpoint: str, seconds: float) -> dict[str
             "get_round_trip": _pct(client_rtt),
         }
         if None not in cpu0 + cpu1:  # CPU of one get round trip: querier + router (this process) and helper
-            result["router_get_round_trip"]["cpu_ms"] = 1e3 * (cpu1[0] - cpu0[0] + cpu1[1] - cpu0[1]) / len(get_rtt)
+            (me0, helper0), (me1, helper1) = cast(tuple[float, float], cpu0), cast(tuple[float, float], cpu1)
+            result["router_get_round_trip"]["cpu_ms"] = 1e3 * (me1 - me0 + helper1 - helper0) / len(get_rtt)
         return result
     finally:
         _reap([helper])
@@ -371,7 +373,8 @@ class _CpuPerStep:
     """CPU per env step of every process of a run, between its first and its last trial row (Linux only)."""
 
     def __init__(self, session: zenoh.Session, run: str, trials: int) -> None:
-        self.trials, self.rows = trials, queue.SimpleQueue()
+        self.trials = trials
+        self.rows: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self.result: dict[str, float] = {}
         self._sub = session.declare_subscriber(
             Keys(run).trials, callback(lambda smp: self.rows.put(payload_bytes(smp.payload)))
@@ -380,7 +383,8 @@ class _CpuPerStep:
         self._thread.start()
 
     def _watch(self) -> None:
-        start = t0 = None
+        start: dict[str, float] | None = None
+        t0 = 0.0  # set with `start`, at the first trial row
         steps = 0
         while True:
             try:
@@ -456,9 +460,10 @@ def bench_bus(agents: tuple[int, ...] = DEFAULT_AGENTS, seconds: float = 2.0, tr
     """The raw, floor and system measurements, and the 3-agent run against STEP_TARGET_X and RATE_TARGET."""
     machine = _machine()  # before the bench adds its own load
     router = local_router()
+    session = cast(zenoh.Session, router.session)  # an open router has its session
     try:
-        raw = bench_raw(router.session, router.endpoint, seconds)
-        floor = [bench_floor(router.session, router.endpoint, n, seconds) for n in agents]
+        raw = bench_raw(session, router.endpoint, seconds)
+        floor = [bench_floor(session, router.endpoint, n, seconds) for n in agents]
         with tempfile.TemporaryDirectory(prefix="falconet-bench-") as tmp:
             system = [bench_system(n, trials, Path(tmp), router.endpoint, router.session) for n in agents]
     finally:

@@ -85,7 +85,7 @@ def run_figures(
     summaries, results = {}, {}
     for name, config in runs.items():
         earlier = _reusable(reuse / "runs" / name, config) if reuse is not None else None
-        if earlier is not None:
+        if reuse is not None and earlier is not None:
             summaries[name], results[name] = earlier
             _copy_run(reuse / "runs" / name, Path(config.out))
     fresh = {name: config for name, config in runs.items() if name not in results}
@@ -107,7 +107,7 @@ def run_figures(
         "wall_s": time.perf_counter() - start,
         "runs": {n: _headline(summaries[n]) for n in runs},
         "claims": claims,
-        "reused": {n: str(reuse / "runs" / n) for n in runs if n not in fresh},
+        "reused": {n: str(reuse / "runs" / n) for n in runs if n not in fresh and reuse is not None},
     }
     (out / "figures.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "results.md").write_text(markdown(report))
