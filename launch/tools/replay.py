@@ -1,6 +1,5 @@
-"""Recorded trials and `falconet replay`: a trial's text frames turned into an animated GIF or a PNG strip.
-
-A recording is JSON: {"domain", "seed", "trial", "outcome", "frames": [text, ...]}, one frame per step as the
+"""Recorded trials and `falconet replay`: a trial's text frames turned into an animated GIF or a PNG strip. A
+recording is JSON: {"domain", "seed", "trial", "outcome", "frames": [text, ...]}, one frame per step as the
 world's `text()` gives it: grid rows (no spaces), then any status lines; the last line is the step counter.
 The renderer only needs a palette per domain, so every world that has `text()` can be replayed.
 """

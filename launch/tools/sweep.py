@@ -1,7 +1,6 @@
-"""`falconet sweep`: run a grid of parameter settings and collect their summaries into one CSV.
-
-Each `--vary KEY=V1|V2|...` adds an axis (KEY a FieldParams name, values as for --param); the grid is their
-product. Every (setting, seed) pair is one task for the worker pool, so every worker stays busy.
+"""`falconet sweep`: run a grid of parameter settings and collect their summaries into one CSV. Each
+`--vary KEY=V1|V2|...` adds an axis (KEY a FieldParams name, values as for --param); the grid is their product.
+Every (setting, seed) pair is one task for the worker pool, so every worker stays busy.
 """
 
 from __future__ import annotations
