@@ -1,4 +1,4 @@
-"""TDFalconLearner: the TD rules, targets, terminal values, exploration schedule and masks (docs/model.md, 2)."""
+"""TDFalconLearner: TD rules, targets, terminal values, exploration schedule and masks (docs/model.md, section 2)."""
 
 import numpy as np
 import pytest
