@@ -71,7 +71,7 @@ from wire import (
     run_process,
     setup_logging,
 )
-from wire.codec import InvalidMessages
+from wire.invalid import InvalidMessages
 
 log = logging.getLogger("falconet.agent")
 

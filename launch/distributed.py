@@ -87,7 +87,8 @@ from wire import (
     make_config,
     payload_bytes,
 )
-from wire.codec import MAX_NUMBER, MAX_SEED, InvalidMessages
+from wire.codec import MAX_NUMBER, MAX_SEED
+from wire.invalid import InvalidMessages
 from world_server.domains import make
 from world_server.server import check_wire_limits
 

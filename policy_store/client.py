@@ -34,7 +34,7 @@ import numpy as np
 import zenoh
 
 from policy_store.params import FieldParams
-from wire import ErrorReply, Info, Keys, Learn, Membership, PredictReply, PredictRequest, Stats, WireError
+from wire import ErrorReply, Info, Keys, Learn, Learned, Membership, PredictReply, PredictRequest, Stats, WireError
 
 log = logging.getLogger("falconet.client")
 
@@ -116,7 +116,8 @@ class RemoteField:
             raise RemoteFieldError(f"{self._key}: n_actions is not set")
         learns, self._deferred = self._deferred, []
         self.piggybacked += len(learns)
-        return PredictRequest(np.asarray(state, np.float64), self.n_actions, learns).encode()
+        piggybacked = [Learned(m.state, m.action, m.q) for m in learns]
+        return PredictRequest(np.asarray(state, np.float64), self.n_actions, piggybacked).encode()
 
     def _answer(self, reply: zenoh.Reply) -> np.ndarray:
         if reply.ok is None:

@@ -25,7 +25,7 @@ Fields are created lazily by the first predict or learn of an agent, with that r
 n_actions; a later request with other dimensions gets an error reply (predict) or is logged and dropped
 (learn). Every Query is finalised, on error too. Every rejected request or learn (one the codec refuses, of
 an agent outside the mapping, with other dimensions; an info or stats request that carries a payload) is
-counted in `invalid` (reported as Stats.invalid) and logged, rate-limited (wire.codec.InvalidMessages).
+counted in `invalid` (reported as Stats.invalid) and logged, rate-limited (wire.invalid.InvalidMessages).
 
 Persistence. With a snapshot directory every acknowledged learn survives a crash of the store, kill -9
 included. Every learn (and every field creation) is added to a write-ahead log (policy_store.wal) as it is
@@ -100,7 +100,8 @@ from wire import (
     run_process,
     setup_logging,
 )
-from wire.codec import InvalidMessages, check_no_payload
+from wire.codec import check_no_payload
+from wire.invalid import InvalidMessages
 
 log = logging.getLogger("falconet.store")
 
@@ -312,10 +313,10 @@ class PolicyStore:
                     if name in pending:
                         self._flush(name, pending.pop(name))
                     field, wal = self.fields[name], self._wal
-                    for msg in req.learns:
-                        field.learn(msg.state, msg.action, msg.q)
+                    for learned in req.learns:
+                        field.learn(learned.state, learned.action, learned.q)
                         if wal is not None:
-                            wal.learn(name, msg.state, msg.action, msg.q)
+                            wal.learn(name, learned.state, learned.action, learned.q)
                     self.learns += len(req.learns)
                     self.piggybacked += len(req.learns)
                     self._dirty.add(name)

@@ -55,7 +55,8 @@ from wire import (
     callback,
     payload_bytes,
 )
-from wire.codec import LOG_EVERY, LOG_FIRST, MAX_PAYLOAD, check_no_payload
+from wire.codec import MAX_PAYLOAD, check_no_payload
+from wire.invalid import LOG_EVERY, LOG_FIRST
 
 pytestmark = pytest.mark.timeout(150)
 

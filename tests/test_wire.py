@@ -27,7 +27,8 @@ from wire import (
     make_config,
     peek_kind,
 )
-from wire.codec import MAX_ACTIONS, MAX_LEARNS, MAX_PAYLOAD, MAX_STATE_DIM, InvalidMessages, check_no_payload
+from wire.codec import MAX_ACTIONS, MAX_LEARNS, MAX_PAYLOAD, MAX_STATE_DIM, check_no_payload
+from wire.invalid import InvalidMessages
 from wire.liveliness import _common_prefix
 
 KEY = "falconet/r/obs/a"
@@ -167,20 +168,22 @@ def _obs_fields(**changes) -> bytes:
 @pytest.mark.parametrize(
     "changes,problem",
     [
-        ({"trial": ...}, "missing field 'trial'"),
-        ({"trial": "1"}, "field 'trial' must be an int in [1, 2147483647], got '1'"),
-        ({"trial": 0}, "field 'trial' must be an int in [1, 2147483647], got 0"),
-        ({"trial": True}, "field 'trial' must be an int"),
+        ({"trial": ...}, "obs: Object missing required field `trial`"),
+        ({"trial": "1"}, "obs: Expected `int`, got `str` - at `$.trial`"),
+        ({"trial": 0}, "obs: Expected `int` >= 1 - at `$.trial`"),
+        ({"trial": True}, "Expected `int`, got `bool` - at `$.trial`"),
+        ({"state_dim": ...}, "obs: missing field 'state_dim'"),
         ({"state_dim": 4}, "field 'state' must be 4 float64 values (32 bytes), got 24 bytes"),
         ({"state": b"\x00" * 7}, "field 'state' must be 3 float64 values"),
         ({"state": np.array([0.0, np.nan, 1.0]).tobytes()}, "non-finite value"),
         ({"mask": b"\x01\x02\x00\x01"}, "a byte other than 0 or 1"),
-        ({"mask": b"\x01"}, "field 'mask' must be 4 bytes of 0/1"),
-        ({"reward": "high"}, "field 'reward' must be a finite number"),
-        ({"reward": float("inf")}, "field 'reward' must be a finite number"),
-        ({"done": 1}, "field 'done' must be a bool"),
+        ({"mask": b"\x01"}, "field 'mask' must be 4 bool values (4 bytes), got 1 bytes"),
+        ({"reward": "high"}, "Expected `float | null`, got `str` - at `$.reward`"),
+        ({"reward": float("inf")}, "Expected `float` <= 1.7976931348623157e+308 - at `$.reward`"),
+        ({"reward": float("nan")}, "Expected `float` >= -1.7976931348623157e+308 - at `$.reward`"),
+        ({"done": 1}, "Expected `bool`, got `int` - at `$.done`"),
         ({"done": True}, "a done observation needs field 'terminal'"),
-        ({"done": True, "terminal": 2.0}, "field 'terminal' must be a finite number in [0.0, 1.0]"),
+        ({"done": True, "terminal": 2.0}, "Expected `float` <= 1.0 - at `$.terminal`"),
     ],
 )
 def test_obs_field_problems_are_named(changes, problem):
@@ -190,24 +193,26 @@ def test_obs_field_problems_are_named(changes, problem):
 
 
 def test_other_message_problems_are_named():
-    with pytest.raises(WireError, match="not a done ack"):
+    with pytest.raises(
+        WireError, match="only a done ack, and every done ack, has action null: action None, done False"
+    ):
         Act.decode(_raw(v=PROTOCOL_VERSION, kind="act", trial=1, step=0, action=None, epsilon=0.1, done=False), "k")
-    with pytest.raises(WireError, match=r"field 'epsilon' must be a finite number in \[0.0, 1.0\]"):
+    with pytest.raises(WireError, match=r"act: Expected `float` <= 1.0 - at `\$.epsilon`"):
         Act.decode(_raw(v=PROTOCOL_VERSION, kind="act", trial=1, step=0, action=1, epsilon=1.5, done=False), "k")
     with pytest.raises(WireError, match=r"action 5 out of range \[0, 5\)"):
         Learn.decode(Learn(np.ones(3), 5, 4, 0.5).encode().replace(b"\xa6action\x04", b"\xa6action\x05"), "k")
-    with pytest.raises(WireError, match="field 'q' must be a finite number in"):
+    with pytest.raises(WireError, match=r"Expected `float` <= 1.0 - at `\$.q`"):
         Learn.decode(
             _raw(
                 v=PROTOCOL_VERSION, kind="learn", state=np.ones(2).tobytes(), state_dim=2, n_actions=2, action=0, q=1.5
             ),
             "k",
         )
-    with pytest.raises(WireError, match="must map names to counts"):
+    with pytest.raises(WireError, match=r"stats: Expected `int` >= 0 - at `\$.fields\[...\]`"):
         Stats.decode(_raw(v=PROTOCOL_VERSION, kind="stats", fields={"a": -1}, learns=0, predicts=0), "k")
-    with pytest.raises(WireError, match="unknown command 'explode'"):
+    with pytest.raises(WireError, match=r"control: Invalid enum value 'explode' - at `\$.command`"):
         Control.decode(_raw(v=PROTOCOL_VERSION, kind="control", command="explode"), "k")
-    with pytest.raises(WireError, match="field 'success' must be a finite number in"):
+    with pytest.raises(WireError, match=r"trial: Expected `float` <= 1.0 - at `\$.success`"):
         TrialRecord.from_dict({**TrialRecord(0, 1, 1.0, 1, 1, 0.1, 0.0).to_dict(), "success": 2.0})
 
 
@@ -243,11 +248,12 @@ def test_predict_request_carries_learns_in_order():
     back = PredictRequest.decode(payload, "k")
     assert back.state.tolist() == [0.1, 0.2, 0.3] and back.n_actions == 4 and len(back.learns) == 2
     for got, sent in zip(back.learns, learns):
-        assert np.array_equal(got.state, sent.state) and (got.action, got.q, got.n_actions) == (sent.action, sent.q, 4)
+        assert np.array_equal(got.state, sent.state) and (got.action, got.q) == (sent.action, sent.q)
+    assert msgpack.unpackb(payload)["learns"][1][1:] == [0, 1.0]  # on the wire: [state, action, q] triples
     assert "learns" not in msgpack.unpackb(PredictRequest(np.ones(3), 4).encode())  # none: left out
-    assert PredictRequest.decode(PredictRequest(np.ones(3), 4).encode(), "k").learns == []
-    with pytest.raises(ValueError, match="piggybacked learn has state_dim 2"):
-        PredictRequest(np.ones(3), 4, [Learn(np.ones(2), 4, 0, 0.5)]).encode()
+    assert not PredictRequest.decode(PredictRequest(np.ones(3), 4).encode(), "k").learns
+    with pytest.raises(ValueError, match="learns\\[0\\]: state has 2 values, the request's state_dim is 3"):
+        PredictRequest(np.ones(3), 4, [Learn(np.ones(2), 4, 0, 0.5)])
 
 
 def _predict_fields(**changes) -> bytes:
@@ -259,13 +265,15 @@ def _predict_fields(**changes) -> bytes:
 @pytest.mark.parametrize(
     "learns,problem",
     [
-        ({"a": 1}, "field 'learns' must be a list of [state, action, q] triples"),
-        ([[np.zeros(2).tobytes(), 1]], "field 'learns[0]' must be a [state, action, q] triple"),
+        ({"a": 1}, "predict: Expected `array`, got `object` - at `$.learns`"),
+        ([[np.zeros(2).tobytes(), 1]], "Expected `array` of at least length 3, got 2 - at `$.learns[0]`"),
+        ([[np.zeros(2).tobytes(), 1, 0.5, 7]], "Expected `array` of at most length 3, got 4 - at `$.learns[0]`"),
         ([[np.zeros(3).tobytes(), 1, 0.5]], "learns[0]: field 'state' must be 2 float64 values"),
         ([[np.array([0.0, np.inf]).tobytes(), 1, 0.5]], "learns[0]: field 'state' holds a non-finite value"),
         ([[np.zeros(2).tobytes(), 0, 0.5], [np.zeros(2).tobytes(), 3, 0.5]], r"learns\[1\]: action 3 out of range"),
-        ([[np.zeros(2).tobytes(), True, 0.5]], "learns[0]: field 'action' must be an int"),
-        ([[np.zeros(2).tobytes(), 1, 1.5]], "learns[0]: field 'q' must be a finite number in [0.0, 1.0]"),
+        ([[np.zeros(2).tobytes(), True, 0.5]], "Expected `int`, got `bool` - at `$.learns[0][1]`"),
+        ([["x", 1, 0.5]], "Expected `bytes`, got `str` - at `$.learns[0][0]`"),
+        ([[np.zeros(2).tobytes(), 1, 1.5]], "Expected `float` <= 1.0 - at `$.learns[0][2]`"),
     ],
 )
 def test_bad_piggybacked_learns_are_named(learns, problem):
@@ -274,29 +282,20 @@ def test_bad_piggybacked_learns_are_named(learns, problem):
     assert problem in str(info.value) or re.search(problem, str(info.value)), str(info.value)
 
 
-def test_fast_and_checked_decoding_accept_the_same_payloads(monkeypatch):
-    """The fast path takes what this build encodes; other valid encodings (ints for floats) take the checked
-    path; both decode every message to the same values."""
-    import wire.codec
-
+def test_other_valid_encodings_are_accepted():
+    """Ints where floats are expected, and the kind and version anywhere in the map (this build writes the kind
+    first, earlier ones wrote it last), decode to the same values."""
     act = msgpack.unpackb(Act(2, 3, 1, 0.5).encode())
     act["epsilon"] = 1  # an int where a float is expected: valid
     assert Act.decode(msgpack.packb(act), "k").epsilon == 1.0
     obs = msgpack.unpackb(_obs().encode())
     obs["reward"] = 2
     assert Obs.decode(msgpack.packb(obs, use_bin_type=True), KEY).reward == 2.0
-    payloads = [
-        (_obs().encode(), Obs),
-        (_obs(done=True, terminal=0.0, success=False).encode(), Obs),
-        (Act(1, 0, None, 0.1, True).encode(), Act),
-        (Act(1, 4, 2, 0.3).encode(), Act),
-        (PredictRequest(np.ones(2), 3, [Learn(np.zeros(2), 3, 2, 0.5)]).encode(), PredictRequest),
-        (PredictReply(np.array([0.25, 1.0]), "f", 3).encode(), PredictReply),
-        (Learn(np.zeros(3), 2, 1, 0.0).encode(), Learn),
-    ]
-    fast = [repr(cls.decode(p, "k")) for p, cls in payloads]
-    monkeypatch.setattr(wire.codec, "_fast_map", lambda payload, kind: None)  # every decode takes the checked path
-    assert [repr(cls.decode(p, "k")) for p, cls in payloads] == fast
+    for payload, cls in _valid_messages().values():
+        d = msgpack.unpackb(payload)
+        kind_last = {**{k: v for k, v in d.items() if k not in ("v", "kind")}, "v": d["v"], "kind": d["kind"]}
+        assert list(kind_last)[-1] == "kind"
+        assert repr(cls.decode(msgpack.packb(kind_last, use_bin_type=True), "k")) == repr(cls.decode(payload, "k"))
 
 
 def test_runtime_choice(monkeypatch):
@@ -375,30 +374,31 @@ def test_payload_size_limit_of_every_kind(kind):
 @pytest.mark.parametrize(
     "cls,changes,problem",
     [
-        (Obs, {"trial": 2**31}, "field 'trial' must be an int in [1, 2147483647], got 2147483648"),
-        (Obs, {"step": 2**40}, "field 'step' must be an int in [0, 2147483647]"),
-        (Obs, {"step": -1}, "field 'step' must be an int in [0, 2147483647], got -1"),
-        (Obs, {"index": 2**31}, "field 'index' must be an int in [0, 2147483647]"),
-        (Obs, {"seed": 2**63}, "field 'seed' must be an int in [0, 9223372036854775807]"),
-        (Obs, {"state_dim": MAX_STATE_DIM + 1}, f"field 'state_dim' must be an int in [1, {MAX_STATE_DIM}]"),
-        (Obs, {"n_actions": MAX_ACTIONS + 1}, f"field 'n_actions' must be an int in [1, {MAX_ACTIONS}]"),
+        (Obs, {"trial": 2**31}, "obs: Expected `int` <= 2147483647 - at `$.trial`"),
+        (Obs, {"step": 2**40}, "Expected `int` <= 2147483647 - at `$.step`"),
+        (Obs, {"step": -1}, "Expected `int` >= 0 - at `$.step`"),
+        (Obs, {"index": 2**31}, "Expected `int` <= 2147483647 - at `$.index`"),
+        (Obs, {"seed": 2**63}, "Expected `int` <= 9223372036854775807 - at `$.seed`"),
+        (Obs, {"state_dim": MAX_STATE_DIM + 1}, f"Expected `int` <= {MAX_STATE_DIM} - at `$.state_dim`"),
+        (Obs, {"n_actions": MAX_ACTIONS + 1}, f"Expected `int` <= {MAX_ACTIONS} - at `$.n_actions`"),
+        (Obs, {"n_actions": 0}, "Expected `int` >= 1 - at `$.n_actions`"),
         (Obs, {"state": np.array([0.0, 1.5, 1.0]).tobytes()}, "obs: state values must lie in [0, 1]; index 1 is 1.5"),
         (Obs, {"state": np.array([0.0, 0.5, -0.25]).tobytes()}, "state values must lie in [0, 1]; index 2 is -0.25"),
         (Obs, {"mask": bytes(4)}, "obs: field 'mask' allows no action"),
         (Obs, {"v": 2.0}, "protocol version 2.0; this build speaks version 2"),
         (Obs, {"v": True}, "protocol version True"),
         (Obs, {"kind": "x" * 500}, "expected kind 'obs', got 'xxxxxxxx"),
-        (Act, {"trial": 2**31}, "field 'trial' must be an int in [1, 2147483647]"),
-        (Act, {"action": MAX_ACTIONS}, f"field 'action' must be an int in [0, {MAX_ACTIONS - 1}]"),
-        (Act, {"done": True}, "act: a done ack carries no action, got action 1"),
-        (Act, {"invalid": -1}, "field 'invalid' must be an int >= 0, got -1"),
-        (Act, {"invalid": "3"}, "field 'invalid' must be an int >= 0, got '3'"),
+        (Act, {"trial": 2**31}, "act: Expected `int` <= 2147483647 - at `$.trial`"),
+        (Act, {"action": MAX_ACTIONS}, f"Expected `int` <= {MAX_ACTIONS - 1} - at `$.action`"),
+        (Act, {"done": True}, "act: only a done ack, and every done ack, has action null: action 1, done True"),
+        (Act, {"invalid": -1}, "Expected `int` >= 0 - at `$.invalid`"),
+        (Act, {"invalid": "3"}, "Expected `int | null`, got `str` - at `$.invalid`"),
         (
             Learn,
             {"state": np.array([2.0, 0.0, 0.0]).tobytes()},
             "learn: state values must lie in [0, 1]; index 0 is 2.0",
         ),
-        (Learn, {"n_actions": MAX_ACTIONS + 1}, f"field 'n_actions' must be an int in [1, {MAX_ACTIONS}]"),
+        (Learn, {"n_actions": MAX_ACTIONS + 1}, f"learn: Expected `int` <= {MAX_ACTIONS} - at `$.n_actions`"),
         (
             PredictRequest,
             {"state": np.array([0.5, 7.0]).tobytes()},
@@ -412,22 +412,26 @@ def test_payload_size_limit_of_every_kind(kind):
         (
             PredictRequest,
             {"learns": [[np.zeros(2).tobytes(), 0, 0.5]] * (MAX_LEARNS + 1)},
-            f"predict: {MAX_LEARNS + 1} learns, at most {MAX_LEARNS} allowed",
+            f"predict: Expected `array` of length <= {MAX_LEARNS} - at `$.learns`",
         ),
-        (PredictRequest, {"state_dim": MAX_STATE_DIM + 1}, f"field 'state_dim' must be an int in [1, {MAX_STATE_DIM}]"),
-        (Control, {"summary": {"a": b"\x00"}}, "control: field 'summary' must hold only strings, finite numbers"),
-        (Control, {"summary": {"a": float("nan")}}, "field 'summary' must hold only"),
-        (Control, {"summary": {"a": [[[[[1]]]]]}}, "at most 4 levels deep"),
-        (Control, {"summary": {1: 2}}, "not valid msgpack"),  # strict_map_key: map keys are strings
-        (Control, {"command": "x" * 1000}, "unknown command 'xxxx"),
+        (PredictRequest, {"state_dim": MAX_STATE_DIM + 1}, f"Expected `int` <= {MAX_STATE_DIM} - at `$.state_dim`"),
         (
-            TrialRecord,
-            {"field_nodes": {"a": "x"}},
-            "trial: field 'field_nodes' must map names to counts >= 0, got 'a': 'x'",
+            Control,
+            {"summary": {"a": b"\x00"}},
+            "control: Expected `bool | int | float | str | object | array | null`, got `bytes` - at `$.summary[...]`",
         ),
-        (TrialRecord, {"field_nodes": {"a": None}}, "field 'field_nodes' must map names to counts"),
-        (TrialRecord, {"trial": 2**31}, "field 'trial' must be an int in [1, 2147483647]"),
-        (Stats, {"invalid": -2}, "field 'invalid' must be an int >= 0"),
+        (
+            Control,
+            {"summary": {"a": float("nan")}},
+            "Expected `float` >= -1.7976931348623157e+308 - at `$.summary[...]`",
+        ),
+        (Control, {"summary": {"a": [[[[1]]]]}}, "got `array` - at `$.summary[...][0][0][0]`"),  # 4 levels at most
+        (Control, {"summary": {"a": {"b": {1: 2}}}}, "Expected `str`, got `int` - at `key` in `$.summary[...][...]`"),
+        (Control, {"command": "x" * 1000}, "control: Invalid enum value 'xxxx"),
+        (TrialRecord, {"field_nodes": {"a": "x"}}, "trial: Expected `int`, got `str` - at `$.field_nodes[...]`"),
+        (TrialRecord, {"field_nodes": {"a": -1}}, "trial: Expected `int` >= 0 - at `$.field_nodes[...]`"),
+        (TrialRecord, {"trial": 2**31}, "Expected `int` <= 2147483647 - at `$.trial`"),
+        (Stats, {"invalid": -2}, "stats: Expected `int` >= 0 - at `$.invalid`"),
     ],
 )
 def test_values_out_of_range_are_named(cls, changes, problem):
@@ -462,7 +466,7 @@ def test_new_fields_and_boundaries_are_accepted():
     ack = Act.decode(Act(3, 7, None, 0.1, done=True, invalid=12).encode(), "k")
     assert ack.invalid == 12 and ack.action is None
     assert Act.decode(Act(3, 7, 2, 0.1).encode(), "k").invalid is None
-    assert "invalid" not in msgpack.unpackb(Act(3, 7, 2, 0.1).encode())
+    assert msgpack.unpackb(Act(3, 7, 2, 0.1).encode())["invalid"] is None
     assert Stats.decode(Stats({"f": 2}, 1, 2, 5).encode(), "k").invalid == 5
     old = msgpack.unpackb(Stats({"f": 2}).encode())
     del old["invalid"]
@@ -480,12 +484,10 @@ def test_requests_without_payload():
         check_no_payload(b"abc", "falconet/r/store/stats", "stats")
 
 
-def test_random_mutants_raise_only_wire_errors_and_both_paths_agree(monkeypatch):
+def test_random_mutants_raise_only_wire_errors():
     """Thousands of random corruptions of valid messages: each either decodes or raises WireError (never another
-    exception), and the fast path accepts exactly what the checked path accepts, with the same values."""
+    exception)."""
     import random
-
-    import wire.codec
 
     rng = random.Random(6)
     wrong = ["x", [1], {"a": 1}, None, True, -1, 2**31, 2**63, 1.5, float("nan"), b"\x00\x02", b""]
@@ -504,10 +506,8 @@ def test_random_mutants_raise_only_wire_errors_and_both_paths_agree(monkeypatch)
         except WireError as exc:
             return f"WireError: {exc}"
 
-    fast = [outcome(cls, raw) for cls, raw in cases]
-    assert sum(o.startswith("WireError") for o in fast) > 0.7 * len(cases)
-    monkeypatch.setattr(wire.codec, "_fast_map", lambda payload, kind: None)
-    assert [outcome(cls, raw) for cls, raw in cases] == fast
+    outcomes = [outcome(cls, raw) for cls, raw in cases]
+    assert sum(o.startswith("WireError") for o in outcomes) > 0.7 * len(cases)
 
 
 def _bytes_mutant(rng, value):

@@ -42,7 +42,7 @@ stop; so a step costs the main thread one wake-up, not one per agent. The main t
 The world server imports nothing of policy_store or agent_node: it speaks to them through wire only.
 
 Invalid messages: an action the codec rejects, or one on the act key of no agent of this world, is counted
-and logged (rate-limited: wire.codec.InvalidMessages) by the callback and dropped. The run summary (in the
+and logged (rate-limited: wire.invalid.InvalidMessages) by the callback and dropped. The run summary (in the
 control 'done' message) reports `invalid_messages`: this world's count, the store's (Stats.invalid of the
 last stats reply) and each agent's (Act.invalid of its latest done ack).
 """
@@ -81,7 +81,8 @@ from wire import (
     run_process,
     setup_logging,
 )
-from wire.codec import MAX_ACTIONS, MAX_NUMBER, MAX_SEED, MAX_STATE_DIM, InvalidMessages
+from wire.codec import MAX_ACTIONS, MAX_NUMBER, MAX_SEED, MAX_STATE_DIM
+from wire.invalid import InvalidMessages
 from world_server.domains import DOMAINS, make, trial_seed
 
 log = logging.getLogger("falconet.world")
