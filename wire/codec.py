@@ -53,30 +53,19 @@ class WireError(ValueError):
 
     def __init__(self, key: str, problem: str) -> None:
         super().__init__(f"bad payload on {key}: {problem}")
-        self.key = str(key)
-        self.problem = problem
+        self.key, self.problem = str(key), problem
 
 
 def payload_bytes(payload: Any) -> bytes:
     """bytes of a zenoh ZBytes, bytes-like object, or b'' for None."""
-    if payload is None:
-        return b""
-    if isinstance(payload, bytes):
-        return payload
+    if payload is None or isinstance(payload, bytes):
+        return payload or b""
     to_bytes = getattr(payload, "to_bytes", None)
     return to_bytes() if callable(to_bytes) else bytes(payload)
 
 
-def _show(value: Any) -> str:
-    """A value for a problem's text: its repr, at most SHOW_MAX characters (bytes: only their length)."""
-    if isinstance(value, (bytes, bytearray)):
-        return f"{len(value)} bytes"
-    text = repr(value)
-    return text if len(text) <= SHOW_MAX else f"{text[: SHOW_MAX - 3]}..."
-
-
 def _clip(text: str) -> str:
-    """A msgspec error with at most SHOW_MAX characters before its path (an invalid value is quoted in full)."""
+    """A problem's text (a value's repr, a msgspec error) with at most SHOW_MAX characters before its path."""
     head, at, path = text.partition(" - at `")
     return text if len(head) <= SHOW_MAX else f"{head[: SHOW_MAX - 3]}...{at}{path}"
 
@@ -105,20 +94,19 @@ def _envelope(raw: bytes, key: str, kind: str | None) -> str:
     if "v" not in data:
         raise WireError(key, "foreign payload: no protocol version field 'v'")
     if type(data["v"]) is not int or data["v"] != PROTOCOL_VERSION:
-        raise WireError(key, f"protocol version {_show(data['v'])}; this build speaks version {PROTOCOL_VERSION}")
+        raise WireError(key, f"protocol version {_clip(repr(data['v']))}; this build speaks version {PROTOCOL_VERSION}")
     got = data.get("kind")
     if not isinstance(got, str):
         raise WireError(key, "no message kind field 'kind'")
     if kind is not None and got != kind:
-        raise WireError(key, f"expected kind {kind!r}, got {_show(got)}")
+        raise WireError(key, f"expected kind {kind!r}, got {_clip(repr(got))}")
     return got
 
 
 def peek_kind(payload: Any, key: str) -> str:
     """The kind of a falconet payload (after the envelope checks), for receivers that accept several kinds."""
-    raw = _raw(payload, str(key), None)
-    kind = _envelope(raw, str(key), None)
-    _raw(raw, str(key), kind)
+    kind = _envelope(_raw(payload, str(key), None), str(key), None)
+    _raw(payload, str(key), kind)
     return kind
 
 
@@ -129,26 +117,23 @@ def check_no_payload(payload: Any, key: str, what: str) -> None:
         raise WireError(key, f"{what} request carries no payload, got {len(raw)} bytes")
 
 
+_Sized = tuple[np.ndarray, int]  # a vector and its length
+
+
 class _FromWire(np.ndarray):
     """The raw bytes of a vector field as decoded (uint8), before its class's __post_init__ checks them."""
 
 
 def _vector(
-    value: Any,
-    length: int,
-    name: str,
-    length_name: str,
-    dtype: np.dtype = _F64,
-    unit: bool = False,
-    need_one: bool = False,
-) -> tuple[np.ndarray, int]:
+    value: Any, length: int, name: str, dtype: np.dtype = _F64, unit: bool = False, one: bool = False
+) -> _Sized:
     """A vector and its length. From the wire: `length` values of `dtype`, float64 ones finite (with `unit` in
-    [0, 1]), bool ones bytes of 0/1 (with `need_one` at least one 1), as a writable copy; from a caller: converted."""
+    [0, 1]), bool ones bytes of 0/1 (with `one` at least one 1), as a writable copy; from a caller: converted."""
     if type(value) is not _FromWire:
         arr = np.asarray(value, dtype)
         return arr, len(arr)
     if not length:
-        raise ValueError(f"missing field {length_name!r}")
+        raise ValueError(f"missing field {'state_dim' if name == 'state' else 'n_actions'!r}")
     if value.nbytes != length * dtype.itemsize:
         raise ValueError(
             f"field {name!r} must be {length} {dtype.name} values ({length * dtype.itemsize} bytes), got {value.nbytes} bytes"
@@ -157,7 +142,7 @@ def _vector(
         raw = value.tobytes()
         if raw.translate(None, b"\x00\x01"):
             raise ValueError(f"field {name!r} holds a byte other than 0 or 1")
-        if need_one and b"\x01" not in raw:
+        if one and b"\x01" not in raw:
             raise ValueError(f"field {name!r} allows no action")
     arr = value.view(dtype, np.ndarray)
     values = arr.tolist()
@@ -184,8 +169,7 @@ def _dec_hook(type_: type, obj: Any) -> Any:
 
 
 class _DefaultVersion(int):
-    """The default of `v`: equal to PROTOCOL_VERSION but its own object, so that decode tells a payload
-    without 'v' (refused) from one with it."""
+    """The default of `v`: PROTOCOL_VERSION as its own object, so decode can refuse a payload without 'v'."""
 
 
 _VERSION = _DefaultVersion(PROTOCOL_VERSION)
@@ -219,10 +203,8 @@ class Message(msgspec.Struct, tag_field="kind", kw_only=True):
 
 
 class Obs(Message, tag="obs"):
-    """World -> agent, on obs/<agent>: the agent's observation at (trial, step); step 0 has no reward. A done
-    one ends the agent's trial (`terminal`: the TD terminal value, `success`: the outcome) and is answered by a
-    done ack. `seed` and `index` (the agent's place in possible_agents) seed the learner. The state lies in
-    [0, 1] (complement coding needs it); an observation that is not done allows at least one action."""
+    """World -> agent, on obs/<agent>: the observation at (trial, step); step 0 has no reward; a done one (with
+    the TD `terminal` value and `success`) ends the agent's trial. `seed` and `index` seed the learner."""
 
     trial: Trial
     step: Number
@@ -238,18 +220,15 @@ class Obs(Message, tag="obs"):
     n_actions: NActions = 0
 
     def __post_init__(self) -> None:
-        self.state, self.state_dim = _vector(self.state, self.state_dim, "state", "state_dim", unit=True)
-        self.mask, self.n_actions = _vector(
-            self.mask, self.n_actions, "mask", "n_actions", _BOOL, need_one=not self.done
-        )
+        self.state, self.state_dim = _vector(self.state, self.state_dim, "state", unit=True)
+        self.mask, self.n_actions = _vector(self.mask, self.n_actions, "mask", _BOOL, one=not self.done)
         if self.done and (self.terminal is None or self.step == 0):
             raise ValueError("a done observation needs field 'terminal' and a step > 0")
 
 
 class Act(Message, tag="act"):
     """Agent -> world, on act/<agent>: the action for the observation (trial, step), or (action None, done) the
-    ack of a done one. epsilon: the agent's exploration rate (after the end-of-trial decay in the ack);
-    invalid (done acks; None: not reported): the invalid messages the agent has received so far."""
+    ack of a done one, with the agent's epsilon and (acks) the count of invalid messages it has received."""
 
     trial: Trial
     step: Number
@@ -283,22 +262,20 @@ class PredictRequest(Message, tag="predict"):
     state_dim: StateDim = 0
 
     def __post_init__(self) -> None:
-        self.state, self.state_dim = _vector(self.state, self.state_dim, "state", "state_dim", unit=True)
-        if not self.learns:
-            self.learns = UNSET
-            return
-        learns = []
-        for i, m in enumerate(self.learns):  # Learned, or anything with state, action and q (a Learn)
-            try:
-                state, dim = _vector(m.state, self.state_dim, "state", "state_dim", unit=True)
-                if dim != self.state_dim:
-                    raise ValueError(f"state has {dim} values, the request's state_dim is {self.state_dim}")
-                if m.action >= self.n_actions:
-                    raise ValueError(f"action {m.action} out of range [0, {self.n_actions})")
-            except ValueError as exc:
-                raise ValueError(f"learns[{i}]: {exc}") from None
-            learns.append(Learned(state, m.action, m.q))
-        self.learns = learns
+        self.state, self.state_dim = _vector(self.state, self.state_dim, "state", unit=True)
+        self.learns = [self._learned(i, m) for i, m in enumerate(self.learns or [])] or UNSET
+
+    def _learned(self, i: int, m: Learned) -> Learned:
+        """The i-th learn (a Learned, or anything with state, action and q), checked (from the wire) or converted."""
+        try:
+            state, dim = _vector(m.state, self.state_dim, "state", unit=True)
+            if dim != self.state_dim:
+                raise ValueError(f"state has {dim} values, the request's state_dim is {self.state_dim}")
+            if m.action >= self.n_actions:
+                raise ValueError(f"action {m.action} out of range [0, {self.n_actions})")
+        except ValueError as exc:
+            raise ValueError(f"learns[{i}]: {exc}") from None
+        return Learned(state, m.action, m.q)
 
 
 class PredictReply(Message, tag="q"):
@@ -310,7 +287,7 @@ class PredictReply(Message, tag="q"):
     n_actions: NActions = 0
 
     def __post_init__(self) -> None:
-        self.q, self.n_actions = _vector(self.q, self.n_actions, "q", "n_actions")
+        self.q, self.n_actions = _vector(self.q, self.n_actions, "q")
 
 
 class Learn(Message, tag="learn"):
@@ -323,7 +300,7 @@ class Learn(Message, tag="learn"):
     state_dim: StateDim = 0
 
     def __post_init__(self) -> None:
-        self.state, self.state_dim = _vector(self.state, self.state_dim, "state", "state_dim", unit=True)
+        self.state, self.state_dim = _vector(self.state, self.state_dim, "state", unit=True)
         if self.action >= self.n_actions:
             raise ValueError(f"action {self.action} out of range [0, {self.n_actions})")
 
@@ -352,9 +329,8 @@ class ErrorReply(Message, tag="error"):
 
 
 class TrialRecord(Message, tag="trial"):
-    """World -> launcher, on world/trials: one finished trial, the launcher's TrialRow columns (success: the
-    fraction of agents that succeeded; nodes: committed nodes of all fields; epsilon: the agents' mean) and
-    counters (decisions: actions received; missing: actions replaced by the default one; field_nodes)."""
+    """World -> launcher, on world/trials: one finished trial, the launcher's TrialRow columns and counters
+    (decisions: actions received; missing: actions replaced by the default one; nodes per field)."""
 
     seed: Seed
     trial: Trial
