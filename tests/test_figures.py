@@ -77,7 +77,7 @@ def test_figures_command_writes_pngs_csvs_table_and_runs(tmp_path, capsys) -> No
         assert (summary["domain"], summary["sharing"]) == (e.domain, e.sharing)
         assert len(summary["seeds"]) == 2
     table = (out / "results.md").read_text()
-    assert "| herding-joint |" in table and "| claim (issue 5) |" in table
+    assert "| herding-joint |" in table and "| claim (the paper's) |" in table
     assert "claims hold" in capsys.readouterr().out
 
 

@@ -261,7 +261,7 @@ def markdown(report: dict[str, Any]) -> str:
             f"| {name} | {h['final_success']:.3f} | {_fmt(h['trials_to_80'])} | "
             f"{h['nodes_total_final']:.0f} | {h['nodes_max_field_final']:.0f} |"
         )
-    lines += ["", "| claim (issue 5) | holds | measured |", "|---|---|---|"]
+    lines += ["", "| claim (the paper's) | holds | measured |", "|---|---|---|"]
     for c in report["claims"]:
         verdict = {True: "yes", False: "no", None: "n/a"}[c["holds"]]
         lines.append(f"| {c['claim']} | {verdict} | {c['measured']} |")
