@@ -6,152 +6,51 @@ exits, always with timeouts, so a failure never hangs. Every test has a pytest-t
 
 from __future__ import annotations
 
-import csv
 import json
-import os
-import queue
 import signal
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import (
+    FakeQuery,
+    alive,
+    check_results_contract,
+    children,
+    falconet,
+    read_csv,
+    run_falconet,
+    stop,
+    store_args,
+    wait_tokens,
+)
 
 from launch.config import RunConfig
 from launch.distributed import DistributedOptions, run_distributed
 from launch.inprocess import run_inprocess
 from launch.results import TRIAL_COLUMNS
-from launch.router import local_router
 from policy_store.client import RemoteField, RemoteFieldError, fetch_info, fetch_stats
 from policy_store.field import CognitiveField
 from policy_store.params import FieldParams
-from wire import Control, Keys, Membership, Obs, TrialRecord, callback, payload_bytes
+from wire import Control, Keys, Membership, Obs, payload_bytes
 from world_server.domains import DOMAINS
 
 pytestmark = pytest.mark.timeout(120)
-
-PY = sys.executable
-SUMMARY_KEYS = (
-    "domain",
-    "team",
-    "sharing",
-    "mode",
-    "trials",
-    "seeds",
-    "params",
-    "final_success",
-    "trials_to_80",
-    "nodes_total_final",
-    "nodes_max_field_final",
-    "wall_s",
-    "env_steps_per_s",
-    "decisions_per_s",
-)
-
-
-@pytest.fixture(scope="module")
-def router():
-    r = local_router()
-    yield r
-    r.close()
-
-
-class Procs:
-    """Processes started by a test; whatever is still running at teardown is killed (with its group)."""
-
-    def __init__(self, tmp: Path, endpoint: str) -> None:
-        self.tmp, self.endpoint, self.started = tmp, endpoint, []
-
-    def start(self, name: str, module: str, *args: str, run: str) -> subprocess.Popen:
-        log = open(self.tmp / f"{name}.log", "wb")
-        p = subprocess.Popen(
-            [PY, "-m", module, "--connect", self.endpoint, "--run", run, *args],
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            start_new_session=True,
-        )
-        log.close()
-        p.log_path = self.tmp / f"{name}.log"
-        self.started.append(p)
-        return p
-
-    def cleanup(self) -> None:
-        for p in self.started:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait(10)
-
-
-@pytest.fixture
-def procs(tmp_path, router):
-    p = Procs(tmp_path, router.endpoint)
-    yield p
-    p.cleanup()
-
-
-def _wait_tokens(session, keys: list[str], timeout: float = 30.0) -> None:
-    members = Membership(session, keys[0].rsplit("/alive/", 1)[0] + "/alive/**")
-    try:
-        missing = members.wait_for(keys, timeout)
-    finally:
-        members.close()
-    assert not missing, f"liveliness tokens missing after {timeout} s: {missing}"
-
-
-def _log(p: subprocess.Popen) -> str:
-    return Path(p.log_path).read_text(errors="replace")
-
-
-def _store_args(agents: str, params: FieldParams | None = None, *extra: str) -> list[str]:
-    return ["--agents", agents, "--params", json.dumps((params or FieldParams()).to_dict()), *extra]
-
-
-def _read_csv(path: Path) -> list[dict]:
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
-
-
-def _children(pid: int) -> list[int]:
-    """Pids whose parent is `pid`, from /proc/*/stat (no psutil)."""
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-            except (OSError, IndexError):
-                continue
-            if int(fields[1]) == pid:
-                found.append(int(entry.name))
-    return sorted(found)
-
-
-def _alive(pid: int) -> bool:
-    """True while `pid` exists and is not a zombie (no psutil: /proc and kill(pid, 0))."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (OSError, IndexError):
-        return False
-    return state not in ("Z", "X")
 
 
 # ---------------------------------------------------------------------------------------------- the store
 
 
+@pytest.mark.integration
 def test_remote_field_equals_a_local_field(router, procs):
     """Predictions through the store equal a local CognitiveField fed the same learns; errors are replies."""
     run = "rf"
     keys = Keys(run)
     params = FieldParams(rho=(0.2, 0.2, 0.9))
-    store = procs.start("store", "policy_store", *_store_args("a,b", params), run=run)
+    store = procs.start("store", "policy_store", *store_args("a,b", params), run=run)
     s = router.session
-    _wait_tokens(s, [keys.alive_store])
+    wait_tokens(s, [keys.alive_store])
     info = fetch_info(s, keys, "b")
     assert info.field == "shared" and FieldParams.from_dict(info.params) == params
     remote, local = RemoteField(s, keys, "a", 5), CognitiveField(18, 5, params)
@@ -184,36 +83,18 @@ def test_remote_field_equals_a_local_field(router, procs):
         RemoteField(s, keys, "zz", 5).predict(np.zeros(18))
     with pytest.raises(RemoteFieldError, match=r"state values must lie in \[0, 1\]"):
         remote.predict(np.full(18, 2.0))
-    # malformed payloads: a predict gets an error reply naming the problem, a learn is logged and dropped
+    # malformed payloads: a predict gets an error reply naming the problem, a learn is dropped and counted
     replies = list(s.get(keys.predict("a"), payload=b"\x93\x01\x02\x03", timeout=10))
     assert len(replies) == 1 and replies[0].err is not None
     assert b"foreign payload" in payload_bytes(replies[0].err.payload)
+    assert fetch_stats(s, keys).invalid == 4  # the four refused predicts
     s.put(keys.learn("a"), b"not msgpack \xc1")
+    assert fetch_stats(s, keys).invalid == 5  # the learn is dropped and counted (the stats get follows it)
     with pytest.raises(RemoteFieldError, match="no policy store answered"):  # nobody serves another run's keys
         RemoteField(s, Keys("rf-nobody"), "a", 5).predict(np.zeros(18))
     assert np.array_equal(remote.predict(np.full(18, 0.5)), local.predict(np.full(18, 0.5)))  # still serving
     store.send_signal(signal.SIGTERM)
-    assert store.wait(20) == 0, _log(store)
-    assert "learn dropped: bad payload on falconet/rf/store/learn/a: not valid msgpack" in _log(store)
-
-
-class _FakeQuery:
-    """Stands in for a zenoh.Query in PolicyStore.handle: records the reply and whether it was finalised."""
-
-    def __init__(self, key: str, payload: bytes) -> None:
-        self.key_expr, self.payload, self.replies, self.finalised = key, payload, [], False
-
-    def reply(self, key, payload) -> None:
-        self.replies.append(("ok", payload))
-
-    def reply_err(self, payload) -> None:
-        self.replies.append(("err", payload))
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.finalised = True
+    assert store.wait(20) == 0, store.log()
 
 
 def test_store_batches_predicts_between_learns(monkeypatch, tmp_path):
@@ -240,7 +121,7 @@ def test_store_batches_predicts_between_learns(monkeypatch, tmp_path):
     s1, s2 = np.array([1.0, 0.0, 0.5]), np.array([0.0, 1.0, 0.5])
 
     def predict(agent, state, n_actions=2):
-        return (service._PREDICT, _FakeQuery(keys.predict(agent), PredictRequest(state, n_actions).encode()))
+        return (service._PREDICT, FakeQuery(keys.predict(agent), PredictRequest(state, n_actions).encode()))
 
     def learn(agent, state, action, q):
         return (service._LEARN, keys.learn(agent), Learn(state, 2, action, q).encode())
@@ -252,7 +133,7 @@ def test_store_batches_predicts_between_learns(monkeypatch, tmp_path):
         learn("a", s1, 0, 0.9),
         predict("b", s1),
         predict("a", s1, n_actions=3),
-        (service._STATS, _FakeQuery(keys.stats, b"")),
+        (service._STATS, FakeQuery(keys.stats, b"")),
     ]
     store.handle(batch)
     queries = [item[1] for item in batch if item[0] != service._LEARN]
@@ -283,13 +164,11 @@ def test_store_applies_piggybacked_learns_before_the_predict():
     s1, s2, s3 = np.array([1.0, 0.0, 0.5]), np.array([0.0, 1.0, 0.5]), np.array([0.5, 0.5, 0.5])
     learns = [Learn(s1, 2, 0, 0.9), Learn(s2, 2, 1, 0.2)]
     batch = [
-        (service._PREDICT, _FakeQuery(keys.predict("b"), PredictRequest(s3, 2).encode())),
-        (service._PREDICT, _FakeQuery(keys.predict("a"), PredictRequest(s3, 2, learns).encode())),
+        (service._PREDICT, FakeQuery(keys.predict("b"), PredictRequest(s3, 2).encode())),
+        (service._PREDICT, FakeQuery(keys.predict("a"), PredictRequest(s3, 2, learns).encode())),
         (
             service._PREDICT,
-            _FakeQuery(
-                keys.predict("a"), PredictRequest(s1, 2, [Learn(np.array([2.0, 0.0, 0.0]), 2, 0, 0.5)]).encode()
-            ),
+            FakeQuery(keys.predict("a"), PredictRequest(s1, 2, [Learn(np.array([2.0, 0.0, 0.0]), 2, 0, 0.5)]).encode()),
         ),
     ]  # a bad learn state
     store.handle(batch)
@@ -315,7 +194,7 @@ def test_store_callbacks_answer_inline_only_in_order():
     store = service.PolicyStore(keys, {"a": "f"}, FieldParams())
     order: list[str] = []
 
-    class Query(_FakeQuery):
+    class Query(FakeQuery):
         def __exit__(self, *exc) -> None:
             order.append(self.name)
             super().__exit__(*exc)
@@ -343,32 +222,34 @@ def test_store_callbacks_answer_inline_only_in_order():
     assert big._queued == 1 and big.inline == 0
 
 
+@pytest.mark.integration
 def test_agent_exits_when_no_store_answers(router, procs):
     """An agent whose predict finds no store (it was killed) exits 1 with the reason."""
     run = "nostore2"
     keys = Keys(run)
     s = router.session
-    store = procs.start("store", "policy_store", *_store_args("vehicle"), run=run)
+    store = procs.start("store", "policy_store", *store_args("vehicle"), run=run)
     agent = procs.start("agent", "agent_node", "--id", "vehicle", run=run)
-    _wait_tokens(s, [keys.alive_store, keys.alive_agent("vehicle")])
+    wait_tokens(s, [keys.alive_store, keys.alive_agent("vehicle")])
     members = Membership(s, keys.alive_store)
     store.kill()
     store.wait(10)
     assert not members.wait_gone([keys.alive_store], 10)
     members.close()
     s.put(keys.obs("vehicle"), Obs(1, 0, 0, 0, np.zeros(4), np.ones(3, bool)).encode())
-    assert agent.wait(20) == 1, _log(agent)
-    assert "no policy store answered" in _log(agent)
+    assert agent.wait(20) == 1, agent.log()
+    assert "no policy store answered" in agent.log()
 
 
+@pytest.mark.integration
 def test_store_persists_and_reloads(router, procs, tmp_path):
     """Snapshots are written on shutdown (atomically) and loaded on the next start; --fresh ignores them."""
     run, snap = "persist", tmp_path / "snap"
     keys = Keys(run)
-    args = _store_args("a,b", None, "--sharing", "individual", "--snapshot-dir", str(snap))
+    args = store_args("a,b", None, "--sharing", "individual", "--snapshot-dir", str(snap))
     store = procs.start("store1", "policy_store", *args, run=run)
     s = router.session
-    _wait_tokens(s, [keys.alive_store])
+    wait_tokens(s, [keys.alive_store])
     field = RemoteField(s, keys, "a", 3)
     rng = np.random.default_rng(1)
     for _ in range(50):
@@ -376,7 +257,7 @@ def test_store_persists_and_reloads(router, procs, tmp_path):
     nodes = fetch_stats(s, keys).fields  # answered after the 50 learns, which came first on the same link
     assert nodes["a"] > 0 and nodes["b"] == 0
     store.send_signal(signal.SIGTERM)
-    assert store.wait(20) == 0, _log(store)
+    assert store.wait(20) == 0, store.log()
     assert sorted(p.name for p in snap.iterdir()) == ["a.field"]  # no temporary file left
     assert CognitiveField.from_bytes((snap / "a.field").read_bytes()).n_nodes == nodes["a"]
     members = Membership(s, keys.alive_store)
@@ -385,7 +266,7 @@ def test_store_persists_and_reloads(router, procs, tmp_path):
     assert not members.wait_for([keys.alive_store], 30)
     assert fetch_stats(s, keys).fields == nodes
     store.send_signal(signal.SIGINT)
-    assert store.wait(20) == 0, _log(store)
+    assert store.wait(20) == 0, store.log()
     assert not members.wait_gone([keys.alive_store], 10)
     store = procs.start("store3", "policy_store", *args, "--fresh", run=run)
     assert not members.wait_for([keys.alive_store], 30)
@@ -398,30 +279,16 @@ def test_store_persists_and_reloads(router, procs, tmp_path):
 # ---------------------------------------------------------------------------------------------- whole runs
 
 
-def _check_contract(out: Path, trials: int, seeds: list[int], mode: str = "distributed") -> dict:
-    rows = _read_csv(out / "trials.csv")
-    assert list(rows[0]) == TRIAL_COLUMNS
-    assert len(rows) == trials * len(seeds) and sorted({int(r["seed"]) for r in rows}) == seeds
-    summary = json.loads((out / "summary.json").read_text())
-    for key in SUMMARY_KEYS:
-        assert key in summary, key
-    assert summary["mode"] == mode and summary["trials"] == trials and summary["seeds"] == seeds
-    assert (out / "success.png").stat().st_size > 1000 and (out / "nodes.png").stat().st_size > 1000
-    return summary
-
-
+@pytest.mark.integration
 def test_cli_minefield_run_writes_the_contract(tmp_path):
     """`falconet run minefield` (distributed is the default) completes; every process exits 0."""
     out = tmp_path / "mf"
-    proc = subprocess.run(
-        [PY, "-m", "launch", "run", "minefield", "--trials", "25", "--seeds", "2", "--out", str(out), "--run", "cli"],
-        capture_output=True,
-        text=True,
-        timeout=110,
+    proc = run_falconet(
+        "run", "minefield", "--trials", "25", "--seeds", "2", "--out", str(out), "--run", "cli", timeout=110
     )
     assert proc.returncode == 0, proc.stderr
     assert "trial 25/25" in proc.stderr and "(distributed)" in proc.stderr
-    summary = _check_contract(out, 25, [0, 1])
+    summary = check_results_contract(out, 25, [0, 1], "distributed")
     assert summary["params"]["rho"] == [0.2, 0.2, 0.9] and summary["env_steps_per_s"] > 0
     worlds = json.loads((out / "distributed.json").read_text())["worlds"]
     assert [w["run"] for w in worlds] == ["cli-s0", "cli-s1"] and all(w["missing"] == 0 for w in worlds)
@@ -431,6 +298,7 @@ def test_cli_minefield_run_writes_the_contract(tmp_path):
         assert (out / "snapshots" / f"cli-s{seed}" / "shared.field").exists()
 
 
+@pytest.mark.integration
 @pytest.mark.skipif(not {"herding", "traffic"} & set(DOMAINS), reason="no 3-agent research domain yet")
 def test_three_agent_domain_runs(router, tmp_path):
     domain = "herding" if "herding" in DOMAINS else "traffic"
@@ -441,6 +309,7 @@ def test_three_agent_domain_runs(router, tmp_path):
     assert result.decisions >= 3 * result.rows[0].steps and result.env_steps == sum(r.steps for r in result.rows)
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("sharing", ["shared", "individual"])
 def test_policy_mapping_on_three_agents(router, tmp_path, sharing):
     """shared: every agent's learns land in one field; individual: one field per agent."""
@@ -462,6 +331,7 @@ def test_policy_mapping_on_three_agents(router, tmp_path, sharing):
     assert summary["decisions"] == 3 * 10 * 15 and summary["missing"] == 0
 
 
+@pytest.mark.integration
 def test_distributed_learns_like_inprocess(router, tmp_path):
     """Same seed, same 300 minefield trials: same columns, and (with no missing action) the very same trials.
 
@@ -481,43 +351,41 @@ def test_distributed_learns_like_inprocess(router, tmp_path):
     from launch.results import write_results
 
     write_results(tmp_path / "d", {**config.to_dict(), "params": config.params.to_dict()}, [dist], 1.0)
-    assert list(_read_csv(tmp_path / "d" / "trials.csv")[0]) == TRIAL_COLUMNS
+    assert list(read_csv(tmp_path / "d" / "trials.csv")[0]) == TRIAL_COLUMNS
 
 
 # ---------------------------------------------------------------------------------------------- membership
 
 
-def test_world_waits_for_a_late_agent(router, procs):
+@pytest.mark.integration
+def test_world_waits_for_a_late_agent(router, procs, trial_rows):
     run = "late"
     keys = Keys(run)
     s = router.session
-    rows: queue.SimpleQueue = queue.SimpleQueue()
-    sub = s.declare_subscriber(keys.trials, callback(lambda smp: rows.put(payload_bytes(smp.payload))))
+    rows = trial_rows(keys)
     params = RunConfig("minefield").params
-    procs.start("store", "policy_store", *_store_args("vehicle", params), run=run)
+    procs.start("store", "policy_store", *store_args("vehicle", params), run=run)
     world = procs.start(
         "world", "world_server", "--domain", "minefield", "--trials", "5", "--join-timeout", "60", run=run
     )
-    _wait_tokens(s, [keys.alive_store, keys.alive_world])
+    wait_tokens(s, [keys.alive_store, keys.alive_world])
     # the world is up and the store too, but no agent: nothing is played
     assert world.poll() is None and rows.empty()
     agent = procs.start("agent", "agent_node", "--id", "vehicle", run=run)
-    assert world.wait(60) == 0, _log(world)
-    assert agent.wait(20) == 0, _log(agent)
-    got = [TrialRecord.decode(rows.get(timeout=10), keys.trials) for _ in range(5)]
+    assert world.wait(60) == 0, world.log()
+    assert agent.wait(20) == 0, agent.log()
+    got = [rows.get(timeout=10) for _ in range(5)]
     assert [r.trial for r in got] == [1, 2, 3, 4, 5] and all(r.missing == 0 for r in got)
-    sub.undeclare()
 
 
-def test_world_stops_waiting_for_an_agent_that_is_gone(router, procs):
+@pytest.mark.integration
+def test_world_stops_waiting_for_an_agent_that_is_gone(procs, trial_rows):
     """An agent killed mid-run: its liveliness token goes and the world stops waiting for it at once (not after
     the 30 s action timeout); the other agent plays on and the gone one's actions count as missing."""
     run = "gone"
     keys = Keys(run)
-    s = router.session
-    rows: queue.SimpleQueue = queue.SimpleQueue()
-    sub = s.declare_subscriber(keys.trials, callback(lambda smp: rows.put(payload_bytes(smp.payload))))
-    procs.start("store", "policy_store", *_store_args("agent_0,agent_1"), run=run)
+    rows = trial_rows(keys)
+    procs.start("store", "policy_store", *store_args("agent_0,agent_1"), run=run)
     agents = [procs.start(f"agent{i}", "agent_node", "--id", f"agent_{i}", run=run) for i in range(2)]
     world = procs.start(
         "world",
@@ -535,39 +403,32 @@ def test_world_stops_waiting_for_an_agent_that_is_gone(router, procs):
     rows.get(timeout=60)  # under way
     agents[1].kill()
     start = time.monotonic()
-    assert world.wait(60) == 0, _log(world)
+    assert world.wait(60) == 0, world.log()
     assert time.monotonic() - start < 25, "the world waited for the gone agent"
-    assert agents[0].wait(20) == 0, _log(agents[0])
-    assert "agent 'agent_1' is gone" in _log(world)
-    got = [TrialRecord.decode(rows.get(timeout=10), keys.trials) for _ in range(199)]
+    assert agents[0].wait(20) == 0, agents[0].log()
+    assert "agent 'agent_1' is gone" in world.log()
+    got = [rows.get(timeout=10) for _ in range(199)]
     assert got[-1].trial == 200 and got[-1].missing == 10  # agent_1's ten actions of the last trial
-    sub.undeclare()
 
 
+@pytest.mark.integration
 def test_agent_that_never_comes_is_a_clear_error(tmp_path):
     """The launcher's world waits --join-timeout for a remote agent that never joins, then everything stops."""
     out = tmp_path / "never"
     start = time.monotonic()
-    proc = subprocess.run(
-        [
-            PY,
-            "-m",
-            "launch",
-            "run",
-            "minefield",
-            "--trials",
-            "5",
-            "--out",
-            str(out),
-            "--run",
-            "never",
-            "--remote-agents",
-            "vehicle",
-            "--join-timeout",
-            "3",
-        ],
-        capture_output=True,
-        text=True,
+    proc = run_falconet(
+        "run",
+        "minefield",
+        "--trials",
+        "5",
+        "--out",
+        str(out),
+        "--run",
+        "never",
+        "--remote-agents",
+        "vehicle",
+        "--join-timeout",
+        "3",
         timeout=90,
     )
     assert proc.returncode == 1, proc.stderr
@@ -576,27 +437,24 @@ def test_agent_that_never_comes_is_a_clear_error(tmp_path):
     assert not (out / "trials.csv").exists()
 
 
+@pytest.mark.integration
 def test_world_aborts_when_the_store_never_comes(router, procs):
     run = "nostore"
     world = procs.start(
         "world", "world_server", "--domain", "echo", "--options", '{"n_agents": 2}', "--join-timeout", "2", run=run
     )
     assert world.wait(30) == 3
-    text = _log(world)
+    text = world.log()
     assert "the policy store, agent 'agent_0', agent 'agent_1' never came (waited 2 s" in text, text
 
 
-def test_sigterm_to_the_launcher_leaves_no_process(router, tmp_path):
+@pytest.mark.integration
+def test_sigterm_to_the_launcher_leaves_no_process(router, tmp_path, trial_rows):
     run = "term"
     keys = Keys(f"{run}-s0")
-    s = router.session
-    rows: queue.SimpleQueue = queue.SimpleQueue()
-    sub = s.declare_subscriber(keys.trials, callback(lambda smp: rows.put(payload_bytes(smp.payload))))
+    rows = trial_rows(keys)
     launcher = subprocess.Popen(
-        [
-            PY,
-            "-m",
-            "launch",
+        falconet(
             "run",
             "echo",
             "--trials",
@@ -609,44 +467,43 @@ def test_sigterm_to_the_launcher_leaves_no_process(router, tmp_path):
             run,
             "--connect",
             router.endpoint,
-        ],
+        ),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
     try:
         rows.get(timeout=60)  # the run is under way: store, world and 3 agents are up
-        children = _children(launcher.pid)
-        assert len(children) == 5, children
+        pids = children(launcher.pid)
+        assert len(pids) == 5, pids
         launcher.send_signal(signal.SIGTERM)
         _, err = launcher.communicate(timeout=60)
         assert launcher.returncode == 130, err
         assert "interrupted" in err
-        assert [pid for pid in children if _alive(pid)] == []
-        members = Membership(s, keys.alive_all)
+        assert [pid for pid in pids if alive(pid)] == []
+        members = Membership(router.session, keys.alive_all)
         assert members.alive() == set()
         members.close()
     finally:
-        if launcher.poll() is None:
-            launcher.kill()
-            launcher.wait(10)
-        sub.undeclare()
+        stop(launcher)
 
 
+@pytest.mark.integration
 def test_control_done_ends_an_agent(router, procs):
     """An agent exits 0 on the control 'done' message (and logs bad payloads without dying)."""
     run = "ctl"
     keys = Keys(run)
     s = router.session
-    procs.start("store", "policy_store", *_store_args("vehicle"), run=run)
+    procs.start("store", "policy_store", *store_args("vehicle"), run=run)
     agent = procs.start("agent", "agent_node", "--id", "vehicle", run=run)
-    _wait_tokens(s, [keys.alive_store, keys.alive_agent("vehicle")])
+    wait_tokens(s, [keys.alive_store, keys.alive_agent("vehicle")])
     s.put(keys.obs("vehicle"), b"garbage")
     s.put(keys.control, Control("done").encode())
-    assert agent.wait(20) == 0, _log(agent)
-    assert "observation dropped: bad payload on falconet/ctl/obs/vehicle: not valid msgpack" in _log(agent)
+    assert agent.wait(20) == 0, agent.log()
+    assert "observation dropped: bad payload on falconet/ctl/obs/vehicle: not valid msgpack" in agent.log()
 
 
+@pytest.mark.integration
 def test_bench_bus_smoke():
     """`falconet bench bus` in miniature: raw latencies and one system run, positive and formatted."""
     from launch.tools.bench_bus import bench_bus, format_bus

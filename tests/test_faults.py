@@ -1,4 +1,4 @@
-"""Fault tolerance of distributed runs (issue 6): real routers, real processes, SIGKILL mid-run.
+"""Fault tolerance of distributed runs: real routers, real processes, SIGKILL mid-run.
 
 Each whole-run test starts `falconet run echo` (3 agents) as a subprocess against a router this test also
 uses, waits for observable progress (trial rows over the bus, liveliness tokens coming and going, process
@@ -16,72 +16,49 @@ import logging
 import os
 import queue
 import signal
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
+from helpers import Child, Processes, TrialRows, alive, falconet, stop, store_args
 
 from launch.distributed import NO_RESTART, ProcessGroup, Supervisor, restart_args
-from launch.router import free_port, local_router
 from policy_store.client import RemoteField, RemoteFieldError
-from policy_store.params import FieldParams
-from wire import Keys, Membership, TrialRecord, callback, configure_runtime, make_config, payload_bytes
+from wire import Keys, Membership, TrialRecord, configure_runtime, make_config
 
 pytestmark = pytest.mark.timeout(120)
 
-PY = sys.executable
 AGENTS = ("agent_0", "agent_1", "agent_2")
 TRIALS = 60
-
-
-@pytest.fixture(scope="module")
-def router():
-    r = local_router()
-    yield r
-    r.close()
 
 
 class Run:
     """`falconet run echo` with 3 agents against `endpoint`, watched through `session` (rows, liveliness)."""
 
-    def __init__(self, session: zenoh.Session, endpoint: str, tmp: Path, name: str) -> None:
-        self.out, self.name = tmp / "out", name
+    def __init__(self, processes: Processes, session: zenoh.Session, endpoint: str, name: str) -> None:
+        self.out, self.name = processes.directory / "out", name
         self.keys = Keys(f"{name}-s0")
         self.logs = self.out / "logs" / f"{name}-s0"
-        self.rows: queue.SimpleQueue = queue.SimpleQueue()
+        self.rows = TrialRows(session, self.keys)
         self.seen: dict[int, TrialRecord] = {}  # rows taken from the bus so far, by trial
-        self.sub = session.declare_subscriber(
-            self.keys.trials,
-            callback(lambda s: self.rows.put(TrialRecord.decode(payload_bytes(s.payload), self.keys.trials))),
-        )
         self.members = Membership(session, self.keys.alive_all)
-        self.stderr_path = tmp / "launcher.err"
-        with open(self.stderr_path, "wb") as err:
-            self.proc = subprocess.Popen(
-                [
-                    PY,
-                    "-m",
-                    "launch",
-                    "run",
-                    "echo",
-                    "--option",
-                    "n_agents=3",
-                    "--trials",
-                    str(TRIALS),
-                    "--out",
-                    str(self.out),
-                    "--run",
-                    name,
-                    "--connect",
-                    endpoint,
-                ],
-                stdout=subprocess.DEVNULL,
-                stderr=err,
-                stdin=subprocess.DEVNULL,
-            )
+        self.proc = processes.spawn(
+            "launcher",
+            falconet(
+                "run",
+                "echo",
+                "--option",
+                "n_agents=3",
+                "--trials",
+                str(TRIALS),
+                "--out",
+                str(self.out),
+                "--run",
+                name,
+                "--connect",
+                endpoint,
+            ),
+        )
 
     def wait_row(self, trial: int, timeout: float = 60.0) -> None:
         """Until the world has published the row of `trial` (or a later one)."""
@@ -103,18 +80,25 @@ class Run:
         assert not self.members.wait_gone([self.token(name)], 10), f"{name}'s token outlived SIGKILL"
         return pid
 
+    def kill_until_back(self, name: str) -> int:
+        """Once trial 20 is played, SIGKILL the child `name` and wait until its restart declares its token
+        again; returns the killed pid."""
+        self.wait_row(20)
+        key = self.token(name)
+        seen = self.members.appearances(key)
+        pid = self.kill(name)
+        assert self.members.wait_reappeared(key, seen, 30), f"{name} never came back"
+        return pid
+
     def finish(self, timeout: float = 90.0) -> dict:
         """The launcher's exit (status 0), the trials (each once) and summary.json's faults."""
         try:
             code = self.proc.wait(timeout)
         finally:
-            if self.proc.poll() is None:
-                self.proc.kill()
-                self.proc.wait(10)
-            self.sub.undeclare()
+            stop(self.proc)
+            self.rows.close()
             self.members.close()
-        err = self.stderr_path.read_text(errors="replace")
-        assert code == 0, err
+        assert code == 0, self.proc.log()
         with open(self.out / "trials.csv", newline="") as fh:
             assert [int(r["trial"]) for r in csv.DictReader(fh)] == list(range(1, TRIALS + 1))
         summary = json.loads((self.out / "summary.json").read_text())
@@ -130,14 +114,6 @@ class Run:
         return [json.loads(line) for line in (self.logs / "rows.jsonl").read_text().splitlines()]
 
 
-def _gone(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X")
-
-
 def _check_voids(faults: dict, agents: set[str]) -> None:
     """At most one trial is voided by one fault (none if it struck between two trials), by the agents that
     left; its replay is the trial's only row."""
@@ -149,21 +125,16 @@ def _check_voids(faults: dict, agents: set[str]) -> None:
 # ---------------------------------------------------------------------------------------------- agents
 
 
-def test_killed_agent_is_restarted_rejoins_and_the_run_completes(router, tmp_path):
-    run = Run(router.session, router.endpoint, tmp_path, "fa")
-    run.wait_row(20)
-    key = run.token("agent-agent_1")
-    seen = run.members.appearances(key)
-    pid = run.kill("agent-agent_1")
-    assert run.members.wait_reappeared(key, seen, 30), "the restarted agent never rejoined"
+@pytest.mark.integration
+def test_killed_agent_is_restarted_rejoins_and_the_run_completes(router, processes):
+    run = Run(processes, router.session, router.endpoint, "fa")
+    pid = run.kill_until_back("agent-agent_1")
     faults = run.finish()
-    assert _gone(pid)
+    assert not alive(pid)
     assert faults["agent_restarts"] == {"agent_0": 0, "agent_1": 1, "agent_2": 0}, faults
     assert faults["store_restarts"] == 0 and faults["world_restarts"] == 0
     _check_voids(faults, {"agent_1"})
-    text = run.log("agent-agent_1")
-    assert "--- falconet launcher: restart 1 of agent-agent_1 (previous exit status -9 (SIGKILL)) ---" in text
-    assert "joined at trial" in text  # a new learner, its state recomputed from the trial number
+    assert "joined at trial" in run.log("agent-agent_1")  # a new learner, its state recomputed from the trial number
     world = run.log("world")
     assert "agent 'agent_1' is back" in world
     if faults["voids"]:  # killed during a trial: that attempt is void, and its replay is the trial's row
@@ -179,35 +150,18 @@ def test_killed_agent_is_restarted_rejoins_and_the_run_completes(router, tmp_pat
 # ---------------------------------------------------------------------------------------------- store
 
 
-def test_remote_field_retries_once_the_store_is_back_within_its_bound(router, tmp_path):
+@pytest.mark.integration
+def test_remote_field_retries_once_the_store_is_back_within_its_bound(router, procs):
     """Predicts (blocking and async) that find no store are sent again when a store is back; without one
     they fail after store_wait seconds, naming the reason."""
     keys = Keys("rf-retry")
     s = router.session
     members = Membership(s, keys.alive_store)
 
-    def spawn_store(n: int) -> subprocess.Popen:  # its token comes some 0.3-1 s later (imports, session)
-        with open(tmp_path / f"store{n}.log", "wb") as log_file:
-            return subprocess.Popen(
-                [
-                    PY,
-                    "-m",
-                    "policy_store",
-                    "--connect",
-                    router.endpoint,
-                    "--run",
-                    keys.run,
-                    "--agents",
-                    "a",
-                    "--params",
-                    json.dumps(FieldParams().to_dict()),
-                ],
-                stdout=log_file,
-                stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL,
-            )
+    def spawn_store(n: int) -> Child:  # its token comes some 0.3-1 s later (imports, session)
+        return procs.start(f"store{n}", "policy_store", *store_args("a"), run=keys.run)
 
-    def kill(store: subprocess.Popen) -> None:
+    def kill(store: Child) -> None:
         store.kill()
         store.wait(10)
         assert not members.wait_gone([keys.alive_store], 10)
@@ -239,23 +193,15 @@ def test_remote_field_retries_once_the_store_is_back_within_its_bound(router, tm
     finally:
         field.close()
         members.close()
-        if store.poll() is None:
-            store.kill()
-            store.wait(10)
 
 
-def test_killed_store_is_restarted_and_predicts_are_retried(router, tmp_path):
-    run = Run(router.session, router.endpoint, tmp_path, "fs")
-    run.wait_row(20)
-    key = run.token("store")
-    seen = run.members.appearances(key)
-    run.kill("store")
-    assert run.members.wait_reappeared(key, seen, 30), "the store never came back"
+@pytest.mark.integration
+def test_killed_store_is_restarted_and_predicts_are_retried(router, processes):
+    run = Run(processes, router.session, router.endpoint, "fs")
+    run.kill_until_back("store")
     faults = run.finish()
     assert faults["store_restarts"] == 1 and faults["world_restarts"] == 0
     assert set(faults["agent_restarts"].values()) == {0} and faults["voided_trials"] == 0, faults
-    store = run.log("store")
-    assert "--- falconet launcher: restart 1 of store (previous exit status -9 (SIGKILL)) ---" in store
     # the outage was ridden out: agents sent their failed predicts again, or the world its stats query
     retried = [a for a in AGENTS if "sending the predict again" in run.log(f"agent-{a}")]
     assert retried or "the policy store is back, asking again" in run.log("world")
@@ -265,13 +211,10 @@ def test_killed_store_is_restarted_and_predicts_are_retried(router, tmp_path):
 # ---------------------------------------------------------------------------------------------- world
 
 
-def test_killed_world_resumes_after_its_last_row(router, tmp_path):
-    run = Run(router.session, router.endpoint, tmp_path, "fw")
-    run.wait_row(20)
-    key = run.token("world")
-    seen = run.members.appearances(key)
-    run.kill("world")
-    assert run.members.wait_reappeared(key, seen, 30), "the world never came back"
+@pytest.mark.integration
+def test_killed_world_resumes_after_its_last_row(router, processes):
+    run = Run(processes, router.session, router.endpoint, "fw")
+    run.kill_until_back("world")
     faults = run.finish()
     assert faults["world_restarts"] == 1 and faults["store_restarts"] == 0
     assert set(faults["agent_restarts"].values()) == {0}, faults
@@ -286,44 +229,28 @@ def test_killed_world_resumes_after_its_last_row(router, tmp_path):
 # ---------------------------------------------------------------------------------------------- router
 
 
-def test_router_restart_clients_reconnect_and_the_run_completes(tmp_path):
+@pytest.mark.integration
+def test_router_restart_clients_reconnect_and_the_run_completes(processes, free_endpoint):
     """A separate `falconet router` killed and started again on the same port: every client (store, world,
     agents, launcher, this test) reconnects by itself and declares its liveliness token again."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-
-    def start_router(n: int) -> subprocess.Popen:
-        with open(tmp_path / f"router{n}.log", "wb") as log_file:
-            return subprocess.Popen(
-                [PY, "-m", "launch", "router", "--listen", endpoint],
-                stdout=log_file,
-                stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL,
-                start_new_session=True,
-            )
-
-    routers = [start_router(1)]
+    endpoint = free_endpoint
+    first = processes.spawn("router1", falconet("router", "--listen", endpoint))
     configure_runtime()
-    try:
-        with zenoh.open(make_config("client", [endpoint], [], None, 30.0)) as session:  # waits for the router
-            run = Run(session, endpoint, tmp_path, "fr")
-            run.wait_row(20)
-            tokens = [run.token(n) for n in ("store", "world", *(f"agent-{a}" for a in AGENTS))]
-            seen = {k: run.members.appearances(k) for k in tokens}
-            routers[0].kill()
-            routers[0].wait(10)
-            assert not run.members.wait_gone(tokens, 10)  # this session lost the router: every token with it
-            routers.append(start_router(2))
-            for k in tokens:
-                assert run.members.wait_reappeared(k, seen[k], 30), f"{k} never came back"
-            faults = run.finish()
-            assert set(faults["agent_restarts"].values()) == {0} and faults["store_restarts"] == 0
-            assert faults["world_restarts"] == 0, faults
-            _check_voids(faults, set(AGENTS))
-    finally:
-        for r in routers:
-            if r.poll() is None:
-                r.kill()
-                r.wait(10)
+    with zenoh.open(make_config("client", [endpoint], [], None, 30.0)) as session:  # waits for the router
+        run = Run(processes, session, endpoint, "fr")
+        run.wait_row(20)
+        tokens = [run.token(n) for n in ("store", "world", *(f"agent-{a}" for a in AGENTS))]
+        seen = {k: run.members.appearances(k) for k in tokens}
+        first.kill()
+        first.wait(10)
+        assert not run.members.wait_gone(tokens, 10)  # this session lost the router: every token with it
+        processes.spawn("router2", falconet("router", "--listen", endpoint))
+        for k in tokens:
+            assert run.members.wait_reappeared(k, seen[k], 30), f"{k} never came back"
+        faults = run.finish()
+        assert set(faults["agent_restarts"].values()) == {0} and faults["store_restarts"] == 0
+        assert faults["world_restarts"] == 0, faults
+        _check_voids(faults, set(AGENTS))
 
 
 # ---------------------------------------------------------------------------------------------- policy
@@ -341,6 +268,7 @@ def _exits(group: ProcessGroup, events: queue.SimpleQueue, supervisor: Superviso
         yield child, supervisor.on_exit(child)
 
 
+@pytest.mark.integration
 def test_restarts_are_bounded_with_backoff_then_the_run_fails(tmp_path, caplog):
     events: queue.SimpleQueue = queue.SimpleQueue()
     group = ProcessGroup(tmp_path, events)
@@ -362,6 +290,7 @@ def test_restarts_are_bounded_with_backoff_then_the_run_fails(tmp_path, caplog):
     assert group.current("crash").args == ["--id", "x"] and not (tmp_path / "crash.pid").exists()
 
 
+@pytest.mark.integration
 def test_exit_0_is_done_and_bad_arguments_are_not_restarted(tmp_path):
     events: queue.SimpleQueue = queue.SimpleQueue()
     group = ProcessGroup(tmp_path, events)

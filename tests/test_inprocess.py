@@ -1,16 +1,14 @@
 """The in-process runner: minefield learns, runs are deterministic, and the results contract is written."""
 
-import csv
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from helpers import check_results_contract, run_falconet
 
 from launch.config import RunConfig
 from launch.inprocess import run_inprocess
-from launch.results import TRIAL_COLUMNS, trials_to_threshold
+from launch.results import trials_to_threshold
 
 
 def test_minefield_learns():
@@ -68,55 +66,16 @@ def test_trials_to_threshold_uses_full_windows():
     assert trials_to_threshold(np.ones(50)) is None
 
 
+@pytest.mark.integration
 def test_cli_writes_the_results_contract(tmp_path):
     out = tmp_path / "mf"
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "launch",
-            "run",
-            "minefield",
-            "--trials",
-            "40",
-            "--seeds",
-            "2",
-            "--mode",
-            "inprocess",
-            "--out",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
+    proc = run_falconet(
+        "run", "minefield", "--trials", "40", "--seeds", "2", "--mode", "inprocess", "--out", str(out), timeout=120
     )
     assert proc.returncode == 0, proc.stderr
     assert "trial 40/40" in proc.stderr
-    with open(out / "trials.csv", newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    assert list(rows[0]) == TRIAL_COLUMNS
-    assert len(rows) == 80 and {r["seed"] for r in rows} == {"0", "1"}
-    summary = json.loads((out / "summary.json").read_text())
-    for key in (
-        "domain",
-        "team",
-        "sharing",
-        "mode",
-        "trials",
-        "seeds",
-        "params",
-        "final_success",
-        "trials_to_80",
-        "nodes_total_final",
-        "nodes_max_field_final",
-        "wall_s",
-        "env_steps_per_s",
-        "decisions_per_s",
-    ):
-        assert key in summary, key
-    assert summary["domain"] == "minefield" and summary["trials"] == 40 and summary["seeds"] == [0, 1]
-    assert summary["params"]["rho"] == [0.2, 0.2, 0.9]
-    assert (out / "success.png").stat().st_size > 1000 and (out / "nodes.png").stat().st_size > 1000
+    summary = check_results_contract(out, 40, [0, 1], "inprocess")
+    assert summary["domain"] == "minefield" and summary["params"]["rho"] == [0.2, 0.2, 0.9]
 
 
 @pytest.mark.parametrize(
@@ -128,40 +87,20 @@ def test_cli_writes_the_results_contract(tmp_path):
         (["--option", "n_mines=999"], "n_mines"),
     ],
 )
+@pytest.mark.integration
 def test_cli_reports_bad_configuration(tmp_path, args, message):
-    proc = subprocess.run(
-        [sys.executable, "-m", "launch", "run", "minefield", "--out", str(tmp_path), *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    proc = run_falconet("run", "minefield", "--out", str(tmp_path), *args, timeout=60)
     assert proc.returncode == 2
     assert message in proc.stderr
     assert not (tmp_path / "trials.csv").exists()
 
 
+@pytest.mark.integration
 def test_record_and_replay(tmp_path):
     """--record 5 saves trials 5, 10 and the last (12); `falconet replay` turns one into a GIF and a PNG strip."""
     out = tmp_path / "h"
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "launch",
-            "run",
-            "herding",
-            "--mode",
-            "inprocess",
-            "--trials",
-            "12",
-            "--record",
-            "5",
-            "--out",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
+    proc = run_falconet(
+        "run", "herding", "--mode", "inprocess", "--trials", "12", "--record", "5", "--out", str(out), timeout=120
     )
     assert proc.returncode == 0, proc.stderr
     assert sorted(p.name for p in (out / "replays").iterdir()) == [
@@ -172,19 +111,8 @@ def test_record_and_replay(tmp_path):
     record = json.loads((out / "replays" / "seed0_trial5.json").read_text())
     assert record["domain"] == "herding" and record["trial"] == 5 and len(record["frames"]) >= 2
     for name in ("t5.gif", "t5.png"):
-        proc = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "launch",
-                "replay",
-                str(out / "replays" / "seed0_trial5.json"),
-                "--out",
-                str(tmp_path / name),
-            ],
-            capture_output=True,
-            text=True,
-            timeout=60,
+        proc = run_falconet(
+            "replay", str(out / "replays" / "seed0_trial5.json"), "--out", str(tmp_path / name), timeout=60
         )
         assert proc.returncode == 0, proc.stderr
         assert (tmp_path / name).stat().st_size > 1000
@@ -194,9 +122,7 @@ def test_record_and_replay(tmp_path):
         assert gif.n_frames == len(record["frames"])
     bad = tmp_path / "bad.json"
     bad.write_text("{}")
-    proc = subprocess.run(
-        [sys.executable, "-m", "launch", "replay", str(bad)], capture_output=True, text=True, timeout=60
-    )
+    proc = run_falconet("replay", str(bad), timeout=60)
     assert proc.returncode == 2 and "has no 'domain'" in proc.stderr
 
 

@@ -1,4 +1,4 @@
-"""TDFalconLearner: the TD rules, targets, terminal values, exploration schedule and masks (SPEC §1)."""
+"""TDFalconLearner: the TD rules, targets, terminal values, exploration schedule and masks (docs/model.md)."""
 
 import numpy as np
 import pytest

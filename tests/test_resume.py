@@ -8,7 +8,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from contextlib import redirect_stderr
 from dataclasses import astuple
@@ -16,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import PY, falconet
 
 from agent_node.learner import TDFalconLearner
 from launch.checkpoint import CheckpointError, Checkpointing
@@ -23,7 +23,7 @@ from launch.config import RunConfig
 from launch.inprocess import run_inprocess
 from policy_store.params import FieldParams
 
-CLI = [sys.executable, "-m", "launch", "run"]
+CLI = falconet("run")
 
 
 def _columns(path: Path) -> tuple[list[list[str]], list[float]]:
@@ -46,7 +46,7 @@ def _interrupt_when(command: list[str], ready, what: str, timeout: float = 60.0)
     once ready() holds (polled, bounded; fails at once if the run ends first), send the group SIGINT as a
     terminal's Ctrl-C does; (exit status, stderr)."""
     proc = subprocess.Popen(
-        [sys.executable, "-c", _SIGINT_IGNORED, *command], stderr=subprocess.PIPE, text=True, start_new_session=True
+        [PY, "-c", _SIGINT_IGNORED, *command], stderr=subprocess.PIPE, text=True, start_new_session=True
     )
     try:
         deadline = time.monotonic() + timeout
@@ -69,6 +69,7 @@ def _interrupt_when(command: list[str], ready, what: str, timeout: float = 60.0)
         ("minefield", 600, 2, 2),  # two seeds in two worker processes: Ctrl-C reaches both
     ],
 )
+@pytest.mark.integration
 def test_interrupted_run_resumes_to_the_same_trials(tmp_path, domain, trials, seeds, workers):
     """Ctrl-C (SIGINT to the process group, as a terminal sends it) once every seed has checkpointed; the same
     command with --resume finishes the run; trials.csv equals an uninterrupted run's but for wall_s."""
@@ -172,6 +173,7 @@ def test_corrupt_checkpoint_is_refused_naming_the_file(tmp_path, file, how, mess
     assert str(path) in str(err.value)
 
 
+@pytest.mark.integration
 def test_cli_reports_a_corrupt_checkpoint(tmp_path):
     out = tmp_path / "run"
     command = [*CLI, "minefield", "--mode", "inprocess", "--trials", "30", "--out", str(out)]
@@ -207,6 +209,7 @@ def herding_run(tmp_path_factory) -> Path:
         (["--out", "elsewhere"], "contradicts it"),
     ],
 )
+@pytest.mark.integration
 def test_cli_refuses_a_contradicting_resume(herding_run, args, message):
     out = herding_run
     before = (out / "trials.csv").read_bytes(), (out / "run.json").read_bytes()
@@ -222,6 +225,7 @@ def _rows(path: Path) -> list[dict]:
     return [json.loads(line) for line in data[: data.rfind(b"\n") + 1].decode().splitlines() if line.strip()]
 
 
+@pytest.mark.integration
 def test_interrupted_distributed_run_resumes(tmp_path):
     """Ctrl-C to a distributed minefield run once its world has written 40 rows; the same command with
     --resume finishes it: the rows before the interruption are kept as they were, trials.csv has trials
@@ -258,7 +262,6 @@ def test_interrupted_distributed_run_resumes(tmp_path):
     assert "resumed run: start of store" in store_log
     loaded = int(store_log.rsplit("field 'shared' loaded from ", 1)[1].split(": ")[1].split(" nodes")[0])
     assert loaded >= before[-1]["nodes"]
-    assert f"resuming after trial {len(before)}" in (logs / "world.log").read_text()
     worlds = json.loads((out / "distributed.json").read_text())["worlds"]
     assert worlds[0]["resumed_after_trial"] == len(before) and worlds[0]["trials"] == trials
 

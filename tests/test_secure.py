@@ -9,24 +9,21 @@ rightful one may have arrived.
 
 from __future__ import annotations
 
-import csv
 import json
 import queue
 import stat
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import zenoh
+from helpers import falconet, read_csv, run_falconet
 
-from launch.router import free_port, local_router
+from launch.router import local_router
 from launch.secure import SecureSetup, generate, load, run_names
 from wire import Keys, callback, make_config, open_session, payload_bytes, wait_for_tokens
 
 pytestmark = pytest.mark.timeout(120)
 
-PY = sys.executable
 AGENTS = ["agent-0", "agent-1"]
 WAIT = 10.0  # seconds: upper bound of every wait for a message that must arrive
 
@@ -153,6 +150,7 @@ def test_files_are_private_and_each_holds_one_identity(setup):
     [None, ("agent-agent-0", "not-the-password"), ("mallory", "x")],
     ids=["no-credentials", "wrong-password", "unknown-user"],
 )
+@pytest.mark.integration
 def test_client_without_valid_credentials_cannot_connect(setup, router, tmp_path, auth):
     """The router refuses the link: the session never opens (open fails at the connect timeout)."""
     path = tmp_path / "client.json5"
@@ -167,6 +165,7 @@ def test_client_without_valid_credentials_cannot_connect(setup, router, tmp_path
 # ----------------------------------------------------------------------------------------------- the ACL
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("case", ["act", "obs", "control", "learn", "trials"])
 def test_a_put_outside_the_role_is_refused(as_role, router, keys, case):
     """agent-0 publishes another agent's action or learn, an observation, a control message or a trial row:
@@ -202,6 +201,7 @@ def test_a_put_outside_the_role_is_refused(as_role, router, keys, case):
         t.undeclare()
 
 
+@pytest.mark.integration
 def test_an_agent_queries_only_its_own_store_keys(as_role, keys):
     """agent-0's predict and info on agent-1's keys (and the store's stats) get no reply and never reach the
     store; on its own keys the store answers."""
@@ -220,6 +220,7 @@ def test_an_agent_queries_only_its_own_store_keys(as_role, keys):
         q.undeclare()
 
 
+@pytest.mark.integration
 def test_only_the_store_may_serve_the_store_keys(as_role, keys):
     """agent-0 declares the store's queryables and its liveliness token, and subscribes to agent-1's
     observations: nobody's get reaches its queryables, nobody sees the token, agent-1's observations do not
@@ -249,115 +250,67 @@ def test_only_the_store_may_serve_the_store_keys(as_role, keys):
 # ----------------------------------------------------------------------------------------------- runs
 
 
-def _trials(out: Path) -> list[dict]:
-    with open(out / "trials.csv", newline="") as fh:
-        return list(csv.DictReader(fh))
-
-
+@pytest.mark.integration
 def test_secure_run_completes(tmp_path):
     """`falconet run herding --secure` (2 seeds: 2 runs under one ACL): every process has its own identity;
     both runs finish."""
     out = tmp_path / "run"
-    proc = subprocess.run(
-        [
-            PY,
-            "-m",
-            "launch",
-            "run",
-            "herding",
-            "--trials",
-            "3",
-            "--seeds",
-            "2",
-            "--run",
-            "sr",
-            "--secure",
-            "--out",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=90,
+    proc = run_falconet(
+        "run", "herding", "--trials", "3", "--seeds", "2", "--run", "sr", "--secure", "--out", str(out), timeout=90
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert [(r["seed"], r["trial"]) for r in _trials(out)] == [(s, t) for s in "01" for t in "123"]
+    assert [(r["seed"], r["trial"]) for r in read_csv(out / "trials.csv")] == [(s, t) for s in "01" for t in "123"]
     setup = load(out / "secure")
     assert setup.agents == ("shepherd-0", "shepherd-1", "shepherd-2") and setup.runs == ("sr-s0", "sr-s1")
     assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in (out / "secure").iterdir())
 
 
-def test_secure_config_for_separate_hosts(tmp_path):
+@pytest.mark.integration
+def test_secure_config_for_separate_hosts(tmp_path, processes, free_endpoint):
     """The documented procedure: `falconet secure-config`, a standalone router with its file, the launcher
     joining it with --secure-dir, and one agent started on its own with only its file."""
     files = tmp_path / "secure"
-    made = subprocess.run(
-        [PY, "-m", "launch", "secure-config", "herding", "--run", "hosts", "--out", str(files)],
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
+    made = run_falconet("secure-config", "herding", "--run", "hosts", "--out", str(files), timeout=30)
     assert made.returncode == 0, made.stderr
     assert "falconet agent --connect" in made.stdout
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    started = []
-    try:
-        for name, args in (
-            ("router", ["router", "--listen", endpoint, "--zenoh-config", str(files / "router.json5")]),
-            (
-                "agent",
-                [
-                    "agent",
-                    "--connect",
-                    endpoint,
-                    "--run",
-                    "hosts-s0",
-                    "--id",
-                    "shepherd-1",
-                    "--zenoh-config",
-                    str(files / "agent-shepherd-1.json5"),
-                ],
-            ),
-        ):
-            log = open(tmp_path / f"{name}.log", "wb")
-            started.append(
-                subprocess.Popen(
-                    [PY, "-m", "launch", *args], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL
-                )
-            )
-            log.close()
-        out = tmp_path / "run"
-        run = subprocess.run(
-            [
-                PY,
-                "-m",
-                "launch",
-                "run",
-                "herding",
-                "--trials",
-                "3",
-                "--connect",
-                endpoint,
-                "--secure-dir",
-                str(files),
-                "--remote-agents",
-                "shepherd-1",
-                "--out",
-                str(out),
-            ],
-            capture_output=True,
-            text=True,
-            timeout=90,
-        )
-        assert run.returncode == 0, run.stderr[-3000:]
-        assert len(_trials(out)) == 3
-        assert started[1].wait(20) == 0, (tmp_path / "agent.log").read_text()
-    finally:
-        for p in started:
-            if p.poll() is None:
-                p.terminate()
-                p.wait(10)
+    endpoint = free_endpoint
+    processes.spawn("router", falconet("router", "--listen", endpoint, "--zenoh-config", str(files / "router.json5")))
+    agent = processes.spawn(
+        "agent",
+        falconet(
+            "agent",
+            "--connect",
+            endpoint,
+            "--run",
+            "hosts-s0",
+            "--id",
+            "shepherd-1",
+            "--zenoh-config",
+            str(files / "agent-shepherd-1.json5"),
+        ),
+    )
+    out = tmp_path / "run"
+    run = run_falconet(
+        "run",
+        "herding",
+        "--trials",
+        "3",
+        "--connect",
+        endpoint,
+        "--secure-dir",
+        str(files),
+        "--remote-agents",
+        "shepherd-1",
+        "--out",
+        str(out),
+        timeout=90,
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert len(read_csv(out / "trials.csv")) == 3
+    assert agent.wait(20) == 0, agent.log()
 
 
+@pytest.mark.integration
 def test_secure_flags_are_checked(tmp_path):
     for extra, message in (
         (["--zenoh-config", "x.json5"], "leave out --zenoh-config"),
@@ -365,10 +318,7 @@ def test_secure_flags_are_checked(tmp_path):
         (["--secure-dir", str(tmp_path)], "not a falconet secure manifest"),
         (["--connect", "tcp/127.0.0.1:9"], "pass --secure-dir DIR"),
     ):
-        proc = subprocess.run(
-            [PY, "-m", "launch", "run", "herding", "--trials", "1", "--secure", *extra, "--out", str(tmp_path / "o")],
-            capture_output=True,
-            text=True,
-            timeout=30,
+        proc = run_falconet(
+            "run", "herding", "--trials", "1", "--secure", *extra, "--out", str(tmp_path / "o"), timeout=30
         )
         assert proc.returncode == 2 and message in proc.stderr, proc.stderr

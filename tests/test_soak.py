@@ -1,4 +1,4 @@
-"""Soak: a long distributed run in which no process's memory grows beyond 20% after warm-up (issue 6).
+"""Soak: a long distributed run in which no process's memory grows beyond 20% after warm-up.
 
 A real `falconet run echo` (3 agents, shared field, embedded router) runs as a subprocess. Echo's field
 saturates at a few nodes (3 here) within the first trials, so the learning state stops growing: what grows
@@ -8,11 +8,11 @@ each child found through OUT/logs/<run>/<name>.pid (store, world, three agents) 
 of OUT/logs/<run>/rows.jsonl: VmRSS from /proc/<pid>/status. The file is polled with a short bounded wait (the
 launcher's own exit), never a sleep.
 
-Bounds. The run's rate depends on the machine's load (measured here: ~50 trials/s idle, ~10 under a load
-average of 8), so one trial count cannot give the same duration everywhere: the run is bounded by TRIALS and
-the sampling by BUDGET_S (from the first row), whichever ends first; at the budget the test stops the run
-with SIGTERM (the launcher's clean stop, exit status 130). Warm-up is the first WARMUP of the run, by time or
-by trials, whichever comes first. The test fails cleanly when fewer than MIN_SAMPLES samples follow warm-up.
+Bounds. The run's rate depends on the machine and its load (several times slower on a loaded machine), so one
+trial count cannot give the same duration everywhere: the run is bounded by TRIALS and the sampling by BUDGET_S
+(from the first row), whichever ends first; at the budget the test stops the run with SIGTERM (the launcher's
+clean stop, exit status 130). Warm-up is the first WARMUP of the run, by time or by trials, whichever comes
+first. The test fails cleanly when fewer than MIN_SAMPLES samples follow warm-up.
 
 Asserted, for every process: max RSS after warm-up <= GROWTH x RSS at the end of warm-up; no child was
 restarted or exited mid-run; the launcher exits 0 (all trials played) or 130 (stopped at the budget).
@@ -23,19 +23,18 @@ from __future__ import annotations
 
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+from helpers import falconet
 
-pytestmark = [pytest.mark.soak, pytest.mark.timeout(180)]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(180)]
 
-PY = sys.executable
 RUN = "soak"
 AGENTS = ("agent_0", "agent_1", "agent_2")
 CHILDREN = ("store", "world", *(f"agent-{a}" for a in AGENTS))
-TRIALS = 4000  # the run's bound: ~80 s at ~50 trials/s (3 echo agents on an idle 2-core machine)
+TRIALS = 4000  # the run's bound: a little more than BUDGET_S of trials on an idle machine
 BUDGET_S = 75.0  # seconds of sampling from the first trial row; then SIGTERM
 WARMUP = 0.25  # fraction of the run (of BUDGET_S or of TRIALS, whichever is reached first)
 EVERY = 10  # trial rows between two samples
@@ -79,21 +78,7 @@ def test_no_process_memory_grows_after_warm_up(tmp_path):
     err_path = tmp_path / "launcher.err"
     with open(err_path, "wb") as err:
         proc = subprocess.Popen(
-            [
-                PY,
-                "-m",
-                "launch",
-                "run",
-                "echo",
-                "--option",
-                "n_agents=3",
-                "--trials",
-                str(TRIALS),
-                "--out",
-                str(out),
-                "--run",
-                RUN,
-            ],
+            falconet("run", "echo", "--option", "n_agents=3", "--trials", str(TRIALS), "--out", str(out), "--run", RUN),
             stdout=subprocess.DEVNULL,
             stderr=err,
             stdin=subprocess.DEVNULL,

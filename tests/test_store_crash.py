@@ -14,7 +14,6 @@ waits are on a condition, liveliness tokens and process exits, all bounded.
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import re
 import signal
@@ -24,7 +23,7 @@ import time
 
 import numpy as np
 import pytest
-from test_distributed import _log, _wait_tokens, procs, router  # noqa: F401  (fixtures)
+from helpers import store_args, wait_tokens
 
 from policy_store import wal
 from policy_store.client import RemoteField, RemoteFieldError, fetch_stats
@@ -32,7 +31,7 @@ from policy_store.field import CognitiveField
 from policy_store.params import FieldParams
 from wire import Keys, Membership
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
 PARAMS = FieldParams(rho=(0.5, 0.2, 0.5))
 STATE_DIM, N_ACTIONS = 6, 3
@@ -95,24 +94,15 @@ def _matching(acked: list, unacked: list, restored: CognitiveField) -> Cognitive
     return None
 
 
-def test_kill_9_mid_run_keeps_every_acknowledged_learn(router, procs, tmp_path):  # noqa: F811
+def test_kill_9_mid_run_keeps_every_acknowledged_learn(router, procs, tmp_path):
     run, snap = "crash", tmp_path / "snap"
     keys = Keys(run)
     s = router.session
-    args = [
-        "--agents",
-        "a,b",
-        "--sharing",
-        "individual",
-        "--params",
-        json.dumps(PARAMS.to_dict()),
-        "--snapshot-dir",
-        str(snap),
-        "--snapshot-interval",
-        "0.3",
-    ]
+    args = store_args(
+        "a,b", PARAMS, "--sharing", "individual", "--snapshot-dir", str(snap), "--snapshot-interval", "0.3"
+    )
     store = procs.start("store1", "policy_store", *args, "--inline-max-nodes", "0", run=run)  # all via the worker
-    _wait_tokens(s, [keys.alive_store])
+    wait_tokens(s, [keys.alive_store])
     progress = threading.Condition()
     clients = [Client(s, keys, "a", True, 1, progress), Client(s, keys, "b", False, 2, progress)]
     for c in clients:
@@ -142,18 +132,18 @@ def test_kill_9_mid_run_keeps_every_acknowledged_learn(router, procs, tmp_path):
     assert (snap / "a.field").exists() and wal.log_files(snap)  # the crash left a snapshot and a log behind
 
     again = procs.start("store2", "policy_store", *args, run=run)
-    assert not members.wait_for([keys.alive_store], 30), _log(again)
+    assert not members.wait_for([keys.alive_store], 30), again.log()
     members.close()
     # The token can be seen before the log line is readable under load; the line is written before the
     # token is declared, so wait (bounded) for it, watching that the store stays up.
     deadline = time.monotonic() + 30
-    while not (found := re.search(r"replayed (\d+) learn", _log(again))) and time.monotonic() < deadline:
+    while not (found := re.search(r"replayed (\d+) learn", again.log())) and time.monotonic() < deadline:
         with contextlib.suppress(subprocess.TimeoutExpired):
             again.wait(timeout=0.05)
             break  # it exited: the assertion below shows its log
-    assert found, _log(again) + "\n--- the killed store:\n" + _log(store) + "\n" + str(sorted(os.listdir(snap)))
+    assert found, again.log() + "\n--- the killed store:\n" + store.log() + "\n" + str(sorted(os.listdir(snap)))
     replayed = int(found.group(1))
-    assert replayed >= 20, _log(again)  # the learns after the last snapshot came from the log
+    assert replayed >= 20, again.log()  # the learns after the last snapshot came from the log
     locals_ = {}
     for c in clients:  # the restart's own snapshot holds the recovered field
         restored = CognitiveField.from_bytes((snap / f"{c.agent}.field").read_bytes())
@@ -172,7 +162,7 @@ def test_kill_9_mid_run_keeps_every_acknowledged_learn(router, procs, tmp_path):
             state = rng.random(STATE_DIM)
             assert np.array_equal(field.predict(state), local.predict(state))
     again.send_signal(signal.SIGTERM)
-    assert again.wait(20) == 0, _log(again)
+    assert again.wait(20) == 0, again.log()
     assert sorted(p.name for p in snap.iterdir()) == ["a.field", "b.field"]  # clean stop: no log left
     for agent, local in locals_.items():
         final = CognitiveField.from_bytes((snap / f"{agent}.field").read_bytes())

@@ -1,4 +1,4 @@
-"""Separate hosts, simulated: the agents run in a network namespace of their own (SPEC §5).
+"""Separate hosts, simulated: the agents run in a network namespace of their own.
 
 The test creates a namespace `falconet-<random>` and a veth pair with a private /30 (10.203.<x>.0/30, x
 random and not in use here): the host end 10.203.<x>.1 stays in this namespace, the other end 10.203.<x>.2
@@ -11,22 +11,22 @@ CAP_NET_ADMIN).
 
 from __future__ import annotations
 
-import os
 import random
 import secrets
 import shutil
 import signal
-import socket
 import subprocess
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+from helpers import falconet
 
-pytestmark = pytest.mark.timeout(150)
+from launch.router import free_port
 
-PY = sys.executable
+pytestmark = [pytest.mark.integration, pytest.mark.netns, pytest.mark.timeout(150)]
+
+REPO = Path(__file__).resolve().parents[1]
 AGENTS = ["shepherd-0", "shepherd-1", "shepherd-2"]
 
 
@@ -83,108 +83,59 @@ def two_hosts():
         assert host_if not in _ip("-o", "link", "show").stdout, f"veth {host_if} left behind"
 
 
-class _Procs:
-    def __init__(self, tmp: Path) -> None:
-        self.tmp, self.started = tmp, []
-
-    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
-        log = open(self.tmp / f"{name}.log", "wb")
-        p = subprocess.Popen(
-            argv,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            start_new_session=True,
-            cwd=Path(__file__).resolve().parents[1],
-        )
-        log.close()
-        p.name, p.log_path = name, self.tmp / f"{name}.log"
-        self.started.append(p)
-        return p
-
-    def log(self, p: subprocess.Popen) -> str:
-        return Path(p.log_path).read_text(errors="replace")
-
-    def cleanup(self) -> None:
-        for p in self.started:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait(10)
-
-
-def _free_port(host: str) -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
-
-
-def test_herding_with_agents_on_another_host(two_hosts, tmp_path):
+def test_herding_with_agents_on_another_host(two_hosts, processes, tmp_path):
     """Router on the host end of the veth, store and world on this side, the three shepherds behind the veth:
     the run completes and every process exits 0."""
-    endpoint = f"tcp/{two_hosts.host_ip}:{_free_port(two_hosts.host_ip)}"
+    endpoint = f"tcp/{two_hosts.host_ip}:{free_port(two_hosts.host_ip)}"
     run, out = f"hosts{secrets.token_hex(2)}", tmp_path / "out"
-    procs = _Procs(tmp_path)
-    try:
-        # every client retries the router for --connect-timeout, so the start order needs no waiting
-        router = procs.start("router", [PY, "-m", "launch", "router", "--listen", endpoint])
-        launcher = procs.start(
-            "launcher",
+    # every client retries the router for --connect-timeout, so the start order needs no waiting
+    router = processes.spawn("router", falconet("router", "--listen", endpoint), cwd=REPO)
+    launcher = processes.spawn(
+        "launcher",
+        falconet(
+            "run",
+            "herding",
+            "--trials",
+            "3",
+            "--remote-agents",
+            ",".join(AGENTS),
+            "--connect",
+            endpoint,
+            "--run",
+            run,
+            "--out",
+            str(out),
+            "--join-timeout",
+            "60",
+        ),
+        cwd=REPO,
+    )
+    agents = [
+        processes.spawn(
+            agent,
             [
-                PY,
-                "-m",
-                "launch",
-                "run",
-                "herding",
-                "--trials",
-                "3",
-                "--remote-agents",
-                ",".join(AGENTS),
-                "--connect",
-                endpoint,
-                "--run",
-                run,
-                "--out",
-                str(out),
-                "--join-timeout",
-                "60",
+                "ip",
+                "netns",
+                "exec",
+                two_hosts.ns,
+                *falconet(
+                    "agent", "--connect", endpoint, "--run", f"{run}-s0", "--id", agent, "--connect-timeout", "30"
+                ),
             ],
+            cwd=REPO,
         )
-        agents = [
-            procs.start(
-                agent,
-                [
-                    "ip",
-                    "netns",
-                    "exec",
-                    two_hosts.ns,
-                    PY,
-                    "-m",
-                    "launch",
-                    "agent",
-                    "--connect",
-                    endpoint,
-                    "--run",
-                    f"{run}-s0",
-                    "--id",
-                    agent,
-                    "--connect-timeout",
-                    "30",
-                ],
-            )
-            for agent in AGENTS
-        ]
-        assert launcher.wait(120) == 0, procs.log(launcher)
-        for agent in agents:
-            assert agent.wait(30) == 0, procs.log(agent)
-        router.send_signal(signal.SIGTERM)
-        assert router.wait(20) == 0, procs.log(router)
-    finally:
-        procs.cleanup()
+        for agent in AGENTS
+    ]
+    assert launcher.wait(120) == 0, launcher.log()
+    for agent in agents:
+        assert agent.wait(30) == 0, agent.log()
+    router.send_signal(signal.SIGTERM)
+    assert router.wait(20) == 0, router.log()
     rows = (out / "trials.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 3, rows
     world_log = (out / "logs" / f"{run}-s0" / "world.log").read_text()
     assert "all 3 agent(s) and the store are up" in world_log
     for agent in AGENTS:  # the agents really were in the other namespace, talking to the host end
         assert "the run is done" in (tmp_path / f"{agent}.log").read_text()
-    text = procs.log(router)
+    text = router.log()
     assert "up   falconet/" in text and f"alive/agent/{AGENTS[0]}" in text

@@ -13,6 +13,7 @@ import logging
 import msgpack
 import numpy as np
 import pytest
+from helpers import FakeQuery
 
 from policy_store import service, wal
 from policy_store.field import CognitiveField
@@ -22,25 +23,6 @@ from wire import ErrorReply, Keys, Learn, PredictReply, PredictRequest
 KEYS = Keys("wal")
 PARAMS = FieldParams(rho=(0.6, 0.2, 0.5))
 MAPPING = {"a": "fa", "b": "fb"}
-
-
-class Query:
-    """A zenoh.Query stand-in for PolicyStore.handle: keeps the reply (kind, payload)."""
-
-    def __init__(self, key: str, payload: bytes) -> None:
-        self.key_expr, self.payload, self.replies = key, payload, []
-
-    def reply(self, _key, payload) -> None:
-        self.replies.append(("ok", payload))
-
-    def reply_err(self, payload) -> None:
-        self.replies.append(("err", payload))
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        pass
 
 
 class Driver:
@@ -59,7 +41,7 @@ class Driver:
 
     def predict(self, agent: str, n_learns: int = 1) -> tuple:
         req = PredictRequest(self.rng.random(6), 3, self.learns(agent, n_learns))
-        return service._PREDICT, Query(KEYS.predict(agent), req.encode())
+        return service._PREDICT, FakeQuery(KEYS.predict(agent), req.encode())
 
     def put(self, agent: str) -> tuple:
         return service._LEARN, KEYS.learn(agent), self.learns(agent, 1)[0].encode()
@@ -201,7 +183,7 @@ def test_field_creation_is_logged_and_every_batch_ends_written(tmp_path):
     driver = Driver(1)
     store = _store(tmp_path)
     store.handle([driver.predict("b", 0)])
-    stats = Query(KEYS.stats, b"")
+    stats = FakeQuery(KEYS.stats, b"")
     store.handle([driver.put("a"), driver.put("a")])
     assert store._wal.pending is False
     store.handle([(service._STATS, stats)])
@@ -364,7 +346,7 @@ def test_the_store_answers_what_a_local_field_answers_after_replay(tmp_path):
     del store
     again = _store(tmp_path)
     state = np.full(6, 0.4)
-    item = (service._PREDICT, Query(KEYS.predict("a"), PredictRequest(state, 3).encode()))
+    item = (service._PREDICT, FakeQuery(KEYS.predict("a"), PredictRequest(state, 3).encode()))
     again.handle([item])
     reply = PredictReply.decode(item[1].replies[0][1], "k")
     assert np.array_equal(reply.q, driver.local["fa"].predict(state)) and reply.n_nodes == driver.local["fa"].n_nodes

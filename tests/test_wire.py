@@ -326,7 +326,7 @@ def test_config_raises_the_tx_queue(tmp_path):
     assert json.loads(conf.get_json("transport/link/tx/queue/size/control")) == 3  # the rest passes through
 
 
-# ---------------------------------------------------------------------------------------------- limits (issue 6)
+# ---------------------------------------------------------------------------------------------- limits
 
 
 def _valid_messages() -> dict[str, tuple[bytes, type]]:
