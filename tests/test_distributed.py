@@ -279,6 +279,7 @@ def test_store_persists_and_reloads(router, procs, tmp_path):
 # ---------------------------------------------------------------------------------------------- whole runs
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_cli_minefield_run_writes_the_contract(tmp_path):
     """`falconet run minefield` (distributed is the default) completes; every process exits 0."""
@@ -298,6 +299,7 @@ def test_cli_minefield_run_writes_the_contract(tmp_path):
         assert (out / "snapshots" / f"cli-s{seed}" / "shared.field").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 @pytest.mark.skipif(not {"herding", "traffic"} & set(DOMAINS), reason="no 3-agent research domain yet")
 def test_three_agent_domain_runs(router, tmp_path):
@@ -331,6 +333,7 @@ def test_policy_mapping_on_three_agents(router, tmp_path, sharing):
     assert summary["decisions"] == 3 * 10 * 15 and summary["missing"] == 0
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_distributed_learns_like_inprocess(router, tmp_path):
     """Same seed, same 300 minefield trials: same columns, and (with no missing action) the very same trials.
@@ -378,6 +381,7 @@ def test_world_waits_for_a_late_agent(router, procs, trial_rows):
     assert [r.trial for r in got] == [1, 2, 3, 4, 5] and all(r.missing == 0 for r in got)
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_world_stops_waiting_for_an_agent_that_is_gone(procs, trial_rows):
     """An agent killed mid-run: its liveliness token goes and the world stops waiting for it at once (not after
@@ -411,6 +415,7 @@ def test_world_stops_waiting_for_an_agent_that_is_gone(procs, trial_rows):
     assert got[-1].trial == 200 and got[-1].missing == 10  # agent_1's ten actions of the last trial
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_agent_that_never_comes_is_a_clear_error(tmp_path):
     """The launcher's world waits --join-timeout for a remote agent that never joins, then everything stops."""

@@ -125,6 +125,7 @@ def _check_voids(faults: dict, agents: set[str]) -> None:
 # ---------------------------------------------------------------------------------------------- agents
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_killed_agent_is_restarted_rejoins_and_the_run_completes(router, processes):
     run = Run(processes, router.session, router.endpoint, "fa")
@@ -195,6 +196,7 @@ def test_remote_field_retries_once_the_store_is_back_within_its_bound(router, pr
         members.close()
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_killed_store_is_restarted_and_predicts_are_retried(router, processes):
     run = Run(processes, router.session, router.endpoint, "fs")
@@ -211,6 +213,7 @@ def test_killed_store_is_restarted_and_predicts_are_retried(router, processes):
 # ---------------------------------------------------------------------------------------------- world
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_killed_world_resumes_after_its_last_row(router, processes):
     run = Run(processes, router.session, router.endpoint, "fw")
@@ -229,6 +232,7 @@ def test_killed_world_resumes_after_its_last_row(router, processes):
 # ---------------------------------------------------------------------------------------------- router
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_router_restart_clients_reconnect_and_the_run_completes(processes, free_endpoint):
     """A separate `falconet router` killed and started again on the same port: every client (store, world,

@@ -59,6 +59,7 @@ def test_trials_to_80_never_reached_is_not_applicable() -> None:
     assert claim["holds"] is None and "never" in claim["measured"]
 
 
+@pytest.mark.slow
 def test_figures_command_writes_pngs_csvs_table_and_runs(tmp_path, capsys) -> None:
     out = tmp_path / "fig"
     assert main(["figures", "--trials", "12", "--seeds", "2", "--workers", "1", "--out", str(out)]) == 0
@@ -86,6 +87,7 @@ def test_figures_rejects_bad_counts(capsys) -> None:
     assert "--trials must be a positive integer" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_figures_reuse_copies_identical_runs_and_reruns_changed_ones(tmp_path, capsys) -> None:
     """--reuse: a run recorded with exactly this configuration is copied, one whose recorded configuration
     differs (here herding-nam's eta) is run again; the curves come out the same either way."""

@@ -57,7 +57,7 @@ from wire import (
 )
 from wire.codec import LOG_EVERY, LOG_FIRST, MAX_PAYLOAD, check_no_payload
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(150)]
 
 PY = sys.executable
 RUN = "fuzz"

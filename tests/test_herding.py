@@ -165,6 +165,7 @@ def test_bad_configuration():
             HerdingWorld(**kw)
 
 
+@pytest.mark.slow
 def test_baselines_make_it_a_real_game():
     """Measured over 1,000 trials in the README (stay 0%, random 0.1%, NAM hand policy 99.2%); here 300
     trials with margin: staying never wins, random rarely does, the NAM-only hand policy mostly does."""

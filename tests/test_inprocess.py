@@ -21,6 +21,7 @@ def test_minefield_learns():
     assert result.field_nodes["shared"] == result.rows[-1].nodes > 100
 
 
+@pytest.mark.slow
 def test_herding_nam_team_learns():
     """Herding, NAM, shared field, herding defaults, seed 0, 1,000 trials: the last 100 trials succeed far more
     often than the first 200 (measured 0.92 against 0.125; random shepherds win 0.1%), on a field of one node
@@ -32,6 +33,7 @@ def test_herding_nam_team_learns():
     assert 300 < result.field_nodes["shared"] < 3000
 
 
+@pytest.mark.slow
 def test_traffic_policy_sharing_speeds_learning():
     """Traffic, 4 vehicles, traffic defaults, seeds 0-1, 600 trials: over trials 301-600 the team on one shared
     field succeeds far more often than the team with a field per vehicle (measured 0.59 against 0.20), and
@@ -95,6 +97,7 @@ def test_cli_reports_bad_configuration(tmp_path, args, message):
     assert not (tmp_path / "trials.csv").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_record_and_replay(tmp_path):
     """--record 5 saves trials 5, 10 and the last (12); `falconet replay` turns one into a GIF and a PNG strip."""

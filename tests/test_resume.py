@@ -69,6 +69,7 @@ def _interrupt_when(command: list[str], ready, what: str, timeout: float = 60.0)
         ("minefield", 600, 2, 2),  # two seeds in two worker processes: Ctrl-C reaches both
     ],
 )
+@pytest.mark.slow
 @pytest.mark.integration
 def test_interrupted_run_resumes_to_the_same_trials(tmp_path, domain, trials, seeds, workers):
     """Ctrl-C (SIGINT to the process group, as a terminal sends it) once every seed has checkpointed; the same
@@ -128,6 +129,7 @@ def _trials(results) -> list[tuple]:
     return [astuple(r)[:-1] for res in results for r in res.rows]
 
 
+@pytest.mark.slow
 def test_resume_with_more_trials_and_leftover_rows(tmp_path):
     """A run of 150 trials resumed to 400 equals one 400-trial run (minus wall_s), even when rows.csv holds
     rows past the checkpoint (a crash between appending rows and writing state.ckpt); traffic, 4 vehicles on
@@ -173,6 +175,7 @@ def test_corrupt_checkpoint_is_refused_naming_the_file(tmp_path, file, how, mess
     assert str(path) in str(err.value)
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_cli_reports_a_corrupt_checkpoint(tmp_path):
     out = tmp_path / "run"
@@ -225,6 +228,7 @@ def _rows(path: Path) -> list[dict]:
     return [json.loads(line) for line in data[: data.rfind(b"\n") + 1].decode().splitlines() if line.strip()]
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_interrupted_distributed_run_resumes(tmp_path):
     """Ctrl-C to a distributed minefield run once its world has written 40 rows; the same command with

@@ -250,6 +250,7 @@ def test_only_the_store_may_serve_the_store_keys(as_role, keys):
 # ----------------------------------------------------------------------------------------------- runs
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_secure_run_completes(tmp_path):
     """`falconet run herding --secure` (2 seeds: 2 runs under one ACL): every process has its own identity;
@@ -265,6 +266,7 @@ def test_secure_run_completes(tmp_path):
     assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in (out / "secure").iterdir())
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_secure_config_for_separate_hosts(tmp_path, processes, free_endpoint):
     """The documented procedure: `falconet secure-config`, a standalone router with its file, the launcher

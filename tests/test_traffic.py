@@ -361,6 +361,7 @@ def success_and_collisions(name: str, trials: int) -> tuple[float, float]:
     return outcomes.count("success") / len(outcomes), outcomes.count("collision") / len(outcomes)
 
 
+@pytest.mark.slow
 def test_baselines_bracket_the_game():
     """Random driving rarely succeeds; the collision-avoiding hand policy nearly always does; shortest paths
     blind to other vehicles collide often (so the hand policy's avoidance is what makes it succeed)."""

@@ -24,7 +24,7 @@ from helpers import falconet
 
 from launch.router import free_port
 
-pytestmark = [pytest.mark.integration, pytest.mark.netns, pytest.mark.timeout(150)]
+pytestmark = [pytest.mark.integration, pytest.mark.netns, pytest.mark.slow, pytest.mark.timeout(150)]
 
 REPO = Path(__file__).resolve().parents[1]
 AGENTS = ["shepherd-0", "shepherd-1", "shepherd-2"]
