@@ -46,10 +46,12 @@ def free_endpoint() -> str:
 @pytest.fixture
 def trial_rows(router: Router) -> Iterator[Callable[[Keys], TrialRows]]:
     """`trial_rows(keys)`: the run's trial rows, from a subscriber on the router's session closed at teardown."""
+    session = router.session
+    assert session is not None, "the router is closed"
     opened: list[TrialRows] = []
 
     def subscribe(keys: Keys) -> TrialRows:
-        opened.append(TrialRows(router.session, keys))
+        opened.append(TrialRows(session, keys))
         return opened[-1]
 
     yield subscribe

@@ -311,6 +311,7 @@ def test_three_agent_domain_runs(router, tmp_path):
     assert result.decisions >= 3 * result.rows[0].steps and result.env_steps == sum(r.steps for r in result.rows)
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 @pytest.mark.parametrize("sharing", ["shared", "individual"])
 def test_policy_mapping_on_three_agents(router, tmp_path, sharing):
@@ -508,6 +509,7 @@ def test_control_done_ends_an_agent(router, procs):
     assert "observation dropped: bad payload on falconet/ctl/obs/vehicle: not valid msgpack" in agent.log()
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_bench_bus_smoke():
     """`falconet bench bus` in miniature: raw latencies and one system run, positive and formatted."""

@@ -11,6 +11,7 @@ from launch.inprocess import run_inprocess
 from launch.results import trials_to_threshold
 
 
+@pytest.mark.slow
 def test_minefield_learns():
     """Seed 0, 1,500 trials: success over the last 200 trials is far above the first 200."""
     (result,) = run_inprocess(RunConfig("minefield", trials=1500, seeds=1))
@@ -129,6 +130,7 @@ def test_record_and_replay(tmp_path):
     assert proc.returncode == 2 and "has no 'domain'" in proc.stderr
 
 
+@pytest.mark.slow
 def test_traffic_runs_differ_by_seed_only_through_the_agents():
     """The traffic world has no randomness, so the run seed acts through the agents' exploration: the same
     seed repeats a run exactly, another seed gives another run."""

@@ -212,6 +212,7 @@ def herding_run(tmp_path_factory) -> Path:
         (["--out", "elsewhere"], "contradicts it"),
     ],
 )
+@pytest.mark.slow
 @pytest.mark.integration
 def test_cli_refuses_a_contradicting_resume(herding_run, args, message):
     out = herding_run
