@@ -1,4 +1,4 @@
-"""TDFalconLearner: the TD rules, targets, terminal values, exploration schedule and masks (docs/model.md)."""
+"""TDFalconLearner: the TD rules, targets, terminal values, exploration schedule and masks (SPEC §1)."""
 
 import numpy as np
 import pytest

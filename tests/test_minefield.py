@@ -1,4 +1,4 @@
-"""MinefieldWorld rules and sensing on hand-built positions (docs/worlds.md)."""
+"""MinefieldWorld rules and sensing on hand-built positions (SPEC §3, minefield)."""
 
 import numpy as np
 import pytest

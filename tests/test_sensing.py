@@ -1,4 +1,4 @@
-"""NAM, CAT and joint-action sensing and the hybrid reward on hand-built positions (docs/model.md)."""
+"""NAM, CAT and joint-action sensing and the hybrid reward on hand-built positions (SPEC §2)."""
 
 import numpy as np
 import pytest

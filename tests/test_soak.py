@@ -8,11 +8,11 @@ each child found through OUT/logs/<run>/<name>.pid (store, world, three agents) 
 of OUT/logs/<run>/rows.jsonl: VmRSS from /proc/<pid>/status. The file is polled with a short bounded wait (the
 launcher's own exit), never a sleep.
 
-Bounds. The run's rate depends on the machine and its load (several times slower on a loaded machine), so one
-trial count cannot give the same duration everywhere: the run is bounded by TRIALS and the sampling by BUDGET_S
-(from the first row), whichever ends first; at the budget the test stops the run with SIGTERM (the launcher's
-clean stop, exit status 130). Warm-up is the first WARMUP of the run, by time or by trials, whichever comes
-first. The test fails cleanly when fewer than MIN_SAMPLES samples follow warm-up.
+Bounds. The run's rate depends on the machine and its load (several times slower on a loaded machine than
+on an idle one), so one trial count cannot give the same duration everywhere: the run is bounded by TRIALS and
+the sampling by BUDGET_S (from the first row), whichever ends first; at the budget the test stops the run
+with SIGTERM (the launcher's clean stop, exit status 130). Warm-up is the first WARMUP of the run, by time or
+by trials, whichever comes first. The test fails cleanly when fewer than MIN_SAMPLES samples follow warm-up.
 
 Asserted, for every process: max RSS after warm-up <= GROWTH x RSS at the end of warm-up; no child was
 restarted or exited mid-run; the launcher exits 0 (all trials played) or 130 (stopped at the budget).
@@ -34,7 +34,7 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(180
 RUN = "soak"
 AGENTS = ("agent_0", "agent_1", "agent_2")
 CHILDREN = ("store", "world", *(f"agent-{a}" for a in AGENTS))
-TRIALS = 4000  # the run's bound: a little more than BUDGET_S of trials on an idle machine
+TRIALS = 4000  # the run's bound: more trials than an idle machine plays in BUDGET_S
 BUDGET_S = 75.0  # seconds of sampling from the first trial row; then SIGTERM
 WARMUP = 0.25  # fraction of the run (of BUDGET_S or of TRIALS, whichever is reached first)
 EVERY = 10  # trial rows between two samples
