@@ -58,7 +58,7 @@ from wire import (
 from wire.codec import MAX_PAYLOAD, check_no_payload
 from wire.invalid import LOG_EVERY, LOG_FIRST
 
-pytestmark = pytest.mark.timeout(150)
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(150)]
 
 PY = sys.executable
 RUN = "fuzz"

@@ -23,19 +23,18 @@ from __future__ import annotations
 
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+from helpers import falconet
 
-pytestmark = [pytest.mark.soak, pytest.mark.timeout(180)]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(180)]
 
-PY = sys.executable
 RUN = "soak"
 AGENTS = ("agent_0", "agent_1", "agent_2")
 CHILDREN = ("store", "world", *(f"agent-{a}" for a in AGENTS))
-TRIALS = 4000  # the run's bound: ~80 s at ~50 trials/s (3 echo agents on an idle 2-core machine)
+TRIALS = 4000  # the run's bound: more trials than an idle machine plays in BUDGET_S
 BUDGET_S = 75.0  # seconds of sampling from the first trial row; then SIGTERM
 WARMUP = 0.25  # fraction of the run (of BUDGET_S or of TRIALS, whichever is reached first)
 EVERY = 10  # trial rows between two samples
@@ -79,21 +78,7 @@ def test_no_process_memory_grows_after_warm_up(tmp_path):
     err_path = tmp_path / "launcher.err"
     with open(err_path, "wb") as err:
         proc = subprocess.Popen(
-            [
-                PY,
-                "-m",
-                "launch",
-                "run",
-                "echo",
-                "--option",
-                "n_agents=3",
-                "--trials",
-                str(TRIALS),
-                "--out",
-                str(out),
-                "--run",
-                RUN,
-            ],
+            falconet("run", "echo", "--option", "n_agents=3", "--trials", str(TRIALS), "--out", str(out), "--run", RUN),
             stdout=subprocess.DEVNULL,
             stderr=err,
             stdin=subprocess.DEVNULL,
