@@ -1,4 +1,4 @@
-"""The agent node: one TD-FALCON learner in its own process, observations in, actions out (SPEC §4).
+"""The agent node: one TD-FALCON learner in its own process, observations in, actions out (docs/distributed.md).
 
 Start-up: subscribe to ``obs/<agent>`` and ``control``, wait for the store's liveliness token, fetch the
 agent's field name and FieldParams from ``store/info/<agent>``, then declare ``alive/agent/<agent>`` (the
@@ -13,7 +13,7 @@ Observations at or before the last (trial, step) handled are duplicates or late 
 
 The hot path has no thread hand-off. The observation's direct callback (Zenoh's network thread) decodes it
 and sends the predict as a non-blocking get (RemoteField.predict_async); the reply's direct callback hands
-the Q values to the learner (through `_AnsweredField`, so the learner's single predict of the decision is
+the Q values to the learner (through `_PrefetchedField`, so the learner's single predict of the decision is
 that reply), which chooses the action, and puts the action. Each callback runs for tens of µs (decode, a few
 numpy operations on n_actions values, encode, one send) and never waits. Observations are handled strictly
 one after another: one that arrives while a predict is in flight waits in a backlog until its reply has
@@ -48,6 +48,7 @@ import collections
 import logging
 import sys
 import threading
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
@@ -68,20 +69,17 @@ from wire import (
     config_from_args,
     open_session,
     payload_bytes,
-    run_process,
-    setup_logging,
 )
+from wire.cli import DEFAULTS, Exit, add_flag, run_service
 from wire.codec import InvalidMessages
 
 log = logging.getLogger("falconet.agent")
 
-EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_JOIN = 0, 1, 2, 3
 
-
-class _AnsweredField:
-    """The learner's field for one decision: `predict` returns the Q values the store already sent for that
-    state (the learner predicts exactly once per start/step), `learn` goes to the RemoteField (deferred: it
-    travels with the next predict request)."""
+class _PrefetchedField:
+    """The field the learner sees for one decision: `predict` returns the Q values the node prefetched from
+    the store for that state (the learner predicts exactly once per start/step), `learn` goes to the
+    RemoteField (deferred: it travels with the next predict request)."""
 
     def __init__(self, remote: RemoteField) -> None:
         self.remote = remote
@@ -106,15 +104,15 @@ class AgentNode:
         keys: Keys,
         agent: str,
         stop: StopFlag,
-        join_timeout: float = 60.0,
-        predict_timeout: float = 10.0,
-        store_wait: float = 0.0,
+        join_timeout: float = DEFAULTS.join_timeout,
+        predict_timeout: float = DEFAULTS.predict_timeout,
+        store_wait: float = DEFAULTS.store_wait,
     ) -> None:
         self.session, self.keys, self.agent, self.stop = session, keys, agent, stop
         self.join_timeout, self.predict_timeout, self.store_wait = join_timeout, predict_timeout, store_wait
         self.learner: TDFalconLearner | None = None
         self.field: RemoteField | None = None
-        self._answered: _AnsweredField | None = None
+        self._prefetched: _PrefetchedField | None = None
         self.params = None  # FieldParams, from the store
         self.seed: int | None = None
         self._last: tuple[int, int] | None = None
@@ -136,21 +134,21 @@ class AgentNode:
         ]
         self._act_pub = s.declare_publisher(k.act(agent), congestion_control=zenoh.CongestionControl.BLOCK)
         self.field = RemoteField(s, k, agent, None, self.predict_timeout, defer_learns=True, store_wait=self.store_wait)
-        self._answered = _AnsweredField(self.field)
+        self._prefetched = _PrefetchedField(self.field)
         world = Membership(s, k.alive_world, self._on_world)
         members = Membership(s, k.alive_store)
         self.stop.on_set(members.wake)
         try:
             if members.wait_for([k.alive_store], self.join_timeout, self.stop.event):
                 if self.stop.is_set():
-                    return EXIT_OK
+                    return Exit.OK
                 log.error("the policy store never came (waited %g s for %s)", self.join_timeout, k.alive_store)
-                return EXIT_JOIN
+                return Exit.NEVER_CAME
             field_name, params = fetch_params(s, k, agent, self.predict_timeout)
             log.info("agent %r on field %r of run %r", agent, field_name, k.run)
         except RemoteFieldError as exc:
             log.error("cannot get this agent's field from the store: %s", exc)
-            return EXIT_ERROR
+            return Exit.FAILED
         finally:
             members.close()
         with self._lock:
@@ -160,9 +158,9 @@ class AgentNode:
         try:
             self.stop.wait(None)
             with self._lock:
-                code = EXIT_OK if self._exit is None else self._exit
+                code = Exit.OK if self._exit is None else self._exit
                 self._exit = code  # callbacks from now on do nothing
-            if code == EXIT_OK and not self.stop.reason.startswith("control"):
+            if code == Exit.OK and not self.stop.reason.startswith("control"):
                 log.info("stopped (%s)", self.stop.reason)
             return code
         finally:
@@ -172,7 +170,7 @@ class AgentNode:
                 sub.undeclare()
             with self._lock:  # from now on callbacks leave the field alone
                 if self._exit is None:
-                    self._exit = EXIT_OK
+                    self._exit = Exit.OK
             self.field.close()  # not under the lock: a callback waiting for it would hold Zenoh's only thread
             log.info(
                 "%d trials, %d decisions, %d dropped observations, %d invalid messages",
@@ -209,7 +207,7 @@ class AgentNode:
             log.warning("the world aborted the run: %s", msg.reason)
         else:
             log.info("the run is done")
-        self._finish(EXIT_OK, f"control {msg.command}")
+        self._finish(Exit.OK, f"control {msg.command}")
 
     def _on_obs(self, sample: zenoh.Sample) -> None:
         try:
@@ -234,10 +232,10 @@ class AgentNode:
     def _fail(self, exc: Exception) -> None:
         if isinstance(exc, RemoteFieldError):
             log.error("%s", exc)
-            self._finish(EXIT_ERROR, "the policy store stopped answering")
+            self._finish(Exit.FAILED, "the policy store stopped answering")
         else:
             log.error("agent failed: %s: %s", type(exc).__name__, exc, exc_info=exc)
-            self._finish(EXIT_ERROR, f"error: {exc}")
+            self._finish(Exit.FAILED, f"error: {exc}")
 
     def handle(self, obs: Obs) -> None:
         """Start on one observation: a done ack at once, or a predict whose reply makes the action (lock held)."""
@@ -274,7 +272,7 @@ class AgentNode:
             if self._exit is not None:
                 return
             learner = self.learner
-            self._answered.answer = (obs.state, q)
+            self._prefetched.answer = (obs.state, q)
             try:
                 if obs.step == 0 or self._trial != obs.trial:
                     if self._trial is not None and self._trial != obs.trial:
@@ -297,7 +295,7 @@ class AgentNode:
             self.field.n_actions = obs.n_actions
             joining = obs.trial > 1 or obs.step > 0  # restarted or late: recompute the state (module docstring)
             rng = rejoin_rng(obs.seed, obs.index, obs.trial) if joining else agent_rng(obs.seed, obs.index)
-            self.learner = TDFalconLearner(self._answered, obs.n_actions, self.params, rng)
+            self.learner = TDFalconLearner(self._prefetched, obs.n_actions, self.params, rng)
             if joining:
                 self.learner.epsilon = scheduled_epsilon(self.params, obs.trial - 1)
             self.seed = obs.seed
@@ -336,43 +334,33 @@ def run(conf: zenoh.Config, args: argparse.Namespace, stop: StopFlag) -> int:
         ).run()
 
 
-def add_agent_args(p: argparse.ArgumentParser) -> None:
+def build_parser(prog: str = "python -m agent_node") -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description="One TD-FALCON agent: observations in, actions out.")
     p.add_argument("--id", required=True, help="the agent id (one of the world's possible_agents)")
-    p.add_argument(
-        "--join-timeout",
-        type=float,
-        default=60.0,
-        help="seconds to wait for the policy store's liveliness token (default 60)",
-    )
-    p.add_argument(
-        "--predict-timeout", type=float, default=10.0, help="seconds a predict waits for the store (default 10)"
-    )
-    p.add_argument(
-        "--store-wait",
-        type=float,
-        default=0.0,
-        metavar="S",
-        help="seconds a predict that found no store waits for it to come back, then is sent again "
-        "(default 0: the agent exits 1 at once; the launcher passes 30)",
+    add_flag(p, "join_timeout", help="seconds to wait for the policy store's liveliness token")
+    add_flag(p, "predict_timeout")
+    add_flag(
+        p,
+        "store_wait",
+        help=f"seconds a predict that found no store waits for it to come back, then is sent again; 0: the "
+        f"agent exits 1 at once; the launcher passes {DEFAULTS.supervised_store_wait:g}",
     )
     add_zenoh_args(p)
+    return p
+
+
+def _prepare(args: argparse.Namespace) -> Callable[[StopFlag], int]:
+    """Validate the arguments (ValueError naming the bad one); returns the agent's body."""
+    check_name("agent id", args.id)
+    Keys(args.run)
+    if args.store_wait < 0:
+        raise ValueError(f"--store-wait must be >= 0, got {args.store_wait}")
+    conf = config_from_args(args)
+    return lambda stop: run(conf, args, stop)
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m agent_node") -> int:
-    p = argparse.ArgumentParser(prog=prog, description="One TD-FALCON agent: observations in, actions out.")
-    add_agent_args(p)
-    args = p.parse_args(argv)
-    setup_logging(args.log_level, f"agent {args.id}")
-    try:
-        check_name("agent id", args.id)
-        Keys(args.run)
-        if args.store_wait < 0:
-            raise ValueError(f"--store-wait must be >= 0, got {args.store_wait}")
-        conf = config_from_args(args)
-    except ValueError as exc:
-        log.error("%s", exc)
-        return EXIT_USAGE
-    return run_process(lambda stop: run(conf, args, stop), args.exit_with_parent, log, EXIT_ERROR)
+    return run_service(build_parser(prog), argv, lambda args: f"agent {args.id}", _prepare, log)
 
 
 if __name__ == "__main__":

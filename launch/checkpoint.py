@@ -31,8 +31,8 @@ from itertools import islice
 from pathlib import Path
 from typing import Any
 
-from launch.config import RunConfig
-from launch.results import TRIAL_COLUMNS, TrialRow
+from launch.config import SENSING_OPTION, RunConfig
+from launch.results import TRIAL_COLUMNS, TrialsCsvRow
 from policy_store.field import CognitiveField, SnapshotError, seal, unseal
 from policy_store.wal import write_atomic
 
@@ -79,7 +79,7 @@ class SeedState:
     learners: dict[str, dict[str, Any]]
     """Agent id -> TDFalconLearner.state()."""
     fields: dict[str, CognitiveField]
-    rows: list[TrialRow]
+    rows: list[TrialsCsvRow]
 
 
 class SeedCheckpoint:
@@ -131,7 +131,7 @@ class SeedCheckpoint:
         rows = self._read_rows(trial)
         return SeedState(seed, trial, env_steps, decisions, wall_s, learners, fields, rows)
 
-    def _read_rows(self, trial: int) -> list[TrialRow]:
+    def _read_rows(self, trial: int) -> list[TrialsCsvRow]:
         """The first `trial` rows of rows.csv, checked to be this seed's trials 1..trial."""
         try:
             with open(self.rows_path, newline="") as fh:
@@ -152,7 +152,7 @@ class SeedCheckpoint:
             )
         try:
             rows = [
-                TrialRow(int(s), int(t), float(ok), int(st), int(n), float(eps), float(w))
+                TrialsCsvRow(int(s), int(t), float(ok), int(st), int(n), float(eps), float(w))
                 for s, t, ok, st, n, eps, w in raw
             ]
         except ValueError as exc:
@@ -263,7 +263,9 @@ def _option(key: str, sub: str | None = None) -> str:
     if key == "params":
         return f"--param {sub}"
     if key == "world_options":
-        return f"--{sub}" if sub in ("team", "vehicles") else f"--option {sub}"
+        if sub == SENSING_OPTION:
+            return "--sensing"
+        return "--vehicles" if sub == "vehicles" else f"--option {sub}"
     return f"--{key.replace('_', '-')}"
 
 
@@ -298,7 +300,7 @@ def _decode(path: Path) -> dict[str, Any]:
     return body
 
 
-def _csv_text(rows: list[TrialRow], header: bool) -> str:
+def _csv_text(rows: list[TrialsCsvRow], header: bool) -> str:
     buf = io.StringIO()
     writer = csv.writer(buf)
     if header:

@@ -1,20 +1,25 @@
-"""The `falconet` command (also `python -m launch`): run, figures, sweep, replay, bench, router, agent,
-secure-config."""
+"""The `falconet` command (also `python -m launch`): run, sweep, figures, secure-config, replay, bench, and
+the services world, store, agent and router; docs/cli.md lists every command, flag and exit code."""
 
 from __future__ import annotations
 
 import argparse
-import json
+import importlib
 import sys
-import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from launch.config import MODES, SHARINGS, TEAMS, RunConfig, parse_param
+from launch.config import MODES, SENSINGS, SHARINGS, RunConfig, parse_option, parse_param
+from wire.cli import DEFAULTS, Exit, add_flag, add_zenoh_args
+
+if TYPE_CHECKING:
+    from launch.distributed import DistributedOptions
 
 
 def _add_run_options(p: argparse.ArgumentParser, default_mode: str = "distributed") -> None:
     p.add_argument("domain", help="minefield, herding, traffic or echo")
-    p.add_argument("--trials", type=int, default=1000, help="trials per seed (default 1000)")
+    p.add_argument("--trials", type=int, default=DEFAULTS.trials, help=f"trials per seed (default {DEFAULTS.trials})")
     p.add_argument("--seeds", type=int, default=1, help="number of seeds (default 1)")
     p.add_argument("--first-seed", type=int, default=0, help="first seed; seeds are consecutive (default 0)")
     p.add_argument(
@@ -25,7 +30,7 @@ def _add_run_options(p: argparse.ArgumentParser, default_mode: str = "distribute
         f"(default {default_mode})",
     )
     p.add_argument("--sharing", choices=SHARINGS, default="shared", help="policy mapping (default shared)")
-    p.add_argument("--team", choices=TEAMS, default="nam", help="herding sensing mechanism (default nam)")
+    _add_sensing(p)
     p.add_argument(
         "--workers",
         type=int,
@@ -37,14 +42,14 @@ def _add_run_options(p: argparse.ArgumentParser, default_mode: str = "distribute
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override a FieldParams value, e.g. --param rho=0.2,0.2,0.9 (repeatable)",
+        help="override a FieldParams value, parsed as its type, e.g. --param rho=0.2,0.2,0.9 (repeatable)",
     )
     p.add_argument(
         "--option",
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="domain option, e.g. --option n_mines=10 (repeatable)",
+        help="domain option, parsed as its type, e.g. --option n_mines=10, --option sheep_model=nearest (repeatable)",
     )
     p.add_argument("--vehicles", type=int, default=None, help="traffic: team size (default 4)")
     p.add_argument(
@@ -57,8 +62,19 @@ def _add_run_options(p: argparse.ArgumentParser, default_mode: str = "distribute
     p.add_argument("--out", default=None, help="output directory (default results/DOMAIN)")
 
 
+def _add_sensing(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--sensing",
+        "--team",
+        dest="sensing",
+        choices=SENSINGS,
+        default="nam",
+        help="herding: the agents' sensing, nam, cat or joint (default nam; --team is the same flag)",
+    )
+
+
 def _domain_options(args: argparse.Namespace) -> dict:
-    options = _key_values(args.option, "option")
+    options = dict(parse_option(args.domain, text) for text in args.option)
     if args.vehicles is not None:
         if args.domain != "traffic":
             raise ValueError("--vehicles is a traffic option")
@@ -70,8 +86,6 @@ def _config(args: argparse.Namespace) -> RunConfig:
     options = _domain_options(args)
     if args.record and args.mode != "inprocess":
         raise ValueError("--record needs --mode inprocess (replays are not recorded over the bus yet)")
-    if (getattr(args, "secure", False) or getattr(args, "secure_dir", None)) and args.mode != "distributed":
-        raise ValueError("--secure and --secure-dir need --mode distributed")
     return RunConfig(
         domain=args.domain,
         trials=args.trials,
@@ -79,7 +93,7 @@ def _config(args: argparse.Namespace) -> RunConfig:
         first_seed=args.first_seed,
         mode=args.mode,
         sharing=args.sharing,
-        team=args.team,
+        sensing=args.sensing,
         workers=args.workers,
         record=args.record,
         out=args.out or f"results/{args.domain}",
@@ -88,81 +102,37 @@ def _config(args: argparse.Namespace) -> RunConfig:
     )
 
 
-def _key_values(items: list[str], what: str) -> dict:
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise ValueError(f"--{what} takes KEY=VALUE, got {item!r}")
-        key, value = item.split("=", 1)
-        out[key.strip()] = json.loads(value) if value.strip()[:1] in '[{0123456789-tfn"' else value
-    return out
-
-
 def _add_distributed_options(p: argparse.ArgumentParser) -> None:
+    add_zenoh_args(
+        p,
+        run_required=False,
+        run_default=None,
+        child=False,
+        helps={
+            "connect": "join this router (e.g. tcp/HOST:7447) instead of embedding one (repeatable)",
+            "listen": "endpoint of the embedded router (default: a free port on 127.0.0.1)",
+            "zenoh_config": "Zenoh JSON5 config for every process",
+            "run": "run name; seed s runs as NAME-s<s> under falconet/NAME-s<s>/ (default falconet-<random>)",
+            "log_level": "logging level of the child processes, whose logs are files (default INFO, or $FALCONET_LOG)",
+        },
+    )
     g = p.add_argument_group("distributed mode")
-    g.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="join this router (e.g. tcp/HOST:7447) instead of embedding one",
-    )
-    g.add_argument(
-        "--listen",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="endpoint of the embedded router (default: a free port on 127.0.0.1)",
-    )
-    g.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config for every process")
-    g.add_argument(
-        "--run",
-        default=None,
-        metavar="NAME",
-        help="run name; seed s runs as NAME-s<s> under falconet/NAME-s<s>/ (default falconet-<random>)",
-    )
     g.add_argument(
         "--remote-agents",
         default="",
         metavar="ID,ID",
         help="agents not started here: they join with `falconet agent --connect ... --run NAME-s<s> --id ID`",
     )
-    g.add_argument(
-        "--join-timeout",
-        type=float,
-        default=60.0,
-        help="seconds the world waits for the store and every agent (default 60)",
-    )
-    g.add_argument(
-        "--action-timeout", type=float, default=5.0, help="seconds the world waits for one step's actions (default 5)"
-    )
-    g.add_argument(
-        "--max-restarts",
-        type=int,
-        default=3,
-        metavar="N",
-        help="restarts allowed per child process that crashed or was killed (default 3)",
-    )
-    g.add_argument(
-        "--restart-backoff",
-        type=float,
-        default=0.5,
-        metavar="S",
-        help="seconds before a child's first restart, doubled for each further one (default 0.5)",
-    )
-    g.add_argument(
-        "--rejoin-timeout",
-        type=float,
-        default=30.0,
-        metavar="S",
-        help="seconds the world waits, before a trial, for the store and agents that left (default 30)",
-    )
-    g.add_argument(
-        "--store-wait",
-        type=float,
-        default=30.0,
-        metavar="S",
-        help="seconds an agent waits for the store to come back before a failed predict goes again (default 30)",
+    add_flag(g, "join_timeout", help="seconds the world waits for the store and every agent")
+    add_flag(g, "action_timeout")
+    add_flag(g, "max_restarts")
+    add_flag(g, "restart_backoff")
+    add_flag(g, "rejoin_timeout", default=DEFAULTS.supervised_rejoin_timeout)
+    add_flag(
+        g,
+        "store_wait",
+        help="seconds an agent waits for the store to come back before a failed predict goes again",
+        default=DEFAULTS.supervised_store_wait,
     )
     g.add_argument(
         "--secure",
@@ -179,13 +149,10 @@ def _add_distributed_options(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _run_distributed(config: RunConfig, args: argparse.Namespace) -> list:
-    import logging
-
-    from launch.distributed import DistributedOptions, resume_run, run_distributed
+def _distributed_options(config: RunConfig, args: argparse.Namespace) -> DistributedOptions:
+    """The DistributedOptions of `falconet run` (the run name of --resume, the secure setup)."""
+    from launch.distributed import DistributedOptions, resume_run
     from launch.secure import load, setup_for_run
-
-    logging.basicConfig(level=logging.WARNING, format="falconet: %(levelname)s %(message)s")
 
     secure = args.secure or args.secure_dir is not None
     if secure and args.zenoh_config:
@@ -205,9 +172,11 @@ def _run_distributed(config: RunConfig, args: argparse.Namespace) -> list:
         connect=args.connect,
         listen=args.listen,
         zenoh_config=args.zenoh_config,
+        connect_timeout=args.connect_timeout,
         run=run,
         join_timeout=args.join_timeout,
         action_timeout=args.action_timeout,
+        log_level=args.log_level,
         remote_agents=[a.strip() for a in args.remote_agents.split(",") if a.strip()],
         max_restarts=args.max_restarts,
         restart_backoff=args.restart_backoff,
@@ -216,18 +185,15 @@ def _run_distributed(config: RunConfig, args: argparse.Namespace) -> list:
         resume=args.resume is not None,
     )
     if secure:
+        assert options.run is not None  # DistributedOptions names an unnamed run
         options.secure = setup_for_run(config, options.run, args.secure_dir)
     if config.workers > 1:
         print("falconet: note: distributed mode runs seeds one after another (--workers ignored)", file=sys.stderr)
-    results, summaries = run_distributed(config, options)
-    out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "distributed.json").write_text(json.dumps({"run": options.run, "worlds": summaries}, indent=2) + "\n")
-    return results
+    return options
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from launch.results import write_results
+    from launch.api import run
 
     if args.resume is not None:
         if args.out is not None and Path(args.out) != Path(args.resume):
@@ -237,28 +203,27 @@ def cmd_run(args: argparse.Namespace) -> int:
             )
         args.out = args.resume
     config = _config(args)
-    start = time.perf_counter()
     if config.mode == "distributed":
+        import logging
+
         from launch.distributed import RunFailed
 
+        logging.basicConfig(level=logging.WARNING, format="falconet: %(levelname)s %(message)s")
         try:
-            results = _run_distributed(config, args)
+            result = run(config, _distributed_options(config, args))
         except (RunFailed, ConnectionError) as exc:
             print(f"falconet: error: {exc}", file=sys.stderr)
-            return 1
+            return Exit.FAILED
     else:
-        from launch.checkpoint import Checkpointing
-        from launch.inprocess import run_inprocess
-
-        results = run_inprocess(config, Checkpointing(args.checkpoint_every, resume=args.resume is not None))
-    info = {**config.to_dict(), "params": config.params.to_dict()}
-    summary = write_results(Path(config.out), info, results, time.perf_counter() - start)
+        if args.secure or args.secure_dir:
+            raise ValueError("--secure and --secure-dir need --mode distributed")
+        result = run(config, checkpoint_every=args.checkpoint_every, resume=args.resume is not None)
     print(
-        f"final_success {summary['final_success']:.3f} | trials_to_80 {summary['trials_to_80']} | "
-        f"nodes_total_final {summary['nodes_total_final']:.0f} | wall {summary['wall_s']:.1f}s | "
+        f"final_success {result.final_success:.3f} | trials_to_80 {result.trials_to_80} | "
+        f"nodes_total_final {result.nodes_total_final:.0f} | wall {result.summary['wall_s']:.1f}s | "
         f"results in {config.out}/"
     )
-    return 0
+    return Exit.OK
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -295,7 +260,7 @@ def cmd_secure_config(args: argparse.Namespace) -> int:
         domain=args.domain,
         seeds=args.seeds,
         first_seed=args.first_seed,
-        team=args.team,
+        sensing=args.sensing,
         domain_options=_domain_options(args),
     )
     setup = generate(args.out, args.run, config.seed_list, team_agents(config))
@@ -348,13 +313,11 @@ def build_parser() -> argparse.ArgumentParser:
         "success.png and nodes.png into --out.",
     )
     _add_run_options(run)
-    run.add_argument(
-        "--checkpoint-every",
-        type=int,
-        default=100,
-        metavar="N",
-        help="in-process: checkpoint each seed into OUT/checkpoint/ every N trials, after its last "
-        "trial and on Ctrl-C/SIGTERM (default 100)",
+    add_flag(
+        run,
+        "checkpoint_every",
+        help="in-process: checkpoint each seed into OUT/checkpoint/ every N trials, after its last trial and on "
+        "Ctrl-C/SIGTERM",
     )
     run.add_argument(
         "--resume",
@@ -413,7 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--run", required=True, metavar="NAME", help="base run name (seed s runs as NAME-s<s>)")
     sc.add_argument("--seeds", type=int, default=1, help="number of seeds (default 1)")
     sc.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
-    sc.add_argument("--team", choices=TEAMS, default="nam", help="herding sensing mechanism (default nam)")
+    _add_sensing(sc)
     sc.add_argument("--vehicles", type=int, default=None, help="traffic: team size (default 4)")
     sc.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="domain option (repeatable)")
     sc.add_argument("--out", required=True, metavar="DIR", help="directory for the files (made 0700)")
@@ -429,9 +392,32 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--every", type=int, default=1, help="keep every K-th frame (default 1)")
     b = sub.add_parser("bench", help="benchmarks that print numbers (engine, bus)", add_help=False)
     b.add_argument("what", choices=["engine", "bus"], help="which benchmark; `falconet bench engine --help`")
-    sub.add_parser("router", help="a Zenoh router for falconet processes; `falconet router --help`", add_help=False)
-    sub.add_parser("agent", help="one agent process that joins a run; `falconet agent --help`", add_help=False)
+    for name, what in SERVICES.items():
+        sub.add_parser(name, help=f"{what[1]}; `falconet {name} --help`", add_help=False)
     return parser
+
+
+def _service_main(command: str) -> Callable[[list[str], str], int]:
+    """The main of a service command (its module's `main(argv, prog)`)."""
+    module = importlib.import_module(SERVICES[command][0])
+    return module.main
+
+
+# command -> (module with main(argv, prog), what it is)
+SERVICES = {
+    "world": ("world_server.server", "the world server of one seed's run"),
+    "store": ("policy_store.service", "the policy store of one seed's run"),
+    "agent": ("agent_node.node", "one agent process that joins a run"),
+    "router": ("launch.router", "a Zenoh router for falconet processes"),
+}
+
+COMMANDS = {
+    "run": cmd_run,
+    "sweep": cmd_sweep,
+    "figures": cmd_figures,
+    "secure-config": cmd_secure_config,
+    "replay": cmd_replay,
+}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -441,29 +427,17 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "bench":
             return cmd_bench(args, rest)
-        if args.command == "router":
-            from launch.router import main as router_main
-
-            return router_main(rest)
-        if args.command == "agent":
-            from agent_node.node import main as agent_main
-
-            return agent_main(rest, prog="falconet agent")
+        if args.command in SERVICES:
+            return _service_main(args.command)(rest, f"falconet {args.command}")
         if rest:
             parser.error(f"unrecognized arguments: {' '.join(rest)}")
-        if args.command == "replay":
-            return cmd_replay(args)
-        if args.command == "secure-config":
-            return cmd_secure_config(args)
-        if args.command == "figures":
-            return cmd_figures(args)
-        return cmd_sweep(args) if args.command == "sweep" else cmd_run(args)
+        return COMMANDS[args.command](args)
     except ValueError as exc:
         print(f"falconet: error: {exc}", file=sys.stderr)
-        return 2
+        return Exit.USAGE
     except KeyboardInterrupt:
         print("falconet: interrupted", file=sys.stderr)
-        return 130
+        return Exit.INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -1,30 +1,32 @@
-"""RunConfig: what one `falconet run` does, validated before anything starts.
+"""RunConfig: what one `falconet run` does, validated before anything starts; and the KEY=VALUE grammar of
+`--param` and `--option`, which parses each value as the declared type of its key (a FieldParams field, a
+keyword argument of the domain's world): `rho=0.2,0.2,0.9` is a triple of floats, `n_mines=15` an int,
+`sheep_model=nearest` a str (docs/cli.md).
 
-Per-domain default learning parameters live here (DOMAIN_PARAMS): they were chosen by measurement (README,
-"Defaults"), and every run writes the values it used into summary.json.
+Per-domain default learning parameters live here (DOMAIN_PARAMS): they were chosen by measurement
+(docs/tuning.md), and every run writes the values it used into summary.json.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import inspect
+import types
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 from policy_store.params import FieldParams
 
 MODES = ("inprocess", "distributed")
 SHARINGS = ("shared", "individual")
-TEAMS = ("nam", "cat", "joint")
+SENSINGS = ("nam", "cat", "joint")
+SENSING_OPTION = "team"  # the keyword of the herding world that takes the sensing choice
 
 DOMAIN_PARAMS: dict[str, dict[str, Any]] = {
-    # Chosen by `falconet sweep` on minefield (README "Defaults"): with the 2008 values (reward vigilance 0.5)
-    # the field stays too coarse to separate good moves from bad ones.
+    # A reward vigilance of 0.9: with 0.5 the field stays too coarse to separate good moves from bad ones.
     "minefield": {"rho": (0.2, 0.2, 0.9), "alpha": (0.5, 0.5, 0.5), "readout": "midpoint"},
-    # Traffic: a sweep of reward vigilance 0.5 / 0.9 / 0.95 and alpha 0.1 / 0.5 found only these learning
-    # (reward vigilance 0.5 learns nothing); rewards scaled by 1 - g (no saturation of the bounded Q by the
-    # per-step distance reward). SARSA with epsilon at its floor after 83 trials, against Q-learning with the
-    # floor after 500: about the same final success, every seed of both teams reaches 0.8, and the shared team
-    # gets there at 0.64x the individual team's trials over ten seeds; README "Defaults".
+    # Rewards scaled by about 1 - g, so that the per-step distance reward cannot saturate the bounded Q; SARSA
+    # with a fast epsilon decay.
     "traffic": {
         "rho": (0.2, 0.2, 0.9),
         "alpha": (0.5, 0.5, 0.5),
@@ -33,15 +35,10 @@ DOMAIN_PARAMS: dict[str, dict[str, Any]] = {
         "td_rule": "sarsa",
         "epsilon_decay": 0.006,
     },
-    # Herding: vigilance 1 on every channel when learning and on state and action when predicting, and
-    # overwriting only within the same action, keep one node per visited (state, action) with its exact value,
-    # and an untried pair reads the optimistic initial Q. Rewards are scaled by 1 - g so that closeness paid
-    # every step cannot saturate the bounded Q. The generalising settings above peak and collapse here, and a
-    # prediction vigilance of 0.9 learns less steadily. A TD learning rate of 0.2 instead of 0.5 keeps the
-    # learnt policy: with 0.5 it reached 0.8 and then fell back in two of five seeds. An initial Q of 0.2
-    # instead of 0.5 (less optimism about untried pairs) is what lets CAT learn: its state distinguishes every
-    # distance, and with 0.5 every new state sends the team to try all five moves (README "Herding
-    # learnability").
+    # Vigilance 1 when learning, and on state and action when predicting, with overwriting only within the same
+    # action: one node per visited (state, action) with its exact value. A TD learning rate of 0.2 keeps the
+    # learnt policy; an initial Q of 0.2 (little optimism about untried pairs) lets CAT's fine-grained states
+    # learn.
     "herding": {
         "rho": (1.0, 1.0, 1.0),
         "rho_predict": (1.0, 1.0, 0.0),
@@ -65,7 +62,9 @@ class RunConfig:
     first_seed: int = 0
     mode: str = "inprocess"
     sharing: str = "shared"
-    team: str = "nam"
+    sensing: str = "nam"
+    """Herding: the agents' sensing, `nam` (nearest agents), `cat` (centre of the team) or `joint` (one agent
+    choosing every shepherd's move); the CLI spells it `--sensing` or `--team`."""
     out: str = "results/run"
     workers: int = 1
     record: int = 0
@@ -87,7 +86,7 @@ class RunConfig:
             raise ValueError(f"--record must be an integer >= 0, got {self.record!r}")
         if self.first_seed < 0:
             raise ValueError(f"--first-seed must be >= 0, got {self.first_seed}")
-        for name, allowed in (("mode", MODES), ("sharing", SHARINGS), ("team", TEAMS)):
+        for name, allowed in (("mode", MODES), ("sharing", SHARINGS), ("sensing", SENSINGS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"--{name} must be one of {', '.join(allowed)}; got {getattr(self, name)!r}")
         _ = self.params  # validate the learning parameters now, not inside a worker
@@ -99,11 +98,12 @@ class RunConfig:
 
     @property
     def world_options(self) -> dict[str, Any]:
-        """Keyword arguments of the world: the domain options, plus the team for domains that take one."""
+        """Keyword arguments of the world: the domain options, plus the sensing choice for the domain that
+        takes one."""
         from world_server.domains import DOMAINS
 
         if hasattr(DOMAINS[self.domain], "teams"):
-            return {**self.domain_options, "team": self.team}
+            return {**self.domain_options, SENSING_OPTION: self.sensing}
         return dict(self.domain_options)
 
     def records(self, trial: int) -> bool:
@@ -119,26 +119,125 @@ class RunConfig:
 
 
 def parse_param(text: str) -> tuple[str, Any]:
-    """Parse one `--param KEY=VALUE`: VALUE is a number, a comma-separated triple, true/false, or a word."""
-    if "=" not in text:
-        raise ValueError(f"--param takes KEY=VALUE, got {text!r}")
-    key, raw = (s.strip() for s in text.split("=", 1))
-    known = {f.name for f in dataclasses.fields(FieldParams)}
+    """One `--param KEY=VALUE`: VALUE parsed as the type of the FieldParams field KEY (module docstring)."""
+    key, raw = _split("--param", text)
+    known = get_type_hints(FieldParams)
     if key not in known:
         raise ValueError(f"--param: unknown parameter {key!r}; known: {', '.join(sorted(known))}")
-    return key, _parse_value(raw)
+    return key, parse_value(raw, known[key], f"--param {key}")
 
 
-def _parse_value(raw: str) -> Any:
+def option_types(domain: str) -> dict[str, Any]:
+    """The options of a domain's world and their types: its constructor's keyword arguments, without
+    render_mode and, for herding, `team` (the sensing choice: RunConfig.sensing)."""
+    from world_server.domains import DOMAINS
+
+    if domain not in DOMAINS:
+        raise ValueError(f"unknown domain {domain!r}; choose one of {sorted(DOMAINS)}")
+    cls = DOMAINS[domain]
+    init = vars(cls)["__init__"]
+    hints = get_type_hints(init)
+    skip = {"self", "render_mode", *((SENSING_OPTION,) if hasattr(cls, "teams") else ())}
+    return {
+        name: hints.get(name, Any)
+        for name, p in inspect.signature(init).parameters.items()
+        if name not in skip and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+    }
+
+
+def parse_option(domain: str, text: str) -> tuple[str, Any]:
+    """One `--option KEY=VALUE` of `domain`: VALUE parsed as the type of the world's keyword KEY."""
+    key, raw = _split("--option", text)
+    known = option_types(domain)
+    if key not in known:
+        hint = " (the sensing choice is --sensing)" if key == SENSING_OPTION else ""
+        raise ValueError(f"--option: {domain} has no option {key!r}{hint}; known: {', '.join(sorted(known)) or 'none'}")
+    return key, parse_value(raw, known[key], f"--option {key}")
+
+
+def _split(flag: str, text: str) -> tuple[str, str]:
+    if "=" not in text:
+        raise ValueError(f"{flag} takes KEY=VALUE, got {text!r}")
+    key, raw = (part.strip() for part in text.split("=", 1))
+    if not key:
+        raise ValueError(f"{flag} takes KEY=VALUE, got {text!r} (no KEY)")
+    return key, raw
+
+
+def parse_value(raw: str, kind: Any, what: str) -> Any:
+    """`raw` as a value of the type `kind` (int, float, bool, str, a Literal, a tuple, an Optional of one);
+    ValueError naming `what` and the expected type when it is not one."""
+    try:
+        return _convert(raw, kind)
+    except ValueError:
+        raise ValueError(f"{what}: expected {type_name(kind)}, got {raw!r}") from None
+
+
+def _convert(raw: str, kind: Any) -> Any:
+    origin, args = get_origin(kind), get_args(kind)
+    if origin in (Union, types.UnionType):
+        if type(None) in args and raw.lower() in ("none", "null"):
+            return None
+        for arg in args:
+            if arg is not type(None):
+                try:
+                    return _convert(raw, arg)
+                except ValueError:
+                    pass
+        raise ValueError(raw)
+    if origin is Literal:
+        if raw in args:
+            return raw
+        raise ValueError(raw)
+    if origin is tuple:
+        parts = [part.strip() for part in raw.split(",")]
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(part, args[0]) for part in parts)
+        if len(parts) != len(args):
+            raise ValueError(raw)
+        return tuple(_convert(part, arg) for part, arg in zip(parts, args))
+    if kind is bool:
+        if raw.lower() in ("true", "false"):
+            return raw.lower() == "true"
+        raise ValueError(raw)
+    if kind is int:
+        return int(raw)
+    if kind is float:
+        return float(raw)
+    if kind is str:
+        return raw
+    return _sniff(raw)
+
+
+def _sniff(raw: str) -> Any:
+    """A value of a key whose type is not declared: a comma-separated tuple, true/false, an int, a float, or a
+    string."""
     if "," in raw:
-        return tuple(_parse_value(part.strip()) for part in raw.split(","))
+        return tuple(_sniff(part.strip()) for part in raw.split(","))
     if raw.lower() in ("true", "false"):
         return raw.lower() == "true"
-    try:
-        return int(raw)
-    except ValueError:
-        pass
-    try:
-        return float(raw)
-    except ValueError:
-        return raw
+    for number in (int, float):
+        try:
+            return number(raw)
+        except ValueError:
+            pass
+    return raw
+
+
+def type_name(kind: Any) -> str:
+    """How an error message names the type `kind`."""
+    origin, args = get_origin(kind), get_args(kind)
+    if origin in (Union, types.UnionType):
+        names = [type_name(a) for a in args if a is not type(None)]
+        return " or ".join(names + (["none"] if type(None) in args else []))
+    if origin is Literal:
+        return "one of " + ", ".join(str(a) for a in args)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"comma-separated {type_name(args[0])}s"
+        if len(set(args)) == 1:
+            return f"{len(args)} comma-separated {type_name(args[0])}s (e.g. {','.join(['1'] * len(args))})"
+        return "comma-separated " + ", ".join(type_name(a) for a in args)
+    if kind is bool:
+        return "true or false"
+    return getattr(kind, "__name__", str(kind))

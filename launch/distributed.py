@@ -73,7 +73,7 @@ import zenoh
 
 from launch.checkpoint import read_run, start_run, write_run
 from launch.config import RunConfig
-from launch.results import WINDOW, Progress, SeedResult, TrialRow
+from launch.results import WINDOW, Progress, SeedResult, TrialsCsvRow
 from launch.router import Router, local_router
 from launch.secure import SecureSetup
 from wire import (
@@ -87,6 +87,7 @@ from wire import (
     make_config,
     payload_bytes,
 )
+from wire.cli import DEFAULTS, Exit
 from wire.codec import MAX_NUMBER, MAX_SEED, InvalidMessages
 from world_server.domains import make
 from world_server.server import check_wire_limits
@@ -100,7 +101,8 @@ class RunFailed(RuntimeError):
     """A distributed run did not complete; the message says which process failed and how."""
 
 
-NO_RESTART = {2: "bad arguments", 3: "what it waited for never came"}  # exit statuses a restart would repeat
+# exit statuses a restart would only repeat
+NO_RESTART: dict[int, str] = {Exit.USAGE: "bad arguments", Exit.NEVER_CAME: "what it waited for never came"}
 
 
 @dataclass
@@ -312,13 +314,14 @@ class DistributedOptions:
     secure: SecureSetup | None = None  # per-role credentials and ACL (launch.secure)
     run: str | None = None  # base run name (default falconet-<random>)
     remote_agents: list[str] = field(default_factory=list)
-    join_timeout: float = 60.0
-    action_timeout: float = 5.0
+    connect_timeout: float = DEFAULTS.connect_timeout  # every process keeps trying to reach the router this long
+    join_timeout: float = DEFAULTS.join_timeout
+    action_timeout: float = DEFAULTS.action_timeout
     log_level: str = "INFO"  # of the children (their logs are files)
-    max_restarts: int = 3  # per child (Supervisor)
-    restart_backoff: float = 0.5  # seconds before a first restart, doubled for each further one
-    rejoin_timeout: float = 30.0  # the world waits this long for the store / agents that left
-    store_wait: float = 30.0  # an agent waits this long for the store to come back
+    max_restarts: int = DEFAULTS.max_restarts  # per child (Supervisor)
+    restart_backoff: float = DEFAULTS.restart_backoff  # seconds before a first restart, doubled for each further one
+    rejoin_timeout: float = DEFAULTS.supervised_rejoin_timeout  # the world waits this long for what left
+    store_wait: float = DEFAULTS.supervised_store_wait  # an agent waits this long for the store to come back
     resume: bool = False  # continue the run in config.out (run: from resume_run)
 
     def __post_init__(self) -> None:
@@ -367,7 +370,9 @@ def run_distributed(
     try:
         if options.connect:
             configure_runtime()  # the launcher's own session: callbacks that only enqueue
-            session = zenoh.open(make_config("client", options.connect, [], options.config_file("launcher"), 10.0))
+            session = zenoh.open(
+                make_config("client", options.connect, [], options.config_file("launcher"), options.connect_timeout)
+            )
             endpoints = list(options.connect)
         else:
             router = (
@@ -375,6 +380,7 @@ def run_distributed(
                 if options.listen
                 else local_router(config_file=options.config_file("router"))
             )
+            assert router.session is not None  # an open router has its session
             session, endpoints = router.session, [router.endpoint]
             log.info("router listening on %s", ", ".join(router.listen))
         try:
@@ -469,13 +475,13 @@ def _run_seed(
     if len(done) == config.trials:
         log.info("run %s: all %d trials are in %s already", run, config.trials, rows)
         return _seed_result(run, seed, played, agents, options, [], {}, 0, {}, len(done))
-    events: queue.SimpleQueue = queue.SimpleQueue()
+    events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
     subs = [
         session.declare_subscriber(keys.trials, callback(lambda s: events.put(("row", payload_bytes(s.payload))))),
         session.declare_subscriber(keys.control, callback(lambda s: events.put(("control", payload_bytes(s.payload))))),
     ]
     group = ProcessGroup(log_dir, events, append=bool(done))
-    common = ["--run", run, "--log-level", options.log_level]
+    common = ["--run", run, "--log-level", options.log_level, "--connect-timeout", str(options.connect_timeout)]
     for ep in endpoints:
         common += ["--connect", ep]
     progress = Progress(f"{config.domain} seed {seed} (distributed)", config.trials, stream=stream)
@@ -562,6 +568,7 @@ def _run_seed(
             log_dir,
         )
         world_over, world_failed = False, ""  # the world exited 0, or for good (why)
+        item: Any  # a row's or control message's bytes, or the Child that exited
         while not (world_over and events.empty()):
             try:
                 kind, item = events.get(timeout=supervisor.timeout())
@@ -586,11 +593,12 @@ def _run_seed(
                 if msg.command == "abort":
                     summary = {**summary, "abort": msg.reason}
             elif kind == "exit":
-                why = supervisor.on_exit(item)
-                if item.role == "world" and item is group.current("world") and why != "":
-                    world, world_over, world_failed = item, True, why or ""
+                child: Child = item
+                why = supervisor.on_exit(child)
+                if child.role == "world" and child is group.current("world") and why != "":
+                    world, world_over, world_failed = child, True, why or ""
                 elif why:
-                    raise RunFailed(_failure(item, why))
+                    raise RunFailed(_failure(child, why))
         progress.close()
         if world_failed:
             reason = summary.get("abort")
@@ -668,15 +676,16 @@ def _seed_result(
     }
 
 
-def _trial_row(rec: TrialRecord) -> TrialRow:
-    return TrialRow(rec.seed, rec.trial, rec.success, rec.steps, rec.nodes, rec.epsilon, rec.wall_s)
+def _trial_row(rec: TrialRecord) -> TrialsCsvRow:
+    return TrialsCsvRow(rec.seed, rec.trial, rec.success, rec.steps, rec.nodes, rec.epsilon, rec.wall_s)
 
 
 def _read_rows(path: Path, seed: int) -> tuple[list[TrialRecord], list[dict]]:
     """The world's rows file: its trial records and the void events written with them (world_server.server);
     only complete lines count (a partial last line, of a crash, does not); ValueError naming the line unless
     they are trials 1..k of `seed`."""
-    records, voids = [], []
+    records: list[TrialRecord] = []
+    voids: list[dict] = []
     data = path.read_bytes()
     for n, line in enumerate(data[: data.rfind(b"\n") + 1].decode().splitlines(), 1):
         if line.strip():

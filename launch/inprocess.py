@@ -32,7 +32,7 @@ from launch.checkpoint import (
     start_run,
 )
 from launch.config import RunConfig
-from launch.results import WINDOW, Progress, SeedResult, TrialRow
+from launch.results import WINDOW, Progress, SeedResult, TrialsCsvRow
 from launch.tools.replay import recording
 from policy_store.field import CognitiveField
 from policy_store.mapping import policy_mapping
@@ -112,20 +112,21 @@ def run_seed(config: RunConfig, seed: int, checkpointing: Checkpointing | None =
     """
     label = f"{config.domain} seed {seed}"
     env = make(config.domain, **config.world_options)
-    store = SeedCheckpoint(seed_dir(config.out, seed), seed) if checkpointing else None
-    saved = store.load() if store is not None and checkpointing.resume else None
-    if saved is None:
-        team, rows, steps_total, decisions_total, elapsed = build_team(config, env, seed), [], 0, 0, 0.0
-    else:
+    store = SeedCheckpoint(seed_dir(config.out, seed), seed) if checkpointing is not None else None
+    every = checkpointing.every if checkpointing is not None else 0
+    resume = checkpointing is not None and checkpointing.resume
+    if store is not None and resume and (saved := store.load()) is not None:
         team = _resumed_team(config, env, saved, store.state_path)
         rows, steps_total, decisions_total, elapsed = saved.rows, saved.env_steps, saved.decisions, saved.wall_s
         _say(f"[{label}] resuming after trial {saved.trial} from {store.directory}")
+    else:
+        team, rows, steps_total, decisions_total, elapsed = build_team(config, env, seed), [], 0, 0, 0.0
     progress = Progress(label, config.trials, stream=sys.stderr)
     start = progress.start = time.perf_counter() - elapsed  # wall_s (and the ETA) continue from the checkpoint
     progress.recent = [r.success for r in rows[-WINDOW:]]
     with _stop_at_trial_boundary() as stop:
         for trial in range(len(rows) + 1, config.trials + 1):
-            frames = [] if config.records(trial) else None
+            frames: list[str] | None = [] if config.records(trial) else None
             success, steps, decisions = play_trial(env, team, trial_seed(seed, trial), frames)
             if frames is not None:
                 outcome = {1.0: "success", 0.0: "failure"}.get(success, f"success {success:.2f}")
@@ -136,10 +137,12 @@ def run_seed(config: RunConfig, seed: int, checkpointing: Checkpointing | None =
             decisions_total += decisions
             counts = team.node_counts()
             rows.append(
-                TrialRow(seed, trial, success, steps, sum(counts.values()), team.epsilon(), time.perf_counter() - start)
+                TrialsCsvRow(
+                    seed, trial, success, steps, sum(counts.values()), team.epsilon(), time.perf_counter() - start
+                )
             )
             progress.update(rows[-1])
-            if store is not None and (trial % checkpointing.every == 0 or trial == config.trials or stop.requested):
+            if store is not None and (trial % every == 0 or trial == config.trials or stop.requested):
                 store.save(
                     SeedState(
                         seed,

@@ -1,4 +1,4 @@
-"""The results contract of SPEC §6: trials.csv, summary.json, success.png, nodes.png; and progress lines.
+"""The results contract of every run: trials.csv, summary.json, success.png, nodes.png; and progress lines.
 
 trials.csv: one row per (seed, trial); `trial` counts from 1; `success` is the fraction of the team's agents
 that succeeded (0 or 1 where the team wins or loses together); `nodes` is the total committed nodes over all
@@ -20,7 +20,9 @@ WINDOW = 100  # trials in the moving average of trials_to_80 and of the success 
 
 
 @dataclass(frozen=True)
-class TrialRow:
+class TrialsCsvRow:
+    """One row of trials.csv: one trial of one seed (the module docstring says what each column holds)."""
+
     seed: int
     trial: int
     success: float
@@ -30,7 +32,7 @@ class TrialRow:
     wall_s: float
 
 
-TRIAL_COLUMNS = [f.name for f in fields(TrialRow)]
+TRIAL_COLUMNS = [f.name for f in fields(TrialsCsvRow)]
 
 
 @dataclass
@@ -38,7 +40,7 @@ class SeedResult:
     """Everything one seed's run produced."""
 
     seed: int
-    rows: list[TrialRow]
+    rows: list[TrialsCsvRow]
     field_nodes: dict[str, int]
     env_steps: int
     decisions: int
@@ -55,7 +57,7 @@ class Progress:
         self.start = self.last = time.perf_counter()
         self.recent: list[float] = []
 
-    def update(self, row: TrialRow) -> None:
+    def update(self, row: TrialsCsvRow) -> None:
         self.recent = (self.recent + [row.success])[-WINDOW:]
         now = time.perf_counter()
         if now - self.last >= self.every_s or row.trial == self.total:
@@ -89,7 +91,7 @@ def trials_to_threshold(success: np.ndarray, threshold: float = 0.8, window: int
 
 
 def summarize(config: dict[str, Any], results: list[SeedResult], wall_s: float) -> dict[str, Any]:
-    """summary.json of SPEC §6. trials_to_80 is null unless every seed reaches 0.8 (per-seed values kept).
+    """summary.json (docs/results.md). trials_to_80 is null unless every seed reaches 0.8 (per-seed values kept).
     Distributed runs add `invalid_messages` ({"world", "store", "launcher": n, "agents": {id: n}}, summed over
     seeds) and `invalid_messages_per_seed`, and `faults` ({"voided_trials", "store_restarts", "world_restarts",
     "missing_actions": n, "agent_restarts": {id: n}}, summed over seeds) and `faults_per_seed` (with each
@@ -102,7 +104,7 @@ def summarize(config: dict[str, Any], results: list[SeedResult], wall_s: float) 
     busy = sum(r.wall_s for r in results)
     summary = {
         "domain": config["domain"],
-        "team": config["team"],
+        "sensing": config["sensing"],
         "sharing": config["sharing"],
         "mode": config["mode"],
         "trials": config["trials"],
@@ -111,7 +113,7 @@ def summarize(config: dict[str, Any], results: list[SeedResult], wall_s: float) 
         "domain_options": config.get("domain_options", {}),
         "final_success": float(np.mean(finals)),
         "final_success_per_seed": finals,
-        "trials_to_80": None if any(t is None for t in t80) else float(np.mean(t80)),
+        "trials_to_80": None if None in t80 else float(np.mean([t for t in t80 if t is not None])),
         "trials_to_80_per_seed": t80,
         "nodes_total_final": float(np.mean([sum(r.field_nodes.values()) for r in results])),
         "nodes_max_field_final": float(np.mean([max(r.field_nodes.values()) for r in results])),
@@ -154,7 +156,7 @@ def write_results(out: Path, config: dict[str, Any], results: list[SeedResult], 
     summary = summarize(config, results, wall_s)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     label = f"{config['domain']} ({config['mode']}, {config['sharing']}"
-    label += f", {config['team']})" if config["domain"] == "herding" else ")"
+    label += f", {config['sensing']})" if config["domain"] == "herding" else ")"
     plot_curves({label: results}, out / "success.png", out / "nodes.png")
     return summary
 
@@ -172,7 +174,7 @@ def read_trials(path: Path) -> dict[int, dict[str, np.ndarray]]:
 
 
 def curve_stats(results: list[SeedResult], column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(trial, mean, min, max) over seeds of one TrialRow column; success is the WINDOW-trial moving average
+    """(trial, mean, min, max) over seeds of one TrialsCsvRow column; success is the WINDOW-trial moving average
     (the first point is the trial where the first full window ends)."""
     series = [np.array([getattr(r, column) for r in res.rows], float) for res in results]
     if column == "success":

@@ -1,4 +1,4 @@
-"""The router: a Zenoh session in router mode (SPEC §4), embedded by the launcher or run alone.
+"""The router: a Zenoh session in router mode, embedded by the launcher or run alone (docs/distributed.md).
 
 `falconet router --listen tcp/0.0.0.0:7447` runs one until SIGINT/SIGTERM and logs the falconet processes
 that come and go (their liveliness tokens). `zenohd` with the same JSON5 config is the production alternative.
@@ -10,18 +10,12 @@ import argparse
 import logging
 import socket
 import sys
+from collections.abc import Callable
 
 import zenoh
 
-from wire import (
-    Membership,
-    StopFlag,
-    add_zenoh_args,
-    configure_runtime,
-    install_signal_handlers,
-    make_config,
-    setup_logging,
-)
+from wire import Membership, StopFlag, add_zenoh_args, check_name, configure_runtime, make_config
+from wire.cli import Exit, run_service
 
 log = logging.getLogger("falconet.router")
 
@@ -79,7 +73,7 @@ class Router:
     def __enter__(self) -> Router:
         return self.open() if self.session is None else self
 
-    def __exit__(self, *_exc) -> None:
+    def __exit__(self, *_exc: object) -> None:
         self.close()
 
 
@@ -95,32 +89,47 @@ def local_router(host: str = "127.0.0.1", attempts: int = 5, config_file: str | 
     raise ConnectionError(f"no free port for a router on {host} after {attempts} attempts: {last}")
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser(prog: str = "falconet router") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="falconet router", description="A Zenoh router for falconet processes (runs until SIGINT/SIGTERM)."
+        prog=prog, description="A Zenoh router for falconet processes (runs until SIGINT/SIGTERM)."
     )
-    add_zenoh_args(p, run_required=False)
-    p.set_defaults(run=None)
-    args = p.parse_args(argv)
-    setup_logging(args.log_level, "router")
-    listen = args.listen or [DEFAULT_LISTEN]
-    stop = StopFlag()
-    install_signal_handlers(stop)
-    try:
-        router = Router(listen, args.connect, args.zenoh_config).open()
-    except (ValueError, ConnectionError) as exc:
-        log.error("%s", exc)
-        return 2 if isinstance(exc, ValueError) else 1
+    add_zenoh_args(
+        p,
+        run_required=False,
+        run_default=None,
+        helps={
+            "listen": f"endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; default {DEFAULT_LISTEN})",
+            "connect": "another router to connect to (repeatable)",
+            "run": "log only the processes of this run (default: of every run)",
+        },
+    )
+    return p
+
+
+def _prepare(args: argparse.Namespace) -> Callable[[StopFlag], int]:
+    """The router's body (ValueError: bad arguments)."""
+    router = Router(args.listen or [DEFAULT_LISTEN], args.connect, args.zenoh_config)
+    if args.run is not None:
+        check_name("--run", args.run)
+    return lambda stop: _serve(router, args.run, stop)
+
+
+def _serve(router: Router, run: str | None, stop: StopFlag) -> int:
+    """Open the router, log the falconet processes that come and go until `stop` is set."""
     with router:
-        prefix = f"falconet/{args.run}/alive/**" if args.run else "falconet/*/alive/**"
-        members = Membership(
-            router.session, prefix, lambda key, alive: log.info("%s %s", "up  " if alive else "gone", key)
-        )
-        log.info("router listening on %s (clients: --connect %s)", ", ".join(listen), router.endpoint)
+        session = router.session
+        assert session is not None  # entering the router opened it
+        prefix = f"falconet/{run}/alive/**" if run else "falconet/*/alive/**"
+        members = Membership(session, prefix, lambda key, alive: log.info("%s %s", "up  " if alive else "gone", key))
+        log.info("router listening on %s (clients: --connect %s)", ", ".join(router.listen), router.endpoint)
         stop.wait(None)
         members.close()
         log.info("router stopping (%s)", stop.reason)
-    return 0
+    return Exit.OK
+
+
+def main(argv: list[str] | None = None, prog: str = "falconet router") -> int:
+    return run_service(build_parser(prog), argv, "router", _prepare, log)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ them or by one worker thread (never both at once: one lock). A callback handles 
 that is cheap and safe: nothing is queued for the worker (so the order is kept), the worker is idle, and no
 field is larger than `inline_max_nodes` nodes (then a predict plus its learn takes ~60-100 µs here, about
 the price of the thread hand-off it saves; it only delays the store's own next requests, which would wait
-for the worker anyway). Otherwise the callback only enqueues (O(µs), SPEC §5) and the worker drains the
+for the worker anyway). Otherwise the callback only enqueues (O(µs)) and the worker drains the
 queue: a drained batch is handled in arrival order, a learn where it arrived, and the predicts of one field
 that arrived between two of its learns are answered together (one: `predict`; several: one `predict_many`
 pass, which gives each the answer it would get alone). A request whose learns are invalid gets an error
@@ -97,9 +97,8 @@ from wire import (
     config_from_args,
     open_session,
     payload_bytes,
-    run_process,
-    setup_logging,
 )
+from wire.cli import DEFAULTS, Exit, add_flag, run_service
 from wire.codec import InvalidMessages, check_no_payload
 
 log = logging.getLogger("falconet.store")
@@ -134,7 +133,7 @@ class PolicyStore:
         mapping: Mapping[str, str],
         params: FieldParams,
         snapshot_dir: str | Path | None = None,
-        snapshot_interval: float = 30.0,
+        snapshot_interval: float = DEFAULTS.snapshot_interval,
         fresh: bool = False,
         inline_max_nodes: int = INLINE_MAX_NODES,
         wal_fsync: bool = False,
@@ -609,7 +608,7 @@ def run(conf: zenoh.Config, store: PolicyStore, stop: StopFlag) -> int:
     """The store process: one session, served until `stop` is set; 1 if the write-ahead log failed."""
     with open_session(conf) as session:
         store.serve(session, stop)
-    return 1 if store.wal_error else 0
+    return Exit.FAILED if store.wal_error else Exit.OK
 
 
 def parse_sharing(text: str) -> str | dict[str, list[str]]:
@@ -627,7 +626,7 @@ def parse_sharing(text: str) -> str | dict[str, list[str]]:
 
 
 def parse_params(text: str | None) -> FieldParams:
-    """--params: FieldParams.to_dict() as JSON, or @FILE holding it; None gives the SPEC defaults."""
+    """--params: FieldParams.to_dict() as JSON, or @FILE holding it; None gives FieldParams' defaults."""
     if not text:
         return FieldParams()
     if text.startswith("@"):
@@ -644,9 +643,9 @@ def parse_params(text: str | None) -> FieldParams:
     return FieldParams.from_dict(data)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(prog: str = "python -m policy_store") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m policy_store",
+        prog=prog,
         description="The policy store: hosts the cognitive fields of a run and serves "
         "predict, learn, info and stats over Zenoh.",
     )
@@ -656,14 +655,16 @@ def build_parser() -> argparse.ArgumentParser:
         default="shared",
         help='shared, individual, or JSON groups {"field": ["agent", ...]} (default shared)',
     )
-    p.add_argument("--params", default=None, metavar="JSON|@FILE", help="FieldParams as JSON (default: SPEC)")
+    p.add_argument(
+        "--params", default=None, metavar="JSON|@FILE", help="FieldParams as JSON (default: FieldParams' defaults)"
+    )
     p.add_argument(
         "--snapshot-dir",
         default=None,
         help="persist fields here: snapshots plus a write-ahead log of every learn, replayed at start "
         "(default: not persisted)",
     )
-    p.add_argument("--snapshot-interval", type=float, default=30.0, help="seconds between snapshots (default 30)")
+    add_flag(p, "snapshot_interval")
     p.add_argument(
         "--fresh",
         action="store_true",
@@ -687,28 +688,27 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(args.log_level, "store")
-    try:
-        keys = Keys(args.run)
-        agents = [a.strip() for a in args.agents.split(",") if a.strip()]
-        mapping = policy_mapping(agents, parse_sharing(args.sharing))
-        store = PolicyStore(
-            keys,
-            mapping,
-            parse_params(args.params),
-            args.snapshot_dir,
-            args.snapshot_interval,
-            args.fresh,
-            args.inline_max_nodes,
-            args.wal_fsync,
-        )
-        conf = config_from_args(args)
-    except ValueError as exc:
-        log.error("%s", exc)
-        return 2
-    return run_process(lambda stop: run(conf, store, stop), args.exit_with_parent, log, 1)
+def _prepare(args: argparse.Namespace) -> Callable[[StopFlag], int]:
+    """Validate the arguments and load the store (ValueError naming what is wrong); returns its body."""
+    keys = Keys(args.run)
+    agents = [a.strip() for a in args.agents.split(",") if a.strip()]
+    mapping = policy_mapping(agents, parse_sharing(args.sharing))
+    store = PolicyStore(
+        keys,
+        mapping,
+        parse_params(args.params),
+        args.snapshot_dir,
+        args.snapshot_interval,
+        args.fresh,
+        args.inline_max_nodes,
+        args.wal_fsync,
+    )
+    conf = config_from_args(args)
+    return lambda stop: run(conf, store, stop)
+
+
+def main(argv: list[str] | None = None, prog: str = "python -m policy_store") -> int:
+    return run_service(build_parser(prog), argv, "store", _prepare, log)
 
 
 __all__ = ["PolicyStore", "run", "main", "SNAPSHOT_SUFFIX", "parse_sharing", "parse_params"]

@@ -35,7 +35,7 @@ pytestmark = pytest.mark.timeout(120)
 PY = sys.executable
 SUMMARY_KEYS = (
     "domain",
-    "team",
+    "sensing",
     "sharing",
     "mode",
     "trials",

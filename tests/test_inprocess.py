@@ -99,7 +99,7 @@ def test_cli_writes_the_results_contract(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     for key in (
         "domain",
-        "team",
+        "sensing",
         "sharing",
         "mode",
         "trials",

@@ -4,8 +4,7 @@ Every falconet process takes the same flags (add_zenoh_args): ``--connect ENDPOI
 (repeatable), ``--zenoh-config FILE`` (a Zenoh JSON5 config passed through: auth, TLS, ACL, lease, ...),
 ``--connect-timeout S`` and ``--run NAME``. The config file is the base; falconet then sets the mode of the
 process's role (``client`` for store, world and agents; ``router`` for the router), turns multicast and
-gossip scouting off (SPEC §5: peers that only share a router did not exchange data, and a stray router on the
-host must not join a run), raises the link's queue of data batches to at least TX_QUEUE_BATCHES (see
+gossip scouting off (a stray router on the host must not join a run), raises the link's queue of data batches to at least TX_QUEUE_BATCHES (see
 configure_runtime), and sets the endpoints given on the command line.
 """
 
@@ -66,49 +65,77 @@ def configure_runtime() -> str | None:
     return value
 
 
-def add_zenoh_args(parser: argparse.ArgumentParser, run_required: bool = True) -> None:
-    """The flags every process accepts (see the module docstring)."""
-    g = parser.add_argument_group("zenoh")
+CONNECT_TIMEOUT = 10.0  # seconds a process keeps trying to reach the router at start (wire.cli.DEFAULTS)
+
+
+def add_zenoh_args(
+    parser: argparse.ArgumentParser,
+    run_required: bool = True,
+    run_default: str | None = "falconet",
+    helps: dict[str, str] | None = None,
+    child: bool = True,
+) -> None:
+    """The session flags of every falconet program (see the module docstring): `helps` replaces the help of
+    a flag (by its dest: connect, listen, zenoh_config, run, log_level) where a program uses it its own way; `child`
+    adds the hidden --exit-with-parent of processes the launcher starts."""
+    helps = helps or {}
+    g = parser.add_argument_group("session")
     g.add_argument(
         "--connect",
         action="append",
         default=[],
         metavar="ENDPOINT",
-        help=f"router endpoint to connect to, e.g. tcp/HOST:7447 (repeatable; default "
-        f"{DEFAULT_ENDPOINT} for clients unless --listen or the config file names endpoints)",
+        help=helps.get(
+            "connect",
+            f"router endpoint to connect to, e.g. tcp/HOST:7447 (repeatable; default {DEFAULT_ENDPOINT} "
+            f"for clients unless --listen or the config file names endpoints)",
+        ),
     )
     g.add_argument(
         "--listen",
         action="append",
         default=[],
         metavar="ENDPOINT",
-        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)",
+        help=helps.get("listen", "endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)"),
     )
     g.add_argument(
         "--zenoh-config",
         metavar="FILE",
         default=None,
-        help="Zenoh JSON5 configuration used as the base (mode and scouting are set by falconet)",
+        help=helps.get(
+            "zenoh_config", "Zenoh JSON5 configuration used as the base (mode and scouting are set by falconet)"
+        ),
     )
     g.add_argument(
         "--connect-timeout",
         type=float,
-        default=10.0,
+        default=CONNECT_TIMEOUT,
         metavar="S",
-        help="seconds to keep trying to reach the router at start (default 10)",
+        help=f"seconds to keep trying to reach the router at start (default {CONNECT_TIMEOUT:g})",
     )
     g.add_argument(
         "--run",
         required=run_required,
-        default=None if run_required else "falconet",
-        help="run name: every key is under falconet/<run>/",
+        default=None if run_required else run_default,
+        metavar="NAME",
+        help=helps.get("run", "run name: every key is under falconet/<run>/"),
     )
-    g.add_argument("--exit-with-parent", type=int, default=None, metavar="PID", help=argparse.SUPPRESS)
+    if child:
+        g.add_argument("--exit-with-parent", type=int, default=None, metavar="PID", help=argparse.SUPPRESS)
     g.add_argument(
         "--log-level",
         default=os.environ.get("FALCONET_LOG", "INFO"),
-        help="logging level (default INFO, or $FALCONET_LOG)",
+        type=_log_level,
+        metavar="LEVEL",
+        help=helps.get("log_level", "logging level: DEBUG, INFO, WARNING or ERROR (default INFO, or $FALCONET_LOG)"),
     )
+
+
+def _log_level(text: str) -> str:
+    level = text.strip().upper()
+    if level not in ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"):
+        raise argparse.ArgumentTypeError(f"expected DEBUG, INFO, WARNING or ERROR, got {text!r}")
+    return level
 
 
 def make_config(

@@ -1,4 +1,4 @@
-"""The world server: runs one domain in lock-step with its agents over Zenoh (SPEC §4).
+"""The world server: runs one domain in lock-step with its agents over Zenoh (docs/distributed.md).
 
 Per trial t of seed s (world seed `trial_seed(s, t)`, exactly as in-process):
 - reset, then for every step: publish each agent's observation on ``obs/<agent>`` (wire.Obs: trial, step,
@@ -56,6 +56,7 @@ import logging
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -78,17 +79,14 @@ from wire import (
     config_from_args,
     open_session,
     payload_bytes,
-    run_process,
-    setup_logging,
 )
+from wire.cli import DEFAULTS, Exit, add_flag, run_service
 from wire.codec import MAX_ACTIONS, MAX_NUMBER, MAX_SEED, MAX_STATE_DIM, InvalidMessages
 from world_server.domains import DOMAINS, make, trial_seed
 
 log = logging.getLogger("falconet.world")
 
 _ACT, _ALIVE, _STOP = range(3)
-
-EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_JOIN = 0, 1, 2, 3
 
 
 class Stopped(Exception):
@@ -122,11 +120,11 @@ class WorldServer:
         seed: int,
         trials: int,
         stop: StopFlag,
-        action_timeout: float = 5.0,
-        join_timeout: float = 60.0,
-        stats_timeout: float = 10.0,
+        action_timeout: float = DEFAULTS.action_timeout,
+        join_timeout: float = DEFAULTS.join_timeout,
+        stats_timeout: float = DEFAULTS.stats_timeout,
         rows_path: str | Path | None = None,
-        rejoin_timeout: float = 0.0,
+        rejoin_timeout: float = DEFAULTS.rejoin_timeout,
         resume: bool = False,
     ) -> None:
         self.session, self.keys, self.stop = session, keys, stop
@@ -192,17 +190,17 @@ class WorldServer:
             left = self.members.wait_gone(self._alive_key.values(), timeout=5.0)
             if left:
                 log.warning("agents still up 5 s after 'done': %s", ", ".join(sorted(left)))
-            return EXIT_OK
+            return Exit.OK
         except RunAborted as exc:
             log.error("%s", exc)
             self._control_pub.put(Control("abort", reason=str(exc), summary=self.summary()).encode())
-            return EXIT_JOIN if "never came" in str(exc) else EXIT_ERROR
+            return Exit.NEVER_CAME if "never came" in str(exc) else Exit.FAILED
         except Stopped:
             log.info("stopped (%s) after %d trials", self.stop.reason, len(self.rows))
             self._control_pub.put(
                 Control("abort", reason=f"world server stopped ({self.stop.reason})", summary=self.summary()).encode()
             )
-            return EXIT_OK
+            return Exit.OK
         finally:
             token.undeclare()
             self.members.close()
@@ -673,32 +671,23 @@ def run(conf: zenoh.Config, args: argparse.Namespace, options: dict[str, Any], s
         return server.run()
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(prog: str = "python -m world_server") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m world_server", description="The world server: runs one domain in lock-step with its agents."
+        prog=prog, description="The world server: runs one domain in lock-step with its agents."
     )
     p.add_argument("--domain", required=True, help=f"one of {', '.join(sorted(DOMAINS))}")
     p.add_argument("--options", default="{}", help="domain options as a JSON object (default {})")
-    p.add_argument("--seed", type=int, default=0, help="run seed: trial t plays world trial_seed(seed, t)")
-    p.add_argument("--trials", type=int, default=1000, help="trials to play (default 1000)")
-    p.add_argument(
-        "--action-timeout", type=float, default=5.0, help="seconds to wait for the actions of one step (default 5)"
-    )
-    p.add_argument(
-        "--join-timeout",
-        type=float,
-        default=60.0,
-        help="seconds to wait for the store's and every agent's liveliness token (default 60)",
-    )
-    p.add_argument("--stats-timeout", type=float, default=10.0, help="seconds to wait for the store's stats")
+    p.add_argument("--seed", type=int, default=0, help="run seed: trial t plays world trial_seed(seed, t) (default 0)")
+    p.add_argument("--trials", type=int, default=DEFAULTS.trials, help=f"trials to play (default {DEFAULTS.trials})")
+    add_flag(p, "action_timeout")
+    add_flag(p, "join_timeout", help="seconds to wait for the store's and every agent's liveliness token")
+    add_flag(p, "stats_timeout")
     p.add_argument("--rows", default=None, metavar="FILE", help="also append every trial row to FILE (JSON lines)")
-    p.add_argument(
-        "--rejoin-timeout",
-        type=float,
-        default=0.0,
-        metavar="S",
-        help="seconds to wait, before a trial, for the store and for agents that left (default 0: none; "
-        "the launcher passes 30)",
+    add_flag(
+        p,
+        "rejoin_timeout",
+        help=f"seconds to wait, before a trial, for the store and for agents that left; the launcher passes "
+        f"{DEFAULTS.supervised_rejoin_timeout:g}",
     )
     p.add_argument(
         "--resume", action="store_true", help="continue after the trials already in the --rows file (a restarted world)"
@@ -707,26 +696,28 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(args.log_level, "world")
+def _prepare(args: argparse.Namespace) -> Callable[[StopFlag], int]:
+    """Validate the arguments (ValueError naming the bad one); returns the world's body."""
+    Keys(args.run)
     try:
-        Keys(args.run)
         options = json.loads(args.options)
-        if not isinstance(options, dict):
-            raise ValueError("--options must be a JSON object")
-        check_wire_limits(make(args.domain, **options))
-        if not (1 <= args.trials <= MAX_NUMBER and 0 <= args.seed <= MAX_SEED):
-            raise ValueError(f"--trials must be in [1, {MAX_NUMBER}] and --seed in [0, {MAX_SEED}]")
-        if args.rejoin_timeout < 0:
-            raise ValueError(f"--rejoin-timeout must be >= 0, got {args.rejoin_timeout}")
-        if args.resume and not args.rows:
-            raise ValueError("--resume needs --rows (the rows file to continue after)")
-        conf = config_from_args(args)
-    except (ValueError, json.JSONDecodeError) as exc:
-        log.error("%s", exc)
-        return EXIT_USAGE
-    return run_process(lambda stop: run(conf, args, options, stop), args.exit_with_parent, log, EXIT_ERROR)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--options is not valid JSON: {exc}") from None
+    if not isinstance(options, dict):
+        raise ValueError("--options must be a JSON object")
+    check_wire_limits(make(args.domain, **options))
+    if not (1 <= args.trials <= MAX_NUMBER and 0 <= args.seed <= MAX_SEED):
+        raise ValueError(f"--trials must be in [1, {MAX_NUMBER}] and --seed in [0, {MAX_SEED}]")
+    if args.rejoin_timeout < 0:
+        raise ValueError(f"--rejoin-timeout must be >= 0, got {args.rejoin_timeout}")
+    if args.resume and not args.rows:
+        raise ValueError("--resume needs --rows (the rows file to continue after)")
+    conf = config_from_args(args)
+    return lambda stop: run(conf, args, options, stop)
+
+
+def main(argv: list[str] | None = None, prog: str = "python -m world_server") -> int:
+    return run_service(build_parser(prog), argv, "world", _prepare, log)
 
 
 if __name__ == "__main__":

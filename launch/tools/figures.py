@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from launch.config import RunConfig
-from launch.results import SeedResult, TrialRow, curve_stats, plot_curve, read_trials, write_results
+from launch.results import SeedResult, TrialsCsvRow, curve_stats, plot_curve, read_trials, write_results
 
 
 @dataclass(frozen=True)
@@ -70,7 +70,7 @@ def configs(trials: int, seeds: int, mode: str, out: Path, workers: int, vehicle
             seeds=seeds,
             mode=mode,
             sharing=e.sharing,
-            team=e.team,
+            sensing=e.team,
             workers=workers,
             out=str(out / "runs" / e.name),
             domain_options={"vehicles": vehicles} if e.domain == "traffic" else {},
@@ -127,7 +127,7 @@ def _reusable(run_dir: Path, config: RunConfig) -> tuple[dict[str, Any], list[Se
         return None
     wanted = {
         "domain": config.domain,
-        "team": config.team,
+        "sensing": config.sensing,
         "sharing": config.sharing,
         "mode": config.mode,
         "trials": config.trials,
@@ -143,7 +143,7 @@ def _reusable(run_dir: Path, config: RunConfig) -> tuple[dict[str, Any], list[Se
     for seed, nodes in zip(config.seed_list, summary["field_nodes_final"]):
         cols = trials[seed]
         rows = [
-            TrialRow(seed, int(t), float(su), int(st), int(n), float(e), float(w))
+            TrialsCsvRow(seed, int(t), float(su), int(st), int(n), float(e), float(w))
             for t, su, st, n, e, w in zip(
                 cols["trial"], cols["success"], cols["steps"], cols["nodes"], cols["epsilon"], cols["wall_s"]
             )
