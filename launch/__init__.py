@@ -1,5 +1,5 @@
 """falconet's launcher and Python API: `RunConfig` and `run(config) -> RunResult` (launch.api), with the
-pieces a notebook uses directly, CognitiveField, FieldParams and the worlds (docs/api.md). The names load
+pieces a notebook uses directly, CognitiveField, FieldParams, TDFalconLearner and the worlds (docs/api.md). The names load
 on first use, so that importing a submodule (the CLI) stays cheap."""
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from launch.api import RunResult, run
     from launch.config import RunConfig
+    from agent_node.learner import TDFalconLearner, agent_rng
     from launch.distributed import DistributedOptions, RunFailed
     from policy_store.field import CognitiveField
     from policy_store.params import FieldParams
@@ -22,6 +23,8 @@ _WHERE = {
     "DistributedOptions": "launch.distributed",
     "RunFailed": "launch.distributed",
     "CognitiveField": "policy_store.field",
+    "TDFalconLearner": "agent_node.learner",
+    "agent_rng": "agent_node.learner",
     "FieldParams": "policy_store.params",
     "DOMAINS": "world_server.domains",
     "make": "world_server.domains",
@@ -49,7 +52,9 @@ __all__ = [
     "RunConfig",
     "RunFailed",
     "RunResult",
+    "TDFalconLearner",
     "TrafficWorld",
+    "agent_rng",
     "make",
     "run",
 ]

@@ -224,6 +224,9 @@ def _sniff(raw: str) -> Any:
     return raw
 
 
+_EXAMPLES: dict[Any, str] = {float: "0.5", int: "1", str: "a"}
+
+
 def type_name(kind: Any) -> str:
     """How an error message names the type `kind`."""
     origin, args = get_origin(kind), get_args(kind)
@@ -236,7 +239,8 @@ def type_name(kind: Any) -> str:
         if len(args) == 2 and args[1] is Ellipsis:
             return f"comma-separated {type_name(args[0])}s"
         if len(set(args)) == 1:
-            return f"{len(args)} comma-separated {type_name(args[0])}s (e.g. {','.join(['1'] * len(args))})"
+            example = ",".join([_EXAMPLES.get(args[0], "x")] * len(args))
+            return f"{len(args)} comma-separated {type_name(args[0])}s (e.g. {example})"
         return "comma-separated " + ", ".join(type_name(a) for a in args)
     if kind is bool:
         return "true or false"
