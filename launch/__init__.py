@@ -8,9 +8,9 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from agent_node.learner import TDFalconLearner, agent_rng
     from launch.api import RunResult, run
     from launch.config import RunConfig
-    from agent_node.learner import TDFalconLearner, agent_rng
     from launch.distributed import DistributedOptions, RunFailed
     from policy_store.field import CognitiveField
     from policy_store.params import FieldParams

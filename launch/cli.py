@@ -69,7 +69,7 @@ def _add_sensing(p: argparse.ArgumentParser) -> None:
         dest="sensing",
         choices=SENSINGS,
         default="nam",
-        help="herding: the agents' sensing, nam, cat or joint (default nam; --team is the same flag)",
+        help="herding: the agents' sensing, nam, cat or joint; --team is the same flag (default nam)",
     )
 
 

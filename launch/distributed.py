@@ -26,14 +26,14 @@ kill, an error) is started again with the same arguments (the same agent id and 
 incarnation appends to the same log, after a marker line). Two changes of arguments: a restarted store
 drops `--fresh`, so it loads its snapshots and write-ahead log, and a restarted world gets `--resume`, so it
 continues after the trials of its rows file. Not restarted, the run fails at once: exit status 2 (bad
-arguments) and 3 (what it waited for never came), which a restart would only repeat; and a child out of
+arguments, wire.cli.Exit.USAGE) and 3 (what it waited for never came, Exit.NEVER_CAME), which a restart would only repeat; and a child out of
 restarts. The children are told to wait for what may be restarting: the world waits up to `rejoin_timeout`
 (default 30 s) for the store and for agents that left, voiding and replaying the trial such an agent left
 (world_server.server), and each agent waits up to `store_wait` (default 30 s) for the store to come back
 before a failed predict goes again (policy_store.client). Zenoh clients reconnect to a restarted router by
 themselves, with Zenoh's default config (a retry every 1 s, backing off to 4 s), and declare their
-subscribers, queryables and liveliness tokens again (measured with eclipse-zenoh 1.10.2: the tokens were seen
-again 0.5-2 s after the router was back), so a router restart looks to the world like every process leaving
+subscribers, queryables and liveliness tokens again (with eclipse-zenoh 1.10, within about 2 s of the
+router's return), so a router restart looks to the world like every process leaving
 and coming back: the trial under way is voided and played again. The embedded router lives in this process
 and is not restarted; run `falconet router` and pass `--connect` to keep the router apart. Each seed's
 summary (and SeedResult) gets `faults`: voided trials (with the void events of the rows file), restarts per

@@ -681,8 +681,8 @@ def build_parser(prog: str = "python -m policy_store") -> argparse.ArgumentParse
         type=int,
         default=INLINE_MAX_NODES,
         metavar="N",
-        help=f"callbacks answer requests themselves while no field has more than N nodes (default "
-        f"{INLINE_MAX_NODES}; 0: always hand requests to the worker thread)",
+        help=f"callbacks answer requests themselves while no field has more than N nodes; 0: always hand "
+        f"requests to the worker thread (default {INLINE_MAX_NODES})",
     )
     add_zenoh_args(p)
     return p

@@ -26,10 +26,10 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 # Zenoh's runtime threads (the ZENOH_RUNTIME environment variable, read when a process opens its first
 # session). Zenoh's default is five tokio runtimes of up to two threads each (rx, tx, app, net, acc): a message
-# then crosses several threads in every process, and on this machine each wake-up costs more than the Python
-# work of a step. falconet's default, "single", runs all of Zenoh on one thread: a direct callback runs in the
-# thread that read the message, and what it sends is written when it returns. Measured here (3 agents, echo):
-# world step p50 1.7-1.8 ms instead of 2.8-3.0 ms. The price: a callback must never block on Zenoh, since
+# then crosses several threads in every process, and each thread wake-up can cost more than the Python work of
+# a step. falconet's default, "single", runs all of Zenoh on one thread: a direct callback runs in the thread
+# that read the message, and what it sends is written when it returns (docs/performance.md has the step times
+# of both). The price: a callback must never block on Zenoh, since
 # the thread that would unblock it is the one it occupies; falconet's callbacks only enqueue, or (agent,
 # store) send at most a few small non-express messages, which fit in the link's current batch.
 RUNTIME_PROFILES = {
@@ -39,7 +39,7 @@ RUNTIME_PROFILES = {
 _RUNTIME_MARK = "FALCONET_ZENOH_RUNTIME_SET"  # the ZENOH_RUNTIME value falconet set (a child may redo it)
 # With one thread, what a callback sends waits in the link's queue until the callback returns; Zenoh's default
 # queue holds 2 batches of up to 64 KB for data, and an express message closes its batch, so a callback with
-# three express puts blocked (for the 5 s congestion timeout: measured). falconet's callbacks send no express
+# three express puts blocks (until Zenoh's 5 s congestion timeout). falconet's callbacks send no express
 # messages, and the queue is raised to this many batches (Zenoh's maximum) as a margin.
 TX_QUEUE_BATCHES = 16
 
@@ -209,8 +209,8 @@ def callback(fn: Callable[[Any], Any]) -> Any:
 
     Direct callbacks keep the order in which one link delivered messages across all of a session's
     subscribers and queryables. zenoh-python's default (indirect: one Python thread per declared entity)
-    loses it: measured here, 25-30% of an agent's predicts reached the store before the learn it had put
-    just before, which would make a distributed run differ from the in-process one.
+    loses it: an agent's predict can then reach the store before the learn it put just before, which would
+    make a distributed run differ from the in-process one.
     """
 
     def safe(arg: Any) -> None:
