@@ -55,6 +55,7 @@ import zenoh
 
 from agent_node.learner import TDFalconLearner, agent_rng
 from policy_store.client import RemoteField, RemoteFieldError, fetch_params
+from policy_store.params import FieldParams
 from wire import (
     Act,
     Control,
@@ -113,7 +114,7 @@ class AgentNode:
         self.learner: TDFalconLearner | None = None
         self.field: RemoteField | None = None
         self._prefetched: _PrefetchedField | None = None
-        self.params = None  # FieldParams, from the store
+        self.params: FieldParams | None = None  # from the store
         self.seed: int | None = None
         self._last: tuple[int, int] | None = None
         self._trial: int | None = None  # the trial in progress (between start and finish)
@@ -246,18 +247,20 @@ class AgentNode:
             return
         self._last = pos
         learner = self._learner(obs)
+        field = self._remote()
         if obs.done:
             if self._trial == obs.trial:
+                assert obs.terminal is not None  # the codec requires it of a done observation
                 learner.finish(obs.terminal)
                 self.trials += 1
             self._trial = None
-            self.field.flush()  # before the ack: the world's stats query after the trial must see these learns
+            field.flush()  # before the ack: the world's stats query after the trial must see these learns
             self._act_pub.put(
                 Act(obs.trial, obs.step, None, learner.epsilon, done=True, invalid=self.invalid.count).encode()
             )
             return
         self._in_flight = True
-        self.field.predict_async(obs.state, lambda q: self._decide(obs, q), self._on_predict_error)
+        field.predict_async(obs.state, lambda q: self._decide(obs, q), self._on_predict_error)
 
     def _on_predict_error(self, exc: RemoteFieldError) -> None:
         with self._lock:
@@ -271,8 +274,9 @@ class AgentNode:
             self._in_flight = False
             if self._exit is not None:
                 return
-            learner = self.learner
-            self._prefetched.answer = (obs.state, q)
+            learner, prefetched = self.learner, self._prefetched
+            assert learner is not None and prefetched is not None  # handle() made them before the predict
+            prefetched.answer = (obs.state, q)
             try:
                 if obs.step == 0 or self._trial != obs.trial:
                     if self._trial is not None and self._trial != obs.trial:
@@ -290,9 +294,14 @@ class AgentNode:
                 return
             self._drain()
 
+    def _remote(self) -> RemoteField:
+        assert self.field is not None, "run() makes the RemoteField before any observation is handled"
+        return self.field
+
     def _learner(self, obs: Obs) -> TDFalconLearner:
         if self.learner is None:
-            self.field.n_actions = obs.n_actions
+            assert self._prefetched is not None and self.params is not None  # run() before observations are handled
+            self._remote().n_actions = obs.n_actions
             joining = obs.trial > 1 or obs.step > 0  # restarted or late: recompute the state (module docstring)
             rng = rejoin_rng(obs.seed, obs.index, obs.trial) if joining else agent_rng(obs.seed, obs.index)
             self.learner = TDFalconLearner(self._prefetched, obs.n_actions, self.params, rng)
@@ -318,10 +327,11 @@ def rejoin_rng(seed: int, index: int, trial: int) -> np.random.Generator:
     """The exploration RNG of an agent (re)joining at `trial`: child `trial` of agent_rng(seed, index)'s seed
     sequence (reproducible, and distinct from the stream a fault-free run uses)."""
     parent = agent_rng(seed, index).bit_generator.seed_seq
+    assert isinstance(parent, np.random.SeedSequence)
     return np.random.default_rng(np.random.SeedSequence(parent.entropy, spawn_key=(*parent.spawn_key, trial)))
 
 
-def scheduled_epsilon(params, finished: int) -> float:
+def scheduled_epsilon(params: FieldParams, finished: int) -> float:
     """Epsilon after `finished` end-of-trial decays (FieldParams' schedule, as TDFalconLearner.finish applies it)."""
     return max(params.epsilon_start - finished * params.epsilon_decay, params.epsilon_min)
 

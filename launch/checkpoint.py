@@ -35,6 +35,7 @@ from launch.config import SENSING_OPTION, RunConfig
 from launch.results import TRIAL_COLUMNS, TrialsCsvRow
 from policy_store.field import CognitiveField, SnapshotError, seal, unseal
 from policy_store.wal import write_atomic
+from wire.cli import DEFAULTS
 
 RUN_FILE = "run.json"
 CHECKPOINT_DIR = "checkpoint"
@@ -53,7 +54,7 @@ class Checkpointing:
     """How often a run checkpoints (every `every` trials, >= 1; also after a seed's last trial and when
     SIGINT/SIGTERM stops it), and whether it continues from the checkpoints already in its directory."""
 
-    every: int = 100
+    every: int = DEFAULTS.checkpoint_every
     resume: bool = False
 
     def __post_init__(self) -> None:

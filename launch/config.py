@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 from policy_store.params import FieldParams
+from wire.cli import DEFAULTS
 
 MODES = ("inprocess", "distributed")
 SHARINGS = ("shared", "individual")
@@ -57,7 +58,7 @@ class RunConfig:
     """One run: a domain, how many trials and seeds, and how agents map onto fields."""
 
     domain: str
-    trials: int = 1000
+    trials: int = DEFAULTS.trials
     seeds: int = 1
     first_seed: int = 0
     mode: str = "inprocess"
