@@ -1,3 +1,5 @@
+"""python -m launch: the `falconet` command (launch.cli)."""
+
 import sys
 
 from launch.cli import main
