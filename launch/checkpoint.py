@@ -31,10 +31,11 @@ from itertools import islice
 from pathlib import Path
 from typing import Any
 
-from launch.config import RunConfig
-from launch.results import TRIAL_COLUMNS, TrialRow
+from launch.config import SENSING_OPTION, RunConfig
+from launch.results import TRIAL_COLUMNS, TrialsCsvRow
 from policy_store.field import CognitiveField, SnapshotError, seal, unseal
 from policy_store.wal import write_atomic
+from wire.cli import DEFAULTS
 
 RUN_FILE = "run.json"
 CHECKPOINT_DIR = "checkpoint"
@@ -53,7 +54,7 @@ class Checkpointing:
     """How often a run checkpoints (every `every` trials, >= 1; also after a seed's last trial and when
     SIGINT/SIGTERM stops it), and whether it continues from the checkpoints already in its directory."""
 
-    every: int = 100
+    every: int = DEFAULTS.checkpoint_every
     resume: bool = False
 
     def __post_init__(self) -> None:
@@ -79,7 +80,7 @@ class SeedState:
     learners: dict[str, dict[str, Any]]
     """Agent id -> TDFalconLearner.state()."""
     fields: dict[str, CognitiveField]
-    rows: list[TrialRow]
+    rows: list[TrialsCsvRow]
 
 
 class SeedCheckpoint:
@@ -131,7 +132,7 @@ class SeedCheckpoint:
         rows = self._read_rows(trial)
         return SeedState(seed, trial, env_steps, decisions, wall_s, learners, fields, rows)
 
-    def _read_rows(self, trial: int) -> list[TrialRow]:
+    def _read_rows(self, trial: int) -> list[TrialsCsvRow]:
         """The first `trial` rows of rows.csv, checked to be this seed's trials 1..trial."""
         try:
             with open(self.rows_path, newline="") as fh:
@@ -152,7 +153,7 @@ class SeedCheckpoint:
             )
         try:
             rows = [
-                TrialRow(int(s), int(t), float(ok), int(st), int(n), float(eps), float(w))
+                TrialsCsvRow(int(s), int(t), float(ok), int(st), int(n), float(eps), float(w))
                 for s, t, ok, st, n, eps, w in raw
             ]
         except ValueError as exc:
@@ -263,7 +264,9 @@ def _option(key: str, sub: str | None = None) -> str:
     if key == "params":
         return f"--param {sub}"
     if key == "world_options":
-        return f"--{sub}" if sub in ("team", "vehicles") else f"--option {sub}"
+        if sub == SENSING_OPTION:
+            return "--sensing"
+        return "--vehicles" if sub == "vehicles" else f"--option {sub}"
     return f"--{key.replace('_', '-')}"
 
 
@@ -298,7 +301,7 @@ def _decode(path: Path) -> dict[str, Any]:
     return body
 
 
-def _csv_text(rows: list[TrialRow], header: bool) -> str:
+def _csv_text(rows: list[TrialsCsvRow], header: bool) -> str:
     buf = io.StringIO()
     writer = csv.writer(buf)
     if header:

@@ -26,14 +26,14 @@ kill, an error) is started again with the same arguments (the same agent id and 
 incarnation appends to the same log, after a marker line). Two changes of arguments: a restarted store
 drops `--fresh`, so it loads its snapshots and write-ahead log, and a restarted world gets `--resume`, so it
 continues after the trials of its rows file. Not restarted, the run fails at once: exit status 2 (bad
-arguments) and 3 (what it waited for never came), which a restart would only repeat; and a child out of
+arguments, wire.cli.Exit.USAGE) and 3 (what it waited for never came, Exit.NEVER_CAME), which a restart would only repeat; and a child out of
 restarts. The children are told to wait for what may be restarting: the world waits up to `rejoin_timeout`
 (default 30 s) for the store and for agents that left, voiding and replaying the trial such an agent left
 (world_server.server), and each agent waits up to `store_wait` (default 30 s) for the store to come back
 before a failed predict goes again (policy_store.client). Zenoh clients reconnect to a restarted router by
 themselves, with Zenoh's default config (a retry every 1 s, backing off to 4 s), and declare their
-subscribers, queryables and liveliness tokens again (measured with eclipse-zenoh 1.10.2: the tokens were seen
-again 0.5-2 s after the router was back), so a router restart looks to the world like every process leaving
+subscribers, queryables and liveliness tokens again (with eclipse-zenoh 1.10, within about 2 s of the
+router's return), so a router restart looks to the world like every process leaving
 and coming back: the trial under way is voided and played again. The embedded router lives in this process
 and is not restarted; run `falconet router` and pass `--connect` to keep the router apart. Each seed's
 summary (and SeedResult) gets `faults`: voided trials (with the void events of the rows file), restarts per
@@ -73,7 +73,7 @@ import zenoh
 
 from launch.checkpoint import read_run, start_run, write_run
 from launch.config import RunConfig
-from launch.results import WINDOW, Progress, SeedResult, TrialRow
+from launch.results import WINDOW, Progress, SeedResult, TrialsCsvRow
 from launch.router import Router, local_router
 from launch.secure import SecureSetup
 from wire import (
@@ -87,6 +87,7 @@ from wire import (
     make_config,
     payload_bytes,
 )
+from wire.cli import DEFAULTS, Exit
 from wire.codec import MAX_NUMBER, MAX_SEED
 from wire.invalid import InvalidMessages
 from world_server.domains import make
@@ -101,7 +102,8 @@ class RunFailed(RuntimeError):
     """A distributed run did not complete; the message says which process failed and how."""
 
 
-NO_RESTART = {2: "bad arguments", 3: "what it waited for never came"}  # exit statuses a restart would repeat
+# exit statuses a restart would only repeat
+NO_RESTART: dict[int, str] = {Exit.USAGE: "bad arguments", Exit.NEVER_CAME: "what it waited for never came"}
 
 
 @dataclass
@@ -313,13 +315,14 @@ class DistributedOptions:
     secure: SecureSetup | None = None  # per-role credentials and ACL (launch.secure)
     run: str | None = None  # base run name (default falconet-<random>)
     remote_agents: list[str] = field(default_factory=list)
-    join_timeout: float = 60.0
-    action_timeout: float = 5.0
+    connect_timeout: float = DEFAULTS.connect_timeout  # every process keeps trying to reach the router this long
+    join_timeout: float = DEFAULTS.join_timeout
+    action_timeout: float = DEFAULTS.action_timeout
     log_level: str = "INFO"  # of the children (their logs are files)
-    max_restarts: int = 3  # per child (Supervisor)
-    restart_backoff: float = 0.5  # seconds before a first restart, doubled for each further one
-    rejoin_timeout: float = 30.0  # the world waits this long for the store / agents that left
-    store_wait: float = 30.0  # an agent waits this long for the store to come back
+    max_restarts: int = DEFAULTS.max_restarts  # per child (Supervisor)
+    restart_backoff: float = DEFAULTS.restart_backoff  # seconds before a first restart, doubled for each further one
+    rejoin_timeout: float = DEFAULTS.supervised_rejoin_timeout  # the world waits this long for what left
+    store_wait: float = DEFAULTS.supervised_store_wait  # an agent waits this long for the store to come back
     resume: bool = False  # continue the run in config.out (run: from resume_run)
 
     def __post_init__(self) -> None:
@@ -368,7 +371,9 @@ def run_distributed(
     try:
         if options.connect:
             configure_runtime()  # the launcher's own session: callbacks that only enqueue
-            session = zenoh.open(make_config("client", options.connect, [], options.config_file("launcher"), 10.0))
+            session = zenoh.open(
+                make_config("client", options.connect, [], options.config_file("launcher"), options.connect_timeout)
+            )
             endpoints = list(options.connect)
         else:
             router = (
@@ -376,6 +381,7 @@ def run_distributed(
                 if options.listen
                 else local_router(config_file=options.config_file("router"))
             )
+            assert router.session is not None  # an open router has its session
             session, endpoints = router.session, [router.endpoint]
             log.info("router listening on %s", ", ".join(router.listen))
         try:
@@ -470,13 +476,13 @@ def _run_seed(
     if len(done) == config.trials:
         log.info("run %s: all %d trials are in %s already", run, config.trials, rows)
         return _seed_result(run, seed, played, agents, options, [], {}, 0, {}, len(done))
-    events: queue.SimpleQueue = queue.SimpleQueue()
+    events: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
     subs = [
         session.declare_subscriber(keys.trials, callback(lambda s: events.put(("row", payload_bytes(s.payload))))),
         session.declare_subscriber(keys.control, callback(lambda s: events.put(("control", payload_bytes(s.payload))))),
     ]
     group = ProcessGroup(log_dir, events, append=bool(done))
-    common = ["--run", run, "--log-level", options.log_level]
+    common = ["--run", run, "--log-level", options.log_level, "--connect-timeout", str(options.connect_timeout)]
     for ep in endpoints:
         common += ["--connect", ep]
     progress = Progress(f"{config.domain} seed {seed} (distributed)", config.trials, stream=stream)
@@ -563,6 +569,7 @@ def _run_seed(
             log_dir,
         )
         world_over, world_failed = False, ""  # the world exited 0, or for good (why)
+        item: Any  # a row's or control message's bytes, or the Child that exited
         while not (world_over and events.empty()):
             try:
                 kind, item = events.get(timeout=supervisor.timeout())
@@ -587,11 +594,12 @@ def _run_seed(
                 if msg.command == "abort":
                     summary = {**summary, "abort": msg.reason}
             elif kind == "exit":
-                why = supervisor.on_exit(item)
-                if item.role == "world" and item is group.current("world") and why != "":
-                    world, world_over, world_failed = item, True, why or ""
+                child: Child = item
+                why = supervisor.on_exit(child)
+                if child.role == "world" and child is group.current("world") and why != "":
+                    world, world_over, world_failed = child, True, why or ""
                 elif why:
-                    raise RunFailed(_failure(item, why))
+                    raise RunFailed(_failure(child, why))
         progress.close()
         if world_failed:
             reason = summary.get("abort")
@@ -669,15 +677,16 @@ def _seed_result(
     }
 
 
-def _trial_row(rec: TrialRecord) -> TrialRow:
-    return TrialRow(rec.seed, rec.trial, rec.success, rec.steps, rec.nodes, rec.epsilon, rec.wall_s)
+def _trial_row(rec: TrialRecord) -> TrialsCsvRow:
+    return TrialsCsvRow(rec.seed, rec.trial, rec.success, rec.steps, rec.nodes, rec.epsilon, rec.wall_s)
 
 
 def _read_rows(path: Path, seed: int) -> tuple[list[TrialRecord], list[dict]]:
     """The world's rows file: its trial records and the void events written with them (world_server.server);
     only complete lines count (a partial last line, of a crash, does not); ValueError naming the line unless
     they are trials 1..k of `seed`."""
-    records, voids = [], []
+    records: list[TrialRecord] = []
+    voids: list[dict] = []
     data = path.read_bytes()
     for n, line in enumerate(data[: data.rfind(b"\n") + 1].decode().splitlines(), 1):
         if line.strip():

@@ -22,7 +22,7 @@ from wire import Keys, TrialRecord, callback, payload_bytes, wait_for_tokens
 PY = sys.executable
 SUMMARY_KEYS = (
     "domain",
-    "team",
+    "sensing",
     "sharing",
     "mode",
     "trials",

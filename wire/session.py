@@ -4,8 +4,7 @@ Every falconet process takes the same flags (add_zenoh_args): ``--connect ENDPOI
 (repeatable), ``--zenoh-config FILE`` (a Zenoh JSON5 config passed through: auth, TLS, ACL, lease, ...),
 ``--connect-timeout S`` and ``--run NAME``. The config file is the base; falconet then sets the mode of the
 process's role (``client`` for store, world and agents; ``router`` for the router), turns multicast and
-gossip scouting off (SPEC §5: peers that only share a router did not exchange data, and a stray router on the
-host must not join a run), raises the link's queue of data batches to at least TX_QUEUE_BATCHES (see
+gossip scouting off (a stray router on the host must not join a run), raises the link's queue of data batches to at least TX_QUEUE_BATCHES (see
 configure_runtime), and sets the endpoints given on the command line.
 """
 
@@ -27,10 +26,10 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 # Zenoh's runtime threads (the ZENOH_RUNTIME environment variable, read when a process opens its first
 # session). Zenoh's default is five tokio runtimes of up to two threads each (rx, tx, app, net, acc): a message
-# then crosses several threads in every process, and on this machine each wake-up costs more than the Python
-# work of a step. falconet's default, "single", runs all of Zenoh on one thread: a direct callback runs in the
-# thread that read the message, and what it sends is written when it returns. Measured here (3 agents, echo):
-# world step p50 1.7-1.8 ms instead of 2.8-3.0 ms. The price: a callback must never block on Zenoh, since
+# then crosses several threads in every process, and each thread wake-up can cost more than the Python work of
+# a step. falconet's default, "single", runs all of Zenoh on one thread: a direct callback runs in the thread
+# that read the message, and what it sends is written when it returns (docs/performance.md has the step times
+# of both). The price: a callback must never block on Zenoh, since
 # the thread that would unblock it is the one it occupies; falconet's callbacks only enqueue, or (agent,
 # store) send at most a few small non-express messages, which fit in the link's current batch.
 RUNTIME_PROFILES = {
@@ -40,7 +39,7 @@ RUNTIME_PROFILES = {
 _RUNTIME_MARK = "FALCONET_ZENOH_RUNTIME_SET"  # the ZENOH_RUNTIME value falconet set (a child may redo it)
 # With one thread, what a callback sends waits in the link's queue until the callback returns; Zenoh's default
 # queue holds 2 batches of up to 64 KB for data, and an express message closes its batch, so a callback with
-# three express puts blocked (for the 5 s congestion timeout: measured). falconet's callbacks send no express
+# three express puts blocks (until Zenoh's 5 s congestion timeout). falconet's callbacks send no express
 # messages, and the queue is raised to this many batches (Zenoh's maximum) as a margin.
 TX_QUEUE_BATCHES = 16
 
@@ -66,49 +65,77 @@ def configure_runtime() -> str | None:
     return value
 
 
-def add_zenoh_args(parser: argparse.ArgumentParser, run_required: bool = True) -> None:
-    """The flags every process accepts (see the module docstring)."""
-    g = parser.add_argument_group("zenoh")
+CONNECT_TIMEOUT = 10.0  # seconds a process keeps trying to reach the router at start (wire.cli.DEFAULTS)
+
+
+def add_zenoh_args(
+    parser: argparse.ArgumentParser,
+    run_required: bool = True,
+    run_default: str | None = "falconet",
+    helps: dict[str, str] | None = None,
+    child: bool = True,
+) -> None:
+    """The session flags of every falconet program (see the module docstring): `helps` replaces the help of
+    a flag (by its dest: connect, listen, zenoh_config, run, log_level) where a program uses it its own way; `child`
+    adds the hidden --exit-with-parent of processes the launcher starts."""
+    helps = helps or {}
+    g = parser.add_argument_group("session")
     g.add_argument(
         "--connect",
         action="append",
         default=[],
         metavar="ENDPOINT",
-        help=f"router endpoint to connect to, e.g. tcp/HOST:7447 (repeatable; default "
-        f"{DEFAULT_ENDPOINT} for clients unless --listen or the config file names endpoints)",
+        help=helps.get(
+            "connect",
+            f"router endpoint to connect to, e.g. tcp/HOST:7447 (repeatable; default {DEFAULT_ENDPOINT} "
+            f"for clients unless --listen or the config file names endpoints)",
+        ),
     )
     g.add_argument(
         "--listen",
         action="append",
         default=[],
         metavar="ENDPOINT",
-        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)",
+        help=helps.get("listen", "endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)"),
     )
     g.add_argument(
         "--zenoh-config",
         metavar="FILE",
         default=None,
-        help="Zenoh JSON5 configuration used as the base (mode and scouting are set by falconet)",
+        help=helps.get(
+            "zenoh_config", "Zenoh JSON5 configuration used as the base (mode and scouting are set by falconet)"
+        ),
     )
     g.add_argument(
         "--connect-timeout",
         type=float,
-        default=10.0,
+        default=CONNECT_TIMEOUT,
         metavar="S",
-        help="seconds to keep trying to reach the router at start (default 10)",
+        help=f"seconds to keep trying to reach the router at start (default {CONNECT_TIMEOUT:g})",
     )
     g.add_argument(
         "--run",
         required=run_required,
-        default=None if run_required else "falconet",
-        help="run name: every key is under falconet/<run>/",
+        default=None if run_required else run_default,
+        metavar="NAME",
+        help=helps.get("run", "run name: every key is under falconet/<run>/"),
     )
-    g.add_argument("--exit-with-parent", type=int, default=None, metavar="PID", help=argparse.SUPPRESS)
+    if child:
+        g.add_argument("--exit-with-parent", type=int, default=None, metavar="PID", help=argparse.SUPPRESS)
     g.add_argument(
         "--log-level",
         default=os.environ.get("FALCONET_LOG", "INFO"),
-        help="logging level (default INFO, or $FALCONET_LOG)",
+        type=_log_level,
+        metavar="LEVEL",
+        help=helps.get("log_level", "logging level: DEBUG, INFO, WARNING or ERROR (default INFO, or $FALCONET_LOG)"),
     )
+
+
+def _log_level(text: str) -> str:
+    level = text.strip().upper()
+    if level not in ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"):
+        raise argparse.ArgumentTypeError(f"expected DEBUG, INFO, WARNING or ERROR, got {text!r}")
+    return level
 
 
 def make_config(
@@ -182,8 +209,8 @@ def callback(fn: Callable[[Any], Any]) -> Any:
 
     Direct callbacks keep the order in which one link delivered messages across all of a session's
     subscribers and queryables. zenoh-python's default (indirect: one Python thread per declared entity)
-    loses it: measured here, 25-30% of an agent's predicts reached the store before the learn it had put
-    just before, which would make a distributed run differ from the in-process one.
+    loses it: an agent's predict can then reach the store before the learn it put just before, which would
+    make a distributed run differ from the in-process one.
     """
 
     def safe(arg: Any) -> None:
