@@ -289,6 +289,8 @@ class RemoteField:
 
     def learn(self, state: np.ndarray, action: int, q: float) -> None:
         """Teach Q(state, action) = q without waiting (the node index is not known here)."""
+        if self.n_actions is None:
+            raise RemoteFieldError(f"{self._key}: n_actions is not set")
         msg = Learn(np.asarray(state, np.float64), self.n_actions, int(action), float(q))
         self.learns += 1
         if self.defer_learns:

@@ -184,7 +184,7 @@ class PolicyStore:
         """Declare everything, run the worker until `stop`, then finalise pending queries and snapshot."""
         k = self.keys
         arrive = self._arrive
-        entities = [
+        entities: list[zenoh.Queryable | zenoh.Subscriber] = [
             session.declare_queryable(k.predict_all, callback(lambda q: arrive((_PREDICT, q)))),
             session.declare_queryable(k.info_all, callback(lambda q: arrive((_INFO, q)))),
             session.declare_queryable(k.stats, callback(lambda q: arrive((_STATS, q)))),
@@ -477,7 +477,14 @@ class PolicyStore:
         if self._wal is not None and not self._dirty:
             self._wal.close()
             self._wal = None
-            remove_logs(self.snapshot_dir, self._generation + 1)
+            remove_logs(self._snapshots, self._generation + 1)
+
+    @property
+    def _snapshots(self) -> Path:
+        """The snapshot/WAL directory; only persistence code asks, and only when there is one."""
+        if self.snapshot_dir is None:
+            raise RuntimeError("the store runs without a snapshot directory")
+        return self.snapshot_dir
 
     def _rotate(self) -> list[Path]:
         """policy_store.wal's rotation: the next log (its base: every field's snapshot hash after this
@@ -485,13 +492,13 @@ class PolicyStore:
         self._durable()
         blobs = {name: self.fields[name].to_bytes() for name in sorted(self._dirty)}
         hashes = {name: snapshot_hash(blob) for name, blob in blobs.items()}
-        writer = WalWriter.start(self.snapshot_dir, self._generation + 1, {**self._snap_hash, **hashes}, self.wal_fsync)
+        writer = WalWriter.start(self._snapshots, self._generation + 1, {**self._snap_hash, **hashes}, self.wal_fsync)
         if self._wal is not None:
             self._wal.close()
         self._wal, self._generation = writer, self._generation + 1
         written, failed = [], set()
         for name, blob in blobs.items():
-            path = self.snapshot_dir / f"{name}{SNAPSHOT_SUFFIX}"
+            path = self._snapshots / f"{name}{SNAPSHOT_SUFFIX}"
             try:
                 write_atomic(path, blob)
             except OSError as exc:
@@ -502,14 +509,14 @@ class PolicyStore:
             written.append(path)
         self._dirty = failed
         if not failed:
-            remove_logs(self.snapshot_dir, self._generation)
+            remove_logs(self._snapshots, self._generation)
         log.debug("snapshot: %s; logging to %s", [p.name for p in written], writer.path.name)
         return written
 
     def _clear(self) -> None:
         """`fresh`: delete the mapping's snapshots and every log, so no later start can see them."""
-        paths = [self.snapshot_dir / f"{name}{SNAPSHOT_SUFFIX}" for name in sorted(set(self.mapping.values()))]
-        removed = [p for p in paths if p.exists()] + [p for _, p in log_files(self.snapshot_dir)]
+        paths = [self._snapshots / f"{name}{SNAPSHOT_SUFFIX}" for name in sorted(set(self.mapping.values()))]
+        removed = [p for p in paths if p.exists()] + [p for _, p in log_files(self._snapshots)]
         for path in removed:
             path.unlink()
         if removed:
@@ -519,7 +526,7 @@ class PolicyStore:
         """The mapping's snapshots, then the logged entries they miss (policy_store.wal, Recovery)."""
         names = set(self.mapping.values())
         others: dict[str, str] = {}  # hashes of the snapshots of other fields: which of their learns are in them
-        for path in sorted(self.snapshot_dir.glob(f"*{SNAPSHOT_SUFFIX}")):
+        for path in sorted(self._snapshots.glob(f"*{SNAPSHOT_SUFFIX}")):
             name = path.name[: -len(SNAPSHOT_SUFFIX)]
             if name not in names:
                 log.warning("snapshot %s names no field of this mapping; not loaded", path)
@@ -537,7 +544,7 @@ class PolicyStore:
             self.fields[name] = field
             self._snap_hash[name] = snapshot_hash(blob)
             log.info("field %r loaded from %s: %d nodes", name, path, field.n_nodes)
-        logs = list_logs(self.snapshot_dir)  # WalError is a ValueError naming file and offset
+        logs = list_logs(self._snapshots)  # WalError is a ValueError naming file and offset
         self._generation = max((lf.generation for lf in logs), default=0)
         for lf in logs:
             if lf.torn:
