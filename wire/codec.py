@@ -28,6 +28,7 @@ MAX_LEARNS = 1024  # learns inside one predict
 SHOW_MAX = 80  # characters of an offending value shown in a problem's text
 
 _F64, _BOOL = np.dtype("<f8"), np.dtype(np.bool_)
+_Sized = tuple[np.ndarray, int]  # a vector and its length
 _FLOAT_MAX = sys.float_info.max
 
 Trial = Annotated[int, Meta(ge=1, le=MAX_NUMBER)]
@@ -39,11 +40,10 @@ NActions = Annotated[int, Meta(ge=1, le=MAX_ACTIONS)]
 Action = Annotated[int, Meta(ge=0, le=MAX_ACTIONS - 1)]
 Unit = Annotated[float, Meta(ge=0.0, le=1.0)]
 Finite = Annotated[float, Meta(ge=-_FLOAT_MAX, le=_FLOAT_MAX)]
-# JSON-like values at most 4 levels deep (a control summary): finite floats, string keys
 Json0 = None | bool | int | Finite | str
 Json1 = Json0 | list[Json0] | dict[str, Json0]
 Json2 = Json0 | list[Json1] | dict[str, Json1]
-Json3 = Json0 | list[Json2] | dict[str, Json2]
+Json3 = Json0 | list[Json2] | dict[str, Json2]  # JSON-like, at most 4 levels deep: a control summary
 Command = Literal["done", "abort"]
 CONTROL_COMMANDS: tuple[str, ...] = get_args(Command)
 
@@ -117,9 +117,6 @@ def check_no_payload(payload: Any, key: str, what: str) -> None:
         raise WireError(key, f"{what} request carries no payload, got {len(raw)} bytes")
 
 
-_Sized = tuple[np.ndarray, int]  # a vector and its length
-
-
 class _FromWire(np.ndarray):
     """The raw bytes of a vector field as decoded (uint8), before its class's __post_init__ checks them."""
 
@@ -138,19 +135,21 @@ def _vector(
         raise ValueError(
             f"field {name!r} must be {length} {dtype.name} values ({length * dtype.itemsize} bytes), got {value.nbytes} bytes"
         )
-    if dtype == np.bool_:
+    if dtype == _BOOL:
         raw = value.tobytes()
         if raw.translate(None, b"\x00\x01"):
             raise ValueError(f"field {name!r} holds a byte other than 0 or 1")
         if one and b"\x01" not in raw:
             raise ValueError(f"field {name!r} allows no action")
-    arr = value.view(dtype, np.ndarray)
-    values = arr.tolist()
-    if dtype == _F64 and not math.isfinite(sum(values)) and not np.isfinite(arr).all():  # finite sum: all are
+        return np.frombuffer(raw, np.bool_).copy(), length
+    arr = value.view(_F64, np.ndarray)
+    few = arr.tolist() if length <= 64 else []  # Python's min and max are faster on a few values
+    lo, hi = (min(few), max(few)) if few and math.isfinite(sum(few)) else (float(arr.min()), float(arr.max()))
+    if not (math.isfinite(lo) and math.isfinite(hi)):  # numpy's min and max propagate NaN
         raise ValueError(f"field {name!r} holds a non-finite value")
-    if unit and not (0.0 <= min(values) and max(values) <= 1.0):
-        bad = next(i for i, x in enumerate(values) if not 0.0 <= x <= 1.0)
-        raise ValueError(f"{name} values must lie in [0, 1]; index {bad} is {values[bad]}")
+    if unit and not (0.0 <= lo and hi <= 1.0):
+        bad = int(np.flatnonzero((arr < 0.0) | (arr > 1.0))[0])
+        raise ValueError(f"{name} values must lie in [0, 1]; index {bad} is {arr[bad]}")
     return arr.copy(), length
 
 
