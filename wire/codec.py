@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import sys
-from typing import Annotated, Any, Literal, TypeVar, get_args
+from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar, get_args
 
 import msgspec
 import numpy as np
@@ -29,6 +29,10 @@ SHOW_MAX = 80  # characters of an offending value shown in a problem's text
 
 _F64, _BOOL = np.dtype("<f8"), np.dtype(np.bool_)
 _Sized = tuple[np.ndarray, int]  # a vector and its length
+if TYPE_CHECKING:
+    Vector = np.ndarray  # what a vector field holds
+else:
+    Vector = bytes  # what msgspec reads it as; the class's __post_init__ checks it and makes the array
 _FLOAT_MAX = sys.float_info.max
 
 Trial = Annotated[int, Meta(ge=1, le=MAX_NUMBER)]
@@ -117,34 +121,32 @@ def check_no_payload(payload: Any, key: str, what: str) -> None:
         raise WireError(key, f"{what} request carries no payload, got {len(raw)} bytes")
 
 
-class _FromWire(np.ndarray):
-    """The raw bytes of a vector field as decoded (uint8), before its class's __post_init__ checks them."""
-
-
 def _vector(
     value: Any, length: int, name: str, dtype: np.dtype = _F64, unit: bool = False, one: bool = False
 ) -> _Sized:
     """A vector and its length. From the wire: `length` values of `dtype`, float64 ones finite (with `unit` in
     [0, 1]), bool ones bytes of 0/1 (with `one` at least one 1), as a writable copy; from a caller: converted."""
-    if type(value) is not _FromWire:
+    if type(value) is not bytes:
         arr = np.asarray(value, dtype)
         return arr, len(arr)
     if not length:
         raise ValueError(f"missing field {'state_dim' if name == 'state' else 'n_actions'!r}")
-    if value.nbytes != length * dtype.itemsize:
+    if len(value) != length * dtype.itemsize:
         raise ValueError(
-            f"field {name!r} must be {length} {dtype.name} values ({length * dtype.itemsize} bytes), got {value.nbytes} bytes"
+            f"field {name!r} must be {length} {dtype.name} values ({length * dtype.itemsize} bytes), got {len(value)} bytes"
         )
-    if dtype == _BOOL:
-        raw = value.tobytes()
-        if raw.translate(None, b"\x00\x01"):
+    if dtype is _BOOL:
+        if value.translate(None, b"\x00\x01"):
             raise ValueError(f"field {name!r} holds a byte other than 0 or 1")
-        if one and b"\x01" not in raw:
+        if one and b"\x01" not in value:
             raise ValueError(f"field {name!r} allows no action")
-        return np.frombuffer(raw, np.bool_).copy(), length
-    arr = value.view(_F64, np.ndarray)
-    few = arr.tolist() if length <= 64 else []  # Python's min and max are faster on a few values
-    lo, hi = (min(few), max(few)) if few and math.isfinite(sum(few)) else (float(arr.min()), float(arr.max()))
+        return np.frombuffer(value, np.bool_).copy(), length
+    arr = np.frombuffer(value, _F64)
+    few = arr.tolist() if length <= 64 else []  # Python is faster than numpy on a few values
+    if few and math.isfinite(sum(few)):  # a finite sum: every value is finite
+        lo, hi = (min(few), max(few)) if unit else (0.0, 1.0)
+    else:
+        lo, hi = float(arr.min()), float(arr.max())
     if not (math.isfinite(lo) and math.isfinite(hi)):  # numpy's min and max propagate NaN
         raise ValueError(f"field {name!r} holds a non-finite value")
     if unit and not (0.0 <= lo and hi <= 1.0):
@@ -158,13 +160,6 @@ def _enc_hook(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         return obj.tobytes()
     return obj.item() if isinstance(obj, np.generic) else int(obj)
-
-
-def _dec_hook(type_: type, obj: Any) -> Any:
-    """A vector field arrives as bytes; its class's __post_init__ checks and converts it."""
-    if type_ is np.ndarray and type(obj) is bytes:
-        return np.frombuffer(obj, np.uint8).view(_FromWire)
-    raise TypeError(f"Expected `bytes`, got `{type(obj).__name__}`")
 
 
 class _DefaultVersion(int):
@@ -209,8 +204,8 @@ class Obs(Message, tag="obs"):
     step: Number
     seed: Seed
     index: Number
-    state: np.ndarray
-    mask: np.ndarray
+    state: Vector
+    mask: Vector
     reward: Finite | None = None
     done: bool = False
     terminal: Unit | None = None
@@ -246,7 +241,7 @@ class Act(Message, tag="act"):
 class Learned(msgspec.Struct, array_like=True, forbid_unknown_fields=True):
     """One learn inside a PredictRequest, of the request's dims: on the wire the triple [state, action, q]."""
 
-    state: np.ndarray
+    state: Vector
     action: Action
     q: Unit
 
@@ -255,7 +250,7 @@ class PredictRequest(Message, tag="predict"):
     """Agent -> store, the payload of a get on store/predict/<agent> (the dims create the field lazily), with
     the agent's learns since its previous request, oldest first, which the store applies first (UNSET: none)."""
 
-    state: np.ndarray
+    state: Vector
     n_actions: NActions
     learns: Annotated[list[Learned], Meta(max_length=MAX_LEARNS)] | UnsetType = UNSET
     state_dim: StateDim = 0
@@ -280,7 +275,7 @@ class PredictRequest(Message, tag="predict"):
 class PredictReply(Message, tag="q"):
     """Store -> agent: Q of every action, the field that answered and its committed node count."""
 
-    q: np.ndarray
+    q: Vector
     field: str
     n_nodes: Count
     n_actions: NActions = 0
@@ -292,7 +287,7 @@ class PredictReply(Message, tag="q"):
 class Learn(Message, tag="learn"):
     """Agent -> store, put on store/learn/<agent> (reliable, BLOCK): present (state, action, q) and learn."""
 
-    state: np.ndarray
+    state: Vector
     n_actions: NActions
     action: Action
     q: Unit
@@ -367,5 +362,4 @@ class Control(Message, tag="control"):
 _ENCODER = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
 _DECODER = msgspec.msgpack.Decoder(
     Obs | Act | PredictRequest | PredictReply | Learn | Info | Stats | ErrorReply | TrialRecord | Control,
-    dec_hook=_dec_hook,
 )
