@@ -194,7 +194,7 @@ def test_obs_field_problems_are_named(changes, problem):
 
 def test_other_message_problems_are_named():
     with pytest.raises(
-        WireError, match="only a done ack, and every done ack, has action null: action None, done False"
+        WireError, match="a done ack has action null, any other act an action: got action None, done False"
     ):
         Act.decode(_raw(v=PROTOCOL_VERSION, kind="act", trial=1, step=0, action=None, epsilon=0.1, done=False), "k")
     with pytest.raises(WireError, match=r"act: Expected `float` <= 1.0 - at `\$.epsilon`"):
@@ -239,7 +239,7 @@ def test_client_config_turns_scouting_off_and_sets_endpoints(tmp_path):
         make_config("client", [], [], str(tmp_path / "missing.json5"))
 
 
-# ---------------------------------------------------------------------------------------------- protocol 2
+# ---------------------------------------------------------------------------------------------- piggybacked learns
 
 
 def test_predict_request_carries_learns_in_order():
@@ -325,7 +325,7 @@ def test_config_raises_the_tx_queue(tmp_path):
     assert json.loads(conf.get_json("transport/link/tx/queue/size/control")) == 3  # the rest passes through
 
 
-# ---------------------------------------------------------------------------------------------- limits (issue 6)
+# ---------------------------------------------------------------------------------------------- limits
 
 
 def _valid_messages() -> dict[str, tuple[bytes, type]]:
@@ -390,7 +390,7 @@ def test_payload_size_limit_of_every_kind(kind):
         (Obs, {"kind": "x" * 500}, "expected kind 'obs', got 'xxxxxxxx"),
         (Act, {"trial": 2**31}, "act: Expected `int` <= 2147483647 - at `$.trial`"),
         (Act, {"action": MAX_ACTIONS}, f"Expected `int` <= {MAX_ACTIONS - 1} - at `$.action`"),
-        (Act, {"done": True}, "act: only a done ack, and every done ack, has action null: action 1, done True"),
+        (Act, {"done": True}, "act: a done ack has action null, any other act an action: got action 1, done True"),
         (Act, {"invalid": -1}, "Expected `int` >= 0 - at `$.invalid`"),
         (Act, {"invalid": "3"}, "Expected `int | null`, got `str` - at `$.invalid`"),
         (

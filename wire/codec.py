@@ -234,7 +234,7 @@ class Act(Message, tag="act"):
     def __post_init__(self) -> None:
         if (self.action is None) != bool(self.done):
             raise ValueError(
-                f"only a done ack, and every done ack, has action null: action {self.action}, done {self.done}"
+                f"a done ack has action null, any other act an action: got action {self.action}, done {self.done}"
             )
 
 
