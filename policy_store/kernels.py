@@ -1,0 +1,537 @@
+"""Compiled loops of the cognitive field: prediction, resonance search and learning over its weight buffer.
+
+Every function takes the field's one float64 buffer `w` of shape (rows, capacity), one column per node, laid out
+by `Layout` (templates, then the cached norms, choice denominators, action terms and values), the support bit
+words `sup` (words, capacity), the number of committed nodes `n` (column n is the uncommitted node), and the
+parameter vector of `param_vector`. The arithmetic repeats the numpy reference (policy_store/field_reference.py)
+operation for operation, so both give the same bits; docs/kernels.md explains the loops and the tests.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from policy_store.params import FieldParams
+
+# Offsets into the parameter vector.
+ALPHA, GAMMA, RHO, RHO_PREDICT = 0, 3, 6, 9
+PSI, BETA, INITIAL_Q, MIDPOINT, STATE_ACTION = 12, 13, 14, 15, 16
+DIRECT_RHO, DIRECT_ALPHA = 17, 20
+N_PARAMS = 21
+
+# Prediction paths (`predict_mode`).
+PREDICT_PLAIN, PREDICT_EXACT, PREDICT_SEARCH = 0, 1, 2
+
+
+def param_vector(p: FieldParams) -> np.ndarray:
+    """The parameters the kernels read, as one float64 vector (offsets above)."""
+    v = np.zeros(N_PARAMS)
+    v[ALPHA : ALPHA + 3] = p.alpha
+    v[GAMMA : GAMMA + 3] = p.gamma
+    v[RHO : RHO + 3] = p.rho
+    v[RHO_PREDICT : RHO_PREDICT + 3] = p.rho_predict
+    v[PSI], v[BETA], v[INITIAL_Q] = p.psi, p.beta, p.initial_q
+    v[MIDPOINT] = p.readout == "midpoint"
+    v[STATE_ACTION] = p.overwrite == "state_action"
+    v[DIRECT_RHO : DIRECT_RHO + 3] = p.direct_rho
+    v[DIRECT_ALPHA] = p.direct_alpha
+    return v
+
+
+def predict_mode(p: FieldParams) -> int:
+    """Which prediction path the parameters take: no vigilance, state vigilance 1, or a full search."""
+    if not any(p.rho_predict):
+        return PREDICT_PLAIN
+    return PREDICT_EXACT if p.rho_predict[0] >= 1.0 else PREDICT_SEARCH
+
+
+class Layout:
+    """Row offsets of the field buffer for a state of `s` and `a` actions."""
+
+    def __init__(self, s: int, a: int) -> None:
+        self.ws = slice(0, s)
+        self.wa = slice(s, s + a)
+        self.wr = slice(s + a, s + a + 2)
+        self.norm = slice(s + a + 2, s + a + 5)
+        self.inv_s = s + a + 5
+        self.act = slice(s + a + 6, s + 2 * a + 6)
+        self.q = s + 2 * a + 6
+        self.rows = s + 2 * a + 7
+
+
+# ---------------------------------------------------------------------------------------------------- helpers
+
+
+@njit(cache=True)
+def _rows(s: int, a: int) -> tuple[int, int, int, int, int, int]:
+    """Row offsets (w_A, w_R, norms, inv_s, act, q) of the buffer; w_S starts at row 0."""
+    return s, s + a, s + a + 2, s + a + 5, s + a + 6, s + 2 * a + 6
+
+
+@njit(cache=True)
+def in_unit(x: np.ndarray) -> bool:
+    """Whether every entry of x lies in [0, 1] (NaN does not)."""
+    for v in x:
+        if not (v >= 0.0 and v <= 1.0):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _block_sum(w: np.ndarray, first: int, count: int, col: int) -> float:
+    """numpy's sum of at most 128 contiguous entries: sequential below 8, else eight interleaved partial sums."""
+    if count < 8:
+        res = 0.0
+        for i in range(count):
+            res += w[first + i, col]
+        return res
+    r = np.empty(8)
+    for i in range(8):
+        r[i] = w[first + i, col]
+    i = 8
+    stop = count - count % 8
+    while i < stop:
+        for t in range(8):
+            r[t] += w[first + i + t, col]
+        i += 8
+    res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < count:
+        res += w[first + i, col]
+        i += 1
+    return res
+
+
+@njit(cache=True)
+def pairwise_sum(w: np.ndarray, first: int, count: int, col: int) -> float:
+    """numpy's pairwise sum of w[first : first + count, col], bit for bit (what np.sum gives on a contiguous
+    row): blocks of at most 128 entries, halves (cut at a multiple of 8) added recursively. The recursion runs
+    on an explicit stack (numba's cache does not hold recursive functions)."""
+    if count <= 128:
+        return _block_sum(w, first, count, col)
+    firsts = np.empty(64, np.int64)
+    counts = np.empty(64, np.int64)
+    stages = np.empty(64, np.int64)
+    values = np.empty(64)
+    top, held = 0, 0
+    firsts[0], counts[0], stages[0] = first, count, 0
+    while top >= 0:
+        f, c = firsts[top], counts[top]
+        if c <= 128:
+            values[held] = _block_sum(w, f, c, col)
+            held += 1
+            top -= 1
+            continue
+        half = c // 2
+        half -= half % 8
+        if stages[top] == 2:
+            values[held - 2] = values[held - 2] + values[held - 1]
+            held -= 1
+            top -= 1
+            continue
+        stages[top] += 1
+        sub_first = f if stages[top] == 1 else f + half
+        sub_count = half if stages[top] == 1 else c - half
+        top += 1
+        firsts[top], counts[top], stages[top] = sub_first, sub_count, 0
+    return values[0]
+
+
+@njit(cache=True)
+def refresh(w: np.ndarray, sup: np.ndarray, s: int, a: int, j: int, pv: np.ndarray) -> None:
+    """Recompute node j's norms, choice denominator, action terms, value and support from its templates."""
+    ra, rr, rn, ri, rc, rq = _rows(s, a)
+    n0 = pairwise_sum(w, 0, s, j)
+    n1 = pairwise_sum(w, ra, a, j)
+    n2 = pairwise_sum(w, rr, 2, j)
+    w[rn, j], w[rn + 1, j], w[rn + 2, j] = n0, n1, n2
+    w[ri, j] = pv[GAMMA] / (pv[ALPHA] + n0)
+    for k in range(a):
+        w[rc + k, j] = pv[GAMMA + 1] * w[ra + k, j] / (pv[ALPHA + 1] + n1)
+    w[rq, j] = w[rr, j] if pv[MIDPOINT] == 0.0 else (w[rr, j] + 1.0 - w[rr + 1, j]) / 2.0
+    for word in range(sup.shape[0]):
+        bits = np.uint64(0)
+        for k in range(64 * word, min(64 * word + 64, s)):
+            if w[k, j] > 0.0:
+                bits |= np.uint64(1) << np.uint64(k - 64 * word)
+        sup[word, j] = bits
+
+
+@njit(cache=True)
+def refresh_all(w: np.ndarray, sup: np.ndarray, s: int, a: int, n: int, pv: np.ndarray) -> None:
+    """refresh() for nodes 0..n-1."""
+    for j in range(n):
+        refresh(w, sup, s, a, j, pv)
+
+
+@njit(cache=True)
+def reset(w: np.ndarray, sup: np.ndarray, s: int, a: int, j: int, pv: np.ndarray) -> None:
+    """Make column j the uncommitted node: all weights 1, value initial_q."""
+    for k in range(s + a + 2):
+        w[k, j] = 1.0
+    refresh(w, sup, s, a, j, pv)
+    w[_rows(s, a)[5], j] = pv[INITIAL_Q]
+
+
+@njit(cache=True)
+def _covering(w: np.ndarray, sup: np.ndarray, x: np.ndarray, n: int) -> np.ndarray:
+    """Ascending indices (the uncommitted node n last) of the nodes whose w_S is > 0 wherever x is: the only
+    ones that can have state match 1."""
+    words = sup.shape[0]
+    need = np.zeros(words, np.uint64)
+    for k in range(x.shape[0]):
+        if x[k] > 0.0:
+            need[k // 64] |= np.uint64(1) << np.uint64(k % 64)
+    cols = np.empty(n + 1, np.int64)
+    c = 0
+    for j in range(n + 1):
+        ok = True
+        for word in range(words):
+            if sup[word, j] & need[word] != need[word]:
+                ok = False
+                break
+        if ok:
+            cols[c] = j
+            c += 1
+    return cols[:c]
+
+
+@njit(cache=True)
+def _state_overlap_all(w: np.ndarray, x: np.ndarray, m: int) -> np.ndarray:
+    """|x ^ w_S| of nodes 0..m-1, each summed over the state entries in order."""
+    num = np.zeros(m)
+    for k in range(x.shape[0]):
+        xk = x[k]
+        row = w[k]
+        for j in range(m):
+            v = row[j]
+            num[j] += v if v < xk else xk
+    return num
+
+
+@njit(cache=True)
+def _state_overlap_cols(w: np.ndarray, x: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """|x ^ w_S| of the nodes `cols`, each summed over the state entries in order."""
+    num = np.zeros(cols.shape[0])
+    for k in range(x.shape[0]):
+        xk = x[k]
+        row = w[k]
+        for i in range(cols.shape[0]):
+            v = row[cols[i]]
+            num[i] += v if v < xk else xk
+    return num
+
+
+@njit(cache=True)
+def _sequential_sum(x: np.ndarray) -> float:
+    total = 0.0
+    for v in x:
+        total += v
+    return total
+
+
+@njit(cache=True)
+def _walk(
+    choice: np.ndarray, match_s: np.ndarray, fails: np.ndarray, perfect: np.ndarray, rho_s: float, psi: float
+) -> tuple[int, bool]:
+    """Visit the candidates in choice order (first index on ties) from one event to the next: a resonance ends
+    the walk, a failure with a perfect match stops it, any other failure with state match above the vigilance
+    raises the vigilance (match tracking). Returns (position of the last visit, whether it was a stop)."""
+    c = choice.shape[0]
+    last_c = np.inf
+    last_k = c
+    while True:
+        best = -1
+        best_c = -1.0
+        for i in range(c):
+            ci = choice[i]
+            if ci > last_c or (ci == last_c and i <= last_k):
+                continue  # visited already: at or before the last visit in choice order
+            ms = match_s[i]
+            if ms >= rho_s and (not fails[i] or perfect[i] or ms > rho_s) and ci > best_c:
+                best, best_c = i, ci
+        if best < 0:
+            raise RuntimeError("resonance search ran out of candidates")
+        if not fails[best]:
+            return best, False
+        if perfect[best]:
+            return best, True
+        rho_s = min(match_s[best] + psi, 1.0)
+        last_c, last_k = choice[best], best
+
+
+# ---------------------------------------------------------------------------------------------------- search
+
+
+@njit(cache=True)
+def search(
+    w: np.ndarray,
+    sup: np.ndarray,
+    n: int,
+    xs: np.ndarray,
+    a: int,
+    action: int,
+    xr0: float,
+    xr1: float,
+    alpha: np.ndarray,
+    gamma: np.ndarray,
+    rho: np.ndarray,
+    psi: float,
+    state_action: bool,
+) -> tuple[int, bool]:
+    """Resonance search with match tracking on the state channel for input (xs, xa, (xr0, xr1)); xa is one-hot
+    on `action`, or all ones when action < 0. Returns (winner, perfect_mismatch). With state vigilance 1 only the
+    nodes whose support covers the state's are candidates (match tracking cannot raise a vigilance of 1)."""
+    s = xs.shape[0]
+    ra, rr, rn, _, _, _ = _rows(s, a)
+    if rho[0] >= 1.0:
+        cols = _covering(w, sup, xs, n)
+        if cols.shape[0] == 1:
+            return n, False
+        num_s = _state_overlap_cols(w, xs, cols)
+    else:
+        cols = np.arange(n + 1)
+        num_s = _state_overlap_all(w, xs, n + 1)
+    c = cols.shape[0]
+    sum_s = _sequential_sum(xs)
+    sum_a = 1.0 if action >= 0 else float(a)
+    sum_r = xr0 + xr1
+    choice = np.empty(c)
+    match_s = np.empty(c)
+    fails = np.empty(c, np.bool_)
+    perfect = np.empty(c, np.bool_)
+    for i in range(c):
+        j = cols[i]
+        if action >= 0:
+            num_a = w[ra + action, j]
+        else:
+            num_a = 0.0
+            for k in range(a):
+                v = w[ra + k, j]
+                num_a += v if v < 1.0 else 1.0
+        w0, w1 = w[rr, j], w[rr + 1, j]
+        num_r = (w0 if w0 < xr0 else xr0) + (w1 if w1 < xr1 else xr1)
+        choice[i] = (
+            gamma[0] * num_s[i] / (alpha[0] + w[rn, j])
+            + gamma[1] * num_a / (alpha[1] + w[rn + 1, j])
+            + gamma[2] * num_r / (alpha[2] + w[rn + 2, j])
+        )
+        match_s[i] = num_s[i] / sum_s if sum_s > 0 else 1.0
+        match_a = num_a / sum_a if sum_a > 0 else 1.0
+        match_r = num_r / sum_r if sum_r > 0 else 1.0
+        fails[i] = match_a < rho[1] or match_r < rho[2]
+        perfect[i] = num_s[i] >= sum_s and (not state_action or match_a >= 1.0)
+    k, stop = _walk(choice, match_s, fails, perfect, rho[0], psi)
+    return cols[k], stop
+
+
+@njit(cache=True)
+def learn(
+    w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, action: int, q: float, pv: np.ndarray
+) -> int:
+    """Present (xs, one-hot action, (q, 1 - q)) with the learning vigilances and learn. Returns the node that
+    learned (n: a new node was committed, column n + 1 is the new uncommitted node; the caller provides the
+    capacity), or -1 when xs is outside [0, 1] (nothing changes)."""
+    if not in_unit(xs):
+        return -1
+    s = xs.shape[0]
+    ra, rr, _, _, _, _ = _rows(s, a)
+    xr1 = 1.0 - q
+    j, stop = search(
+        w, sup, n, xs, a, action, q, xr1, pv[ALPHA : ALPHA + 3], pv[GAMMA : GAMMA + 3], pv[RHO : RHO + 3], pv[PSI],
+        pv[STATE_ACTION] != 0.0,
+    )  # fmt: skip
+    if stop or j == n:
+        for k in range(s):
+            w[k, j] = xs[k]
+        for k in range(a):
+            w[ra + k, j] = 1.0 if k == action else 0.0
+        w[rr, j], w[rr + 1, j] = q, xr1
+    else:
+        b = pv[BETA]
+        keep = 1 - b
+        for k in range(s):
+            v = w[k, j]
+            w[k, j] = keep * v + b * (xs[k] if xs[k] < v else v)
+        for k in range(a):
+            v = w[ra + k, j]
+            xa = 1.0 if k == action else 0.0
+            w[ra + k, j] = keep * v + b * (xa if xa < v else v)
+        v = w[rr, j]
+        w[rr, j] = keep * v + b * (q if q < v else v)
+        v = w[rr + 1, j]
+        w[rr + 1, j] = keep * v + b * (xr1 if xr1 < v else v)
+    refresh(w, sup, s, a, j, pv)
+    if j == n and not stop:
+        reset(w, sup, s, a, n + 1, pv)
+    return j
+
+
+@njit(cache=True)
+def direct_access(w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarray) -> int:
+    """Direct code access: the search with A = all ones, R = (1, 0) and the direct vigilance and alpha. Returns
+    the argmax of the winner's action template; -1 when the search ends on the uncommitted node or on a perfect
+    state mismatch; -2 when xs is outside [0, 1]."""
+    if not in_unit(xs):
+        return -2
+    alpha = np.full(3, pv[DIRECT_ALPHA])
+    j, stop = search(
+        w, sup, n, xs, a, -1, 1.0, 0.0, alpha, pv[GAMMA : GAMMA + 3], pv[DIRECT_RHO : DIRECT_RHO + 3], pv[PSI],
+        pv[STATE_ACTION] != 0.0,
+    )  # fmt: skip
+    if stop or j == n:
+        return -1
+    ra = xs.shape[0]
+    best = 0
+    for k in range(1, a):
+        if w[ra + k, j] > w[ra + best, j]:
+            best = k
+    return best
+
+
+# ---------------------------------------------------------------------------------------------------- predict
+
+
+@njit(cache=True)
+def _predict_plain(w: np.ndarray, n: int, xs: np.ndarray, a: int, out: np.ndarray) -> None:
+    """No prediction vigilance: per action, the node of highest choice (first index on ties)."""
+    s = xs.shape[0]
+    _, _, _, ri, rc, rq = _rows(s, a)
+    m = n + 1
+    term = _state_overlap_all(w, xs, m)
+    inv = w[ri]
+    for j in range(m):
+        term[j] *= inv[j]
+    for k in range(a):
+        act = w[rc + k]
+        best = 0
+        best_c = act[0] + term[0]
+        for j in range(1, m):
+            cj = act[j] + term[j]
+            if cj > best_c:
+                best, best_c = j, cj
+        out[k] = w[rq, best]
+
+
+@njit(cache=True)
+def _predict_exact(w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarray, out: np.ndarray):
+    """State prediction vigilance 1: per action, the best node in choice order with state match 1 that either
+    resonates or stops the search as a perfect mismatch ('state' overwrite: any such node; 'state_action': one
+    whose action match is also 1); the uncommitted node always qualifies."""
+    s = xs.shape[0]
+    ra, _, rn, ri, rc, rq = _rows(s, a)
+    cols = _covering(w, sup, xs, n)
+    if cols.shape[0] == 1:
+        for k in range(a):
+            out[k] = w[rq, n]
+        return
+    num_s = _state_overlap_cols(w, xs, cols)
+    sum_s = num_s[cols.shape[0] - 1]
+    state_action = pv[STATE_ACTION] != 0.0
+    reward_ok = np.empty(cols.shape[0], np.bool_)
+    for i in range(cols.shape[0]):
+        reward_ok[i] = w[rn + 2, cols[i]] / 2.0 >= pv[RHO_PREDICT + 2]
+    for k in range(a):
+        best = -1
+        best_c = -1.0
+        for i in range(cols.shape[0]):
+            if num_s[i] < sum_s:
+                continue
+            j = cols[i]
+            if state_action:
+                wa = w[ra + k, j]
+                if not ((wa >= pv[RHO_PREDICT + 1] and reward_ok[i]) or wa >= 1.0):
+                    continue
+            cj = w[rc + k, j] + num_s[i] * w[ri, j]
+            if cj > best_c:
+                best, best_c = j, cj
+        out[k] = w[rq, best]
+
+
+@njit(cache=True)
+def _predict_search(w: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarray, out: np.ndarray) -> None:
+    """Per action, the prediction search: A = one-hot a, R = (1, 1), gamma_R = 0 and the prediction vigilances.
+    |x ^ w_S| is shared by all actions; only nodes whose state match reaches rho_S are candidates (vigilance
+    only rises during a search)."""
+    s = xs.shape[0]
+    ra, _, rn, _, _, rq = _rows(s, a)
+    m = n + 1
+    num_all = _state_overlap_all(w, xs, m)
+    sum_s = num_all[n]
+    rho_s = pv[RHO_PREDICT]
+    keep = np.empty(m, np.int64)
+    c = 0
+    for j in range(m):
+        ms = num_all[j] / sum_s if sum_s > 0 else 1.0
+        if ms >= rho_s:
+            keep[c] = j
+            c += 1
+    keep = keep[:c]
+    match_s = np.empty(c)
+    state_choice = np.empty(c)
+    reward_fails = np.empty(c, np.bool_)
+    exact = np.empty(c, np.bool_)
+    for i in range(c):
+        j = keep[i]
+        match_s[i] = num_all[j] / sum_s if sum_s > 0 else 1.0
+        state_choice[i] = pv[GAMMA] * num_all[j] / (pv[ALPHA] + w[rn, j])
+        reward_fails[i] = w[rn + 2, j] / 2.0 < pv[RHO_PREDICT + 2]
+        exact[i] = num_all[j] >= sum_s
+    state_action = pv[STATE_ACTION] != 0.0
+    choice = np.empty(c)
+    fails = np.empty(c, np.bool_)
+    perfect = np.empty(c, np.bool_)
+    for k in range(a):
+        for i in range(c):
+            j = keep[i]
+            wa = w[ra + k, j]
+            choice[i] = state_choice[i] + pv[GAMMA + 1] * wa / (pv[ALPHA + 1] + w[rn + 1, j])
+            fails[i] = wa < pv[RHO_PREDICT + 1] or reward_fails[i]
+            perfect[i] = exact[i] and (not state_action or wa >= 1.0)
+        best, _ = _walk(choice, match_s, fails, perfect, rho_s, pv[PSI])
+        out[k] = w[rq, keep[best]]
+
+
+@njit(cache=True)
+def predict(w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarray, mode: int) -> np.ndarray:
+    """Q(xs, a) for every action, by the prediction path `mode`; an empty array when xs is outside [0, 1]."""
+    if not in_unit(xs):
+        return np.empty(0)
+    out = np.empty(a)
+    _predict_into(w, sup, n, xs, a, pv, mode, out)
+    return out
+
+
+@njit(cache=True)
+def _predict_into(
+    w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarray, mode: int, out: np.ndarray
+) -> None:
+    if mode == PREDICT_PLAIN:
+        _predict_plain(w, n, xs, a, out)
+    elif mode == PREDICT_EXACT:
+        _predict_exact(w, sup, n, xs, a, pv, out)
+    else:
+        _predict_search(w, n, xs, a, pv, out)
+
+
+@njit(cache=True)
+def predict_many(
+    w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarray, mode: int
+) -> np.ndarray:
+    """predict() for every row of xs (K, state_dim); (K, a). The caller has checked the rows."""
+    out = np.empty((xs.shape[0], a))
+    for r in range(xs.shape[0]):
+        _predict_into(w, sup, n, xs[r], a, pv, mode, out[r])
+    return out
+
+
+@njit(cache=True)
+def read_all(w: np.ndarray, s: int, a: int, n: int) -> float:
+    """The sum of every template weight of nodes 0..n: one pass reading each weight once (the benchmark's
+    lower bound for an operation that must look at the whole field)."""
+    total = 0.0
+    for k in range(s + a + 2):
+        row = w[k]
+        for j in range(n + 1):
+            total += row[j]
+    return total
