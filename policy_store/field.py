@@ -17,6 +17,7 @@ from typing import Any, NoReturn
 
 import msgpack
 import numpy as np
+from numpy.typing import ArrayLike
 
 from policy_store import kernels
 from policy_store.params import FieldParams
@@ -49,6 +50,7 @@ class CognitiveField:
         self.params = params if params is not None else FieldParams()
         if not isinstance(self.params, FieldParams):
             raise ValueError(f"params must be a FieldParams, got {type(self.params).__name__}")
+        self._k = kernels.compiled()
         self._pv = kernels.param_vector(self.params)
         self._mode = kernels.predict_mode(self.params)
         self._layout = kernels.Layout(self.state_dim, self.n_actions)
@@ -72,7 +74,7 @@ class CognitiveField:
         """Number of committed cognitive nodes."""
         return self._n
 
-    def predict(self, state: np.ndarray) -> np.ndarray:
+    def predict(self, state: ArrayLike) -> np.ndarray:
         """Q(state, a) for every action a, shape (n_actions,), values in [0, 1].
 
         With zero prediction vigilance (the default) this is one pass over the field: the state term of the
@@ -81,25 +83,27 @@ class CognitiveField:
         vigilances run one resonance search per action, sharing the state term.
         """
         xs = self._state(state)
-        out = kernels.predict(self._w, self._support, self._n, xs, self.n_actions, self._pv, self._mode)
-        if out.shape[0] == 0:
+        out = np.empty(self.n_actions)
+        if not self._k.predict(self._w, self._support, self._n, xs, self.n_actions, self._pv, self._mode, out):
             _raise_bad_state(xs)
         return out
 
-    def predict_many(self, states: np.ndarray) -> np.ndarray:
+    def predict_many(self, states: ArrayLike) -> np.ndarray:
         """predict() for a batch of states (K, state_dim); returns (K, n_actions)."""
         xs = np.asarray(states, dtype=_DTYPE)
         if xs.ndim != 2:
             raise ValueError(f"states must have shape (K, {self.state_dim}), got {xs.shape}")
         if len(xs) == 0:
             return np.empty((0, self.n_actions))
-        xs = _native(xs)
-        if xs.shape[1] != self.state_dim or not kernels.in_unit(xs.ravel()):
+        xs = np.ascontiguousarray(xs)
+        if xs.shape[1] != self.state_dim or not self._k.in_unit(xs.ravel()):
             for row in xs:
                 _check_state(row, self.state_dim)
-        return kernels.predict_many(self._w, self._support, self._n, xs, self.n_actions, self._pv, self._mode)
+        out = np.empty((len(xs), self.n_actions))
+        self._k.predict_many(self._w, self._support, self._n, xs, self.n_actions, self._pv, self._mode, out)
+        return out
 
-    def learn(self, state: np.ndarray, action: int, q: float) -> int:
+    def learn(self, state: ArrayLike, action: int, q: float) -> int:
         """Present (state, one-hot action, (q, 1-q)) with the learning vigilances and learn.
 
         Returns the index of the node that learned: a committed node that resonated, a node overwritten on a
@@ -114,21 +118,21 @@ class CognitiveField:
             raise
         if self._n + 2 > self._cap:
             self._grow(2 * self._cap)
-        j = kernels.learn(self._w, self._support, self._n, xs, self.n_actions, a, value, self._pv)
+        j = self._k.learn(self._w, self._support, self._n, xs, self.n_actions, a, value, self._pv)
         if j < 0:
             _raise_bad_state(xs)
         if j == self._n:
             self._n += 1
         return int(j)
 
-    def direct_access(self, state: np.ndarray) -> int | None:
+    def direct_access(self, state: ArrayLike) -> int | None:
         """Direct code access: one search with A = all ones and R = (1, 0).
 
         Returns the argmax of the winner's action template, or None when the search ends on the uncommitted
         node or on a perfect state mismatch ("no idea": the caller acts at random).
         """
         xs = self._state(state)
-        best = kernels.direct_access(self._w, self._support, self._n, xs, self.n_actions, self._pv)
+        best = self._k.direct_access(self._w, self._support, self._n, xs, self.n_actions, self._pv)
         if best == -2:
             _raise_bad_state(xs)
         return None if best < 0 else int(best)
@@ -184,23 +188,23 @@ class CognitiveField:
         field = cls(s, a, params, capacity=max(64, 2 * (n + 1)))
         field._ws[:, :n], field._wa[:, :n], field._wr[:, :n] = ws.T, wa.T, wr.T
         field._n = n
-        kernels.refresh_all(field._w, field._support, s, a, n, field._pv)
+        field._k.refresh_all(field._w, field._support, s, a, n, field._pv)
         field._reset_row(n)
         return field
 
     # ------------------------------------------------------------------ internals
 
     def _state(self, state: Any) -> np.ndarray:
-        """The state as a C-contiguous, writeable float64 vector of the right shape (the range is checked by
-        the kernels, which report a bad one by their return value)."""
+        """The state as a C-contiguous float64 vector of the right shape (the range is checked by the kernels,
+        which report a bad one by their return value)."""
         x = np.asarray(state, dtype=_DTYPE)
         if x.shape != (self.state_dim,):
             raise ValueError(f"state must have shape ({self.state_dim},), got {x.shape}")
-        return _native(x)
+        return x if x.flags.c_contiguous else np.ascontiguousarray(x)
 
     def _reset_row(self, j: int) -> None:
         """Make column j the uncommitted node: all weights 1, value initial_q."""
-        kernels.reset(self._w, self._support, self.state_dim, self.n_actions, j, self._pv)
+        self._k.reset(self._w, self._support, self.state_dim, self.n_actions, j, self._pv)
 
     def _grow(self, capacity: int) -> None:
         """Give the buffers room for `capacity` nodes and point the channel views at the new buffer."""
@@ -212,11 +216,6 @@ class CognitiveField:
         lay = self._layout
         self._ws, self._wa, self._wr, self._norm = w[lay.ws], w[lay.wa], w[lay.wr], w[lay.norm]
         self._inv_s, self._act, self._q = w[lay.inv_s], w[lay.act], w[lay.q]
-
-
-def _native(x: np.ndarray) -> np.ndarray:
-    """x itself when it is C-contiguous and writeable, else a copy that is (one array type for the kernels)."""
-    return x if x.flags.c_contiguous and x.flags.writeable else np.array(x, order="C")
 
 
 def _check_state(x: np.ndarray, state_dim: int) -> np.ndarray:

@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from policy_store.field import _DTYPE, CognitiveField, _check_unit
 from policy_store.params import FieldParams
@@ -24,7 +25,7 @@ class NumpyField(CognitiveField):
         super().__init__(state_dim, n_actions, params, capacity)
         self._eye = np.eye(self.n_actions, dtype=_DTYPE)
 
-    def predict(self, state: np.ndarray) -> np.ndarray:
+    def predict(self, state: ArrayLike) -> np.ndarray:
         """Q(state, a) for every action a, shape (n_actions,), values in [0, 1].
 
         With zero prediction vigilance (the default) this is one pass over the field: the state term of the
@@ -43,7 +44,7 @@ class NumpyField(CognitiveField):
             return self.predict_many(xs[None, :])[0]
         return self._q[self._predict_search(xs)]
 
-    def predict_many(self, states: np.ndarray) -> np.ndarray:
+    def predict_many(self, states: ArrayLike) -> np.ndarray:
         """predict() for a batch of states (K, state_dim) in one pass over the field; returns (K, n_actions).
 
         With a nonzero prediction vigilance below 1 on the state channel the states are predicted one by one.
@@ -88,7 +89,7 @@ class NumpyField(CognitiveField):
             choice = np.where(resonates | (wa >= 1.0), choice, -1.0)
         return cand[choice.argmax(axis=1)]
 
-    def learn(self, state: np.ndarray, action: int, q: float) -> int:
+    def learn(self, state: ArrayLike, action: int, q: float) -> int:
         """Present (state, one-hot action, (q, 1-q)) with the learning vigilances and learn.
 
         Returns the index of the node that learned: a committed node that resonated, a node overwritten on a
@@ -116,7 +117,7 @@ class NumpyField(CognitiveField):
             )
         return j
 
-    def direct_access(self, state: np.ndarray) -> int | None:
+    def direct_access(self, state: ArrayLike) -> int | None:
         """Direct code access: one search with A = all ones and R = (1, 0).
 
         Returns the argmax of the winner's action template, or None when the search ends on the uncommitted
@@ -152,6 +153,7 @@ class NumpyField(CognitiveField):
         With state vigilance 1 only nodes whose support covers the input's can match (`_covering`), so only
         they are scored; match tracking cannot raise a vigilance of 1, so the walk is the same.
         """
+        cols: np.ndarray | slice
         if rho[0] >= 1.0:
             cols = self._covering(xs)
             if len(cols) == 1:
@@ -315,4 +317,3 @@ class NumpyField(CognitiveField):
         if not 0 <= action < self.n_actions:
             raise ValueError(f"action {action} out of range [0, {self.n_actions})")
         return int(action)
-

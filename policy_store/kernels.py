@@ -9,6 +9,8 @@ operation for operation, so both give the same bits; docs/kernels.md explains th
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numba import njit
 
@@ -326,9 +328,7 @@ def search(
 
 
 @njit(cache=True)
-def learn(
-    w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, action: int, q: float, pv: np.ndarray
-) -> int:
+def learn(w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, action: int, q: float, pv: np.ndarray) -> int:
     """Present (xs, one-hot action, (q, 1 - q)) with the learning vigilances and learn. Returns the node that
     learned (n: a new node was committed, column n + 1 is the new uncommitted node; the caller provides the
     capacity), or -1 when xs is outside [0, 1] (nothing changes)."""
@@ -394,7 +394,8 @@ def direct_access(w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int
 
 @njit(cache=True)
 def _predict_plain(w: np.ndarray, n: int, xs: np.ndarray, a: int, out: np.ndarray) -> None:
-    """No prediction vigilance: per action, the node of highest choice (first index on ties)."""
+    """No prediction vigilance: per action, the node of highest choice (first index on ties). One pass over the
+    nodes keeps the running best of every action."""
     s = xs.shape[0]
     _, _, _, ri, rc, rq = _rows(s, a)
     m = n + 1
@@ -402,15 +403,19 @@ def _predict_plain(w: np.ndarray, n: int, xs: np.ndarray, a: int, out: np.ndarra
     inv = w[ri]
     for j in range(m):
         term[j] *= inv[j]
+    best = np.zeros(a, np.int64)
+    best_c = np.empty(a)
     for k in range(a):
-        act = w[rc + k]
-        best = 0
-        best_c = act[0] + term[0]
-        for j in range(1, m):
-            cj = act[j] + term[j]
-            if cj > best_c:
-                best, best_c = j, cj
-        out[k] = w[rq, best]
+        best_c[k] = w[rc + k, 0] + term[0]
+    for j in range(1, m):
+        t = term[j]
+        for k in range(a):
+            cj = w[rc + k, j] + t
+            if cj > best_c[k]:
+                best_c[k] = cj
+                best[k] = j
+    for k in range(a):
+        out[k] = w[rq, best[k]]
 
 
 @njit(cache=True)
@@ -493,13 +498,15 @@ def _predict_search(w: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarra
 
 
 @njit(cache=True)
-def predict(w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarray, mode: int) -> np.ndarray:
-    """Q(xs, a) for every action, by the prediction path `mode`; an empty array when xs is outside [0, 1]."""
+def predict(
+    w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarray, mode: int, out: np.ndarray
+) -> bool:
+    """Write Q(xs, a) for every action into out, by the prediction path `mode`; False (and nothing written) when
+    xs is outside [0, 1]."""
     if not in_unit(xs):
-        return np.empty(0)
-    out = np.empty(a)
+        return False
     _predict_into(w, sup, n, xs, a, pv, mode, out)
-    return out
+    return True
 
 
 @njit(cache=True)
@@ -516,22 +523,71 @@ def _predict_into(
 
 @njit(cache=True)
 def predict_many(
-    w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarray, mode: int
-) -> np.ndarray:
-    """predict() for every row of xs (K, state_dim); (K, a). The caller has checked the rows."""
-    out = np.empty((xs.shape[0], a))
+    w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarray, mode: int, out: np.ndarray
+) -> None:
+    """predict() for every row of xs (K, state_dim) into out (K, a). The caller has checked the rows."""
     for r in range(xs.shape[0]):
         _predict_into(w, sup, n, xs[r], a, pv, mode, out[r])
-    return out
 
 
 @njit(cache=True)
 def read_all(w: np.ndarray, s: int, a: int, n: int) -> float:
-    """The sum of every template weight of nodes 0..n: one pass reading each weight once (the benchmark's
-    lower bound for an operation that must look at the whole field)."""
-    total = 0.0
+    """The sum of every template weight of nodes 0..n, read once each in the field's own order (one row of the
+    buffer after the other, one running sum per node): the benchmark's lower bound for an operation that must
+    look at the whole field."""
+    acc = np.zeros(n + 1)
     for k in range(s + a + 2):
         row = w[k]
         for j in range(n + 1):
-            total += row[j]
+            acc[j] += row[j]
+    total = 0.0
+    for j in range(n + 1):
+        total += acc[j]
     return total
+
+
+# ---------------------------------------------------------------------------------------------------- entry points
+
+_F2, _U2, _F1 = "float64[:, ::1]", "uint64[:, ::1]", "float64[::1]"
+SIGNATURES = {
+    "in_unit": f"boolean({_F1})",
+    "predict": f"boolean({_F2}, {_U2}, int64, {_F1}, int64, {_F1}, int64, {_F1})",
+    "predict_many": f"void({_F2}, {_U2}, int64, {_F2}, int64, {_F1}, int64, {_F2})",
+    "learn": f"int64({_F2}, {_U2}, int64, {_F1}, int64, int64, float64, {_F1})",
+    "direct_access": f"int64({_F2}, {_U2}, int64, {_F1}, int64, {_F1})",
+    "refresh_all": f"void({_F2}, {_U2}, int64, int64, int64, {_F1})",
+    "reset": f"void({_F2}, {_U2}, int64, int64, int64, {_F1})",
+    "read_all": f"float64({_F2}, int64, int64, int64)",
+}
+
+
+class Kernels:
+    """The compiled entry points of the kernels, one per function of SIGNATURES.
+
+    Calling an entry point skips numba's per-call type dispatch, so the caller must pass exactly the types of
+    the signature: C-contiguous float64 (or uint64 support) arrays and Python ints. CognitiveField does.
+    """
+
+    in_unit: Callable[[np.ndarray], bool]
+    predict: Callable[..., bool]
+    predict_many: Callable[..., None]
+    learn: Callable[..., int]
+    direct_access: Callable[..., int]
+    refresh_all: Callable[..., None]
+    reset: Callable[..., None]
+    read_all: Callable[..., float]
+
+    def __init__(self) -> None:
+        for name, signature in SIGNATURES.items():
+            setattr(self, name, globals()[name].compile(signature))
+
+
+_compiled: Kernels | None = None
+
+
+def compiled() -> Kernels:
+    """The entry points, compiled (or loaded from numba's on-disk cache) on the first call in a process."""
+    global _compiled
+    if _compiled is None:
+        _compiled = Kernels()
+    return _compiled

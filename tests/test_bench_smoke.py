@@ -7,35 +7,66 @@ import math
 import numpy as np
 import pytest
 
-from launch.tools.bench_engine import N_ACTIONS, STATE_DIM, Nodes, _falcon_holding, bench_engine, format_engine_table
+from launch.tools.bench_engine import (
+    CONFIGS,
+    N_ACTIONS,
+    STATE_DIM,
+    Nodes,
+    _falcon_holding,
+    _random_nodes,
+    bench_engine,
+    field_holding,
+    format_engine_table,
+)
+from policy_store.field import CognitiveField
 
 
-def test_bench_engine_rows_have_positive_rates() -> None:
-    rows = bench_engine((10, 50), seconds=0.05, artlib=False)
-    assert [r["nodes"] for r in rows] == [10, 50]
+def test_bench_engine_rows_have_positive_times() -> None:
+    rows = bench_engine((10, 50), seconds=0.05, artlib=False, reference=True)
+    assert [(r["config"], r["nodes"]) for r in rows] == [(c, n) for c in CONFIGS for n in (10, 50)]
     for row in rows:
         assert {
+            "config",
             "nodes",
-            "falconet_build_s",
-            "falconet_predict_per_s",
-            "falconet_predict_calls",
-            "falconet_learn_per_s",
-            "falconet_learn_calls",
-            "falconet_nodes_after_learn",
-            "artlib_predict_per_s",
-            "artlib_learn_per_s",
+            "build_s",
+            "predict_us",
+            "learn_us",
+            "limit_us",
+            "predict_limit",
+            "learn_limit",
+            "nodes_after_learn",
+            "reference_predict_us",
+            "reference_learn_us",
+            "predict_speedup",
+            "learn_speedup",
+            "artlib_predict_us",
+            "artlib_learn_us",
             "predict_ratio",
             "learn_ratio",
             "artlib_skipped",
         } <= row.keys()
-        for key in ("falconet_predict_per_s", "falconet_learn_per_s"):
+        for key in ("predict_us", "learn_us", "limit_us", "reference_predict_us", "reference_learn_us"):
             assert isinstance(row[key], float) and math.isfinite(row[key]) and row[key] > 0
-        assert row["falconet_predict_calls"] >= 1 and row["falconet_learn_calls"] >= 1
-        assert row["falconet_nodes_after_learn"] == row["nodes"]
-        assert row["artlib_predict_per_s"] is None and row["predict_ratio"] is None
+        assert row["predict_limit"] == row["predict_us"] / row["limit_us"]
+        assert row["nodes_after_learn"] == row["nodes"]
+        assert row["artlib_predict_us"] is None and row["predict_ratio"] is None
         assert row["artlib_skipped"]
     table = format_engine_table(rows)
-    assert "falconet predict/s" in table and "machine:" in table
+    assert "predict us" in table and "herding" in table and "machine:" in table
+
+
+@pytest.mark.parametrize("config", list(CONFIGS))
+def test_bench_field_holds_the_nodes_it_was_given(config: str) -> None:
+    """field_holding loads exactly the random nodes (herding: distinct (state, action) pairs), and every state
+    lies in [0, 1] with the configuration's dimension."""
+    nodes = _random_nodes(config, 300, np.random.default_rng(1))
+    field = field_holding(CognitiveField, CONFIGS[config].params, nodes)
+    ws, wa, wr = field.templates()
+    assert np.array_equal(ws, nodes.states) and np.array_equal(wa.argmax(axis=1), nodes.actions)
+    assert np.array_equal(wr[:, 0], nodes.values) and ws.shape[1] == CONFIGS[config].state_dim
+    assert np.all((ws >= 0) & (ws <= 1))
+    if config == "herding":
+        assert len({(s.tobytes(), a) for s, a in zip(nodes.states, nodes.actions)}) == 300
 
 
 def test_artlib_shortcut_build_equals_fitting_one_by_one() -> None:

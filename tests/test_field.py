@@ -1,29 +1,34 @@
-"""Tests of CognitiveField (policy_store/field.py) against SPEC §1 (TD-FALCON field dynamics).
+"""Tests of CognitiveField (policy_store/field.py) against the TD-FALCON field dynamics of docs/model.md.
 
-Three groups:
+Four groups:
   * hand-computed cases of each equation (choice, match, reset + match tracking, perfect-state-match
     overwrite, learning, commitment, readouts, direct code access);
   * properties over random inputs, checked against ``reference_search`` / ``reference_predict``: plain Python
-    loops over the nodes that implement SPEC §1 literally;
-  * snapshot round trip and corruption, and input / parameter validation.
+    loops over the nodes that implement the equations literally;
+  * snapshot round trip and corruption, and input / parameter validation;
+  * the compiled kernels against the numpy reference (policy_store/field_reference.py): random streams, long
+    runs per overwrite mode and vigilance setting, and choice ties built on purpose.
 
 Hand-computed cases use dyadic numbers (multiples of 1/8) wherever a match value is compared with a vigilance,
 so the boundary cases are exact in floating point. Only the public API plus ``templates()``,
-``node_values()`` and ``n_nodes`` is used.
+``node_values()`` and ``n_nodes`` is used (one test reads the cached per-node sums).
 """
 
 from __future__ import annotations
 
 import hashlib
+from typing import Any
 
 import msgpack
 import numpy as np
 import pytest
 
 from policy_store import CognitiveField, FieldParams, SnapshotError
+from policy_store.field import seal
+from policy_store.field_reference import NumpyField
 
 # ---------------------------------------------------------------------------------------------------------------
-# Reference model: SPEC §1 as plain Python loops
+# Reference model: the field equations as plain Python loops
 # ---------------------------------------------------------------------------------------------------------------
 
 
@@ -40,13 +45,13 @@ def _and(x, w) -> np.ndarray:
 def _nodes_with_uncommitted(templates, state_dim: int, n_actions: int) -> list[tuple[np.ndarray, ...]]:
     """Committed nodes (from templates()) followed by the uncommitted node (all ones) at index n_nodes."""
     ws, wa, wr = templates
-    nodes = [(ws[j], wa[j], wr[j]) for j in range(len(ws))]
+    nodes: list[tuple[np.ndarray, ...]] = [(ws[j], wa[j], wr[j]) for j in range(len(ws))]
     nodes.append((np.ones(state_dim), np.ones(n_actions), np.ones(2)))
     return nodes
 
 
 def reference_search(templates, x, alpha, gamma, rho, psi, overwrite: str = "state") -> tuple[int, bool]:
-    """Resonance search of SPEC §1, one Python iteration per visited node.
+    """Resonance search with match tracking, one Python iteration per visited node.
 
     templates: (w_S, w_A, w_R) of the committed nodes, as returned by CognitiveField.templates().
     x: the input (x_S, x_A, x_R). Returns (J, perfect_mismatch): the node where the search ends and whether it
@@ -86,7 +91,7 @@ def reference_search(templates, x, alpha, gamma, rho, psi, overwrite: str = "sta
 
 
 def reference_learn(templates, xs, action: int, q: float, params: FieldParams):
-    """Expected (J, kind, new templates) of CognitiveField.learn under SPEC §1.
+    """Expected (J, kind, new templates) of CognitiveField.learn under the field equations.
 
     kind is 'overwrite', 'commit' or 'resonance'.
     """
@@ -119,7 +124,7 @@ def _readout(w_r, params: FieldParams) -> float:
 
 
 def reference_predict(field: CognitiveField, state) -> np.ndarray:
-    """Q(state, a) for every action by a plain loop (SPEC §1 cycle step 1).
+    """Q(state, a) for every action by a plain loop (step 1 of the TD-FALCON cycle).
 
     With zero prediction vigilance: for each action a, argmax over all nodes (uncommitted included, first index
     on ties) of gamma_S |x ^ w_S| / (alpha_S + |w_S|) + gamma_A w_A[a] / (alpha_A + |w_A|); read the winner's value
@@ -604,8 +609,8 @@ def _trained(config, seed: int, n_learns: int = 300) -> CognitiveField:
 
 @pytest.mark.parametrize("config", CONFIGS, ids=CONFIG_IDS)
 def test_learn_matches_reference_search(config):
-    """Over 300 random learns, learn() returns the node the literal SPEC search picks (computed from templates()
-    before the learn) and leaves exactly the templates the SPEC update rule gives."""
+    """Over 300 random learns, learn() returns the node the literal reference search picks (computed from templates()
+    before the learn) and leaves exactly the templates the update rule gives."""
     f, stream = _make(config, seed=1)
     kinds = {"overwrite": 0, "commit": 0, "resonance": 0}
     for step in range(300):
@@ -704,7 +709,7 @@ def _blob() -> bytes:
     return _trained(CONFIGS[0], seed=6, n_learns=50).to_bytes()
 
 
-def _reseal(body: dict, **envelope) -> bytes:
+def _reseal(body: Any, **envelope) -> bytes:
     """An envelope around a (possibly malformed) payload with a correct checksum."""
     payload = msgpack.packb(body, use_bin_type=True)
     env = {
@@ -810,8 +815,9 @@ def test_snapshot_impossible_dimensions_with_valid_checksum(change):
 
 def test_snapshot_not_bytes():
     """Only bytes-like input is accepted."""
+    text: Any = "not bytes"
     with pytest.raises(SnapshotError, match="snapshot must be bytes"):
-        CognitiveField.from_bytes("not bytes")
+        CognitiveField.from_bytes(text)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -971,3 +977,131 @@ def test_snapshot_reload_keeps_the_cached_sums_bit_for_bit():
         assert np.array_equal(f.predict(s), g.predict(s))
         a, q = int(rng.integers(5)), float(rng.random())
         assert f.learn(s, a, q) == g.learn(s, a, q)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# 5. The compiled kernels against the numpy reference implementation
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def _assert_same_field(compiled: CognitiveField, reference: NumpyField, context: str) -> None:
+    """Same node count, templates and values (within 1e-12; in practice bit for bit)."""
+    assert compiled.n_nodes == reference.n_nodes, context
+    for k, (got, want) in enumerate(zip(compiled.templates(), reference.templates())):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12, err_msg=f"{context}, channel {k}")
+    np.testing.assert_allclose(compiled.node_values(), reference.node_values(), rtol=0, atol=1e-12, err_msg=context)
+
+
+def _run_both(config, seed: int, n_ops: int, check_every: int) -> tuple[CognitiveField, NumpyField]:
+    """Drive a compiled field and a NumpyField with the same random stream of learns, predicts, batch predicts
+    and direct accesses; every result must agree."""
+    _, dim, n_actions, kind, params = config
+    fields = (
+        CognitiveField(dim, n_actions, FieldParams(**params), capacity=2),
+        NumpyField(dim, n_actions, FieldParams(**params), capacity=2),
+    )
+    stream = _Stream(seed, dim, n_actions, kind)
+    for step in range(n_ops):
+        sample = stream.sample()
+        got, want = (f.learn(*sample) for f in fields)
+        assert got == want, f"step {step}: compiled learn returned {got}, numpy {want}"
+        if step % check_every == 0:
+            batch = np.stack([stream.state() for _ in range(3)] + [sample[0]])
+            for s in batch:
+                np.testing.assert_array_equal(fields[0].predict(s), fields[1].predict(s), err_msg=f"step {step}")
+                assert fields[0].direct_access(s) == fields[1].direct_access(s), f"step {step}"
+            np.testing.assert_array_equal(fields[0].predict_many(batch), fields[1].predict_many(batch))
+            _assert_same_field(*fields, f"step {step}")
+    _assert_same_field(*fields, "end")
+    return fields
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=CONFIG_IDS)
+def test_compiled_field_equals_numpy_reference(config):
+    """On every property configuration the compiled field and the numpy reference give the same winners, node
+    counts, values, predictions and direct accesses over a random stream, and the same snapshot bytes."""
+    compiled, reference = _run_both(config, seed=7, n_ops=400, check_every=7)
+    assert compiled.to_bytes() == reference.to_bytes()
+
+
+# overwrite mode x (learning vigilance, prediction vigilance): generalising, exact, and vigilant prediction
+LONG_SETTINGS = [
+    (overwrite, name, rho, rho_predict)
+    for overwrite in ("state", "state_action")
+    for name, rho, rho_predict in (
+        ("generalising", (0.2, 0.2, 0.9), (0.0, 0.0, 0.0)),
+        ("generalising-vigilant-predict", (0.5, 0.2, 0.8), (0.4, 0.2, 0.5)),
+        ("exact", (1.0, 1.0, 1.0), (1.0, 1.0, 0.0)),
+        ("exact-learn-reward-predict", (1.0, 0.5, 0.9), (1.0, 0.5, 0.6)),
+    )
+]
+
+
+@pytest.mark.parametrize(
+    "overwrite, name, rho, rho_predict", LONG_SETTINGS, ids=[f"{s[0]}-{s[1]}" for s in LONG_SETTINGS]
+)
+def test_compiled_field_equals_numpy_reference_long_run(overwrite, name, rho, rho_predict):
+    """A long random run (3,000 learns, with predictions and direct accesses along the way) per overwrite mode
+    and vigilance setting: the compiled field and the numpy reference never differ."""
+    params = dict(rho=rho, rho_predict=rho_predict, overwrite=overwrite, alpha=(0.5, 0.5, 0.5), readout="midpoint")
+    compiled, _ = _run_both((name, 12, 5, "discrete", params), seed=8, n_ops=3000, check_every=25)
+    assert compiled.n_nodes > 100  # the field grew well beyond the first few nodes
+
+
+def _field_from_nodes(params: FieldParams, ws, wa, wr, cls=CognitiveField) -> CognitiveField:
+    """A field holding exactly these templates, loaded through a snapshot."""
+    ws, wa, wr = (np.asarray(t, float) for t in (ws, wa, wr))
+    body = {
+        "state_dim": ws.shape[1],
+        "n_actions": wa.shape[1],
+        "n_nodes": len(ws),
+        "params": params.to_dict(),
+        "dtype": "<f8",
+        "w_state": ws.tobytes(),
+        "w_action": wa.tobytes(),
+        "w_reward": wr.tobytes(),
+    }
+    return cls.from_bytes(seal("falconet.cognitive_field", 1, body))
+
+
+TIE_PATHS = [
+    ("plain-predict", dict()),
+    ("exact-predict", dict(rho=(1.0, 1.0, 1.0), rho_predict=(1.0, 0.0, 0.0))),
+    ("exact-predict-state-action", dict(rho=(1.0, 1.0, 1.0), rho_predict=(1.0, 1.0, 0.0), overwrite="state_action")),
+    ("search-predict", dict(rho_predict=(0.5, 0.0, 0.0))),
+]
+
+
+@pytest.mark.parametrize("cls", [CognitiveField, NumpyField], ids=["compiled", "numpy"])
+@pytest.mark.parametrize("path, params", TIE_PATHS, ids=[p[0] for p in TIE_PATHS])
+def test_choice_tie_goes_to_the_lowest_index_in_every_path(cls, path, params):
+    """Nodes 1 and 2 hold the same state and action templates (so the same choice value for every input) but
+    different values; node 0 is elsewhere. Predict, learn and direct access all take node 1, the lower index of
+    the tied pair, in every path, as the reference loops do."""
+    p = FieldParams(**params)
+    state = [0.25, 0.75, 0.5, 0.5]
+    f = _field_from_nodes(
+        p,
+        [[1.0, 0.0, 0.0, 1.0], state, state],
+        [[0, 1], [1, 0], [1, 0]],
+        [[0.125, 0.875], [0.75, 0.25], [0.375, 0.625]],
+        cls,
+    )
+    np.testing.assert_array_equal(f.predict(state), reference_predict(f, state))
+    assert f.predict(state)[0] == _readout([0.75, 0.25], p)  # node 1, not node 2
+    np.testing.assert_array_equal(f.predict_many(np.array([state])), [f.predict(state)])
+    J, kind, _ = reference_learn(f.templates(), state, 0, 0.75, p)
+    assert J == 1 and kind == "resonance"
+    assert f.learn(state, 0, 0.75) == 1
+
+
+@pytest.mark.parametrize("cls", [CognitiveField, NumpyField], ids=["compiled", "numpy"])
+@pytest.mark.parametrize("rho_s", [0.25, 1.0])
+def test_direct_access_tie_goes_to_the_lowest_index(cls, rho_s):
+    """Direct access presents A = all ones: nodes 0 and 1 with the same state template and one action each tie on
+    choice; both resonate, and the search takes node 0, so direct access answers node 0's action (1)."""
+    p = FieldParams(direct_rho=(rho_s, 0.1, 0.5))
+    state = [0.25, 0.75, 0.5, 0.5]
+    f = _field_from_nodes(p, [state, state], [[0, 1], [1, 0]], [[0.75, 0.25], [0.875, 0.125]], cls)
+    assert reference_direct_access(f, state) == 1
+    assert f.direct_access(state) == 1

@@ -1,21 +1,32 @@
-"""Engine benchmark (`falconet bench engine`): falconet's CognitiveField against artlib's TD_FALCON.
+"""Engine benchmark (`falconet bench engine`): the field's per-operation cost against a one-pass limit and artlib.
 
-For every node count N both engines hold the same N committed nodes: distinct random states (21 dims,
-uniform in [0, 1]), a random one-hot action out of 5 and a random value q in [0, 1]. falconet grows its field
-by learning such states with state vigilance 0.999 until it holds N nodes; artlib gets the templates of that
-field, which its FuzzyART modules complement-code (42 state, 10 action and 2 reward dims) as they require.
+For every configuration and node count N the field holds N committed nodes, loaded from their templates: a
+state, a one-hot action out of 5 and a value q in [0, 1] each. The configurations:
+- generic: FieldParams with state vigilance 0.999 (distinct states stay apart), uniform random states of 21
+  dims; artlib's TD_FALCON holds the same nodes (complement-coded by its FuzzyART modules).
+- minefield: the minefield FieldParams of launch/config.py; 18-dim states shaped like the minefield's (five
+  complement-coded sonar readings 1/d, a one-hot 8-way bearing).
+- herding: the herding FieldParams (vigilance 1, prediction vigilance 1 on state and action, 'state_action'
+  overwrite); 21-dim states shaped like the NAM state (two complement-coded distances 1/(1 + d), a one-hot
+  8-way and a one-hot 9-way bearing, either possibly all zeros); the nodes are distinct (state, action) pairs.
 
-What is timed (calls per second of one caller, one thread):
-- predict: Q for all 5 actions of a fresh random state. falconet: `CognitiveField.predict(state)`; artlib:
-  `TD_FALCON.get_actions_and_rewards(state, eye(5))`.
-- learn: one learning presentation that revisits a known state, the common TD-FALCON update: the state and
-  action of a random node, with q = that node's value +- 0.1. It runs the whole resonance search over the N
-  nodes and updates the resonating node, so the node count does not change (the rows record it after timing).
-  falconet: `CognitiveField.learn(state, action, q)`; artlib: `TD_FALCON.partial_fit` with one sample.
-Inputs are prepared beforehand in each engine's own format (artlib's complement coding is not timed).
+What is timed (CPU time of this process per call, one thread):
+- predict: Q for all 5 actions of a fresh random state of the configuration's kind.
+- learn: one learning presentation that revisits a known node: its state and action, with q = its value +- 0.1.
+  It runs the whole resonance search and updates (or overwrites) the node, so the node count does not change
+  (the rows record it after timing).
+- limit: one compiled pass that reads every template weight of the field once (`kernels.read_all`), the
+  floor for an operation that looks at the whole field; predict / limit and learn / limit are the ratios.
+- with --reference, the same predict and learn on the numpy implementation (policy_store/field_reference.py)
+  holding the same nodes; speedup = reference / compiled.
+- artlib (generic configuration, up to ARTLIB_MAX_NODES nodes): `TD_FALCON.get_actions_and_rewards(state,
+  eye(5))` and `TD_FALCON.partial_fit` with one sample, inputs prepared beforehand in its own format.
 
-A measurement runs up to REPEATS windows of seconds / REPEATS each, each window making at least one call, and
-starts no window once `seconds` have passed; the reported rate is the median of the windows' rates.
+A measurement runs batches of calls, doubling the batch until one takes a millisecond, then up to REPEATS
+windows of seconds / REPEATS each (at least one batch each, no new window once `seconds` have passed); the
+reported time is the median of the windows' per-call times. CPU time rather than wall time keeps the other
+load of a shared machine out of the numbers as far as it can be kept out (caches and memory bandwidth are
+still shared).
 
 artlib is imported only when its rows are built, and installed with pip on demand.
 """
@@ -38,25 +49,78 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from policy_store.field import CognitiveField
+from launch.config import DOMAIN_PARAMS
+from policy_store import kernels
+from policy_store.field import SNAPSHOT_FORMAT, SNAPSHOT_VERSION, CognitiveField, seal
+from policy_store.field_reference import NumpyField
 from policy_store.params import FieldParams
 
-STATE_DIM = 21
+STATE_DIM = 21  # of the generic configuration (and of artlib's fields)
 N_ACTIONS = 5
-PARAMS = FieldParams(rho=(0.999, 0.2, 0.5))  # both engines; state vigilance 0.999 keeps random states apart
+PARAMS = FieldParams(rho=(0.999, 0.2, 0.5))  # generic, both engines; state vigilance 0.999 keeps states apart
 LEARN_Q_JITTER = 0.1  # a timed learn presents q = node value +- this
 POOL = 4096  # distinct inputs cycled through by each timed loop
 REPEATS = 5  # timing windows per measurement
 ARTLIB_REQUIREMENT = "artlib==0.1.12"
-DEFAULT_NODES = (100, 1000, 10000)
+ARTLIB_MAX_NODES = 10_000  # artlib takes seconds per call beyond this
+DEFAULT_NODES = (100, 1000, 10000, 100000)
+HERDING_DISTANCES = 20  # distances 0..19 in the herding-like states
 
 
 class Nodes(NamedTuple):
-    """The committed nodes of a field: states (N, STATE_DIM), action indices (N,), values q (N,)."""
+    """The committed nodes of a field: states (N, state_dim), action indices (N,), values q (N,)."""
 
     states: np.ndarray
     actions: np.ndarray
     values: np.ndarray
+
+
+def _uniform_states(rng: np.random.Generator, k: int) -> np.ndarray:
+    return rng.random((k, STATE_DIM))
+
+
+def _minefield_states(rng: np.random.Generator, k: int) -> np.ndarray:
+    sonar = 1.0 / rng.integers(1, 17, (k, 5))
+    out = np.zeros((k, 18))
+    out[:, 0:10:2], out[:, 1:10:2] = sonar, 1.0 - sonar
+    out[np.arange(k), 10 + rng.integers(0, 8, k)] = 1.0
+    return out
+
+
+def _herding_state(codes: np.ndarray) -> np.ndarray:
+    """NAM-like states from integer codes (k, 4): target distance, target bearing (8 = none), other distance,
+    other bearing (9 = none)."""
+    k = len(codes)
+    out = np.zeros((k, 21))
+    rows = np.arange(k)
+    for first, distance, bearing, n_bearings in ((0, 0, 1, 8), (10, 2, 3, 9)):
+        d = 1.0 / (1.0 + codes[:, distance])
+        out[:, first], out[:, first + 1] = d, 1.0 - d
+        some = codes[:, bearing] < n_bearings
+        out[rows[some], first + 2 + codes[some, bearing]] = 1.0
+    return out
+
+
+def _herding_states(rng: np.random.Generator, k: int) -> np.ndarray:
+    return _herding_state(np.stack([rng.integers(0, n, k) for n in _HERDING_CODES], axis=1))
+
+
+_HERDING_CODES = (HERDING_DISTANCES, 9, HERDING_DISTANCES, 10)
+
+
+class Config(NamedTuple):
+    """A benchmark configuration: the field parameters, its dimensions and how its states are drawn."""
+
+    params: FieldParams
+    state_dim: int
+    states: Callable[[np.random.Generator, int], np.ndarray]
+
+
+CONFIGS = {
+    "generic": Config(PARAMS, STATE_DIM, _uniform_states),
+    "minefield": Config(FieldParams().replace(**DOMAIN_PARAMS["minefield"]), 18, _minefield_states),
+    "herding": Config(FieldParams().replace(**DOMAIN_PARAMS["herding"]), 21, _herding_states),
+}
 
 
 def bench_engine(
@@ -65,79 +129,128 @@ def bench_engine(
     artlib: bool = True,
     install: bool = True,
     seed: int = 0,
+    configs: tuple[str, ...] = tuple(CONFIGS),
+    reference: bool = False,
 ) -> list[dict]:
-    """Predicts/s and learns/s of falconet (and artlib) at each node count; one row per count.
+    """Per-call times of the field (and of the limit pass, the numpy reference and artlib); one row per
+    configuration and node count.
 
     Args:
         node_counts: numbers of committed nodes, each >= 1.
         seconds: time budget of one measurement (one engine, one operation), in seconds, > 0.
-        artlib: also measure artlib's TD_FALCON (imported, and installed if `install`, on demand).
+        artlib: also measure artlib's TD_FALCON in the generic configuration (imported, and installed if
+            `install`, on demand).
         install: allow `pip install artlib==0.1.12` when artlib is missing.
         seed: seed of the random nodes and inputs.
+        configs: names of CONFIGS to measure.
+        reference: also time the numpy reference implementation.
 
-    Row keys: nodes; falconet_/artlib_ + build_s (seconds to build the N nodes), predict_per_s, predict_calls,
-    learn_per_s, learn_calls, nodes_after_learn; predict_ratio and learn_ratio (falconet / artlib);
-    artlib_version; artlib_skipped (None, or why the artlib values are None). Progress goes to stderr.
+    Row keys: config, nodes, build_s, predict_us, learn_us, limit_us, predict_limit and learn_limit (ratios to
+    the limit), nodes_after_learn; reference_predict_us, reference_learn_us, predict_speedup, learn_speedup
+    (None without `reference`); artlib_ + build_s, predict_us, learn_us, nodes_after_learn, and artlib_version,
+    artlib_skipped (None, or why the artlib values are None); predict_ratio and learn_ratio (artlib time /
+    falconet time). Progress goes to stderr.
     """
     counts = tuple(node_counts)
     if not counts or any(isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1 for n in counts):
         raise ValueError(f"node_counts must be positive ints, got {node_counts!r}")
     if not seconds > 0:
         raise ValueError(f"seconds must be > 0, got {seconds!r}")
-    art, skipped = _import_artlib(install) if artlib else (None, "disabled (artlib=False, --no-artlib)")
-    if skipped is not None:
-        _log(f"artlib rows skipped: {skipped}")
+    unknown = [c for c in configs if c not in CONFIGS]
+    if unknown or not configs:
+        raise ValueError(f"configs must be some of {', '.join(CONFIGS)}; got {configs!r}")
+    pairs = N_ACTIONS * int(np.prod(_HERDING_CODES))
+    if "herding" in configs and max(counts) > pairs:
+        raise ValueError(f"the herding configuration has {pairs:,} distinct (state, action) pairs, not {max(counts):,}")
+    art: ModuleType | None = None
+    skipped: str | None = "disabled (artlib=False, --no-artlib)"
+    if artlib and "generic" in configs:
+        art, skipped = _import_artlib(install)
+        if skipped is not None:
+            _log(f"artlib rows skipped: {skipped}")
     version = None if art is None else getattr(art, "__version__", "unknown")
     if version not in (None, ARTLIB_REQUIREMENT.split("==")[1]):
         _log(f"warning: measuring artlib {version}, not {ARTLIB_REQUIREMENT}")
     rows = []
-    for n in counts:
-        rng = np.random.default_rng((seed, int(n)))
-        falconet_row, nodes = _bench_falconet(int(n), seconds, rng)
-        row: dict[str, Any] = {"nodes": int(n), **falconet_row}
-        if art is None:
-            row.update(_skipped_artlib(skipped))
-        else:
-            row.update(_bench_artlib(art, nodes, seconds, rng), artlib_version=version)
-        for op in ("predict", "learn"):
-            theirs = row[f"artlib_{op}_per_s"]
-            row[f"{op}_ratio"] = None if theirs is None else row[f"falconet_{op}_per_s"] / theirs
-        rows.append(row)
+    for name in configs:
+        for n in counts:
+            rng = np.random.default_rng((seed, list(CONFIGS).index(name), int(n)))
+            nodes = _random_nodes(name, int(n), rng)
+            row: dict[str, Any] = {
+                "config": name,
+                "nodes": int(n),
+                **_bench_field(name, nodes, seconds, rng, reference),
+            }
+            if name != "generic":
+                row.update(_skipped_artlib("only the generic configuration is compared with artlib"))
+            elif art is None:
+                row.update(_skipped_artlib(skipped))
+            elif n > ARTLIB_MAX_NODES:
+                row.update(_skipped_artlib(f"more than {ARTLIB_MAX_NODES:,} nodes (seconds per call)"))
+            else:
+                row.update(_bench_artlib(art, nodes, seconds, rng), artlib_version=version)
+            for op in ("predict", "learn"):
+                theirs = row[f"artlib_{op}_us"]
+                row[f"{op}_ratio"] = None if theirs is None else theirs / row[f"{op}_us"]
+            rows.append(row)
     return rows
 
 
 def format_engine_table(rows: list[dict]) -> str:
     """The rows of bench_engine as a plain-text table, with notes and a line naming the machine."""
-    header = ("nodes", "falconet predict/s", "artlib predict/s", "ratio", "falconet learn/s", "artlib learn/s", "ratio")
+    header = (
+        "config",
+        "nodes",
+        "limit us",
+        "predict us",
+        "/limit",
+        "learn us",
+        "/limit",
+        "numpy predict us",
+        "speedup",
+        "numpy learn us",
+        "speedup",
+        "artlib predict us",
+        "artlib learn us",
+    )
     body = [
         (
+            r["config"],
             f"{r['nodes']:,}",
-            _fmt_rate(r["falconet_predict_per_s"]),
-            _fmt_rate(r["artlib_predict_per_s"]),
-            _fmt_ratio(r["predict_ratio"]),
-            _fmt_rate(r["falconet_learn_per_s"]),
-            _fmt_rate(r["artlib_learn_per_s"]),
-            _fmt_ratio(r["learn_ratio"]),
+            _fmt_us(r["limit_us"]),
+            _fmt_us(r["predict_us"]),
+            _fmt_ratio(r["predict_limit"]),
+            _fmt_us(r["learn_us"]),
+            _fmt_ratio(r["learn_limit"]),
+            _fmt_us(r["reference_predict_us"]),
+            _fmt_ratio(r["predict_speedup"]),
+            _fmt_us(r["reference_learn_us"]),
+            _fmt_ratio(r["learn_speedup"]),
+            _fmt_us(r["artlib_predict_us"]),
+            _fmt_us(r["artlib_learn_us"]),
         )
         for r in rows
     ]
     widths = [max(len(line[i]) for line in (header, *body)) for i in range(len(header))]
     lines = [" | ".join(cell.rjust(w) for cell, w in zip(line, widths)) for line in (header, *body)]
     lines.insert(1, "-+-".join("-" * w for w in widths))
-    lines.append(f"rates: calls/s, median of up to {REPEATS} timing windows; ratio = falconet / artlib")
+    lines.append(
+        f"times: CPU us per call, median of up to {REPEATS} timing windows; /limit = time / limit (one compiled "
+        "pass reading every weight once); speedup = numpy reference time / compiled time"
+    )
     versions = sorted({r["artlib_version"] for r in rows if r["artlib_version"]})
     if versions:
         lines.append(f"artlib {', '.join(versions)} (TD_FALCON over FuzzyART modules)")
     reasons: dict[str, list[str]] = {}
     for r in rows:
-        if r["artlib_skipped"]:
+        if r["artlib_skipped"] and r["config"] == "generic":
             reasons.setdefault(r["artlib_skipped"], []).append(f"{r['nodes']:,}")
     for reason, nodes in reasons.items():
         lines.append(f"artlib skipped at {', '.join(nodes)} nodes: {reason}")
     m = machine_info()
     lines.append(
-        f"machine: {m['platform']}; CPU {m['cpu']}, {m['cores']} logical cores; "
-        f"numpy {m['numpy']}; Python {m['python']}"
+        f"machine: {m['platform']}; CPU {m['cpu']}, {m['cores']} logical cores; load {m['load']}; "
+        f"numpy {m['numpy']}; numba {m['numba']}; Python {m['python']}"
     )
     return "\n".join(lines)
 
@@ -146,7 +259,8 @@ def engine_main(argv: list[str] | None = None) -> int:
     """`falconet bench engine`: run bench_engine, print the table to stdout (progress to stderr)."""
     parser = argparse.ArgumentParser(
         prog="falconet bench engine",
-        description="Predict and learn rates of falconet's field against artlib's TD_FALCON at equal node counts.",
+        description="Per-call times of the field's predict and learn against a one-pass limit, the numpy "
+        "reference and artlib's TD_FALCON, at equal node counts.",
     )
     parser.add_argument(
         "--nodes",
@@ -157,19 +271,33 @@ def engine_main(argv: list[str] | None = None) -> int:
         help="node counts to measure (default: %(default)s)",
     )
     parser.add_argument(
+        "--configs",
+        nargs="+",
+        choices=list(CONFIGS),
+        default=list(CONFIGS),
+        help="configurations to measure (default: all)",
+    )
+    parser.add_argument(
         "--seconds",
         type=_positive_float,
         default=1.0,
         help="time budget per measurement, in seconds (default: %(default)s)",
     )
-    parser.add_argument("--no-artlib", action="store_true", help="measure falconet only")
+    parser.add_argument("--reference", action="store_true", help="also time the numpy reference implementation")
+    parser.add_argument("--no-artlib", action="store_true", help="do not measure artlib")
     parser.add_argument("--no-install", action="store_true", help="do not pip-install artlib when it is missing")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random nodes (default: %(default)s)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="also write the rows to FILE as JSON")
     args = parser.parse_args(argv)
     start = time.perf_counter()
     rows = bench_engine(
-        tuple(args.nodes), args.seconds, artlib=not args.no_artlib, install=not args.no_install, seed=args.seed
+        tuple(args.nodes),
+        args.seconds,
+        artlib=not args.no_artlib,
+        install=not args.no_install,
+        seed=args.seed,
+        configs=tuple(args.configs),
+        reference=args.reference,
     )
     print(format_engine_table(rows))
     _log(f"bench took {time.perf_counter() - start:.1f} s")
@@ -184,58 +312,119 @@ def engine_main(argv: list[str] | None = None) -> int:
 
 
 def machine_info() -> dict[str, Any]:
-    """Platform, CPU model (from /proc/cpuinfo when present), logical cores, numpy and Python versions."""
+    """Platform, CPU model (from /proc/cpuinfo when present), logical cores, load average, library versions."""
+    import numba
+
     cpu = platform.processor() or "unknown"
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as f:
             cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
     except OSError:
         pass
+    try:
+        load = " ".join(f"{x:.1f}" for x in os.getloadavg())
+    except OSError:
+        load = "unknown"
     return {
         "platform": platform.platform(),
         "cpu": cpu,
         "cores": os.cpu_count(),
+        "load": load,
         "numpy": np.__version__,
+        "numba": numba.__version__,
         "python": platform.python_version(),
     }
 
 
-# ---------------------------------------------------------------------------------------------------- falconet
+# ---------------------------------------------------------------------------------------------------- the field
 
 
-def _bench_falconet(n: int, seconds: float, rng: np.random.Generator) -> tuple[dict[str, Any], Nodes]:
-    """Build a field of n nodes and time it: (the row entries, the nodes as built)."""
+def _random_nodes(config: str, n: int, rng: np.random.Generator) -> Nodes:
+    """n random nodes of a configuration; in 'herding' distinct (state, action) pairs."""
+    if config == "herding":
+        pick = rng.choice(N_ACTIONS * int(np.prod(_HERDING_CODES)), size=n, replace=False)
+        codes, actions = np.unravel_index(pick, (*_HERDING_CODES, N_ACTIONS))[:4], pick % N_ACTIONS
+        return Nodes(_herding_state(np.stack(codes, axis=1)), actions, rng.random(n))
+    return Nodes(CONFIGS[config].states(rng, n), rng.integers(N_ACTIONS, size=n), rng.random(n))
+
+
+def field_holding(cls: type[CognitiveField], params: FieldParams, nodes: Nodes) -> CognitiveField:
+    """A field of class `cls` whose committed nodes are exactly `nodes` (w_R = (q, 1 - q)), loaded through a
+    snapshot."""
+    n, dim = nodes.states.shape
+    body = {
+        "state_dim": dim,
+        "n_actions": N_ACTIONS,
+        "n_nodes": n,
+        "params": params.to_dict(),
+        "dtype": "<f8",
+        "w_state": np.ascontiguousarray(nodes.states, "<f8").tobytes(),
+        "w_action": np.ascontiguousarray(np.eye(N_ACTIONS)[nodes.actions], "<f8").tobytes(),
+        "w_reward": np.ascontiguousarray(np.stack([nodes.values, 1.0 - nodes.values], axis=1), "<f8").tobytes(),
+    }
+    return cls.from_bytes(seal(SNAPSHOT_FORMAT, SNAPSHOT_VERSION, body))
+
+
+def _bench_field(name: str, nodes: Nodes, seconds: float, rng: np.random.Generator, reference: bool) -> dict:
+    """Time predict, learn and the limit pass on a field holding `nodes` (and on the numpy reference)."""
+    config = CONFIGS[name]
+    n = len(nodes.values)
     t0 = time.perf_counter()
-    field = CognitiveField(STATE_DIM, N_ACTIONS, PARAMS)
-    while field.n_nodes < n:
-        field.learn(rng.random(STATE_DIM), int(rng.integers(N_ACTIONS)), float(rng.random()))
+    field = field_holding(CognitiveField, config.params, nodes)
     build_s = time.perf_counter() - t0
-    ws, wa, _ = field.templates()
-    nodes = Nodes(ws, wa.argmax(axis=1), field.node_values())
-    states = rng.random((POOL, STATE_DIM))
+    states = config.states(rng, POOL)
     picks = rng.integers(n, size=POOL)
-    learn_states = nodes.states[picks]
-    actions = [int(a) for a in nodes.actions[picks]]
-    qs = [float(q) for q in _jittered(nodes.values[picks], rng)]
+    learns = [
+        (nodes.states[i], int(nodes.actions[i]), float(q)) for i, q in zip(picks, _jittered(nodes.values[picks], rng))
+    ]
+    predict_us, learn_us = _time_ops(field, states, learns, seconds)
+    k = kernels.compiled()
+    w, s = field._w, config.state_dim
 
-    def predict(k: int) -> None:
-        field.predict(states[k % POOL])
+    def read_all(i: int) -> None:
+        k.read_all(w, s, N_ACTIONS, n)
 
-    def learn(k: int) -> None:
-        i = k % POOL
-        field.learn(learn_states[i], actions[i], qs[i])
+    limit_us = _per_call_us(read_all, seconds)
+    row: dict[str, Any] = {
+        "build_s": build_s,
+        "predict_us": predict_us,
+        "learn_us": learn_us,
+        "limit_us": limit_us,
+        "predict_limit": predict_us / limit_us,
+        "learn_limit": learn_us / limit_us,
+        "nodes_after_learn": field.n_nodes,
+        "reference_predict_us": None,
+        "reference_learn_us": None,
+        "predict_speedup": None,
+        "learn_speedup": None,
+    }
+    line = f"{name} N={n:,}: limit {limit_us:.2f} us, predict {predict_us:.2f} us, learn {learn_us:.2f} us"
+    if reference:
+        ref = field_holding(NumpyField, config.params, nodes)
+        ref_predict, ref_learn = _time_ops(ref, states, learns, seconds)
+        row.update(
+            reference_predict_us=ref_predict,
+            reference_learn_us=ref_learn,
+            predict_speedup=ref_predict / predict_us,
+            learn_speedup=ref_learn / learn_us,
+        )
+        line += f"; numpy predict {ref_predict:.2f} us, learn {ref_learn:.2f} us"
+    _log(line)
+    return row
 
-    predict_per_s, predict_calls = _rate(predict, seconds)
-    learn_per_s, learn_calls = _rate(learn, seconds)
-    _log(f"N={n:,} falconet: build {build_s:.2f} s, {predict_per_s:,.0f} predicts/s, {learn_per_s:,.0f} learns/s")
-    return {
-        "falconet_build_s": build_s,
-        "falconet_predict_per_s": predict_per_s,
-        "falconet_predict_calls": predict_calls,
-        "falconet_learn_per_s": learn_per_s,
-        "falconet_learn_calls": learn_calls,
-        "falconet_nodes_after_learn": field.n_nodes,
-    }, nodes
+
+def _time_ops(
+    field: CognitiveField, states: np.ndarray, learns: list[tuple[np.ndarray, int, float]], seconds: float
+) -> tuple[float, float]:
+    """(predict us, learn us) per call on `field`."""
+
+    def predict(i: int) -> None:
+        field.predict(states[i % POOL])
+
+    def learn(i: int) -> None:
+        field.learn(*learns[i % POOL])
+
+    return _per_call_us(predict, seconds), _per_call_us(learn, seconds)
 
 
 # ---------------------------------------------------------------------------------------------------- artlib
@@ -275,7 +464,7 @@ def _bench_artlib(art: ModuleType, nodes: Nodes, seconds: float, rng: np.random.
         nodes.states[picks], np.eye(N_ACTIONS)[nodes.actions[picks]], _jittered(nodes.values[picks, None], rng)
     )
     learn_args = [(s[i : i + 1], a[i : i + 1], r[i : i + 1]) for i in range(POOL)]
-    states = fusion.modules[0].prepare_data(rng.random((POOL, STATE_DIM)))
+    states = fusion.modules[0].prepare_data(_uniform_states(rng, POOL))
     action_space = np.eye(N_ACTIONS)
 
     def predict(k: int) -> None:
@@ -286,15 +475,13 @@ def _bench_artlib(art: ModuleType, nodes: Nodes, seconds: float, rng: np.random.
 
     predict(0)  # first calls outside the timing (numba compiles on first use)
     learn(0)
-    predict_per_s, predict_calls = _rate(predict, seconds)
-    learn_per_s, learn_calls = _rate(learn, seconds)
-    _log(f"N={n:,} artlib:   build {build_s:.2f} s, {predict_per_s:,.1f} predicts/s, {learn_per_s:,.1f} learns/s")
+    predict_us = _per_call_us(predict, seconds)
+    learn_us = _per_call_us(learn, seconds)
+    _log(f"generic N={n:,} artlib: build {build_s:.2f} s, predict {predict_us:,.1f} us, learn {learn_us:,.1f} us")
     return {
         "artlib_build_s": build_s,
-        "artlib_predict_per_s": predict_per_s,
-        "artlib_predict_calls": predict_calls,
-        "artlib_learn_per_s": learn_per_s,
-        "artlib_learn_calls": learn_calls,
+        "artlib_predict_us": predict_us,
+        "artlib_learn_us": learn_us,
         "artlib_nodes_after_learn": fusion.n_clusters,
         "artlib_skipped": None,
     }
@@ -333,30 +520,40 @@ def _falcon_holding(art: ModuleType, nodes: Nodes) -> Any:
 
 
 def _skipped_artlib(reason: str | None) -> dict[str, Any]:
-    keys = ("build_s", "predict_per_s", "predict_calls", "learn_per_s", "learn_calls", "nodes_after_learn")
+    keys = ("build_s", "predict_us", "learn_us", "nodes_after_learn")
     return {**{f"artlib_{k}": None for k in keys}, "artlib_version": None, "artlib_skipped": reason}
 
 
 # ---------------------------------------------------------------------------------------------------- helpers
 
 
-def _rate(call: Callable[[int], None], seconds: float) -> tuple[float, int]:
-    """(median calls/s over the timing windows, total calls) of call(0), call(1), ... (see the module doc)."""
-    window = seconds / REPEATS
-    rates: list[float] = []
-    k = 0
-    start = time.perf_counter()
-    while len(rates) < REPEATS and (not rates or time.perf_counter() - start < seconds):
-        calls, t0 = 0, time.perf_counter()
-        while True:
+def _per_call_us(call: Callable[[int], None], seconds: float) -> float:
+    """Median CPU microseconds per call of call(0), call(1), ... over the timing windows (see the module doc)."""
+    clock = time.process_time
+    k, batch = 0, 1
+    while True:  # calibrate: a batch that takes at least a millisecond (this also warms the caches)
+        t0 = clock()
+        for _ in range(batch):
             call(k)
             k += 1
-            calls += 1
-            elapsed = time.perf_counter() - t0
+        if clock() - t0 >= 1e-3 or batch >= 1 << 20:
+            break
+        batch *= 2
+    window = seconds / REPEATS
+    times: list[float] = []
+    start = clock()
+    while len(times) < REPEATS and (not times or clock() - start < seconds):
+        calls, t0 = 0, clock()
+        while True:
+            for _ in range(batch):
+                call(k)
+                k += 1
+            calls += batch
+            elapsed = clock() - t0
             if elapsed >= window:
                 break
-        rates.append(calls / elapsed)
-    return statistics.median(rates), k
+        times.append(elapsed / calls * 1e6)
+    return statistics.median(times)
 
 
 def _jittered(q: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -364,10 +561,10 @@ def _jittered(q: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(q + rng.uniform(-LEARN_Q_JITTER, LEARN_Q_JITTER, q.shape), 0.0, 1.0)
 
 
-def _fmt_rate(rate: float | None) -> str:
-    if rate is None:
-        return "skipped"
-    return f"{rate:,.0f}" if rate >= 100 else f"{rate:.1f}"
+def _fmt_us(us: float | None) -> str:
+    if us is None:
+        return "-"
+    return f"{us:,.0f}" if us >= 100 else f"{us:.2f}" if us < 10 else f"{us:.1f}"
 
 
 def _fmt_ratio(ratio: float | None) -> str:
