@@ -296,33 +296,40 @@ def search(
         num_s = _state_overlap_all(w, xs, n + 1)
     c = cols.shape[0]
     sum_s = _sequential_sum(xs)
-    sum_a = 1.0 if action >= 0 else float(a)
     sum_r = xr0 + xr1
+    if action >= 0:  # one-hot xa: |xa ^ w_A| is w_A[action] and |xa| = 1
+        num_a = np.empty(c)
+        for i in range(c):
+            num_a[i] = w[ra + action, cols[i]]
+        sum_a = 1.0
+    else:  # xa all ones: |xa ^ w_A| = |w_A| summed in order, |xa| = a
+        num_a = np.zeros(c)
+        for k in range(a):
+            for i in range(c):
+                v = w[ra + k, cols[i]]
+                num_a[i] += v if v < 1.0 else 1.0
+        sum_a = float(a)
     choice = np.empty(c)
     match_s = np.empty(c)
     fails = np.empty(c, np.bool_)
     perfect = np.empty(c, np.bool_)
+    g0, g1, g2 = gamma[0], gamma[1], gamma[2]
+    a0, a1, a2 = alpha[0], alpha[1], alpha[2]
+    rho_a, rho_r = rho[1], rho[2]
+    divide_a = sum_a != 1.0  # x / 1 is x: skip the division
     for i in range(c):
         j = cols[i]
-        if action >= 0:
-            num_a = w[ra + action, j]
-        else:
-            num_a = 0.0
-            for k in range(a):
-                v = w[ra + k, j]
-                num_a += v if v < 1.0 else 1.0
         w0, w1 = w[rr, j], w[rr + 1, j]
         num_r = (w0 if w0 < xr0 else xr0) + (w1 if w1 < xr1 else xr1)
-        choice[i] = (
-            gamma[0] * num_s[i] / (alpha[0] + w[rn, j])
-            + gamma[1] * num_a / (alpha[1] + w[rn + 1, j])
-            + gamma[2] * num_r / (alpha[2] + w[rn + 2, j])
-        )
+        ch = g0 * num_s[i] / (a0 + w[rn, j]) + g1 * num_a[i] / (a1 + w[rn + 1, j])
+        if g2 != 0.0:  # else the term is +0, which adds nothing
+            ch += g2 * num_r / (a2 + w[rn + 2, j])
+        choice[i] = ch
         match_s[i] = num_s[i] / sum_s if sum_s > 0 else 1.0
-        match_a = num_a / sum_a if sum_a > 0 else 1.0
+        match_a = num_a[i] / sum_a if divide_a else num_a[i]
         match_r = num_r / sum_r if sum_r > 0 else 1.0
-        fails[i] = match_a < rho[1] or match_r < rho[2]
-        perfect[i] = num_s[i] >= sum_s and (not state_action or match_a >= 1.0)
+        fails[i] = (match_a < rho_a) | (match_r < rho_r)
+        perfect[i] = (num_s[i] >= sum_s) & (~state_action | (match_a >= 1.0))
     k, stop = _walk(choice, match_s, fails, perfect, rho[0], psi)
     return cols[k], stop
 
