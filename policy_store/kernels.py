@@ -48,20 +48,6 @@ def predict_mode(p: FieldParams) -> int:
     return PREDICT_EXACT if p.rho_predict[0] >= 1.0 else PREDICT_SEARCH
 
 
-class Layout:
-    """Row offsets of the field buffer for a state of `s` and `a` actions."""
-
-    def __init__(self, s: int, a: int) -> None:
-        self.ws = slice(0, s)
-        self.wa = slice(s, s + a)
-        self.wr = slice(s + a, s + a + 2)
-        self.norm = slice(s + a + 2, s + a + 5)
-        self.inv_s = s + a + 5
-        self.act = slice(s + a + 6, s + 2 * a + 6)
-        self.q = s + 2 * a + 6
-        self.rows = s + 2 * a + 7
-
-
 # ---------------------------------------------------------------------------------------------------- helpers
 
 
@@ -69,6 +55,15 @@ class Layout:
 def _rows(s: int, a: int) -> tuple[int, int, int, int, int, int]:
     """Row offsets (w_A, w_R, norms, inv_s, act, q) of the buffer; w_S starts at row 0."""
     return s, s + a, s + a + 2, s + a + 5, s + a + 6, s + 2 * a + 6
+
+
+class Layout:
+    """Row offsets of the field buffer for a state of `s` and `a` actions (those of `_rows`)."""
+
+    def __init__(self, s: int, a: int) -> None:
+        ra, rr, rn, ri, rc, rq = _rows.py_func(s, a)
+        self.ws, self.wa, self.wr, self.norm = slice(0, ra), slice(ra, rr), slice(rr, rn), slice(rn, ri)
+        self.inv_s, self.act, self.q, self.rows = ri, slice(rc, rq), rq, rq + 1
 
 
 @njit(cache=True)
