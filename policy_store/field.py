@@ -213,9 +213,24 @@ class CognitiveField:
         support = np.zeros((self._words, capacity), np.uint64)
         support[:, : self._cap] = self._support
         self._w, self._support, self._cap = w, support, capacity
-        lay = self._layout
+        self._bind_views()
+
+    def _bind_views(self) -> None:
+        """Point the per-channel views at the buffer."""
+        lay, w = self._layout, self._w
         self._ws, self._wa, self._wr, self._norm = w[lay.ws], w[lay.wa], w[lay.wr], w[lay.norm]
         self._inv_s, self._act, self._q = w[lay.inv_s], w[lay.act], w[lay.q]
+
+    _VIEWS = ("_ws", "_wa", "_wr", "_norm", "_inv_s", "_act", "_q")
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle and deepcopy state: the buffers, without the views into them and the compiled entry points."""
+        return {k: v for k, v in self.__dict__.items() if k != "_k" and k not in self._VIEWS}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._k = kernels.compiled()
+        self._bind_views()
 
 
 def _check_state(x: np.ndarray, state_dim: int) -> np.ndarray:

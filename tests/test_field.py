@@ -1105,3 +1105,29 @@ def test_direct_access_tie_goes_to_the_lowest_index(cls, rho_s):
     f = _field_from_nodes(p, [state, state], [[0, 1], [1, 0]], [[0.75, 0.25], [0.875, 0.125]], cls)
     assert reference_direct_access(f, state) == 1
     assert f.direct_access(state) == 1
+
+
+@pytest.mark.parametrize("cls", [CognitiveField, NumpyField], ids=["compiled", "numpy"])
+def test_pickled_and_copied_field_learns_like_the_original(cls):
+    """A pickled or deep-copied field is independent of the original and learns, predicts and snapshots exactly
+    like it (the copies' channel views point at their own buffer)."""
+    import copy
+    import pickle
+
+    f = cls(6, 3, FieldParams(rho=(0.5, 0.2, 0.8)))
+    stream = _Stream(12, 6, 3, "discrete")
+    for _ in range(100):
+        f.learn(*stream.sample())
+    copies = [pickle.loads(pickle.dumps(f)), copy.deepcopy(f)]
+    for _ in range(200):
+        sample = stream.sample()
+        results = {g.learn(*sample) for g in (f, *copies)}
+        assert len(results) == 1
+    for g in copies:
+        assert g.to_bytes() == f.to_bytes() and type(g) is cls
+        np.testing.assert_array_equal(g.templates()[0], f.templates()[0])
+        s = stream.state()
+        np.testing.assert_array_equal(g.predict(s), f.predict(s))
+    before = f.templates()[0].copy()
+    copies[0].learn(stream.state(), 0, 0.5)
+    np.testing.assert_array_equal(f.templates()[0], before)
