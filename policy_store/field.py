@@ -39,6 +39,9 @@ class CognitiveField:
         n_actions: number of actions, >= 1; actions are presented one-hot.
         params: FieldParams; the defaults when None.
         capacity: initial node capacity of the weight buffer (grows by doubling).
+
+    The parameters are read once, at construction (the kernels get them as a vector, and the cached per-node
+    rows depend on them): a field keeps the params it was built with.
     """
 
     def __init__(self, state_dim: int, n_actions: int, params: FieldParams | None = None, capacity: int = 64) -> None:
