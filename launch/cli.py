@@ -1,5 +1,5 @@
 """The `falconet` command (also `python -m launch`): run, figures, sweep, replay, bench, router, agent,
-secure-config."""
+secure-config, watch."""
 
 from __future__ import annotations
 
@@ -179,7 +179,7 @@ def _add_distributed_options(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _run_distributed(config: RunConfig, args: argparse.Namespace) -> list:
+def _run_distributed(config: RunConfig, args: argparse.Namespace, live=None) -> list:
     import logging
 
     from launch.distributed import DistributedOptions, resume_run, run_distributed
@@ -219,7 +219,7 @@ def _run_distributed(config: RunConfig, args: argparse.Namespace) -> list:
         options.secure = setup_for_run(config, options.run, args.secure_dir)
     if config.workers > 1:
         print("falconet: note: distributed mode runs seeds one after another (--workers ignored)", file=sys.stderr)
-    results, summaries = run_distributed(config, options)
+    results, summaries = run_distributed(config, options, live=live)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "distributed.json").write_text(json.dumps({"run": options.run, "worlds": summaries}, indent=2) + "\n")
@@ -237,12 +237,15 @@ def cmd_run(args: argparse.Namespace) -> int:
             )
         args.out = args.resume
     config = _config(args)
+    from launch.live.session import bus_feed, live_for_run  # the live view (docs/live.md)
+
+    live = live_for_run(args, config)
     start = time.perf_counter()
     if config.mode == "distributed":
         from launch.distributed import RunFailed
 
         try:
-            results = _run_distributed(config, args)
+            results = _run_distributed(config, args, bus_feed(live, config))
         except (RunFailed, ConnectionError) as exc:
             print(f"falconet: error: {exc}", file=sys.stderr)
             return 1
@@ -250,7 +253,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         from launch.checkpoint import Checkpointing
         from launch.inprocess import run_inprocess
 
-        results = run_inprocess(config, Checkpointing(args.checkpoint_every, resume=args.resume is not None))
+        results = run_inprocess(config, Checkpointing(args.checkpoint_every, resume=args.resume is not None), live)
     info = {**config.to_dict(), "params": config.params.to_dict()}
     summary = write_results(Path(config.out), info, results, time.perf_counter() - start)
     print(
@@ -365,6 +368,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--trials may grow",
     )
     _add_distributed_options(run)
+    from launch.live.session import add_live_argument  # the live view (docs/live.md)
+
+    add_live_argument(run)
     sweep = sub.add_parser(
         "sweep",
         help="run a grid of parameter settings, one CSV of summaries",
@@ -431,6 +437,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("what", choices=["engine", "bus"], help="which benchmark; `falconet bench engine --help`")
     sub.add_parser("router", help="a Zenoh router for falconet processes; `falconet router --help`", add_help=False)
     sub.add_parser("agent", help="one agent process that joins a run; `falconet agent --help`", add_help=False)
+    sub.add_parser(
+        "watch", help="a live view of a distributed run already going; `falconet watch --help`", add_help=False
+    )
     return parser
 
 
@@ -449,6 +458,10 @@ def main(argv: list[str] | None = None) -> int:
             from agent_node.node import main as agent_main
 
             return agent_main(rest, prog="falconet agent")
+        if args.command == "watch":
+            from launch.live.session import watch_main
+
+            return watch_main(rest)
         if rest:
             parser.error(f"unrecognized arguments: {' '.join(rest)}")
         if args.command == "replay":

@@ -65,6 +65,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -346,9 +347,15 @@ class DistributedOptions:
 
 
 def run_distributed(
-    config: RunConfig, options: DistributedOptions | None = None, stream=sys.stderr
+    config: RunConfig,
+    options: DistributedOptions | None = None,
+    stream=sys.stderr,
+    live: Callable[[zenoh.Session, str], Callable[[], None]] | None = None,
 ) -> tuple[list[SeedResult], list[dict]]:
-    """Every seed of `config` over the bus, one after another; returns (results, the world's run summaries)."""
+    """Every seed of `config` over the bus, one after another; returns (results, the world's run summaries).
+
+    `live(session, run)`, when given, is called as each seed's run starts, with this process's session and the
+    seed's run name, and returns what to call when it ends (launch.live: a subscriber that only reads)."""
     options = options or DistributedOptions()
     world_options = getattr(config, "world_options", config.domain_options)
     agents = check_wire(config, world_options)
@@ -381,7 +388,7 @@ def run_distributed(
             results, summaries = [], []
             for seed in config.seed_list:
                 result, summary = _run_seed(
-                    session, endpoints, config, world_options, agents, seed, options, out, stream
+                    session, endpoints, config, world_options, agents, seed, options, out, stream, live
                 )
                 results.append(result)
                 summaries.append(summary)
@@ -460,6 +467,7 @@ def _run_seed(
     options: DistributedOptions,
     out: Path,
     stream,
+    live: Callable[[zenoh.Session, str], Callable[[], None]] | None = None,
 ) -> tuple[SeedResult, dict]:
     run = f"{options.run}-s{seed}"
     keys = Keys(run)
@@ -474,6 +482,7 @@ def _run_seed(
         session.declare_subscriber(keys.trials, callback(lambda s: events.put(("row", payload_bytes(s.payload))))),
         session.declare_subscriber(keys.control, callback(lambda s: events.put(("control", payload_bytes(s.payload))))),
     ]
+    detach_live = live(session, run) if live is not None else None
     group = ProcessGroup(log_dir, events, append=bool(done))
     common = ["--run", run, "--log-level", options.log_level]
     for ep in endpoints:
@@ -612,6 +621,8 @@ def _run_seed(
         group.stop_all()
         for sub in subs:
             sub.undeclare()
+        if detach_live is not None:
+            detach_live()
     records = _read_rows(rows, seed) if rows.exists() else (bus_rows, [])
     if len(records[0]) != config.trials:
         raise RunFailed(f"run {run}: the world reported {len(records[0])} of {config.trials} trials")

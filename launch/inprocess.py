@@ -32,6 +32,7 @@ from launch.checkpoint import (
     start_run,
 )
 from launch.config import RunConfig
+from launch.live.hub import LiveHub
 from launch.results import WINDOW, Progress, SeedResult, TrialRow
 from launch.tools.replay import recording
 from policy_store.field import CognitiveField
@@ -103,8 +104,11 @@ def play_trial(env, team: Team, world_seed: int, frames: list[str] | None = None
     return float(np.mean(outcomes)), steps, decisions
 
 
-def run_seed(config: RunConfig, seed: int, checkpointing: Checkpointing | None = None) -> SeedResult:
-    """All trials of one seed, with progress on stderr.
+def run_seed(
+    config: RunConfig, seed: int, checkpointing: Checkpointing | None = None, live: LiveHub | None = None
+) -> SeedResult:
+    """All trials of one seed, with progress on stderr (and each trial row, and now and then a trial's frames,
+    into `live`: launch.live).
 
     With `checkpointing`, a checkpoint every `checkpointing.every` trials, after the last trial, and when
     SIGINT/SIGTERM arrives (the trial under way is finished first, then KeyboardInterrupt is raised; a second
@@ -125,10 +129,11 @@ def run_seed(config: RunConfig, seed: int, checkpointing: Checkpointing | None =
     progress.recent = [r.success for r in rows[-WINDOW:]]
     with _stop_at_trial_boundary() as stop:
         for trial in range(len(rows) + 1, config.trials + 1):
-            frames = [] if config.records(trial) else None
+            shown = live is not None and live.wants_board()
+            frames = [] if config.records(trial) or shown else None
             success, steps, decisions = play_trial(env, team, trial_seed(seed, trial), frames)
-            if frames is not None:
-                outcome = {1.0: "success", 0.0: "failure"}.get(success, f"success {success:.2f}")
+            outcome = {1.0: "success", 0.0: "failure"}.get(success, f"success {success:.2f}")
+            if frames is not None and config.records(trial):
                 path = Path(config.out) / "replays" / f"seed{seed}_trial{trial}.json"
                 path.parent.mkdir(parents=True, exist_ok=True)
                 path.write_text(json.dumps(recording(config.domain, seed, trial, frames, outcome)))
@@ -139,6 +144,10 @@ def run_seed(config: RunConfig, seed: int, checkpointing: Checkpointing | None =
                 TrialRow(seed, trial, success, steps, sum(counts.values()), team.epsilon(), time.perf_counter() - start)
             )
             progress.update(rows[-1])
+            if live is not None:
+                live.trial(seed, trial, success, rows[-1].nodes)
+                if shown and frames:
+                    live.board(seed, trial, frames, outcome)
             if store is not None and (trial % checkpointing.every == 0 or trial == config.trials or stop.requested):
                 store.save(
                     SeedState(
@@ -218,18 +227,23 @@ def _stop_at_trial_boundary() -> Iterator[_StopRequest]:
             signal.signal(s, handler)
 
 
-def run_inprocess(config: RunConfig, checkpointing: Checkpointing | None = None) -> list[SeedResult]:
-    """Every seed of the run, in `config.workers` spawned processes (never forked).
+def run_inprocess(
+    config: RunConfig, checkpointing: Checkpointing | None = None, live: LiveHub | None = None
+) -> list[SeedResult]:
+    """Every seed of the run, in `config.workers` spawned processes (never forked); with `live`, one after
+    another in this process, feeding the live view.
 
     With `checkpointing` the run writes config.out/run.json and its seeds' checkpoints (launch/checkpoint.py),
     or, with `checkpointing.resume`, continues the run in config.out from them.
     """
-    if checkpointing is None:
+    if checkpointing is None and live is None:
         return run_tasks([(config, s) for s in config.seed_list], config.workers)
-    if checkpointing.resume:
+    if checkpointing is not None and checkpointing.resume:
         check_resume(config)
-    else:
+    elif checkpointing is not None:
         start_run(config)
+    if live is not None:
+        return [run_seed(config, s, checkpointing, live) for s in config.seed_list]
     return run_tasks([(config, s, checkpointing) for s in config.seed_list], config.workers)
 
 
