@@ -88,7 +88,7 @@ def watch_main(argv: list[str]) -> int:
 
     try:
         options = _key_values(args.option, "option")
-        if args.domain is not None:
+        if args.domain is not None:  # validates the domain and its options, adds the team where it has one
             options = RunConfig(args.domain, domain_options=options, team=args.team or "nam").world_options
         run = f"{args.run}-s{args.seed}"
         configure_runtime()
@@ -96,14 +96,19 @@ def watch_main(argv: list[str]) -> int:
     except (ValueError, ConnectionError) as exc:
         print(f"falconet watch: error: {exc}", file=sys.stderr)
         return 2
-    shown = {"run": run, "connect": args.connect, "domain": args.domain, "domain_options": options}
+    hub = LiveHub(
+        {"run": run, "connect": args.connect, "domain": args.domain, "domain_options": options}, args.domain or "", None
+    )
+    watcher = BusWatcher(session, run, hub, args.domain, options)  # subscribed before the URL is printed
     try:
-        hub, server = start_live(args.live, shown, args.domain or "", None, args.secure)
+        host, port = parse_address(args.live)
+        server = LiveServer(hub, host, port, secure=args.secure)
     except ValueError as exc:
+        watcher.close()
         session.close()
         print(f"falconet watch: error: {exc}", file=sys.stderr)
         return 2
-    watcher = BusWatcher(session, run, hub, args.domain, options)
+    print(f"falconet watch: live view of run {run} at {server.url}", file=sys.stderr, flush=True)
     try:
         threading.Event().wait(args.seconds)
     except KeyboardInterrupt:
