@@ -3,7 +3,9 @@
 
 const SVG = "http://www.w3.org/2000/svg";
 const MAX_DRAWN = 800; // points drawn per curve (the curve is thinned beyond that)
-const state = { total: null, legend: {}, fps: 4, success: [], nodes: [], last: null, frames: [], frame: 0, timer: null };
+const CURVE_EVERY_MS = 1000;
+const state = { total: null, legend: {}, fps: 4, success: [], nodes: [], last: null, frames: [], frame: 0, timer: null,
+  curveTimer: null, curveDrawn: 0 };
 
 function el(tag, attrs, parent) {
   const node = document.createElementNS(SVG, tag);
@@ -119,6 +121,18 @@ function configLines(config, prefix = "") {
   return lines;
 }
 
+function scheduleCurves() {
+  // at most one redraw of the curves per CURVE_EVERY_MS, however often rows come
+  if (state.curveTimer) return;
+  const wait = Math.max(0, state.curveDrawn + CURVE_EVERY_MS - Date.now());
+  state.curveTimer = setTimeout(() => {
+    state.curveTimer = null;
+    state.curveDrawn = Date.now();
+    drawCurve("success-curve", state.success, 1.0);
+    drawCurve("nodes-curve", state.nodes, 0);
+  }, wait);
+}
+
 function apply(news) {
   if (news.fps) state.fps = news.fps;
   if (news.config) {
@@ -138,8 +152,7 @@ function apply(news) {
     document.getElementById("trial").textContent = `seed ${seed}: trial ${trial}${of}`;
     document.getElementById("success").textContent = `success ${moving.toFixed(3)}`;
     document.getElementById("nodes").textContent = `nodes ${nodes}`;
-    drawCurve("success-curve", state.success, 1.0);
-    drawCurve("nodes-curve", state.nodes, 0);
+    scheduleCurves();
   }
   if (news.board) showBoard(news.board);
   if (news.health) showHealth(news.health);

@@ -1,0 +1,120 @@
+"""Does the live view slow a run? Env steps/s of `falconet run ... --live 0` with the page open, against the
+same run without --live, in A/B pairs (docs/live.md, "Cost").
+
+Each run is its own `falconet run` process; the pairs alternate which goes first, so a drift of the machine's
+speed hits both sides alike. The page is a headless Chromium (Playwright driving /usr/bin/chromium) or, with
+`--page events`, a plain reader of the event stream. Prints each pair's env_steps_per_s (from summary.json)
+and the median ratio live / plain.
+
+    python scripts/bench_live.py --pairs 5 -- herding --trials 300 --mode inprocess
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
+def run_once(run_args: list[str], live: bool, page: str, out: Path) -> float:
+    """One run; returns its env_steps_per_s."""
+    cmd = [sys.executable, "-m", "launch", "run", *run_args, "--out", str(out), *(["--live", "0"] if live else [])]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    assert proc.stderr is not None
+    opened: Any = None
+    lines: list[str] = []
+    if live:
+        for line in proc.stderr:
+            lines.append(line)
+            found = re.search(r"live view at (\S+)", line)
+            if found:
+                opened = open_page(found.group(1), page)
+                break
+    lines.extend(proc.stderr)
+    if proc.wait() != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{''.join(lines[-20:])}")
+    if opened is not None:
+        opened()
+    return float(json.loads((out / "summary.json").read_text())["env_steps_per_s"])
+
+
+def open_page(url: str, page: str):
+    """Open the live view's page (in a thread of its own); returns what closes it."""
+    done = threading.Event()
+    ready = threading.Event()
+
+    def browse() -> None:
+        from playwright.sync_api import sync_playwright
+
+        with tempfile.TemporaryDirectory() as profile, sync_playwright() as p:
+            context = p.chromium.launch_persistent_context(
+                profile, executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True
+            )
+            context.new_page().goto(url)
+            ready.set()
+            done.wait()
+            context.close()
+
+    def read_events() -> None:
+        with urllib.request.urlopen(url + "events", timeout=60) as stream:
+            ready.set()
+            while not done.is_set() and stream.readline():
+                pass
+
+    thread = threading.Thread(target=browse if page == "browser" else read_events, daemon=True)
+    thread.start()
+    ready.wait(60)
+
+    def close() -> None:
+        done.set()
+        thread.join(30)
+
+    return close
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--pairs", type=int, default=5, help="A/B pairs (default 5)")
+    p.add_argument("--page", choices=["browser", "events"], default="browser", help="what has the page open")
+    p.add_argument("run_args", nargs="+", help="the `falconet run` arguments after `--`")
+    args = p.parse_args(argv)
+    ratios = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for pair in range(args.pairs):
+            order = [True, False] if pair % 2 == 0 else [False, True]
+            rate = {live: run_once(args.run_args, live, args.page, Path(tmp) / f"p{pair}-{live}") for live in order}
+            ratios.append(rate[True] / rate[False])
+            print(
+                f"pair {pair + 1}: live {rate[True]:8.0f} steps/s, plain {rate[False]:8.0f} steps/s, "
+                f"ratio {ratios[-1]:.3f}",
+                flush=True,
+            )
+    print(
+        f"median ratio live/plain {statistics.median(ratios):.3f} (min {min(ratios):.3f}, max {max(ratios):.3f}) "
+        f"over {len(ratios)} pairs"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
