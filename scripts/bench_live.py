@@ -3,8 +3,8 @@ same run without --live, in A/B pairs (docs/live.md, "Cost").
 
 Each run is its own `falconet run` process; the pairs alternate which goes first, so a drift of the machine's
 speed hits both sides alike. The page is a headless Chromium (Playwright driving /usr/bin/chromium) or, with
-`--page events`, a plain reader of the event stream. Prints each pair's env_steps_per_s (from summary.json)
-and the median ratio live / plain.
+`--page events`, a plain reader of the event stream. Prints each pair's env_steps_per_s (from summary.json) and
+the CPU seconds of the run's own process (the page's browser is not in them), and the median ratios live / plain.
 
     python scripts/bench_live.py --pairs 5 -- herding --trials 300 --mode inprocess
 """
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import statistics
 import subprocess
@@ -36,8 +37,8 @@ CHROMIUM_FLAGS = [
 ]
 
 
-def run_once(run_args: list[str], live: bool, page: str, out: Path) -> float:
-    """One run; returns its env_steps_per_s."""
+def run_once(run_args: list[str], live: bool, page: str, out: Path) -> tuple[float, float]:
+    """One run; returns its env_steps_per_s and the CPU seconds (user + system) of its process."""
     cmd = [sys.executable, "-m", "launch", "run", *run_args, "--out", str(out), *(["--live", "0"] if live else [])]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
     assert proc.stderr is not None
@@ -51,11 +52,13 @@ def run_once(run_args: list[str], live: bool, page: str, out: Path) -> float:
                 opened = open_page(found.group(1), page)
                 break
     lines.extend(proc.stderr)
-    if proc.wait() != 0:
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{''.join(lines[-20:])}")
     if opened is not None:
         opened()
-    return float(json.loads((out / "summary.json").read_text())["env_steps_per_s"])
+    return float(json.loads((out / "summary.json").read_text())["env_steps_per_s"]), usage.ru_utime + usage.ru_stime
 
 
 def open_page(url: str, page: str):
@@ -98,21 +101,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--page", choices=["browser", "events"], default="browser", help="what has the page open")
     p.add_argument("run_args", nargs="+", help="the `falconet run` arguments after `--`")
     args = p.parse_args(argv)
-    ratios = []
+    ratios: dict[str, list[float]] = {"steps/s": [], "cpu s": []}
     with tempfile.TemporaryDirectory() as tmp:
         for pair in range(args.pairs):
             order = [True, False] if pair % 2 == 0 else [False, True]
-            rate = {live: run_once(args.run_args, live, args.page, Path(tmp) / f"p{pair}-{live}") for live in order}
-            ratios.append(rate[True] / rate[False])
+            got = {live: run_once(args.run_args, live, args.page, Path(tmp) / f"p{pair}-{live}") for live in order}
+            (rate, cpu), (plain_rate, plain_cpu) = got[True], got[False]
+            ratios["steps/s"].append(rate / plain_rate)
+            ratios["cpu s"].append(cpu / plain_cpu)
             print(
-                f"pair {pair + 1}: live {rate[True]:8.0f} steps/s, plain {rate[False]:8.0f} steps/s, "
-                f"ratio {ratios[-1]:.3f}",
+                f"pair {pair + 1}: env steps/s live {rate:6.0f} plain {plain_rate:6.0f} ratio {rate / plain_rate:.3f} | "
+                f"run's cpu s live {cpu:6.1f} plain {plain_cpu:6.1f} ratio {cpu / plain_cpu:.3f}",
                 flush=True,
             )
-    print(
-        f"median ratio live/plain {statistics.median(ratios):.3f} (min {min(ratios):.3f}, max {max(ratios):.3f}) "
-        f"over {len(ratios)} pairs"
-    )
+    for what, values in ratios.items():
+        print(
+            f"{what}: median ratio live/plain {statistics.median(values):.3f} "
+            f"(min {min(values):.3f}, max {max(values):.3f}) over {len(values)} pairs"
+        )
     return 0
 
 

@@ -59,7 +59,8 @@ class LiveServer:
         self._ready = threading.Event()
         self._thread = threading.Thread(target=self._serve, name="falconet-live", daemon=True)
         self._thread.start()
-        self._ready.wait(10.0)
+        if not self._ready.wait(30.0):
+            raise RuntimeError(f"the live view's server on {host}:{self.port} did not start")
 
     @property
     def url(self) -> str:
