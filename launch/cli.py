@@ -219,7 +219,9 @@ def _run_distributed(config: RunConfig, args: argparse.Namespace, live=None) -> 
         options.secure = setup_for_run(config, options.run, args.secure_dir)
     if config.workers > 1:
         print("falconet: note: distributed mode runs seeds one after another (--workers ignored)", file=sys.stderr)
-    results, summaries = run_distributed(config, options, live=live)
+    results, summaries = (
+        run_distributed(config, options) if live is None else run_distributed(config, options, live=live)
+    )
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "distributed.json").write_text(json.dumps({"run": options.run, "worlds": summaries}, indent=2) + "\n")

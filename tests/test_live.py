@@ -156,7 +156,7 @@ class EventReader:
     """An open page as far as the server knows: reads /events until closed."""
 
     def __init__(self, url: str) -> None:
-        self.stream = urllib.request.urlopen(url + "events", timeout=30)
+        self.stream = urllib.request.urlopen(url + "events", timeout=120)
         self.thread = threading.Thread(target=self._read, daemon=True)
         self.thread.start()
 
@@ -189,7 +189,9 @@ def browser(tmp_path) -> Iterator:
             viewport={"width": 1300, "height": 850},
         )
         try:
-            yield context.new_page()
+            page = context.new_page()
+            page.set_default_timeout(120_000)  # a loaded machine: the run's first trials can take a while
+            yield page
         finally:
             context.close()
 
@@ -214,8 +216,7 @@ def test_page_of_an_inprocess_herding_run(browser, tmp_path):
         )
         page.wait_for_function(
             "document.querySelectorAll('#board .piece.shepherd').length === 3"
-            " && document.querySelectorAll('#board .piece.sheep').length === 1",
-            timeout=60_000,
+            " && document.querySelectorAll('#board .piece.sheep').length === 1"
         )
         assert page.locator("#board .cell.corral").count() > 0
         assert "herding" in page.inner_text("#domain") and '"nam"' in page.inner_text("#config")
@@ -233,8 +234,8 @@ def test_health_panel_lists_every_process_of_a_distributed_run(browser, tmp_path
         condition = " && ".join(
             f"(document.querySelector('#health tr[data-process=\"{n}\"] td.alive') !== null)" for n in names
         )
-        page.wait_for_function(condition, timeout=90_000)
-        page.wait_for_function("document.querySelectorAll('#board .piece.shepherd').length === 3", timeout=90_000)
+        page.wait_for_function(condition)
+        page.wait_for_function("document.querySelectorAll('#board .piece.shepherd').length === 3")
         page.screenshot(path=str(tmp_path / "live.png"), full_page=True)
         rows = page.locator("#health tbody tr").all_inner_texts()
         assert len(rows) == len(names) and all("alive\t0" in r for r in rows), rows

@@ -26,6 +26,7 @@ from launch.live.hub import Cursor, LiveHub, is_loopback
 log = logging.getLogger("falconet.live")
 
 STATIC = ("index.html", "live.js", "live.css")
+KEEPALIVE_S = 15.0  # seconds without news after which an event stream gets a comment line
 _TYPES = {".html": "text/html", ".js": "text/javascript", ".css": "text/css"}
 
 
@@ -133,11 +134,17 @@ class LiveServer:
         cursor = Cursor()
         self.hub.readers += 1
         assert self._stopping is not None
+        quiet = 0.0  # seconds since the last write
         try:
             while not self._stopping.is_set():
                 news = self.hub.news(cursor)
                 if news is not None:
                     await response.write(b"data: " + json.dumps(news, separators=(",", ":")).encode() + b"\n\n")
+                    quiet = 0.0
+                elif quiet >= KEEPALIVE_S:  # a comment line: keeps proxies from closing, finds closed pages
+                    await response.write(b":\n\n")
+                    quiet = 0.0
+                quiet += self.tick_s
                 try:
                     await asyncio.wait_for(self._stopping.wait(), self.tick_s)
                 except asyncio.TimeoutError:
