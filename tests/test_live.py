@@ -164,7 +164,7 @@ class EventReader:
         try:
             while self.stream.readline():
                 pass
-        except (OSError, ValueError):
+        except (OSError, ValueError, AttributeError):  # closed by close() under the reading thread
             pass
 
     def close(self) -> None:
@@ -269,11 +269,12 @@ def test_watch_changes_nothing_of_the_run(tmp_path):
         router.close()
     assert [r[1] for r in state["rows"]] == list(range(1, trials + 1))
     assert set(state["health"]) == {"store", "world", "agent vehicle"}
+    board = state["board"]  # a page was open: the watcher sampled trials
+    assert board["seed"] == 0 and 1 <= board["trial"] <= trials and board["frames"][0].endswith("step 0/30")
     (local,) = run_inprocess(RunConfig("minefield", trials=trials, record=1, out=str(tmp_path / "local")))
     if summary["missing"] == 0:
         strip = lambda res: [(r.trial, r.success, r.steps, r.nodes, round(r.epsilon, 12)) for r in res.rows]  # noqa
         assert strip(dist) == strip(local)
-        board = state["board"]
         recorded = json.loads((tmp_path / "local" / "replays" / f"seed0_trial{board['trial']}.json").read_text())
         assert board["frames"] == recorded["frames"] and board["outcome"] == recorded["outcome"]
 
