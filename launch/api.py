@@ -15,6 +15,7 @@ from wire.cli import DEFAULTS
 
 if TYPE_CHECKING:
     from launch.distributed import DistributedOptions
+    from launch.live.hub import LiveHub
 
 
 @dataclass
@@ -50,39 +51,45 @@ def run(
     distributed: DistributedOptions | None = None,
     checkpoint_every: int = DEFAULTS.checkpoint_every,
     resume: bool = False,
+    live: LiveHub | None = None,
 ) -> RunResult:
     """Train `config`'s team on every seed and write the results contract into config.out.
 
-    In-process runs checkpoint each seed every `checkpoint_every` trials into config.out/checkpoint/;
-    `resume` continues the interrupted run in config.out (in-process from its checkpoints, distributed from
-    its rows files and store snapshots). `distributed` (for config.mode "distributed" only) says how the
-    processes reach each other; the default embeds a router on a free loopback port. Raises ValueError for a
-    bad configuration, launch.distributed.RunFailed when a distributed run fails, KeyboardInterrupt when
-    Ctrl-C or SIGTERM stopped it (a checkpointed run can then be resumed)."""
+        In-process runs checkpoint each seed every `checkpoint_every` trials into config.out/checkpoint/;
+        `resume` continues the interrupted run in config.out (in-process from its checkpoints, distributed from
+        its rows files and store snapshots). `distributed` (for config.mode "distributed" only) says how the
+        processes reach each other; the default embeds a router on a free loopback port. Raises ValueError for a
+        bad configuration, launch.distributed.RunFailed when a distributed run fails, KeyboardInterrupt when
+        Ctrl-C or SIGTERM stopped it (a checkpointed run can then be resumed). `live` is the hub of a live view
+    (launch.live, docs/live.md) that the run feeds; with it, in-process seeds run one after another here."""
     start = time.perf_counter()
     if config.mode == "distributed":
-        seeds = _run_distributed(config, distributed, resume)
+        seeds = _run_distributed(config, distributed, resume, live)
     else:
         if distributed is not None:
             raise ValueError(f"distributed options given for a run of mode {config.mode!r}")
         from launch.checkpoint import Checkpointing
         from launch.inprocess import run_inprocess
 
-        seeds = run_inprocess(config, Checkpointing(checkpoint_every, resume=resume))
+        seeds = run_inprocess(config, Checkpointing(checkpoint_every, resume=resume), live)
     out = Path(config.out)
     info = {**config.to_dict(), "params": config.params.to_dict()}
     summary = write_results(out, info, seeds, time.perf_counter() - start)
     return RunResult(config, summary, seeds, out)
 
 
-def _run_distributed(config: RunConfig, options: DistributedOptions | None, resume: bool) -> list[SeedResult]:
+def _run_distributed(
+    config: RunConfig, options: DistributedOptions | None, resume: bool, live: LiveHub | None
+) -> list[SeedResult]:
     from launch.distributed import DistributedOptions, resume_run, run_distributed
+    from launch.live.session import bus_feed
 
     if options is None:
         options = DistributedOptions(run=resume_run(config) if resume else None, resume=resume)
     elif resume and not options.resume:
         options.run, options.resume = resume_run(config, options.run), True
-    seeds, worlds = run_distributed(config, options)
+    feed = bus_feed(live, config)
+    seeds, worlds = run_distributed(config, options) if feed is None else run_distributed(config, options, live=feed)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "distributed.json").write_text(json.dumps({"run": options.run, "worlds": worlds}, indent=2) + "\n")

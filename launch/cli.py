@@ -1,5 +1,5 @@
-"""The `falconet` command (also `python -m launch`): run, sweep, figures, secure-config, replay, bench, and
-the services world, store, agent and router; docs/cli.md lists every command, flag and exit code."""
+"""The `falconet` command (also `python -m launch`): run, sweep, figures, secure-config, replay, bench, watch,
+and the services world, store, agent and router; docs/cli.md lists every command, flag and exit code."""
 
 from __future__ import annotations
 
@@ -203,6 +203,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             )
         args.out = args.resume
     config = _config(args)
+    from launch.live.session import live_for_run  # the live view (docs/live.md)
+
+    live = live_for_run(args, config)
     if config.mode == "distributed":
         import logging
 
@@ -210,14 +213,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         logging.basicConfig(level=logging.WARNING, format="falconet: %(levelname)s %(message)s")
         try:
-            result = run(config, _distributed_options(config, args))
+            result = run(config, _distributed_options(config, args), live=live)
         except (RunFailed, ConnectionError) as exc:
             print(f"falconet: error: {exc}", file=sys.stderr)
             return Exit.FAILED
     else:
         if args.secure or args.secure_dir:
             raise ValueError("--secure and --secure-dir need --mode distributed")
-        result = run(config, checkpoint_every=args.checkpoint_every, resume=args.resume is not None)
+        result = run(config, checkpoint_every=args.checkpoint_every, resume=args.resume is not None, live=live)
     print(
         f"final_success {result.final_success:.3f} | trials_to_80 {result.trials_to_80} | "
         f"nodes_total_final {result.nodes_total_final:.0f} | wall {result.summary['wall_s']:.1f}s | "
@@ -328,6 +331,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--trials may grow",
     )
     _add_distributed_options(run)
+    from launch.live.session import add_live_argument  # the live view (docs/live.md)
+
+    add_live_argument(run)
     sweep = sub.add_parser(
         "sweep",
         help="run a grid of parameter settings, one CSV of summaries",
@@ -394,6 +400,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("what", choices=["engine", "bus"], help="which benchmark; `falconet bench engine --help`")
     for name, what in SERVICES.items():
         sub.add_parser(name, help=f"{what[1]}; `falconet {name} --help`", add_help=False)
+    sub.add_parser(
+        "watch", help="a live view of a distributed run already going; `falconet watch --help`", add_help=False
+    )
     return parser
 
 
@@ -429,6 +438,10 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_bench(args, rest)
         if args.command in SERVICES:
             return _service_main(args.command)(rest, f"falconet {args.command}")
+        if args.command == "watch":
+            from launch.live.session import watch_main
+
+            return watch_main(rest)
         if rest:
             parser.error(f"unrecognized arguments: {' '.join(rest)}")
         return COMMANDS[args.command](args)
