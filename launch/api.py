@@ -88,8 +88,7 @@ def _run_distributed(
         options = DistributedOptions(run=resume_run(config) if resume else None, resume=resume)
     elif resume and not options.resume:
         options.run, options.resume = resume_run(config, options.run), True
-    feed = bus_feed(live, config)
-    seeds, worlds = run_distributed(config, options) if feed is None else run_distributed(config, options, live=feed)
+    seeds, worlds = run_distributed(config, options, live=bus_feed(live, config))
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "distributed.json").write_text(json.dumps({"run": options.run, "worlds": worlds}, indent=2) + "\n")

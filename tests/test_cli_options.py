@@ -39,7 +39,7 @@ def test_supervision_flags_reach_the_distributed_options(tmp_path, monkeypatch):
     class Captured(Exception):
         pass
 
-    def capture(config, options, stream=None):
+    def capture(config, options, stream=None, live=None):
         seen["options"] = options
         raise Captured
 
@@ -198,7 +198,7 @@ def _capture_run(monkeypatch) -> dict:
     """Replace launch.api.run by one that records its config and returns an empty result."""
     seen: dict = {}
 
-    def fake_run(config, distributed=None, checkpoint_every=100, resume=False):
+    def fake_run(config, distributed=None, checkpoint_every=100, resume=False, live=None):
         seen["config"] = config
         summary = {"final_success": 0.0, "trials_to_80": None, "nodes_total_final": 0.0, "wall_s": 0.0}
         return RunResult(config, summary, [], Path(config.out))
