@@ -118,10 +118,13 @@ class BusWatcher:
         elif kind == "control":
             msg = Control.decode(payload, key)
             self.finished = True
-            counts = msg.summary.get("invalid_messages", {})
-            self.world_invalid = counts.get("world", self.world_invalid)
-            self.store_invalid = counts.get("store", self.store_invalid)
-            self.agent_invalid.update(counts.get("agents", {}))
+            counts = msg.summary.get("invalid_messages")
+            if isinstance(counts, dict):  # the world's summary: {"world": n, "store": n, "agents": {id: n}}
+                world, store, agents = counts.get("world"), counts.get("store"), counts.get("agents")
+                self.world_invalid = world if isinstance(world, int) else self.world_invalid
+                self.store_invalid = store if isinstance(store, int) else self.store_invalid
+                if isinstance(agents, dict):
+                    self.agent_invalid.update({a: n for a, n in agents.items() if isinstance(n, int)})
             self.hub.update_config(status=f"world {msg.command}" + (f": {msg.reason}" if msg.reason else ""))
             self._stop_sampling()
         elif kind == "obs":
