@@ -335,6 +335,10 @@ def cmd_bench(args: argparse.Namespace, rest: list[str]) -> int:
         from launch.tools.bench_bus import bus_main
 
         return bus_main(rest)
+    if args.what == "step":
+        from launch.tools.bench_step import step_main
+
+        return step_main(rest)
     raise ValueError(f"unknown benchmark {args.what!r}")
 
 
@@ -427,8 +431,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", default=None, help="FILE.gif (animation) or FILE.png (strip); default: the recording's name with .gif"
     )
     replay.add_argument("--every", type=int, default=1, help="keep every K-th frame (default 1)")
-    b = sub.add_parser("bench", help="benchmarks that print numbers (engine, bus)", add_help=False)
-    b.add_argument("what", choices=["engine", "bus"], help="which benchmark; `falconet bench engine --help`")
+    b = sub.add_parser("bench", help="benchmarks that print numbers (engine, bus, step)", add_help=False)
+    b.add_argument("what", choices=["engine", "bus", "step"], help="which benchmark; `falconet bench engine --help`")
     sub.add_parser("router", help="a Zenoh router for falconet processes; `falconet router --help`", add_help=False)
     sub.add_parser("agent", help="one agent process that joins a run; `falconet agent --help`", add_help=False)
     return parser

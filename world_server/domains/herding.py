@@ -126,7 +126,7 @@ class HerdingWorld(ParallelWorld):
         self.sheep = (n // 2 - 1, n // 2 - 1)
         self.steps = 0
         self.agents = list(self.possible_agents)
-        return self._observations(), self._infos()
+        return self.observations(), self._infos()
 
     def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
         if not self.agents:
@@ -147,7 +147,7 @@ class HerdingWorld(ParallelWorld):
             rewards = [1.0 if in_corral else 0.0] * len(SHEPHERDS)
         else:
             rewards = [hybrid_reward(i, np.array(self.shepherds), self.sheep) for i in range(len(SHEPHERDS))]
-        obs, infos = self._observations(), self._infos()
+        obs, infos = self.observations(), self._infos()
         if terminated or truncated:
             outcome = "success" if in_corral else ("escape" if escaped else "timeout")
             for info in infos.values():
@@ -226,7 +226,7 @@ class HerdingWorld(ParallelWorld):
 
     # ------------------------------------------------------------------ sensing
 
-    def _observations(self) -> dict[str, np.ndarray]:
+    def observations(self) -> dict[str, np.ndarray]:
         team = np.array(self.shepherds, float)
         if self.team == "joint":
             return {JOINT_AGENT: joint_state(team, self.sheep)}

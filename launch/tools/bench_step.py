@@ -1,0 +1,168 @@
+"""Step benchmark (`falconet bench step`): in-process env steps per second and where a step's time goes.
+
+For each configuration (minefield, herding with NAM, CAT and joint sensing, traffic with 4 vehicles) one seed
+plays a fixed number of trials twice with the in-process runner's own pieces (RunConfig, build_team and the
+loop of play_trial). The first pass is untimed inside and gives the plain rate; the second pass, the same
+trials again from a fresh team, times every part of a step with perf_counter:
+- sensing: the world's observation method (the NAM / CAT / joint state, the minefield sonar),
+- world: env.reset and env.step without their sensing (moves, rules, rewards, masks),
+- field: the fields' predict and learn calls,
+- learner: start / step / finish of the learners without their field calls,
+- loop: the rest of the runner's loop (dicts of actions, outcome bookkeeping).
+All shares are microseconds per env step; the learner is also given per decision. The timers add a fraction of
+a microsecond per timed call, which lands in the enclosing share. The worlds and learners are seeded, so both
+passes play the same trials (the benchmark checks that they take the same number of steps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from launch.config import RunConfig
+from launch.inprocess import Team, build_team, play_trial
+from world_server.domains import make, trial_seed
+
+CONFIGS: dict[str, tuple[str, dict[str, Any]]] = {
+    "minefield": ("minefield", {}),
+    "herding-nam": ("herding", {"team": "nam"}),
+    "herding-cat": ("herding", {"team": "cat"}),
+    "herding-joint": ("herding", {"team": "joint"}),
+    "traffic-4": ("traffic", {"domain_options": {"vehicles": 4}}),
+}
+SENSING_METHOD = {"minefield": "observe", "herding": "observations", "traffic": "observe"}
+"""The world method that computes observations, per domain: its time is the sensing share."""
+PARTS = ("world", "sensing", "learner", "field", "loop")
+DEFAULT_TRIALS = 100
+SEED = 0
+
+
+class Clock:
+    """Accumulated seconds per part, with the wrappers that time a callable into a part."""
+
+    def __init__(self) -> None:
+        self.seconds = dict.fromkeys(PARTS, 0.0)
+
+    def timed(self, part: str, fn: Callable[..., Any], inner: tuple[str, ...] = ()) -> Callable[..., Any]:
+        """`fn` timed into `part`, minus the time the parts in `inner` gained during the call."""
+        seconds = self.seconds
+        perf = time.perf_counter
+
+        def call(*args: Any, **kwargs: Any) -> Any:
+            before = sum(seconds[p] for p in inner)
+            start = perf()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                seconds[part] += perf() - start - (sum(seconds[p] for p in inner) - before)
+
+        return call
+
+
+class _TimedField:
+    """A field whose predict and learn are timed into the clock's field share."""
+
+    def __init__(self, field: Any, clock: Clock) -> None:
+        self.predict = clock.timed("field", field.predict)
+        self.learn = clock.timed("field", field.learn)
+
+
+def _instrument(env: Any, domain: str, team: Team, clock: Clock) -> None:
+    """Wrap the world's sensing, reset and step, each learner's calls and its field in the clock's timers."""
+    method = SENSING_METHOD[domain]
+    setattr(env, method, clock.timed("sensing", getattr(env, method)))
+    env.reset = clock.timed("world", env.reset, inner=("sensing",))
+    env.step = clock.timed("world", env.step, inner=("sensing",))
+    for learner in team.learners.values():
+        learner.field = _TimedField(learner.field, clock)
+        for name in ("start", "step", "finish"):
+            setattr(learner, name, clock.timed("learner", getattr(learner, name), inner=("field",)))
+
+
+def _play(config: RunConfig, trials: int, clock: Clock | None) -> tuple[float, int, int]:
+    """Play `trials` trials of seed SEED from a fresh team; (wall seconds, env steps, decisions)."""
+    env = make(config.domain, **config.world_options)
+    team = build_team(config, env, SEED)
+    if clock is not None:
+        _instrument(env, config.domain, team, clock)
+    steps = decisions = 0
+    start = time.perf_counter()
+    for trial in range(1, trials + 1):
+        _, s, d = play_trial(env, team, trial_seed(SEED, trial))
+        steps, decisions = steps + s, decisions + d
+    return time.perf_counter() - start, steps, decisions
+
+
+def bench_config(name: str, trials: int) -> dict[str, Any]:
+    """One row: plain steps/s, then µs per step of each part (and the learner per decision)."""
+    domain, kwargs = CONFIGS[name]
+    config = RunConfig(domain, trials=trials, **kwargs)
+    wall, steps, decisions = _play(config, trials, None)
+    clock = Clock()
+    timed_wall, timed_steps, _ = _play(config, trials, clock)
+    if timed_steps != steps:
+        raise RuntimeError(f"{name}: the timed pass took {timed_steps} steps, the plain pass {steps}")
+    clock.seconds["loop"] = max(timed_wall - sum(clock.seconds[p] for p in PARTS if p != "loop"), 0.0)
+    row: dict[str, Any] = {
+        "config": name,
+        "trials": trials,
+        "steps": steps,
+        "decisions": decisions,
+        "steps_per_s": steps / wall,
+        "us_per_step": 1e6 * wall / steps,
+    }
+    row.update({f"{p}_us": 1e6 * clock.seconds[p] / steps for p in PARTS})
+    row["learner_us_per_decision"] = 1e6 * clock.seconds["learner"] / decisions
+    return row
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    header = f"{'config':<14} {'steps':>7} {'steps/s':>9} {'us/step':>8}" + "".join(f" {p:>8}" for p in PARTS)
+    lines = [header + f" {'learner/dec':>11}"]
+    for r in rows:
+        shares = "".join(f" {r[p + '_us']:>8.1f}" for p in PARTS)
+        lines.append(
+            f"{r['config']:<14} {r['steps']:>7} {r['steps_per_s']:>9.0f} {r['us_per_step']:>8.1f}"
+            f"{shares} {r['learner_us_per_decision']:>11.1f}"
+        )
+    lines.append(f"µs per env step; machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs")
+    return "\n".join(lines)
+
+
+def bench_step(configs: list[str], trials: int) -> list[dict[str, Any]]:
+    unknown = [c for c in configs if c not in CONFIGS]
+    if unknown:
+        raise ValueError(f"unknown configuration {', '.join(unknown)}; choose from {', '.join(CONFIGS)}")
+    if trials < 1:
+        raise ValueError(f"--trials must be >= 1, got {trials}")
+    return [bench_config(c, trials) for c in configs]
+
+
+def step_main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="falconet bench step", description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "--trials", type=int, default=DEFAULT_TRIALS, help=f"trials per configuration (default {DEFAULT_TRIALS})"
+    )
+    parser.add_argument(
+        "--config",
+        action="append",
+        choices=list(CONFIGS),
+        default=None,
+        help="a configuration to run (repeatable; default all)",
+    )
+    parser.add_argument("--json", default=None, metavar="FILE", help="also write the rows as JSON to FILE")
+    args = parser.parse_args(argv)
+    rows = bench_step(args.config or list(CONFIGS), args.trials)
+    print(format_table(rows))
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")
+    return 0
+
+
+__all__ = ["CONFIGS", "PARTS", "bench_step", "format_table", "step_main"]
