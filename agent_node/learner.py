@@ -1,14 +1,16 @@
-"""TDFalconLearner: the TD-FALCON cycle of SPEC §1 for one agent, against any field interface.
+"""TDFalconLearner: the TD-FALCON cycle for one agent (docs/model.md), against any field interface.
 
 The learner knows nothing of domains or of the bus. Per decision it asks its field for Q(s, a) of every
 action once, and the same answer serves both the TD target of the previous step and the choice of the next
 action, so a remote field costs one blocking round trip per decision; the learn call that follows may be
-fire-and-forget.
+fire-and-forget. Its own arithmetic runs on Python floats (Q values as a list, valid actions as a cached
+tuple per mask pattern): for a handful of actions that is faster than numpy's per-call overhead.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from functools import cache, lru_cache
 from typing import Any, Protocol
 
 import numpy as np
@@ -54,21 +56,23 @@ class TDFalconLearner:
     def start(self, state: np.ndarray, mask: np.ndarray | None = None) -> int:
         """First decision of a trial: no previous transition to learn from."""
         self._prev = None
-        q = self.field.predict(state)
-        action = self._choose(q, mask)
-        self._prev = (state, action, float(q[action]))
+        q = self.field.predict(state).tolist()
+        action = self._choose(q, self._valid(mask))
+        self._prev = (state, action, q[action])
         return action
 
     def step(self, reward: float, state: np.ndarray, mask: np.ndarray | None = None) -> int:
         """Learn from (s, a, reward, state) and choose the next action in `state`."""
-        q = self.field.predict(state)
-        action = self._choose(q, mask)
-        if self.params.td_rule == "sarsa":
-            bootstrap = float(q[action])
+        q = self.field.predict(state).tolist()
+        valid = self._valid(mask)
+        action = self._choose(q, valid)
+        p = self.params
+        if p.td_rule == "sarsa":
+            bootstrap = q[action]
         else:
-            bootstrap = float(q.max() if mask is None else q[np.asarray(mask, bool)].max())
-        self._learn_prev(self.params.reward_scale * reward + self.params.discount * bootstrap)
-        self._prev = (state, action, float(q[action]))
+            bootstrap = max(q) if len(valid) == len(q) else max([q[a] for a in valid])
+        self._learn_prev(p.reward_scale * reward + p.discount * bootstrap)
+        self._prev = (state, action, q[action])
         return action
 
     def finish(self, terminal_value: float) -> None:
@@ -107,22 +111,42 @@ class TDFalconLearner:
         self._prev = None
 
     def td_update(self, q_sa: float, target: float) -> float:
-        """The new value of Q(s, a) given the TD target, in [0, 1] (SPEC §1 step 4)."""
+        """The new value of Q(s, a) given the TD target, in [0, 1] (the bounded or unbounded rule)."""
+        p = self.params
         delta = target - q_sa
-        new = q_sa + self.params.eta * delta * ((1.0 - q_sa) if self.params.bounded else 1.0)
+        new = q_sa + p.eta * delta * ((1.0 - q_sa) if p.bounded else 1.0)
         return min(max(new, 0.0), 1.0)
 
     def _learn_prev(self, target: float) -> None:
+        assert self._prev is not None
         state, action, q_sa = self._prev
         self.field.learn(state, action, self.td_update(q_sa, target))
 
-    def _choose(self, q: np.ndarray, mask: np.ndarray | None) -> int:
+    def _valid(self, mask: np.ndarray | None) -> tuple[int, ...]:
+        """The valid actions of `mask` in increasing order (all actions for None)."""
+        if mask is None:
+            return _all_actions(self.n_actions)
+        m = np.asarray(mask)
+        return _valid_actions(m.dtype.str, m.tobytes())
+
+    def _choose(self, q: list[float], valid: tuple[int, ...]) -> int:
         """Epsilon-greedy over valid actions, random tie-break among equal maxima."""
-        valid = np.flatnonzero(mask) if mask is not None else np.arange(self.n_actions)
-        if valid.size == 0:
+        if not valid:
             raise ValueError("no valid action: the action mask is all False")
-        if self.rng.random() < self.epsilon:
-            return int(valid[self.rng.integers(valid.size)])
-        qv = q[valid]
-        best = valid[qv == qv.max()]
-        return int(best[0] if best.size == 1 else best[self.rng.integers(best.size)])
+        rng = self.rng
+        if rng.random() < self.epsilon:
+            return valid[int(rng.integers(len(valid)))]
+        best_q = max(q) if len(valid) == len(q) else max([q[a] for a in valid])
+        best = [a for a in valid if q[a] == best_q]
+        return best[0] if len(best) == 1 else best[int(rng.integers(len(best)))]
+
+
+@cache
+def _all_actions(n_actions: int) -> tuple[int, ...]:
+    return tuple(range(n_actions))
+
+
+@lru_cache(maxsize=65536)
+def _valid_actions(dtype: str, mask_bytes: bytes) -> tuple[int, ...]:
+    """The indices of the nonzero entries of a mask given as its dtype and raw bytes."""
+    return tuple(int(i) for i in np.flatnonzero(np.frombuffer(mask_bytes, dtype)))

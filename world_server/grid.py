@@ -1,4 +1,4 @@
-"""Grid geometry shared by the domains (SPEC §2): cells are (x, y), x to the east, y to the south.
+"""Grid geometry shared by the domains: cells are (x, y), x to the east, y to the south.
 
 Bearings are the 8 compass directions N=0, NE=1, E=2, SE=3, S=4, SW=5, W=6, NW=7, from the signs of
 (dx, dy); index 8 is "same place" where a 9-way bearing is used. Distances are Chebyshev.
@@ -12,11 +12,13 @@ DIRECTIONS: tuple[tuple[int, int], ...] = ((0, -1), (1, -1), (1, 0), (1, 1), (0,
 SAME_PLACE = 8
 
 _BEARING = {d: i for i, d in enumerate(DIRECTIONS)}
+_BEARING_OF_SIGNS = tuple(_BEARING.get((sx, sy), SAME_PLACE) for sx in (-1, 0, 1) for sy in (-1, 0, 1))
+"""Bearing index of the signs (sx, sy), at (sx + 1) * 3 + (sy + 1)."""
 
 
 def sign(v: float) -> int:
     """-1, 0 or 1."""
-    return int(v > 0) - int(v < 0)
+    return 1 if v > 0 else (-1 if v < 0 else 0)
 
 
 def bearing9(dx: float, dy: float, fractional: bool = False) -> int:
@@ -25,11 +27,12 @@ def bearing9(dx: float, dy: float, fractional: bool = False) -> int:
     With fractional=True a component with |d| < 0.5 counts as 0 (the dead zone for centres of agents).
     """
     if fractional:
-        sx = 0 if abs(dx) < 0.5 else (1 if dx > 0 else -1)
-        sy = 0 if abs(dy) < 0.5 else (1 if dy > 0 else -1)
+        sx = 0 if -0.5 < dx < 0.5 else (1 if dx > 0 else -1)
+        sy = 0 if -0.5 < dy < 0.5 else (1 if dy > 0 else -1)
     else:
-        sx, sy = sign(dx), sign(dy)
-    return SAME_PLACE if sx == 0 and sy == 0 else _BEARING[(sx, sy)]
+        sx = 1 if dx > 0 else (-1 if dx < 0 else 0)
+        sy = 1 if dy > 0 else (-1 if dy < 0 else 0)
+    return _BEARING_OF_SIGNS[3 * sx + sy + 4]
 
 
 def bearing8(dx: float, dy: float, fractional: bool = False) -> int:

@@ -1,7 +1,9 @@
-"""Sensing and rewards of the multi-agent mechanisms (SPEC §2): NAM, CAT, joint action, hybrid reward.
+"""Sensing and rewards of the multi-agent mechanisms: NAM, CAT, joint action and the hybrid reward.
 
-Positions are (x, y) cells, x to the east, y to the south; `team` is an (n, 2) array of the agents' cells and
-`target` the target's cell. Distances are Chebyshev. All functions are pure.
+Positions are (x, y) cells, x to the east, y to the south; `team` is a sequence of the agents' cells ((x, y)
+pairs or an (n, 2) array) and `target` the target's cell. Distances are Chebyshev. All functions are pure; they
+compute on plain Python numbers and lookup tables, which for a handful of agents is faster than numpy's
+per-call overhead, and return float64 arrays. docs/model.md gives the equations.
 
 NAM / CAT state of agent i, 21 floats in [0, 1] (NAM_DIM):
     [0]      D_t       1/(1 + d(i, T)); NAM: only if d < sigma, else epsilon
@@ -19,61 +21,81 @@ Joint state, 10 floats per member (JOINT_MEMBER_DIM): the member's [D_t, 1 - D_t
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
-from world_server.grid import bearing9, chebyshev
+from world_server.grid import bearing9
 
 NAM_DIM = 21
 JOINT_MEMBER_DIM = 10
 
+Cells = Sequence[Sequence[float]] | np.ndarray
+
+_ONE_HOT_8 = tuple(tuple(float(k == b) for k in range(8)) for b in range(9))
+"""B_t of each 9-way bearing index: one-hot over the 8 directions, all zeros for SAME_PLACE."""
+_ONE_HOT_9 = tuple(tuple(float(k == b) for k in range(9)) for b in range(9))
+_NOBODY_9 = (0.0,) * 9
+
+
+def _target_part(dx: float, dy: float, sigma: float | None, epsilon: float) -> list[float]:
+    """[D_t, 1 - D_t, B_t[8]] for the offset (dx, dy) from the agent to the target."""
+    d = max(abs(dx), abs(dy))
+    dt = 1.0 / (1.0 + d) if sigma is None or d < sigma else epsilon
+    return [dt, 1.0 - dt, *_ONE_HOT_8[bearing9(dx, dy)]]
+
+
+def _agent_part(row: list[float], offsets: list[tuple[float, float]], epsilon: float) -> list[float]:
+    """`row` (the target part) extended by [D_o, 1 - D_o, B_o[9]]; A_I is the mean of `offsets` (cells
+    relative to the agent; empty: nobody detectable)."""
+    if not offsets:
+        row += [epsilon, 1.0 - epsilon, *_NOBODY_9]
+        return row
+    n = len(offsets)
+    cx = sum(dx for dx, _ in offsets) / n
+    cy = sum(dy for _, dy in offsets) / n
+    do = 1.0 / (1.0 + max(abs(cx), abs(cy)))
+    row += [do, 1.0 - do, *_ONE_HOT_9[bearing9(-cx, -cy, fractional=True)]]
+    return row
+
 
 def target_features(offset: tuple[float, float], sigma: float | None, epsilon: float) -> np.ndarray:
     """[D_t, 1 - D_t, B_t[8]] for the offset from the agent to the target; sigma None means no cut-off."""
-    out = np.zeros(JOINT_MEMBER_DIM)
-    d = chebyshev(*offset)
-    dt = 1.0 / (1.0 + d) if sigma is None or d < sigma else epsilon
-    out[0], out[1] = dt, 1.0 - dt
-    b = bearing9(*offset)
-    if b < 8:
-        out[2 + b] = 1.0
-    return out
+    return np.array(_target_part(offset[0], offset[1], sigma, epsilon))
 
 
-def _state(
-    me: np.ndarray, target: tuple[float, float], sigma: float | None, epsilon: float, centre_of: np.ndarray
-) -> np.ndarray:
-    """Shared layout of NAM and CAT; centre_of: cells relative to `me` whose mean is A_I (empty: nobody)."""
-    out = np.empty(NAM_DIM)
-    out[:10] = target_features((target[0] - me[0], target[1] - me[1]), sigma, epsilon)
-    out[12:] = 0.0
-    if len(centre_of) == 0:
-        out[10], out[11] = epsilon, 1.0 - epsilon
-        return out
-    cx, cy = centre_of.mean(axis=0)
-    do = 1.0 / (1.0 + chebyshev(cx, cy))
-    out[10], out[11] = do, 1.0 - do
-    out[12 + bearing9(-cx, -cy, fractional=True)] = 1.0
-    return out
+def nam_features(
+    i: int, team: Cells, target: Sequence[float], sigma: float = 2.0, epsilon: float = 0.001
+) -> list[float]:
+    """nam_state as a list of floats, for callers that append their own features."""
+    mx, my = team[i]
+    near = []
+    for j, (x, y) in enumerate(team):
+        dx, dy = x - mx, y - my
+        if j != i and max(abs(dx), abs(dy)) < sigma:
+            near.append((dx, dy))
+    return _agent_part(_target_part(target[0] - mx, target[1] - my, sigma, epsilon), near, epsilon)
 
 
-def nam_state(
-    i: int, team: np.ndarray, target: tuple[float, float], sigma: float = 2.0, epsilon: float = 0.001
-) -> np.ndarray:
+def nam_state(i: int, team: Cells, target: Sequence[float], sigma: float = 2.0, epsilon: float = 0.001) -> np.ndarray:
     """The neighbouring-agent state of agent i (layout in the module docstring)."""
-    team = np.asarray(team, float)
-    others = np.delete(team - team[i], i, axis=0)
-    return _state(team[i], target, sigma, epsilon, others[np.abs(others).max(axis=1) < sigma])
+    return np.array(nam_features(i, team, target, sigma, epsilon))
 
 
-def cat_state(i: int, team: np.ndarray, target: tuple[float, float], epsilon: float = 0.001) -> np.ndarray:
+def cat_state(i: int, team: Cells, target: Sequence[float], epsilon: float = 0.001) -> np.ndarray:
     """The centre-of-agent-team state of agent i: no cut-off, A_I the centre of the whole team."""
-    team = np.asarray(team, float)
-    return _state(team[i], target, None, epsilon, team - team[i])
+    mx, my = team[i]
+    offsets = [(x - mx, y - my) for x, y in team]
+    return np.array(_agent_part(_target_part(target[0] - mx, target[1] - my, None, epsilon), offsets, epsilon))
 
 
-def joint_state(team: np.ndarray, target: tuple[float, float]) -> np.ndarray:
+def joint_state(team: Cells, target: Sequence[float]) -> np.ndarray:
     """The joint learner's state: every member's target features, concatenated (10 per member)."""
-    return np.concatenate([target_features((target[0] - x, target[1] - y), None, 0.0) for x, y in team])
+    tx, ty = target
+    row: list[float] = []
+    for x, y in team:
+        row += _target_part(tx - x, ty - y, None, 0.0)
+    return np.array(row)
 
 
 def joint_action_index(actions: tuple[int, ...], n_actions: int) -> int:
@@ -97,23 +119,32 @@ def joint_action_members(index: int, n_members: int, n_actions: int) -> tuple[in
     return tuple(reversed(out))
 
 
-def hybrid_reward(i: int, team: np.ndarray, target: tuple[float, float]) -> float:
-    """r_i = 1 / ((1 + d_i)(1 + d_c)): d_i from agent i and d_c from the team centre to the target."""
-    team = np.asarray(team, float)
-    cx, cy = team.mean(axis=0)
-    d_i = chebyshev(target[0] - team[i][0], target[1] - team[i][1])
-    d_c = chebyshev(target[0] - cx, target[1] - cy)
-    return 1.0 / ((1.0 + d_i) * (1.0 + d_c))
+def hybrid_rewards(team: Cells, target: Sequence[float]) -> list[float]:
+    """Every member's r_i = 1 / ((1 + d_i)(1 + d_c)): d_i from agent i and d_c from the team centre to the
+    target."""
+    tx, ty = target
+    n = len(team)
+    cx = sum(float(x) for x, _ in team) / n
+    cy = sum(float(y) for _, y in team) / n
+    centre = 1.0 + max(abs(tx - cx), abs(ty - cy))
+    return [1.0 / ((1.0 + max(abs(tx - x), abs(ty - y))) * centre) for x, y in team]
+
+
+def hybrid_reward(i: int, team: Cells, target: Sequence[float]) -> float:
+    """Agent i's hybrid reward (hybrid_rewards)."""
+    return hybrid_rewards(team, target)[i]
 
 
 __all__ = [
     "NAM_DIM",
     "JOINT_MEMBER_DIM",
     "nam_state",
+    "nam_features",
     "cat_state",
     "joint_state",
     "joint_action_index",
     "joint_action_members",
     "hybrid_reward",
+    "hybrid_rewards",
     "target_features",
 ]

@@ -1,4 +1,4 @@
-"""HerdingWorld: three shepherds push a sheep into a corral (paper §4.2, SPEC §3 herding).
+"""HerdingWorld: three shepherds push a sheep into a corral (paper §4.2; docs/worlds.md).
 
 Field: `size` x `size` cells (default 16), (x, y) with x to the east and y to the south. The sheep starts at
 the centre cell (size//2 - 1, size//2 - 1); the shepherds start on the west, north and east borders, one
@@ -25,7 +25,7 @@ towards a border, when a path is open. Encircling from three sides leaves one op
 it, which is what "encircle and force" asks of the team.
 
 Outcome: success when the sheep stands in the corral; failure when it stands on any other border cell, or
-after `max_steps` steps (a truncation). Rewards: the hybrid reward of SPEC §2 each step (target = the sheep),
+after `max_steps` steps (a truncation). Rewards: the hybrid reward (world_server/sensing.py) each step (target = the sheep),
 1 to every shepherd on success, 0 on failure.
 
 Teams (`team`): "nam" (one agent per shepherd, NAM state, sigma and epsilon as given), "cat" (one agent per
@@ -35,6 +35,7 @@ reward = the mean of the shepherds' rewards). Observation layouts: world_server/
 
 from __future__ import annotations
 
+from functools import cache
 from typing import Any
 
 import numpy as np
@@ -45,7 +46,7 @@ from world_server.sensing import (
     JOINT_MEMBER_DIM,
     NAM_DIM,
     cat_state,
-    hybrid_reward,
+    hybrid_rewards,
     joint_action_members,
     joint_state,
     nam_state,
@@ -92,9 +93,10 @@ class HerdingWorld(ParallelWorld):
             raise ValueError(f"team must be one of {TEAMS}, got {team!r}")
         if size < 8:
             raise ValueError(f"size must be >= 8, got {size}")
-        corral = tuple(int(c) for c in corral)
-        if len(corral) != 2 or not 1 <= corral[0] <= corral[1] <= size - 2:
-            raise ValueError(f"corral must be an x range [a, b] with 1 <= a <= b <= {size - 2}, got {corral}")
+        bounds = tuple(int(c) for c in corral)
+        if len(bounds) != 2 or not 1 <= bounds[0] <= bounds[1] <= size - 2:
+            raise ValueError(f"corral must be an x range [a, b] with 1 <= a <= b <= {size - 2}, got {bounds}")
+        corral = (bounds[0], bounds[1])
         if max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
         if alert_radius < 1:
@@ -131,22 +133,24 @@ class HerdingWorld(ParallelWorld):
     def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
         if not self.agents:
             raise RuntimeError("step() called on a finished trial; call reset()")
+        shepherds, n = self.shepherds, self.size
         for i, move in enumerate(self._member_actions(actions)):
-            target = self._moved(self.shepherds[i], move)
-            if target is not None and target not in self.shepherds and target != self.sheep:
-                self.shepherds[i] = target
+            dx, dy = MOVES[move]
+            x, y = shepherds[i][0] + dx, shepherds[i][1] + dy
+            if 0 <= x < n and 0 <= y < n and (x, y) not in shepherds and (x, y) != self.sheep:
+                shepherds[i] = (x, y)
         self.steps += 1
         if self.steps % 2 == 0:
             self.sheep = self.sheep_move()
         x, y = self.sheep
-        in_corral = y == self.size - 1 and self.corral[0] <= x <= self.corral[1]
-        escaped = not in_corral and (x in (0, self.size - 1) or y in (0, self.size - 1))
+        in_corral = y == n - 1 and self.corral[0] <= x <= self.corral[1]
+        escaped = not in_corral and (x in (0, n - 1) or y in (0, n - 1))
         terminated = in_corral or escaped
         truncated = not terminated and self.steps >= self.max_steps
         if terminated or truncated:
             rewards = [1.0 if in_corral else 0.0] * len(SHEPHERDS)
         else:
-            rewards = [hybrid_reward(i, np.array(self.shepherds), self.sheep) for i in range(len(SHEPHERDS))]
+            rewards = hybrid_rewards(shepherds, self.sheep)
         obs, infos = self.observations(), self._infos()
         if terminated or truncated:
             outcome = "success" if in_corral else ("escape" if escaped else "timeout")
@@ -156,7 +160,7 @@ class HerdingWorld(ParallelWorld):
         if terminated or truncated:
             self.agents = []
         if self.team == "joint":
-            rewards = [float(np.mean(rewards))]
+            rewards = [sum(rewards) / len(rewards)]
         return (obs, dict(zip(agents, rewards)), {a: terminated for a in agents}, {a: truncated for a in agents}, infos)
 
     # ------------------------------------------------------------------ rules
@@ -195,25 +199,22 @@ class HerdingWorld(ParallelWorld):
         return sx + dx, sy + dy
 
     def action_masks(self) -> list[np.ndarray]:
-        """Per shepherd, the valid moves (int8, 5): on the field and not into the sheep or another shepherd."""
-        masks = []
-        for i, pos in enumerate(self.shepherds):
-            others = set(self.shepherds[:i] + self.shepherds[i + 1 :]) | {self.sheep}
-            masks.append(
-                np.array(
-                    [
-                        m == (0, 0) or (self._moved(pos, m) is not None and self._moved(pos, m) not in others)
-                        for m in MOVES
-                    ],
-                    np.int8,
-                )
-            )
-        return masks
+        """Per shepherd, the valid moves (read-only int8, 5): on the field and not into the sheep or another
+        shepherd."""
+        return [_mask_array(bits) for bits in self._mask_bits()]
 
-    def _moved(self, pos: tuple[int, int], move: int | tuple[int, int]) -> tuple[int, int] | None:
-        dx, dy = MOVES[move] if isinstance(move, (int, np.integer)) else move
-        x, y = pos[0] + dx, pos[1] + dy
-        return (x, y) if 0 <= x < self.size and 0 <= y < self.size else None
+    def _mask_bits(self) -> list[tuple[int, ...]]:
+        """Per shepherd, the valid moves as a tuple of 5 ints (1 = valid); stay is always valid."""
+        n, shepherds, sheep = self.size, self.shepherds, self.sheep
+        out = []
+        for i, (x0, y0) in enumerate(shepherds):
+            bits = [1]
+            for dx, dy in MOVES[1:]:
+                x, y = x0 + dx, y0 + dy
+                blocked = (x, y) == sheep or any(p == (x, y) for j, p in enumerate(shepherds) if j != i)
+                bits.append(int(0 <= x < n and 0 <= y < n and not blocked))
+            out.append(tuple(bits))
+        return out
 
     def _member_actions(self, actions: dict[str, int]) -> tuple[int, ...]:
         if self.team == "joint":
@@ -227,19 +228,18 @@ class HerdingWorld(ParallelWorld):
     # ------------------------------------------------------------------ sensing
 
     def observations(self) -> dict[str, np.ndarray]:
-        team = np.array(self.shepherds, float)
+        team, sheep = self.shepherds, self.sheep
         if self.team == "joint":
-            return {JOINT_AGENT: joint_state(team, self.sheep)}
+            return {JOINT_AGENT: joint_state(team, sheep)}
         if self.team == "cat":
-            return {a: cat_state(i, team, self.sheep, self.epsilon) for i, a in enumerate(SHEPHERDS)}
-        return {a: nam_state(i, team, self.sheep, self.sigma, self.epsilon) for i, a in enumerate(SHEPHERDS)}
+            return {a: cat_state(i, team, sheep, self.epsilon) for i, a in enumerate(SHEPHERDS)}
+        return {a: nam_state(i, team, sheep, self.sigma, self.epsilon) for i, a in enumerate(SHEPHERDS)}
 
     def _infos(self) -> dict[str, dict[str, Any]]:
-        masks = self.action_masks()
+        bits = self._mask_bits()
         if self.team == "joint":
-            joint = np.einsum("i,j,k->ijk", *masks).reshape(-1).astype(np.int8)
-            return {JOINT_AGENT: {"action_mask": joint}}
-        return {a: {"action_mask": m} for a, m in zip(SHEPHERDS, masks)}
+            return {JOINT_AGENT: {"action_mask": _joint_mask_array(tuple(bits))}}
+        return {a: {"action_mask": _mask_array(b)} for a, b in zip(SHEPHERDS, bits)}
 
     # ------------------------------------------------------------------ rendering
 
@@ -252,3 +252,19 @@ class HerdingWorld(ParallelWorld):
             rows[y][x] = str(i)
         rows[self.sheep[1]][self.sheep[0]] = "o"
         return "\n".join("".join(r) for r in rows) + f"\nstep {self.steps}/{self.max_steps}"
+
+
+@cache
+def _mask_array(bits: tuple[int, ...]) -> np.ndarray:
+    """The read-only int8 mask array of one shepherd's valid-move bits (one shared array per pattern)."""
+    mask = np.array(bits, np.int8)
+    mask.flags.writeable = False
+    return mask
+
+
+@cache
+def _joint_mask_array(bits: tuple[tuple[int, ...], ...]) -> np.ndarray:
+    """The read-only int8 mask of the joint action (member 0 most significant) from the members' bits."""
+    mask = np.einsum("i,j,k->ijk", *(np.array(b) for b in bits)).reshape(-1).astype(np.int8)
+    mask.flags.writeable = False
+    return mask

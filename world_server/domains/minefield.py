@@ -1,4 +1,4 @@
-"""MinefieldWorld: minefield navigation from the TD-FALCON literature (SPEC §3), the engine's validation task.
+"""MinefieldWorld: minefield navigation from the TD-FALCON literature, the engine's validation task.
 
 A vehicle on a 16 x 16 field with 10 mines must reach a target within 30 steps. Each step it turns by -90,
 -45, 0, +45 or +90 degrees relative to its heading and moves one square. Hitting a mine or leaving the field
@@ -26,6 +26,7 @@ from world_server.grid import DIRECTIONS, bearing8
 AGENT = "vehicle"
 TURNS = (-2, -1, 0, 1, 2)  # heading change per action, in eighths of a turn (-90 .. +90 degrees)
 SONAR = (-2, -1, 0, 1, 2)  # left, front-left, front, front-right, right, relative to the heading
+_BEARING_ONE_HOT = tuple(tuple(float(k == b) for k in range(8)) for b in range(8))
 
 
 class MinefieldWorld(ParallelWorld):
@@ -52,6 +53,7 @@ class MinefieldWorld(ParallelWorld):
         self.size, self.n_mines, self.max_steps = size, n_mines, max_steps
         self.possible_agents = [AGENT]
         self._mask = np.ones(len(TURNS), np.int8)
+        self._mask.flags.writeable = False  # one shared array: every action is always valid
         self.mines = np.zeros((size, size), bool)  # indexed [y, x]
         self.pos = (0, 0)
         self.target = (0, 0)
@@ -102,17 +104,17 @@ class MinefieldWorld(ParallelWorld):
 
     def observe(self) -> np.ndarray:
         """The 18-float sensory state of the vehicle (layout in the module docstring)."""
-        obs = np.zeros(18)
+        obs: list[float] = []
         x0, y0 = self.pos
-        for i, offset in enumerate(SONAR):
-            dx, dy = DIRECTIONS[(self.heading + offset) % 8]
+        n, mines, heading = self.size, self.mines, self.heading
+        for offset in SONAR:
+            dx, dy = DIRECTIONS[(heading + offset) % 8]
             d, x, y = 1, x0 + dx, y0 + dy
-            while 0 <= x < self.size and 0 <= y < self.size and not self.mines[y, x]:
+            while 0 <= x < n and 0 <= y < n and not mines[y, x]:
                 d, x, y = d + 1, x + dx, y + dy
-            obs[2 * i], obs[2 * i + 1] = 1.0 / d, 1.0 - 1.0 / d
-        rel = (bearing8(self.target[0] - x0, self.target[1] - y0) - self.heading) % 8
-        obs[10 + rel] = 1.0
-        return obs
+            obs += (1.0 / d, 1.0 - 1.0 / d)
+        obs += _BEARING_ONE_HOT[(bearing8(self.target[0] - x0, self.target[1] - y0) - heading) % 8]
+        return np.array(obs)
 
     def text(self) -> str:
         """Text picture: '.' free, '*' mine, 'T' target, vehicle as an arrow of its heading."""
@@ -125,4 +127,4 @@ class MinefieldWorld(ParallelWorld):
         return "\n".join("".join(r) for r in rows) + f"\nstep {self.steps}/{self.max_steps}"
 
     def _info(self) -> dict[str, Any]:
-        return {"action_mask": self._mask.copy()}
+        return {"action_mask": self._mask}

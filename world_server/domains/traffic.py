@@ -77,7 +77,7 @@ import numpy as np
 from gymnasium import spaces
 
 from world_server.domains.base import ParallelWorld
-from world_server.sensing import NAM_DIM, nam_state
+from world_server.sensing import NAM_DIM, nam_features
 
 Cell = tuple[int, int]
 Route = tuple[Cell, ...]
@@ -312,14 +312,13 @@ class TrafficWorld(ParallelWorld):
 
     def observe(self, agent: str) -> np.ndarray:
         """The 25-float sensory state of `agent` (layout in the module docstring)."""
-        here = self.pos[agent]
-        team = [here] + [self.pos[a] for a in self.agents if a != agent]
-        visited = self.visited[agent]
-        target = self.map.cities[self.current_target(agent)] if len(visited) < 2 else here
-        obs = np.empty(OBS_DIM)
-        obs[:NAM_DIM] = nam_state(0, team, target, self.sigma, self.epsilon)
-        obs[NAM_DIM:] = self.map.road_bits[here]
-        return obs
+        pos = self.pos
+        here = pos[agent]
+        team = [here] + [pos[a] for a in self.agents if a != agent]
+        target = self.map.cities[self.current_target(agent)] if len(self.visited[agent]) < 2 else here
+        obs = nam_features(0, team, target, self.sigma, self.epsilon)
+        obs += self.map.road_bits[here]
+        return np.array(obs)
 
     def text(self) -> str:
         """The map with each vehicle on the road as its letter ('*' for several in one city), then one line
