@@ -3,14 +3,15 @@
 The learner knows nothing of domains or of the bus. Per decision it asks its field for Q(s, a) of every
 action once, and the same answer serves both the TD target of the previous step and the choice of the next
 action, so a remote field costs one blocking round trip per decision; the learn call that follows may be
-fire-and-forget. Its own arithmetic runs on Python floats (Q values as a list, valid actions as a cached
-tuple per mask pattern): for a handful of actions that is faster than numpy's per-call overhead.
+fire-and-forget. Its own arithmetic runs on Python floats (Q values as a list, valid actions cached per mask
+pattern): for a handful of actions that is faster than numpy's per-call overhead.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from functools import cache, lru_cache
+from itertools import compress
 from typing import Any, Protocol
 
 import numpy as np
@@ -57,20 +58,16 @@ class TDFalconLearner:
         """First decision of a trial: no previous transition to learn from."""
         self._prev = None
         q = self.field.predict(state).tolist()
-        action = self._choose(q, self._valid(mask))
+        action, _ = self._choose(q, mask)
         self._prev = (state, action, q[action])
         return action
 
     def step(self, reward: float, state: np.ndarray, mask: np.ndarray | None = None) -> int:
         """Learn from (s, a, reward, state) and choose the next action in `state`."""
         q = self.field.predict(state).tolist()
-        valid = self._valid(mask)
-        action = self._choose(q, valid)
+        action, best_q = self._choose(q, mask)
         p = self.params
-        if p.td_rule == "sarsa":
-            bootstrap = q[action]
-        else:
-            bootstrap = max(q) if len(valid) == len(q) else max([q[a] for a in valid])
+        bootstrap = q[action] if p.td_rule == "sarsa" else best_q
         self._learn_prev(p.reward_scale * reward + p.discount * bootstrap)
         self._prev = (state, action, q[action])
         return action
@@ -122,23 +119,26 @@ class TDFalconLearner:
         state, action, q_sa = self._prev
         self.field.learn(state, action, self.td_update(q_sa, target))
 
-    def _valid(self, mask: np.ndarray | None) -> tuple[int, ...]:
-        """The valid actions of `mask` in increasing order (all actions for None)."""
+    def _choose(self, q: list[float], mask: np.ndarray | None) -> tuple[int, float]:
+        """Epsilon-greedy over valid actions, random tie-break among equal maxima; also the largest valid Q."""
         if mask is None:
-            return _all_actions(self.n_actions)
-        m = np.asarray(mask)
-        return _valid_actions(m.dtype.str, m.tobytes())
-
-    def _choose(self, q: list[float], valid: tuple[int, ...]) -> int:
-        """Epsilon-greedy over valid actions, random tie-break among equal maxima."""
-        if not valid:
-            raise ValueError("no valid action: the action mask is all False")
+            valid, qv = _all_actions(self.n_actions), q
+        else:
+            m = np.asarray(mask)
+            if m.shape != (self.n_actions,):
+                raise ValueError(f"action mask has shape {m.shape}, expected ({self.n_actions},)")
+            valid, bits = _valid_actions(m.dtype.str, m.tobytes())
+            if not valid:
+                raise ValueError("no valid action: the action mask is all False")
+            qv = q if len(valid) == len(q) else list(compress(q, bits))
+        best_q = max(qv)
         rng = self.rng
         if rng.random() < self.epsilon:
-            return valid[int(rng.integers(len(valid)))]
-        best_q = max(q) if len(valid) == len(q) else max([q[a] for a in valid])
-        best = [a for a in valid if q[a] == best_q]
-        return best[0] if len(best) == 1 else best[int(rng.integers(len(best)))]
+            return valid[int(rng.integers(len(valid)))], best_q
+        if qv.count(best_q) == 1:
+            return valid[qv.index(best_q)], best_q
+        best = [a for a, v in zip(valid, qv) if v == best_q]
+        return best[int(rng.integers(len(best)))], best_q
 
 
 @cache
@@ -147,6 +147,7 @@ def _all_actions(n_actions: int) -> tuple[int, ...]:
 
 
 @lru_cache(maxsize=65536)
-def _valid_actions(dtype: str, mask_bytes: bytes) -> tuple[int, ...]:
-    """The indices of the nonzero entries of a mask given as its dtype and raw bytes."""
-    return tuple(int(i) for i in np.flatnonzero(np.frombuffer(mask_bytes, dtype)))
+def _valid_actions(dtype: str, mask_bytes: bytes) -> tuple[tuple[int, ...], tuple[bool, ...]]:
+    """A mask given as its dtype and raw bytes: the indices of its nonzero entries, and one bool per entry."""
+    bits = np.frombuffer(mask_bytes, dtype) != 0
+    return tuple(int(i) for i in np.flatnonzero(bits)), tuple(bits.tolist())

@@ -205,16 +205,9 @@ class HerdingWorld(ParallelWorld):
 
     def _mask_bits(self) -> list[tuple[int, ...]]:
         """Per shepherd, the valid moves as a tuple of 5 ints (1 = valid); stay is always valid."""
-        n, shepherds, sheep = self.size, self.shepherds, self.sheep
-        out = []
-        for i, (x0, y0) in enumerate(shepherds):
-            bits = [1]
-            for dx, dy in MOVES[1:]:
-                x, y = x0 + dx, y0 + dy
-                blocked = (x, y) == sheep or any(p == (x, y) for j, p in enumerate(shepherds) if j != i)
-                bits.append(int(0 <= x < n and 0 <= y < n and not blocked))
-            out.append(tuple(bits))
-        return out
+        occupied = {self.sheep, *self.shepherds}  # a move never targets the mover's own cell
+        neighbours = _neighbours(self.size)
+        return [(1, *(int(c is not None and c not in occupied) for c in neighbours[pos])) for pos in self.shepherds]
 
     def _member_actions(self, actions: dict[str, int]) -> tuple[int, ...]:
         if self.team == "joint":
@@ -252,6 +245,16 @@ class HerdingWorld(ParallelWorld):
             rows[y][x] = str(i)
         rows[self.sheep[1]][self.sheep[0]] = "o"
         return "\n".join("".join(r) for r in rows) + f"\nstep {self.steps}/{self.max_steps}"
+
+
+@cache
+def _neighbours(size: int) -> dict[tuple[int, int], tuple[tuple[int, int] | None, ...]]:
+    """Per cell of a size x size field, the cells of moves 1..4 (None where the move leaves the field)."""
+    return {
+        (x, y): tuple((x + dx, y + dy) if 0 <= x + dx < size and 0 <= y + dy < size else None for dx, dy in MOVES[1:])
+        for x in range(size)
+        for y in range(size)
+    }
 
 
 @cache
