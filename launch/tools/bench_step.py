@@ -1,17 +1,18 @@
 """Step benchmark (`falconet bench step`): in-process env steps per second and where a step's time goes.
 
 For each configuration (minefield, herding with NAM, CAT and joint sensing, traffic with 4 vehicles) one seed
-plays a fixed number of trials twice with the in-process runner's own pieces (RunConfig, build_team and the
-loop of play_trial). The first pass is untimed inside and gives the plain rate; the second pass, the same
-trials again from a fresh team, times every part of a step with perf_counter:
+plays a fixed number of trials twice with the in-process runner's own pieces (RunConfig, build_team and
+play_trial). The first pass is untimed inside: it gives steps/s (wall clock) and the CPU time per step. The
+second pass, the same trials again from a fresh team, times every part of a step:
 - sensing: the world's observation method (the NAM / CAT / joint state, the minefield sonar),
 - world: env.reset and env.step without their sensing (moves, rules, rewards, masks),
 - field: the fields' predict and learn calls,
 - learner: start / step / finish of the learners without their field calls,
 - loop: the rest of the runner's loop (dicts of actions, outcome bookkeeping).
-All shares are microseconds per env step; the learner is also given per decision. The timers add a fraction of
-a microsecond per timed call, which lands in the enclosing share. The worlds and learners are seeded, so both
-passes play the same trials (the benchmark checks that they take the same number of steps).
+The shares are thread CPU time (so that other processes on a busy machine count less), in microseconds per env
+step, less the timers' own cost (measured on a no-op before each pass); the learner is also given per decision.
+The worlds and learners are seeded, so both passes play the same trials; the benchmark checks that they take the
+same number of steps.
 """
 
 from __future__ import annotations
@@ -39,30 +40,51 @@ CONFIGS: dict[str, tuple[str, dict[str, Any]]] = {
 SENSING_METHOD = {"minefield": "observe", "herding": "observations", "traffic": "observe"}
 """The world method that computes observations, per domain: its time is the sensing share."""
 PARTS = ("world", "sensing", "learner", "field", "loop")
+PARENT = {"world": "loop", "sensing": "world", "learner": "loop", "field": "learner"}
+"""The share whose timed call encloses each timed part's calls."""
 DEFAULT_TRIALS = 100
 SEED = 0
+CALIBRATION_CALLS = 20_000
+clock = time.thread_time
 
 
 class Clock:
-    """Accumulated seconds per part, with the wrappers that time a callable into a part."""
+    """Accumulated CPU seconds and call counts per part, with the wrappers that time a callable into a part."""
 
     def __init__(self) -> None:
         self.seconds = dict.fromkeys(PARTS, 0.0)
+        self.calls = dict.fromkeys(PARTS, 0)
 
     def timed(self, part: str, fn: Callable[..., Any], inner: tuple[str, ...] = ()) -> Callable[..., Any]:
         """`fn` timed into `part`, minus the time the parts in `inner` gained during the call."""
-        seconds = self.seconds
-        perf = time.perf_counter
+        seconds, calls = self.seconds, self.calls
 
         def call(*args: Any, **kwargs: Any) -> Any:
             before = sum(seconds[p] for p in inner)
-            start = perf()
+            start = clock()
             try:
                 return fn(*args, **kwargs)
             finally:
-                seconds[part] += perf() - start - (sum(seconds[p] for p in inner) - before)
+                seconds[part] += clock() - start - (sum(seconds[p] for p in inner) - before)
+                calls[part] += 1
 
         return call
+
+
+def timer_cost() -> tuple[float, float]:
+    """CPU seconds a timed call adds inside its own share and outside it (to its parent), from a no-op."""
+    probe = Clock()
+    noop = probe.timed("world", lambda: None, inner=("sensing",))
+    start = clock()
+    for _ in range(CALIBRATION_CALLS):
+        noop()
+    total = (clock() - start) / CALIBRATION_CALLS
+    start = clock()
+    for _ in range(CALIBRATION_CALLS):
+        pass
+    total -= (clock() - start) / CALIBRATION_CALLS
+    inside = probe.seconds["world"] / CALIBRATION_CALLS
+    return inside, max(total - inside, 0.0)
 
 
 class _TimedField:
@@ -85,53 +107,64 @@ def _instrument(env: Any, domain: str, team: Team, clock: Clock) -> None:
             setattr(learner, name, clock.timed("learner", getattr(learner, name), inner=("field",)))
 
 
-def _play(config: RunConfig, trials: int, clock: Clock | None) -> tuple[float, int, int]:
-    """Play `trials` trials of seed SEED from a fresh team; (wall seconds, env steps, decisions)."""
+def _play(config: RunConfig, trials: int, timers: Clock | None) -> tuple[float, float, int, int]:
+    """Play `trials` trials of seed SEED from a fresh team: (wall seconds, CPU seconds, env steps, decisions)."""
     env = make(config.domain, **config.world_options)
     team = build_team(config, env, SEED)
-    if clock is not None:
-        _instrument(env, config.domain, team, clock)
+    if timers is not None:
+        _instrument(env, config.domain, team, timers)
     steps = decisions = 0
-    start = time.perf_counter()
+    wall, cpu = time.perf_counter(), clock()
     for trial in range(1, trials + 1):
         _, s, d = play_trial(env, team, trial_seed(SEED, trial))
         steps, decisions = steps + s, decisions + d
-    return time.perf_counter() - start, steps, decisions
+    return time.perf_counter() - wall, clock() - cpu, steps, decisions
 
 
 def bench_config(name: str, trials: int) -> dict[str, Any]:
-    """One row: plain steps/s, then µs per step of each part (and the learner per decision)."""
+    """One row: steps/s and CPU µs per step of the plain pass, then µs per step of each part (and the learner
+    per decision) from the timed pass."""
     domain, kwargs = CONFIGS[name]
     config = RunConfig(domain, trials=trials, **kwargs)
-    wall, steps, decisions = _play(config, trials, None)
-    clock = Clock()
-    timed_wall, timed_steps, _ = _play(config, trials, clock)
+    wall, cpu, steps, decisions = _play(config, trials, None)
+    inside, outside = timer_cost()
+    timers = Clock()
+    _, timed_cpu, timed_steps, _ = _play(config, trials, timers)
     if timed_steps != steps:
         raise RuntimeError(f"{name}: the timed pass took {timed_steps} steps, the plain pass {steps}")
-    clock.seconds["loop"] = max(timed_wall - sum(clock.seconds[p] for p in PARTS if p != "loop"), 0.0)
+    seconds, calls = timers.seconds, timers.calls
+    shares = {p: seconds[p] - calls[p] * inside for p in PARENT}
+    for child, parent in PARENT.items():
+        if parent in shares:
+            shares[parent] -= calls[child] * outside
+    overhead = sum(calls.values()) * (inside + outside)
+    shares["loop"] = timed_cpu - overhead - sum(shares.values())
     row: dict[str, Any] = {
         "config": name,
         "trials": trials,
         "steps": steps,
         "decisions": decisions,
         "steps_per_s": steps / wall,
-        "us_per_step": 1e6 * wall / steps,
+        "cpu_us_per_step": 1e6 * cpu / steps,
     }
-    row.update({f"{p}_us": 1e6 * clock.seconds[p] / steps for p in PARTS})
-    row["learner_us_per_decision"] = 1e6 * clock.seconds["learner"] / decisions
+    row.update({f"{p}_us": 1e6 * max(shares[p], 0.0) / steps for p in PARTS})
+    row["learner_us_per_decision"] = 1e6 * max(shares["learner"], 0.0) / decisions
     return row
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
-    header = f"{'config':<14} {'steps':>7} {'steps/s':>9} {'us/step':>8}" + "".join(f" {p:>8}" for p in PARTS)
+    header = f"{'config':<14} {'steps':>7} {'steps/s':>9} {'cpu us':>8}" + "".join(f" {p:>8}" for p in PARTS)
     lines = [header + f" {'learner/dec':>11}"]
     for r in rows:
         shares = "".join(f" {r[p + '_us']:>8.1f}" for p in PARTS)
         lines.append(
-            f"{r['config']:<14} {r['steps']:>7} {r['steps_per_s']:>9.0f} {r['us_per_step']:>8.1f}"
+            f"{r['config']:<14} {r['steps']:>7} {r['steps_per_s']:>9.0f} {r['cpu_us_per_step']:>8.1f}"
             f"{shares} {r['learner_us_per_decision']:>11.1f}"
         )
-    lines.append(f"µs per env step; machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs")
+    lines.append(
+        "steps/s: wall clock; the rest: CPU µs per env step (learner/dec: per decision); "
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs"
+    )
     return "\n".join(lines)
 
 
