@@ -193,3 +193,17 @@ def test_fleeing_sheep_runs_directly_away():
     w = world_at((7, 7), [(10, 7), (1, 14), (14, 1)], steps=1, sheep_model="flee", alert_radius=4)
     act(w, STAY, STAY, STAY)
     assert w.sheep == (6, 7)
+
+
+def test_masks_are_shared_read_only_arrays_and_the_joint_mask_is_their_product():
+    """Masks come from a cache per pattern, so nobody may write into them; the joint mask is the members'
+    masks multiplied out (member 0 most significant)."""
+    w = world_at((7, 7), [(0, 5), (7, 6), (8, 8)])
+    masks = w.action_masks()
+    assert all(not m.flags.writeable for m in masks)
+    with pytest.raises(ValueError):
+        masks[0][0] = 0
+    joint = world_at((7, 7), [(0, 5), (7, 6), (8, 8)], team="joint")
+    _, _, _, _, infos = joint.step({"team": 0})
+    expected = np.einsum("i,j,k->ijk", *joint.action_masks()).reshape(-1)
+    assert infos["team"]["action_mask"].tolist() == expected.tolist()

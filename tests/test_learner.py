@@ -1,4 +1,4 @@
-"""TDFalconLearner: the TD rules, targets, terminal values, exploration schedule and masks (SPEC §1)."""
+"""TDFalconLearner: the TD rules, targets, terminal values, exploration schedule and masks."""
 
 import numpy as np
 import pytest
@@ -117,3 +117,41 @@ def test_greedy_choice_breaks_ties_at_random_and_respects_mask():
     assert picks == {1, 2}
     with pytest.raises(ValueError, match="no valid action"):
         explorer.start(S0, np.zeros(3, bool))
+
+
+def _reference_choice(q: np.ndarray, mask, epsilon: float, rng: np.random.Generator) -> int:
+    """Epsilon-greedy written with numpy arrays, the straightforward way: the same draws in the same order."""
+    valid = np.flatnonzero(mask) if mask is not None else np.arange(q.size)
+    if rng.random() < epsilon:
+        return int(valid[rng.integers(valid.size)])
+    qv = q[valid]
+    best = valid[qv == qv.max()]
+    return int(best[0] if best.size == 1 else best[rng.integers(best.size)])
+
+
+@pytest.mark.parametrize("n_actions", [5, 9, 125])
+def test_choices_and_rng_stream_match_the_numpy_reference(n_actions):
+    """Random Q vectors with ties and random masks: the learner picks what the reference picks and leaves its
+    RNG in the same state, so seeded runs play the same trials."""
+    data = np.random.default_rng(n_actions)
+    states = [np.array([float(k)]) for k in range(40)]
+    table = {s.tobytes(): data.integers(0, 4, n_actions) / 4.0 for s in states}  # many equal maxima
+    masks = [None] + [data.random(n_actions) < 0.7 for _ in range(5)]
+    masks = [m for m in masks if m is None or m.any()]
+    learner = TDFalconLearner(TableField(table), n_actions, FieldParams(), np.random.default_rng(11))
+    reference_rng = np.random.default_rng(11)
+    for k in range(400):
+        state, mask = states[k % len(states)], masks[k % len(masks)]
+        if mask is not None and k % 2:
+            mask = mask.astype(np.int8)
+        learner.epsilon = (0.0, 0.3, 1.0)[k % 3]
+        expected = _reference_choice(table[state.tobytes()], mask, learner.epsilon, reference_rng)
+        got = learner.start(state, mask) if k % 10 == 0 else learner.step(0.1, state, mask)
+        assert got == expected
+    assert learner.rng.bit_generator.state == reference_rng.bit_generator.state
+
+
+def test_mask_of_the_wrong_shape_is_an_error():
+    _, learner = make(FieldParams())
+    with pytest.raises(ValueError, match=r"action mask has shape \(4,\), expected \(3,\)"):
+        learner.start(S0, np.ones(4, bool))

@@ -1,4 +1,4 @@
-"""MinefieldWorld rules and sensing on hand-built positions (SPEC §3, minefield)."""
+"""MinefieldWorld rules and sensing on hand-built positions."""
 
 import numpy as np
 import pytest

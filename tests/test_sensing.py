@@ -1,4 +1,4 @@
-"""NAM, CAT and joint-action sensing and the hybrid reward on hand-built positions (SPEC §2)."""
+"""NAM, CAT and joint-action sensing and the hybrid reward on hand-built positions."""
 
 import numpy as np
 import pytest
@@ -106,3 +106,16 @@ def test_hybrid_reward():
     """Agent 0 at (5,5), sheep (7,5): d_i = 2; team centre (16/3, 17/3) -> d_c = max(5/3, 2/3) = 5/3."""
     team = np.array([[5, 5], [6, 5], [5, 7]])
     assert hybrid_reward(0, team, (7, 5)) == pytest.approx(1 / (3 * (1 + 5 / 3)))
+
+
+def test_cells_as_tuples_or_arrays_give_the_same_states():
+    """The worlds pass lists of (x, y) tuples, the tests arrays: both give the same float64 vectors."""
+    team = [(5, 5), (6, 4), (4, 6)]
+    for i in range(3):
+        for a, b in (
+            (nam_state(i, team, (7, 5)), nam_state(i, np.array(team), (7, 5))),
+            (cat_state(i, team, (7, 5)), cat_state(i, np.array(team), (7, 5))),
+        ):
+            assert a.dtype == np.float64 and np.array_equal(a, b)
+        assert hybrid_reward(i, team, (7, 5)) == hybrid_reward(i, np.array(team), (7, 5))
+    assert np.array_equal(joint_state(team, (7, 5)), joint_state(np.array(team), (7, 5)))

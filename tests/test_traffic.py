@@ -1,4 +1,4 @@
-"""TrafficWorld rules, sensing and baselines on hand-built positions (SPEC §3, traffic control).
+"""TrafficWorld rules, sensing and baselines on hand-built positions.
 
 Default map (x to the east, y to the south):
     ..1#######2..      y=0   cities 1 (2,0), 2 (10,0)

@@ -4,7 +4,7 @@ Every agent sees a cue: one of `n_actions` symbols, one-hot (its state, `n_actio
 is to repeat the cue of the current step. Each agent's cue sequence is drawn from the trial's seed. A step
 rewards 1 for a right action and 0 otherwise; after `max_steps` steps the trial ends for every agent (a
 truncation). An agent succeeds when at least half of its actions were right; its last reward is then 1 and
-otherwise 0 (SPEC §1: the terminal value is 1 on success, 0 on failure). All actions are always valid.
+otherwise 0 (the terminal value: 1 on success, 0 on failure). All actions are always valid.
 
 The field of a learner needs at most `n_actions` x `n_actions` nodes, so the cost of a step is the bus, not
 the engine: that is what it is for. Pure and seeded; PettingZoo Parallel API.

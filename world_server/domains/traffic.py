@@ -1,4 +1,4 @@
-"""TrafficWorld: the traffic-control domain of the paper's §4.1 (SPEC §3, "Traffic control").
+"""TrafficWorld: the traffic-control domain of the paper's §4.1.
 
 Map. A text file of equal-length rows: '1'..'6' are the six cities, '#' a single-lane road square, '.' empty.
 Cells are (x, y), x the column to the east, y the row to the south. A city counts as road for moving. Every city
@@ -51,7 +51,7 @@ collision checks and sensing of later steps. At its end info also holds "outcome
 
 Observation (25 floats in [0, 1]): the NAM state of `world_server.sensing.nam_state` (21 floats) with the
 current target city as T and the other vehicles still on the road as neighbours, then 4 road bits: 1.0 if the
-square to the N, E, S, W is road or city. Chebyshev distances, as in SPEC §2.
+square to the N, E, S, W is road or city. Chebyshev distances.
 
 sigma = 5 (default). In one step two vehicles can meet only if each moves at most two squares, so only when
 their road distance, and hence their Chebyshev distance, is at most 4; a neighbour is detectable when
