@@ -134,11 +134,29 @@ class TDFalconLearner:
         best_q = max(qv)
         rng = self.rng
         if rng.random() < self.epsilon:
-            return valid[int(rng.integers(len(valid)))], best_q
+            return valid[draw_below(rng, len(valid))], best_q
         if qv.count(best_q) == 1:
             return valid[qv.index(best_q)], best_q
         best = [a for a, v in zip(valid, qv) if v == best_q]
-        return best[int(rng.integers(len(best)))], best_q
+        return best[draw_below(rng, len(best))], best_q
+
+
+def draw_below(rng: np.random.Generator, n: int) -> int:
+    """`int(rng.integers(n))` for 1 <= n <= 2**32, bit for bit and with the same effect on the RNG's state.
+
+    numpy draws a bounded integer below 2**32 by Lemire's multiply-and-reject on the bit generator's
+    next_uint32; this does the same through the bit generator's ctypes interface, without the Generator
+    method's per-call overhead (several times the cost of the draw itself).
+    """
+    if n == 1:
+        return 0
+    c = rng.bit_generator.ctypes
+    m = c.next_uint32(c.state) * n
+    if (m & 0xFFFFFFFF) < n:
+        threshold = (0x100000000 - n) % n
+        while (m & 0xFFFFFFFF) < threshold:
+            m = c.next_uint32(c.state) * n
+    return m >> 32
 
 
 @cache

@@ -155,3 +155,17 @@ def test_mask_of_the_wrong_shape_is_an_error():
     _, learner = make(FieldParams())
     with pytest.raises(ValueError, match=r"action mask has shape \(4,\), expected \(3,\)"):
         learner.start(S0, np.ones(4, bool))
+
+
+def test_draw_below_equals_generator_integers_bit_for_bit():
+    """The learner's bounded draw and numpy's Generator.integers give the same numbers and RNG states,
+    interleaved with random() as the learner uses them."""
+    from agent_node.learner import draw_below
+
+    ours, numpys, sizes = np.random.default_rng(42), np.random.default_rng(42), np.random.default_rng(7)
+    for k in range(20_000):
+        n = int(sizes.integers(1, 130)) if k % 4 else int(sizes.integers(1, 2**32 + 1))
+        if k % 3 == 0:
+            assert ours.random() == numpys.random()
+        assert draw_below(ours, n) == int(numpys.integers(n))
+    assert ours.bit_generator.state == numpys.bit_generator.state
