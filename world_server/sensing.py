@@ -1,9 +1,10 @@
 """Sensing and rewards of the multi-agent mechanisms: NAM, CAT, joint action and the hybrid reward.
 
 Positions are (x, y) cells, x to the east, y to the south; `team` is a sequence of the agents' cells ((x, y)
-pairs or an (n, 2) array) and `target` the target's cell. Distances are Chebyshev. All functions are pure; they
-compute on plain Python numbers and lookup tables, which for a handful of agents is faster than numpy's
-per-call overhead, and return float64 arrays. docs/model.md gives the equations.
+tuples or an (n, 2) array) and `target` the target's cell. Distances are Chebyshev. All functions are pure. The
+states come from small numba kernels on a tuple of cell tuples (a few microseconds a call, several times faster
+than numpy's per-call overhead on arrays this small); the hybrid reward is plain Python. docs/model.md gives the
+equations.
 
 NAM / CAT state of agent i, 21 floats in [0, 1] (NAM_DIM):
     [0]      D_t       1/(1 + d(i, T)); NAM: only if d < sigma, else epsilon
@@ -24,78 +25,104 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-
-from world_server.grid import bearing9
+from numba import njit
 
 NAM_DIM = 21
 JOINT_MEMBER_DIM = 10
 
 Cells = Sequence[Sequence[float]] | np.ndarray
 
-_ONE_HOT_8 = tuple(tuple(float(k == b) for k in range(8)) for b in range(9))
-"""B_t of each 9-way bearing index: one-hot over the 8 directions, all zeros for SAME_PLACE."""
-_ONE_HOT_9 = tuple(tuple(float(k == b) for k in range(9)) for b in range(9))
-_NOBODY_9 = (0.0,) * 9
+_NO_EXTRA = np.zeros(0)
+_BEARING_OF_SIGNS = (7, 6, 5, 0, 8, 4, 1, 2, 3)
+"""9-way bearing index of the signs (sx, sy) at (sx + 1) * 3 + (sy + 1) (world_server/grid.py's layout)."""
 
 
-def _target_part(dx: float, dy: float, sigma: float | None, epsilon: float) -> list[float]:
-    """[D_t, 1 - D_t, B_t[8]] for the offset (dx, dy) from the agent to the target."""
+@njit(cache=True)
+def _target_part(out: np.ndarray, at: int, dx: float, dy: float, cut_off: bool, sigma: float, epsilon: float) -> None:
+    """Write [D_t, 1 - D_t, B_t[8]] of the offset (dx, dy) to the target into out[at:at + 10] (zeros there);
+    with cut_off, D_t is epsilon from distance sigma on."""
     d = max(abs(dx), abs(dy))
-    dt = 1.0 / (1.0 + d) if sigma is None or d < sigma else epsilon
-    return [dt, 1.0 - dt, *_ONE_HOT_8[bearing9(dx, dy)]]
+    dt = 1.0 / (1.0 + d) if not cut_off or d < sigma else epsilon
+    out[at], out[at + 1] = dt, 1.0 - dt
+    sx = 1 if dx > 0 else (-1 if dx < 0 else 0)
+    sy = 1 if dy > 0 else (-1 if dy < 0 else 0)
+    b = _BEARING_OF_SIGNS[3 * sx + sy + 4]
+    if b < 8:
+        out[at + 2 + b] = 1.0
 
 
-def _agent_part(row: list[float], offsets: list[tuple[float, float]], epsilon: float) -> list[float]:
-    """`row` (the target part) extended by [D_o, 1 - D_o, B_o[9]]; A_I is the mean of `offsets` (cells
-    relative to the agent; empty: nobody detectable)."""
-    if not offsets:
-        row += [epsilon, 1.0 - epsilon, *_NOBODY_9]
-        return row
-    n = len(offsets)
-    cx = sum(dx for dx, _ in offsets) / n
-    cy = sum(dy for _, dy in offsets) / n
-    do = 1.0 / (1.0 + max(abs(cx), abs(cy)))
-    row += [do, 1.0 - do, *_ONE_HOT_9[bearing9(-cx, -cy, fractional=True)]]
-    return row
+@njit(cache=True)
+def _agent_state(
+    i: int, team: tuple, tx: float, ty: float, sigma: float, epsilon: float, whole_team: bool, extra: np.ndarray
+) -> np.ndarray:
+    """NAM (whole_team False: others within sigma) or CAT (whole_team True: everyone, no cut-off) state of
+    agent i, followed by the floats of `extra`."""
+    out = np.zeros(NAM_DIM + extra.size)
+    mx, my = team[i]
+    _target_part(out, 0, tx - mx, ty - my, not whole_team, sigma, epsilon)
+    cx = cy = 0.0
+    k = 0
+    for j in range(len(team)):
+        dx, dy = team[j][0] - mx, team[j][1] - my
+        if whole_team or (j != i and max(abs(dx), abs(dy)) < sigma):
+            cx += dx
+            cy += dy
+            k += 1
+    if k == 0:
+        out[10], out[11] = epsilon, 1.0 - epsilon
+    else:
+        cx, cy = cx / k, cy / k
+        do = 1.0 / (1.0 + max(abs(cx), abs(cy)))
+        out[10], out[11] = do, 1.0 - do
+        sx = 0 if abs(cx) < 0.5 else (-1 if cx > 0 else 1)  # the bearing from A_I to the agent: -(cx, cy)
+        sy = 0 if abs(cy) < 0.5 else (-1 if cy > 0 else 1)
+        out[12 + _BEARING_OF_SIGNS[3 * sx + sy + 4]] = 1.0
+    out[NAM_DIM:] = extra
+    return out
+
+
+@njit(cache=True)
+def _joint_state(team: tuple, tx: float, ty: float) -> np.ndarray:
+    out = np.zeros(JOINT_MEMBER_DIM * len(team))
+    for j in range(len(team)):
+        _target_part(out, JOINT_MEMBER_DIM * j, tx - team[j][0], ty - team[j][1], False, 0.0, 0.0)
+    return out
+
+
+def _cells(team: Cells) -> tuple:
+    """The team as a tuple of (x, y) tuples, the argument type the compiled kernels take."""
+    if isinstance(team, np.ndarray):
+        return tuple(map(tuple, team.tolist()))
+    return tuple(team) if all(type(c) is tuple for c in team) else tuple(tuple(c) for c in team)
 
 
 def target_features(offset: tuple[float, float], sigma: float | None, epsilon: float) -> np.ndarray:
     """[D_t, 1 - D_t, B_t[8]] for the offset from the agent to the target; sigma None means no cut-off."""
-    return np.array(_target_part(offset[0], offset[1], sigma, epsilon))
+    out = np.zeros(JOINT_MEMBER_DIM)
+    _target_part(out, 0, float(offset[0]), float(offset[1]), sigma is not None, sigma or 0.0, epsilon)
+    return out
 
 
-def nam_features(
-    i: int, team: Cells, target: Sequence[float], sigma: float = 2.0, epsilon: float = 0.001
-) -> list[float]:
-    """nam_state as a list of floats, for callers that append their own features."""
-    mx, my = team[i]
-    near = []
-    for j, (x, y) in enumerate(team):
-        dx, dy = x - mx, y - my
-        if j != i and max(abs(dx), abs(dy)) < sigma:
-            near.append((dx, dy))
-    return _agent_part(_target_part(target[0] - mx, target[1] - my, sigma, epsilon), near, epsilon)
-
-
-def nam_state(i: int, team: Cells, target: Sequence[float], sigma: float = 2.0, epsilon: float = 0.001) -> np.ndarray:
-    """The neighbouring-agent state of agent i (layout in the module docstring)."""
-    return np.array(nam_features(i, team, target, sigma, epsilon))
+def nam_state(
+    i: int,
+    team: Cells,
+    target: Sequence[float],
+    sigma: float = 2.0,
+    epsilon: float = 0.001,
+    extra: np.ndarray = _NO_EXTRA,
+) -> np.ndarray:
+    """The neighbouring-agent state of agent i (layout in the module docstring), then the floats of `extra`."""
+    return _agent_state(i, _cells(team), target[0], target[1], float(sigma), float(epsilon), False, extra)
 
 
 def cat_state(i: int, team: Cells, target: Sequence[float], epsilon: float = 0.001) -> np.ndarray:
     """The centre-of-agent-team state of agent i: no cut-off, A_I the centre of the whole team."""
-    mx, my = team[i]
-    offsets = [(x - mx, y - my) for x, y in team]
-    return np.array(_agent_part(_target_part(target[0] - mx, target[1] - my, None, epsilon), offsets, epsilon))
+    return _agent_state(i, _cells(team), target[0], target[1], 0.0, float(epsilon), True, _NO_EXTRA)
 
 
 def joint_state(team: Cells, target: Sequence[float]) -> np.ndarray:
     """The joint learner's state: every member's target features, concatenated (10 per member)."""
-    tx, ty = target
-    row: list[float] = []
-    for x, y in team:
-        row += _target_part(tx - x, ty - y, None, 0.0)
-    return np.array(row)
+    return _joint_state(_cells(team), target[0], target[1])
 
 
 def joint_action_index(actions: tuple[int, ...], n_actions: int) -> int:
@@ -139,7 +166,6 @@ __all__ = [
     "NAM_DIM",
     "JOINT_MEMBER_DIM",
     "nam_state",
-    "nam_features",
     "cat_state",
     "joint_state",
     "joint_action_index",

@@ -77,7 +77,7 @@ import numpy as np
 from gymnasium import spaces
 
 from world_server.domains.base import ParallelWorld
-from world_server.sensing import NAM_DIM, nam_features
+from world_server.sensing import NAM_DIM, nam_state
 
 Cell = tuple[int, int]
 Route = tuple[Cell, ...]
@@ -105,7 +105,8 @@ class RoadMap:
         cities: city number (1..6) -> its cell. city_at: the inverse.
         routes: road cell -> per action the Route of the move, or None where it is masked.
         masks: road cell -> read-only int8 action mask (1 = valid), shape (9,).
-        road_bits: road cell -> (N, E, S, W) floats, 1.0 where the neighbour square is road or city.
+        road_bits: road cell -> read-only float64 array (N, E, S, W), 1.0 where the neighbour square is road or
+            city.
         dist: city -> {road cell: road distance in squares to that city}.
     """
 
@@ -150,13 +151,15 @@ class RoadMap:
             raise ValueError(f"traffic map {source}: no road from city 1 to city {', '.join(map(str, cut_off))}")
         self.routes: dict[Cell, tuple[Route | None, ...]] = {}
         self.masks: dict[Cell, np.ndarray] = {}
-        self.road_bits: dict[Cell, tuple[float, ...]] = {}
+        self.road_bits: dict[Cell, np.ndarray] = {}
         for x, y in road:
             routes = tuple(_route((x, y), dx, dy, speed, road) for dx, dy, speed in ACTIONS)
             mask = np.array([r is not None for r in routes], np.int8)
             mask.flags.writeable = False
             self.routes[(x, y)], self.masks[(x, y)] = routes, mask
-            self.road_bits[(x, y)] = tuple(float((x + dx, y + dy) in road) for dx, dy in HEADINGS)
+            bits = np.array([float((x + dx, y + dy) in road) for dx, dy in HEADINGS])
+            bits.flags.writeable = False
+            self.road_bits[(x, y)] = bits
 
     @classmethod
     def from_file(cls, path: str | Path) -> RoadMap:
@@ -316,9 +319,7 @@ class TrafficWorld(ParallelWorld):
         here = pos[agent]
         team = [here] + [pos[a] for a in self.agents if a != agent]
         target = self.map.cities[self.current_target(agent)] if len(self.visited[agent]) < 2 else here
-        obs = nam_features(0, team, target, self.sigma, self.epsilon)
-        obs += self.map.road_bits[here]
-        return np.array(obs)
+        return nam_state(0, team, target, self.sigma, self.epsilon, self.map.road_bits[here])
 
     def text(self) -> str:
         """The map with each vehicle on the road as its letter ('*' for several in one city), then one line
