@@ -54,13 +54,14 @@ def nam_policy(obs: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> i
     return STAY
 
 
-def measure(policy: Policy, trials: int, frames: list[str] | None = None, **options) -> collections.Counter:
+def measure(policy: Policy, trials: int, frames: list[str] | None = None, **options) -> collections.Counter[str]:
     """Outcome counts ("success", "escape", "timeout") of `policy` played by every shepherd.
 
     Trial t uses world seed 10_000 + t; the policies' coin flips come from one RNG seeded 0. With `frames`
     given, the text pictures of the first trial are appended to it.
     """
-    world, rng, outcomes = HerdingWorld(**options), np.random.default_rng(0), collections.Counter()
+    world, rng = HerdingWorld(**options), np.random.default_rng(0)
+    outcomes: collections.Counter[str] = collections.Counter()
     for trial in range(trials):
         obs, infos = world.reset(seed=10_000 + trial)
         record = frames if trial == 0 and frames is not None else None
