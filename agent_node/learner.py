@@ -135,9 +135,10 @@ class TDFalconLearner:
         rng = self.rng
         if rng.random() < self.epsilon:
             return valid[draw_below(rng, len(valid))], best_q
-        if qv.count(best_q) == 1:
+        ties = qv.count(best_q)
+        if ties == 1:
             return valid[qv.index(best_q)], best_q
-        best = [a for a, v in zip(valid, qv) if v == best_q]
+        best = valid if ties == len(valid) else [a for a, v in zip(valid, qv) if v == best_q]
         return best[draw_below(rng, len(best))], best_q
 
 

@@ -136,6 +136,7 @@ def test_choices_and_rng_stream_match_the_numpy_reference(n_actions):
     data = np.random.default_rng(n_actions)
     states = [np.array([float(k)]) for k in range(40)]
     table = {s.tobytes(): data.integers(0, 4, n_actions) / 4.0 for s in states}  # many equal maxima
+    table[states[1].tobytes()] = np.full(n_actions, 0.5)  # all equal, as in a new field
     masks = [None] + [data.random(n_actions) < 0.7 for _ in range(5)]
     masks = [m for m in masks if m is None or m.any()]
     learner = TDFalconLearner(TableField(table), n_actions, FieldParams(), np.random.default_rng(11))
