@@ -12,7 +12,7 @@ DIRECTIONS: tuple[tuple[int, int], ...] = ((0, -1), (1, -1), (1, 0), (1, 1), (0,
 SAME_PLACE = 8
 
 _BEARING = {d: i for i, d in enumerate(DIRECTIONS)}
-_BEARING_OF_SIGNS = tuple(_BEARING.get((sx, sy), SAME_PLACE) for sx in (-1, 0, 1) for sy in (-1, 0, 1))
+BEARING_OF_SIGNS: tuple[int, ...] = tuple(_BEARING.get((sx, sy), SAME_PLACE) for sx in (-1, 0, 1) for sy in (-1, 0, 1))
 """Bearing index of the signs (sx, sy), at (sx + 1) * 3 + (sy + 1)."""
 
 
@@ -32,7 +32,7 @@ def bearing9(dx: float, dy: float, fractional: bool = False) -> int:
     else:
         sx = 1 if dx > 0 else (-1 if dx < 0 else 0)
         sy = 1 if dy > 0 else (-1 if dy < 0 else 0)
-    return _BEARING_OF_SIGNS[3 * sx + sy + 4]
+    return BEARING_OF_SIGNS[3 * sx + sy + 4]
 
 
 def bearing8(dx: float, dy: float, fractional: bool = False) -> int:

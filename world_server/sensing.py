@@ -27,14 +27,14 @@ from collections.abc import Sequence
 import numpy as np
 from numba import njit
 
+from world_server.grid import BEARING_OF_SIGNS
+
 NAM_DIM = 21
 JOINT_MEMBER_DIM = 10
 
 Cells = Sequence[Sequence[float]] | np.ndarray
 
 _NO_EXTRA = np.zeros(0)
-_BEARING_OF_SIGNS = (7, 6, 5, 0, 8, 4, 1, 2, 3)
-"""9-way bearing index of the signs (sx, sy) at (sx + 1) * 3 + (sy + 1) (world_server/grid.py's layout)."""
 
 
 @njit(cache=True)
@@ -46,7 +46,7 @@ def _target_part(out: np.ndarray, at: int, dx: float, dy: float, cut_off: bool, 
     out[at], out[at + 1] = dt, 1.0 - dt
     sx = 1 if dx > 0 else (-1 if dx < 0 else 0)
     sy = 1 if dy > 0 else (-1 if dy < 0 else 0)
-    b = _BEARING_OF_SIGNS[3 * sx + sy + 4]
+    b = BEARING_OF_SIGNS[3 * sx + sy + 4]
     if b < 8:
         out[at + 2 + b] = 1.0
 
@@ -76,7 +76,7 @@ def _agent_state(
         out[10], out[11] = do, 1.0 - do
         sx = 0 if abs(cx) < 0.5 else (-1 if cx > 0 else 1)  # the bearing from A_I to the agent: -(cx, cy)
         sy = 0 if abs(cy) < 0.5 else (-1 if cy > 0 else 1)
-        out[12 + _BEARING_OF_SIGNS[3 * sx + sy + 4]] = 1.0
+        out[12 + BEARING_OF_SIGNS[3 * sx + sy + 4]] = 1.0
     out[NAM_DIM:] = extra
     return out
 
