@@ -147,7 +147,8 @@ def draw_below(rng: np.random.Generator, n: int) -> int:
 
     numpy draws a bounded integer below 2**32 by Lemire's multiply-and-reject on the bit generator's
     next_uint32; this does the same through the bit generator's ctypes interface, without the Generator
-    method's per-call overhead (several times the cost of the draw itself).
+    method's per-call overhead (several times the cost of the draw itself). It does not take the bit
+    generator's lock: for an RNG that one thread uses at a time, as a learner's is.
     """
     if n == 1:
         return 0
