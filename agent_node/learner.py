@@ -1,14 +1,17 @@
-"""TDFalconLearner: the TD-FALCON cycle of SPEC §1 for one agent, against any field interface.
+"""TDFalconLearner: the TD-FALCON cycle for one agent (docs/model.md), against any field interface.
 
 The learner knows nothing of domains or of the bus. Per decision it asks its field for Q(s, a) of every
 action once, and the same answer serves both the TD target of the previous step and the choice of the next
 action, so a remote field costs one blocking round trip per decision; the learn call that follows may be
-fire-and-forget.
+fire-and-forget. Its own arithmetic runs on Python floats (Q values as a list, valid actions cached per mask
+pattern): for a handful of actions that is faster than numpy's per-call overhead.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from functools import cache, lru_cache
+from itertools import compress
 from typing import Any, Protocol
 
 import numpy as np
@@ -54,21 +57,19 @@ class TDFalconLearner:
     def start(self, state: np.ndarray, mask: np.ndarray | None = None) -> int:
         """First decision of a trial: no previous transition to learn from."""
         self._prev = None
-        q = self.field.predict(state)
-        action = self._choose(q, mask)
-        self._prev = (state, action, float(q[action]))
+        q = self.field.predict(state).tolist()
+        action, _ = self._choose(q, mask)
+        self._prev = (state, action, q[action])
         return action
 
     def step(self, reward: float, state: np.ndarray, mask: np.ndarray | None = None) -> int:
         """Learn from (s, a, reward, state) and choose the next action in `state`."""
-        q = self.field.predict(state)
-        action = self._choose(q, mask)
-        if self.params.td_rule == "sarsa":
-            bootstrap = float(q[action])
-        else:
-            bootstrap = float(q.max() if mask is None else q[np.asarray(mask, bool)].max())
-        self._learn_prev(self.params.reward_scale * reward + self.params.discount * bootstrap)
-        self._prev = (state, action, float(q[action]))
+        q = self.field.predict(state).tolist()
+        action, best_q = self._choose(q, mask)
+        p = self.params
+        bootstrap = q[action] if p.td_rule == "sarsa" else best_q
+        self._learn_prev(p.reward_scale * reward + p.discount * bootstrap)
+        self._prev = (state, action, q[action])
         return action
 
     def finish(self, terminal_value: float) -> None:
@@ -107,22 +108,66 @@ class TDFalconLearner:
         self._prev = None
 
     def td_update(self, q_sa: float, target: float) -> float:
-        """The new value of Q(s, a) given the TD target, in [0, 1] (SPEC §1 step 4)."""
+        """The new value of Q(s, a) given the TD target, in [0, 1] (the bounded or unbounded rule)."""
+        p = self.params
         delta = target - q_sa
-        new = q_sa + self.params.eta * delta * ((1.0 - q_sa) if self.params.bounded else 1.0)
+        new = q_sa + p.eta * delta * ((1.0 - q_sa) if p.bounded else 1.0)
         return min(max(new, 0.0), 1.0)
 
     def _learn_prev(self, target: float) -> None:
+        assert self._prev is not None
         state, action, q_sa = self._prev
         self.field.learn(state, action, self.td_update(q_sa, target))
 
-    def _choose(self, q: np.ndarray, mask: np.ndarray | None) -> int:
-        """Epsilon-greedy over valid actions, random tie-break among equal maxima."""
-        valid = np.flatnonzero(mask) if mask is not None else np.arange(self.n_actions)
-        if valid.size == 0:
-            raise ValueError("no valid action: the action mask is all False")
-        if self.rng.random() < self.epsilon:
-            return int(valid[self.rng.integers(valid.size)])
-        qv = q[valid]
-        best = valid[qv == qv.max()]
-        return int(best[0] if best.size == 1 else best[self.rng.integers(best.size)])
+    def _choose(self, q: list[float], mask: np.ndarray | None) -> tuple[int, float]:
+        """Epsilon-greedy over valid actions, random tie-break among equal maxima; also the largest valid Q."""
+        if mask is None:
+            valid, qv = _all_actions(self.n_actions), q
+        else:
+            m = np.asarray(mask)
+            if m.shape != (self.n_actions,):
+                raise ValueError(f"action mask has shape {m.shape}, expected ({self.n_actions},)")
+            valid, bits = _valid_actions(m.dtype.str, m.tobytes())
+            if not valid:
+                raise ValueError("no valid action: the action mask is all False")
+            qv = q if len(valid) == len(q) else list(compress(q, bits))
+        best_q = max(qv)
+        rng = self.rng
+        if rng.random() < self.epsilon:
+            return valid[draw_below(rng, len(valid))], best_q
+        ties = qv.count(best_q)
+        if ties == 1:
+            return valid[qv.index(best_q)], best_q
+        best = valid if ties == len(valid) else [a for a, v in zip(valid, qv) if v == best_q]
+        return best[draw_below(rng, len(best))], best_q
+
+
+def draw_below(rng: np.random.Generator, n: int) -> int:
+    """`int(rng.integers(n))` for 1 <= n <= 2**32, bit for bit and with the same effect on the RNG's state.
+
+    numpy draws a bounded integer below 2**32 by Lemire's multiply-and-reject on the bit generator's
+    next_uint32; this does the same through the bit generator's ctypes interface, without the Generator
+    method's per-call overhead (several times the cost of the draw itself). It does not take the bit
+    generator's lock: for an RNG that one thread uses at a time, as a learner's is.
+    """
+    if n == 1:
+        return 0
+    c = rng.bit_generator.ctypes
+    m = c.next_uint32(c.state) * n
+    if (m & 0xFFFFFFFF) < n:
+        threshold = (0x100000000 - n) % n
+        while (m & 0xFFFFFFFF) < threshold:
+            m = c.next_uint32(c.state) * n
+    return m >> 32
+
+
+@cache
+def _all_actions(n_actions: int) -> tuple[int, ...]:
+    return tuple(range(n_actions))
+
+
+@lru_cache(maxsize=65536)
+def _valid_actions(dtype: str, mask_bytes: bytes) -> tuple[tuple[int, ...], tuple[bool, ...]]:
+    """A mask given as its dtype and raw bytes: the indices of its nonzero entries, and one bool per entry."""
+    bits = np.frombuffer(mask_bytes, dtype) != 0
+    return tuple(int(i) for i in np.flatnonzero(bits)), tuple(bits.tolist())

@@ -1,7 +1,10 @@
-"""Sensing and rewards of the multi-agent mechanisms (SPEC §2): NAM, CAT, joint action, hybrid reward.
+"""Sensing and rewards of the multi-agent mechanisms: NAM, CAT, joint action and the hybrid reward.
 
-Positions are (x, y) cells, x to the east, y to the south; `team` is an (n, 2) array of the agents' cells and
-`target` the target's cell. Distances are Chebyshev. All functions are pure.
+Positions are (x, y) cells, x to the east, y to the south; `team` is a sequence of the agents' cells ((x, y)
+tuples or an (n, 2) array) and `target` the target's cell. Distances are Chebyshev. All functions are pure. The
+states come from small numba kernels on a tuple of cell tuples (a few microseconds a call, several times faster
+than numpy's per-call overhead on arrays this small); the hybrid reward is plain Python. docs/model.md gives the
+equations.
 
 NAM / CAT state of agent i, 21 floats in [0, 1] (NAM_DIM):
     [0]      D_t       1/(1 + d(i, T)); NAM: only if d < sigma, else epsilon
@@ -19,61 +22,107 @@ Joint state, 10 floats per member (JOINT_MEMBER_DIM): the member's [D_t, 1 - D_t
 
 from __future__ import annotations
 
-import numpy as np
+from collections.abc import Sequence
 
-from world_server.grid import bearing9, chebyshev
+import numpy as np
+from numba import njit
+
+from world_server.grid import BEARING_OF_SIGNS
 
 NAM_DIM = 21
 JOINT_MEMBER_DIM = 10
+
+Cells = Sequence[Sequence[float]] | np.ndarray
+
+_NO_EXTRA = np.zeros(0)
+
+
+@njit(cache=True)
+def _target_part(out: np.ndarray, at: int, dx: float, dy: float, cut_off: bool, sigma: float, epsilon: float) -> None:
+    """Write [D_t, 1 - D_t, B_t[8]] of the offset (dx, dy) to the target into out[at:at + 10] (zeros there);
+    with cut_off, D_t is epsilon from distance sigma on."""
+    d = max(abs(dx), abs(dy))
+    dt = 1.0 / (1.0 + d) if not cut_off or d < sigma else epsilon
+    out[at], out[at + 1] = dt, 1.0 - dt
+    sx = 1 if dx > 0 else (-1 if dx < 0 else 0)
+    sy = 1 if dy > 0 else (-1 if dy < 0 else 0)
+    b = BEARING_OF_SIGNS[3 * sx + sy + 4]
+    if b < 8:
+        out[at + 2 + b] = 1.0
+
+
+@njit(cache=True)
+def _agent_state(
+    i: int, team: tuple, tx: float, ty: float, sigma: float, epsilon: float, whole_team: bool, extra: np.ndarray
+) -> np.ndarray:
+    """NAM (whole_team False: others within sigma) or CAT (whole_team True: everyone, no cut-off) state of
+    agent i, followed by the floats of `extra`."""
+    out = np.zeros(NAM_DIM + extra.size)
+    mx, my = team[i]
+    _target_part(out, 0, tx - mx, ty - my, not whole_team, sigma, epsilon)
+    cx = cy = 0.0
+    k = 0
+    for j in range(len(team)):
+        dx, dy = team[j][0] - mx, team[j][1] - my
+        if whole_team or (j != i and max(abs(dx), abs(dy)) < sigma):
+            cx += dx
+            cy += dy
+            k += 1
+    if k == 0:
+        out[10], out[11] = epsilon, 1.0 - epsilon
+    else:
+        cx, cy = cx / k, cy / k
+        do = 1.0 / (1.0 + max(abs(cx), abs(cy)))
+        out[10], out[11] = do, 1.0 - do
+        sx = 0 if abs(cx) < 0.5 else (-1 if cx > 0 else 1)  # the bearing from A_I to the agent: -(cx, cy)
+        sy = 0 if abs(cy) < 0.5 else (-1 if cy > 0 else 1)
+        out[12 + BEARING_OF_SIGNS[3 * sx + sy + 4]] = 1.0
+    out[NAM_DIM:] = extra
+    return out
+
+
+@njit(cache=True)
+def _joint_state(team: tuple, tx: float, ty: float) -> np.ndarray:
+    out = np.zeros(JOINT_MEMBER_DIM * len(team))
+    for j in range(len(team)):
+        _target_part(out, JOINT_MEMBER_DIM * j, tx - team[j][0], ty - team[j][1], False, 0.0, 0.0)
+    return out
+
+
+def _cells(team: Cells) -> tuple:
+    """The team as a tuple of (x, y) tuples, the argument type the compiled kernels take."""
+    if isinstance(team, np.ndarray):
+        return tuple(map(tuple, team.tolist()))
+    return tuple(team) if all(type(c) is tuple for c in team) else tuple(tuple(c) for c in team)
 
 
 def target_features(offset: tuple[float, float], sigma: float | None, epsilon: float) -> np.ndarray:
     """[D_t, 1 - D_t, B_t[8]] for the offset from the agent to the target; sigma None means no cut-off."""
     out = np.zeros(JOINT_MEMBER_DIM)
-    d = chebyshev(*offset)
-    dt = 1.0 / (1.0 + d) if sigma is None or d < sigma else epsilon
-    out[0], out[1] = dt, 1.0 - dt
-    b = bearing9(*offset)
-    if b < 8:
-        out[2 + b] = 1.0
-    return out
-
-
-def _state(
-    me: np.ndarray, target: tuple[float, float], sigma: float | None, epsilon: float, centre_of: np.ndarray
-) -> np.ndarray:
-    """Shared layout of NAM and CAT; centre_of: cells relative to `me` whose mean is A_I (empty: nobody)."""
-    out = np.empty(NAM_DIM)
-    out[:10] = target_features((target[0] - me[0], target[1] - me[1]), sigma, epsilon)
-    out[12:] = 0.0
-    if len(centre_of) == 0:
-        out[10], out[11] = epsilon, 1.0 - epsilon
-        return out
-    cx, cy = centre_of.mean(axis=0)
-    do = 1.0 / (1.0 + chebyshev(cx, cy))
-    out[10], out[11] = do, 1.0 - do
-    out[12 + bearing9(-cx, -cy, fractional=True)] = 1.0
+    _target_part(out, 0, float(offset[0]), float(offset[1]), sigma is not None, sigma or 0.0, epsilon)
     return out
 
 
 def nam_state(
-    i: int, team: np.ndarray, target: tuple[float, float], sigma: float = 2.0, epsilon: float = 0.001
+    i: int,
+    team: Cells,
+    target: Sequence[float],
+    sigma: float = 2.0,
+    epsilon: float = 0.001,
+    extra: np.ndarray = _NO_EXTRA,
 ) -> np.ndarray:
-    """The neighbouring-agent state of agent i (layout in the module docstring)."""
-    team = np.asarray(team, float)
-    others = np.delete(team - team[i], i, axis=0)
-    return _state(team[i], target, sigma, epsilon, others[np.abs(others).max(axis=1) < sigma])
+    """The neighbouring-agent state of agent i (layout in the module docstring), then the floats of `extra`."""
+    return _agent_state(i, _cells(team), target[0], target[1], float(sigma), float(epsilon), False, extra)
 
 
-def cat_state(i: int, team: np.ndarray, target: tuple[float, float], epsilon: float = 0.001) -> np.ndarray:
+def cat_state(i: int, team: Cells, target: Sequence[float], epsilon: float = 0.001) -> np.ndarray:
     """The centre-of-agent-team state of agent i: no cut-off, A_I the centre of the whole team."""
-    team = np.asarray(team, float)
-    return _state(team[i], target, None, epsilon, team - team[i])
+    return _agent_state(i, _cells(team), target[0], target[1], 0.0, float(epsilon), True, _NO_EXTRA)
 
 
-def joint_state(team: np.ndarray, target: tuple[float, float]) -> np.ndarray:
+def joint_state(team: Cells, target: Sequence[float]) -> np.ndarray:
     """The joint learner's state: every member's target features, concatenated (10 per member)."""
-    return np.concatenate([target_features((target[0] - x, target[1] - y), None, 0.0) for x, y in team])
+    return _joint_state(_cells(team), target[0], target[1])
 
 
 def joint_action_index(actions: tuple[int, ...], n_actions: int) -> int:
@@ -97,13 +146,20 @@ def joint_action_members(index: int, n_members: int, n_actions: int) -> tuple[in
     return tuple(reversed(out))
 
 
-def hybrid_reward(i: int, team: np.ndarray, target: tuple[float, float]) -> float:
-    """r_i = 1 / ((1 + d_i)(1 + d_c)): d_i from agent i and d_c from the team centre to the target."""
-    team = np.asarray(team, float)
-    cx, cy = team.mean(axis=0)
-    d_i = chebyshev(target[0] - team[i][0], target[1] - team[i][1])
-    d_c = chebyshev(target[0] - cx, target[1] - cy)
-    return 1.0 / ((1.0 + d_i) * (1.0 + d_c))
+def hybrid_rewards(team: Cells, target: Sequence[float]) -> list[float]:
+    """Every member's r_i = 1 / ((1 + d_i)(1 + d_c)): d_i from agent i and d_c from the team centre to the
+    target."""
+    tx, ty = target
+    n = len(team)
+    cx = sum(float(x) for x, _ in team) / n
+    cy = sum(float(y) for _, y in team) / n
+    centre = 1.0 + max(abs(tx - cx), abs(ty - cy))
+    return [1.0 / ((1.0 + max(abs(tx - x), abs(ty - y))) * centre) for x, y in team]
+
+
+def hybrid_reward(i: int, team: Cells, target: Sequence[float]) -> float:
+    """Agent i's hybrid reward (hybrid_rewards)."""
+    return hybrid_rewards(team, target)[i]
 
 
 __all__ = [
@@ -115,5 +171,6 @@ __all__ = [
     "joint_action_index",
     "joint_action_members",
     "hybrid_reward",
+    "hybrid_rewards",
     "target_features",
 ]

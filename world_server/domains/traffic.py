@@ -1,4 +1,4 @@
-"""TrafficWorld: the traffic-control domain of the paper's §4.1 (SPEC §3, "Traffic control").
+"""TrafficWorld: the traffic-control domain of the paper's §4.1.
 
 Map. A text file of equal-length rows: '1'..'6' are the six cities, '#' a single-lane road square, '.' empty.
 Cells are (x, y), x the column to the east, y the row to the south. A city counts as road for moving. Every city
@@ -51,7 +51,7 @@ collision checks and sensing of later steps. At its end info also holds "outcome
 
 Observation (25 floats in [0, 1]): the NAM state of `world_server.sensing.nam_state` (21 floats) with the
 current target city as T and the other vehicles still on the road as neighbours, then 4 road bits: 1.0 if the
-square to the N, E, S, W is road or city. Chebyshev distances, as in SPEC §2.
+square to the N, E, S, W is road or city. Chebyshev distances.
 
 sigma = 5 (default). In one step two vehicles can meet only if each moves at most two squares, so only when
 their road distance, and hence their Chebyshev distance, is at most 4; a neighbour is detectable when
@@ -105,7 +105,8 @@ class RoadMap:
         cities: city number (1..6) -> its cell. city_at: the inverse.
         routes: road cell -> per action the Route of the move, or None where it is masked.
         masks: road cell -> read-only int8 action mask (1 = valid), shape (9,).
-        road_bits: road cell -> (N, E, S, W) floats, 1.0 where the neighbour square is road or city.
+        road_bits: road cell -> read-only float64 array (N, E, S, W), 1.0 where the neighbour square is road or
+            city.
         dist: city -> {road cell: road distance in squares to that city}.
     """
 
@@ -150,13 +151,15 @@ class RoadMap:
             raise ValueError(f"traffic map {source}: no road from city 1 to city {', '.join(map(str, cut_off))}")
         self.routes: dict[Cell, tuple[Route | None, ...]] = {}
         self.masks: dict[Cell, np.ndarray] = {}
-        self.road_bits: dict[Cell, tuple[float, ...]] = {}
+        self.road_bits: dict[Cell, np.ndarray] = {}
         for x, y in road:
             routes = tuple(_route((x, y), dx, dy, speed, road) for dx, dy, speed in ACTIONS)
             mask = np.array([r is not None for r in routes], np.int8)
             mask.flags.writeable = False
             self.routes[(x, y)], self.masks[(x, y)] = routes, mask
-            self.road_bits[(x, y)] = tuple(float((x + dx, y + dy) in road) for dx, dy in HEADINGS)
+            bits = np.array([float((x + dx, y + dy) in road) for dx, dy in HEADINGS])
+            bits.flags.writeable = False
+            self.road_bits[(x, y)] = bits
 
     @classmethod
     def from_file(cls, path: str | Path) -> RoadMap:
@@ -312,14 +315,11 @@ class TrafficWorld(ParallelWorld):
 
     def observe(self, agent: str) -> np.ndarray:
         """The 25-float sensory state of `agent` (layout in the module docstring)."""
-        here = self.pos[agent]
-        team = [here] + [self.pos[a] for a in self.agents if a != agent]
-        visited = self.visited[agent]
-        target = self.map.cities[self.current_target(agent)] if len(visited) < 2 else here
-        obs = np.empty(OBS_DIM)
-        obs[:NAM_DIM] = nam_state(0, team, target, self.sigma, self.epsilon)
-        obs[NAM_DIM:] = self.map.road_bits[here]
-        return obs
+        pos = self.pos
+        here = pos[agent]
+        team = [here] + [pos[a] for a in self.agents if a != agent]
+        target = self.map.cities[self.current_target(agent)] if len(self.visited[agent]) < 2 else here
+        return nam_state(0, team, target, self.sigma, self.epsilon, self.map.road_bits[here])
 
     def text(self) -> str:
         """The map with each vehicle on the road as its letter ('*' for several in one city), then one line
