@@ -32,9 +32,9 @@ from world_server.domains import make, trial_seed
 
 CONFIGS: dict[str, tuple[str, dict[str, Any]]] = {
     "minefield": ("minefield", {}),
-    "herding-nam": ("herding", {"team": "nam"}),
-    "herding-cat": ("herding", {"team": "cat"}),
-    "herding-joint": ("herding", {"team": "joint"}),
+    "herding-nam": ("herding", {"sensing": "nam"}),
+    "herding-cat": ("herding", {"sensing": "cat"}),
+    "herding-joint": ("herding", {"sensing": "joint"}),
     "traffic-4": ("traffic", {"domain_options": {"vehicles": 4}}),
 }
 SENSING_METHOD = {"minefield": "observe", "herding": "observations", "traffic": "observe"}
