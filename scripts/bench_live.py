@@ -24,17 +24,7 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
+from launch.live.browser import headless_context
 
 
 def run_once(run_args: list[str], live: bool, page: str, out: Path) -> tuple[float, float]:
@@ -70,9 +60,7 @@ def open_page(url: str, page: str):
         from playwright.sync_api import sync_playwright
 
         with tempfile.TemporaryDirectory() as profile, sync_playwright() as p:
-            context = p.chromium.launch_persistent_context(
-                profile, executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True
-            )
+            context = headless_context(p, profile)
             context.new_page().goto(url)
             ready.set()
             done.wait()

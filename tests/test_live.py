@@ -26,6 +26,7 @@ import pytest
 from launch.config import RunConfig
 from launch.distributed import DistributedOptions, run_distributed
 from launch.inprocess import run_inprocess
+from launch.live.browser import CHROMIUM, headless_context
 from launch.live.bus import replay_frames
 from launch.live.hub import Cursor, LiveHub, parse_address
 from launch.live.server import LiveServer
@@ -35,18 +36,6 @@ from world_server.domains import make, trial_seed
 pytestmark = pytest.mark.timeout(240)
 
 PY = sys.executable
-CHROMIUM = "/usr/bin/chromium"
-# as root, without the background-networking flags Chromium's own connections are refused and it stalls
-CHROMIUM_FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 
 
 # ---------------------------------------------------------------------------------------------- parts
@@ -181,13 +170,7 @@ def browser(tmp_path) -> Iterator:
     except ImportError:
         pytest.skip("playwright is not installed (pip install playwright)")
     with sync_playwright() as p:
-        context = p.chromium.launch_persistent_context(
-            str(tmp_path / "chromium-profile"),
-            executable_path=CHROMIUM,
-            args=CHROMIUM_FLAGS,
-            headless=True,
-            viewport={"width": 1300, "height": 850},
-        )
+        context = headless_context(p, str(tmp_path / "chromium-profile"), viewport={"width": 1300, "height": 850})
         try:
             page = context.new_page()
             page.set_default_timeout(120_000)  # a loaded machine: the run's first trials can take a while
