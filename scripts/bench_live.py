@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import queue
 import re
 import statistics
 import subprocess
@@ -22,65 +23,82 @@ import tempfile
 import threading
 import urllib.request
 from pathlib import Path
-from typing import Any
 
 from launch.live.browser import headless_context
 
 
-def run_once(run_args: list[str], live: bool, page: str, out: Path) -> tuple[float, float]:
+def run_once(run_args: list[str], live: bool, viewer: Viewer, out: Path) -> tuple[float, float]:
     """One run; returns its env_steps_per_s and the CPU seconds (user + system) of its process."""
     cmd = [sys.executable, "-m", "launch", "run", *run_args, "--out", str(out), *(["--live", "0"] if live else [])]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
     assert proc.stderr is not None
-    opened: Any = None
     lines: list[str] = []
     if live:
         for line in proc.stderr:
             lines.append(line)
             found = re.search(r"live view at (\S+)", line)
             if found:
-                opened = open_page(found.group(1), page)
+                viewer.open(found.group(1))
                 break
     lines.extend(proc.stderr)
     _, status, usage = os.wait4(proc.pid, 0)
     proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{''.join(lines[-20:])}")
-    if opened is not None:
-        opened()
+    if live:
+        viewer.close()
     return float(json.loads((out / "summary.json").read_text())["env_steps_per_s"]), usage.ru_utime + usage.ru_stime
 
 
-def open_page(url: str, page: str):
-    """Open the live view's page (in a thread of its own); returns what closes it."""
-    done = threading.Event()
-    ready = threading.Event()
+class Viewer:
+    """What has the page open, in a thread of its own: a headless Chromium started once, before the first run
+    (so that both sides of a pair run beside the same idle browser and only the open page differs), or a plain
+    reader of the event stream."""
 
-    def browse() -> None:
+    def __init__(self, page: str) -> None:
+        self.page = page
+        self._urls: queue.Queue[str | None] = queue.Queue()
+        self._opened, self._closed, self._started = threading.Event(), threading.Event(), threading.Event()
+        self._thread = threading.Thread(target=self._browse if page == "browser" else self._read, daemon=True)
+        self._thread.start()
+        self._started.wait(120)
+
+    def open(self, url: str) -> None:
+        self._opened.clear()
+        self._closed.clear()
+        self._urls.put(url)
+        self._opened.wait(60)
+
+    def close(self) -> None:
+        self._closed.set()
+
+    def stop(self) -> None:
+        self._closed.set()
+        self._urls.put(None)
+        self._thread.join(30)
+
+    def _browse(self) -> None:
         from playwright.sync_api import sync_playwright
 
         with tempfile.TemporaryDirectory() as profile, sync_playwright() as p:
             context = headless_context(p, profile)
-            context.new_page().goto(url)
-            ready.set()
-            done.wait()
+            self._started.set()
+            while (url := self._urls.get()) is not None:
+                tab = context.new_page()
+                tab.goto(url)
+                self._opened.set()
+                while not self._closed.wait(0.05):  # serve Playwright's events while the page is open
+                    tab.wait_for_timeout(50)
+                tab.close()
             context.close()
 
-    def read_events() -> None:
-        with urllib.request.urlopen(url + "events", timeout=60) as stream:
-            ready.set()
-            while not done.is_set() and stream.readline():
-                pass
-
-    thread = threading.Thread(target=browse if page == "browser" else read_events, daemon=True)
-    thread.start()
-    ready.wait(60)
-
-    def close() -> None:
-        done.set()
-        thread.join(30)
-
-    return close
+    def _read(self) -> None:
+        self._started.set()
+        while (url := self._urls.get()) is not None:
+            with urllib.request.urlopen(url + "events", timeout=60) as stream:
+                self._opened.set()
+                while not self._closed.is_set() and stream.readline():
+                    pass
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -90,10 +108,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("run_args", nargs="+", help="the `falconet run` arguments after `--`")
     args = p.parse_args(argv)
     ratios: dict[str, list[float]] = {"steps/s": [], "cpu s": []}
+    viewer = Viewer(args.page)
     with tempfile.TemporaryDirectory() as tmp:
         for pair in range(args.pairs):
             order = [True, False] if pair % 2 == 0 else [False, True]
-            got = {live: run_once(args.run_args, live, args.page, Path(tmp) / f"p{pair}-{live}") for live in order}
+            got = {live: run_once(args.run_args, live, viewer, Path(tmp) / f"p{pair}-{live}") for live in order}
             (rate, cpu), (plain_rate, plain_cpu) = got[True], got[False]
             ratios["steps/s"].append(rate / plain_rate)
             ratios["cpu s"].append(cpu / plain_cpu)
@@ -102,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"run's cpu s live {cpu:6.1f} plain {plain_cpu:6.1f} ratio {cpu / plain_cpu:.3f}",
                 flush=True,
             )
+    viewer.stop()
     for what, values in ratios.items():
         print(
             f"{what}: median ratio live/plain {statistics.median(values):.3f} "
