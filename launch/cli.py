@@ -1,5 +1,5 @@
-"""The `falconet` command (also `python -m launch`): run, sweep, figures, secure-config, replay, bench, watch,
-and the services world, store, agent and router; docs/cli.md lists every command, flag and exit code."""
+"""The `falconet` command (also `python -m launch`): run, sweep, figures, secure-config, replay, baselines,
+bench, watch, and the services world, store, agent and router; docs/cli.md lists every command, flag and exit code."""
 
 from __future__ import annotations
 
@@ -294,6 +294,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_baselines(args: argparse.Namespace) -> int:
+    from launch.tools.baselines import run_baselines
+
+    options = _domain_options(args) if args.domain in ("herding", "traffic") else {}
+    run_baselines(args.domain, args.trials, args.first_seed, options, Path(args.json) if args.json else None)
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace, rest: list[str]) -> int:
     if args.what == "engine":
         from launch.tools.bench_engine import engine_main
@@ -400,6 +408,20 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", default=None, help="FILE.gif (animation) or FILE.png (strip); default: the recording's name with .gif"
     )
     replay.add_argument("--every", type=int, default=1, help="keep every K-th frame (default 1)")
+    bl = sub.add_parser(
+        "baselines",
+        help="measure a world's trivial and hand-written policies (herding, traffic)",
+        description="Play every baseline policy of the world for --trials trials; print a table and, with --json, "
+        "write it (docs/worlds.md).",
+    )
+    bl.add_argument("domain", help="herding or traffic")
+    bl.add_argument("--trials", type=int, default=1000, help="trials per policy (default 1000)")
+    bl.add_argument(
+        "--first-seed", type=int, default=None, help="first world seed (default 10000 for herding, 0 for traffic)"
+    )
+    bl.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="domain option (repeatable)")
+    bl.add_argument("--vehicles", type=int, default=None, help="traffic: team size (default 4)")
+    bl.add_argument("--json", default=None, metavar="FILE", help="also write the measurements as JSON")
     b = sub.add_parser("bench", help="benchmarks that print numbers (engine, bus, step)", add_help=False)
     b.add_argument("what", choices=["engine", "bus", "step"], help="which benchmark; `falconet bench engine --help`")
     for name, what in SERVICES.items():
@@ -430,6 +452,7 @@ COMMANDS = {
     "figures": cmd_figures,
     "secure-config": cmd_secure_config,
     "replay": cmd_replay,
+    "baselines": cmd_baselines,
 }
 
 

@@ -160,6 +160,7 @@ def test_bad_configuration():
         (dict(corral=(0, 3)), "corral"),
         (dict(max_steps=0), "max_steps"),
         (dict(alert_radius=0), "alert_radius"),
+        (dict(sheep_model="wolf"), "sheep_model"),
     ):
         with pytest.raises(ValueError, match=msg):
             HerdingWorld(**kw)
@@ -167,11 +168,11 @@ def test_bad_configuration():
 
 @pytest.mark.slow
 def test_baselines_make_it_a_real_game():
-    """Over 1,000 trials scripts/herding_baselines.py gives stay 0%, random 0.1%, NAM hand policy 99.2%; here 300
-    trials with margin: staying never wins, random rarely does, the NAM-only hand policy mostly does."""
-    assert policies.measure(policies.stay_policy, 100)["success"] == 0
-    assert policies.measure(policies.random_policy, 300)["success"] < 15
-    assert policies.measure(policies.nam_policy, 300)["success"] >= 240
+    """Over 1,000 trials `falconet baselines herding` gives stay 0%, random 0.1%, NAM hand policy 99.2%; here
+    300 trials with margin: staying never wins, random rarely does, the NAM-only hand policy mostly does."""
+    assert policies.measure(policies.each(policies.stay_policy), 100)["success"] == 0
+    assert policies.measure(policies.each(policies.random_policy), 300)["success"] < 15
+    assert policies.measure(policies.each(policies.nam_policy), 300)["success"] >= 240
 
 
 def test_default_sheep_notices_adjacent_shepherds_only():
@@ -208,3 +209,68 @@ def test_masks_are_shared_read_only_arrays_and_the_joint_mask_is_their_product()
     _, _, _, _, infos = joint.step({"team": 0})
     expected = np.einsum("i,j,k->ijk", *joint.action_masks()).reshape(-1)
     assert infos["team"]["action_mask"].tolist() == expected.tolist()
+
+
+ENCIRCLE = dict(sheep_model="encircle")
+
+
+def test_encircling_sheep_ignores_diagonal_shepherds():
+    """A shepherd diagonally next to the sheep is on none of its sides: it neither alerts nor blocks."""
+    w = world_at((7, 7), [(6, 6), (8, 6), (8, 8)], steps=1, **ENCIRCLE)
+    act(w, STAY, STAY, STAY)
+    assert w.sheep == (7, 7)
+
+
+@pytest.mark.parametrize(
+    "blocker,ends",
+    [
+        ((7, 6), {(6, 7)}),  # north: W (7 away) beats E and S (8)
+        ((6, 7), {(7, 6)}),  # west: N (7) beats E and S (8)
+        ((8, 7), {(7, 6), (6, 7)}),  # east: N and W tie at 7
+        ((7, 8), {(7, 6), (6, 7)}),  # south: N and W tie at 7
+    ],
+)
+def test_encircling_sheep_runs_for_its_nearest_open_border(blocker, ends):
+    """One shepherd beside the sheep closes that side only; the sheep takes its nearest other border, ties
+    broken by the seeded RNG. From the start cell that is never south: alone, a shepherd cannot herd."""
+    seen = set()
+    for seed in range(20):
+        w = HerdingWorld(**ENCIRCLE)
+        w.reset(seed=seed)
+        w.sheep, w.shepherds, w.steps = (7, 7), [blocker, (1, 14), (14, 14)], 1
+        act(w, STAY, STAY, STAY)
+        seen.add(w.sheep)
+    assert seen == ends
+
+
+def test_encircling_sheep_sides_follow_the_larger_offset():
+    """With alert radius 4, a shepherd at (+1, -3) is on the north side only (the sheep goes west, not south
+    or east); one at (+2, -2) is on no side (the sheep grazes)."""
+    w = world_at((7, 7), [(8, 4), (1, 14), (14, 14)], steps=1, alert_radius=4, **ENCIRCLE)
+    act(w, STAY, STAY, STAY)
+    assert w.sheep == (6, 7)
+    w = world_at((7, 7), [(9, 5), (1, 14), (14, 14)], steps=1, alert_radius=4, **ENCIRCLE)
+    act(w, STAY, STAY, STAY)
+    assert w.sheep == (7, 7)
+
+
+def test_encircled_sheep_walks_south_and_a_pushed_one_keeps_going():
+    """Shepherds west, north and east of the sheep leave it only the south; two rows lower, south is its
+    nearest border and one shepherd north of it is enough."""
+    w = world_at((7, 7), [(6, 7), (7, 6), (8, 7)], steps=1, **ENCIRCLE)
+    act(w, STAY, STAY, STAY)
+    assert w.sheep == (7, 8)
+    w = world_at((7, 9), [(7, 8), (1, 1), (14, 1)], steps=1, **ENCIRCLE)
+    act(w, STAY, STAY, STAY)
+    assert w.sheep == (7, 10)
+
+
+def test_encircling_sheep_needs_the_team():
+    """On fixed seeds 20,000 on (1,000 trials each in docs/worlds.md): the hand-written team policy wins
+    almost always; random shepherds, and one shepherd alone (full information, or its team side) never."""
+    assert policies.measure(policies.team_policy, 100, first_seed=20_000, **ENCIRCLE)["success"] >= 95
+    assert policies.measure(policies.each(policies.random_policy), 100, first_seed=20_000, **ENCIRCLE)["success"] <= 2
+    for i in range(3):
+        lone = policies.measure(policies.lone_herder(i), 50, first_seed=20_000, **ENCIRCLE)
+        side = policies.measure(policies.alone(i, policies.side_policy(policies.SIDES[i])), 50, 20_000, **ENCIRCLE)
+        assert lone["success"] + side["success"] <= 5

@@ -14,6 +14,7 @@ WORLDS = {
     "herding-nam": lambda **kw: DOMAINS["herding"](team="nam", **kw),
     "herding-cat": lambda **kw: DOMAINS["herding"](team="cat", **kw),
     "herding-joint": lambda **kw: DOMAINS["herding"](team="joint", **kw),
+    "herding-encircle": lambda **kw: DOMAINS["herding"](team="nam", sheep_model="encircle", **kw),
 }
 if "traffic" in DOMAINS:
     WORLDS["traffic-3"] = lambda **kw: DOMAINS["traffic"](vehicles=3, **kw)

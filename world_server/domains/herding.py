@@ -20,6 +20,11 @@ Sheep model, applied on every second step (steps 2, 4, ...):
   from the centre of the alerting shepherds, then takes the one towards the nearest border (remaining ties
   broken by the world's seeded RNG). sheep_model="nearest": it takes the open way towards the nearest border.
   With no open way it stays.
+- sheep_model="encircle": a shepherd within the alert radius is on the one side of the sheep that the larger
+  component of its offset points to (north: -dy > |dx|, ...); a shepherd exactly on a diagonal is on no side
+  and neither alerts nor blocks. The alerted sheep takes the open way towards its nearest border (ties by the
+  RNG). One shepherd closes one side, and from the start cell the south border is never the nearest of the
+  other three, so a lone shepherd cannot herd; three on the west, north and east sides leave only the south.
 This keeps the paper's rules: shepherds stay or move one square; the sheep moves one square every two steps,
 towards a border, when a path is open. Encircling from three sides leaves one open path and the sheep takes
 it, which is what "encircle and force" asks of the team.
@@ -55,8 +60,9 @@ from world_server.sensing import (
 MOVES: tuple[tuple[int, int], ...] = ((0, 0), (0, -1), (1, 0), (0, 1), (-1, 0))  # stay, N, E, S, W
 SHEPHERDS = ("shepherd-0", "shepherd-1", "shepherd-2")  # start on the west, north and east borders
 TEAMS = ("nam", "cat", "joint")
-SHEEP_MODELS = ("nearest", "flee")
+SHEEP_MODELS = ("nearest", "flee", "encircle")
 JOINT_AGENT = "team"
+WAYS: tuple[tuple[int, int], ...] = ((0, -1), (1, 0), (0, 1), (-1, 0))  # the sheep's ways N, E, S, W
 
 
 class HerdingWorld(ParallelWorld):
@@ -68,7 +74,8 @@ class HerdingWorld(ParallelWorld):
         corral: inclusive x range of the corral on the south border.
         max_steps: step limit of a trial, >= 1.
         alert_radius: Chebyshev distance within which a shepherd alerts the sheep and blocks a side, >= 1.
-        sheep_model: "flee" (run away first) or "nearest" (run for the nearest open border); module docstring.
+        sheep_model: "flee" (run away first), "nearest" (run for the nearest open border) or "encircle" (the
+            same, a shepherd closing only the one side it stands on); module docstring.
         sigma, epsilon: NAM critical-point distance and dummy value.
         render_mode: None or "ansi".
     """
@@ -170,16 +177,13 @@ class HerdingWorld(ParallelWorld):
         sx, sy = self.sheep
         r = self.alert_radius
         near = [(x - sx, y - sy) for x, y in self.shepherds if max(abs(x - sx), abs(y - sy)) <= r]
+        if self.sheep_model == "encircle":
+            near = [(dx, dy) for dx, dy in near if abs(dx) != abs(dy)]  # a diagonal shepherd is on no side
         if not near:
             return self.sheep
         n = self.size - 1
         # (step, distance to that border, blocked by a shepherd on that side) for N, E, S, W
-        ways = (
-            ((0, -1), sy, any(dy < 0 for _, dy in near)),
-            ((1, 0), n - sx, any(dx > 0 for dx, _ in near)),
-            ((0, 1), n - sy, any(dy > 0 for _, dy in near)),
-            ((-1, 0), sx, any(dx < 0 for dx, _ in near)),
-        )
+        ways = zip(WAYS, (sy, n - sx, n - sy, sx), blocked_sides(near, self.sheep_model))
         open_ways = [
             (dist, step)
             for step, dist, blocked in ways
@@ -245,6 +249,15 @@ class HerdingWorld(ParallelWorld):
             rows[y][x] = str(i)
         rows[self.sheep[1]][self.sheep[0]] = "o"
         return "\n".join("".join(r) for r in rows) + f"\nstep {self.steps}/{self.max_steps}"
+
+
+def blocked_sides(offsets: list[tuple[int, int]], sheep_model: str) -> tuple[bool, ...]:
+    """Whether a shepherd at one of `offsets` (from the sheep, within the alert radius) is on the sheep's
+    N, E, S, W side. "encircle": on the one side its larger offset component points to (a diagonal one on
+    none); the other models: on every side its offset points to (a diagonal one on two)."""
+    if sheep_model == "encircle":
+        return tuple(any(dx * wx + dy * wy > abs(dx * wy) + abs(dy * wx) for dx, dy in offsets) for wx, wy in WAYS)
+    return tuple(any(dx * wx + dy * wy > 0 for dx, dy in offsets) for wx, wy in WAYS)
 
 
 @cache
