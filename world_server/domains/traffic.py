@@ -62,7 +62,7 @@ max_steps = 40 (default): the shortest tours take 8 steps (A, B, C: 16 squares) 
 at full speed, and the collision-free hand policy of traffic_policies.py, which waits and detours, needed at
 most 21 in 1,000 trials; 40 leaves room for learners. Random driving rarely succeeds: a lone random vehicle
 (A) within 40 steps about 5% of the time, a team of four about 1%, most random vehicles colliding; even with
-200 steps a random team succeeds only ~7% (scripts/traffic_baselines.py measures these).
+200 steps a random team succeeds only ~7% (`falconet baselines traffic` measures these).
 
 Pure and seeded: no bus, no global state. Follows the PettingZoo Parallel API.
 """
