@@ -298,7 +298,8 @@ def cmd_baselines(args: argparse.Namespace) -> int:
     from launch.tools.baselines import run_baselines
 
     options = _domain_options(args) if args.domain in ("herding", "traffic") else {}
-    run_baselines(args.domain, args.trials, args.first_seed, options, Path(args.json) if args.json else None)
+    json_path, replay = (Path(f) if f else None for f in (args.json, args.replay))
+    run_baselines(args.domain, args.trials, args.first_seed, options, json_path, replay)
     return 0
 
 
@@ -422,6 +423,9 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="domain option (repeatable)")
     bl.add_argument("--vehicles", type=int, default=None, help="traffic: team size (default 4)")
     bl.add_argument("--json", default=None, metavar="FILE", help="also write the measurements as JSON")
+    bl.add_argument(
+        "--replay", default=None, metavar="FILE", help="herding: also draw the team policy's first trial (GIF or PNG)"
+    )
     b = sub.add_parser("bench", help="benchmarks that print numbers (engine, bus, step)", add_help=False)
     b.add_argument("what", choices=["engine", "bus", "step"], help="which benchmark; `falconet bench engine --help`")
     for name, what in SERVICES.items():

@@ -14,7 +14,8 @@ pytestmark = pytest.mark.timeout(60)
 def test_herding_baselines_table_and_json(tmp_path, capsys):
     out = tmp_path / "b" / "herding.json"
     argv = ["baselines", "herding", "--trials", "3", "--first-seed", "20000", "--option", "sheep_model=encircle"]
-    assert main([*argv, "--json", str(out)]) == Exit.OK
+    assert main([*argv, "--json", str(out), "--replay", str(tmp_path / "team.png")]) == Exit.OK
+    assert (tmp_path / "team.png").stat().st_size > 0
     report = json.loads(out.read_text())
     assert report["trials"] == 3 and report["first_seed"] == 20_000
     assert report["options"] == {"sheep_model": "encircle"}
@@ -45,6 +46,7 @@ def test_traffic_baselines(tmp_path, capsys):
         (["baselines", "herding", "--trials", "0"], "--trials"),
         (["baselines", "herding", "--option", "sheep_model=wolf", "--trials", "1"], "sheep_model"),
         (["baselines", "herding", "--option", "colour=red"], "no option 'colour'"),
+        (["baselines", "traffic", "--replay", "x.gif"], "herding option"),
     ],
 )
 def test_bad_baselines_input(argv, message, capsys):

@@ -116,11 +116,19 @@ def table(domain: str, rows: list[dict[str, Any]]) -> str:
 
 
 def run_baselines(
-    domain: str, trials: int, first_seed: int | None, options: dict[str, Any], json_path: Path | None
+    domain: str,
+    trials: int,
+    first_seed: int | None,
+    options: dict[str, Any],
+    json_path: Path | None,
+    replay: Path | None = None,
 ) -> dict[str, Any]:
-    """Measure `domain`'s baselines, print the table, write the report to `json_path` when given; returns it."""
+    """Measure `domain`'s baselines, print the table, write the report to `json_path` when given and, for
+    herding, the first trial of the team policy as a GIF (or PNG strip) to `replay`; returns the report."""
     if domain not in MEASURES:
         raise ValueError(f"baselines: no baselines for {domain!r}; choose one of {', '.join(DOMAINS)}")
+    if replay is not None and domain != "herding":
+        raise ValueError("--replay draws the herding team policy's first trial; it is a herding option")
     if trials < 1:
         raise ValueError(f"--trials must be a positive integer, got {trials}")
     first = FIRST_SEEDS[domain] if first_seed is None else first_seed
@@ -133,4 +141,10 @@ def run_baselines(
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(report, indent=2) + "\n")
+    if replay is not None:
+        from launch.tools.replay import recording, render
+
+        frames: list[str] = []
+        counts = hp.measure(hp.team_policy, 1, first, frames=frames, **options)
+        render(recording("herding", first, 0, frames, f"team policy, {next(iter(counts))}"), replay)
     return report
