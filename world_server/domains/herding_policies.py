@@ -156,7 +156,7 @@ def lone_herder(index: int) -> TeamPolicy:
             return actions
         goal = max(free, key=lambda slot: _herding_value(world, _flight(world, slot, others)))
         moves = [m for m in range(len(MOVES)) if infos[agent]["action_mask"][m]]
-        actions[agent] = min(moves, key=lambda m: _walk_cost(world, me, m, goal, slots))
+        actions[agent] = min(moves, key=lambda m: _walk_cost(me, m, goal, slots))
         return actions
 
     return play
@@ -195,9 +195,7 @@ def _herding_value(world: HerdingWorld, cell: tuple[int, int]) -> float:
     return y - abs(x - (world.corral[0] + world.corral[1]) / 2)
 
 
-def _walk_cost(
-    world: HerdingWorld, me: tuple[int, int], move: int, goal: tuple[int, int], slots: list[tuple[int, int]]
-) -> tuple[int, int]:
+def _walk_cost(me: tuple[int, int], move: int, goal: tuple[int, int], slots: list[tuple[int, int]]) -> tuple[int, int]:
     """Distance to the goal after `move`, with cells beside the sheep other than the goal costing a detour."""
     x, y = me[0] + MOVES[move][0], me[1] + MOVES[move][1]
     alerting = (x, y) != goal and (x, y) in slots
