@@ -1,56 +1,8 @@
-"""The policy-store service: hosts the cognitive fields named by the policy mapping and serves them over Zenoh.
-
-Keys (wire.keys): queryables ``store/predict/<agent>``, ``store/info/<agent>``, ``store/stats``; subscriber
-``store/learn/<agent>``; liveliness token ``alive/store`` declared once all of them are.
-
-Requests. A predict may carry the agent's learns since its previous predict (PredictRequest.learns, the
-agent's usual way to send them): they are applied in order, then the predict is answered. Standalone learns
-on ``store/learn/<agent>`` (the last learns of a trial, RemoteField without deferral) are applied where they
-arrive.
-
-Threads. Requests are handled in arrival order, either inline in the direct Zenoh callback that received
-them or by one worker thread (never both at once: one lock). A callback handles its request itself only when
-that is cheap and safe: nothing is queued for the worker (so the order is kept), the worker is idle, and no
-field is larger than `inline_max_nodes` nodes (then a predict plus its learn takes ~60-100 µs here, about
-the price of the thread hand-off it saves; it only delays the store's own next requests, which would wait
-for the worker anyway). Otherwise the callback only enqueues (O(µs)) and the worker drains the
-queue: a drained batch is handled in arrival order, a learn where it arrived, and the predicts of one field
-that arrived between two of its learns are answered together (one: `predict`; several: one `predict_many`
-pass, which gives each the answer it would get alone). A request whose learns are invalid gets an error
-reply and none of them is applied. Every predict is therefore answered exactly as if the requests had been
-served one by one in arrival order (what the in-process runner computes). Direct callbacks also keep each
-link's order, so an agent's predict always sees the learns it sent before.
-
-Fields are created lazily by the first predict or learn of an agent, with that request's state_dim and
-n_actions; a later request with other dimensions gets an error reply (predict) or is logged and dropped
-(learn). Every Query is finalised, on error too. Every rejected request or learn (one the codec refuses, of
-an agent outside the mapping, with other dimensions; an info or stats request that carries a payload) is
-counted in `invalid` (reported as Stats.invalid) and logged, rate-limited (wire.invalid.InvalidMessages).
-
-Persistence. With a snapshot directory every acknowledged learn survives a crash of the store, kill -9
-included. Every learn (and every field creation) is added to a write-ahead log (policy_store.wal) as it is
-applied; what is not written yet goes out in one os.write right before the store sends any reply, and at the
-end of every handled batch. A batch whose replies go out together (a request handled inline, predicts with
-their learns) costs one write; a field's predicts answered before one of its later learns is applied cost
-one more. (A write is ~3 µs here; holding every reply of a batch back to its end would save less than it
-delays them.) A learn is acknowledged once the store sends a reply after handling it:
-- a learn inside a predict, by that predict's reply;
-- a standalone learn (a put, which has no reply of its own), by the reply to the next query that reached the
-  store after it over the same link: the agent's next predict, and for the last learns of a trial the
-  world's stats query after it (the world sends it after the agents' done acks, which follow those puts).
-A written log is in the operating system's page cache, which a killed process cannot lose; only an OS crash
-or a power loss can, and `wal_fsync` (an fdatasync before each such reply) covers those too.
-Every `snapshot_interval` seconds, at start and at shutdown, the fields that changed are written as
-`<field>.field` (CognitiveField.to_bytes) atomically (temporary file, fsync, os.replace), and the log goes on
-in a new file (the rotation of policy_store.wal); a clean shutdown then removes the logs, whose learns are
-all in the snapshots. At start (unless `fresh`, which deletes the mapping's snapshots and the logs) the
-snapshots of the mapping's fields are loaded, the logged learns they miss are replayed in their order (which
-rebuilds exactly the same weights: CognitiveField.learn is deterministic), and a snapshot is taken. A torn
-last write (the crash interrupted it, so it was never acknowledged) is dropped with a warning; a corrupt
-snapshot or log, or logged learns of a field the mapping does not name, stop the start with a message naming
-the file (and the byte offset). If the log cannot be written, every reply is an error and the store stops
-(exit status 1).
-"""
+"""The policy-store service: hosts the cognitive fields named by the policy mapping and serves their predicts,
+learns, info and stats over Zenoh, with a write-ahead log and snapshots for durability. The entry points are
+`PolicyStore` and `main` (``python -m policy_store``); keys, threads, batching and request semantics are in
+docs/distributed.md, "Semantics" ("Store threads"), persistence and acknowledgement in docs/failures.md,
+"Durable store"."""
 
 from __future__ import annotations
 
