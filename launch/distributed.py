@@ -1,56 +1,7 @@
-"""Distributed runs: start, watch and stop the router, the store, the world and one process per agent.
-
-`run_distributed(config, ...)` plays every seed of a RunConfig as its own run `<run>-s<seed>` (a fresh store
-state per seed), one seed after another:
-
-1. the router: embedded in this process on a free loopback port (or `--listen`), or an existing one
-   (`--connect`); this process's session on it subscribes to the world's trial rows and control messages;
-2. with subprocess (never fork; each child in its own session so a terminal's Ctrl-C reaches only the
-   launcher, which stops them in order): the policy store, one agent node per agent of the domain
-   (`env.possible_agents`, minus `remote_agents` that join from elsewhere), and the world server;
-3. progress lines from the world's trial rows (trial, moving success, nodes, epsilon, ETA);
-4. when the world has finished, the agents (told by the world's control message) and then the store
-   (SIGTERM: final snapshot) exit; every child (its last incarnation) must exit 0.
-On an error, Ctrl-C or SIGTERM everything is stopped in order: agents, world, store, then the router; each
-with SIGTERM, a bounded wait, then SIGKILL of its process group, so no process is left behind. Children also
-stop by themselves when this process disappears (`--exit-with-parent`).
-
-Each child's log is in OUT/logs/<run>/<name>.log and its pid in OUT/logs/<run>/<name>.pid while it runs; the
-world also appends its rows to OUT/logs/<run>/rows.jsonl, from which the seed's SeedResult is built (the bus
-rows drive the progress lines and are cross-checked).
-
-Supervision (Supervisor). A child that exits 0 is done and stays so. One that exits otherwise (a crash, a
-kill, an error) is started again with the same arguments (the same agent id and so the same field), up to
-`max_restarts` times per child (default 3), the k-th restart after `restart_backoff * 2**(k-1)` seconds
-(0.5, 1, 2 s by default), each logged at WARNING with the exit status and the tail of its log (the new
-incarnation appends to the same log, after a marker line). Two changes of arguments: a restarted store
-drops `--fresh`, so it loads its snapshots and write-ahead log, and a restarted world gets `--resume`, so it
-continues after the trials of its rows file. Not restarted, the run fails at once: exit status 2 (bad
-arguments, wire.cli.Exit.USAGE) and 3 (what it waited for never came, Exit.NEVER_CAME), which a restart would only repeat; and a child out of
-restarts. The children are told to wait for what may be restarting: the world waits up to `rejoin_timeout`
-(default 30 s) for the store and for agents that left, voiding and replaying the trial such an agent left
-(world_server.server), and each agent waits up to `store_wait` (default 30 s) for the store to come back
-before a failed predict goes again (policy_store.client). Zenoh clients reconnect to a restarted router by
-themselves, with Zenoh's default config (a retry every 1 s, backing off to 4 s), and declare their
-subscribers, queryables and liveliness tokens again (with eclipse-zenoh 1.10, within about 2 s of the
-router's return), so a router restart looks to the world like every process leaving
-and coming back: the trial under way is voided and played again. The embedded router lives in this process
-and is not restarted; run `falconet router` and pass `--connect` to keep the router apart. Each seed's
-summary (and SeedResult) gets `faults`: voided trials (with the void events of the rows file), restarts per
-local agent, of the store and of the world, and missing actions (of the trials that count).
-
-Resume (`falconet run ... --mode distributed --resume OUT`, `resume_run`). A fresh run writes OUT/run.json
-(launch.checkpoint) with its base run name; a resumed one is refused, as in-process, when its command
-contradicts it, or when a seed's rows file holds more trials than --trials, and it reuses that name, so
-each seed finds its own rows file, logs and snapshots. Per seed, after the complete rows of its rows file
-(a partial last line does not count): all --trials of them, the seed is done and its SeedResult is rebuilt
-from the file, nothing is started; some, the store starts without --fresh (its snapshots and write-ahead log:
-the field as the interrupted store left it) and the world with --resume (it continues after the last row), the
-agents as always (a joining agent recomputes epsilon and reseeds its RNG from the trial it is asked,
-agent_node.node, so the trials after the resume point are not those of an uninterrupted run); none, the seed
-starts afresh. Its children's logs are appended to, after a marker line. Restarts and invalid-message counts
-in `faults` are those of this launch; the voids are all of the rows file's.
-"""
+"""Distributed runs: start, watch and stop the router, the store, the world and one process per agent, restart
+the children that fail, and resume an interrupted run. The entry points are `run_distributed` and `resume_run`;
+the launch sequence is in docs/distributed.md, "Walk-through on one host", supervision and resume in
+docs/failures.md, "Supervision" and "Resume"."""
 
 from __future__ import annotations
 
