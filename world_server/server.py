@@ -1,51 +1,7 @@
-"""The world server: runs one domain in lock-step with its agents over Zenoh (docs/distributed.md).
-
-Per trial t of seed s (world seed `trial_seed(s, t)`, exactly as in-process):
-- reset, then for every step: publish each agent's observation on ``obs/<agent>`` (wire.Obs: trial, step,
-  state, mask, reward of the previous action), wait for every live agent's action on ``act/<agent>`` with a
-  bounded wait (a missing or invalid action becomes the domain's `default_action` and is counted), step the
-  world. Actions whose (trial, step) is not the one awaited are late or duplicates and are dropped.
-- an agent whose trial ended gets a done observation (terminal value = its final reward, success) and
-  answers with a done ack carrying its epsilon after the end-of-trial decay.
-- then one get on the store's ``store/stats`` gives the node counts; the trial's row (wire.TrialRecord) is
-  published on ``world/trials`` and appended to the rows file (JSON lines) when one is given.
-Before the first trial the server waits for the store's and every agent's liveliness token (a clear error
-naming the missing ones after `join_timeout`). At the end it publishes ``control`` done (with its totals)
-and waits, bounded, for the agents' tokens to go.
-
-Faults: trials are voided and played again. The team of a trial attempt is the agents alive when it begins.
-When one of them leaves (its liveliness token goes: a crash, or every token at once when the router link
-drops) before its own trial ended (its done observation sent), the attempt is voided once the step under way
-has been collected from the agents still there: it is abandoned, and the same trial (same world seed
-trial_seed(s, t)) is played again from its start, so every trial row comes from a complete attempt by a
-team that did not change, and a run with faults plays the same worlds as one without. Before every attempt
-the world waits up to `rejoin_timeout` seconds for the store and for every agent that left (the launcher
-restarts them); an agent that is not back by then is played without (its actions are missing, defaulted
-and counted) and not waited for again until it comes back; a store that is not back aborts the run. An agent
-that joins during an attempt plays from its next observation; a join never voids. What the agents learned
-in a voided attempt stays learned (the store applied it); agents whose own trial had ended in it also
-decayed their epsilon once more. The observations' and actions' `trial` number the world's attempts: the
-trial number plus the voided attempts before it (equal in a run without faults), so no message of a voided
-attempt can ever match one of its replay. The void events go into the rows file, on the row of the trial
-they preceded (`voided`: trial, attempt, step, agents), with each row's `attempt`, and their count into the
-summary (`voided`). A store that goes away during a trial does not void it: the agents' predicts wait for it
-(their `--store-wait`), the world's stats query waits for it to come back (up to `rejoin_timeout`), and
-actions that miss the action timeout meanwhile are missing as always. With `rejoin_timeout` 0 (the default
-of a world started alone) nothing is waited for: a store that is gone aborts the run, as does every agent
-being gone. `resume` continues a run after the trials of its rows file (a restarted world): their rows are
-kept (a partial last line is cut off), the attempts continue after the last row's, and the rows file is
-appended to.
-
-Callbacks stay O(µs) (direct): the action callback decodes the Act and appends it to an inbox, and wakes the
-main thread only when the step's last awaited action (or done ack) is in, or for a membership change or a
-stop; so a step costs the main thread one wake-up, not one per agent. The main thread does everything else.
-The world server imports nothing of policy_store or agent_node: it speaks to them through wire only.
-
-Invalid messages: an action the codec rejects, or one on the act key of no agent of this world, is counted
-and logged (rate-limited: wire.invalid.InvalidMessages) by the callback and dropped. The run summary (in the
-control 'done' message) reports `invalid_messages`: this world's count, the store's (Stats.invalid of the
-last stats reply) and each agent's (Act.invalid of its latest done ack).
-"""
+"""The world server: runs one domain in lock-step with its agents over Zenoh, trial by trial, voiding and
+replaying a trial whose team changed, and records one row per trial. The entry points are `WorldServer` and
+`main` (``python -m world_server``); the step protocol is in docs/distributed.md, "Semantics", voided trials,
+rejoins and resume in docs/failures.md, "Trial accounting"."""
 
 from __future__ import annotations
 
