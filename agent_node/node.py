@@ -1,45 +1,7 @@
-"""The agent node: one TD-FALCON learner in its own process, observations in, actions out (docs/distributed.md).
-
-Start-up: subscribe to ``obs/<agent>`` and ``control``, wait for the store's liveliness token, fetch the
-agent's field name and FieldParams from ``store/info/<agent>``, then declare ``alive/agent/<agent>`` (the
-world starts when every agent's token is up).
-
-Per observation: the first observation of a trial calls `start`, later ones `step(reward, ...)`, a done
-observation `finish(terminal)`; each answer goes to ``act/<agent>`` with the observation's (trial, step) and
-the learner's epsilon (a done observation gets a done ack). The learner is the in-process one,
-TDFalconLearner, on the agent's field in the store, seeded with `agent_rng(seed, index)` from the seed and
-index the world puts in every observation, so a distributed run makes the same choices as an in-process one.
-Observations at or before the last (trial, step) handled are duplicates or late and are dropped.
-
-The hot path has no thread hand-off. The observation's direct callback (Zenoh's network thread) decodes it
-and sends the predict as a non-blocking get (RemoteField.predict_async); the reply's direct callback hands
-the Q values to the learner (through `_PrefetchedField`, so the learner's single predict of the decision is
-that reply), which chooses the action, and puts the action. Each callback runs for tens of µs (decode, a few
-numpy operations on n_actions values, encode, one send) and never waits. Observations are handled strictly
-one after another: one that arrives while a predict is in flight waits in a backlog until its reply has
-been handled. The learn of a step (computed when the next observation's Q values come back) travels inside
-the next predict request (the store applies it first); on a done observation the trial's last learns go as
-standalone puts before the ack, so the world's stats query after the trial counts them. The main thread
-only waits for the end.
-
-Invalid observations and control messages (wire.codec rejects them) are counted and logged, rate-limited
-(InvalidMessages); every done ack carries the count so far (Act.invalid), which is how it reaches the
-world's summary; the last log line has the final count.
-
-Faults. With `--store-wait S` (the launcher passes it) a predict that finds no store is sent again once the
-store is back, within S seconds (policy_store.client: retries), so a store restart costs a pause, not the
-agent. A learner created on an observation past the run's very first one (trial > 1 or step > 0: the agent
-was restarted, or joined late) cannot know its predecessor's state, so it recomputes it: epsilon from the
-schedule after `trial - 1` end-of-trial decays, and its RNG `rejoin_rng(seed, index, trial)`, a child of
-agent_rng's seed sequence; a fault-free run keeps agent_rng, so it still equals the in-process one. The
-observation's trial counts the world's attempts, so after v voided trials the recomputed epsilon is v decays
-below its teammates' (v * epsilon_decay; v is a few at most). When the world's liveliness token comes back (a
-restarted world resuming the run, or a reconnection), the duplicate filter forgets the last (trial, step), so
-the world's next numbers are accepted; a trial left unfinished then simply begins anew.
-
-Exit 0 on the control message (done or abort) or SIGTERM/SIGINT; 1 when the store stops answering; 3 when
-the store never came.
-"""
+"""The agent node: one TD-FALCON learner in its own process, observations in, actions out, its field in the
+policy store. The entry points are `AgentNode` and `main` (``python -m agent_node``); start-up, the hot path
+and rejoining are in docs/distributed.md, "Semantics" ("No thread hand-off on a step's path", "Agents start
+and rejoin"), store outages in docs/failures.md."""
 
 from __future__ import annotations
 
