@@ -73,9 +73,9 @@ class PolicyStore:
         snapshot_interval: seconds between snapshots of changed fields.
         fresh: start empty: delete the mapping's snapshots and the write-ahead logs in snapshot_dir.
         inline_max_nodes: callbacks handle a request themselves while no field has more nodes (0: never;
-            module docstring).
-        wal_fsync: fdatasync the write-ahead log before each reply that acknowledges learns (module
-            docstring, Persistence).
+            docs/distributed.md, "Store threads").
+        wal_fsync: fdatasync the write-ahead log before each reply that acknowledges learns
+            (docs/failures.md, "Durable store").
 
     Raises ValueError when snapshot_dir holds a corrupt snapshot or log, or the log cannot be started.
     """
@@ -180,7 +180,7 @@ class PolicyStore:
             )
 
     def _arrive(self, item: tuple) -> None:
-        """A direct callback's request: handled here when cheap and in order (module docstring), else queued."""
+        """A direct callback's request: handled here when cheap and in order (docs/distributed.md), else queued."""
         with self._mu:
             if not (self._queued == 0 and self._small and self._busy.acquire(blocking=False)):
                 self._queued += 1
@@ -242,7 +242,7 @@ class PolicyStore:
     # ------------------------------------------------------------------ request handling (worker thread)
 
     def handle(self, batch: list[tuple]) -> None:
-        """Handle a batch in arrival order (module docstring); public so tests can drive it without Zenoh.
+        """Handle a batch in arrival order (docs/distributed.md, "Store threads"); public so tests can drive it without Zenoh.
 
         The caller holds the handling lock (or is the only thread, as in tests).
         """
@@ -327,7 +327,7 @@ class PolicyStore:
 
     def _durable(self) -> bool:
         """Write the logged entries not written yet (one write); False once the log cannot be written (the
-        store then stops: module docstring)."""
+        store then stops: docs/failures.md, "Durable store")."""
         wal = self._wal
         if wal is not None and wal.pending and not self.wal_error:
             try:
@@ -406,8 +406,8 @@ class PolicyStore:
     # ------------------------------------------------------------------ persistence
 
     def snapshot(self) -> list[Path]:
-        """Write every changed field atomically and go on logging in a new file (module docstring); returns the
-        snapshot files written. A failure is logged; the older logs are then kept, so nothing is lost."""
+        """Write every changed field atomically and go on logging in a new file (docs/failures.md, "Durable store");
+        returns the snapshot files written. A failure is logged; the older logs are then kept, so nothing is lost."""
         if self.snapshot_dir is None or not self._dirty:
             return []
         try:
