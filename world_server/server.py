@@ -66,7 +66,7 @@ STATS_RETRIES = 3  # stats queries sent again after the store came back (with re
 
 
 class WorldServer:
-    """One domain, one seed, `trials` trials over the bus (module docstring)."""
+    """One domain, one seed, `trials` trials over the bus (docs/distributed.md, "Semantics")."""
 
     def __init__(
         self,
@@ -303,7 +303,7 @@ class WorldServer:
         """Mirror of launch.inprocess.play_trial over the bus: (success, env steps, decisions, missing).
 
         `attempt` (default `trial`) is the trial number the messages carry; raises Voided when the team
-        changes (module docstring).
+        changes (docs/failures.md, "Trial accounting").
         """
         env = self.env
         obs, infos = env.reset(seed=trial_seed(self.seed, trial))
