@@ -59,7 +59,7 @@ class _PrefetchedField:
 
 
 class AgentNode:
-    """One agent of a run on an open session (module docstring)."""
+    """One agent of a run on an open session (docs/distributed.md, "Agents start and rejoin")."""
 
     def __init__(
         self,
