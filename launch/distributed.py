@@ -161,7 +161,7 @@ class ProcessGroup:
 
 
 class Supervisor:
-    """The restart policy of a ProcessGroup (module docstring): `on_exit` decides, `start_due` restarts.
+    """The restart policy of a ProcessGroup (docs/failures.md, "Supervision"): `on_exit` decides, `start_due` restarts.
 
     Args:
         group: the children.
@@ -362,9 +362,9 @@ def run_distributed(
 
 
 def resume_run(config: RunConfig, run: str | None = None) -> str:
-    """`--resume config.out` of a distributed run (module docstring): the base run name in its run.json, after
-    refusing (ValueError, CheckpointError) a contradicting command, a `run` (--run) other than the recorded one,
-    or a seed with more complete rows than --trials; records the (possibly longer) --trials in run.json."""
+    """`--resume config.out` of a distributed run (docs/failures.md, "Resume"): the base run name in its run.json,
+    after refusing (ValueError, CheckpointError) a contradicting command, a `run` (--run) other than the
+    recorded one, or a seed with more complete rows than --trials; records the (possibly longer) --trials in run.json."""
     saved = read_run(config)
     base = saved.get("run")
     if not isinstance(base, str):
