@@ -108,7 +108,7 @@ class WorldServer:
         self.step_latency: list[float] = []
         self.rows: list[TrialRecord] = []
         self.attempt = 0  # the last attempt number used on the wire
-        self.voids: list[dict[str, Any]] = []  # this process's void events (module docstring)
+        self.voids: list[dict[str, Any]] = []  # this process's void events (docs/failures.md, "Trial accounting")
         self._given_up: set[str] = set()  # agents not waited for until they come back
         self._team: set[str] = set()  # the agents of the attempt under way
         self._finished: set[str] = set()  # team members whose done observation went out in this attempt
