@@ -444,6 +444,7 @@ def test_agent_that_never_comes_is_a_clear_error(tmp_path):
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_world_aborts_when_the_store_never_comes(router, procs):
     run = "nostore"
     world = procs.start(

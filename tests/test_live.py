@@ -182,6 +182,7 @@ def browser(tmp_path) -> Iterator:
 # ---------------------------------------------------------------------------------------------- in a browser
 
 
+@pytest.mark.slow
 def test_page_of_an_inprocess_herding_run(browser, tmp_path):
     """The trial counter advances, the success curve gains points, the board shows three shepherds and a sheep."""
     live = Live(["run", "herding", "--mode", "inprocess", "--trials", "100000", "--out", str(tmp_path), "--live", "0"])
@@ -208,6 +209,7 @@ def test_page_of_an_inprocess_herding_run(browser, tmp_path):
         live.stop()
 
 
+@pytest.mark.slow
 def test_health_panel_lists_every_process_of_a_distributed_run(browser, tmp_path):
     live = Live(["run", "herding", "--trials", "2000", "--out", str(tmp_path), "--run", "livehealth", "--live", "0"])
     try:
@@ -230,6 +232,7 @@ def test_health_panel_lists_every_process_of_a_distributed_run(browser, tmp_path
 # ---------------------------------------------------------------------------------------------- watch
 
 
+@pytest.mark.slow
 def test_watch_changes_nothing_of_the_run(tmp_path):
     """`falconet watch` on a distributed minefield run (with a page open, so it samples boards): the run's trials
     are those of the in-process run of the same seed (the distributed tests' determinism, when no action was

@@ -313,6 +313,7 @@ def test_secure_config_for_separate_hosts(tmp_path, processes, free_endpoint):
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_secure_flags_are_checked(tmp_path):
     for extra, message in (
         (["--zenoh-config", "x.json5"], "leave out --zenoh-config"),
