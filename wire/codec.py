@@ -323,7 +323,7 @@ class ErrorReply(Message, tag="error"):
 
 
 class TrialRecord(Message, tag="trial"):
-    """World -> launcher, on world/trials: one finished trial, the launcher's TrialRow columns and counters
+    """World -> launcher, on world/trials: one finished trial, the launcher's TrialsCsvRow columns and counters
     (decisions: actions received; missing: actions replaced by the default one; nodes per field)."""
 
     seed: Seed

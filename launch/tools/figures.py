@@ -30,15 +30,15 @@ class Experiment:
     label: str
     domain: str
     sharing: str = "shared"
-    team: str = "nam"
+    sensing: str = "nam"
 
 
 EXPERIMENTS = (
     Experiment("traffic-shared", "policy sharing", "traffic", sharing="shared"),
     Experiment("traffic-individual", "no policy sharing", "traffic", sharing="individual"),
-    Experiment("herding-nam", "NAM", "herding", team="nam"),
-    Experiment("herding-cat", "CAT", "herding", team="cat"),
-    Experiment("herding-joint", "joint action", "herding", team="joint"),
+    Experiment("herding-nam", "NAM", "herding", sensing="nam"),
+    Experiment("herding-cat", "CAT", "herding", sensing="cat"),
+    Experiment("herding-joint", "joint action", "herding", sensing="joint"),
 )
 
 FIGURES = (  # file stem, column, experiments in the figure
@@ -58,7 +58,7 @@ def configs(trials: int, seeds: int, mode: str, out: Path, workers: int, vehicle
             seeds=seeds,
             mode=mode,
             sharing=e.sharing,
-            sensing=e.team,
+            sensing=e.sensing,
             workers=workers,
             out=str(out / "runs" / e.name),
             domain_options={"vehicles": vehicles} if e.domain == "traffic" else {},
