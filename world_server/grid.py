@@ -16,33 +16,16 @@ BEARING_OF_SIGNS: tuple[int, ...] = tuple(_BEARING.get((sx, sy), SAME_PLACE) for
 """Bearing index of the signs (sx, sy), at (sx + 1) * 3 + (sy + 1)."""
 
 
-def sign(v: float) -> int:
-    """-1, 0 or 1."""
-    return 1 if v > 0 else (-1 if v < 0 else 0)
-
-
-def bearing9(dx: float, dy: float, fractional: bool = False) -> int:
-    """Bearing index 0..8 of the offset (dx, dy); 8 when both components count as 0.
-
-    With fractional=True a component with |d| < 0.5 counts as 0 (the dead zone for centres of agents).
-    """
-    if fractional:
-        sx = 0 if -0.5 < dx < 0.5 else (1 if dx > 0 else -1)
-        sy = 0 if -0.5 < dy < 0.5 else (1 if dy > 0 else -1)
-    else:
-        sx = 1 if dx > 0 else (-1 if dx < 0 else 0)
-        sy = 1 if dy > 0 else (-1 if dy < 0 else 0)
+def bearing9(dx: float, dy: float) -> int:
+    """Bearing index 0..8 of the offset (dx, dy); 8 when both components are 0."""
+    sx = 1 if dx > 0 else (-1 if dx < 0 else 0)
+    sy = 1 if dy > 0 else (-1 if dy < 0 else 0)
     return BEARING_OF_SIGNS[3 * sx + sy + 4]
 
 
-def bearing8(dx: float, dy: float, fractional: bool = False) -> int:
+def bearing8(dx: float, dy: float) -> int:
     """Bearing index 0..7 of a nonzero offset; raises ValueError for the same place."""
-    b = bearing9(dx, dy, fractional)
+    b = bearing9(dx, dy)
     if b == SAME_PLACE:
         raise ValueError(f"no 8-way bearing for a zero offset ({dx}, {dy})")
     return b
-
-
-def chebyshev(dx: float, dy: float) -> float:
-    """Chebyshev distance max(|dx|, |dy|) of an offset, in cells."""
-    return max(abs(dx), abs(dy))

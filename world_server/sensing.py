@@ -2,8 +2,8 @@
 
 Positions are (x, y) cells, x to the east, y to the south; `team` is a sequence of the agents' cells ((x, y)
 tuples or an (n, 2) array) and `target` the target's cell. Distances are Chebyshev. All functions are pure. The
-states come from small numba kernels on a tuple of cell tuples (a few microseconds a call, several times faster
-than numpy's per-call overhead on arrays this small); the hybrid reward is plain Python. docs/model.md gives the
+states come from small numba kernels on a tuple of cell tuples (on arrays this small, numpy's per-call
+overhead would dominate; docs/performance.md); the hybrid reward is plain Python. docs/model.md gives the
 equations.
 
 NAM / CAT state of agent i, 21 floats in [0, 1] (NAM_DIM):
@@ -96,13 +96,6 @@ def _cells(team: Cells) -> tuple:
     return tuple(team) if all(type(c) is tuple for c in team) else tuple(tuple(c) for c in team)
 
 
-def target_features(offset: tuple[float, float], sigma: float | None, epsilon: float) -> np.ndarray:
-    """[D_t, 1 - D_t, B_t[8]] for the offset from the agent to the target; sigma None means no cut-off."""
-    out = np.zeros(JOINT_MEMBER_DIM)
-    _target_part(out, 0, float(offset[0]), float(offset[1]), sigma is not None, sigma or 0.0, epsilon)
-    return out
-
-
 def nam_state(
     i: int,
     team: Cells,
@@ -172,5 +165,4 @@ __all__ = [
     "joint_action_members",
     "hybrid_reward",
     "hybrid_rewards",
-    "target_features",
 ]

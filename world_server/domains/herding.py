@@ -62,7 +62,7 @@ SHEPHERDS = ("shepherd-0", "shepherd-1", "shepherd-2")  # start on the west, nor
 TEAMS = ("nam", "cat", "joint")
 SHEEP_MODELS = ("nearest", "flee", "encircle")
 JOINT_AGENT = "team"
-WAYS: tuple[tuple[int, int], ...] = ((0, -1), (1, 0), (0, 1), (-1, 0))  # the sheep's ways N, E, S, W
+WAYS: tuple[tuple[int, int], ...] = MOVES[1:]  # the sheep's ways N, E, S, W
 
 
 class HerdingWorld(ParallelWorld):

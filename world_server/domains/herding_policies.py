@@ -16,13 +16,13 @@ from collections.abc import Callable
 import numpy as np
 
 from world_server.domains.herding import MOVES, SHEPHERDS, WAYS, HerdingWorld, blocked_sides
+from world_server.grid import DIRECTIONS
 
 Policy = Callable[[np.ndarray, np.ndarray, np.random.Generator], int]
 TeamPolicy = Callable[[HerdingWorld, dict[str, np.ndarray], dict[str, dict], np.random.Generator], dict[str, int]]
 
 STAY, N, E, S, W = range(5)
 # the offset (dx, dy) of each 8-way bearing index 0 N, 1 NE, ... 7 NW
-BEARING_OFFSETS = ((0, -1), (1, -1), (1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1))
 SIDES = ((-1, 0), (0, -1), (1, 0))  # shepherd i's side of the sheep in team_policy: west, north, east
 
 
@@ -86,7 +86,7 @@ def side_policy(side: tuple[int, int]) -> Policy:
 
 def _offset(obs: np.ndarray) -> tuple[tuple[int, int], bool]:
     """My position relative to the sheep: its exact offset when adjacent, else only its signs; and adjacency."""
-    dx, dy = BEARING_OFFSETS[int(np.argmax(obs[2:10]))]
+    dx, dy = DIRECTIONS[int(np.argmax(obs[2:10]))]
     return (-dx, -dy), bool(obs[0] > 0.1)
 
 
