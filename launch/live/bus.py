@@ -66,6 +66,8 @@ class BusWatcher:
         self._sample: dict[str, Any] | None = None  # the trial being recorded
         self._sample_subs: list[Any] = []
         self._expected: list[str] | None = None
+        self._last_trial: int | None = None  # the last finished trial seen (rows come in trial order)
+        self._guessed_from: tuple[str, ...] | None = None  # the agents of the last failed domain guess
         k = self.keys
         self._subs = [
             session.declare_subscriber(k.trials, callback(lambda s: self._post("row", s))),
@@ -114,6 +116,7 @@ class BusWatcher:
     def _handle(self, kind: str, key: str, payload: bytes) -> None:
         if kind == "row":
             rec = TrialRecord.decode(payload, key)
+            self._last_trial = rec.trial
             self.hub.trial(rec.seed, rec.trial, rec.success, rec.nodes)
         elif kind == "control":
             msg = Control.decode(payload, key)
@@ -135,8 +138,12 @@ class BusWatcher:
     # ------------------------------------------------------------------ the sampled trial
 
     def _board_domain(self) -> str | None:
-        if self.domain is None:
-            self.domain = guess_domain(self._agents())
+        if self.domain is not None:
+            return self.domain
+        agents = tuple(self._agents())
+        if agents != self._guessed_from:  # guess again only when the agents change
+            self._guessed_from = agents
+            self.domain = guess_domain(list(agents))
             if self.domain is not None:
                 self.hub.domain = self.domain
                 self.hub.update_config(domain=self.domain)
@@ -162,7 +169,12 @@ class BusWatcher:
         if sample["trial"] is None:
             if obs.step != 0:
                 return  # joined in the middle of a trial: wait for the next one's first observation
-            sample["trial"], sample["seed"] = obs.trial, obs.seed
+            # obs.trial is the attempt number on the wire, which runs ahead of the trial after a voided
+            # attempt; the trial played is the one after the last finished one
+            played = self._last_trial + 1 if self._last_trial is not None else 1 if obs.trial == 1 else None
+            if played is None:
+                return  # joined late and no trial row seen yet: which trial this is is not known
+            sample["trial"], sample["played"], sample["seed"] = obs.trial, played, obs.seed
         if obs.trial != sample["trial"]:
             if obs.trial > sample["trial"]:  # the next attempt began before every done observation was seen
                 self._finish_sample()
@@ -193,11 +205,11 @@ class BusWatcher:
         self._stop_sampling()
         if sample is None or sample["trial"] is None or self.domain is None:
             return
-        frames = replay_frames(self.domain, self.world_options, sample["seed"], sample["trial"], sample["actions"])
+        frames = replay_frames(self.domain, self.world_options, sample["seed"], sample["played"], sample["actions"])
         outcomes = list(sample["done"].values())
         wins = sum(outcomes) / len(outcomes) if outcomes else 0.0
         outcome = {1.0: "success", 0.0: "failure"}.get(wins, f"success {wins:.2f}")
-        self.hub.board(sample["seed"], sample["trial"], frames, outcome)
+        self.hub.board(sample["seed"], sample["played"], frames, outcome)
 
     # ------------------------------------------------------------------ health
 
