@@ -33,7 +33,7 @@ from launch.checkpoint import (
 )
 from launch.config import RunConfig
 from launch.live.hub import LiveHub
-from launch.results import WINDOW, Progress, SeedResult, TrialsCsvRow
+from launch.results import WINDOW, Progress, SeedResult, TrialsCsvRow, outcome_label
 from launch.tools.replay import recording
 from policy_store.field import CognitiveField
 from policy_store.mapping import policy_mapping
@@ -130,11 +130,11 @@ def run_seed(
     progress.recent = [r.success for r in rows[-WINDOW:]]
     with _stop_at_trial_boundary() as stop:
         for trial in range(len(rows) + 1, config.trials + 1):
-            shown = live is not None and live.wants_board()
-            frames: list[str] | None = [] if config.records(trial) or shown else None
+            shown, recorded = live is not None and live.wants_board(), config.records(trial)
+            frames: list[str] | None = [] if recorded or shown else None
             success, steps, decisions = play_trial(env, team, trial_seed(seed, trial), frames)
-            outcome = {1.0: "success", 0.0: "failure"}.get(success, f"success {success:.2f}")
-            if frames is not None and config.records(trial):
+            outcome = outcome_label(success) if frames is not None else ""
+            if frames is not None and recorded:
                 path = Path(config.out) / "replays" / f"seed{seed}_trial{trial}.json"
                 path.parent.mkdir(parents=True, exist_ok=True)
                 path.write_text(json.dumps(recording(config.domain, seed, trial, frames, outcome)))
@@ -149,7 +149,7 @@ def run_seed(
             progress.update(rows[-1])
             if live is not None:
                 live.trial(seed, trial, success, rows[-1].nodes)
-                if shown and frames:
+                if shown and frames is not None:
                     live.board(seed, trial, frames, outcome)
             if store is not None and (trial % every == 0 or trial == config.trials or stop.requested):
                 store.save(

@@ -75,6 +75,11 @@ class Progress:
         self.stream.flush()
 
 
+def outcome_label(success: float) -> str:
+    """A trial's outcome in words, from its success (the fraction of the team that succeeded)."""
+    return {1.0: "success", 0.0: "failure"}.get(success, f"success {success:.2f}")
+
+
 def moving_average(x: np.ndarray, window: int = WINDOW) -> np.ndarray:
     """Trailing mean over full windows: element i is mean(x[i-window+1 .. i]); length len(x)-window+1."""
     if len(x) < window:

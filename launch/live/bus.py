@@ -22,6 +22,7 @@ from typing import Any
 import zenoh
 
 from launch.live.hub import LiveHub
+from launch.results import outcome_label
 from wire import Act, Control, Keys, Membership, Obs, Stats, TrialRecord, WireError, callback, payload_bytes
 from world_server.domains import DOMAINS, make, trial_seed
 
@@ -208,8 +209,7 @@ class BusWatcher:
         frames = replay_frames(self.domain, self.world_options, sample["seed"], sample["played"], sample["actions"])
         outcomes = list(sample["done"].values())
         wins = sum(outcomes) / len(outcomes) if outcomes else 0.0
-        outcome = {1.0: "success", 0.0: "failure"}.get(wins, f"success {wins:.2f}")
-        self.hub.board(sample["seed"], sample["played"], frames, outcome)
+        self.hub.board(sample["seed"], sample["played"], frames, outcome_label(wins))
 
     # ------------------------------------------------------------------ health
 
