@@ -264,9 +264,8 @@ class AgentNode:
         if self.learner is None:
             assert self._prefetched is not None and self.params is not None  # run() before observations are handled
             self._remote().n_actions = obs.n_actions
-            joining = (
-                obs.trial > 1 or obs.step > 0
-            )  # restarted or late: recompute the state (docs/distributed.md, "Agents start and rejoin")
+            # restarted or late: recompute the state (docs/distributed.md, "Agents start and rejoin")
+            joining = obs.trial > 1 or obs.step > 0
             rng = rejoin_rng(obs.seed, obs.index, obs.trial) if joining else agent_rng(obs.seed, obs.index)
             self.learner = TDFalconLearner(self._prefetched, obs.n_actions, self.params, rng)
             if joining:

@@ -55,12 +55,12 @@ def run(
 ) -> RunResult:
     """Train `config`'s team on every seed and write the results contract into config.out.
 
-        In-process runs checkpoint each seed every `checkpoint_every` trials into config.out/checkpoint/;
-        `resume` continues the interrupted run in config.out (in-process from its checkpoints, distributed from
-        its rows files and store snapshots). `distributed` (for config.mode "distributed" only) says how the
-        processes reach each other; the default embeds a router on a free loopback port. Raises ValueError for a
-        bad configuration, launch.distributed.RunFailed when a distributed run fails, KeyboardInterrupt when
-        Ctrl-C or SIGTERM stopped it (a checkpointed run can then be resumed). `live` is the hub of a live view
+    In-process runs checkpoint each seed every `checkpoint_every` trials into config.out/checkpoint/;
+    `resume` continues the interrupted run in config.out (in-process from its checkpoints, distributed from
+    its rows files and store snapshots). `distributed` (for config.mode "distributed" only) says how the
+    processes reach each other; the default embeds a router on a free loopback port. Raises ValueError for a
+    bad configuration, launch.distributed.RunFailed when a distributed run fails, KeyboardInterrupt when
+    Ctrl-C or SIGTERM stopped it (a checkpointed run can then be resumed). `live` is the hub of a live view
     (launch.live, docs/live.md) that the run feeds; with it, in-process seeds run one after another here."""
     start = time.perf_counter()
     if config.mode == "distributed":

@@ -127,14 +127,16 @@ def add_zenoh_args(
         default=os.environ.get("FALCONET_LOG", "INFO"),
         type=_log_level,
         metavar="LEVEL",
-        help=helps.get("log_level", "logging level: DEBUG, INFO, WARNING or ERROR (default INFO, or $FALCONET_LOG)"),
+        help=helps.get(
+            "log_level", "logging level: DEBUG, INFO, WARNING, ERROR or CRITICAL (default INFO, or $FALCONET_LOG)"
+        ),
     )
 
 
 def _log_level(text: str) -> str:
     level = text.strip().upper()
     if level not in ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"):
-        raise argparse.ArgumentTypeError(f"expected DEBUG, INFO, WARNING or ERROR, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected DEBUG, INFO, WARNING, ERROR or CRITICAL, got {text!r}")
     return level
 
 
