@@ -242,14 +242,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_figures(args: argparse.Namespace) -> int:
-    from launch.tools.figures import run_figures
+    from launch.tools.figures import run_figures, seed_range, select
 
-    for name in ("trials", "seeds", "workers"):
+    for name in ("trials", "workers"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name} must be a positive integer, got {getattr(args, name)}")
-    report = run_figures(
-        args.trials, args.seeds, args.mode, Path(args.out), args.workers, Path(args.reuse) if args.reuse else None
-    )
+    seeds = seed_range(args.seeds, args.seed_list, args.holdout_seeds)
+    only = [name.strip() for text in args.only for name in text.split(",") if name.strip()]
+    select(only)  # an unknown name stops the command before any run
+    reuse = Path(args.reuse) if args.reuse else None
+    report = run_figures(args.trials, seeds, args.mode, Path(args.out), args.workers, reuse, only)
     print((Path(args.out) / "results.md").read_text())
     held = sum(1 for c in report["claims"] if c["holds"])
     print(f"{held}/{len(report['claims'])} claims hold | wall {report['wall_s']:.0f}s | figures in {args.out}/")
@@ -369,7 +371,24 @@ def build_parser() -> argparse.ArgumentParser:
         "figures.json into --out, and each run's results under --out/runs/.",
     )
     figures.add_argument("--trials", type=int, default=3000, help="trials per seed (default 3000)")
-    figures.add_argument("--seeds", type=int, default=5, help="seeds per experiment (default 5)")
+    figures.add_argument(
+        "--seeds", type=int, default=None, help="seeds per experiment, seeds 0..N-1 (default: 10, seeds 0-9)"
+    )
+    figures.add_argument(
+        "--seed-list", default=None, metavar="FIRST-LAST", help="the seeds as an inclusive range, e.g. 5-14"
+    )
+    figures.add_argument(
+        "--holdout-seeds",
+        action="store_true",
+        help="the seeds not used for tuning (5-14, docs/tuning.md), on which the claims are judged",
+    )
+    figures.add_argument(
+        "--only",
+        action="append",
+        default=[],
+        metavar="NAME[,NAME]",
+        help="run only these experiments: traffic, herding or an experiment's name, e.g. herding-nam (repeatable)",
+    )
     figures.add_argument(
         "--mode",
         choices=MODES,

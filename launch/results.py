@@ -2,7 +2,8 @@
 
 trials.csv: one row per (seed, trial); `trial` counts from 1; `success` is the fraction of the team's agents
 that succeeded (0 or 1 where the team wins or loses together); `nodes` is the total committed nodes over all
-fields after the trial; `wall_s` is wall-clock seconds since that seed's first trial began.
+fields after the trial; `wall_s` is wall-clock seconds since that seed's first trial began. Also the
+percentile bootstrap over seeds that `falconet figures` puts on its claims and curves (docs/results.md).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import csv
 import json
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import astuple, dataclass, fields
 from pathlib import Path
 from typing import Any, TextIO
@@ -17,6 +19,9 @@ from typing import Any, TextIO
 import numpy as np
 
 WINDOW = 100  # trials in the moving average of trials_to_80 and of the success plot
+CI_LEVEL = 0.95  # the confidence level of every bootstrap interval
+BOOTSTRAP_RESAMPLES = 10_000  # resamples of the seeds per interval
+BOOTSTRAP_SEED = 2008  # the resampling's random seed: the same samples give the same interval
 
 
 @dataclass(frozen=True)
@@ -178,16 +183,75 @@ def read_trials(path: Path) -> dict[int, dict[str, np.ndarray]]:
     return {s: {c: np.array(v) for c, v in cols.items()} for s, cols in by_seed.items()}
 
 
-def curve_stats(results: list[SeedResult], column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(trial, mean, min, max) over seeds of one TrialsCsvRow column; success is the WINDOW-trial moving average
-    (the first point is the trial where the first full window ends)."""
+def bootstrap_indices(n: int, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED) -> np.ndarray:
+    """`resamples` x `n` seed indices drawn with replacement, the same for the same (n, resamples, seed)."""
+    if n < 1 or resamples < 1:
+        raise ValueError(f"a bootstrap needs at least one sample and one resample, got {n} and {resamples}")
+    return np.random.default_rng(seed).integers(0, n, size=(resamples, n))
+
+
+def _percentiles(values: np.ndarray, level: float) -> tuple[Any, Any]:
+    """The two-sided `level` percentile interval along the first axis."""
+    if not 0 < level < 1:
+        raise ValueError(f"a confidence level lies strictly between 0 and 1, got {level}")
+    lo, hi = np.percentile(values, [50 * (1 - level), 50 * (1 + level)], axis=0)
+    return lo, hi
+
+
+def bootstrap_interval(
+    samples: Sequence[Sequence[float] | np.ndarray],
+    statistic: Callable[..., np.ndarray],
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+    level: float = CI_LEVEL,
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of `statistic` over seeds. `samples` holds one value per seed for each run
+    the statistic compares, in the same seed order; every resample draws seeds with replacement and takes the
+    same seeds from every run (paired). `statistic` gets one (resamples x seeds) array per run and returns one
+    value per resample, e.g. `lambda a, b: a.mean(1) / b.mean(1)` for a ratio of means."""
+    arrays = [np.asarray(s, dtype=float) for s in samples]
+    if not arrays or any(a.ndim != 1 or len(a) != len(arrays[0]) for a in arrays):
+        raise ValueError(f"bootstrap samples must be equally long lists of per-seed values, got {samples!r}")
+    idx = bootstrap_indices(len(arrays[0]), resamples, seed)
+    lo, hi = _percentiles(statistic(*(a[idx] for a in arrays)), level)
+    return float(lo), float(hi)
+
+
+def bootstrap_mean_band(
+    data: np.ndarray, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED, level: float = CI_LEVEL
+) -> tuple[np.ndarray, np.ndarray]:
+    """The bootstrap interval of the mean over seeds at every point of a curve: `data` is seeds x points, each
+    resample the same seeds (bootstrap_indices) for every point; computed a block of points at a time."""
+    n = data.shape[0]
+    counts = np.zeros((resamples, n))
+    np.add.at(counts, (np.arange(resamples)[:, None], bootstrap_indices(n, resamples, seed)), 1.0)
+    weights = counts / n
+    lo, hi = np.empty(data.shape[1]), np.empty(data.shape[1])
+    for start in range(0, data.shape[1], 256):
+        block = slice(start, start + 256)
+        lo[block], hi[block] = _percentiles(weights @ data[:, block], level)
+    return lo, hi
+
+
+BANDS = ("minmax", "ci")  # a curve's band: min-max over seeds, or the bootstrap interval of the mean
+
+
+def curve_stats(
+    results: list[SeedResult], column: str, band: str = "minmax"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(trial, mean, low, high) over seeds of one TrialsCsvRow column; success is the WINDOW-trial moving average
+    (the first point is the trial where the first full window ends). The band (low, high) is the min and max
+    over seeds, or with band="ci" the CI_LEVEL bootstrap interval of the mean (bootstrap_mean_band)."""
+    if band not in BANDS:
+        raise ValueError(f"band must be one of {', '.join(BANDS)}, got {band!r}")
     series = [np.array([getattr(r, column) for r in res.rows], float) for res in results]
     if column == "success":
         series = [moving_average(s, min(WINDOW, len(s))) for s in series]
     n = min(len(s) for s in series)
     data = np.stack([s[:n] for s in series])
     x = np.arange(1, n + 1) + (len(results[0].rows) - n)
-    return x, data.mean(axis=0), data.min(axis=0), data.max(axis=0)
+    lo, hi = bootstrap_mean_band(data) if band == "ci" else (data.min(axis=0), data.max(axis=0))
+    return x, data.mean(axis=0), lo, hi
 
 
 def plot_curves(
@@ -198,8 +262,11 @@ def plot_curves(
     plot_curve(curves, "nodes", nodes_png, title_prefix)
 
 
-def plot_curve(curves: dict[str, list[SeedResult]], column: str, path: Path, title_prefix: str = "") -> None:
-    """One figure of `column` ("success" or "nodes") vs trial, a line per label, mean over seeds, min-max band."""
+def plot_curve(
+    curves: dict[str, list[SeedResult]], column: str, path: Path, title_prefix: str = "", band: str = "minmax"
+) -> None:
+    """One figure of `column` ("success" or "nodes") vs trial, a line per label, mean over seeds, with the band of
+    curve_stats (min-max over seeds, or with band="ci" the bootstrap interval of the mean)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -208,7 +275,7 @@ def plot_curve(curves: dict[str, list[SeedResult]], column: str, path: Path, tit
     ylabel = f"success rate ({WINDOW}-trial moving average)" if column == "success" else "cognitive nodes (total)"
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
     for label, results in curves.items():
-        x, mean, lo, hi = curve_stats(results, column)
+        x, mean, lo, hi = curve_stats(results, column, band)
         ax.plot(x, mean, label=label)
         if len(results) > 1:
             ax.fill_between(x, lo, hi, alpha=0.2)
@@ -217,7 +284,8 @@ def plot_curve(curves: dict[str, list[SeedResult]], column: str, path: Path, tit
     if column == "success":
         ax.set_ylim(0, 1.02)
     seeds = len(next(iter(curves.values())))
-    ax.set_title(f"{title_prefix}{ylabel.split(' (')[0]}, mean of {seeds} seed(s), band = min-max")
+    band_text = "min-max" if band == "minmax" else f"{CI_LEVEL:.0%} bootstrap CI of the mean"
+    ax.set_title(f"{title_prefix}{ylabel.split(' (')[0]}, mean of {seeds} seed(s), band = {band_text}", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()

@@ -1,10 +1,11 @@
 """`falconet figures`: the paper's four experiments in one command (docs/results.md).
 
 Five normal `falconet run`s under OUT/runs/ (traffic with a shared and with individual fields, the paper's
-Figures 2 and 3; herding with the NAM, CAT and joint-action teams on a shared field, Figures 5 and 6), then in
-OUT/ the four figures as PNG (mean over seeds with a min-max band) with a CSV of the plotted numbers beside
-each, results.md (headline numbers and each claim of the paper checked against them) and figures.json (the
-same, machine-readable). In-process runs share one worker pool; distributed runs go one after another.
+Figures 2 and 3; herding with the NAM, CAT and joint-action teams on a shared field, Figures 5 and 6), or those
+`--only` names, then in OUT/ the figures as PNG (mean over seeds with the 95% bootstrap interval of the mean as
+the band) with a CSV of the plotted numbers beside each, results.md (headline numbers and each claim of the
+paper judged by its bootstrap interval over seeds) and figures.json (the same, machine-readable). In-process
+runs share one worker pool; distributed runs go one after another.
 """
 
 from __future__ import annotations
@@ -14,12 +15,26 @@ import json
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from launch.config import RunConfig
-from launch.results import SeedResult, TrialsCsvRow, curve_stats, plot_curve, read_trials, write_results
+from launch.results import (
+    BOOTSTRAP_RESAMPLES,
+    BOOTSTRAP_SEED,
+    CI_LEVEL,
+    SeedResult,
+    TrialsCsvRow,
+    bootstrap_interval,
+    curve_stats,
+    plot_curve,
+    read_trials,
+    write_results,
+)
 
 
 @dataclass(frozen=True)
@@ -49,13 +64,73 @@ FIGURES = (  # file stem, column, experiments in the figure
 )
 
 
-def configs(trials: int, seeds: int, mode: str, out: Path, workers: int, vehicles: int = 4) -> dict[str, RunConfig]:
-    """The RunConfig of every experiment, with the domain defaults (launch.config.DOMAIN_PARAMS)."""
+SEED_SETS: dict[str, range] = {"tuning": range(0, 5), "holdout": range(5, 15)}
+"""The seeds the defaults were tuned on, and those the claims are judged on (`--holdout-seeds`); docs/tuning.md."""
+DEFAULT_SEEDS = range(0, 10)  # `falconet figures` without a seed option
+
+
+def parse_seed_list(text: str) -> range:
+    """`--seed-list`: FIRST-LAST (inclusive, e.g. 5-14) or one seed; seeds are consecutive and >= 0."""
+    parts = text.strip().split("-")
+    if len(parts) > 2 or not all(p.strip().isdigit() for p in parts):
+        raise ValueError(f"--seed-list: expected FIRST-LAST of seeds >= 0 (e.g. 5-14) or one seed, got {text!r}")
+    first, last = int(parts[0]), int(parts[-1])
+    if last < first:
+        raise ValueError(f"--seed-list: the last seed must not be below the first, got {text!r}")
+    return range(first, last + 1)
+
+
+def seed_range(count: int | None = None, seed_list: str | None = None, holdout: bool = False) -> range:
+    """The seeds of `falconet figures` from at most one of --seeds N (seeds 0..N-1), --seed-list and
+    --holdout-seeds (SEED_SETS["holdout"]); DEFAULT_SEEDS without any."""
+    if count is not None and count < 1:
+        raise ValueError(f"--seeds must be a positive integer, got {count}")
+    flags = (("--seeds", count is not None), ("--seed-list", seed_list is not None), ("--holdout-seeds", holdout))
+    given = [flag for flag, present in flags if present]
+    if len(given) > 1:
+        raise ValueError(f"{' and '.join(given)} both name the seeds; give one of them")
+    if count is not None:
+        return range(count)
+    if seed_list is not None:
+        return parse_seed_list(seed_list)
+    return SEED_SETS["holdout"] if holdout else DEFAULT_SEEDS
+
+
+def seed_text(seeds: range) -> str:
+    """A seed range as --seed-list spells it, e.g. 5-14."""
+    return f"{seeds.start}" if len(seeds) == 1 else f"{seeds.start}-{seeds.stop - 1}"
+
+
+def select(only: list[str] | None) -> tuple[str, ...]:
+    """The experiments `--only` names (a domain names all of its experiments), in EXPERIMENTS order; all without."""
+    if not only:
+        return tuple(e.name for e in EXPERIMENTS)
+    known = {e.name for e in EXPERIMENTS} | {e.domain for e in EXPERIMENTS}
+    unknown = [name for name in only if name not in known]
+    if unknown:
+        raise ValueError(f"--only: unknown experiment {unknown[0]!r}; choose from {', '.join(sorted(known))}")
+    return tuple(e.name for e in EXPERIMENTS if e.name in only or e.domain in only)
+
+
+def configs(
+    trials: int,
+    seeds: range,
+    mode: str,
+    out: Path,
+    workers: int,
+    vehicles: int = 4,
+    names: tuple[str, ...] | None = None,
+) -> dict[str, RunConfig]:
+    """The RunConfig of every experiment (or of those in `names`) on the consecutive seeds `seeds`, with the
+    domain defaults (launch.config.DOMAIN_PARAMS)."""
+    if seeds.step != 1 or len(seeds) < 1:
+        raise ValueError(f"the figures run on consecutive seeds, got {list(seeds)}")
     return {
         e.name: RunConfig(
             domain=e.domain,
             trials=trials,
-            seeds=seeds,
+            seeds=len(seeds),
+            first_seed=seeds.start,
             mode=mode,
             sharing=e.sharing,
             sensing=e.sensing,
@@ -64,14 +139,21 @@ def configs(trials: int, seeds: int, mode: str, out: Path, workers: int, vehicle
             domain_options={"vehicles": vehicles} if e.domain == "traffic" else {},
         )
         for e in EXPERIMENTS
+        if names is None or e.name in names
     }
 
 
 def run_figures(
-    trials: int, seeds: int, mode: str, out: Path, workers: int = 2, reuse: Path | None = None
+    trials: int,
+    seeds: range,
+    mode: str,
+    out: Path,
+    workers: int = 2,
+    reuse: Path | None = None,
+    only: list[str] | None = None,
 ) -> dict[str, Any]:
-    """Run the five experiments (or reuse identical earlier runs), write the figures, their CSVs, results.md and
-    figures.json; return the latter.
+    """Run the five experiments (or those `only` names, see select; or reuse identical earlier runs) on `seeds`,
+    write the figures, their CSVs, results.md and figures.json; return the latter.
 
     `reuse`: a run whose reuse/runs/NAME/summary.json (of an earlier `falconet figures --out REUSE`) records the
     very configuration this command would run (domain, team, sharing, mode, trials, seeds, every learning
@@ -80,7 +162,7 @@ def run_figures(
     distributed run is copied as it was measured); a run whose configuration differs in anything is run
     afresh. figures.json lists the reused runs.
     """
-    runs = configs(trials, seeds, mode, out, workers)
+    runs = configs(trials, seeds, mode, out, workers, names=select(only))
     start = time.perf_counter()
     summaries, results = {}, {}
     for name, config in runs.items():
@@ -96,17 +178,19 @@ def run_figures(
         summaries[name] = write_results(Path(config.out), info, results[name], sum(r.wall_s for r in results[name]))
     labels = {e.name: e.label for e in EXPERIMENTS}
     for stem, column, names in FIGURES:
-        curves = {labels[n]: results[n] for n in names}
-        plot_curve(curves, column, out / f"{stem}.png", title_prefix=f"{stem.split('_')[0]}: ")
-        _write_curve_csv(out / f"{stem}.csv", curves, column)
+        curves = {labels[n]: results[n] for n in names if n in results}
+        if curves:
+            plot_curve(curves, column, out / f"{stem}.png", title_prefix=f"{stem.split('_')[0]}: ", band="ci")
+            _write_curve_csv(out / f"{stem}.csv", curves, column)
     claims = check_claims(summaries)
     report = {
         "trials": trials,
-        "seeds": seeds,
+        "seeds": list(seeds),
         "mode": mode,
         "wall_s": time.perf_counter() - start,
         "runs": {n: _headline(summaries[n]) for n in runs},
         "claims": claims,
+        "bootstrap": {"level": CI_LEVEL, "resamples": BOOTSTRAP_RESAMPLES, "seed": BOOTSTRAP_SEED},
         "reused": {n: str(reuse / "runs" / n) for n in runs if n not in fresh and reuse is not None},
     }
     (out / "figures.json").write_text(json.dumps(report, indent=2) + "\n")
@@ -175,12 +259,15 @@ def _run_all(runs: dict[str, RunConfig], workers: int) -> dict[str, list[SeedRes
     return out
 
 
+CURVE_CSV_COLUMNS = ("mean", "ci_low", "ci_high")  # per curve in a figure's CSV: the line and its band
+
+
 def _write_curve_csv(path: Path, curves: dict[str, list[SeedResult]], column: str) -> None:
-    stats = {label: curve_stats(res, column) for label, res in curves.items()}
+    stats = {label: curve_stats(res, column, band="ci") for label, res in curves.items()}
     x = next(iter(stats.values()))[0]
     with open(path, "w", newline="") as fh:
         writer = csv.writer(fh)
-        writer.writerow(["trial"] + [f"{label} {k}" for label in stats for k in ("mean", "min", "max")])
+        writer.writerow(["trial"] + [f"{label} {k}" for label in stats for k in CURVE_CSV_COLUMNS])
         for i, t in enumerate(x):
             writer.writerow([int(t)] + [f"{stats[label][k][i]:.4f}" for label in stats for k in (1, 2, 3)])
 
@@ -198,60 +285,159 @@ def _headline(summary: dict[str, Any]) -> dict[str, Any]:
     return {k: summary[k] for k in keys}
 
 
+@dataclass(frozen=True)
+class Bound:
+    """One inequality of a claim: a statistic of per-seed measures of one or two runs against a bound.
+
+    `kind` "mean" is the mean over seeds of runs[0]'s measure, "ratio" the mean of runs[0]'s over the mean of
+    runs[1]'s, "difference" the mean of runs[0]'s minus the mean of runs[1]'s. It holds when its whole
+    bootstrap interval lies on the bound's side (`side` ">=", ">" or "<="). `paper` is the paper's own number
+    for the statistic, where it states one."""
+
+    statistic: str
+    kind: str
+    measure: str
+    runs: tuple[str, ...]
+    side: str
+    bound: float
+    paper: float | None = None
+
+
+@dataclass(frozen=True)
+class Claim:
+    """A claim of the paper as testable bounds; it holds when every one of them holds."""
+
+    text: str
+    bounds: tuple[Bound, ...]
+
+
+MEASURES = ("final_success", "trials_to_80", "nodes_total", "nodes_max_field")
+STATISTICS: dict[str, Callable[..., np.ndarray]] = {  # per kind: one (resamples x seeds) array per run -> values
+    "mean": lambda a: a.mean(axis=1),
+    "ratio": lambda a, b: a.mean(axis=1) / b.mean(axis=1),
+    "difference": lambda a, b: a.mean(axis=1) - b.mean(axis=1),
+}
+SIDES: dict[str, Callable[[float, float], bool]] = {
+    ">=": lambda x, bound: x >= bound,
+    ">": lambda x, bound: x > bound,
+    "<=": lambda x, bound: x <= bound,
+}
+
+NAM, CAT, JOINT = "herding-nam", "herding-cat", "herding-joint"
+SHARED, INDIVIDUAL = "traffic-shared", "traffic-individual"
+CLAIMS = (
+    Claim(
+        "herding: NAM final success >= 0.80", (Bound("NAM final_success", "mean", "final_success", (NAM,), ">=", 0.8),)
+    ),
+    Claim(
+        "herding: CAT learns (>= 0.5) but ends below NAM",
+        (
+            Bound("CAT final_success", "mean", "final_success", (CAT,), ">=", 0.5),
+            Bound("NAM - CAT final_success", "difference", "final_success", (NAM, CAT), ">", 0.0),
+        ),
+    ),
+    Claim(
+        "herding: joint action learns (> 0) but ends below NAM and CAT",
+        (
+            Bound("joint final_success", "mean", "final_success", (JOINT,), ">", 0.0),
+            Bound("NAM - joint final_success", "difference", "final_success", (NAM, JOINT), ">", 0.0),
+            Bound("CAT - joint final_success", "difference", "final_success", (CAT, JOINT), ">", 0.0),
+        ),
+    ),
+    Claim(
+        "herding: nodes NAM < CAT < joint",
+        (
+            Bound("CAT / NAM nodes", "ratio", "nodes_total", (CAT, NAM), ">", 1.0),
+            Bound("joint / CAT nodes", "ratio", "nodes_total", (JOINT, CAT), ">", 1.0),
+        ),
+    ),
+    Claim(
+        "traffic: trials_to_80 shared <= 0.6 x individual",
+        (Bound("shared / individual trials_to_80", "ratio", "trials_to_80", (SHARED, INDIVIDUAL), "<=", 0.6, 0.5),),
+    ),
+    Claim(
+        "traffic: total nodes individual >= 1.3 x shared",
+        (Bound("individual / shared nodes", "ratio", "nodes_total", (INDIVIDUAL, SHARED), ">=", 1.3, 1.5),),
+    ),
+    Claim(
+        "traffic: the shared field is larger than the largest individual field",
+        (Bound("shared / largest individual field", "ratio", "nodes_max_field", (SHARED, INDIVIDUAL), ">", 1.0),),
+    ),
+)
+
+
+def per_seed(summary: dict[str, Any], measure: str) -> list[float | None]:
+    """One run's per-seed values of a measure (MEASURES) from its summary.json; None: the seed never reached 0.8."""
+    if measure == "final_success":
+        return [float(v) for v in summary["final_success_per_seed"]]
+    if measure == "trials_to_80":
+        return [None if v is None else float(v) for v in summary["trials_to_80_per_seed"]]
+    if measure == "nodes_total":
+        return [float(sum(f.values())) for f in summary["field_nodes_final"]]
+    if measure == "nodes_max_field":
+        return [float(max(f.values())) for f in summary["field_nodes_final"]]
+    raise ValueError(f"unknown measure {measure!r}; known: {', '.join(MEASURES)}")
+
+
+def judge(low: float, high: float, side: str, bound: float) -> bool:
+    """Whether the interval [low, high] lies wholly on the bound's side: above it for ">=" and ">", below for "<="."""
+    return SIDES[side](high if side == "<=" else low, bound)
+
+
+def check_bound(b: Bound, summaries: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """A bound measured: the statistic over all seeds, its bootstrap interval over seeds (the same resampled
+    seeds for each run) and whether it holds. A seed that never reaches 0.8 leaves a trials_to_80 bound
+    undecided (holds None); the interval then counts that seed at its run's trial count + 1."""
+    seeds = [summaries[r]["seeds"] for r in b.runs]
+    if any(s != seeds[0] for s in seeds):
+        raise ValueError(f"{b.statistic}: the runs {', '.join(b.runs)} ran on different seeds {seeds}")
+    values = {r: per_seed(summaries[r], b.measure) for r in b.runs}
+    never = {r: [s for s, v in zip(seeds[0], vs) if v is None] for r, vs in values.items()}
+    samples = [np.array([summaries[r]["trials"] + 1 if v is None else v for v in vs]) for r, vs in values.items()]
+    statistic = STATISTICS[b.kind]
+    estimate = float(statistic(*(a[None, :] for a in samples))[0])
+    low, high = bootstrap_interval(samples, statistic)
+    return {
+        "statistic": b.statistic,
+        "kind": b.kind,
+        "measure": b.measure,
+        "estimate": estimate,
+        "ci": [low, high],
+        "side": b.side,
+        "bound": b.bound,
+        "holds": None if any(never.values()) else judge(low, high, b.side, b.bound),
+        "paper": b.paper,
+        "ci_contains_paper": None if b.paper is None else low <= b.paper <= high,
+        "means": {r: float(a.mean()) for r, a in zip(b.runs, samples)},
+        "never_reached_80": {r: s for r, s in never.items() if s},
+    }
+
+
 def check_claims(s: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
-    """The paper's claims as testable thresholds, each with whether it holds and the measured numbers."""
-    nam, cat, joint = (s[f"herding-{t}"] for t in ("nam", "cat", "joint"))
-    shared, indiv = s["traffic-shared"], s["traffic-individual"]
-    t80_s, t80_i = shared["trials_to_80"], indiv["trials_to_80"]
-
-    def claim(text: str, holds: bool | None, measured: str) -> dict[str, Any]:
-        return {"claim": text, "holds": holds, "measured": measured}
-
-    return [
-        claim("herding: NAM final success >= 0.80", nam["final_success"] >= 0.80, f"{nam['final_success']:.3f}"),
-        claim(
-            "herding: CAT learns (>= 0.5) but ends below NAM",
-            0.5 <= cat["final_success"] < nam["final_success"],
-            f"CAT {cat['final_success']:.3f}, NAM {nam['final_success']:.3f}",
-        ),
-        claim(
-            "herding: joint action ends below NAM and CAT",
-            joint["final_success"] < min(nam["final_success"], cat["final_success"]),
-            f"joint {joint['final_success']:.3f}",
-        ),
-        claim(
-            "herding: nodes NAM < CAT < joint",
-            nam["nodes_total_final"] < cat["nodes_total_final"] < joint["nodes_total_final"],
-            f"{nam['nodes_total_final']:.0f} < {cat['nodes_total_final']:.0f} < {joint['nodes_total_final']:.0f}",
-        ),
-        claim(
-            "traffic: trials_to_80 shared <= 0.6 x individual",
-            None if t80_s is None or t80_i is None else t80_s <= 0.6 * t80_i,
-            f"shared {_fmt(t80_s)}, individual {_fmt(t80_i)}"
-            + ("" if t80_s is None or t80_i is None else f" (ratio {t80_s / t80_i:.2f})"),
-        ),
-        claim(
-            "traffic: total nodes individual >= 1.3 x shared",
-            indiv["nodes_total_final"] >= 1.3 * shared["nodes_total_final"],
-            f"individual {indiv['nodes_total_final']:.0f}, shared {shared['nodes_total_final']:.0f} "
-            f"(ratio {indiv['nodes_total_final'] / max(shared['nodes_total_final'], 1):.2f})",
-        ),
-        claim(
-            "traffic: the shared field is larger than the largest individual field",
-            shared["nodes_max_field_final"] > indiv["nodes_max_field_final"],
-            f"shared {shared['nodes_max_field_final']:.0f}, largest individual {indiv['nodes_max_field_final']:.0f}",
-        ),
-    ]
+    """Every claim whose runs are all in `s` (a summary.json per run name), each bound with its estimate and
+    bootstrap interval; a claim holds when all its bounds do, fails when one fails, and is undecided (None)
+    otherwise."""
+    checked = []
+    for claim in CLAIMS:
+        if not all(r in s for b in claim.bounds for r in b.runs):
+            continue
+        bounds = [check_bound(b, s) for b in claim.bounds]
+        verdicts = [b["holds"] for b in bounds]
+        holds = False if False in verdicts else (True if all(verdicts) else None)
+        checked.append({"claim": claim.text, "holds": holds, "bounds": bounds})
+    return checked
 
 
 def _fmt(v: float | None) -> str:
-    return "never" if v is None else f"{v:.0f}"
+    return "never" if v is None else f"{v:,.0f}"
 
 
 def markdown(report: dict[str, Any]) -> str:
-    """results.md: one table of headline numbers, one of the paper's claims."""
+    """results.md: one table of headline numbers, one of the paper's claims with their bootstrap intervals."""
+    seeds, boot = report["seeds"], report["bootstrap"]
     lines = [
-        f"# falconet figures: {report['trials']} trials x {report['seeds']} seed(s), {report['mode']}",
+        f"# falconet figures: {report['trials']} trials x {len(seeds)} seed(s) "
+        f"(seeds {seed_text(range(seeds[0], seeds[-1] + 1))}), {report['mode']}",
         "",
         "| run | final_success | trials_to_80 | nodes (total) | nodes (largest field) |",
         "|---|---|---|---|---|",
@@ -259,12 +445,20 @@ def markdown(report: dict[str, Any]) -> str:
     for name, h in report["runs"].items():
         lines.append(
             f"| {name} | {h['final_success']:.3f} | {_fmt(h['trials_to_80'])} | "
-            f"{h['nodes_total_final']:.0f} | {h['nodes_max_field_final']:.0f} |"
+            f"{_fmt(h['nodes_total_final'])} | {_fmt(h['nodes_max_field_final'])} |"
         )
-    lines += ["", "| claim (the paper's) | holds | measured |", "|---|---|---|"]
+    level = f"{boot['level']:.0%}"
+    lines += [
+        "",
+        f"| claim (the paper's) | holds | statistic: estimate [{level} interval] | holds when | means over seeds |",
+        "|---|---|---|---|---|",
+    ]
     for c in report["claims"]:
         verdict = {True: "yes", False: "no", None: "n/a"}[c["holds"]]
-        lines.append(f"| {c['claim']} | {verdict} | {c['measured']} |")
+        stats = "; ".join(_bound_estimate(b) for b in c["bounds"])
+        needs = "; ".join(_bound_needs(b) for b in c["bounds"])
+        means = "; ".join(_bound_means(b) for b in c["bounds"])
+        lines.append(f"| {c['claim']} | {verdict} | {stats} | {needs} | {means} |")
     if report.get("reused"):
         lines += [
             "",
@@ -276,7 +470,33 @@ def markdown(report: dict[str, Any]) -> str:
         "",
         f"wall time {report['wall_s']:.0f} s. final_success: mean success over the last 10% of trials, "
         "averaged over seeds; trials_to_80: first trial where the 100-trial moving average reaches 0.8 "
-        "(mean over seeds; never if a seed does not reach it).",
+        "(mean over seeds; never if a seed does not reach it). Each claim's statistic is a mean, ratio of means "
+        f"or difference of means over seeds; its {level} interval is a percentile bootstrap over seeds "
+        f"({boot['resamples']:,} resamples, the same seeds for every run, bootstrap seed {boot['seed']}), and a "
+        "claim holds only when every interval lies wholly on its side of the bound; n/a: a seed never reached "
+        "0.8 (counted at the trial count + 1 in the interval shown).",
         "",
     ]
     return "\n".join(lines)
+
+
+def _bound_estimate(b: dict[str, Any]) -> str:
+    digits = 2 if b["kind"] == "ratio" else 3
+    low, high = b["ci"]
+    return f"{b['statistic']}: {b['estimate']:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+def _bound_needs(b: dict[str, Any]) -> str:
+    text = f"interval {b['side']} {b['bound']:g}"
+    if b["paper"] is not None:
+        where = "inside" if b["ci_contains_paper"] else "outside"
+        text += f" (paper {b['paper']:g}: {where} the interval)"
+    return text
+
+
+def _bound_means(b: dict[str, Any]) -> str:
+    success = b["measure"] == "final_success"
+    text = ", ".join(f"{run} {m:.3f}" if success else f"{run} {m:,.0f}" for run, m in b["means"].items())
+    for run, never in b["never_reached_80"].items():
+        text += f" ({run} never reached 0.8 on seed(s) {', '.join(map(str, never))})"
+    return text
