@@ -1,62 +1,119 @@
-"""`falconet figures`: the files it writes, and the claim checks on hand-made summaries."""
+"""`falconet figures`: the files it writes, and the claims judged by their bootstrap intervals on hand-made
+summaries."""
 
 from __future__ import annotations
 
 import csv
 import json
 
+import numpy as np
 import pytest
 
 from launch.cli import main
-from launch.tools.figures import EXPERIMENTS, FIGURES, check_claims
+from launch.tools.figures import CURVE_CSV_COLUMNS, EXPERIMENTS, FIGURES, check_claims
+
+SPREAD = np.array([-0.02, -0.01, 0.0, 0.01, 0.02])  # per-seed values spread +-2% around a run's mean
 
 
-def _summary(final: float, t80: float | None, total: float, largest: float) -> dict:
-    return {"final_success": final, "trials_to_80": t80, "nodes_total_final": total, "nodes_max_field_final": largest}
-
-
-def _paper_like() -> dict[str, dict]:
+def _run(final: float, t80: float | None, total: float, largest: float | None = None) -> dict:
+    """A summary.json of five seeds whose per-seed values spread by SPREAD around the given means; t80 None: no
+    seed reaches 0.8; `largest`: the largest field, the other nodes in as few equal smaller fields as fit
+    (without it one field holds every node)."""
+    big = total if largest is None else largest
+    others = int(np.ceil((total - big) / big))  # fields beside the largest, each of (total - big) / others
     return {
-        "herding-nam": _summary(0.9, 500, 900, 900),
-        "herding-cat": _summary(0.6, None, 1500, 1500),
-        "herding-joint": _summary(0.1, None, 5000, 5000),
-        "traffic-shared": _summary(0.95, 300, 1000, 1000),
-        "traffic-individual": _summary(0.9, 600, 1600, 420),
+        "seeds": [0, 1, 2, 3, 4],
+        "trials": 3000,
+        "final_success_per_seed": [final * (1 + d) for d in SPREAD],
+        "trials_to_80_per_seed": [None if t80 is None else t80 * (1 + d) for d in SPREAD],
+        "field_nodes_final": [
+            {"largest": big * (1 + d), **{f"f{i}": (total - big) * (1 + d) / others for i in range(others)}}
+            for d in SPREAD
+        ],
     }
 
 
+PAPER_LIKE = {
+    "herding-nam": {"final": 0.9, "t80": 500, "total": 900},
+    "herding-cat": {"final": 0.6, "t80": None, "total": 1500},
+    "herding-joint": {"final": 0.1, "t80": None, "total": 5000},
+    "traffic-shared": {"final": 0.95, "t80": 300, "total": 1000},
+    "traffic-individual": {"final": 0.9, "t80": 600, "total": 1600, "largest": 420},
+}
+
+
+def _summaries(**changes: dict) -> dict[str, dict]:
+    return {name: _run(**{**args, **changes.get(name.replace("-", "_"), {})}) for name, args in PAPER_LIKE.items()}
+
+
 def test_claims_hold_on_paper_like_numbers() -> None:
-    claims = check_claims(_paper_like())
+    claims = check_claims(_summaries())
     assert len(claims) == 7
     assert all(c["holds"] for c in claims), [c for c in claims if not c["holds"]]
+    for c in claims:
+        for b in c["bounds"]:
+            assert b["ci"][0] <= b["estimate"] <= b["ci"][1]
 
 
 @pytest.mark.parametrize(
     "run, change, claim_index",
     [
-        ("herding-nam", {"final_success": 0.79}, 0),
-        ("herding-cat", {"final_success": 0.95}, 1),  # CAT above NAM
-        ("herding-cat", {"final_success": 0.45}, 1),  # CAT does not learn
-        ("herding-joint", {"final_success": 0.7}, 2),  # joint above CAT
-        ("herding-cat", {"nodes_total_final": 800}, 3),  # CAT smaller than NAM
-        ("traffic-shared", {"trials_to_80": 400}, 4),  # 400 / 600 = 0.67 > 0.6
-        ("traffic-individual", {"nodes_total_final": 1200}, 5),  # 1.2 x shared
-        ("traffic-individual", {"nodes_max_field_final": 1000}, 6),
+        ("herding_nam", {"final": 0.79}, 0),
+        ("herding_cat", {"final": 0.95}, 1),  # CAT above NAM
+        ("herding_cat", {"final": 0.45}, 1),  # CAT does not learn
+        ("herding_joint", {"final": 0.7}, 2),  # joint above CAT
+        ("herding_joint", {"final": 0.0}, 2),  # joint learns nothing
+        ("herding_cat", {"total": 800}, 3),  # CAT smaller than NAM
+        ("traffic_shared", {"t80": 400}, 4),  # 400 / 600 = 0.67 > 0.6
+        ("traffic_individual", {"total": 1200, "largest": 420}, 5),  # 1.2 x shared
+        ("traffic_individual", {"total": 2000, "largest": 1000}, 6),  # 2.0 x shared, but one field as large
     ],
 )
 def test_each_claim_fails_when_its_numbers_do_not_hold(run, change, claim_index) -> None:
-    summaries = _paper_like()
-    summaries[run] = {**summaries[run], **change}
-    holds = [c["holds"] for c in check_claims(summaries)]
+    holds = [c["holds"] for c in check_claims(_summaries(**{run: change}))]
     assert holds[claim_index] is False
     assert sum(h is False for h in holds) == 1
 
 
-def test_trials_to_80_never_reached_is_not_applicable() -> None:
-    summaries = _paper_like()
-    summaries["traffic-individual"] = {**summaries["traffic-individual"], "trials_to_80": None}
-    claim = check_claims(summaries)[4]
-    assert claim["holds"] is None and "never" in claim["measured"]
+def _traffic(shared_t80: list[float], individual_t80: list[float]) -> dict[str, dict]:
+    runs = {"traffic-shared": _run(0.9, 500, 1000), "traffic-individual": _run(0.9, 500, 1600, largest=420)}
+    for name, t80 in (("traffic-shared", shared_t80), ("traffic-individual", individual_t80)):
+        runs[name]["trials_to_80_per_seed"] = t80
+    return runs
+
+
+def test_a_claim_holds_only_when_its_whole_interval_does() -> None:
+    """Two seed sets with the same kind of mean ratio: a tight one whose interval lies below 0.6, and a wide
+    one whose estimate (0.575) is below 0.6 but whose interval straddles it."""
+    tight = check_claims(_traffic([300, 310, 290, 305, 295], [800] * 5))[0]["bounds"][0]
+    assert tight["holds"] is True and tight["ci"][1] < 0.6
+    wide = check_claims(_traffic([300, 500, 350, 450, 700], [800] * 5))[0]["bounds"][0]
+    assert wide["estimate"] == pytest.approx(460 / 800) and wide["estimate"] <= 0.6
+    assert wide["ci"][0] < 0.6 < wide["ci"][1] and wide["holds"] is False
+    assert wide["paper"] == 0.5 and wide["ci_contains_paper"] is True
+
+
+def test_trials_to_80_never_reached_is_undecided() -> None:
+    runs = _traffic([300, 310, 290, 305, 295], [800, 800, None, 800, 800])
+    claim = check_claims(runs)[0]
+    assert claim["holds"] is None
+    assert claim["bounds"][0]["never_reached_80"] == {"traffic-individual": [2]}
+    assert claim["bounds"][0]["means"]["traffic-individual"] == pytest.approx((4 * 800 + 3001) / 5)
+
+
+def test_only_the_claims_of_the_runs_given_are_checked() -> None:
+    traffic = check_claims({k: v for k, v in _summaries().items() if k.startswith("traffic")})
+    assert [c["claim"].split(":")[0] for c in traffic] == ["traffic"] * 3
+    assert [c["claim"] for c in check_claims({"herding-nam": _run(0.9, 500, 900)})] == [
+        "herding: NAM final success >= 0.80"
+    ]
+
+
+def test_runs_on_different_seeds_are_refused() -> None:
+    runs = _summaries()
+    runs["traffic-shared"]["seeds"] = [5, 6, 7, 8, 9]
+    with pytest.raises(ValueError, match="different seeds"):
+        check_claims(runs)
 
 
 @pytest.mark.slow
@@ -68,7 +125,7 @@ def test_figures_command_writes_pngs_csvs_table_and_runs(tmp_path, capsys) -> No
         with open(out / f"{stem}.csv", newline="") as fh:
             rows = list(csv.reader(fh))
         labels = {e.name: e.label for e in EXPERIMENTS}
-        assert rows[0] == ["trial"] + [f"{labels[n]} {k}" for n in names for k in ("mean", "min", "max")]
+        assert rows[0] == ["trial"] + [f"{labels[n]} {k}" for n in names for k in CURVE_CSV_COLUMNS]
         expected_rows = 1 if column == "success" else 12  # 12 trials: one full moving-average window
         assert len(rows) - 1 == expected_rows
     report = json.loads((out / "figures.json").read_text())

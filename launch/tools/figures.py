@@ -497,6 +497,5 @@ def _bound_needs(b: dict[str, Any]) -> str:
 def _bound_means(b: dict[str, Any]) -> str:
     success = b["measure"] == "final_success"
     text = ", ".join(f"{run} {m:.3f}" if success else f"{run} {m:,.0f}" for run, m in b["means"].items())
-    for run, never in b["never_reached_80"].items():
-        text += f" ({run} never reached 0.8 on seed(s) {', '.join(map(str, never))})"
-    return text
+    never = [f"{run} on seed(s) {', '.join(map(str, seeds))}" for run, seeds in b["never_reached_80"].items()]
+    return text + (f" (never reached 0.8: {'; '.join(never)})" if never else "")
