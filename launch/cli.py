@@ -367,8 +367,9 @@ def build_parser() -> argparse.ArgumentParser:
         "figures",
         help="the paper's four experiments: PNGs, CSVs and a results table",
         description="Traffic shared vs individual (Figures 2, 3) and herding CAT vs NAM vs "
-        "joint action (Figures 5, 6); writes PNGs, CSVs, results.md and "
-        "figures.json into --out, and each run's results under --out/runs/.",
+        "joint action (Figures 5, 6), or the experiments --only names; writes PNGs, CSVs, results.md and "
+        "figures.json into --out, and each run's results under --out/runs/. Every claim is judged by its "
+        "95% bootstrap interval over the seeds (docs/results.md).",
     )
     figures.add_argument("--trials", type=int, default=3000, help="trials per seed (default 3000)")
     figures.add_argument(

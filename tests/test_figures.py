@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import csv
 import json
+from typing import Any
 
 import numpy as np
 import pytest
 
 from launch.cli import main
-from launch.tools.figures import CURVE_CSV_COLUMNS, EXPERIMENTS, FIGURES, check_claims
+from launch.tools.figures import CURVE_CSV_COLUMNS, EXPERIMENTS, FIGURES, check_claims, markdown
 
 SPREAD = np.array([-0.02, -0.01, 0.0, 0.01, 0.02])  # per-seed values spread +-2% around a run's mean
 
@@ -33,7 +34,7 @@ def _run(final: float, t80: float | None, total: float, largest: float | None = 
     }
 
 
-PAPER_LIKE = {
+PAPER_LIKE: dict[str, dict[str, Any]] = {
     "herding-nam": {"final": 0.9, "t80": 500, "total": 900},
     "herding-cat": {"final": 0.6, "t80": None, "total": 1500},
     "herding-joint": {"final": 0.1, "t80": None, "total": 5000},
@@ -75,7 +76,7 @@ def test_each_claim_fails_when_its_numbers_do_not_hold(run, change, claim_index)
     assert sum(h is False for h in holds) == 1
 
 
-def _traffic(shared_t80: list[float], individual_t80: list[float]) -> dict[str, dict]:
+def _traffic(shared_t80: list[float | None], individual_t80: list[float | None]) -> dict[str, dict]:
     runs = {"traffic-shared": _run(0.9, 500, 1000), "traffic-individual": _run(0.9, 500, 1600, largest=420)}
     for name, t80 in (("traffic-shared", shared_t80), ("traffic-individual", individual_t80)):
         runs[name]["trials_to_80_per_seed"] = t80
@@ -91,6 +92,30 @@ def test_a_claim_holds_only_when_its_whole_interval_does() -> None:
     assert wide["estimate"] == pytest.approx(460 / 800) and wide["estimate"] <= 0.6
     assert wide["ci"][0] < 0.6 < wide["ci"][1] and wide["holds"] is False
     assert wide["paper"] == 0.5 and wide["ci_contains_paper"] is True
+    assert wide["straddles_bound"] and not tight["straddles_bound"]
+
+
+def test_results_table_says_when_an_interval_straddles_the_bound() -> None:
+    wide, failing = (_traffic([300, 500, 350, 450, 700], [800] * 5), _traffic([700, 710, 690, 705, 695], [800] * 5))
+    report = {
+        "trials": 3000,
+        "seeds": [0, 1, 2, 3, 4],
+        "mode": "inprocess",
+        "wall_s": 1.0,
+        "runs": {},
+        "bootstrap": {"level": 0.95, "resamples": 10_000, "seed": 1},
+    }
+    rows = {
+        name: [
+            line
+            for line in markdown({**report, "claims": check_claims(runs)}).splitlines()
+            if "trials_to_80 shared" in line
+        ][0]
+        for name, runs in (("wide", wide), ("failing", failing))
+    }
+    assert "| no (the interval straddles the bound) |" in rows["wide"] and "0.57 [" in rows["wide"]
+    assert "| no |" in rows["failing"] and "(paper 0.5: outside the interval)" in rows["failing"]
+    assert "(seeds 0-4)" in markdown({**report, "claims": []})
 
 
 def test_trials_to_80_never_reached_is_undecided() -> None:

@@ -406,6 +406,7 @@ def check_bound(b: Bound, summaries: dict[str, dict[str, Any]]) -> dict[str, Any
         "side": b.side,
         "bound": b.bound,
         "holds": None if any(never.values()) else judge(low, high, b.side, b.bound),
+        "straddles_bound": low <= b.bound <= high,
         "paper": b.paper,
         "ci_contains_paper": None if b.paper is None else low <= b.paper <= high,
         "means": {r: float(a.mean()) for r, a in zip(b.runs, samples)},
@@ -455,6 +456,8 @@ def markdown(report: dict[str, Any]) -> str:
     ]
     for c in report["claims"]:
         verdict = {True: "yes", False: "no", None: "n/a"}[c["holds"]]
+        if c["holds"] is False and not any(b["holds"] is False and not b["straddles_bound"] for b in c["bounds"]):
+            verdict = "no (the interval straddles the bound)"
         stats = "; ".join(_bound_estimate(b) for b in c["bounds"])
         needs = "; ".join(_bound_needs(b) for b in c["bounds"])
         means = "; ".join(_bound_means(b) for b in c["bounds"])
@@ -473,8 +476,9 @@ def markdown(report: dict[str, Any]) -> str:
         "(mean over seeds; never if a seed does not reach it). Each claim's statistic is a mean, ratio of means "
         f"or difference of means over seeds; its {level} interval is a percentile bootstrap over seeds "
         f"({boot['resamples']:,} resamples, the same seeds for every run, bootstrap seed {boot['seed']}), and a "
-        "claim holds only when every interval lies wholly on its side of the bound; n/a: a seed never reached "
-        "0.8 (counted at the trial count + 1 in the interval shown).",
+        'claim holds only when every interval lies wholly on its side of the bound; "straddles": the interval '
+        "holds the bound, so these seeds show the claim neither way; n/a: a seed never reached 0.8 (counted at "
+        "the trial count + 1 in the interval shown).",
         "",
     ]
     return "\n".join(lines)
