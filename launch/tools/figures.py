@@ -406,7 +406,7 @@ def check_bound(b: Bound, summaries: dict[str, dict[str, Any]]) -> dict[str, Any
         "side": b.side,
         "bound": b.bound,
         "holds": None if any(never.values()) else judge(low, high, b.side, b.bound),
-        "straddles_bound": low <= b.bound <= high,
+        "straddles_bound": low < b.bound < high,
         "paper": b.paper,
         "ci_contains_paper": None if b.paper is None else low <= b.paper <= high,
         "means": {r: float(a.mean()) for r, a in zip(b.runs, samples)},
