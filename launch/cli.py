@@ -114,6 +114,9 @@ def _add_distributed_options(p: argparse.ArgumentParser) -> None:
             "zenoh_config": "Zenoh JSON5 config for every process",
             "run": "run name; seed s runs as NAME-s<s> under falconet/NAME-s<s>/ (default falconet-<random>)",
             "log_level": "logging level of the child processes, whose logs are files (default INFO, or $FALCONET_LOG)",
+            "transport": "of store, world and agents: peer (direct links, the router for discovery) or client "
+            "(every message through the router); default $FALCONET_TRANSPORT or client; client with --secure "
+            '(docs/distributed.md, "Transport")',
         },
     )
     g = p.add_argument_group("distributed mode")
@@ -165,6 +168,11 @@ def _distributed_options(config: RunConfig, args: argparse.Namespace) -> Distrib
             "--secure makes credentials for a router of its own; to join a router elsewhere make the "
             "files with `falconet secure-config` and pass --secure-dir DIR"
         )
+    if secure and args.transport == "peer":
+        raise ValueError(
+            "--transport peer with --secure: direct peer links bypass the router's access control, so a "
+            "secured run uses client transport (docs/secure.md)"
+        )
     run = args.run or (load(args.secure_dir).base_run if args.secure_dir else None)
     if args.resume is not None:
         run = resume_run(config, run)
@@ -183,6 +191,7 @@ def _distributed_options(config: RunConfig, args: argparse.Namespace) -> Distrib
         rejoin_timeout=args.rejoin_timeout,
         store_wait=args.store_wait,
         resume=args.resume is not None,
+        **({"transport": args.transport} if args.transport else {}),
     )
     if secure:
         assert options.run is not None  # DistributedOptions names an unnamed run
@@ -316,6 +325,10 @@ def cmd_bench(args: argparse.Namespace, rest: list[str]) -> int:
         from launch.tools.bench_step import step_main
 
         return step_main(rest)
+    if args.what == "modes":
+        from launch.tools.bench_modes import modes_main
+
+        return modes_main(rest)
     raise ValueError(f"unknown benchmark {args.what!r}")
 
 
@@ -426,8 +439,10 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument(
         "--replay", default=None, metavar="FILE", help="herding: also draw the team policy's first trial (GIF or PNG)"
     )
-    b = sub.add_parser("bench", help="benchmarks that print numbers (engine, bus, step)", add_help=False)
-    b.add_argument("what", choices=["engine", "bus", "step"], help="which benchmark; `falconet bench engine --help`")
+    b = sub.add_parser("bench", help="benchmarks that print numbers (engine, bus, step, modes)", add_help=False)
+    b.add_argument(
+        "what", choices=["engine", "bus", "step", "modes"], help="which benchmark; `falconet bench engine --help`"
+    )
     for name, what in SERVICES.items():
         sub.add_parser(name, help=f"{what[1]}; `falconet {name} --help`", add_help=False)
     sub.add_parser(

@@ -29,6 +29,7 @@ from launch.results import WINDOW, Progress, SeedResult, TrialsCsvRow
 from launch.router import Router, local_router
 from launch.secure import SecureSetup
 from wire import (
+    TRANSPORTS,
     Control,
     Keys,
     TrialRecord,
@@ -36,6 +37,8 @@ from wire import (
     callback,
     check_name,
     configure_runtime,
+    default_transport,
+    is_loopback,
     make_config,
     payload_bytes,
 )
@@ -276,9 +279,13 @@ class DistributedOptions:
     rejoin_timeout: float = DEFAULTS.supervised_rejoin_timeout  # the world waits this long for what left
     store_wait: float = DEFAULTS.supervised_store_wait  # an agent waits this long for the store to come back
     resume: bool = False  # continue the run in config.out (run: from resume_run)
+    # of store, world and agents: peer or client (child_transport); default $FALCONET_TRANSPORT or client
+    transport: str = field(default_factory=default_transport)
 
     def __post_init__(self) -> None:
         self.run = check_name("--run", self.run or f"falconet-{secrets.token_hex(3)}")
+        if self.transport not in TRANSPORTS:
+            raise ValueError(f"--transport must be one of {', '.join(TRANSPORTS)}, got {self.transport!r}")
         if isinstance(self.max_restarts, bool) or not isinstance(self.max_restarts, int) or self.max_restarts < 0:
             raise ValueError(f"--max-restarts must be an integer >= 0, got {self.max_restarts!r}")
         for flag, value, positive in (
@@ -299,6 +306,26 @@ class DistributedOptions:
     def config_file(self, role: str) -> str | None:
         """The Zenoh config of the launcher's own session or of the embedded router."""
         return self.secure.config_path(role) if self.secure else self.zenoh_config
+
+
+def child_transport(options: DistributedOptions, endpoints: list[str]) -> str:
+    """The transport of the store, world and agents (docs/distributed.md, "Transport"): options.transport,
+    except client for a secured run (direct peer links would bypass the router's access control) and for
+    remote agents reached through a router on a loopback endpoint (the children would listen where no other
+    host reaches them, and peers that cannot link exchange nothing)."""
+    if options.transport == "client":
+        return "client"
+    if options.secure is not None:
+        log.info("secured run: store, world and agents use client transport (docs/secure.md)")
+        return "client"
+    if options.remote_agents and all(is_loopback(ep) for ep in endpoints):
+        log.warning(
+            "remote agents and a router reached on %s: store, world and agents use client transport "
+            "(connect to the router's routable address for peer links)",
+            ", ".join(endpoints),
+        )
+        return "client"
+    return options.transport
 
 
 def run_distributed(
@@ -442,7 +469,9 @@ def _run_seed(
     ]
     detach_live = live(session, run) if live is not None else None
     group = ProcessGroup(log_dir, events, append=bool(done))
+    transport = child_transport(options, endpoints)
     common = ["--run", run, "--log-level", options.log_level, "--connect-timeout", str(options.connect_timeout)]
+    common += ["--transport", transport]
     for ep in endpoints:
         common += ["--connect", ep]
     progress = Progress(f"{config.domain} seed {seed} (distributed)", config.trials, stream=stream)
@@ -490,7 +519,7 @@ def _run_seed(
         if options.remote_agents:
             print(
                 f"waiting for remote agents {', '.join(options.remote_agents)} of run {run!r}: start each "
-                f"with `falconet agent --connect <router> --run {run} --id ID"
+                f"with `falconet agent --connect <router> --run {run} --id ID --transport {transport}"
                 f"{' --zenoh-config ' + str(options.secure.directory / 'agent-ID.json5') if options.secure else ''}`",
                 file=stream,
                 flush=True,
@@ -681,4 +710,5 @@ __all__ = [
     "STOP_ORDER",
     "NO_RESTART",
     "restart_args",
+    "child_transport",
 ]

@@ -97,6 +97,7 @@ def build_parser(prog: str = "falconet router") -> argparse.ArgumentParser:
         p,
         run_required=False,
         run_default=None,
+        transport=False,
         helps={
             "listen": f"endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; default {DEFAULT_LISTEN})",
             "connect": "another router to connect to (repeatable)",

@@ -513,17 +513,27 @@ def test_control_done_ends_an_agent(router, procs):
 @pytest.mark.slow
 @pytest.mark.integration
 def test_bench_bus_smoke():
-    """`falconet bench bus` in miniature: raw latencies and one system run, positive and formatted."""
+    """`falconet bench bus` in miniature: raw latencies, the floor and one system run over clients and over
+    peers, positive and formatted."""
     from launch.tools.bench_bus import bench_bus, format_bus
 
     result = bench_bus((1,), seconds=0.2, trials=3)
     raw = result["raw"]
-    for name in ("pubsub_one_way", "pubsub_round_trip", "router_get_round_trip", "get_round_trip"):
+    for name in (
+        "pubsub_one_way",
+        "pubsub_round_trip",
+        "router_get_round_trip",
+        "get_round_trip",
+        "peer_get_round_trip",
+    ):
         assert raw[name]["n"] > 10 and 0 < raw[name]["p50_ms"] <= raw[name]["p99_ms"]
-    (floor,) = result["floor"]
-    assert floor["agents"] == 1 and floor["n"] > 10 and 0 < floor["p50_ms"] <= floor["p99_ms"]
-    (system,) = result["system"]
-    assert system["agents"] == 1 and system["env_steps"] == 30 and system["env_steps_per_s"] > 0
+    assert [f["transport"] for f in result["floor"]] == ["client", "peer"]
+    for floor in result["floor"]:
+        assert floor["agents"] == 1 and floor["n"] > 10 and 0 < floor["p50_ms"] <= floor["p99_ms"]
+    assert [s["options"] for s in result["system"]] == [{"transport": "client"}, {"transport": "peer"}]
+    for system in result["system"]:
+        assert system["agents"] == 1 and system["env_steps"] == 30 and system["env_steps_per_s"] > 0
+        assert system["missing"] == 0
     assert result["targets"] == {}  # no 3-agent row
     text = format_bus(result)
     assert "client -> router -> client (R)" in text and "bare step, no falconet code" in text

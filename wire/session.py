@@ -2,10 +2,14 @@
 
 Every falconet process takes the same flags (add_zenoh_args): ``--connect ENDPOINT`` and ``--listen ENDPOINT``
 (repeatable), ``--zenoh-config FILE`` (a Zenoh JSON5 config passed through: auth, TLS, ACL, lease, ...),
-``--connect-timeout S`` and ``--run NAME``. The config file is the base; falconet then sets the mode of the
-process's role (``client`` for store, world and agents; ``router`` for the router), turns multicast and
-gossip scouting off (a stray router on the host must not join a run), raises the link's queue of data batches to at least TX_QUEUE_BATCHES (see
-configure_runtime), and sets the endpoints given on the command line.
+``--connect-timeout S``, ``--run NAME`` and, for store, world and agents, ``--transport peer|client``. The
+config file is the base; falconet then sets the mode (``peer`` or ``client`` for store, world and agents,
+``router`` for the router), turns multicast scouting off (a stray router on the host must not join a run),
+turns gossip scouting on for routers and peers only (peers learn each other's endpoints from the router and
+link directly; clients send everything through the router), raises the link's queue of data batches to at
+least TX_QUEUE_BATCHES (see configure_runtime), and sets the endpoints given on the command line; a peer
+without ``--listen`` listens on a free port of the address its host routes the router's address from
+(peer_listen). docs/distributed.md, "Transport", says which to use when.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import argparse
 import json
 import logging
 import os
+import socket
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -65,6 +70,17 @@ def configure_runtime() -> str | None:
     return value
 
 
+TRANSPORTS = ("peer", "client")
+DEFAULT_TRANSPORT = "client"
+"""The transport of store, world and agents unless $FALCONET_TRANSPORT or --transport says otherwise: "peer"
+(direct links between them, the router only for discovery and for clients) or "client" (every message through
+the router). Client, because over peers the world's node counts after a trial may miss the agents' last
+learns of that trial (docs/distributed.md, "Transport")."""
+# How peers find each other: the router gossips the endpoints of the peers linked to it, and of each pair of
+# peers the one with the greater Zenoh id opens the link (one link per pair, not two).
+GOSSIP_AUTOCONNECT = {"router": [], "peer": ["router", "peer"]}
+GOSSIP_STRATEGY = {"peer": {"to_router": "always", "to_peer": "greater-zid"}}
+
 CONNECT_TIMEOUT = 10.0  # seconds a process keeps trying to reach the router at start (wire.cli.DEFAULTS)
 
 
@@ -74,10 +90,12 @@ def add_zenoh_args(
     run_default: str | None = "falconet",
     helps: dict[str, str] | None = None,
     child: bool = True,
+    transport: bool = True,
 ) -> None:
     """The session flags of every falconet program (see the module docstring): `helps` replaces the help of
-    a flag (by its dest: connect, listen, zenoh_config, run, log_level) where a program uses it its own way; `child`
-    adds the hidden --exit-with-parent of processes the launcher starts."""
+    a flag (by its dest: connect, listen, zenoh_config, run, log_level, transport) where a program uses it its
+    own way; `child` adds the hidden --exit-with-parent of processes the launcher starts; `transport` the
+    --transport flag (all but the router)."""
     helps = helps or {}
     g = parser.add_argument_group("session")
     g.add_argument(
@@ -120,6 +138,18 @@ def add_zenoh_args(
         metavar="NAME",
         help=helps.get("run", "run name: every key is under falconet/<run>/"),
     )
+    if transport:
+        g.add_argument(
+            "--transport",
+            choices=TRANSPORTS,
+            default=None,
+            help=helps.get(
+                "transport",
+                f"peer: direct links to the other peers of the run, the router for discovery; client: every "
+                f"message through the router (default $FALCONET_TRANSPORT or {DEFAULT_TRANSPORT}; client "
+                f"with a --zenoh-config that holds user/password credentials)",
+            ),
+        )
     if child:
         g.add_argument("--exit-with-parent", type=int, default=None, metavar="PID", help=argparse.SUPPRESS)
     g.add_argument(
@@ -150,46 +180,136 @@ def make_config(
     """A zenoh.Config for one falconet process (see the module docstring for what is set)."""
     if mode not in ("client", "router", "peer"):
         raise ValueError(f"mode must be client, router or peer, got {mode!r}")
-    if config_file:
-        try:
-            conf = zenoh.Config.from_file(config_file)
-        except Exception as exc:
-            raise ValueError(f"cannot read Zenoh config {config_file}: {exc}") from None
-    else:
-        conf = zenoh.Config()
+    conf = _read_config(config_file)
     connect, listen = list(connect or []), list(listen or [])
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", json.dumps(mode != "client"))
+    if mode != "client":
+        conf.insert_json5("scouting/gossip/multihop", "false")
+        conf.insert_json5("scouting/gossip/autoconnect", json.dumps(GOSSIP_AUTOCONNECT))
+        conf.insert_json5("scouting/gossip/autoconnect_strategy", json.dumps(GOSSIP_STRATEGY))
     try:
         batches = int(json.loads(conf.get_json("transport/link/tx/queue/size/data")))
     except Exception:
         batches = 0
     if batches < TX_QUEUE_BATCHES:
         conf.insert_json5("transport/link/tx/queue/size/data", str(TX_QUEUE_BATCHES))
-    if mode == "client" and not connect and not listen and not _has_endpoints(conf, "connect"):
+    if mode != "router" and not connect and not (listen and mode == "client") and not _endpoints(conf, "connect"):
         connect = [DEFAULT_ENDPOINT]
+    if mode == "peer" and not listen and not _endpoints(conf, "listen"):
+        listen = peer_listen(connect or _endpoints(conf, "connect"))
     try:
         if connect:
             conf.insert_json5("connect/endpoints", json.dumps(connect))
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(listen))
-        if connect_timeout is not None and mode == "client":
+        if connect_timeout is not None and mode != "router":
+            # like a client, a peer that cannot reach the router within the timeout fails to open
             conf.insert_json5("connect/timeout_ms", str(int(max(0.0, connect_timeout) * 1000)))
+            conf.insert_json5("connect/exit_on_failure", "true")
     except Exception as exc:
         raise ValueError(f"bad endpoint in {connect + listen}: {exc}") from None
     return conf
 
 
-def _has_endpoints(conf: zenoh.Config, section: str) -> bool:
+def _read_config(config_file: str | None) -> zenoh.Config:
+    if not config_file:
+        return zenoh.Config()
+    try:
+        return zenoh.Config.from_file(config_file)
+    except Exception as exc:
+        raise ValueError(f"cannot read Zenoh config {config_file}: {exc}") from None
+
+
+def peer_listen(connect: list[str]) -> list[str]:
+    """The listen endpoint of a peer that was given none: a free TCP port on the address this host sends
+    from to reach the first router endpoint with an IP address (the source address of that route, found with
+    an unconnected UDP socket: no packet is sent). The other peers reach it there whenever they reach the
+    router the same way; a router on 127.0.0.1 gives 127.0.0.1. Never the wildcard address, whose gossiped
+    endpoints name every interface of the host, unreachable ones too."""
+    for endpoint in connect:
+        address = _ip_address(endpoint)
+        if address is None:
+            continue
+        host, port = address
+        try:
+            family, _, _, _, sockaddr = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)[0]
+            with socket.socket(family, socket.SOCK_DGRAM) as probe:
+                probe.connect(sockaddr)
+                source = probe.getsockname()[0]
+        except OSError as exc:
+            log.warning("no route to the router at %s (%s): listening on 127.0.0.1", endpoint, exc)
+            continue
+        return [f"tcp/[{source}]:0" if ":" in source else f"tcp/{source}:0"]
+    return ["tcp/127.0.0.1:0"]
+
+
+def _ip_address(endpoint: str) -> tuple[str, int] | None:
+    """(host, port) of a tcp/udp/tls/quic/ws endpoint (metadata and config after ? or # dropped), else None."""
+    proto, sep, rest = endpoint.partition("/")
+    if not sep or proto not in ("tcp", "udp", "tls", "quic", "ws"):
+        return None
+    host, _, port = rest.split("?", 1)[0].split("#", 1)[0].rpartition(":")
+    if not host or not port.isdigit():
+        return None
+    return host.strip("[]"), int(port)
+
+
+def default_transport() -> str:
+    """$FALCONET_TRANSPORT (peer or client), else DEFAULT_TRANSPORT; ValueError for another value."""
+    value = os.environ.get("FALCONET_TRANSPORT", "").strip() or DEFAULT_TRANSPORT
+    if value not in TRANSPORTS:
+        raise ValueError(f"$FALCONET_TRANSPORT must be one of {', '.join(TRANSPORTS)}, got {value!r}")
+    return value
+
+
+def resolve_transport(transport: str | None, config_file: str | None = None) -> str:
+    """The transport of a store, world or agent: `transport` (--transport) if given, else client when the
+    config file holds user/password credentials (a secured run: the router's ACL must see every message),
+    else default_transport(). ValueError for peer with such credentials: direct links would bypass the ACL."""
+    if transport is not None and transport not in TRANSPORTS:
+        raise ValueError(f"--transport must be one of {', '.join(TRANSPORTS)}, got {transport!r}")
+    secured = config_file is not None and _has_credentials(_read_config(config_file))
+    if secured and transport == "peer":
+        raise ValueError(
+            f"--transport peer with the credentials of {config_file}: direct peer links bypass the router's "
+            f"access control, so a secured process uses --transport client (docs/secure.md)"
+        )
+    return transport or ("client" if secured else default_transport())
+
+
+def is_loopback(endpoint: str) -> bool:
+    """Whether an endpoint names this host only (127.0.0.0/8, ::1, localhost, or a unix socket)."""
+    if endpoint.startswith("unixsock"):
+        return True
+    address = _ip_address(endpoint)
+    if address is None:
+        return False
+    host = address[0]
+    return host in ("localhost", "::1") or host.startswith("127.")
+
+
+def _has_credentials(conf: zenoh.Config) -> bool:
+    try:
+        return json.loads(conf.get_json("transport/auth/usrpwd/user")) is not None
+    except Exception:
+        return False
+
+
+def _endpoints(conf: zenoh.Config, section: str) -> list[str]:
+    """The endpoints a config file sets in a section (Zenoh's own per-mode defaults, a map, do not count)."""
     try:
         value = json.loads(conf.get_json(f"{section}/endpoints"))
     except Exception:
-        return False
-    return bool(value)
+        return []
+    return [str(v) for v in value] if isinstance(value, list) else []
 
 
-def config_from_args(args: argparse.Namespace, mode: str = "client") -> zenoh.Config:
+def config_from_args(args: argparse.Namespace, mode: str | None = None) -> zenoh.Config:
+    """The config of a store, world or agent from its session flags; `mode` defaults to its --transport
+    (resolve_transport)."""
+    mode = mode or resolve_transport(getattr(args, "transport", None), args.zenoh_config)
     return make_config(mode, args.connect, args.listen, args.zenoh_config, args.connect_timeout)
 
 
@@ -316,6 +436,12 @@ __all__ = [
     "install_signal_handlers",
     "watch_parent",
     "DEFAULT_ENDPOINT",
+    "DEFAULT_TRANSPORT",
+    "TRANSPORTS",
+    "default_transport",
+    "peer_listen",
+    "is_loopback",
+    "resolve_transport",
     "configure_runtime",
     "RUNTIME_PROFILES",
 ]

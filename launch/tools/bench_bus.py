@@ -1,10 +1,10 @@
 """Bus benchmark (`falconet bench bus`): raw Zenoh latencies and the distributed system's step rate, one run.
 
 Three parts, each against a router that this process hosts as the launcher does: raw pub/sub and get latencies
-against a helper subprocess (`bench_raw`), the bare step of the system's shape with no falconet code
-(`bench_floor`), and real distributed echo runs (`bench_system`); `bench_bus` checks the 3-agent run against
-the raw client-to-client round trip R. All use direct callbacks (wire.callback), as every falconet process
-does. docs/performance.md explains the numbers.
+against helper subprocesses (`bench_raw`), the bare step of the system's shape with no falconet code over
+clients and over peers (`bench_floor`), and real distributed echo runs in each of SYSTEM_MODES
+(`bench_system`); `bench_bus` checks the 3-agent runs against the bare peer floor of the same run. All use
+direct callbacks (wire.callback), as every falconet process does. docs/performance.md explains the numbers.
 """
 
 from __future__ import annotations
@@ -40,12 +40,17 @@ from wire import (
     payload_bytes,
 )
 
-DEFAULT_AGENTS = (1, 3, 8)
-STEP_TARGET_X = 2.5
-"""Target for 3 agents: the world's step p50 at most this many times R (the raw client-to-client get p50)."""
-RATE_TARGET = 0.4
-"""Target for 3 agents: env steps/s at least this fraction of 1 / R, the rate of back-to-back raw get round
-trips (a loop doing nothing but one get round trip after another)."""
+DEFAULT_AGENTS = (1, 3, 8, 16)
+TRANSPORTS = ("client", "peer")
+SYSTEM_MODES: tuple[tuple[str, dict[str, Any]], ...] = (
+    ("over clients", {"transport": "client"}),
+    ("over peers", {"transport": "peer"}),
+)
+"""The system runs of `falconet bench bus`: (label, DistributedOptions overrides) each."""
+STEP_TARGET_X = 2.0
+"""Target for 3 agents: the world's step p50 at most this many times the bare peer floor's step p50."""
+RATE_TARGET = 0.5
+"""Target for 3 agents: env steps/s at least this fraction of the bare peer floor's steps/s."""
 
 
 def _helper(argv: list[str]) -> int:
@@ -63,7 +68,8 @@ def _helper(argv: list[str]) -> int:
     install_signal_handlers(stop)
     configure_runtime()  # like the processes it stands in for
     root = f"bench/{args.run}"
-    with zenoh.open(make_config("client", args.connect, [], args.zenoh_config, args.connect_timeout)) as session:
+    mode = args.transport or "client"
+    with zenoh.open(make_config(mode, args.connect, [], args.zenoh_config, args.connect_timeout)) as session:
         if args.bare_agent is not None:
             return _bare_agent(session, root, args.bare_agent, stop)
         if args.bare_world is not None:
@@ -184,24 +190,29 @@ def _reap(procs: list[subprocess.Popen]) -> None:
             proc.wait(5)
 
 
-def _run_get_client(session: zenoh.Session, endpoint: str, run: str, seconds: float) -> list[float]:
-    """Client-to-client get round trips from a subprocess (_get_client), warm-up (first 10%) dropped."""
+def _helper_argv(endpoint: str, run: str, transport: str, *extra: str) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "launch.tools.bench_bus",
+        "--helper",
+        "--connect",
+        endpoint,
+        "--run",
+        run,
+        "--transport",
+        transport,
+        *extra,
+    ]
+
+
+def _run_get_client(
+    session: zenoh.Session, endpoint: str, run: str, seconds: float, transport: str = "client"
+) -> list[float]:
+    """Get round trips from a subprocess (_get_client) to the echo helper, warm-up (first 10%) dropped."""
     report = _Report(session, f"bench/{run}/client_rtt")
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "launch.tools.bench_bus",
-            "--helper",
-            "--get-client",
-            "--connect",
-            endpoint,
-            "--run",
-            run,
-            "--seconds",
-            str(seconds),
-        ],
-        stdin=subprocess.DEVNULL,
+        _helper_argv(endpoint, run, transport, "--get-client", "--seconds", str(seconds)), stdin=subprocess.DEVNULL
     )
     try:
         rtt = report.wait(seconds + 60.0, "the get client")
@@ -213,15 +224,18 @@ def _run_get_client(session: zenoh.Session, endpoint: str, run: str, seconds: fl
         _reap([proc])
 
 
-def bench_floor(session: zenoh.Session, endpoint: str, n_agents: int, seconds: float) -> dict[str, Any]:
+def bench_floor(
+    session: zenoh.Session, endpoint: str, n_agents: int, seconds: float, transport: str = "client"
+) -> dict[str, Any]:
     """The bare step of the system's shape, without falconet code: a world process puts one observation to each
-    of n agent processes through the router and waits for their n actions (no store, no learner, no codec).
-    It bounds from below what any design of this shape (one process per agent, one world, a router) can reach.
-    The first 10% of steps are dropped as warm-up. On Linux, also the CPU time per step of all its processes
-    (world, agents and this process, the router), over every step."""
-    run = f"floor{n_agents}-{int(time.time() * 1e3) % 10**8}"
+    of n agent processes and waits for their n actions (no store, no learner, no codec), all of them Zenoh
+    clients of the router or peers linked directly (`transport`). It bounds from below what any design of this
+    shape (one process per agent, one world) can reach over that transport. The first 10% of steps are
+    dropped as warm-up. On Linux, also the CPU time per step of each of its processes (world, agents, this
+    process: the router), over every step."""
+    run = f"floor{n_agents}{transport[0]}-{int(time.time() * 1e3) % 10**8}"
     root = f"bench/{run}"
-    base = [sys.executable, "-m", "launch.tools.bench_bus", "--helper", "--connect", endpoint, "--run", run]
+    base = _helper_argv(endpoint, run, transport)
     report = _Report(session, f"{root}/floor")
     procs = [subprocess.Popen(base + ["--bare-agent", str(i)], stdin=subprocess.DEVNULL) for i in range(n_agents)]
     try:
@@ -242,10 +256,16 @@ def bench_floor(session: zenoh.Session, endpoint: str, n_agents: int, seconds: f
         if not all_steps:
             raise RuntimeError(f"the bare floor run with {n_agents} agent(s) timed out on a step")
         steps = all_steps[len(all_steps) // 10 :]
-        out = {"agents": n_agents, **_pct(steps), "steps_per_s": len(steps) / sum(steps)}
+        out = {"transport": transport, "agents": n_agents, **_pct(steps), "steps_per_s": len(steps) / sum(steps)}
         if None not in cpu0 + cpu1:
-            used = sum(cast(list[float], cpu1)) - sum(cast(list[float], cpu0))
-            out["cpu_per_step_ms"] = 1e3 * (used + floor["cpu_s"]) / len(all_steps)
+            used = [b - a for a, b in zip(cast(list[float], cpu0), cast(list[float], cpu1))]
+            per_step = {
+                "world_ms": floor["cpu_s"],
+                "agents_ms": sum(used[1:]),
+                "router_ms": used[0],
+            }
+            out["cpu_per_step"] = {k: 1e3 * v / len(all_steps) for k, v in per_step.items()}
+            out["cpu_per_step"]["total_ms"] = sum(out["cpu_per_step"].values())
         return out
     finally:
         session.put(f"{root}/quit", b"q")
@@ -270,10 +290,7 @@ def bench_raw(session: zenoh.Session, endpoint: str, seconds: float) -> dict[str
     """
     run = f"raw{int(time.time() * 1e3) % 10**8}"
     root = f"bench/{run}"
-    helper = subprocess.Popen(
-        [sys.executable, "-m", "launch.tools.bench_bus", "--helper", "--connect", endpoint, "--run", run],
-        stdin=subprocess.DEVNULL,
-    )
+    helper = subprocess.Popen(_helper_argv(endpoint, run, "client"), stdin=subprocess.DEVNULL)
     try:
         members = Membership(session, f"{root}/alive")
         if members.wait_for([f"{root}/alive"], 30.0):
@@ -320,12 +337,30 @@ def bench_raw(session: zenoh.Session, endpoint: str, seconds: float) -> dict[str
             "pubsub_round_trip": _pct(pubsub_rtt),
             "router_get_round_trip": _pct(get_rtt),
             "get_round_trip": _pct(client_rtt),
+            "peer_get_round_trip": _pct(_peer_get(session, endpoint, seconds)),
         }
         if None not in cpu0 + cpu1:  # CPU of one get round trip: querier + router (this process) and helper
             (me0, helper0), (me1, helper1) = cast(tuple[float, float], cpu0), cast(tuple[float, float], cpu1)
             result["router_get_round_trip"]["cpu_ms"] = 1e3 * (me1 - me0 + helper1 - helper0) / len(get_rtt)
         return result
     finally:
+        _reap([helper])
+
+
+def _peer_get(session: zenoh.Session, endpoint: str, seconds: float) -> list[float]:
+    """Get round trips between two peer processes linked directly (the echo helper and a get client, both
+    peers of the router): the peer counterpart of R."""
+    run = f"rawp{int(time.time() * 1e3) % 10**8}"
+    root = f"bench/{run}"
+    helper = subprocess.Popen(_helper_argv(endpoint, run, "peer"), stdin=subprocess.DEVNULL)
+    try:
+        members = Membership(session, f"{root}/alive")
+        if members.wait_for([f"{root}/alive"], 30.0):
+            raise RuntimeError("peer bench helper did not come up within 30 s")
+        members.close()
+        return _run_get_client(session, endpoint, run, seconds, transport="peer")
+    finally:
+        session.put(f"{root}/quit", b"q")
         _reap([helper])
 
 
@@ -414,10 +449,16 @@ class _CpuPerStep:
 
 
 def bench_system(
-    n_agents: int, trials: int, out: Path, endpoint: str, session: zenoh.Session | None = None
+    n_agents: int,
+    trials: int,
+    out: Path,
+    endpoint: str,
+    session: zenoh.Session | None = None,
+    mode: tuple[str, dict[str, Any]] = SYSTEM_MODES[-1],
 ) -> dict[str, Any]:
-    """One distributed echo run with n agents through the given router; the world's step figures (and, given
-    the router's session on Linux, the CPU per env step of every process).
+    """One distributed echo run with n agents through the given router, with the DistributedOptions overrides
+    of `mode` (label, overrides); the world's step figures (and, given the router's session on Linux, the CPU
+    per env step of every process).
 
     The echo world keeps the learners' fields tiny, so a step costs the bus, not the engine. The figures are
     the world's step latency (observations out -> every action in) p50/p99, env steps/s and decisions/s over
@@ -427,15 +468,17 @@ def bench_system(
     from launch.config import RunConfig
     from launch.distributed import DistributedOptions, run_distributed
 
+    label, overrides = mode
+    tag = f"{n_agents}-{''.join(c for c in label if c.isalnum())}"
     config = RunConfig(
         "echo",
         trials=trials,
         seeds=1,
         mode="distributed",
-        out=str(out / f"echo-{n_agents}"),
+        out=str(out / f"echo-{tag}"),
         domain_options={"n_agents": n_agents},
     )
-    options = DistributedOptions(connect=[endpoint], run=f"bench{n_agents}", log_level="WARNING")
+    options = DistributedOptions(**{"connect": [endpoint], "run": f"bench{tag}", "log_level": "WARNING", **overrides})
     cpu = (
         _CpuPerStep(session, f"{options.run}-s0", trials)
         if session is not None and trials >= 2 and Path("/proc/self/stat").exists()
@@ -444,6 +487,8 @@ def bench_system(
     _, summaries = run_distributed(config, options, stream=io.StringIO())
     s = summaries[0]
     return {
+        "mode": label,
+        "options": overrides,
         "agents": n_agents,
         "trials": trials,
         "env_steps": s["env_steps"],
@@ -456,45 +501,45 @@ def bench_system(
     }
 
 
-def bench_bus(agents: tuple[int, ...] = DEFAULT_AGENTS, seconds: float = 2.0, trials: int = 200) -> dict[str, Any]:
-    """The raw, floor and system measurements, and the 3-agent run against STEP_TARGET_X and RATE_TARGET."""
+def bench_bus(
+    agents: tuple[int, ...] = DEFAULT_AGENTS,
+    seconds: float = 2.0,
+    trials: int = 200,
+    modes: tuple[tuple[str, dict[str, Any]], ...] = SYSTEM_MODES,
+) -> dict[str, Any]:
+    """The raw, floor (clients and peers) and system (each of `modes`) measurements, and the 3-agent runs
+    against STEP_TARGET_X and RATE_TARGET of the bare peer floor."""
     machine = _machine()  # before the bench adds its own load
     router = local_router()
     session = cast(zenoh.Session, router.session)  # an open router has its session
     try:
         raw = bench_raw(session, router.endpoint, seconds)
-        floor = [bench_floor(session, router.endpoint, n, seconds) for n in agents]
+        floor = [bench_floor(session, router.endpoint, n, seconds, t) for t in TRANSPORTS for n in agents]
         with tempfile.TemporaryDirectory(prefix="falconet-bench-") as tmp:
-            system = [bench_system(n, trials, Path(tmp), router.endpoint, router.session) for n in agents]
+            system = [bench_system(n, trials, Path(tmp), router.endpoint, session, m) for m in modes for n in agents]
     finally:
         router.close()
-    rtt = raw["get_round_trip"]["p50_ms"]
-    targets = {}
-    three = next((s for s in system if s["agents"] == 3), None)
-    if three is not None:
-        rate_limit = 1e3 / rtt  # env steps/s of back-to-back raw get round trips
-        step_ratio, rate_ratio = three["step_p50_ms"] / rtt, three["env_steps_per_s"] / rate_limit
+    targets: dict[str, Any] = {}
+    bare = next((f for f in floor if f["agents"] == 3 and f["transport"] == "peer"), None)
+    if bare is not None:
         targets = {
-            "get_p50_ms": rtt,
-            "step_p50_ms": three["step_p50_ms"],
-            "step_ratio": step_ratio,
+            "floor_step_p50_ms": bare["p50_ms"],
+            "floor_steps_per_s": bare["steps_per_s"],
             "step_ratio_max": STEP_TARGET_X,
-            "step_ok": step_ratio <= STEP_TARGET_X,
-            "step_p50_limit_ms": STEP_TARGET_X * rtt,
-            "env_steps_per_s": three["env_steps_per_s"],
-            "raw_rate_per_s": rate_limit,
-            "rate_ratio": rate_ratio,
             "rate_ratio_min": RATE_TARGET,
-            "rate_ok": rate_ratio >= RATE_TARGET,
-            "env_steps_per_s_floor": RATE_TARGET * rate_limit,
+            "modes": {},
         }
-        bare = next((f for f in floor if f["agents"] == 3), None)
-        if bare is not None:
-            targets.update(
-                bare_step_p50_ms=bare["p50_ms"],
-                bare_step_ratio=bare["p50_ms"] / rtt,
-                bare_rate_ratio=bare["steps_per_s"] / rate_limit,
-            )
+        for s in system:
+            if s["agents"] == 3:
+                step_ratio, rate_ratio = s["step_p50_ms"] / bare["p50_ms"], s["env_steps_per_s"] / bare["steps_per_s"]
+                targets["modes"][s["mode"]] = {
+                    "step_p50_ms": s["step_p50_ms"],
+                    "step_ratio": step_ratio,
+                    "step_ok": step_ratio <= STEP_TARGET_X,
+                    "env_steps_per_s": s["env_steps_per_s"],
+                    "rate_ratio": rate_ratio,
+                    "rate_ok": rate_ratio >= RATE_TARGET,
+                }
     return {"raw": raw, "floor": floor, "system": system, "targets": targets, "machine": machine}
 
 
@@ -517,36 +562,44 @@ def format_bus(result: dict[str, Any]) -> str:
         ("pubsub_round_trip", "router -> client -> router pub/sub"),
         ("router_get_round_trip", "get, router -> client -> router"),
         ("get_round_trip", "get, client -> router -> client (R)"),
+        ("peer_get_round_trip", "get, peer -> peer, direct link"),
     ):
-        lines.append(f"  {label:<40} {raw[name]['p50_ms']:7.3f}  {raw[name]['p99_ms']:7.3f}")
+        if name in raw:
+            lines.append(f"  {label:<40} {raw[name]['p50_ms']:7.3f}  {raw[name]['p99_ms']:7.3f}")
     if "cpu_ms" in raw["router_get_round_trip"]:
         cpu = raw["router_get_round_trip"]["cpu_ms"]
         lines.append(f"  CPU of one router -> client get, all processes: {cpu:.3f} ms")
     lines.append("")
+    lines.append("bare step, no falconet code: world -> N agents -> world")
     lines.append(
-        "bare step, no falconet code: world -> N agents -> world   step p50 ms | step p99 ms | steps/s | CPU/step ms"
+        "                    step p50 ms | step p99 ms | steps/s | CPU/step ms: world | agents | router | total"
     )
     for f in result.get("floor", []):
-        cpu = f"{f['cpu_per_step_ms']:11.3f}" if "cpu_per_step_ms" in f else f"{'':>11}"
+        c = f.get("cpu_per_step")
+        cpu = (
+            f"{c['world_ms']:6.3f} | {c['agents_ms']:6.3f} | {c['router_ms']:6.3f} | {c['total_ms']:6.3f}" if c else ""
+        )
         lines.append(
-            f"  {f['agents']:>2} agent(s){'':<44} {f['p50_ms']:11.3f} | {f['p99_ms']:11.3f} | "
-            f"{f['steps_per_s']:7,.0f} | {cpu}"
+            f"  {f['agents']:>2} agent(s), {f['transport'] + 's':<7} {f['p50_ms']:11.3f} | {f['p99_ms']:11.3f} | "
+            f"{f['steps_per_s']:7,.0f} | {'':>13}{cpu}"
         )
     lines.append("")
-    lines.append("system: echo domain, distributed   step p50 ms | step p99 ms | env steps/s | decisions/s | missing")
+    lines.append(
+        "system: echo domain, distributed          step p50 ms | step p99 ms | env steps/s | decisions/s | missing"
+    )
     for s in result["system"]:
         lines.append(
-            f"  {s['agents']:>2} agent(s){'':<23} {s['step_p50_ms']:11.3f} | {s['step_p99_ms']:11.3f} | "
+            f"  {s['agents']:>2} agent(s), {s['mode']:<24} {s['step_p50_ms']:11.3f} | {s['step_p99_ms']:11.3f} | "
             f"{s['env_steps_per_s']:11,.0f} | {s['decisions_per_s']:11,.0f} | {s['missing']:>7}"
         )
     cpu_rows = [s for s in result["system"] if s.get("cpu_per_step")]
     if cpu_rows:
         lines.append("")
-        lines.append("CPU per env step (ms)    world |  store | agents | router |  total | cores busy")
+        lines.append("CPU per env step (ms)                   world |  store | agents | router |  total | cores busy")
         for s in cpu_rows:
             c = s["cpu_per_step"]
             lines.append(
-                f"  {s['agents']:>2} agent(s){'':<12} {c.get('world_ms', 0):6.3f} | "
+                f"  {s['agents']:>2} agent(s), {s['mode']:<24} {c.get('world_ms', 0):6.3f} | "
                 f"{c.get('store_ms', 0):6.3f} | {c.get('agents_ms', 0):6.3f} | {c.get('router_ms', 0):6.3f} | "
                 f"{c['total_ms']:6.3f} | {c['cores_busy']:5.2f} of {os.cpu_count()}"
             )
@@ -555,22 +608,15 @@ def format_bus(result: dict[str, Any]) -> str:
         ok = lambda flag: "PASS" if flag else "FAIL"  # noqa: E731
         lines.append("")
         lines.append(
-            f"targets (3 agents), against R = raw get round trip p50 of this run = {t['get_p50_ms']:.3f} ms; "
-            f"1 / R = {t['raw_rate_per_s']:,.0f} steps/s is the rate raw round trips allow"
+            f"targets (3 agents), against the bare 3-agent peer step of this run: p50 {t['floor_step_p50_ms']:.3f} ms, "
+            f"{t['floor_steps_per_s']:,.0f} steps/s"
         )
-        lines.append(
-            f"  step ratio: world step p50 / R = {t['step_p50_ms']:.3f} / {t['get_p50_ms']:.3f} = "
-            f"{t['step_ratio']:.2f}x  (target <= {t['step_ratio_max']:g}x): {ok(t['step_ok'])}"
-        )
-        lines.append(
-            f"  rate ratio: env steps/s / (1 / R) = {t['env_steps_per_s']:,.0f} / "
-            f"{t['raw_rate_per_s']:,.0f} = {100 * t['rate_ratio']:.1f}%  "
-            f"(target >= {100 * t['rate_ratio_min']:.0f}%): {ok(t['rate_ok'])}"
-        )
-        if "bare_step_ratio" in t:
+        for label, m in t["modes"].items():
             lines.append(
-                f"  the bare 3-agent step alone (no store, no learner, no world logic): "
-                f"{t['bare_step_ratio']:.2f}x R and {100 * t['bare_rate_ratio']:.1f}% of 1 / R"
+                f"  {label:<24} step p50 {m['step_p50_ms']:.3f} ms = {m['step_ratio']:.2f}x the floor "
+                f"(target <= {t['step_ratio_max']:g}x): {ok(m['step_ok'])}; {m['env_steps_per_s']:,.0f} env steps/s = "
+                f"{100 * m['rate_ratio']:.1f}% of the floor's rate (target >= {100 * t['rate_ratio_min']:.0f}%): "
+                f"{ok(m['rate_ok'])}"
             )
     lines.append(f"machine: {result['machine']}")
     return "\n".join(lines)
@@ -580,7 +626,7 @@ def bus_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="falconet bench bus", description="Raw Zenoh latencies and the distributed system's step rate."
     )
-    p.add_argument("--agents", type=int, nargs="+", default=list(DEFAULT_AGENTS), help="team sizes (default 1 3 8)")
+    p.add_argument("--agents", type=int, nargs="+", default=list(DEFAULT_AGENTS), help="team sizes (default 1 3 8 16)")
     p.add_argument("--seconds", type=float, default=2.0, help="seconds per raw measurement (default 2)")
     p.add_argument("--trials", type=int, default=200, help="echo trials (10 steps each) per team size (default 200)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the numbers to FILE")
