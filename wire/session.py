@@ -114,7 +114,11 @@ def add_zenoh_args(
         action="append",
         default=[],
         metavar="ENDPOINT",
-        help=helps.get("listen", "endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)"),
+        help=helps.get(
+            "listen",
+            "endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; a peer without it listens on a free port "
+            "of the address it reaches the router from)",
+        ),
     )
     g.add_argument(
         "--zenoh-config",
