@@ -570,19 +570,22 @@ def format_bus(result: dict[str, Any]) -> str:
         cpu = raw["router_get_round_trip"]["cpu_ms"]
         lines.append(f"  CPU of one router -> client get, all processes: {cpu:.3f} ms")
     lines.append("")
-    lines.append("bare step, no falconet code: world -> N agents -> world")
-    lines.append(
-        "                    step p50 ms | step p99 ms | steps/s | CPU/step ms: world | agents | router | total"
-    )
+    lines.append("bare step, no falconet code: world -> N agents -> world   step p50 ms | step p99 ms | steps/s")
     for f in result.get("floor", []):
-        c = f.get("cpu_per_step")
-        cpu = (
-            f"{c['world_ms']:6.3f} | {c['agents_ms']:6.3f} | {c['router_ms']:6.3f} | {c['total_ms']:6.3f}" if c else ""
-        )
         lines.append(
-            f"  {f['agents']:>2} agent(s), {f['transport'] + 's':<7} {f['p50_ms']:11.3f} | {f['p99_ms']:11.3f} | "
-            f"{f['steps_per_s']:7,.0f} | {'':>13}{cpu}"
+            f"  {f['agents']:>2} agent(s), {f['transport'] + 's':<42} {f['p50_ms']:11.3f} | {f['p99_ms']:11.3f} | "
+            f"{f['steps_per_s']:7,.0f}"
         )
+    cpu_floor = [f for f in result.get("floor", []) if f.get("cpu_per_step")]
+    if cpu_floor:
+        lines.append("")
+        lines.append("CPU per bare step (ms)                    world | agents | router |  total")
+        for f in cpu_floor:
+            c = f["cpu_per_step"]
+            lines.append(
+                f"  {f['agents']:>2} agent(s), {f['transport'] + 's':<24} {c['world_ms']:6.3f} | "
+                f"{c['agents_ms']:6.3f} | {c['router_ms']:6.3f} | {c['total_ms']:6.3f}"
+            )
     lines.append("")
     lines.append(
         "system: echo domain, distributed          step p50 ms | step p99 ms | env steps/s | decisions/s | missing"
