@@ -243,3 +243,28 @@ def test_agents_in_another_namespace_link_directly_as_peers(two_hosts, processes
     assert len((out / "trials.csv").read_text().strip().splitlines()) == 1 + 3
     world_log = (out / "logs" / f"{run}-s0" / "world.log").read_text()
     assert "all 3 agent(s) and the store are up" in world_log
+
+
+# ---------------------------------------------------------------------------------------------- bench modes
+
+
+def test_bench_modes_refuses_an_unknown_override_or_a_repeated_label():
+    from launch.tools.bench_modes import check_modes
+
+    with pytest.raises(ValueError, match="DistributedOptions has no field warp"):
+        check_modes((("fast", {"warp": 9}),))
+    with pytest.raises(ValueError, match="distinct"):
+        check_modes((("a", {}), ("a", {"transport": "peer"})))
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_bench_modes_runs_the_same_trials_in_every_mode():
+    from launch.tools.bench_modes import MODES, bench_modes, format_modes
+
+    result = bench_modes("echo", trials=3, domain_options={"n_agents": 2})
+    assert [r["mode"] for r in result["rows"]] == ["in-process", *(label for label, _ in MODES)]
+    for row in result["rows"]:
+        assert row["env_steps"] == 30 and row["env_steps_per_s"] > 0 and row["missing"] == 0
+    assert result["rows"][1]["vs_first_distributed"] == 1.0
+    assert "distributed over peers" in format_modes(result)
