@@ -1,16 +1,19 @@
-"""The agent node: one TD-FALCON learner in its own process, observations in, actions out, its field in the
-policy store. The entry points are `AgentNode` and `main` (``python -m agent_node``); start-up, the hot path
-and rejoining are in docs/distributed.md, "Semantics" ("No thread hand-off on a step's path", "Agents start
-and rejoin"), store outages in docs/failures.md."""
+"""The agent node: one TD-FALCON learner in its own process, observations in, actions out; it predicts with
+its own replica of its field (policy "replica") or asks the policy store (policy "central"). The entry points
+are `AgentNode` and `main` (``python -m agent_node``); start-up, the hot path and rejoining are in
+docs/distributed.md, "Semantics" and "Replicas", store outages in docs/failures.md."""
 
 from __future__ import annotations
 
 import argparse
 import collections
+import json
 import logging
 import sys
 import threading
+import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -18,6 +21,7 @@ import zenoh
 from agent_node.learner import TDFalconLearner, agent_rng
 from policy_store.client import RemoteField, RemoteFieldError, fetch_params
 from policy_store.params import FieldParams
+from policy_store.replica import Replica, lag_summary
 from wire import (
     Act,
     Control,
@@ -33,10 +37,13 @@ from wire import (
     open_session,
     payload_bytes,
 )
-from wire.cli import DEFAULTS, Exit, add_flag, run_service
+from wire.cli import DEFAULTS, POLICIES, Exit, add_flag, run_service
 from wire.invalid import InvalidMessages
 
 log = logging.getLogger("falconet.agent")
+
+WAIT_RESYNC = 1.0  # seconds an observation waits for the replica before the learns are sent again
+WAIT_UNIT = 1e-5  # seconds: the resolution of the wait histogram
 
 
 class _PrefetchedField:
@@ -70,7 +77,24 @@ class AgentNode:
         join_timeout: float = DEFAULTS.join_timeout,
         predict_timeout: float = DEFAULTS.predict_timeout,
         store_wait: float = DEFAULTS.store_wait,
+        policy: str = DEFAULTS.policy,
+        max_lag: int = DEFAULTS.max_lag,
+        stats_file: str | Path | None = None,
     ) -> None:
+        if policy not in POLICIES:
+            raise ValueError(f"--policy must be one of {', '.join(POLICIES)}, got {policy!r}")
+        if isinstance(max_lag, bool) or not isinstance(max_lag, int) or max_lag < 0:
+            raise ValueError(f"--max-lag must be an integer >= 0, got {max_lag!r}")
+        self.policy, self.max_lag = policy, max_lag
+        self.stats_file = Path(stats_file) if stats_file else None
+        self.replica: Replica | None = None
+        self._store_up = False
+        self._store_seen = 0  # appearances of the store's token
+        self._wait_start: float | None = None  # when the observation in front began to wait for the replica
+        self._wait_timer: threading.Timer | None = None
+        self.lags: collections.Counter[int] = collections.Counter()  # own learns not reflected, per predict
+        self.waits: collections.Counter[int] = collections.Counter()  # wait durations in WAIT_UNITs
+        self.outage_decisions = 0  # decisions over the bound while the store was gone
         self.session, self.keys, self.agent, self.stop = session, keys, agent, stop
         self.join_timeout, self.predict_timeout, self.store_wait = join_timeout, predict_timeout, store_wait
         self.learner: TDFalconLearner | None = None
@@ -96,8 +120,11 @@ class AgentNode:
             s.declare_subscriber(k.control, callback(self._on_control)),
         ]
         self._act_pub = s.declare_publisher(k.act(agent), congestion_control=zenoh.CongestionControl.BLOCK)
-        self.field = RemoteField(s, k, agent, None, self.predict_timeout, defer_learns=True, store_wait=self.store_wait)
-        self._prefetched = _PrefetchedField(self.field)
+        if self.policy == "central":
+            self.field = RemoteField(
+                s, k, agent, None, self.predict_timeout, defer_learns=True, store_wait=self.store_wait
+            )
+            self._prefetched = _PrefetchedField(self.field)
         world = Membership(s, k.alive_world, self._on_world)
         members = Membership(s, k.alive_store)
         self.stop.on_set(members.wake)
@@ -114,7 +141,16 @@ class AgentNode:
             return Exit.FAILED
         finally:
             members.close()
+        store = None
+        if self.policy == "replica":  # declared without the lock: their callbacks take it
+            replica = Replica(
+                s, k, agent, field_name, params, self._lock, self._drain, self.invalid, self.predict_timeout
+            )
+            store = Membership(s, k.alive_store, self._on_store)
         with self._lock:
+            if store is not None:
+                self.replica = replica
+                replica.resync()  # the bootstrap: a snapshot, then the deltas after it
             self.params, self._ready = params, True
             self._drain()
         token = s.liveliness().declare_token(k.alive_agent(agent))
@@ -129,12 +165,20 @@ class AgentNode:
         finally:
             token.undeclare()
             world.close()
+            if store is not None:
+                store.close()
             for sub in subs:
                 sub.undeclare()
             with self._lock:  # from now on callbacks leave the field alone
                 if self._exit is None:
                     self._exit = Exit.OK
-            self.field.close()  # not under the lock: a callback waiting for it would hold Zenoh's only thread
+                if self._wait_timer is not None:
+                    self._wait_timer.cancel()
+            # not under the lock: a callback waiting for it would hold Zenoh's only thread
+            if self.field is not None:
+                self.field.close()
+            if self.replica is not None:
+                self.replica.close()
             log.info(
                 "%d trials, %d decisions, %d dropped observations, %d invalid messages",
                 self.trials,
@@ -142,6 +186,8 @@ class AgentNode:
                 self.dropped,
                 self.invalid.count,
             )
+            if self.replica is not None:
+                self._report()
 
     def _finish(self, code: int, reason: str) -> None:
         """End the agent with exit status `code` (the first call wins)."""
@@ -159,6 +205,33 @@ class AgentNode:
                 if self._last is not None:
                     log.info("the world is (back) up; the duplicate filter restarts after %s", self._last)
                 self._last = None
+
+    def _on_store(self, _key: str, alive: bool) -> None:
+        """The store's token came or went: while it is gone the replica decides alone (docs/failures.md); when
+        it is back, a snapshot shows what it has and the learns it lacks go again."""
+        with self._lock:
+            self._store_up = alive
+            if alive:
+                self._store_seen += 1
+                if self._store_seen > 1 and self.replica is not None:
+                    log.info("the policy store is back; resynchronising the replica")
+                    self.replica.resync()
+            else:
+                log.warning(
+                    "the policy store is gone; deciding on the replica until it is back (up to %g s)", self.store_wait
+                )
+                timer = threading.Timer(self.store_wait, self._store_gone, (self._store_seen,))
+                timer.daemon = True
+                timer.start()
+            self._drain()
+
+    def _store_gone(self, seen: int) -> None:
+        """The store has not come back within store_wait: the agent fails as a central one would."""
+        with self._lock:
+            if self._store_up or self._store_seen != seen or self._exit is not None:
+                return
+        log.error("no policy store answered: it has been gone for %g s (--store-wait)", self.store_wait)
+        self._finish(Exit.FAILED, "the policy store stopped answering")
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         try:
@@ -185,12 +258,36 @@ class AgentNode:
             self._drain()
 
     def _drain(self) -> None:
-        """Handle backlogged observations until one needs the store (lock held)."""
+        """Handle backlogged observations until one needs the store or waits for the replica (lock held)."""
+        replica = self.replica
         while self._backlog and self._ready and not self._in_flight and self._exit is None:
+            if replica is not None and self._waits(replica, self._backlog[0]):
+                return
             try:
                 self.handle(self._backlog.popleft())
             except Exception as exc:
                 self._fail(exc)
+
+    def _waits(self, replica: Replica, obs: Obs) -> bool:
+        """Whether `obs` must wait for the replica: it has no base yet, or more than max_lag of this agent's
+        learns are not in it while the store is up (docs/distributed.md, "Replicas")."""
+        if obs.done or (self._last is not None and (obs.trial, obs.step) <= self._last):
+            return False
+        if replica.synced and (replica.lag <= self.max_lag or not self._store_up):
+            return False
+        if self._wait_start is None:
+            self._wait_start = time.monotonic()
+            self._wait_timer = threading.Timer(WAIT_RESYNC, self._waited_long, (self._wait_start,))
+            self._wait_timer.daemon = True
+            self._wait_timer.start()
+        return True
+
+    def _waited_long(self, since: float) -> None:
+        """An observation has waited WAIT_RESYNC seconds for the replica: learns may be lost; resynchronise."""
+        with self._lock:
+            if self._wait_start == since and self.replica is not None and self._exit is None:
+                log.info("waited %g s for the replica (lag %d); resynchronising", WAIT_RESYNC, self.replica.lag)
+                self.replica.resync()
 
     def _fail(self, exc: Exception) -> None:
         if isinstance(exc, RemoteFieldError):
@@ -209,20 +306,39 @@ class AgentNode:
             return
         self._last = pos
         learner = self._learner(obs)
-        field = self._remote()
+        replica = self.replica
         if obs.done:
             if self._trial == obs.trial:
                 assert obs.terminal is not None  # the codec requires it of a done observation
                 learner.finish(obs.terminal)
                 self.trials += 1
             self._trial = None
-            field.flush()  # before the ack: the world's stats query after the trial must see these learns
+            # before the ack: the world's stats query after the trial must see these learns
+            (replica if replica is not None else self._remote()).flush()
             self._act_pub.put(
                 Act(obs.trial, obs.step, None, learner.epsilon, done=True, invalid=self.invalid.count).encode()
             )
             return
+        if replica is not None:
+            self._decide_on_replica(replica, obs)
+            return
         self._in_flight = True
-        field.predict_async(obs.state, lambda q: self._decide(obs, q), self._on_predict_error)
+        self._remote().predict_async(obs.state, lambda q: self._decide(obs, q), self._on_predict_error)
+
+    def _decide_on_replica(self, replica: Replica, obs: Obs) -> None:
+        """Decide with the replica at once (lock held; _waits said it may), then send the step's learns."""
+        if self._wait_start is not None:
+            self.waits[round((time.monotonic() - self._wait_start) / WAIT_UNIT)] += 1
+            self._wait_start = None
+            if self._wait_timer is not None:
+                self._wait_timer.cancel()
+        lag = replica.lag
+        self.lags[lag] += 1
+        if lag > self.max_lag:
+            self.outage_decisions += 1
+        replica.ensure(obs.state_dim, obs.n_actions)
+        if self._act(obs):
+            replica.flush()
 
     def _on_predict_error(self, exc: RemoteFieldError) -> None:
         with self._lock:
@@ -236,25 +352,33 @@ class AgentNode:
             self._in_flight = False
             if self._exit is not None:
                 return
-            learner, prefetched = self.learner, self._prefetched
-            assert learner is not None and prefetched is not None  # handle() made them before the predict
+            prefetched = self._prefetched
+            assert prefetched is not None  # run() made it before the predict
             prefetched.answer = (obs.state, q)
-            try:
-                if obs.step == 0 or self._trial != obs.trial:
-                    if self._trial is not None and self._trial != obs.trial:
-                        log.warning(
-                            "trial %d never finished (voided by the world); trial %d begins", self._trial, obs.trial
-                        )
-                    action = learner.start(obs.state, obs.mask)
-                    self._trial = obs.trial
-                else:
-                    action = learner.step(0.0 if obs.reward is None else obs.reward, obs.state, obs.mask)
-                self.decisions += 1
-                self._act_pub.put(Act(obs.trial, obs.step, action, learner.epsilon).encode())
-            except Exception as exc:
-                self._fail(exc)
-                return
-            self._drain()
+            if self._act(obs):
+                self._drain()
+
+    def _act(self, obs: Obs) -> bool:
+        """The learner decides on obs (its field answers the one predict) and the action goes out; False if that
+        failed (the agent then ends)."""
+        learner = self.learner
+        assert learner is not None  # handle() made it
+        try:
+            if obs.step == 0 or self._trial != obs.trial:
+                if self._trial is not None and self._trial != obs.trial:
+                    log.warning(
+                        "trial %d never finished (voided by the world); trial %d begins", self._trial, obs.trial
+                    )
+                action = learner.start(obs.state, obs.mask)
+                self._trial = obs.trial
+            else:
+                action = learner.step(0.0 if obs.reward is None else obs.reward, obs.state, obs.mask)
+            self.decisions += 1
+            self._act_pub.put(Act(obs.trial, obs.step, action, learner.epsilon).encode())
+        except Exception as exc:
+            self._fail(exc)
+            return False
+        return True
 
     def _remote(self) -> RemoteField:
         assert self.field is not None, "run() makes the RemoteField before any observation is handled"
@@ -262,12 +386,19 @@ class AgentNode:
 
     def _learner(self, obs: Obs) -> TDFalconLearner:
         if self.learner is None:
-            assert self._prefetched is not None and self.params is not None  # run() before observations are handled
-            self._remote().n_actions = obs.n_actions
+            assert self.params is not None  # run() before observations are handled
+            field: Replica | _PrefetchedField
+            if self.replica is not None:
+                self.replica.ensure(obs.state_dim, obs.n_actions)
+                field = self.replica
+            else:
+                assert self._prefetched is not None
+                self._remote().n_actions = obs.n_actions
+                field = self._prefetched
             # restarted or late: recompute the state (docs/distributed.md, "Agents start and rejoin")
             joining = obs.trial > 1 or obs.step > 0
             rng = rejoin_rng(obs.seed, obs.index, obs.trial) if joining else agent_rng(obs.seed, obs.index)
-            self.learner = TDFalconLearner(self._prefetched, obs.n_actions, self.params, rng)
+            self.learner = TDFalconLearner(field, obs.n_actions, self.params, rng)
             if joining:
                 self.learner.epsilon = scheduled_epsilon(self.params, obs.trial - 1)
             self.seed = obs.seed
@@ -284,6 +415,50 @@ class AgentNode:
         elif obs.seed != self.seed:
             log.warning("observation of seed %d, but this learner was seeded for seed %d", obs.seed, self.seed)
         return self.learner
+
+    def report(self) -> dict:
+        """The replica figures of this process: lag at predict time, waits, outages, deltas, snapshots."""
+        replica = self.replica
+        assert replica is not None
+        return {
+            "agent": self.agent,
+            "source": replica.source,
+            "max_lag": self.max_lag,
+            "decisions": self.decisions,
+            "learns": replica.numbered,
+            "lag": {str(k): v for k, v in sorted(self.lags.items())},
+            "waits": {str(k): v for k, v in sorted(self.waits.items())},
+            "wait_unit_s": WAIT_UNIT,
+            "outage_decisions": self.outage_decisions,
+            "deltas": replica.deltas,
+            "snapshots": replica.snapshots,
+            "gaps": replica.gaps,
+            "resent": replica.resent,
+        }
+
+    def _report(self) -> None:
+        """Log the replica figures and append them as one JSON line to the stats file, if any."""
+        with self._lock:
+            figures = self.report()
+        lag = lag_summary(figures["lag"])
+        log.info(
+            "replica: lag at predict p50 %s p99 %s max %s; %d waits; %d decisions over the bound during outages; "
+            "%d deltas, %d snapshots, %d learns sent again",
+            lag["p50"],
+            lag["p99"],
+            lag["max"],
+            sum(self.waits.values()),
+            self.outage_decisions,
+            figures["deltas"],
+            figures["snapshots"],
+            figures["resent"],
+        )
+        if self.stats_file is not None:
+            try:
+                with open(self.stats_file, "a") as fh:
+                    fh.write(json.dumps(figures) + "\n")
+            except OSError as exc:
+                log.warning("cannot write the stats file %s: %s", self.stats_file, exc)
 
 
 def rejoin_rng(seed: int, index: int, trial: int) -> np.random.Generator:
@@ -303,7 +478,16 @@ def run(conf: zenoh.Config, args: argparse.Namespace, stop: StopFlag) -> int:
     """The agent process: one session, one agent."""
     with open_session(conf) as session:
         return AgentNode(
-            session, Keys(args.run), args.id, stop, args.join_timeout, args.predict_timeout, args.store_wait
+            session,
+            Keys(args.run),
+            args.id,
+            stop,
+            args.join_timeout,
+            args.predict_timeout,
+            args.store_wait,
+            args.policy,
+            args.max_lag,
+            args.stats_file,
         ).run()
 
 
@@ -318,6 +502,27 @@ def build_parser(prog: str = "python -m agent_node") -> argparse.ArgumentParser:
         help=f"seconds a predict that found no store waits for it to come back, then is sent again; 0: the "
         f"agent exits 1 at once; the launcher passes {DEFAULTS.supervised_store_wait:g}",
     )
+    p.add_argument(
+        "--policy",
+        choices=POLICIES,
+        default=DEFAULTS.policy,
+        help="replica: predict with this process's replica of the field, learns go to the store; central: "
+        "every predict asks the store (default replica)",
+    )
+    p.add_argument(
+        "--max-lag",
+        type=int,
+        default=DEFAULTS.max_lag,
+        metavar="K",
+        help=f"replica: never predict with more than K of this agent's learns not yet in the replica; it waits "
+        f"for the store's deltas (default {DEFAULTS.max_lag})",
+    )
+    p.add_argument(
+        "--stats-file",
+        default=None,
+        metavar="FILE",
+        help="replica: append this process's lag and wait figures to FILE as one JSON line at exit",
+    )
     add_zenoh_args(p)
     return p
 
@@ -328,6 +533,8 @@ def _prepare(args: argparse.Namespace) -> Callable[[StopFlag], int]:
     Keys(args.run)
     if args.store_wait < 0:
         raise ValueError(f"--store-wait must be >= 0, got {args.store_wait}")
+    if args.max_lag < 0:
+        raise ValueError(f"--max-lag must be >= 0, got {args.max_lag}")
     conf = config_from_args(args)
     return lambda stop: run(conf, args, stop)
 

@@ -28,6 +28,7 @@ from launch.config import RunConfig
 from launch.results import WINDOW, Progress, SeedResult, TrialsCsvRow
 from launch.router import Router, local_router
 from launch.secure import SecureSetup
+from policy_store.replica import replica_figures
 from wire import (
     Control,
     Keys,
@@ -39,7 +40,7 @@ from wire import (
     make_config,
     payload_bytes,
 )
-from wire.cli import DEFAULTS, Exit
+from wire.cli import DEFAULTS, POLICIES, Exit
 from wire.codec import MAX_NUMBER, MAX_SEED
 from wire.invalid import InvalidMessages
 from world_server.domains import make
@@ -276,9 +277,17 @@ class DistributedOptions:
     rejoin_timeout: float = DEFAULTS.supervised_rejoin_timeout  # the world waits this long for what left
     store_wait: float = DEFAULTS.supervised_store_wait  # an agent waits this long for the store to come back
     resume: bool = False  # continue the run in config.out (run: from resume_run)
+    policy: str = (
+        DEFAULTS.policy
+    )  # "replica": agents predict on replicas of their fields; "central": the store predicts
+    max_lag: int = DEFAULTS.max_lag  # replica: own learns an agent may predict without (docs/distributed.md)
 
     def __post_init__(self) -> None:
         self.run = check_name("--run", self.run or f"falconet-{secrets.token_hex(3)}")
+        if self.policy not in POLICIES:
+            raise ValueError(f"--policy must be one of {', '.join(POLICIES)}, got {self.policy!r}")
+        if isinstance(self.max_lag, bool) or not isinstance(self.max_lag, int) or self.max_lag < 0:
+            raise ValueError(f"--max-lag must be an integer >= 0, got {self.max_lag!r}")
         if isinstance(self.max_restarts, bool) or not isinstance(self.max_restarts, int) or self.max_restarts < 0:
             raise ValueError(f"--max-restarts must be an integer >= 0, got {self.max_restarts!r}")
         for flag, value, positive in (
@@ -467,6 +476,8 @@ def _run_seed(
                 json.dumps(config.params.to_dict()),
                 "--snapshot-dir",
                 str(out / "snapshots" / run),
+                "--policy",
+                options.policy,
                 *([] if done else ["--fresh"]),
             ],
         )
@@ -485,6 +496,15 @@ def _run_seed(
                         str(options.join_timeout),
                         "--store-wait",
                         str(options.store_wait),
+                        "--policy",
+                        options.policy,
+                        "--max-lag",
+                        str(options.max_lag),
+                        *(
+                            ["--stats-file", str(_stats_path(log_dir, agent, bool(done)))]
+                            if options.policy == "replica"
+                            else []
+                        ),
                     ],
                 )
         if options.remote_agents:
@@ -586,9 +606,37 @@ def _run_seed(
     records = _read_rows(rows, seed) if rows.exists() else (bus_rows, [])
     if len(records[0]) != config.trials:
         raise RunFailed(f"run {run}: the world reported {len(records[0])} of {config.trials} trials")
+    if options.policy == "replica":
+        summary = {**summary, "replica": _replica_figures(log_dir, agents, options)}
     return _seed_result(
         run, seed, records, agents, options, bus_rows, summary, invalid.count, supervisor.restarts(), len(done)
     )
+
+
+def _stats_path(log_dir: Path, agent: str, resumed: bool) -> Path:
+    """Where an agent process appends its replica figures (a fresh launch starts the file anew)."""
+    path = log_dir / f"agent-{agent}.replica.jsonl"
+    if not resumed:
+        path.unlink(missing_ok=True)
+    return path
+
+
+def _replica_figures(log_dir: Path, agents: list[str], options: DistributedOptions) -> dict:
+    """Per local agent: its processes' replica figures (policy_store.replica.replica_figures)."""
+    figures = {}
+    for agent in agents:
+        if agent in options.remote_agents:
+            continue
+        path = log_dir / f"agent-{agent}.replica.jsonl"
+        reports = []
+        if path.exists():
+            for line in path.read_text().splitlines():
+                try:
+                    reports.append(json.loads(line))
+                except json.JSONDecodeError:
+                    log.warning("%s: a line that is not JSON skipped", path)
+        figures[agent] = replica_figures(reports)
+    return figures
 
 
 def _seed_result(
@@ -632,6 +680,8 @@ def _seed_result(
     return result, {
         "run": run,
         "seed": seed,
+        "policy": options.policy,
+        **({"max_lag": options.max_lag} if options.policy == "replica" else {}),
         **summary,
         "invalid_messages": counts,
         "faults": faults,

@@ -235,6 +235,31 @@ class CognitiveField:
         self._k = kernels.compiled()
         self._bind_views()
 
+    # ------------------------------------------------------------------ one node's row (replicas)
+
+    def node_weights(self, j: int) -> np.ndarray:
+        """A copy of node j's templates w_S, w_A, w_R as one vector (state_dim + n_actions + 2), j <= n_nodes."""
+        if not 0 <= j <= self._n:
+            raise ValueError(f"node {j} out of range [0, {self._n}]")
+        return self._w[: self.state_dim + self.n_actions + 2, j].copy()
+
+    def set_node(self, j: int, weights: np.ndarray) -> None:
+        """Give node j (j <= n_nodes) the templates `weights` (as node_weights returns them) and recompute its
+        cached rows; j == n_nodes commits it as a new node, as learn() does (docs/distributed.md, "Replicas")."""
+        width = self.state_dim + self.n_actions + 2
+        w = np.asarray(weights, _DTYPE)
+        if not 0 <= j <= self._n:
+            raise ValueError(f"node {j} out of range [0, {self._n}]")
+        if w.shape != (width,) or not (np.all(w >= 0.0) and np.all(w <= 1.0)):
+            raise ValueError(f"node weights must be {width} values in [0, 1], got shape {w.shape}")
+        if self._n + 2 > self._cap:
+            self._grow(2 * self._cap)
+        self._w[:width, j] = w
+        kernels.refresh(self._w, self._support, self.state_dim, self.n_actions, j, self._pv)
+        if j == self._n:
+            self._n += 1
+            self._reset_row(self._n)
+
 
 def _check_state(x: np.ndarray, state_dim: int) -> np.ndarray:
     if x.shape != (state_dim,):

@@ -10,6 +10,7 @@ import argparse
 import json
 import logging
 import queue
+import secrets
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -26,6 +27,7 @@ from policy_store.wal import (
     CREATE,
     WalError,
     WalWriter,
+    applied_sources,
     list_logs,
     log_files,
     remove_logs,
@@ -34,12 +36,16 @@ from policy_store.wal import (
     write_atomic,
 )
 from wire import (
+    Delta,
     ErrorReply,
     Info,
     Keys,
     Learn,
+    LearnBatch,
+    NodeDelta,
     PredictReply,
     PredictRequest,
+    Snapshot,
     Stats,
     StopFlag,
     WireError,
@@ -50,13 +56,13 @@ from wire import (
     open_session,
     payload_bytes,
 )
-from wire.cli import DEFAULTS, Exit, add_flag, run_service
-from wire.codec import check_no_payload
+from wire.cli import DEFAULTS, POLICIES, Exit, add_flag, run_service
+from wire.codec import MAX_DELTA_NODES, check_no_payload
 from wire.invalid import InvalidMessages
 
 log = logging.getLogger("falconet.store")
 
-_PREDICT, _LEARN, _INFO, _STATS, _STOP = range(5)
+_PREDICT, _LEARN, _INFO, _STATS, _STOP, _LEARNS, _SNAPSHOT = range(7)
 SNAPSHOT_SUFFIX = ".field"
 MAX_BATCH = 4096
 INLINE_MAX_NODES = 1000
@@ -76,6 +82,8 @@ class PolicyStore:
             docs/distributed.md, "Store threads").
         wal_fsync: fdatasync the write-ahead log before each reply that acknowledges learns
             (docs/failures.md, "Durable store").
+        policy: "replica": publish every field's node deltas for the agents' replicas (docs/distributed.md,
+            "Replicas"); "central": agents predict here and no deltas are published.
 
     Raises ValueError when snapshot_dir holds a corrupt snapshot or log, or the log cannot be started.
     """
@@ -90,7 +98,19 @@ class PolicyStore:
         fresh: bool = False,
         inline_max_nodes: int = INLINE_MAX_NODES,
         wal_fsync: bool = False,
+        policy: str = DEFAULTS.policy,
     ) -> None:
+        if policy not in POLICIES:
+            raise ValueError(f"--policy must be one of {', '.join(POLICIES)}, got {policy!r}")
+        self.policy = policy
+        self.incarnation = secrets.randbits(63)  # tells replicas that a restarted store's deltas start anew
+        self.applied: dict[str, int] = {}  # learn source -> number of its last learn applied
+        self._seq: dict[str, int] = {}  # field -> sequence number of its last delta
+        self._changed: dict[str, dict[int, None]] = {}  # field -> nodes changed since its last delta, in order
+        self._touched: dict[str, dict[str, int]] = {}  # field -> sources of the learns since its last delta
+        self._published_n: dict[str, int] = {}  # field -> committed nodes as of its last delta
+        self._publish: Callable[[str, bytes], None] | None = None  # (field, payload): set by serve
+        self.deltas = self.skipped = 0  # deltas published; numbered learns skipped as already applied
         self.keys = keys
         self.mapping = {check_name("agent id", a): check_name("field name", f) for a, f in mapping.items()}
         if not self.mapping:
@@ -143,17 +163,35 @@ class PolicyStore:
             session.declare_subscriber(
                 k.learn_all, callback(lambda s: arrive((_LEARN, str(s.key_expr), payload_bytes(s.payload))))
             ),
+            session.declare_subscriber(
+                k.learns_all, callback(lambda s: arrive((_LEARNS, str(s.key_expr), payload_bytes(s.payload))))
+            ),
+            session.declare_queryable(k.snapshot_all, callback(lambda q: arrive((_SNAPSHOT, q)))),
         ]
+        if self.policy == "replica":
+            publishers: dict[str, zenoh.Publisher] = {}
+
+            def publish(name: str, payload: bytes) -> None:
+                pub = publishers.get(name)
+                if pub is None:  # DROP: a callback must never block on Zenoh; a lost delta is a gap (a snapshot)
+                    pub = publishers[name] = session.declare_publisher(
+                        k.delta(name), congestion_control=zenoh.CongestionControl.DROP
+                    )
+                pub.put(payload)
+
+            self._publish = publish
         stop.on_set(lambda: self._queue.put((_STOP,)))
         self._on_fatal = stop.set
         self._worker = threading.Thread(target=self._work, name="store-worker", daemon=True)
         self._worker.start()
         token = session.liveliness().declare_token(k.alive_store)
         log.info(
-            "serving %d agent(s) on %d field name(s) under %s/store/ (fields loaded: %s)",
+            "serving %d agent(s) on %d field name(s) under %s/store/, policy %s, incarnation %d (fields loaded: %s)",
             len(self.mapping),
             len(set(self.mapping.values())),
             k.root,
+            self.policy,
+            self.incarnation,
             sorted(self.fields) or "none",
         )
         try:
@@ -168,12 +206,14 @@ class PolicyStore:
                 self._finalise_pending()
                 self.close()
             log.info(
-                "stopped (%s): %d learns (%d inside predicts), %d predicts; %d requests handled inline, "
-                "%d batches by the worker; nodes %s",
+                "stopped (%s): %d learns (%d inside predicts, %d skipped as applied before), %d predicts, "
+                "%d deltas; %d requests handled inline, %d batches by the worker; nodes %s",
                 stop.reason,
                 self.learns,
                 self.piggybacked,
+                self.skipped,
                 self.predicts,
+                self.deltas,
                 self.inline,
                 self.batches,
                 self.node_counts(),
@@ -236,7 +276,7 @@ class PolicyStore:
                 item = self._queue.get_nowait()
             except queue.Empty:
                 return
-            if item[0] in (_PREDICT, _INFO, _STATS):
+            if item[0] in (_PREDICT, _INFO, _STATS, _SNAPSHOT):
                 _reply_err(item[1], "policy store is shutting down")
 
     # ------------------------------------------------------------------ request handling (worker thread)
@@ -263,14 +303,9 @@ class PolicyStore:
                 if req.learns:  # the agent's learns since its last predict come first
                     if name in pending:
                         self._flush(name, pending.pop(name))
-                    field, wal = self.fields[name], self._wal
                     for learned in req.learns:
-                        field.learn(learned.state, learned.action, learned.q)
-                        if wal is not None:
-                            wal.learn(name, learned.state, learned.action, learned.q)
-                    self.learns += len(req.learns)
+                        self._learn(name, learned.state, learned.action, learned.q)
                     self.piggybacked += len(req.learns)
-                    self._dirty.add(name)
                 pending.setdefault(name, []).append((query, req.state))
             elif kind == _LEARN:
                 _, key, payload = item
@@ -280,14 +315,24 @@ class PolicyStore:
                     name = self._field_for(agent, msg.state_dim, msg.n_actions)
                     if name in pending:
                         self._flush(name, pending.pop(name))
-                    self.fields[name].learn(msg.state, msg.action, msg.q)
+                    self._learn(name, msg.state, msg.action, msg.q)
                 except Exception as exc:
                     self.invalid.record("learn", key, exc)
                     continue
-                if self._wal is not None:
-                    self._wal.learn(name, msg.state, msg.action, msg.q)
-                self.learns += 1
-                self._dirty.add(name)
+            elif kind == _LEARNS:
+                _, key, payload = item
+                try:
+                    agent = self._agent_of(key, "store/learns")
+                    batch_msg = LearnBatch.decode(payload, key)
+                    name = self._field_for(agent, batch_msg.state_dim, batch_msg.n_actions)
+                except Exception as exc:
+                    self.invalid.record("learn batch", key, exc)
+                    continue
+                if name in pending:
+                    self._flush(name, pending.pop(name))
+                self._learn_batch(name, batch_msg)
+            elif kind == _SNAPSHOT:
+                self._snapshot_reply(item[1])
             elif kind == _INFO:
                 self._info(item[1])
             elif kind == _STATS:
@@ -295,8 +340,86 @@ class PolicyStore:
         for name, items in pending.items():
             self._flush(name, items)
         self._durable()  # standalone learns after the last reply
+        self._publish_deltas()
         if self._small:
             self._update_small()
+
+    def _learn(self, name: str, state: np.ndarray, action: int, q: float, source: str = "", number: int = 0) -> None:
+        """Apply one learn to field `name` and log it; in replica policy, note the node it changed."""
+        j = self.fields[name].learn(state, action, q)
+        if self._wal is not None:
+            self._wal.learn(name, state, action, q, source, number)
+        self.learns += 1
+        self._dirty.add(name)
+        if self.policy == "replica":
+            self._changed.setdefault(name, {})[j] = None
+
+    def _learn_batch(self, name: str, msg: LearnBatch) -> None:
+        """A replica's numbered learns, in order, skipping those of its source applied before (a resend)."""
+        last = self.applied.get(msg.source, 0)
+        if msg.first > last + 1 and last:
+            log.warning(
+                "learns %d..%d of source %s are missing (last applied: %d)", last + 1, msg.first - 1, msg.source, last
+            )
+        for number, learned in enumerate(msg.learns, msg.first):
+            if number <= last:
+                self.skipped += 1
+                continue
+            self._learn(name, learned.state, learned.action, learned.q, msg.source, number)
+            last = number
+        self.applied[msg.source] = last
+        if self.policy == "replica":
+            self._changed.setdefault(name, {})
+            self._touched.setdefault(name, {})[msg.source] = last
+
+    def _publish_deltas(self) -> None:
+        """Publish what changed in each field since its last delta, once it is in the log (in pieces of at most
+        MAX_DELTA_NODES nodes, each with the field's next sequence number)."""
+        if not self._changed or not self._durable():
+            return
+        changed, self._changed = self._changed, {}
+        touched, self._touched = self._touched, {}
+        for name, nodes in changed.items():
+            field = self.fields[name]
+            order = list(nodes)
+            n = self._published_n.get(name, 0)
+            for start in range(0, max(len(order), 1), MAX_DELTA_NODES):
+                part = order[start : start + MAX_DELTA_NODES]
+                n = max([n, *(j + 1 for j in part)])
+                seq = self._seq[name] = self._seq.get(name, 0) + 1
+                msg = Delta(
+                    name,
+                    self.incarnation,
+                    seq,
+                    field.state_dim,
+                    field.n_actions,
+                    n,
+                    [NodeDelta(j, field.node_weights(j)) for j in part],
+                    touched.get(name, {}) if start == 0 else {},
+                )
+                self.deltas += 1
+                if self._publish is not None:
+                    try:
+                        self._publish(name, msg.encode())
+                    except Exception as exc:  # the replicas see the gap and fetch a snapshot
+                        log.warning("delta %d of field %r not published: %s", seq, name, exc)
+            self._published_n[name] = n
+
+    def _snapshot_reply(self, query: Any) -> None:
+        """The agent's field as it is after every delta published so far, with that delta's sequence number."""
+        key = str(query.key_expr)
+        try:
+            check_no_payload(query.payload, key, "snapshot")
+            name = self._field_name(self._agent_of(key, "store/snapshot"))
+        except ValueError as exc:
+            self.invalid.record("snapshot request", key, exc)
+            self._send_err(query, str(exc))
+            return
+        self._durable()
+        self._publish_deltas()
+        field = self.fields.get(name)
+        blob = field.to_bytes() if field is not None else b""
+        self._send(query, Snapshot(name, self.incarnation, self._seq.get(name, 0), blob, dict(self.applied)).encode())
 
     def _agent_of(self, key: str, section: str) -> str:
         """Keys.agent_of, remembered for the mapping's agents (a request's key is one of a few)."""
@@ -444,7 +567,9 @@ class PolicyStore:
         self._durable()
         blobs = {name: self.fields[name].to_bytes() for name in sorted(self._dirty)}
         hashes = {name: snapshot_hash(blob) for name, blob in blobs.items()}
-        writer = WalWriter.start(self._snapshots, self._generation + 1, {**self._snap_hash, **hashes}, self.wal_fsync)
+        writer = WalWriter.start(
+            self._snapshots, self._generation + 1, {**self._snap_hash, **hashes}, self.wal_fsync, self.applied
+        )
         if self._wal is not None:
             self._wal.close()
         self._wal, self._generation = writer, self._generation + 1
@@ -506,6 +631,7 @@ class PolicyStore:
                     lf.torn,
                 )
         entries = replay_entries(logs, {**others, **self._snap_hash})
+        self.applied = applied_sources(logs)
         foreign = sorted({entry[1] for _, _, entry in entries} - names)
         if foreign:
             raise WalError(
@@ -542,7 +668,7 @@ class PolicyStore:
             field = self.fields.get(name)
             if field is None:
                 raise ValueError(f"a learn of field {name!r}, which no snapshot or earlier entry creates")
-            _, _, action, q, state = entry
+            action, q, state = entry[2:5]
             field.learn(np.frombuffer(state, "<f8"), action, q)
             self.replayed += 1
         self._dirty.add(name)
@@ -644,6 +770,13 @@ def build_parser(prog: str = "python -m policy_store") -> argparse.ArgumentParse
         help=f"callbacks answer requests themselves while no field has more than N nodes; 0: always hand "
         f"requests to the worker thread (default {INLINE_MAX_NODES})",
     )
+    p.add_argument(
+        "--policy",
+        choices=POLICIES,
+        default=DEFAULTS.policy,
+        help="replica: publish every field's node deltas for the agents' replicas; central: agents predict "
+        "here and no deltas are published (default replica)",
+    )
     add_zenoh_args(p)
     return p
 
@@ -662,6 +795,7 @@ def _prepare(args: argparse.Namespace) -> Callable[[StopFlag], int]:
         args.fresh,
         args.inline_max_nodes,
         args.wal_fsync,
+        args.policy,
     )
     conf = config_from_args(args)
     return lambda stop: run(conf, store, stop)

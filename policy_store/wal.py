@@ -30,7 +30,9 @@ _HCRC = struct.Struct("<I")  # crc32 of the _HEAD bytes
 FRAME_HEADER = _HEAD.size + _HCRC.size
 _FILE = re.compile(r"store\.(\d+)\.wal")
 
-Entry = tuple  # (LEARN, field, action, q, state bytes) or (CREATE, field, state_dim, n_actions, params dict)
+Entry = (
+    tuple  # (LEARN, field, action, q, state bytes[, source, number]) or (CREATE, field, state_dim, n_actions, params)
+)
 
 
 class WalError(ValueError):
@@ -97,6 +99,7 @@ class LogFile:
     generation: int
     header: bool = True  # False: the file was cut inside its header (it holds nothing)
     base: dict[str, str] = field(default_factory=dict)
+    applied: dict[str, int] = field(default_factory=dict)  # source -> its last learn applied when the log began
     batches: list[tuple[int, list[Entry]]] = field(default_factory=list)  # (byte offset, entries) per write
     torn: str | None = None  # why the tail was dropped (None: nothing was)
 
@@ -148,8 +151,25 @@ def read_log(path: str | Path, generation: int) -> LogFile:
             f"{where}: byte offset {off}: malformed header (generation {header.get('generation')!r} "
             f"for a file of generation {generation}, base {base!r})"
         )
+    applied = header.get("applied", {})
+    if not isinstance(applied, dict) or not all(
+        isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool) and v >= 0 for k, v in applied.items()
+    ):
+        raise WalError(f"{where}: byte offset {off}: malformed header (applied {applied!r:.120})")
     batches = [(off, [_entry(e, where, off) for e in _entries(payload, where, off)]) for off, payload in body]
-    return LogFile(path, generation, True, base, batches, torn)
+    return LogFile(path, generation, True, base, applied, batches, torn)
+
+
+def applied_sources(logs: list[LogFile]) -> dict[str, int]:
+    """source -> the number of its last learn in the logs (each log's header, then its numbered entries)."""
+    applied: dict[str, int] = {}
+    for lf in logs:
+        applied.update(lf.applied)
+        for _, entries in lf.batches:
+            for e in entries:
+                if e[0] == LEARN and len(e) == 7:
+                    applied[e[5]] = max(applied.get(e[5], 0), e[6])
+    return applied
 
 
 def list_logs(directory: str | Path) -> list[LogFile]:
@@ -233,7 +253,7 @@ class WalWriter:
     file may end in a torn frame, which must stay its last).
 
     A frame's payload is a msgpack list of entries, oldest first, each [0, field, action, q, state] (a learn;
-    state as raw little-endian float64) or [1, field, state_dim, n_actions, params] (a field created, with its
+    state as raw little-endian float64; [0, field, action, q, state, source, number] for a numbered one) or [1, field, state_dim, n_actions, params] (a field created, with its
     FieldParams.to_dict()). Durability: the store commits before it replies, and what one os.write handed to
     the operating system's page cache survives a killed process (even kill -9); only an OS crash or a power loss
     can lose it, which `fsync=True` guards against too. Log headers (and snapshots) are always fsynced, file and
@@ -246,15 +266,30 @@ class WalWriter:
         self._broken: OSError | None = None
 
     @classmethod
-    def start(cls, directory: str | Path, generation: int, base: Mapping[str, str], fsync: bool = False) -> WalWriter:
+    def start(
+        cls,
+        directory: str | Path,
+        generation: int,
+        base: Mapping[str, str],
+        fsync: bool = False,
+        applied: Mapping[str, int] | None = None,
+    ) -> WalWriter:
         """A new log file of `generation` (it must not exist) with its header, fsynced with its directory.
 
-        The header is msgpack {"format", "version", "generation", "base"}: `base` maps every field that exists
-        when the log starts to the SHA-256 (hex, snapshot_hash) of the snapshot file that holds it at that moment.
+        The header is msgpack {"format", "version", "generation", "base", "applied"}: `base` maps every field
+        that exists when the log starts to the SHA-256 (hex, snapshot_hash) of the snapshot file that holds it at
+        that moment; `applied` maps each learn source to the number of its last learn applied so far.
         """
         path = log_path(directory, generation)
         header = msgpack.packb(
-            {"format": FORMAT, "version": VERSION, "generation": int(generation), "base": dict(base)}, use_bin_type=True
+            {
+                "format": FORMAT,
+                "version": VERSION,
+                "generation": int(generation),
+                "base": dict(base),
+                "applied": dict(applied or {}),
+            },
+            use_bin_type=True,
         )
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
         try:
@@ -272,9 +307,11 @@ class WalWriter:
         """True while entries wait for `commit`."""
         return bool(self._pending)
 
-    def learn(self, name: str, state: np.ndarray, action: int, q: float) -> None:
-        """Buffer a learn (state: float64 vector in [0, 1], as the field learned it)."""
-        self._pending.append([LEARN, name, int(action), float(q), np.asarray(state, "<f8").tobytes()])
+    def learn(self, name: str, state: np.ndarray, action: int, q: float, source: str = "", number: int = 0) -> None:
+        """Buffer a learn (state: float64 vector in [0, 1], as the field learned it); a numbered one (of a learn
+        batch: `source`, `number`) keeps both, so a restarted store knows which learns it already has."""
+        entry = [LEARN, name, int(action), float(q), np.asarray(state, "<f8").tobytes()]
+        self._pending.append([*entry, source, int(number)] if source else entry)
 
     def create_field(self, name: str, state_dim: int, n_actions: int, params: dict[str, Any]) -> None:
         """Buffer the creation of a field (params: FieldParams.to_dict())."""
@@ -332,8 +369,13 @@ def _entry(e: Any, where: str, off: int) -> Entry:
     def count(v: Any, low: int) -> bool:
         return isinstance(v, int) and not isinstance(v, bool) and v >= low
 
-    if not (isinstance(e, list) and len(e) == 5 and e[0] in (LEARN, CREATE) and isinstance(e[1], str)):
-        raise bad("expected [kind 0|1, field, ...] of 5 items")
+    numbered = isinstance(e, list) and len(e) == 7 and e[0] == LEARN
+    if not (isinstance(e, list) and (len(e) == 5 or numbered) and e[0] in (LEARN, CREATE) and isinstance(e[1], str)):
+        raise bad("expected [kind 0|1, field, ...] of 5 items (7 for a numbered learn)")
+    if numbered:
+        if not (isinstance(e[5], str) and e[5] and count(e[6], 1)):
+            raise bad("a numbered learn needs a source name and a number >= 1")
+        return (*_entry(e[:5], where, off), e[5], e[6])
     if e[0] == LEARN:
         _, name, action, q, state = e
         if not count(action, 0):
@@ -358,6 +400,7 @@ __all__ = [
     "log_files",
     "log_path",
     "replay_entries",
+    "applied_sources",
     "remove_logs",
     "write_atomic",
     "fsync_dir",

@@ -223,13 +223,15 @@ def test_store_callbacks_answer_inline_only_in_order():
 
 
 @pytest.mark.integration
-def test_agent_exits_when_no_store_answers(router, procs):
-    """An agent whose predict finds no store (it was killed) exits 1 with the reason."""
-    run = "nostore2"
+@pytest.mark.parametrize("policy", ["central", "replica"])
+def test_agent_exits_when_no_store_answers(router, procs, policy):
+    """An agent whose predict finds no store (it was killed) exits 1 with the reason; with a replica, one whose
+    store is gone for longer than --store-wait (0 here)."""
+    run = f"nostore2-{policy}"
     keys = Keys(run)
     s = router.session
     store = procs.start("store", "policy_store", *store_args("vehicle"), run=run)
-    agent = procs.start("agent", "agent_node", "--id", "vehicle", run=run)
+    agent = procs.start("agent", "agent_node", "--id", "vehicle", "--policy", policy, run=run)
     wait_tokens(s, [keys.alive_store, keys.alive_agent("vehicle")])
     members = Membership(s, keys.alive_store)
     store.kill()
@@ -336,15 +338,21 @@ def test_policy_mapping_on_three_agents(router, tmp_path, sharing):
 
 @pytest.mark.slow
 @pytest.mark.integration
-def test_distributed_learns_like_inprocess(router, tmp_path):
+@pytest.mark.parametrize("policy", ["central", "replica"])
+def test_distributed_learns_like_inprocess(router, tmp_path, policy):
     """Same seed, same 300 minefield trials: same columns, and (with no missing action) the very same trials.
 
     The stated tolerance for comparable learning is |final success difference| <= 0.1; a distributed run
     without missing actions computes exactly what the in-process runner computes (same worlds, same learner
-    RNG, the store applies each agent's messages in its order), so it is checked to be identical.
+    RNG, the store applies each agent's messages in its order; a replica with --max-lag 0 predicts only once
+    every learn of its agent is in it), so it is checked to be identical.
     """
     config = RunConfig("minefield", trials=300, mode="distributed", out=str(tmp_path / "d"))
-    (dist,), (summary,) = run_distributed(config, DistributedOptions(connect=[router.endpoint], run="cmp"))
+    options = DistributedOptions(connect=[router.endpoint], run=f"cmp-{policy}", policy=policy, max_lag=0)
+    (dist,), (summary,) = run_distributed(config, options)
+    if policy == "replica":
+        (figures,) = summary["replica"].values()
+        assert figures["lag"]["max"] == 0 and figures["predicts"] == dist.decisions
     (local,) = run_inprocess(RunConfig("minefield", trials=300))
     final = [np.mean([r.success for r in res.rows[-30:]]) for res in (dist, local)]
     assert abs(final[0] - final[1]) <= 0.1, final

@@ -13,13 +13,18 @@ from wire import (
     PROTOCOL_VERSION,
     Act,
     Control,
+    Delta,
     ErrorReply,
     Info,
     Keys,
     Learn,
+    LearnBatch,
+    Learned,
+    NodeDelta,
     Obs,
     PredictReply,
     PredictRequest,
+    Snapshot,
     Stats,
     TrialRecord,
     WireError,
@@ -341,6 +346,9 @@ def _valid_messages() -> dict[str, tuple[bytes, type]]:
         "error": (ErrorReply("no").encode(), ErrorReply),
         "trial": (TrialRecord(0, 1, 1.0, 1, 1, 0.1, 0.0).encode(), TrialRecord),
         "control": (Control("done").encode(), Control),
+        "learns": (LearnBatch("a.1", 1, 2, 3, [Learned(np.zeros(2), 1, 0.5)]).encode(), LearnBatch),
+        "delta": (Delta("f", 7, 1, 2, 3, 1, [NodeDelta(0, np.ones(7))], {"a.1": 1}).encode(), Delta),
+        "snapshot": (Snapshot("f", 7, 0, b"", {"a.1": 1}).encode(), Snapshot),
     }
 
 

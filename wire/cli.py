@@ -49,9 +49,14 @@ class Defaults:
     max_restarts: int = 3
     restart_backoff: float = 0.5
     checkpoint_every: int = 100
+    policy: str = "replica"
+    """Of a distributed run: agents predict on replicas of their fields ("replica") or ask the store ("central")."""
+    max_lag: int = 1
+    """Replica: an agent's own learns it may predict without (docs/distributed.md, "Replicas")."""
 
 
 DEFAULTS = Defaults()
+POLICIES = ("replica", "central")  # the --policy of a distributed run, its store and its agents
 
 # flag name -> (type, metavar, help without the default); the default comes from DEFAULTS
 _FLAGS: dict[str, tuple[type, str, str]] = {
@@ -110,4 +115,4 @@ def run_service(
     return run_process(body, args.exit_with_parent, log, Exit.FAILED)
 
 
-__all__ = ["DEFAULTS", "Defaults", "Exit", "add_flag", "add_zenoh_args", "run_service"]
+__all__ = ["DEFAULTS", "POLICIES", "Defaults", "Exit", "add_flag", "add_zenoh_args", "run_service"]

@@ -18,13 +18,15 @@ PROTOCOL_VERSION = 2
 
 KIB, MIB = 1024, 1024 * 1024
 MAX_PAYLOAD = dict.fromkeys(("obs", "learn", "q", "info", "error"), 64 * KIB) | {"act": KIB, "control": 256 * KIB}
-MAX_PAYLOAD |= dict.fromkeys(("predict", "stats", "trial"), MIB)
+MAX_PAYLOAD |= dict.fromkeys(("predict", "stats", "trial", "learns"), MIB) | {"delta": 32 * MIB, "snapshot": 64 * MIB}
 _MAX_ANY = max(MAX_PAYLOAD.values())  # before the kind is known (peek_kind)
 MAX_NUMBER = 2**31 - 1  # trial, step, agent index
 MAX_SEED = 2**63 - 1
 MAX_STATE_DIM = 4096
 MAX_ACTIONS = 4096
-MAX_LEARNS = 1024  # learns inside one predict
+MAX_LEARNS = 1024  # learns inside one predict or one learn batch
+MAX_DELTA_NODES = 256  # node changes in one delta (at the largest dims, within its size limit)
+MAX_SOURCES = 4096  # learn sources named in one delta or snapshot
 SHOW_MAX = 80  # characters of an offending value shown in a problem's text
 
 _F64, _BOOL = np.dtype("<f8"), np.dtype(np.bool_)
@@ -260,16 +262,21 @@ class PredictRequest(Message, tag="predict"):
         self.learns = [self._learned(i, m) for i, m in enumerate(self.learns or [])] or UNSET
 
     def _learned(self, i: int, m: Learned) -> Learned:
-        """The i-th learn (a Learned, or anything with state, action and q), checked (from the wire) or converted."""
-        try:
-            state, dim = _vector(m.state, self.state_dim, "state", unit=True)
-            if dim != self.state_dim:
-                raise ValueError(f"state has {dim} values, the request's state_dim is {self.state_dim}")
-            if m.action >= self.n_actions:
-                raise ValueError(f"action {m.action} out of range [0, {self.n_actions})")
-        except ValueError as exc:
-            raise ValueError(f"learns[{i}]: {exc}") from None
-        return Learned(state, m.action, m.q)
+        return _learned(i, m, self.state_dim, self.n_actions, "request")
+
+
+def _learned(i: int, m: Any, state_dim: int, n_actions: int, what: str) -> Learned:
+    """The i-th learn of a message (`what`) of these dims (a Learned, or anything with state, action and q),
+    checked (from the wire) or converted."""
+    try:
+        state, dim = _vector(m.state, state_dim, "state", unit=True)
+        if dim != state_dim:
+            raise ValueError(f"state has {dim} values, the {what}'s state_dim is {state_dim}")
+        if m.action >= n_actions:
+            raise ValueError(f"action {m.action} out of range [0, {n_actions})")
+    except ValueError as exc:
+        raise ValueError(f"learns[{i}]: {exc}") from None
+    return Learned(state, m.action, m.q)
 
 
 class PredictReply(Message, tag="q"):
@@ -297,6 +304,73 @@ class Learn(Message, tag="learn"):
         self.state, self.state_dim = _vector(self.state, self.state_dim, "state", unit=True)
         if self.action >= self.n_actions:
             raise ValueError(f"action {self.action} out of range [0, {self.n_actions})")
+
+
+Source = Annotated[str, Meta(min_length=1, max_length=200)]
+SourceCounts = Annotated[dict[Source, Count], Meta(max_length=MAX_SOURCES)]
+
+
+class LearnBatch(Message, tag="learns"):
+    """Agent -> store in replica mode, put on store/learns/<agent> (reliable, BLOCK): the learns of one step,
+    oldest first. `source` names the agent process (one per incarnation) and `first` numbers its first learn
+    (from 1, consecutive), so the store skips a learn it already applied and the deltas can say which it has."""
+
+    source: Source
+    first: Annotated[int, Meta(ge=1)]
+    state_dim: StateDim
+    n_actions: NActions
+    learns: Annotated[list[Learned], Meta(min_length=1, max_length=MAX_LEARNS)]
+
+    def __post_init__(self) -> None:
+        self.learns = [_learned(i, m, self.state_dim, self.n_actions, "batch") for i, m in enumerate(self.learns)]
+
+
+class NodeDelta(msgspec.Struct, array_like=True, forbid_unknown_fields=True):
+    """One node a delta changes: its index and its templates w_S, w_A, w_R (float64 x state_dim + n_actions + 2);
+    an index equal to the field's committed count commits a new node. On the wire the pair [node, weights]."""
+
+    node: Count
+    weights: Vector
+
+
+class Delta(Message, tag="delta"):
+    """Store -> replicas, put on store/delta/<field>: what the learns the store applied since the field's
+    previous delta changed. `seq` counts the field's deltas from 1 within one store incarnation (`incarnation`,
+    random per store start); `n_nodes` is the committed count after it; `applied` holds, for every source whose
+    learns are in it, the number of that source's last learn applied."""
+
+    field: str
+    incarnation: Seed
+    seq: Annotated[int, Meta(ge=1)]
+    state_dim: StateDim
+    n_actions: NActions
+    n_nodes: Count
+    nodes: Annotated[list[NodeDelta], Meta(max_length=MAX_DELTA_NODES)]
+    applied: SourceCounts = {}
+
+    def __post_init__(self) -> None:
+        width = self.state_dim + self.n_actions + 2
+        for i, d in enumerate(self.nodes):
+            try:
+                d.weights, _ = _vector(d.weights, width, "weights", unit=True)
+            except ValueError as exc:
+                raise ValueError(f"nodes[{i}]: {exc}") from None
+            if len(d.weights) != width:
+                raise ValueError(f"nodes[{i}]: {len(d.weights)} weights for a node of {width}")
+            if d.node > self.n_nodes:
+                raise ValueError(f"nodes[{i}]: node {d.node} beyond the {self.n_nodes} committed nodes")
+
+
+class Snapshot(Message, tag="snapshot"):
+    """Store -> agent, reply to a get on store/snapshot/<agent> (no payload): the agent's field as
+    CognitiveField.to_bytes() (empty while the field does not exist), the last delta `seq` it reflects within
+    store incarnation `incarnation`, and `applied` (as in Delta) of every source the store knows."""
+
+    field: str
+    incarnation: Seed
+    seq: Count
+    blob: bytes
+    applied: SourceCounts = {}
 
 
 class Info(Message, tag="info"):
@@ -361,5 +435,17 @@ class Control(Message, tag="control"):
 
 _ENCODER = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
 _DECODER = msgspec.msgpack.Decoder(
-    Obs | Act | PredictRequest | PredictReply | Learn | Info | Stats | ErrorReply | TrialRecord | Control,
+    Obs
+    | Act
+    | PredictRequest
+    | PredictReply
+    | Learn
+    | LearnBatch
+    | Delta
+    | Snapshot
+    | Info
+    | Stats
+    | ErrorReply
+    | TrialRecord
+    | Control,
 )

@@ -10,6 +10,9 @@ key                            who writes -> who reads      what
 ``store/predict/<agent>``      agent -> store (get)         Q of every action (codec.PredictRequest/Reply)
 ``store/learn/<agent>``        agent -> store (put, BLOCK)  one learning presentation (codec.Learn)
 ``store/info/<agent>``         any -> store (get)           the agent's field and FieldParams (codec.Info)
+``store/learns/<agent>``       agent -> store (put, BLOCK)  replica mode: numbered learns (codec.LearnBatch)
+``store/snapshot/<agent>``     agent -> store (get)         replica mode: the field + its sequence (codec.Snapshot)
+``store/delta/<field>``        store -> agents (put)        replica mode: node changes of a field (codec.Delta)
 ``store/stats``                any -> store (get)           node count per field (codec.Stats)
 ``world/trials``               world -> launcher (put)      one row per finished trial (codec.TrialRecord)
 ``control``                    world -> all (put)           end of the run (codec.Control)
@@ -18,7 +21,7 @@ key                            who writes -> who reads      what
 ``alive/agent/<agent>``        liveliness token             the agent is ready for observations
 =============================  ===========================  ==============================================
 
-Every key that concerns one agent ends with the agent id, so a router ACL can restrict an agent to its own
+Every key that concerns one agent ends with the agent id (a field's deltas end with the field name), so a router ACL can restrict an agent to its own
 keys. Run names and agent ids are one key chunk each: letters, digits, ``_ . -``, starting with a letter or
 digit (no ``/``, no wildcards).
 """
@@ -72,6 +75,23 @@ class Keys:
 
     def info(self, agent: str) -> str:
         return self._agent("store/info", agent)
+
+    def learns(self, agent: str) -> str:
+        return self._agent("store/learns", agent)
+
+    def snapshot(self, agent: str) -> str:
+        return self._agent("store/snapshot", agent)
+
+    def delta(self, field: str) -> str:
+        return f"{self.root}/store/delta/{check_name('field name', field)}"
+
+    @property
+    def learns_all(self) -> str:
+        return f"{self.root}/store/learns/*"
+
+    @property
+    def snapshot_all(self) -> str:
+        return f"{self.root}/store/snapshot/*"
 
     @property
     def predict_all(self) -> str:

@@ -1,0 +1,238 @@
+"""Replica mode (policy_store.replica, the store's deltas and snapshots; docs/distributed.md, "Replicas").
+
+The store is driven through PolicyStore.handle (no Zenoh) to check that its deltas rebuild its field bit for bit,
+that a resent learn is skipped (also after a restart from its write-ahead log) and what a snapshot holds; then a
+real router, a real store process and Replica objects in this process check learning through the store, a gap
+that makes a replica fetch a snapshot, and a replica that bootstraps from snapshot and deltas. Waits are on a
+condition the replica's callbacks notify, always bounded.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+from helpers import FakeQuery, store_args, wait_tokens
+
+from policy_store import service
+from policy_store.field import CognitiveField
+from policy_store.params import FieldParams
+from policy_store.replica import Replica, replica_figures
+from wire import Delta, Keys, LearnBatch, Learned, NodeDelta, Snapshot, WireError
+from wire.invalid import InvalidMessages
+
+PARAMS = FieldParams(rho=(0.5, 0.2, 0.5))
+STATE_DIM, N_ACTIONS = 6, 3
+
+
+def _states(rng: np.random.Generator, n: int) -> list[np.ndarray]:
+    return [np.concatenate([x, 1 - x]) for x in rng.random((n, STATE_DIM // 2))]
+
+
+def _learns(rng: np.random.Generator, n: int) -> list[Learned]:
+    return [Learned(s, int(rng.integers(N_ACTIONS)), float(rng.random())) for s in _states(rng, n)]
+
+
+def _batch(keys: Keys, agent: str, source: str, first: int, learns: list[Learned]) -> tuple:
+    payload = LearnBatch(source, first, STATE_DIM, N_ACTIONS, learns).encode()
+    return (service._LEARNS, keys.learns(agent), payload)
+
+
+class Follower:
+    """Applies a store's delta payloads in order to a field of its own, as a replica does."""
+
+    def __init__(self) -> None:
+        self.field = CognitiveField(STATE_DIM, N_ACTIONS, PARAMS)
+        self.seq = 0
+        self.applied: dict[str, int] = {}
+
+    def __call__(self, name: str, payload: bytes) -> None:
+        delta = Delta.decode(payload, f"delta/{name}")
+        assert delta.seq == self.seq + 1, "deltas of a field come in sequence"
+        for nd in delta.nodes:
+            self.field.set_node(nd.node, nd.weights)
+        assert self.field.n_nodes == delta.n_nodes
+        self.seq = delta.seq
+        self.applied.update(delta.applied)
+
+
+def test_deltas_rebuild_the_store_field_and_a_resend_is_skipped():
+    keys = Keys("deltas")
+    store = service.PolicyStore(keys, {"a": "shared", "b": "shared"}, PARAMS)
+    follower = Follower()
+    store._publish = follower
+    rng = np.random.default_rng(1)
+    reference = CognitiveField(STATE_DIM, N_ACTIONS, PARAMS)
+    first = {"a.1": 1, "b.1": 1}
+    for _ in range(40):
+        items = []
+        for agent, source in (("a", "a.1"), ("b", "b.1")):
+            learns = _learns(rng, int(rng.integers(1, 4)))
+            items.append(_batch(keys, agent, source, first[source], learns))
+            for m in learns:
+                reference.learn(m.state, m.action, m.q)
+            first[source] += len(learns)
+        store.handle(items)
+    field = store.fields["shared"]
+    assert field.n_nodes > 20 and field.to_bytes() == reference.to_bytes()
+    assert follower.field.to_bytes() == field.to_bytes()  # bit for bit, cached rows included (predicts equal)
+    for s in _states(rng, 50):
+        assert np.array_equal(follower.field.predict(s), field.predict(s))
+    assert follower.applied == {source: n - 1 for source, n in first.items()}
+    # a resend of learns already applied changes nothing, yet its delta says they are in
+    seq, before = follower.seq, field.to_bytes()
+    store.handle([_batch(keys, "a", "a.1", 1, _learns(rng, 3))])
+    assert field.to_bytes() == before and store.skipped == 3 and follower.seq == seq + 1
+    # the snapshot: the field after every delta published, with that delta's number
+    query = FakeQuery(keys.snapshot("b"), b"")
+    store.handle([(service._SNAPSHOT, query)])
+    ((kind, payload),) = query.replies
+    snap = Snapshot.decode(payload, "k")
+    assert kind == "ok" and query.finalised
+    assert (snap.field, snap.seq, snap.incarnation) == ("shared", follower.seq, store.incarnation)
+    assert snap.blob == field.to_bytes() and snap.applied == store.applied
+
+
+def test_snapshot_of_a_field_not_created_and_bad_requests():
+    keys = Keys("snap")
+    store = service.PolicyStore(keys, {"a": "f"}, PARAMS)
+    query, ghost, loaded = (
+        FakeQuery(keys.snapshot("a"), b""),
+        FakeQuery(keys.snapshot("ghost"), b""),
+        FakeQuery(keys.snapshot("a"), b"x"),
+    )
+    store.handle([(service._SNAPSHOT, q) for q in (query, ghost, loaded)])
+    snap = Snapshot.decode(query.replies[0][1], "k")
+    assert snap.blob == b"" and snap.seq == 0 and snap.field == "f"
+    assert ghost.replies[0][0] == "err" and b"not in this store's policy mapping" in ghost.replies[0][1]
+    assert loaded.replies[0][0] == "err" and b"snapshot request carries no payload" in loaded.replies[0][1]
+    # the first batch creates the field with its dims; one of other dims, or not a message, is dropped and counted
+    wide = LearnBatch("a.1", 1, STATE_DIM, N_ACTIONS + 1, [Learned(np.zeros(STATE_DIM), 0, 0.5)]).encode()
+    other = _batch(keys, "a", "a.1", 2, [Learned(np.zeros(STATE_DIM), 0, 0.5)])
+    store.handle([(service._LEARNS, keys.learns("a"), wide), other, (service._LEARNS, keys.learns("a"), b"\x01")])
+    assert store.invalid.count == 4 and store.fields["f"].n_actions == N_ACTIONS + 1 and store.applied == {"a.1": 1}
+
+
+def test_numbered_learns_survive_a_restart_and_are_not_applied_twice(tmp_path):
+    """A restarted store knows from its write-ahead log (and the log headers after a snapshot) which learns of
+    each source it has, so the learns a replica sends again after the restart are skipped."""
+    keys = Keys("restart")
+    snap_dir = tmp_path / "snap"
+    store = service.PolicyStore(keys, {"a": "f"}, PARAMS, snapshot_dir=snap_dir, fresh=True)
+    rng = np.random.default_rng(2)
+    learns = _learns(rng, 30)
+    store.handle([_batch(keys, "a", "a.1", 1, learns[:10])])
+    store.snapshot()  # the next log's header carries a.1: 10
+    store.handle([_batch(keys, "a", "a.1", 11, learns[10:20])])
+    crashed = store.fields["f"].to_bytes()  # no close(): as after kill -9
+    again = service.PolicyStore(keys, {"a": "f"}, PARAMS, snapshot_dir=snap_dir)
+    assert again.applied == {"a.1": 20} and again.fields["f"].to_bytes() == crashed
+    again.handle([_batch(keys, "a", "a.1", 5, learns[4:30])])  # the replica's unacknowledged ones, again
+    reference = CognitiveField(STATE_DIM, N_ACTIONS, PARAMS)
+    for m in learns:
+        reference.learn(m.state, m.action, m.q)
+    assert again.skipped == 16 and again.applied == {"a.1": 30}
+    assert again.fields["f"].to_bytes() == reference.to_bytes()
+
+
+def test_replica_figures_merge_the_processes():
+    reports = [
+        {"max_lag": 1, "lag": {"0": 90, "1": 9}, "waits": {"100": 3}, "wait_unit_s": 1e-5, "decisions": 99},
+        {"max_lag": 1, "lag": {"0": 1, "2": 1}, "waits": {"300": 1}, "wait_unit_s": 1e-5, "outage_decisions": 1},
+    ]
+    fig = replica_figures(reports)
+    assert fig["processes"] == 2 and fig["predicts"] == 101 and fig["lag"] == {"p50": 0.0, "p99": 1.0, "max": 2.0}
+    assert fig["waits"] == 4 and fig["wait_ms"]["max"] == 3.0 and fig["wait_ms"]["total"] == 6.0
+    assert fig["decisions"] == 99 and fig["outage_decisions"] == 1
+
+
+def test_delta_problems_are_named():
+    good = Delta("f", 1, 1, 2, 1, 1, [NodeDelta(0, np.ones(5))])
+    assert Delta.decode(good.encode(), "k").nodes[0].weights.tolist() == [1.0] * 5
+    with pytest.raises(ValueError, match="node 2 beyond the 1 committed nodes"):
+        Delta("f", 1, 1, 2, 1, 1, [NodeDelta(2, np.ones(5))])
+    import msgpack
+
+    raw = msgpack.unpackb(good.encode())
+    raw["nodes"][0][1] = np.ones(4).tobytes()
+    with pytest.raises(WireError, match="nodes\\[0\\]: field 'weights' must be 5 float64 values"):
+        Delta.decode(msgpack.packb(raw), "k")
+    raw["nodes"][0][1] = np.full(5, 2.0).tobytes()
+    with pytest.raises(WireError, match="weights values must lie in \\[0, 1\\]"):
+        Delta.decode(msgpack.packb(raw), "k")
+    with pytest.raises(WireError, match="Expected `int` >= 1 - at `\\$.first`"):
+        LearnBatch.decode(msgpack.packb({**msgpack.unpackb(_batch(Keys("r"), "a", "s", 1, [])[2]), "first": 0}), "k")
+
+
+# ---------------------------------------------------------------------------------------------- over Zenoh
+
+
+class Watched:
+    """A Replica in this process whose every delta or snapshot notifies a condition."""
+
+    def __init__(self, session, keys: Keys, agent: str, field: str) -> None:
+        self.cond = threading.Condition(threading.RLock())
+        self.replica = Replica(
+            session, keys, agent, field, PARAMS, self.cond, self.cond.notify_all, InvalidMessages(_log())
+        )
+
+    def wait(self, predicate, what: str, timeout: float = 20.0) -> None:
+        with self.cond:
+            assert self.cond.wait_for(predicate, timeout), f"{what} within {timeout} s"
+
+
+def _log():
+    import logging
+
+    return logging.getLogger("test_replica")
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_replicas_follow_the_store_through_a_gap_and_bootstrap(router, procs):
+    keys = Keys("replicas")
+    procs.start("store", "policy_store", *store_args("a,b", PARAMS), run=keys.run)
+    session = router.session
+    wait_tokens(session, [keys.alive_store])
+    a = Watched(session, keys, "a", "shared")
+    a.replica.resync()
+    a.wait(lambda: a.replica.synced, "the first snapshot")
+    rng = np.random.default_rng(3)
+    with a.cond:
+        a.replica.ensure(STATE_DIM, N_ACTIONS)
+    reference = CognitiveField(STATE_DIM, N_ACTIONS, PARAMS)
+    for _ in range(30):
+        with a.cond:
+            for m in _learns(rng, 2):
+                a.replica.learn(m.state, m.action, m.q)
+                reference.learn(m.state, m.action, m.q)
+            a.replica.flush()
+        a.wait(lambda: a.replica.lag == 0, "every learn reflected")
+    with a.cond:
+        field = a.replica.field
+        assert field is not None and field.to_bytes() == reference.to_bytes() and a.replica.gaps == 0
+        seq = a.replica.seq
+    # a delta that skips numbers (as after a lost one): the replica fetches a snapshot and goes on from it
+    fake = Delta("shared", a.replica.incarnation or 0, seq + 5, STATE_DIM, N_ACTIONS, reference.n_nodes, [])
+    session.put(keys.delta("shared"), fake.encode())
+    a.wait(lambda: a.replica.snapshots == 2, "a snapshot after the gap")
+    with a.cond:
+        assert a.replica.gaps == 1 and a.replica.seq == seq
+        assert a.replica.field is not None and a.replica.field.to_bytes() == reference.to_bytes()
+    # a second agent bootstraps from the snapshot, then both follow the other's learns
+    b = Watched(session, keys, "b", "shared")
+    b.replica.resync()
+    b.wait(lambda: b.replica.synced, "b's snapshot")
+    with b.cond:
+        b.replica.ensure(STATE_DIM, N_ACTIONS)
+        for m in _learns(rng, 5):
+            b.replica.learn(m.state, m.action, m.q)
+            reference.learn(m.state, m.action, m.q)
+        b.replica.flush()
+    b.wait(lambda: b.replica.lag == 0, "b's learns reflected")
+    a.wait(lambda: a.replica.field is not None and a.replica.field.n_nodes == reference.n_nodes, "a sees b's")
+    for w in (a, b):
+        with w.cond:
+            assert w.replica.field is not None and w.replica.field.to_bytes() == reference.to_bytes()
+        w.replica.close()
