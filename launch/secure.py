@@ -43,8 +43,9 @@ _WATCH = ("declare_liveliness_subscriber", "liveliness_query")
 # What each role may send to the router (ingress), as (messages, keys under falconet/<run>/); "{agent}" is
 # the agent's own id. Every role may watch liveliness tokens and subscribe to the control message. What an
 # identity sends is the security boundary: an agent may publish only its own action and learn keys, query only
-# its own predict and info keys, subscribe only to its own observations and declare only its own liveliness
-# token; only the store may declare the store's queryables or reply; only the world may publish observations
+# its own predict, info and snapshot keys, subscribe only to its own observations and the fields' deltas and
+# declare only its own liveliness token; only the store may declare the store's queryables, reply or publish
+# deltas; only the world may publish observations
 # and trial rows; only the world and the launcher may publish the control message. What the router sends to an
 # identity (egress) is allowed for the run's keys (access_control): it carries other processes'
 # declarations, without which a client's declared publishers and queriers send nothing, and data only reaches
@@ -56,8 +57,9 @@ ROLE_RULES: dict[str, tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]] = {
         (("query",), ("store/stats",)),
     ),
     "store": (
-        (("declare_queryable", "reply"), ("store/predict/*", "store/info/*", "store/stats")),
-        (("declare_subscriber",), ("store/learn/*", "control")),
+        (("declare_queryable", "reply"), ("store/predict/*", "store/info/*", "store/snapshot/*", "store/stats")),
+        (("declare_subscriber",), ("store/learn/*", "store/learns/*", "control")),
+        (("put",), ("store/delta/*",)),
         (("liveliness_token",), ("alive/store",)),
     ),
     "world": (
@@ -67,9 +69,9 @@ ROLE_RULES: dict[str, tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]] = {
         (("liveliness_token",), ("alive/world",)),
     ),
     "agent": (
-        (("put",), ("act/{agent}", "store/learn/{agent}")),
-        (("declare_subscriber",), ("obs/{agent}", "control")),
-        (("query",), ("store/predict/{agent}", "store/info/{agent}")),
+        (("put",), ("act/{agent}", "store/learn/{agent}", "store/learns/{agent}")),
+        (("declare_subscriber",), ("obs/{agent}", "store/delta/*", "control")),
+        (("query",), ("store/predict/{agent}", "store/info/{agent}", "store/snapshot/{agent}")),
         (("liveliness_token",), ("alive/agent/{agent}",)),
     ),
 }

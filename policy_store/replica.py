@@ -103,13 +103,15 @@ class Replica:
         self._unsent.append(Learned(np.asarray(state, np.float64), int(action), float(q)))
 
     def flush(self) -> None:
-        """Put the kept learns, oldest first, as learn batches; they wait for their acknowledgement."""
+        """Put the kept learns, oldest first, as learn batches; they wait for their acknowledgement. While a
+        resync is under way they only wait: the resend after its snapshot carries them, in order."""
         if not self._unsent:
             return
         first = self.numbered - len(self._unsent) + 1
         learns, self._unsent = self._unsent, []
         self._unacked.extend(enumerate(learns, first))
-        self._put(first, learns)
+        if not self._resend_due:
+            self._put(first, learns)
 
     def _put(self, first: int, learns: list[Learned]) -> None:
         field = self.field

@@ -111,6 +111,7 @@ class PolicyStore:
         self._published_n: dict[str, int] = {}  # field -> committed nodes as of its last delta
         self._publish: Callable[[str, bytes], None] | None = None  # (field, payload): set by serve
         self.deltas = self.skipped = 0  # deltas published; numbered learns skipped as already applied
+        self.out_of_order = 0  # learn batches dropped because their source's earlier learns had not come
         self.keys = keys
         self.mapping = {check_name("agent id", a): check_name("field name", f) for a, f in mapping.items()}
         if not self.mapping:
@@ -355,12 +356,22 @@ class PolicyStore:
             self._changed.setdefault(name, {})[j] = None
 
     def _learn_batch(self, name: str, msg: LearnBatch) -> None:
-        """A replica's numbered learns, in order, skipping those of its source applied before (a resend)."""
-        last = self.applied.get(msg.source, 0)
-        if msg.first > last + 1 and last:
-            log.warning(
-                "learns %d..%d of source %s are missing (last applied: %d)", last + 1, msg.first - 1, msg.source, last
+        """A replica's numbered learns, in order, skipping those of its source applied before (a resend). A batch
+        that does not continue its source's learns waits for the replica to send the missing ones again (it does
+        after a snapshot); a source not seen before starts where its first batch does."""
+        known = self.applied.get(msg.source)
+        if known is not None and msg.first > known + 1:
+            self.out_of_order += 1
+            log.info(
+                "learns %d..%d of source %s come before %d..%d; dropped until the replica sends them again",
+                msg.first,
+                msg.first + len(msg.learns) - 1,
+                msg.source,
+                known + 1,
+                msg.first - 1,
             )
+            return
+        last = msg.first - 1 if known is None else known
         for number, learned in enumerate(msg.learns, msg.first):
             if number <= last:
                 self.skipped += 1

@@ -35,7 +35,9 @@ TRIALS = 60
 class Run:
     """`falconet run echo` with 3 agents against `endpoint`, watched through `session` (rows, liveliness)."""
 
-    def __init__(self, processes: Processes, session: zenoh.Session, endpoint: str, name: str) -> None:
+    def __init__(
+        self, processes: Processes, session: zenoh.Session, endpoint: str, name: str, policy: str = "replica"
+    ) -> None:
         self.out, self.name = processes.directory / "out", name
         self.keys = Keys(f"{name}-s0")
         self.logs = self.out / "logs" / f"{name}-s0"
@@ -57,6 +59,8 @@ class Run:
                 name,
                 "--connect",
                 endpoint,
+                "--policy",
+                policy,
             ),
         )
 
@@ -113,6 +117,11 @@ class Run:
     def records(self) -> list[dict]:
         return [json.loads(line) for line in (self.logs / "rows.jsonl").read_text().splitlines()]
 
+    def replica_figures(self) -> dict:
+        """distributed.json's replica figures of each agent."""
+        (world,) = json.loads((self.out / "distributed.json").read_text())["worlds"]
+        return world["replica"]
+
 
 def _check_voids(faults: dict, agents: set[str]) -> None:
     """At most one trial is voided by one fault (none if it struck between two trials), by the agents that
@@ -125,10 +134,14 @@ def _check_voids(faults: dict, agents: set[str]) -> None:
 # ---------------------------------------------------------------------------------------------- agents
 
 
+POLICIES = pytest.mark.parametrize("policy", ["replica", "central"])
+
+
 @pytest.mark.slow
 @pytest.mark.integration
-def test_killed_agent_is_restarted_rejoins_and_the_run_completes(router, processes):
-    run = Run(processes, router.session, router.endpoint, "fa")
+@POLICIES
+def test_killed_agent_is_restarted_rejoins_and_the_run_completes(router, processes, policy):
+    run = Run(processes, router.session, router.endpoint, f"fa-{policy}", policy)
     pid = run.kill_until_back("agent-agent_1")
     faults = run.finish()
     assert not alive(pid)
@@ -146,6 +159,9 @@ def test_killed_agent_is_restarted_rejoins_and_the_run_completes(router, process
         assert "to come back" in world
     # every trial that counts was played by the whole team: the world waited for the restarted agent
     assert all(r["decisions"] == 3 * r["steps"] and r["missing"] == 0 for r in run.records())
+    if policy == "replica":  # the new process's replica started from a snapshot of the store's field
+        assert run.log("agent-agent_1").count("follows store incarnation") == 2
+        assert run.replica_figures()["agent_1"]["snapshots"] >= 1
 
 
 # ---------------------------------------------------------------------------------------------- store
@@ -198,12 +214,22 @@ def test_remote_field_retries_once_the_store_is_back_within_its_bound(router, pr
 
 @pytest.mark.slow
 @pytest.mark.integration
-def test_killed_store_is_restarted_and_predicts_are_retried(router, processes):
-    run = Run(processes, router.session, router.endpoint, "fs")
+@POLICIES
+def test_killed_store_is_restarted_and_predicts_are_retried(router, processes, policy):
+    run = Run(processes, router.session, router.endpoint, f"fs-{policy}", policy)
     run.kill_until_back("store")
     faults = run.finish()
     assert faults["store_restarts"] == 1 and faults["world_restarts"] == 0
     assert set(faults["agent_restarts"].values()) == {0} and faults["voided_trials"] == 0, faults
+    if policy == "replica":
+        # the agents decided on their replicas meanwhile; each followed the new store from a snapshot, and
+        # the learns it had not acknowledged went again (the store skips those its log had)
+        for agent in AGENTS:
+            log = run.log(f"agent-{agent}")
+            assert "the policy store is back; resynchronising the replica" in log, log[-2000:]
+            assert log.count("follows store incarnation") >= 2
+        assert "replayed" in run.log("store")
+        return
     # the outage was ridden out: agents sent their failed predicts again, or the world its stats query
     retried = [a for a in AGENTS if "sending the predict again" in run.log(f"agent-{a}")]
     assert retried or "the policy store is back, asking again" in run.log("world")
@@ -215,8 +241,9 @@ def test_killed_store_is_restarted_and_predicts_are_retried(router, processes):
 
 @pytest.mark.slow
 @pytest.mark.integration
-def test_killed_world_resumes_after_its_last_row(router, processes):
-    run = Run(processes, router.session, router.endpoint, "fw")
+@POLICIES
+def test_killed_world_resumes_after_its_last_row(router, processes, policy):
+    run = Run(processes, router.session, router.endpoint, f"fw-{policy}", policy)
     run.kill_until_back("world")
     faults = run.finish()
     assert faults["world_restarts"] == 1 and faults["store_restarts"] == 0
@@ -234,14 +261,15 @@ def test_killed_world_resumes_after_its_last_row(router, processes):
 
 @pytest.mark.slow
 @pytest.mark.integration
-def test_router_restart_clients_reconnect_and_the_run_completes(processes, free_endpoint):
+@POLICIES
+def test_router_restart_clients_reconnect_and_the_run_completes(processes, free_endpoint, policy):
     """A separate `falconet router` killed and started again on the same port: every client (store, world,
     agents, launcher, this test) reconnects by itself and declares its liveliness token again."""
     endpoint = free_endpoint
     first = processes.spawn("router1", falconet("router", "--listen", endpoint))
     configure_runtime()
     with zenoh.open(make_config("client", [endpoint], [], None, 30.0)) as session:  # waits for the router
-        run = Run(processes, session, endpoint, "fr")
+        run = Run(processes, session, endpoint, f"fr-{policy}", policy)
         run.wait_row(20)
         tokens = [run.token(n) for n in ("store", "world", *(f"agent-{a}" for a in AGENTS))]
         seen = {k: run.members.appearances(k) for k in tokens}

@@ -19,7 +19,7 @@ from policy_store import service
 from policy_store.field import CognitiveField
 from policy_store.params import FieldParams
 from policy_store.replica import Replica, replica_figures
-from wire import Delta, Keys, LearnBatch, Learned, NodeDelta, Snapshot, WireError
+from wire import Delta, Keys, LearnBatch, Learned, Membership, NodeDelta, Snapshot, WireError
 from wire.invalid import InvalidMessages
 
 PARAMS = FieldParams(rho=(0.5, 0.2, 0.5))
@@ -236,3 +236,74 @@ def test_replicas_follow_the_store_through_a_gap_and_bootstrap(router, procs):
         with w.cond:
             assert w.replica.field is not None and w.replica.field.to_bytes() == reference.to_bytes()
         w.replica.close()
+
+
+def test_a_batch_that_skips_learns_waits_for_them():
+    keys = Keys("order")
+    store = service.PolicyStore(keys, {"a": "f"}, PARAMS)
+    learns = _learns(np.random.default_rng(4), 6)
+    store.handle([_batch(keys, "a", "a.1", 3, learns[2:4])])  # a source not seen before starts where it starts
+    store.handle([_batch(keys, "a", "a.1", 6, learns[5:])])  # 5 is missing: dropped until it comes again
+    assert store.applied == {"a.1": 4} and store.out_of_order == 1 and store.learns == 2
+    store.handle([_batch(keys, "a", "a.1", 1, learns)])
+    assert store.applied == {"a.1": 6} and store.learns == 4 and store.skipped == 4
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(180)
+def test_kill_9_of_the_store_loses_no_learn_and_applies_none_twice(router, procs, tmp_path):
+    """A replica streams learns while the store is killed with SIGKILL and started again on its directory: the
+    replica resynchronises, sends what the store lacks, and the store ends with exactly the field of every learn
+    applied once, in order."""
+    keys = Keys("replica-crash")
+    session = router.session
+    args = (*store_args("a", PARAMS), "--snapshot-dir", str(tmp_path / "snap"), "--snapshot-interval", "0.2")
+    members = Membership(session, keys.alive_store)
+    store = procs.start("store1", "policy_store", *args, "--fresh", run=keys.run)
+    assert members.wait_for([keys.alive_store], 30) == set()
+    a = Watched(session, keys, "a", "shared")
+    seen = members.appearances(keys.alive_store)
+
+    def back(_key: str, alive: bool) -> None:
+        if alive:
+            with a.cond:
+                a.replica.resync()
+
+    watcher = Membership(session, keys.alive_store, back)
+    a.replica.resync()
+    a.wait(lambda: a.replica.synced, "the first snapshot")
+    rng = np.random.default_rng(5)
+    reference = CognitiveField(STATE_DIM, N_ACTIONS, PARAMS)
+    with a.cond:
+        a.replica.ensure(STATE_DIM, N_ACTIONS)
+    killed = False
+    for step in range(200):
+        with a.cond:
+            for m in _learns(rng, 2):
+                a.replica.learn(m.state, m.action, m.q)
+                reference.learn(m.state, m.action, m.q)
+            a.replica.flush()
+        if step == 80 and not killed:
+            store.kill()
+            store.wait(10)
+            assert not members.wait_gone([keys.alive_store], 10)
+            killed = True
+            procs.start("store2", "policy_store", *args, run=keys.run)
+            assert members.wait_reappeared(keys.alive_store, seen, 30)
+        a.wait(lambda: a.replica.lag <= 10, "the replica within 10 learns of its own")
+    a.wait(lambda: a.replica.lag == 0, "every learn reflected")
+    with a.cond:
+        assert a.replica.field is not None and a.replica.field.to_bytes() == reference.to_bytes()
+        assert a.replica.snapshots >= 2
+    # a new replica's snapshot is the store's own field: every learn once, in order
+    b = Watched(session, keys, "a", "shared")
+    b.replica.resync()
+    b.wait(lambda: b.replica.synced, "a second replica's snapshot")
+    with b.cond:
+        assert b.replica.field is not None and b.replica.field.to_bytes() == reference.to_bytes()
+    for w in (a, b):
+        w.replica.close()
+    watcher.close()
+    members.close()
+    log = (tmp_path / "store2.log").read_text()
+    assert "replayed" in log
