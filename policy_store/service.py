@@ -57,7 +57,7 @@ from wire import (
     payload_bytes,
 )
 from wire.cli import DEFAULTS, POLICIES, Exit, add_flag, run_service
-from wire.codec import MAX_DELTA_NODES, check_no_payload
+from wire.codec import DELTA_WEIGHT_BYTES, MAX_DELTA_NODES, check_no_payload
 from wire.invalid import InvalidMessages
 
 log = logging.getLogger("falconet.store")
@@ -385,7 +385,7 @@ class PolicyStore:
 
     def _publish_deltas(self) -> None:
         """Publish what changed in each field since its last delta, once it is in the log (in pieces of at most
-        MAX_DELTA_NODES nodes, each with the field's next sequence number)."""
+        MAX_DELTA_NODES nodes and DELTA_WEIGHT_BYTES of weights, each with the field's next sequence number)."""
         if not self._changed or not self._durable():
             return
         changed, self._changed = self._changed, {}
@@ -394,8 +394,9 @@ class PolicyStore:
             field = self.fields[name]
             order = list(nodes)
             n = self._published_n.get(name, 0)
-            for start in range(0, max(len(order), 1), MAX_DELTA_NODES):
-                part = order[start : start + MAX_DELTA_NODES]
+            size = max(1, min(MAX_DELTA_NODES, DELTA_WEIGHT_BYTES // (8 * (field.state_dim + field.n_actions + 2))))
+            for start in range(0, max(len(order), 1), size):
+                part = order[start : start + size]
                 n = max([n, *(j + 1 for j in part)])
                 seq = self._seq[name] = self._seq.get(name, 0) + 1
                 msg = Delta(

@@ -1,11 +1,12 @@
 """Fuzz: thousands of invalid payloads on every key of a live distributed run.
 
-A real run (`falconet run echo`, 3 agents, individual fields: every field is touched by one agent only, so the
-run is deterministic and equals the in-process run of the same seed) plays while this test's session (the
-router itself) puts and queries ~3,000 random, truncated, oversized, wrong-version, wrong-kind, wrong-typed,
-wrong-shaped and out-of-range payloads on every key a process listens to: each agent's observation key, the
-action keys (also of an agent the world does not have), the store's predict, learn, info and stats keys, the
-control key and the trial rows. Every payload is first checked to be invalid (its decoder raises WireError, or
+A real run (`falconet run echo`, 3 agents, individual fields: every field is touched by one agent only, so with
+replicas that wait for every learn of their own (--max-lag 0) the run is deterministic and equals the in-process
+run of the same seed) plays while this test's session (the router itself) puts and queries ~3,700 random,
+truncated, oversized, wrong-version, wrong-kind, wrong-typed, wrong-shaped and out-of-range payloads on every
+key a process listens to: each agent's observation key and its field's delta key, the action keys (also of an
+agent the world does not have), the store's predict, learn, learns, snapshot, info and stats keys, the control
+key and the trial rows. Every payload is first checked to be invalid (its decoder raises WireError, or
 the store must refuse it: another agent, other dimensions), so no fuzzed message can change the run; a decoder
 raising anything but WireError fails the test.
 
@@ -45,9 +46,13 @@ from launch.router import local_router
 from wire import (
     Act,
     Control,
+    Delta,
     ErrorReply,
     Keys,
     Learn,
+    LearnBatch,
+    Learned,
+    NodeDelta,
     Obs,
     PredictRequest,
     TrialRecord,
@@ -91,7 +96,8 @@ WRONG: list[Any] = [
     b"",
 ]
 ABSURD = [-1, -(2**40), 2**31, 2**40, 2**63, 2**64 - 1]
-KINDS = ["obs", "act", "predict", "q", "learn", "info", "stats", "error", "trial", "control", "", "OBS"]
+KINDS = ["obs", "act", "predict", "q", "learn", "learns", "delta", "snapshot", "info", "stats", "error", "trial"]
+KINDS += ["control", "", "OBS"]
 
 
 def _state(hot: int) -> np.ndarray:
@@ -106,9 +112,19 @@ def _templates() -> dict[str, bytes]:
         "act": Act(4, 2, 1, 0.25).encode(),
         "predict": PredictRequest(_state(2), N_ACTIONS, [learn]).encode(),
         "learn": learn.encode(),
+        "learns": _learns("agent_0.fuzz", 1, N_ACTIONS),
+        "delta": _delta("agent_0"),
         "control": Control("done", summary={"env_steps": 5}).encode(),
         "trial": TrialRecord(0, 4, 1.0, 10, 9, 0.4, 1.5, 30, 0, {"agent_0": 3}).encode(),
     }
+
+
+def _learns(source: str, first: int, n_actions: int) -> bytes:
+    return LearnBatch(source, first, DIM, n_actions, [Learned(_state(1), 2, 0.5)]).encode()
+
+
+def _delta(field: str) -> bytes:
+    return Delta(field, 1, 1, DIM, N_ACTIONS, 1, [NodeDelta(0, np.ones(DIM + N_ACTIONS + 2))]).encode()
 
 
 def _mutate_value(rng: random.Random, value: Any) -> Any:
@@ -231,6 +247,19 @@ def _plan(keys: Keys) -> Plan:
         plan.fuzz(
             "get", k.info(agent), "info", lambda p, key=k.info(agent): check_no_payload(p, key, "info"), 50, ["store"]
         )
+        plan.fuzz(
+            "put", k.learns(agent), "learns", lambda p, key=k.learns(agent): LearnBatch.decode(p, key), 80, ["store"]
+        )
+        plan.fuzz(
+            "get",
+            k.snapshot(agent),
+            "snapshot",
+            lambda p, key=k.snapshot(agent): check_no_payload(p, key, "snapshot"),
+            40,
+            ["store"],
+        )
+        # individual fields: each agent's field is named after it, and only that agent follows its deltas
+        plan.fuzz("put", k.delta(agent), "delta", lambda p, key=k.delta(agent): Delta.decode(p, key), 60, [agent])
     plan.fuzz("get", k.stats, "stats", lambda p: check_no_payload(p, k.stats, "stats"), 150, ["store"])
     plan.fuzz("put", k.control, "control", lambda p: Control.decode(p, k.control), 250, [*AGENTS, "launcher"])
     plan.fuzz("put", k.trials, "trial", lambda p: TrialRecord.decode(p, k.trials), 200, ["launcher"])
@@ -243,6 +272,10 @@ def _plan(keys: Keys) -> Plan:
         plan.add("put", k.learn("ghost"), t["learn"], ["store"])
         plan.add("put", k.learn("agent_1"), Learn(np.zeros(DIM), N_ACTIONS + 1, 0, 0.5).encode(), ["store"])
         plan.add("get", k.info("ghost"), b"", ["store"])
+        plan.add("put", k.learns("ghost"), t["learns"], ["store"])
+        plan.add("put", k.learns("agent_2"), _learns("agent_2.fuzz", 1, N_ACTIONS + 1), ["store"])
+        plan.add("get", k.snapshot("ghost"), b"", ["store"])
+        plan.add("put", k.delta("agent_0"), _delta("agent_1"), ["agent_0"])  # another field's delta
     # keys nobody listens to in this way: no process may count these
     for _ in range(10):
         plan.add("put", k.predict("agent_0"), t["predict"][:5], [])
@@ -319,7 +352,7 @@ def test_fuzz_on_every_key_of_a_live_run(tmp_path):
     stderr_path = tmp_path / "launcher.err"
     with open(stderr_path, "w") as err:
         launcher = subprocess.Popen(
-            _cli(out, "--run", RUN, "--connect", router.endpoint),
+            _cli(out, "--run", RUN, "--connect", router.endpoint, "--max-lag", "0"),
             stdout=subprocess.DEVNULL,
             stderr=err,
             stdin=subprocess.DEVNULL,

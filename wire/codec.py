@@ -18,14 +18,15 @@ PROTOCOL_VERSION = 2
 
 KIB, MIB = 1024, 1024 * 1024
 MAX_PAYLOAD = dict.fromkeys(("obs", "learn", "q", "info", "error"), 64 * KIB) | {"act": KIB, "control": 256 * KIB}
-MAX_PAYLOAD |= dict.fromkeys(("predict", "stats", "trial", "learns"), MIB) | {"delta": 32 * MIB, "snapshot": 64 * MIB}
+MAX_PAYLOAD |= dict.fromkeys(("predict", "stats", "trial", "learns"), MIB) | {"delta": 4 * MIB, "snapshot": 64 * MIB}
 _MAX_ANY = max(MAX_PAYLOAD.values())  # before the kind is known (peek_kind)
 MAX_NUMBER = 2**31 - 1  # trial, step, agent index
 MAX_SEED = 2**63 - 1
 MAX_STATE_DIM = 4096
 MAX_ACTIONS = 4096
 MAX_LEARNS = 1024  # learns inside one predict or one learn batch
-MAX_DELTA_NODES = 256  # node changes in one delta (at the largest dims, within its size limit)
+MAX_DELTA_NODES = 1024  # node changes in one delta
+DELTA_WEIGHT_BYTES = 2 * MIB  # at most this many bytes of weights in one delta (the store splits larger ones)
 MAX_SOURCES = 4096  # learn sources named in one delta or snapshot
 SHOW_MAX = 80  # characters of an offending value shown in a problem's text
 
