@@ -14,6 +14,7 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
+from policy_store import kernels
 from policy_store.client import _direct, _error_text, _is_timeout
 from policy_store.field import CognitiveField, SnapshotError
 from policy_store.params import FieldParams
@@ -51,6 +52,7 @@ class Replica:
         invalid: InvalidMessages,
         timeout: float = 10.0,
     ) -> None:
+        kernels.compiled()  # loaded here, before the agent declares itself ready, not at its first observation
         self.agent, self.field_name, self.params = agent, field_name, params
         self.source = f"{agent}.{secrets.token_hex(6)}"
         self.field: CognitiveField | None = None

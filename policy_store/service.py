@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from policy_store import kernels
 from policy_store.field import CognitiveField, SnapshotError
 from policy_store.mapping import policy_mapping
 from policy_store.params import FieldParams
@@ -185,6 +186,7 @@ class PolicyStore:
         self._on_fatal = stop.set
         self._worker = threading.Thread(target=self._work, name="store-worker", daemon=True)
         self._worker.start()
+        kernels.compiled()  # loaded before the store declares itself ready, not at the first field's creation
         token = session.liveliness().declare_token(k.alive_store)
         log.info(
             "serving %d agent(s) on %d field name(s) under %s/store/, policy %s, incarnation %d (fields loaded: %s)",

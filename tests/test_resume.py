@@ -231,14 +231,17 @@ def _rows(path: Path) -> list[dict]:
 
 @pytest.mark.slow
 @pytest.mark.integration
-def test_interrupted_distributed_run_resumes(tmp_path):
+@pytest.mark.parametrize("policy", ["replica", "central"])
+def test_interrupted_distributed_run_resumes(tmp_path, policy):
     """Ctrl-C to a distributed minefield run once its world has written 40 rows; the same command with
     --resume finishes it: the rows before the interruption are kept as they were, trials.csv has trials
     1..N once each, the store comes back with the field of its shutdown snapshot (nodes never go back), and
     every process of the resumed run exits 0. The trials after the resume point are not compared with an
-    uninterrupted run: a rejoining agent recomputes its epsilon and reseeds its RNG (agent_node.node)."""
+    uninterrupted run: a rejoining agent recomputes its epsilon and reseeds its RNG (agent_node.node); its
+    replica starts from a snapshot of the store's loaded field."""
     trials, out = 150, tmp_path / "run"
     command = [*CLI, "minefield", "--mode", "distributed", "--trials", str(trials), "--run", "rs", "--out", str(out)]
+    command += ["--policy", policy]
     logs, snapshots = out / "logs" / "rs-s0", out / "snapshots" / "rs-s0"
     status, err = _interrupt_when(
         command,
@@ -269,6 +272,10 @@ def test_interrupted_distributed_run_resumes(tmp_path):
     assert loaded >= before[-1]["nodes"]
     worlds = json.loads((out / "distributed.json").read_text())["worlds"]
     assert worlds[0]["resumed_after_trial"] == len(before) and worlds[0]["trials"] == trials
+    if policy == "replica":  # both launches' agent processes reported, the resumed one from the loaded field
+        assert worlds[0]["replica"]["vehicle"]["processes"] == 2
+        agent_log = (logs / "agent-vehicle.log").read_text()
+        assert agent_log.count("follows store incarnation") == 2
 
 
 def test_resume_needs_a_run_directory(tmp_path):
