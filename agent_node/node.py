@@ -499,8 +499,9 @@ def build_parser(prog: str = "python -m agent_node") -> argparse.ArgumentParser:
     add_flag(
         p,
         "store_wait",
-        help=f"seconds a predict that found no store waits for it to come back, then is sent again; 0: the "
-        f"agent exits 1 at once; the launcher passes {DEFAULTS.supervised_store_wait:g}",
+        help=f"seconds a predict that found no store waits for it to come back, then is sent again (replica: "
+        f"how long the agent decides alone while the store is gone); 0: the agent exits 1 at once; the "
+        f"launcher passes {DEFAULTS.supervised_store_wait:g}",
     )
     p.add_argument(
         "--policy",
