@@ -9,6 +9,7 @@ condition the replica's callbacks notify, always bounded.
 
 from __future__ import annotations
 
+import re
 import threading
 
 import numpy as np
@@ -307,3 +308,27 @@ def test_kill_9_of_the_store_loses_no_learn_and_applies_none_twice(router, procs
     members.close()
     log = (tmp_path / "store2.log").read_text()
     assert "replayed" in log
+
+
+@pytest.mark.parametrize(
+    "changes,problem",
+    [
+        ({"policy": "peer"}, "--policy must be one of replica, central, got 'peer'"),
+        ({"max_lag": -1}, "--max-lag must be an integer >= 0, got -1"),
+        ({"max_lag": 1.5}, "--max-lag must be an integer >= 0, got 1.5"),
+    ],
+)
+def test_bad_policy_options_are_named(changes, problem):
+    from launch.distributed import DistributedOptions
+
+    with pytest.raises(ValueError, match=re.escape(problem)):
+        DistributedOptions(**changes)
+
+
+def test_cli_refuses_a_bad_max_lag(tmp_path):
+    from helpers import run_falconet
+
+    done = run_falconet(
+        "run", "minefield", "--trials", "2", "--out", str(tmp_path / "o"), "--max-lag", "-2", timeout=60
+    )
+    assert done.returncode == 2 and "--max-lag must be an integer >= 0, got -2" in done.stderr
