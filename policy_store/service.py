@@ -158,7 +158,7 @@ class PolicyStore:
         """Declare everything, run the worker until `stop`, then finalise pending queries and snapshot."""
         k = self.keys
         arrive = self._arrive
-        entities: list[zenoh.Queryable | zenoh.Subscriber] = [
+        entities: list[zenoh.Queryable | zenoh.Subscriber | zenoh.Publisher] = [
             session.declare_queryable(k.predict_all, callback(lambda q: arrive((_PREDICT, q)))),
             session.declare_queryable(k.info_all, callback(lambda q: arrive((_INFO, q)))),
             session.declare_queryable(k.stats, callback(lambda q: arrive((_STATS, q)))),
@@ -171,17 +171,13 @@ class PolicyStore:
             session.declare_queryable(k.snapshot_all, callback(lambda q: arrive((_SNAPSHOT, q)))),
         ]
         if self.policy == "replica":
-            publishers: dict[str, zenoh.Publisher] = {}
-
-            def publish(name: str, payload: bytes) -> None:
-                pub = publishers.get(name)
-                if pub is None:  # DROP: a callback must never block on Zenoh; a lost delta is a gap (a snapshot)
-                    pub = publishers[name] = session.declare_publisher(
-                        k.delta(name), congestion_control=zenoh.CongestionControl.DROP
-                    )
-                pub.put(payload)
-
-            self._publish = publish
+            # DROP: a callback must never block on Zenoh; a lost delta is a gap, which a snapshot repairs
+            publishers = {
+                name: session.declare_publisher(k.delta(name), congestion_control=zenoh.CongestionControl.DROP)
+                for name in sorted(set(self.mapping.values()))
+            }
+            entities += publishers.values()
+            self._publish = lambda name, payload: publishers[name].put(payload)
         stop.on_set(lambda: self._queue.put((_STOP,)))
         self._on_fatal = stop.set
         self._worker = threading.Thread(target=self._work, name="store-worker", daemon=True)
@@ -420,11 +416,13 @@ class PolicyStore:
             self._published_n[name] = n
 
     def _snapshot_reply(self, query: Any) -> None:
-        """The agent's field as it is after every delta published so far, with that delta's sequence number."""
+        """The agent's field as it is after every delta published so far, with that delta's sequence number and
+        the learns applied of the agent's sources (replica.Replica names them `<agent>.<suffix>`)."""
         key = str(query.key_expr)
         try:
             check_no_payload(query.payload, key, "snapshot")
-            name = self._field_name(self._agent_of(key, "store/snapshot"))
+            agent = self._agent_of(key, "store/snapshot")
+            name = self._field_name(agent)
         except ValueError as exc:
             self.invalid.record("snapshot request", key, exc)
             self._send_err(query, str(exc))
@@ -433,7 +431,8 @@ class PolicyStore:
         self._publish_deltas()
         field = self.fields.get(name)
         blob = field.to_bytes() if field is not None else b""
-        self._send(query, Snapshot(name, self.incarnation, self._seq.get(name, 0), blob, dict(self.applied)).encode())
+        mine = {source: n for source, n in self.applied.items() if source.startswith(f"{agent}.")}
+        self._send(query, Snapshot(name, self.incarnation, self._seq.get(name, 0), blob, mine).encode())
 
     def _agent_of(self, key: str, section: str) -> str:
         """Keys.agent_of, remembered for the mapping's agents (a request's key is one of a few)."""

@@ -92,7 +92,7 @@ def test_deltas_rebuild_the_store_field_and_a_resend_is_skipped():
     snap = Snapshot.decode(payload, "k")
     assert kind == "ok" and query.finalised
     assert (snap.field, snap.seq, snap.incarnation) == ("shared", follower.seq, store.incarnation)
-    assert snap.blob == field.to_bytes() and snap.applied == store.applied
+    assert snap.blob == field.to_bytes() and snap.applied == {"b.1": store.applied["b.1"]}
 
 
 def test_snapshot_of_a_field_not_created_and_bad_requests():

@@ -365,7 +365,7 @@ class Delta(Message, tag="delta"):
 class Snapshot(Message, tag="snapshot"):
     """Store -> agent, reply to a get on store/snapshot/<agent> (no payload): the agent's field as
     CognitiveField.to_bytes() (empty while the field does not exist), the last delta `seq` it reflects within
-    store incarnation `incarnation`, and `applied` (as in Delta) of every source the store knows."""
+    store incarnation `incarnation`, and `applied` (as in Delta) of the asking agent's sources."""
 
     field: str
     incarnation: Seed
