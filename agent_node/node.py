@@ -111,6 +111,7 @@ class AgentNode:
         self._in_flight = False  # a predict is out; later observations wait in the backlog
         self._ready = False  # observations before the learner's params are known wait too
         self._exit: int | None = None
+        self._synced = threading.Event()  # the replica has its first snapshot (or the agent stops)
 
     def run(self) -> int:
         k, s, agent = self.keys, self.session, self.agent
@@ -144,7 +145,7 @@ class AgentNode:
         store = None
         if self.policy == "replica":  # declared without the lock: their callbacks take it
             replica = Replica(
-                s, k, agent, field_name, params, self._lock, self._drain, self.invalid, self.predict_timeout
+                s, k, agent, field_name, params, self._lock, self._on_replica, self.invalid, self.predict_timeout
             )
             store = Membership(s, k.alive_store, self._on_store)
         with self._lock:
@@ -153,6 +154,12 @@ class AgentNode:
                 replica.resync()  # the bootstrap: a snapshot, then the deltas after it
             self.params, self._ready = params, True
             self._drain()
+        self.stop.on_set(self._synced.set)
+        if store is not None and not (self._synced.wait(self.join_timeout) or self.stop.is_set()):
+            log.error("no snapshot of field %r came within %g s", field_name, self.join_timeout)
+            store.close()
+            replica.close()
+            return Exit.FAILED
         token = s.liveliness().declare_token(k.alive_agent(agent))
         try:
             self.stop.wait(None)
@@ -205,6 +212,12 @@ class AgentNode:
                 if self._last is not None:
                     log.info("the world is (back) up; the duplicate filter restarts after %s", self._last)
                 self._last = None
+
+    def _on_replica(self) -> None:
+        """A delta or snapshot was applied (lock held): observations that waited for it may go on."""
+        if self.replica is not None and self.replica.synced:
+            self._synced.set()
+        self._drain()
 
     def _on_store(self, _key: str, alive: bool) -> None:
         """The store's token came or went: while it is gone the replica decides alone (docs/failures.md); when
