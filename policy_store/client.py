@@ -126,9 +126,9 @@ class RemoteField:
 
     def _answer(self, reply: zenoh.Reply) -> np.ndarray:
         if reply.ok is None:
-            if _is_timeout(reply.err):
+            if is_timeout(reply.err):
                 raise self._no_reply()
-            raise RemoteFieldError(f"{self._key}: the store answered: {_error_text(reply.err, self._key)}")
+            raise RemoteFieldError(f"{self._key}: the store answered: {error_text(reply.err, self._key)}")
         try:
             rep = PredictReply.decode(reply.ok.payload, self._key)
         except WireError as exc:
@@ -212,7 +212,7 @@ class RemoteField:
                 answered = True
                 self._failed(payload, on_q, on_error, failures, seen, deadline, self._no_store())
 
-        self._querier.get(_direct(on_reply, on_drop), payload=payload)
+        self._querier.get(direct_callback(on_reply, on_drop), payload=payload)
 
     def _failed(
         self,
@@ -328,7 +328,7 @@ class RemoteField:
                 pass
 
 
-def _direct(fn: Callable[[zenoh.Reply], None], drop: Callable[[], None]) -> zenoh.handlers.Callback:
+def direct_callback(fn: Callable[[zenoh.Reply], None], drop: Callable[[], None]) -> zenoh.handlers.Callback:
     """A direct reply callback (run in Zenoh's network thread) whose exceptions are logged, never raised."""
 
     def safe(reply: zenoh.Reply) -> None:
@@ -346,7 +346,7 @@ def _direct(fn: Callable[[zenoh.Reply], None], drop: Callable[[], None]) -> zeno
     return zenoh.handlers.Callback(safe, safe_drop, indirect=False)
 
 
-def _is_timeout(err: zenoh.ReplyError | None) -> bool:
+def is_timeout(err: zenoh.ReplyError | None) -> bool:
     """Zenoh's own error reply when a get times out (a zenoh/string payload 'Timeout', not an ErrorReply)."""
     try:
         return err is not None and err.payload.to_bytes() == b"Timeout"
@@ -354,7 +354,7 @@ def _is_timeout(err: zenoh.ReplyError | None) -> bool:
         return False
 
 
-def _error_text(err: zenoh.ReplyError | None, key: str) -> str:
+def error_text(err: zenoh.ReplyError | None, key: str) -> str:
     if err is None:
         return "an empty reply"
     try:
@@ -367,9 +367,9 @@ def _get_one(session: zenoh.Session, key: str, timeout: float):
     for reply in session.get(key, timeout=timeout):
         if reply.ok is not None:
             return reply.ok.payload
-        if _is_timeout(reply.err):
+        if is_timeout(reply.err):
             break
-        raise RemoteFieldError(f"{key}: the store answered: {_error_text(reply.err, key)}")
+        raise RemoteFieldError(f"{key}: the store answered: {error_text(reply.err, key)}")
     raise RemoteFieldError(f"{key}: no reply from the policy store within {timeout:g} s")
 
 
@@ -399,4 +399,14 @@ def fetch_stats(session: zenoh.Session, keys: Keys, timeout: float = 10.0) -> St
         raise RemoteFieldError(str(exc)) from None
 
 
-__all__ = ["RemoteField", "RemoteFieldError", "StoreUnavailable", "fetch_info", "fetch_params", "fetch_stats"]
+__all__ = [
+    "RemoteField",
+    "RemoteFieldError",
+    "StoreUnavailable",
+    "direct_callback",
+    "error_text",
+    "fetch_info",
+    "fetch_params",
+    "fetch_stats",
+    "is_timeout",
+]

@@ -15,7 +15,7 @@ import numpy as np
 import zenoh
 
 from policy_store import kernels
-from policy_store.client import _direct, _error_text, _is_timeout
+from policy_store.client import direct_callback, error_text, is_timeout
 from policy_store.field import CognitiveField, SnapshotError
 from policy_store.params import FieldParams
 from wire import Delta, Keys, LearnBatch, Learned, Snapshot, WireError, callback, payload_bytes
@@ -212,7 +212,7 @@ class Replica:
             if not answered:
                 self._on_snapshot(None)
 
-        self._querier.get(_direct(on_reply, on_drop))
+        self._querier.get(direct_callback(on_reply, on_drop))
 
     def _on_snapshot(self, reply: zenoh.Reply | None) -> None:
         with self._lock:
@@ -264,9 +264,9 @@ class Replica:
         if reply is None:
             raise ValueError(f"{key}: no policy store answered")
         if reply.ok is None:
-            if _is_timeout(reply.err):
+            if is_timeout(reply.err):
                 raise ValueError(f"{key}: no reply from the policy store")
-            raise ValueError(f"{key}: the store answered: {_error_text(reply.err, key)}")
+            raise ValueError(f"{key}: the store answered: {error_text(reply.err, key)}")
         snap = Snapshot.decode(reply.ok.payload, key)
         if snap.field != self.field_name:
             raise ValueError(f"{key}: a snapshot of field {snap.field!r}, not {self.field_name!r}")
