@@ -222,7 +222,7 @@ class Replica:
             try:
                 snap = self._snapshot(reply)
             except (WireError, SnapshotError, ValueError) as exc:
-                log.warning("%s; asking again in %g s", exc, RESYNC_RETRY)
+                log.info("%s; asking again in %g s", exc, RESYNC_RETRY)
                 self._retry_later()
                 return
             if snap.blob:
