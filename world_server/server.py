@@ -289,11 +289,11 @@ class WorldServer:
                 counts,
             )
             self.rows.append(row)
-            self._trial_pub.put(row.encode())
-            if rows_file:
+            if rows_file:  # first: a row seen on the bus is in the file, which a restarted world resumes after
                 extra = {"attempt": self.attempt, **({"voided": voids} if voids else {})}
                 rows_file.write(json.dumps({**row.to_dict(), **extra}) + "\n")
                 rows_file.flush()
+            self._trial_pub.put(row.encode())
             trial, voids = trial + 1, []
         self.wall_s = time.perf_counter() - start
 
