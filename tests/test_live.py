@@ -246,7 +246,8 @@ def test_watch_changes_nothing_of_the_run(tmp_path):
         )
         page = EventReader(watch.url)
         config = RunConfig("minefield", trials=trials, mode="distributed", out=str(tmp_path / "d"))
-        (dist,), (summary,) = run_distributed(config, DistributedOptions(connect=[router.endpoint], run="watched"))
+        options = DistributedOptions(connect=[router.endpoint], run="watched", max_lag=0)  # deterministic
+        (dist,), (summary,) = run_distributed(config, options)
         state = watch.state()
         page.close()
     finally:
