@@ -267,4 +267,4 @@ def test_bench_modes_runs_the_same_trials_in_every_mode():
     for row in result["rows"]:
         assert row["env_steps"] == 30 and row["env_steps_per_s"] > 0 and row["missing"] == 0
     assert result["rows"][1]["vs_first_distributed"] == 1.0
-    assert "distributed over peers" in format_modes(result)
+    assert "replica over peers" in format_modes(result)

@@ -43,8 +43,10 @@ from wire import (
 DEFAULT_AGENTS = (1, 3, 8, 16)
 TRANSPORTS = ("client", "peer")
 SYSTEM_MODES: tuple[tuple[str, dict[str, Any]], ...] = (
-    ("over clients", {"transport": "client"}),
-    ("over peers", {"transport": "peer"}),
+    ("central over clients", {"policy": "central", "transport": "client"}),
+    ("central over peers", {"policy": "central", "transport": "peer"}),
+    ("replica over clients", {"policy": "replica", "transport": "client"}),
+    ("replica over peers", {"policy": "replica", "transport": "peer"}),
 )
 """The system runs of `falconet bench bus`: (label, DistributedOptions overrides) each."""
 STEP_TARGET_X = 2.0

@@ -17,8 +17,9 @@ from launch.config import RunConfig
 
 INPROCESS = "in-process"
 MODES: tuple[tuple[str, dict[str, Any]], ...] = (
-    ("distributed over clients", {"transport": "client"}),
-    ("distributed over peers", {"transport": "peer"}),
+    ("central over clients", {"policy": "central", "transport": "client"}),
+    ("replica over clients", {"policy": "replica", "transport": "client"}),
+    ("replica over peers", {"policy": "replica", "transport": "peer"}),
 )
 """The distributed rows of `falconet bench modes`: (label, DistributedOptions overrides) each."""
 
@@ -107,7 +108,8 @@ def format_modes(result: dict[str, Any]) -> str:
 def modes_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="falconet bench modes",
-        description="The same trials in-process and distributed in each mode (over clients, over peers): "
+        description="The same trials in-process and distributed in each mode (central over clients, replica over clients "
+        "and over peers): "
         "env steps/s and their ratios.",
     )
     p.add_argument("domain", help="minefield, herding, traffic or echo")
