@@ -92,6 +92,7 @@ class AgentNode:
         self._store_seen = 0  # appearances of the store's token
         self._wait_start: float | None = None  # when the observation in front began to wait for the replica
         self._wait_timer: threading.Timer | None = None
+        self._done_ack: bytes | None = None  # a trial's done ack held until the store has applied its learns
         self.lags: collections.Counter[int] = collections.Counter()  # own learns not reflected, per predict
         self.waits: collections.Counter[int] = collections.Counter()  # wait durations in WAIT_UNITs
         self.outage_decisions = 0  # decisions over the bound while the store was gone
@@ -273,7 +274,13 @@ class AgentNode:
     def _drain(self) -> None:
         """Handle backlogged observations until one needs the store or waits for the replica (lock held)."""
         replica = self.replica
-        while self._backlog and self._ready and not self._in_flight and self._exit is None:
+        if self._done_ack is not None:
+            if replica is not None and replica.lag > 0 and self._store_up:
+                return
+            self._end_wait()
+            self._act_pub.put(self._done_ack)
+            self._done_ack = None
+        while self._backlog and self._ready and not self._in_flight and self._exit is None and self._done_ack is None:
             if replica is not None and self._waits(replica, self._backlog[0]):
                 return
             try:
@@ -288,12 +295,24 @@ class AgentNode:
             return False
         if replica.synced and (replica.lag <= self.max_lag or not self._store_up):
             return False
+        self._begin_wait()
+        return True
+
+    def _begin_wait(self) -> None:
+        """Start timing a wait for the replica, with a resynchronisation after WAIT_RESYNC seconds."""
         if self._wait_start is None:
             self._wait_start = time.monotonic()
             self._wait_timer = threading.Timer(WAIT_RESYNC, self._waited_long, (self._wait_start,))
             self._wait_timer.daemon = True
             self._wait_timer.start()
-        return True
+
+    def _end_wait(self) -> None:
+        """Count the wait in progress, if any, in the wait histogram."""
+        if self._wait_start is not None:
+            self.waits[round((time.monotonic() - self._wait_start) / WAIT_UNIT)] += 1
+            self._wait_start = None
+            if self._wait_timer is not None:
+                self._wait_timer.cancel()
 
     def _waited_long(self, since: float) -> None:
         """An observation has waited WAIT_RESYNC seconds for the replica: learns may be lost; resynchronise."""
@@ -328,9 +347,14 @@ class AgentNode:
             self._trial = None
             # before the ack: the world's stats query after the trial must see these learns
             (replica if replica is not None else self._remote()).flush()
-            self._act_pub.put(
-                Act(obs.trial, obs.step, None, learner.epsilon, done=True, invalid=self.invalid.count).encode()
-            )
+            ack = Act(obs.trial, obs.step, None, learner.epsilon, done=True, invalid=self.invalid.count).encode()
+            if replica is not None and replica.lag > 0 and self._store_up:
+                # the learns may reach the store by another link than the ack's (peers): _drain sends the ack
+                # once the replica shows them applied
+                self._done_ack = ack
+                self._begin_wait()
+                return
+            self._act_pub.put(ack)
             return
         if replica is not None:
             self._decide_on_replica(replica, obs)
@@ -340,11 +364,7 @@ class AgentNode:
 
     def _decide_on_replica(self, replica: Replica, obs: Obs) -> None:
         """Decide with the replica at once (lock held; _waits said it may), then send the step's learns."""
-        if self._wait_start is not None:
-            self.waits[round((time.monotonic() - self._wait_start) / WAIT_UNIT)] += 1
-            self._wait_start = None
-            if self._wait_timer is not None:
-                self._wait_timer.cancel()
+        self._end_wait()
         lag = replica.lag
         self.lags[lag] += 1
         if lag > self.max_lag:

@@ -280,14 +280,18 @@ class DistributedOptions:
     rejoin_timeout: float = DEFAULTS.supervised_rejoin_timeout  # the world waits this long for what left
     store_wait: float = DEFAULTS.supervised_store_wait  # an agent waits this long for the store to come back
     resume: bool = False  # continue the run in config.out (run: from resume_run)
-    # of store, world and agents: peer or client (child_transport); default $FALCONET_TRANSPORT or client
-    transport: str = field(default_factory=default_transport)
     # "replica": agents predict on replicas of their fields; "central": the store predicts for them
     policy: str = DEFAULTS.policy
     max_lag: int = DEFAULTS.max_lag  # replica: own learns an agent may predict without (docs/distributed.md)
+    # of store, world and agents: peer or client (child_transport); default $FALCONET_TRANSPORT, else peer for
+    # replica runs and client for central ones (over peers a central agent's last learns of a trial may reach
+    # the store after the world reads the trial's node counts; a replica agent waits until its learns are in)
+    transport: str | None = None
 
     def __post_init__(self) -> None:
         self.run = check_name("--run", self.run or f"falconet-{secrets.token_hex(3)}")
+        if self.transport is None:
+            self.transport = default_transport("peer" if self.policy == "replica" else "client")
         if self.transport not in TRANSPORTS:
             raise ValueError(f"--transport must be one of {', '.join(TRANSPORTS)}, got {self.transport!r}")
         if self.policy not in POLICIES:
@@ -333,6 +337,7 @@ def child_transport(options: DistributedOptions, endpoints: list[str]) -> str:
             ", ".join(endpoints),
         )
         return "client"
+    assert options.transport is not None  # __post_init__ resolved it
     return options.transport
 
 

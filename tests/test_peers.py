@@ -106,6 +106,14 @@ def test_peer_transport_with_secure_is_refused_before_anything_starts(tmp_path):
     assert not (out / "logs").exists()
 
 
+def test_replica_runs_default_to_peers_and_central_runs_to_clients(monkeypatch):
+    monkeypatch.delenv("FALCONET_TRANSPORT", raising=False)
+    assert DistributedOptions().transport == "peer"
+    assert DistributedOptions(policy="central").transport == "client"
+    monkeypatch.setenv("FALCONET_TRANSPORT", "client")
+    assert DistributedOptions().transport == "client"
+
+
 def test_runs_fall_back_to_client_transport_where_peers_cannot_link(tmp_path):
     peer = DistributedOptions(transport="peer")
     assert child_transport(peer, ["tcp/127.0.0.1:7447"]) == "peer"

@@ -260,9 +260,9 @@ def _ip_address(endpoint: str) -> tuple[str, int] | None:
     return host.strip("[]"), int(port)
 
 
-def default_transport() -> str:
-    """$FALCONET_TRANSPORT (peer or client), else DEFAULT_TRANSPORT; ValueError for another value."""
-    value = os.environ.get("FALCONET_TRANSPORT", "").strip() or DEFAULT_TRANSPORT
+def default_transport(fallback: str = DEFAULT_TRANSPORT) -> str:
+    """$FALCONET_TRANSPORT (peer or client), else `fallback`; ValueError for another value."""
+    value = os.environ.get("FALCONET_TRANSPORT", "").strip() or fallback
     if value not in TRANSPORTS:
         raise ValueError(f"$FALCONET_TRANSPORT must be one of {', '.join(TRANSPORTS)}, got {value!r}")
     return value
