@@ -10,9 +10,7 @@ def world_at(pos, heading, target, mines=(), max_steps=30) -> MinefieldWorld:
     """A world reset and then arranged by hand."""
     w = MinefieldWorld(max_steps=max_steps)
     w.reset(seed=0)
-    w.mines[:] = False
-    for x, y in mines:
-        w.mines[y, x] = True
+    w.set_mines(list(mines))
     w.pos, w.heading, w.target, w.steps = pos, heading, target, 0
     return w
 
@@ -80,9 +78,23 @@ def test_same_seed_same_layout_different_seed_differs():
     ob, _ = b.reset(seed=7)
     c.reset(seed=8)
     assert (a.pos, a.target, a.heading) == (b.pos, b.target, b.heading)
-    assert np.array_equal(a.mines, b.mines) and np.array_equal(oa[AGENT], ob[AGENT])
-    assert not np.array_equal(a.mines, c.mines)
-    assert a.mines.sum() == 10 and not a.mines[a.pos[1], a.pos[0]] and not a.mines[a.target[1], a.target[0]]
+    assert a.mines == b.mines and np.array_equal(oa[AGENT], ob[AGENT])
+    assert a.mines != c.mines
+    assert len(a.mines) == 10 and a.pos not in a.mines and a.target not in a.mines
+
+
+def test_observations_are_fresh_arrays():
+    """Two equal observations are separate, writable arrays: a learner may keep or change one."""
+    w = world_at((5, 5), 0, (5, 12))
+    a, b = w.observe(), w.observe()
+    assert np.array_equal(a, b) and a is not b and a.flags.writeable
+    a[0] = 0.5
+    assert w.observe()[0] == b[0] != 0.5
+
+
+def test_mines_off_the_field_are_rejected():
+    with pytest.raises(ValueError, match="off the 16 x 16 field"):
+        world_at((5, 5), 0, (5, 12), mines=[(16, 3)])
 
 
 def test_bad_configuration_is_rejected():

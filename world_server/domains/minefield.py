@@ -26,6 +26,8 @@ from world_server.grid import DIRECTIONS, bearing8
 AGENT = "vehicle"
 TURNS = (-2, -1, 0, 1, 2)  # heading change per action, in eighths of a turn (-90 .. +90 degrees)
 SONAR = (-2, -1, 0, 1, 2)  # left, front-left, front, front-right, right, relative to the heading
+OBS_DIM = 18
+Cell = tuple[int, int]
 _BEARING_ONE_HOT = tuple(tuple(float(k == b) for k in range(8)) for b in range(8))
 
 
@@ -49,12 +51,21 @@ class MinefieldWorld(ParallelWorld):
             raise ValueError(f"n_mines must be in [0, {size * size - 2}), got {n_mines}")
         if max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
-        super().__init__(spaces.Box(0.0, 1.0, (18,), np.float64), spaces.Discrete(len(TURNS)), render_mode)
+        super().__init__(spaces.Box(0.0, 1.0, (OBS_DIM,), np.float64), spaces.Discrete(len(TURNS)), render_mode)
         self.size, self.n_mines, self.max_steps = size, n_mines, max_steps
         self.possible_agents = [AGENT]
         self._mask = np.ones(len(TURNS), np.int8)
         self._mask.flags.writeable = False  # one shared array: every action is always valid
-        self.mines = np.zeros((size, size), bool)  # indexed [y, x]
+        # The field with a ring of off-field squares round it, row-major, as one flat bytearray (1 = a mine or
+        # off the field): a sonar ray is then one index step per square and stops at the first nonzero byte.
+        width = size + 2
+        edge, middle = b"\x01" * width, b"\x01" + b"\x00" * size + b"\x01"
+        self._border = edge + middle * size + edge
+        self._blocked = bytearray(self._border)
+        self._ray_step = tuple(dy * width + dx for dx, dy in DIRECTIONS)  # index step of each bearing
+        # the complement-coded reading (1/d, 1 - 1/d) of each ray length d (1 .. size + 1; index 0 unused)
+        self._reading = tuple((1.0 / d, 1.0 - 1.0 / d) if d else (0.0, 0.0) for d in range(width))
+        self.mines: frozenset[Cell] = frozenset()  # (x, y) cells
         self.pos = (0, 0)
         self.target = (0, 0)
         self.heading = 0
@@ -65,15 +76,25 @@ class MinefieldWorld(ParallelWorld):
     ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
         """Place vehicle, target and mines on distinct random cells; random heading."""
         self._seed(seed)
-        cells = self._rng.choice(self.size * self.size, self.n_mines + 2, replace=False)
-        ys, xs = np.divmod(cells, self.size)
-        self.pos, self.target = (int(xs[0]), int(ys[0])), (int(xs[1]), int(ys[1]))
-        self.mines[:] = False
-        self.mines[ys[2:], xs[2:]] = True
+        n = self.size
+        cells = self._rng.choice(n * n, self.n_mines + 2, replace=False).tolist()
+        self.pos, self.target = (cells[0] % n, cells[0] // n), (cells[1] % n, cells[1] // n)
+        self.set_mines([(c % n, c // n) for c in cells[2:]])
         self.heading = int(self._rng.integers(8))
         self.steps = 0
         self.agents = [AGENT]
         return {AGENT: self.observe()}, {AGENT: self._info()}
+
+    def set_mines(self, cells: list[Cell]) -> None:
+        """Put the mines on exactly these (x, y) cells of the field."""
+        n = self.size
+        outside = [c for c in cells if not (0 <= c[0] < n and 0 <= c[1] < n)]
+        if outside:
+            raise ValueError(f"mine cells {outside} are off the {n} x {n} field")
+        self.mines = frozenset(cells)
+        self._blocked = blocked = bytearray(self._border)
+        for x, y in self.mines:
+            blocked[(y + 1) * (n + 2) + x + 1] = 1
 
     def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
         """Turn, move one square, and judge: target (reward 1), mine/border (0, terminated), timeout."""
@@ -82,12 +103,12 @@ class MinefieldWorld(ParallelWorld):
         action = int(actions[AGENT])
         if not 0 <= action < len(TURNS):
             raise ValueError(f"action {action} out of range [0, {len(TURNS)})")
-        self.heading = (self.heading + TURNS[action]) % 8
-        dx, dy = DIRECTIONS[self.heading]
+        self.heading = heading = (self.heading + TURNS[action]) % 8
+        dx, dy = DIRECTIONS[heading]
         x, y = self.pos[0] + dx, self.pos[1] + dy
         self.pos = (x, y)
         self.steps += 1
-        crashed = not (0 <= x < self.size and 0 <= y < self.size) or bool(self.mines[y, x])
+        crashed = self._blocked[(y + 1) * (self.size + 2) + x + 1] == 1  # a mine, or the ring off the field
         success = not crashed and self.pos == self.target
         terminated = crashed or success
         truncated = not terminated and self.steps >= self.max_steps
@@ -97,28 +118,29 @@ class MinefieldWorld(ParallelWorld):
             info["success"] = success
             info["outcome"] = "success" if success else ("crash" if crashed else "timeout")
             self.agents = []
-            obs = self.observe() if truncated else np.zeros(18)
+            obs = self.observe() if truncated else np.zeros(OBS_DIM)
         else:
             obs = self.observe()
         return ({AGENT: obs}, {AGENT: reward}, {AGENT: terminated}, {AGENT: truncated}, {AGENT: info})
 
     def observe(self) -> np.ndarray:
         """The 18-float sensory state of the vehicle (layout in the module docstring)."""
-        obs: list[float] = []
         x0, y0 = self.pos
-        n, mines, heading = self.size, self.mines, self.heading
+        blocked, heading, ray_step, reading = self._blocked, self.heading, self._ray_step, self._reading
+        start = (y0 + 1) * (self.size + 2) + x0 + 1
+        obs: list[float] = []
         for offset in SONAR:
-            dx, dy = DIRECTIONS[(heading + offset) % 8]
-            d, x, y = 1, x0 + dx, y0 + dy
-            while 0 <= x < n and 0 <= y < n and not mines[y, x]:
-                d, x, y = d + 1, x + dx, y + dy
-            obs += (1.0 / d, 1.0 - 1.0 / d)
+            step = ray_step[(heading + offset) % 8]
+            d, at = 1, start + step
+            while not blocked[at]:
+                d, at = d + 1, at + step
+            obs += reading[d]
         obs += _BEARING_ONE_HOT[(bearing8(self.target[0] - x0, self.target[1] - y0) - heading) % 8]
         return np.array(obs)
 
     def text(self) -> str:
         """Text picture: '.' free, '*' mine, 'T' target, vehicle as an arrow of its heading."""
-        rows = [["*" if m else "." for m in row] for row in self.mines]
+        rows = [["*" if (x, y) in self.mines else "." for x in range(self.size)] for y in range(self.size)]
         tx, ty = self.target
         rows[ty][tx] = "T"
         x, y = self.pos
