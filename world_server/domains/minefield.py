@@ -19,16 +19,34 @@ from typing import Any
 
 import numpy as np
 from gymnasium import spaces
+from numba import njit
 
 from world_server.domains.base import ParallelWorld
-from world_server.grid import DIRECTIONS, bearing8
+from world_server.grid import BEARING_OF_SIGNS, DIRECTIONS, SAME_PLACE
 
 AGENT = "vehicle"
 TURNS = (-2, -1, 0, 1, 2)  # heading change per action, in eighths of a turn (-90 .. +90 degrees)
 SONAR = (-2, -1, 0, 1, 2)  # left, front-left, front, front-right, right, relative to the heading
 OBS_DIM = 18
 Cell = tuple[int, int]
-_BEARING_ONE_HOT = tuple(tuple(float(k == b) for k in range(8)) for b in range(8))
+
+
+@njit(cache=True)
+def _observation(blocked: np.ndarray, start: int, heading: int, ray_step: np.ndarray, dx: int, dy: int) -> np.ndarray:
+    """The observation of a vehicle at flat index `start` of `blocked` (the field in its ring, 1 = mine or off
+    the field) with the target at offset (dx, dy). A compiled loop: the rays are most of a step's work."""
+    out = np.zeros(OBS_DIM)
+    for k in range(len(SONAR)):
+        step = ray_step[(heading + SONAR[k]) % 8]
+        d, at = 1, start + step
+        while blocked[at] == 0:
+            d, at = d + 1, at + step
+        out[2 * k], out[2 * k + 1] = 1.0 / d, 1.0 - 1.0 / d
+    bearing = BEARING_OF_SIGNS[3 * ((dx > 0) - (dx < 0)) + (dy > 0) - (dy < 0) + 4]  # from the signs of (dx, dy)
+    if bearing == SAME_PLACE:
+        raise ValueError("no target bearing: the vehicle stands on the target")
+    out[10 + (bearing - heading) % 8] = 1.0
+    return out
 
 
 class MinefieldWorld(ParallelWorld):
@@ -57,14 +75,14 @@ class MinefieldWorld(ParallelWorld):
         self._mask = np.ones(len(TURNS), np.int8)
         self._mask.flags.writeable = False  # one shared array: every action is always valid
         # The field with a ring of off-field squares round it, row-major, as one flat bytearray (1 = a mine or
-        # off the field): a sonar ray is then one index step per square and stops at the first nonzero byte.
+        # off the field) and a numpy view of it for the sonar kernel: a ray is one index step per square and
+        # stops at the first nonzero byte; a crash is one lookup.
         width = size + 2
         edge, middle = b"\x01" * width, b"\x01" + b"\x00" * size + b"\x01"
         self._border = edge + middle * size + edge
         self._blocked = bytearray(self._border)
-        self._ray_step = tuple(dy * width + dx for dx, dy in DIRECTIONS)  # index step of each bearing
-        # the complement-coded reading (1/d, 1 - 1/d) of each ray length d (1 .. size + 1; index 0 unused)
-        self._reading = tuple((1.0 / d, 1.0 - 1.0 / d) if d else (0.0, 0.0) for d in range(width))
+        self._blocked_view = np.frombuffer(self._blocked, np.uint8)
+        self._ray_step = np.array([dy * width + dx for dx, dy in DIRECTIONS], np.int64)  # index step per bearing
         self.mines: frozenset[Cell] = frozenset()  # (x, y) cells
         self.pos = (0, 0)
         self.target = (0, 0)
@@ -92,7 +110,8 @@ class MinefieldWorld(ParallelWorld):
         if outside:
             raise ValueError(f"mine cells {outside} are off the {n} x {n} field")
         self.mines = frozenset(cells)
-        self._blocked = blocked = bytearray(self._border)
+        blocked = self._blocked
+        blocked[:] = self._border
         for x, y in self.mines:
             blocked[(y + 1) * (n + 2) + x + 1] = 1
 
@@ -125,18 +144,11 @@ class MinefieldWorld(ParallelWorld):
 
     def observe(self) -> np.ndarray:
         """The 18-float sensory state of the vehicle (layout in the module docstring)."""
-        x0, y0 = self.pos
-        blocked, heading, ray_step, reading = self._blocked, self.heading, self._ray_step, self._reading
-        start = (y0 + 1) * (self.size + 2) + x0 + 1
-        obs: list[float] = []
-        for offset in SONAR:
-            step = ray_step[(heading + offset) % 8]
-            d, at = 1, start + step
-            while not blocked[at]:
-                d, at = d + 1, at + step
-            obs += reading[d]
-        obs += _BEARING_ONE_HOT[(bearing8(self.target[0] - x0, self.target[1] - y0) - heading) % 8]
-        return np.array(obs)
+        x, y = self.pos
+        start = (y + 1) * (self.size + 2) + x + 1
+        return _observation(
+            self._blocked_view, start, self.heading, self._ray_step, self.target[0] - x, self.target[1] - y
+        )
 
     def text(self) -> str:
         """Text picture: '.' free, '*' mine, 'T' target, vehicle as an arrow of its heading."""
