@@ -19,8 +19,6 @@ from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 
-import numpy as np
-
 from agent_node.learner import TDFalconLearner, agent_rng
 from launch.checkpoint import (
     CheckpointError,
@@ -51,7 +49,11 @@ class Team:
         return {name: f.n_nodes for name, f in self.fields.items()}
 
     def epsilon(self) -> float:
-        return float(np.mean([learner.epsilon for learner in self.learners.values()]))
+        """The learners' mean epsilon, summed in agent order (as numpy sums fewer than eight values)."""
+        total = 0.0
+        for learner in self.learners.values():
+            total += learner.epsilon
+        return total / len(self.learners)
 
 
 def build_team(config: RunConfig, env, seed: int, restored: dict[str, CognitiveField] | None = None) -> Team:
@@ -82,14 +84,14 @@ def play_trial(env, team: Team, world_seed: int, frames: list[str] | None = None
 
     With `frames` given, the world's text picture before the first step and after every step is appended.
     """
-    learners = team.learners
+    learners, step = team.learners, env.step
     obs, infos = env.reset(seed=world_seed)
     if frames is not None:
         frames.append(env.text())
     actions = {a: learners[a].start(obs[a], infos[a]["action_mask"]) for a in env.agents}
     decisions, steps, outcomes = len(actions), 0, []
     while actions:
-        obs, rewards, terminations, truncations, infos = env.step(actions)
+        obs, rewards, terminations, truncations, infos = step(actions)
         steps += 1
         if frames is not None:
             frames.append(env.text())
@@ -101,7 +103,7 @@ def play_trial(env, team: Team, world_seed: int, frames: list[str] | None = None
             else:
                 actions[agent] = learners[agent].step(reward, obs[agent], infos[agent]["action_mask"])
         decisions += len(actions)
-    return float(np.mean(outcomes)), steps, decisions
+    return sum(outcomes) / len(outcomes), steps, decisions
 
 
 def run_seed(

@@ -35,6 +35,7 @@ JOINT_MEMBER_DIM = 10
 Cells = Sequence[Sequence[float]] | np.ndarray
 
 _NO_EXTRA = np.zeros(0)
+_NO_EXTRA_ROWS = np.zeros((1, 0))
 
 
 @njit(cache=True)
@@ -52,12 +53,11 @@ def _target_part(out: np.ndarray, at: int, dx: float, dy: float, cut_off: bool, 
 
 
 @njit(cache=True)
-def _agent_state(
-    i: int, team: tuple, tx: float, ty: float, sigma: float, epsilon: float, whole_team: bool, extra: np.ndarray
-) -> np.ndarray:
-    """NAM (whole_team False: others within sigma) or CAT (whole_team True: everyone, no cut-off) state of
-    agent i, followed by the floats of `extra`."""
-    out = np.zeros(NAM_DIM + extra.size)
+def _write_agent_state(
+    out: np.ndarray, i: int, team: tuple, tx: float, ty: float, sigma: float, epsilon: float, whole_team: bool
+) -> None:
+    """Write the NAM (whole_team False: others within sigma) or CAT (whole_team True: everyone, no cut-off)
+    state of agent i into out[:NAM_DIM] (zeros there)."""
     mx, my = team[i]
     _target_part(out, 0, tx - mx, ty - my, not whole_team, sigma, epsilon)
     cx = cy = 0.0
@@ -77,7 +77,28 @@ def _agent_state(
         sx = 0 if abs(cx) < 0.5 else (-1 if cx > 0 else 1)  # the bearing from A_I to the agent: -(cx, cy)
         sy = 0 if abs(cy) < 0.5 else (-1 if cy > 0 else 1)
         out[12 + BEARING_OF_SIGNS[3 * sx + sy + 4]] = 1.0
+
+
+@njit(cache=True)
+def _agent_state(
+    i: int, team: tuple, tx: float, ty: float, sigma: float, epsilon: float, whole_team: bool, extra: np.ndarray
+) -> np.ndarray:
+    """The NAM or CAT state of agent i (_write_agent_state), followed by the floats of `extra`."""
+    out = np.zeros(NAM_DIM + extra.size)
+    _write_agent_state(out, i, team, tx, ty, sigma, epsilon, whole_team)
     out[NAM_DIM:] = extra
+    return out
+
+
+@njit(cache=True)
+def _team_states(
+    team: tuple, targets: tuple, sigma: float, epsilon: float, whole_team: bool, extra: np.ndarray, rows: tuple
+) -> np.ndarray:
+    """Row i: the NAM or CAT state of agent i towards targets[i], followed by row rows[i] of `extra`."""
+    out = np.zeros((len(team), NAM_DIM + extra.shape[1]))
+    for i in range(len(team)):
+        _write_agent_state(out[i], i, team, targets[i][0], targets[i][1], sigma, epsilon, whole_team)
+        out[i, NAM_DIM:] = extra[rows[i]]
     return out
 
 
@@ -106,6 +127,23 @@ def nam_state(
 ) -> np.ndarray:
     """The neighbouring-agent state of agent i (layout in the module docstring), then the floats of `extra`."""
     return _agent_state(i, _cells(team), target[0], target[1], float(sigma), float(epsilon), False, extra)
+
+
+def team_states(
+    team: tuple[tuple[int, int], ...],
+    targets: tuple[tuple[int, int], ...],
+    sigma: float,
+    epsilon: float,
+    cat: bool = False,
+    extra: np.ndarray = _NO_EXTRA_ROWS,
+    rows: tuple[int, ...] | None = None,
+) -> np.ndarray:
+    """Every agent's NAM state (CAT state with `cat`; sigma is then unused) in one call: row i is nam_state(i,
+    team, targets[i], sigma, epsilon) followed by row rows[i] of the 2-D `extra` (default: nothing). The team
+    and the targets are tuples of (x, y) int tuples."""
+    if rows is None:
+        rows = (0,) * len(team)
+    return _team_states(team, targets, float(sigma), float(epsilon), cat, extra, rows)
 
 
 def cat_state(i: int, team: Cells, target: Sequence[float], epsilon: float = 0.001) -> np.ndarray:
@@ -160,6 +198,7 @@ __all__ = [
     "JOINT_MEMBER_DIM",
     "nam_state",
     "cat_state",
+    "team_states",
     "joint_state",
     "joint_action_index",
     "joint_action_members",

@@ -50,11 +50,10 @@ from world_server.domains.base import ParallelWorld
 from world_server.sensing import (
     JOINT_MEMBER_DIM,
     NAM_DIM,
-    cat_state,
     hybrid_rewards,
     joint_action_members,
     joint_state,
-    nam_state,
+    team_states,
 )
 
 MOVES: tuple[tuple[int, int], ...] = ((0, 0), (0, -1), (1, 0), (0, 1), (-1, 0))  # stay, N, E, S, W
@@ -159,16 +158,21 @@ class HerdingWorld(ParallelWorld):
         else:
             rewards = hybrid_rewards(shepherds, self.sheep)
         obs, infos = self.observations(), self._infos()
+        agents = self.agents
         if terminated or truncated:
             outcome = "success" if in_corral else ("escape" if escaped else "timeout")
             for info in infos.values():
                 info.update(success=bool(in_corral), outcome=outcome)
-        agents = self.agents
-        if terminated or truncated:
             self.agents = []
         if self.team == "joint":
             rewards = [sum(rewards) / len(rewards)]
-        return (obs, dict(zip(agents, rewards)), {a: terminated for a in agents}, {a: truncated for a in agents}, infos)
+        return (
+            obs,
+            dict(zip(agents, rewards)),
+            dict.fromkeys(agents, terminated),
+            dict.fromkeys(agents, truncated),
+            infos,
+        )
 
     # ------------------------------------------------------------------ rules
 
@@ -205,13 +209,22 @@ class HerdingWorld(ParallelWorld):
     def action_masks(self) -> list[np.ndarray]:
         """Per shepherd, the valid moves (read-only int8, 5): on the field and not into the sheep or another
         shepherd."""
-        return [_mask_array(bits) for bits in self._mask_bits()]
+        return [_MASKS[code] for code in self._mask_codes()]
 
-    def _mask_bits(self) -> list[tuple[int, ...]]:
-        """Per shepherd, the valid moves as a tuple of 5 ints (1 = valid); stay is always valid."""
-        occupied = {self.sheep, *self.shepherds}  # a move never targets the mover's own cell
+    def _mask_codes(self) -> list[int]:
+        """Per shepherd, its valid moves 1..4 (N, E, S, W) as the bits 0..3 of an int; stay is always valid."""
+        occupied = {OFF_FIELD, self.sheep, *self.shepherds}  # a move never targets the mover's own cell
         neighbours = _neighbours(self.size)
-        return [(1, *(int(c is not None and c not in occupied) for c in neighbours[pos])) for pos in self.shepherds]
+        codes = []
+        for pos in self.shepherds:
+            north, east, south, west = neighbours[pos]
+            codes.append(
+                (north not in occupied)
+                | (east not in occupied) << 1
+                | (south not in occupied) << 2
+                | (west not in occupied) << 3
+            )
+        return codes
 
     def _member_actions(self, actions: dict[str, int]) -> tuple[int, ...]:
         if self.team == "joint":
@@ -225,18 +238,18 @@ class HerdingWorld(ParallelWorld):
     # ------------------------------------------------------------------ sensing
 
     def observations(self) -> dict[str, np.ndarray]:
-        team, sheep = self.shepherds, self.sheep
+        team, sheep = tuple(self.shepherds), self.sheep
         if self.team == "joint":
             return {JOINT_AGENT: joint_state(team, sheep)}
-        if self.team == "cat":
-            return {a: cat_state(i, team, sheep, self.epsilon) for i, a in enumerate(SHEPHERDS)}
-        return {a: nam_state(i, team, sheep, self.sigma, self.epsilon) for i, a in enumerate(SHEPHERDS)}
+        # one kernel call for the three states; each agent gets its row
+        states = team_states(team, (sheep,) * len(team), self.sigma, self.epsilon, cat=self.team == "cat")
+        return dict(zip(SHEPHERDS, states))
 
     def _infos(self) -> dict[str, dict[str, Any]]:
-        bits = self._mask_bits()
+        codes = self._mask_codes()
         if self.team == "joint":
-            return {JOINT_AGENT: {"action_mask": _joint_mask_array(tuple(bits))}}
-        return {a: {"action_mask": _mask_array(b)} for a, b in zip(SHEPHERDS, bits)}
+            return {JOINT_AGENT: {"action_mask": _joint_mask_array(tuple(codes))}}
+        return {a: {"action_mask": _MASKS[code]} for a, code in zip(SHEPHERDS, codes)}
 
     # ------------------------------------------------------------------ rendering
 
@@ -251,36 +264,48 @@ class HerdingWorld(ParallelWorld):
         return "\n".join("".join(r) for r in rows) + f"\nstep {self.steps}/{self.max_steps}"
 
 
-def blocked_sides(offsets: list[tuple[int, int]], sheep_model: str) -> tuple[bool, ...]:
+def blocked_sides(offsets: list[tuple[int, int]], sheep_model: str) -> tuple[bool, bool, bool, bool]:
     """Whether a shepherd at one of `offsets` (from the sheep, within the alert radius) is on the sheep's
-    N, E, S, W side. "encircle": on the one side its larger offset component points to (a diagonal one on
-    none); the other models: on every side its offset points to (a diagonal one on two)."""
+    N, E, S, W side (the order of WAYS; y grows to the south). "encircle": on the one side its larger offset
+    component points to (a diagonal one on none); the other models: on every side its offset points to (a
+    diagonal one on two)."""
+    north = east = south = west = False
     if sheep_model == "encircle":
-        return tuple(any(dx * wx + dy * wy > abs(dx * wy) + abs(dy * wx) for dx, dy in offsets) for wx, wy in WAYS)
-    return tuple(any(dx * wx + dy * wy > 0 for dx, dy in offsets) for wx, wy in WAYS)
+        for dx, dy in offsets:
+            north, east = north or -dy > abs(dx), east or dx > abs(dy)
+            south, west = south or dy > abs(dx), west or -dx > abs(dy)
+    else:
+        for dx, dy in offsets:
+            north, east, south, west = north or dy < 0, east or dx > 0, south or dy > 0, west or dx < 0
+    return north, east, south, west
 
 
 @cache
-def _neighbours(size: int) -> dict[tuple[int, int], tuple[tuple[int, int] | None, ...]]:
-    """Per cell of a size x size field, the cells of moves 1..4 (None where the move leaves the field)."""
+def _neighbours(size: int) -> dict[tuple[int, int], tuple[tuple[int, int], ...]]:
+    """Per cell of a size x size field, the cells of moves 1..4 (OFF_FIELD where the move leaves the field)."""
     return {
-        (x, y): tuple((x + dx, y + dy) if 0 <= x + dx < size and 0 <= y + dy < size else None for dx, dy in MOVES[1:])
+        (x, y): tuple(
+            (x + dx, y + dy) if 0 <= x + dx < size and 0 <= y + dy < size else OFF_FIELD for dx, dy in MOVES[1:]
+        )
         for x in range(size)
         for y in range(size)
     }
 
 
-@cache
-def _mask_array(bits: tuple[int, ...]) -> np.ndarray:
-    """The read-only int8 mask array of one shepherd's valid-move bits (one shared array per pattern)."""
-    mask = np.array(bits, np.int8)
+def _read_only(values: list[int]) -> np.ndarray:
+    mask = np.array(values, np.int8)
     mask.flags.writeable = False
     return mask
 
 
+OFF_FIELD = (-1, -1)  # the cell a move off the field targets: always occupied
+_MASKS = tuple(_read_only([1] + [(code >> k) & 1 for k in range(4)]) for code in range(16))
+"""The read-only int8 mask (stay, N, E, S, W) of each 4-bit code of valid moves N, E, S, W (bits 0..3): one
+shared array per pattern, so a step allocates no masks."""
+
+
 @cache
-def _joint_mask_array(bits: tuple[tuple[int, ...], ...]) -> np.ndarray:
-    """The read-only int8 mask of the joint action (member 0 most significant) from the members' bits."""
-    mask = np.einsum("i,j,k->ijk", *(np.array(b) for b in bits)).reshape(-1).astype(np.int8)
-    mask.flags.writeable = False
-    return mask
+def _joint_mask_array(codes: tuple[int, ...]) -> np.ndarray:
+    """The read-only int8 mask of the joint action (member 0 most significant) from the members' mask codes."""
+    bits = [_MASKS[code] for code in codes]
+    return _read_only(np.einsum("i,j,k->ijk", *bits).reshape(-1).tolist())
