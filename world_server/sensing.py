@@ -141,6 +141,8 @@ def team_states(
     """Every agent's NAM state (CAT state with `cat`; sigma is then unused) in one call: row i is nam_state(i,
     team, targets[i], sigma, epsilon) followed by row rows[i] of the 2-D `extra` (default: nothing). The team
     and the targets are tuples of (x, y) int tuples."""
+    if not team:  # no agents: no rows (the kernel types a tuple by its length and cannot take an empty one)
+        return np.zeros((0, NAM_DIM + extra.shape[1]))
     if rows is None:
         rows = (0,) * len(team)
     return _team_states(team, targets, float(sigma), float(epsilon), cat, extra, rows)

@@ -37,7 +37,7 @@ CONFIGS: dict[str, tuple[str, dict[str, Any]]] = {
     "herding-joint": ("herding", {"sensing": "joint"}),
     "traffic-4": ("traffic", {"domain_options": {"vehicles": 4}}),
 }
-SENSING_METHOD = {"minefield": "observe", "herding": "observations", "traffic": "observe"}
+SENSING_METHOD = {"minefield": "observe", "herding": "observations", "traffic": "observations"}
 """The world method that computes observations, per domain: its time is the sensing share."""
 PARTS = ("world", "sensing", "learner", "field", "loop")
 PARENT = {"world": "loop", "sensing": "world", "learner": "loop", "field": "learner"}

@@ -77,7 +77,7 @@ import numpy as np
 from gymnasium import spaces
 
 from world_server.domains.base import ParallelWorld
-from world_server.sensing import NAM_DIM, nam_state
+from world_server.sensing import NAM_DIM, nam_state, team_states
 
 Cell = tuple[int, int]
 Route = tuple[Cell, ...]
@@ -105,8 +105,8 @@ class RoadMap:
         cities: city number (1..6) -> its cell. city_at: the inverse.
         routes: road cell -> per action the Route of the move, or None where it is masked.
         masks: road cell -> read-only int8 action mask (1 = valid), shape (9,).
-        road_bits: road cell -> read-only float64 array (N, E, S, W), 1.0 where the neighbour square is road or
-            city.
+        road_bits: read-only float64 array, per road cell a row (N, E, S, W), 1.0 where the neighbour square is
+            road or city. road_row: road cell -> its row of road_bits.
         dist: city -> {road cell: road distance in squares to that city}.
     """
 
@@ -151,15 +151,15 @@ class RoadMap:
             raise ValueError(f"traffic map {source}: no road from city 1 to city {', '.join(map(str, cut_off))}")
         self.routes: dict[Cell, tuple[Route | None, ...]] = {}
         self.masks: dict[Cell, np.ndarray] = {}
-        self.road_bits: dict[Cell, np.ndarray] = {}
-        for x, y in road:
+        self.road_row: dict[Cell, int] = {}
+        for x, y in sorted(road):
             routes = tuple(_route((x, y), dx, dy, speed, road) for dx, dy, speed in ACTIONS)
             mask = np.array([r is not None for r in routes], np.int8)
             mask.flags.writeable = False
             self.routes[(x, y)], self.masks[(x, y)] = routes, mask
-            bits = np.array([float((x + dx, y + dy) in road) for dx, dy in HEADINGS])
-            bits.flags.writeable = False
-            self.road_bits[(x, y)] = bits
+            self.road_row[(x, y)] = len(self.road_row)
+        self.road_bits = np.array([[float((x + dx, y + dy) in road) for dx, dy in HEADINGS] for x, y in self.road_row])
+        self.road_bits.flags.writeable = False
 
     @classmethod
     def from_file(cls, path: str | Path) -> RoadMap:
@@ -266,14 +266,17 @@ class TrafficWorld(ParallelWorld):
         self.visited = {a: set() for a in self.possible_agents}
         self.steps = 0
         return (
-            {a: self.observe(a) for a in self.agents},
+            self.observations(self.agents),
             {a: {"action_mask": self.map.masks[self.pos[a]]} for a in self.agents},
         )
 
     def current_target(self, agent: str) -> int:
         """The nearest unvisited target city of `agent` by road distance (ties: the first-listed target)."""
+        (first, second), visited = self.targets[agent], self.visited[agent]
+        if first in visited or second in visited:
+            return second if first in visited else first
         dist, here = self.map.dist, self.pos[agent]
-        return min((dist[c][here], k, c) for k, c in enumerate(self.targets[agent]) if c not in self.visited[agent])[2]
+        return first if dist[first][here] <= dist[second][here] else second
 
     def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
         """Move every vehicle on the road at once, then judge collisions, visits, success and the step limit."""
@@ -310,8 +313,19 @@ class TrafficWorld(ParallelWorld):
                 rewards[agent] = 1.0 / (1.0 + self.map.dist[self.current_target(agent)][here])
             infos[agent] = info
         self.agents = [a for a in self.agents if a not in ended]
-        obs = {a: self.observe(a) for a in routes}
-        return obs, rewards, terms, truncs, infos
+        return self.observations(list(routes)), rewards, terms, truncs, infos
+
+    def observations(self, agents: list[str]) -> dict[str, np.ndarray]:
+        """The sensory states of `agents` (observe's): of those on the road from one kernel call, of those that
+        have just left it one by one."""
+        on_road = self.agents
+        pos, cities, road_row = self.pos, self.map.cities, self.map.road_row
+        team = tuple(pos[a] for a in on_road)
+        targets = tuple(cities[self.current_target(a)] if len(self.visited[a]) < 2 else pos[a] for a in on_road)
+        rows = tuple(road_row[cell] for cell in team)
+        states = team_states(team, targets, self.sigma, self.epsilon, extra=self.map.road_bits, rows=rows)
+        by_agent = dict(zip(on_road, states))
+        return {a: by_agent[a] if a in by_agent else self.observe(a) for a in agents}
 
     def observe(self, agent: str) -> np.ndarray:
         """The 25-float sensory state of `agent` (layout in the module docstring)."""
@@ -319,7 +333,7 @@ class TrafficWorld(ParallelWorld):
         here = pos[agent]
         team = [here] + [pos[a] for a in self.agents if a != agent]
         target = self.map.cities[self.current_target(agent)] if len(self.visited[agent]) < 2 else here
-        return nam_state(0, team, target, self.sigma, self.epsilon, self.map.road_bits[here])
+        return nam_state(0, team, target, self.sigma, self.epsilon, self.map.road_bits[self.map.road_row[here]])
 
     def text(self) -> str:
         """The map with each vehicle on the road as its letter ('*' for several in one city), then one line
