@@ -183,9 +183,10 @@ def hybrid_rewards(team: Cells, target: Sequence[float]) -> list[float]:
     """Every member's r_i = 1 / ((1 + d_i)(1 + d_c)): d_i from agent i and d_c from the team centre to the
     target."""
     tx, ty = target
-    n = len(team)
-    cx = sum(float(x) for x, _ in team) / n
-    cy = sum(float(y) for _, y in team) / n
+    cx = cy = 0.0
+    for x, y in team:
+        cx, cy = cx + x, cy + y
+    cx, cy = cx / len(team), cy / len(team)
     centre = 1.0 + max(abs(tx - cx), abs(ty - cy))
     return [1.0 / ((1.0 + max(abs(tx - x), abs(ty - y))) * centre) for x, y in team]
 

@@ -229,7 +229,7 @@ class HerdingWorld(ParallelWorld):
     def _member_actions(self, actions: dict[str, int]) -> tuple[int, ...]:
         if self.team == "joint":
             return joint_action_members(int(actions[JOINT_AGENT]), len(SHEPHERDS), len(MOVES))
-        moves = tuple(int(actions[a]) for a in SHEPHERDS)
+        moves = tuple([int(actions[a]) for a in SHEPHERDS])
         for agent, move in zip(SHEPHERDS, moves):
             if not 0 <= move < len(MOVES):
                 raise ValueError(f"{agent}: action {move} out of range [0, {len(MOVES)})")

@@ -285,32 +285,34 @@ class TrafficWorld(ParallelWorld):
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"no action for {', '.join(missing)}")
+        pos, road = self.pos, self.map
         routes = {}
         for agent in self.agents:
             action = int(actions[agent])
             if not 0 <= action < len(ACTIONS):
                 raise ValueError(f"action {action} of {agent} out of range [0, {len(ACTIONS)})")
-            routes[agent] = self.map.routes[self.pos[agent]][action] or (self.pos[agent],)
-        crashed = collisions(routes, self.map.city_at)
+            routes[agent] = road.routes[pos[agent]][action] or (pos[agent],)
+        crashed = collisions(routes, road.city_at)
         self.steps += 1
         timeout = self.steps >= self.max_steps
         rewards, terms, truncs, infos, ended = {}, {}, {}, {}, []
         for agent, route in routes.items():
-            here = self.pos[agent] = route[-1]
-            city = self.map.city_at.get(here)
+            here = pos[agent] = route[-1]
+            city = road.city_at.get(here)
+            visited = self.visited[agent]
             if city in self.targets[agent] and agent not in crashed:
-                self.visited[agent].add(city)
-            success = len(self.visited[agent]) == 2 and agent not in crashed
+                visited.add(city)
+            success = len(visited) == 2 and agent not in crashed
             terms[agent] = success or agent in crashed
             truncs[agent] = timeout and not terms[agent]
-            info: dict[str, Any] = {"action_mask": self.map.masks[here]}
+            info: dict[str, Any] = {"action_mask": road.masks[here]}
             if terms[agent] or truncs[agent]:
                 rewards[agent] = 1.0 if success else 0.0
                 info["success"] = success
                 info["outcome"] = "success" if success else ("collision" if agent in crashed else "timeout")
                 ended.append(agent)
             else:
-                rewards[agent] = 1.0 / (1.0 + self.map.dist[self.current_target(agent)][here])
+                rewards[agent] = 1.0 / (1.0 + road.dist[self.current_target(agent)][here])
             infos[agent] = info
         self.agents = [a for a in self.agents if a not in ended]
         return self.observations(list(routes)), rewards, terms, truncs, infos
