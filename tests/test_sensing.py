@@ -11,6 +11,7 @@ from world_server.sensing import (
     joint_action_members,
     joint_state,
     nam_state,
+    team_states,
 )
 
 N, NE, E, SE, S, SW, W, NW, SAME = range(9)
@@ -119,3 +120,22 @@ def test_cells_as_tuples_or_arrays_give_the_same_states():
             assert a.dtype == np.float64 and np.array_equal(a, b)
         assert hybrid_reward(i, team, (7, 5)) == hybrid_reward(i, np.array(team), (7, 5))
     assert np.array_equal(joint_state(team, (7, 5)), joint_state(np.array(team), (7, 5)))
+
+
+def test_team_states_are_the_single_agent_states_row_by_row():
+    """One call for the whole team gives, per agent, the state of nam_state / cat_state (with its target and
+    its row of extra floats), as fresh arrays; an empty team gives no rows."""
+    rng = np.random.default_rng(5)
+    extra = rng.random((7, 4))
+    for n in (1, 2, 3, 5):
+        for _ in range(50):
+            team = tuple((int(x), int(y)) for x, y in rng.integers(0, 8, (n, 2)))
+            targets = tuple((int(x), int(y)) for x, y in rng.integers(0, 8, (n, 2)))
+            rows = tuple(int(r) for r in rng.integers(0, 7, n))
+            nam = team_states(team, targets, 3.0, 0.01, extra=extra, rows=rows)
+            cat = team_states(team, targets, 3.0, 0.01, cat=True)
+            for i in range(n):
+                assert np.array_equal(nam[i], nam_state(i, team, targets[i], 3.0, 0.01, extra[rows[i]]))
+                assert np.array_equal(cat[i], cat_state(i, team, targets[i], 0.01))
+            assert nam.flags.writeable and nam.shape == (n, NAM_DIM + 4)
+    assert team_states((), (), 2.0, 0.001).shape == (0, NAM_DIM)
