@@ -62,6 +62,7 @@ TEAMS = ("nam", "cat", "joint")
 SHEEP_MODELS = ("nearest", "flee", "encircle")
 JOINT_AGENT = "team"
 WAYS: tuple[tuple[int, int], ...] = MOVES[1:]  # the sheep's ways N, E, S, W
+OFF_FIELD = (-1, -1)  # the cell a move off the field targets: always occupied, so the move is masked
 
 
 class HerdingWorld(ParallelWorld):
@@ -229,7 +230,7 @@ class HerdingWorld(ParallelWorld):
     def _member_actions(self, actions: dict[str, int]) -> tuple[int, ...]:
         if self.team == "joint":
             return joint_action_members(int(actions[JOINT_AGENT]), len(SHEPHERDS), len(MOVES))
-        moves = tuple([int(actions[a]) for a in SHEPHERDS])
+        moves = tuple(int(actions[a]) for a in SHEPHERDS)
         for agent, move in zip(SHEPHERDS, moves):
             if not 0 <= move < len(MOVES):
                 raise ValueError(f"{agent}: action {move} out of range [0, {len(MOVES)})")
@@ -293,12 +294,12 @@ def _neighbours(size: int) -> dict[tuple[int, int], tuple[tuple[int, int], ...]]
 
 
 def _read_only(values: list[int]) -> np.ndarray:
+    """A read-only int8 mask array of `values`."""
     mask = np.array(values, np.int8)
     mask.flags.writeable = False
     return mask
 
 
-OFF_FIELD = (-1, -1)  # the cell a move off the field targets: always occupied
 _MASKS = tuple(_read_only([1] + [(code >> k) & 1 for k in range(4)]) for code in range(16))
 """The read-only int8 mask (stay, N, E, S, W) of each 4-bit code of valid moves N, E, S, W (bits 0..3): one
 shared array per pattern, so a step allocates no masks."""
