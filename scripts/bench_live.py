@@ -2,17 +2,21 @@
 same run without --live, in A/B pairs (docs/live.md, "Cost").
 
 Each run is its own `falconet run` process; the pairs alternate which goes first, so a drift of the machine's
-speed hits both sides alike. The page is a headless Chromium (Playwright driving /usr/bin/chromium) or, with
-`--page events`, a plain reader of the event stream. Prints each pair's env_steps_per_s (from summary.json) and
-the CPU seconds of the run's own process (the page's browser is not in them), and the median ratios live / plain.
+speed hits both sides alike. The page is a headless Chromium (Playwright driving /usr/bin/chromium, started once
+before the first run, so that both sides of a pair run beside the same browser and only the open page differs)
+or, with `--page events`, a plain reader of the event stream. Prints, per pair, each run's env_steps_per_s (from
+summary.json), the CPU seconds of the run's own process and of the browser while the page was open, and the
+load average; then the median ratios live / plain with a 95% interval of the median (from the order
+statistics of the pairs' ratios).
 
-    python scripts/bench_live.py --pairs 5 -- herding --trials 300 --mode inprocess
+    python scripts/bench_live.py --pairs 12 -- herding --trials 300 --mode inprocess
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import queue
 import re
@@ -26,34 +30,65 @@ from pathlib import Path
 
 from launch.live.browser import headless_context
 
+CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 
-def run_once(run_args: list[str], live: bool, viewer: Viewer, out: Path) -> tuple[float, float]:
-    """One run; returns its env_steps_per_s and the CPU seconds (user + system) of its process."""
+
+def run_once(run_args: list[str], live: bool, viewer: Viewer, out: Path) -> tuple[float, float, float]:
+    """One run: its env_steps_per_s, the CPU seconds (user + system) of its process, and the browser's CPU
+    seconds while the page was open (0 without --live)."""
     cmd = [sys.executable, "-m", "launch", "run", *run_args, "--out", str(out), *(["--live", "0"] if live else [])]
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     assert proc.stderr is not None
     lines: list[str] = []
+    browser_cpu = 0.0
     if live:
         for line in proc.stderr:
             lines.append(line)
             found = re.search(r"live view at (\S+)", line)
             if found:
-                viewer.open(found.group(1))
+                browser_cpu = -viewer.open(found.group(1))
                 break
     lines.extend(proc.stderr)
     _, status, usage = os.wait4(proc.pid, 0)
     proc.returncode = os.waitstatus_to_exitcode(status)
+    if live:
+        browser_cpu += viewer.close()
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{''.join(lines[-20:])}")
-    if live:
-        viewer.close()
-    return float(json.loads((out / "summary.json").read_text())["env_steps_per_s"]), usage.ru_utime + usage.ru_stime
+    rate = float(json.loads((out / "summary.json").read_text())["env_steps_per_s"])
+    return rate, usage.ru_utime + usage.ru_stime, browser_cpu
+
+
+def browser_cpu_s() -> float:
+    """CPU seconds (user + system) so far of this process's descendants that are Chromium's processes."""
+    parents: dict[int, int] = {}
+    cpu: dict[int, float] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_text()
+            command = Path(f"/proc/{entry}/cmdline").read_bytes()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2 :].split()
+        parents[int(entry)] = int(fields[1])
+        if b"chromium" in command.split(b"\0")[0]:
+            cpu[int(entry)] = (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
+
+    def ours(pid: int) -> bool:
+        while pid > 1:
+            if pid == os.getpid():
+                return True
+            pid = parents.get(pid, 1)
+        return False
+
+    return sum(seconds for pid, seconds in cpu.items() if ours(pid))
 
 
 class Viewer:
-    """What has the page open, in a thread of its own: a headless Chromium started once, before the first run
-    (so that both sides of a pair run beside the same idle browser and only the open page differs), or a plain
-    reader of the event stream."""
+    """What has the page open, in a thread of its own: a headless Chromium started once, before the first run,
+    or a plain reader of the event stream. `open` and `close` return the browser's CPU seconds so far."""
 
     def __init__(self, page: str) -> None:
         self.page = page
@@ -61,16 +96,20 @@ class Viewer:
         self._opened, self._closed, self._started = threading.Event(), threading.Event(), threading.Event()
         self._thread = threading.Thread(target=self._browse if page == "browser" else self._read, daemon=True)
         self._thread.start()
-        self._started.wait(120)
+        if not self._started.wait(120):
+            raise SystemExit(f"the {page} viewer did not start")
 
-    def open(self, url: str) -> None:
+    def open(self, url: str) -> float:
         self._opened.clear()
         self._closed.clear()
         self._urls.put(url)
         self._opened.wait(60)
+        return browser_cpu_s()
 
-    def close(self) -> None:
+    def close(self) -> float:
+        used = browser_cpu_s()
         self._closed.set()
+        return used
 
     def stop(self) -> None:
         self._closed.set()
@@ -85,10 +124,9 @@ class Viewer:
             self._started.set()
             while (url := self._urls.get()) is not None:
                 tab = context.new_page()
-                tab.goto(url)
+                tab.goto(url, wait_until="commit")
                 self._opened.set()
-                while not self._closed.wait(0.05):  # serve Playwright's events while the page is open
-                    tab.wait_for_timeout(50)
+                self._closed.wait()  # the page runs on its own; nothing here polls it
                 tab.close()
             context.close()
 
@@ -101,32 +139,54 @@ class Viewer:
                     pass
 
 
+def median_interval(values: list[float]) -> tuple[float, float]:
+    """A distribution-free interval of the median with at least 95% coverage (order statistics of a binomial
+    with p = 1/2); the whole range when there are too few values for one (fewer than 6)."""
+    ordered, n = sorted(values), len(values)
+    below = 0.0  # P(Binomial(n, 1/2) < k)
+    k = 0
+    while k < n and below + math.comb(n, k) / 2**n <= 0.025:
+        below += math.comb(n, k) / 2**n
+        k += 1
+    if k == 0:
+        return ordered[0], ordered[-1]
+    return ordered[k - 1], ordered[n - k]
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--pairs", type=int, default=5, help="A/B pairs (default 5)")
+    p.add_argument("--pairs", type=int, default=12, help="A/B pairs (default 12)")
     p.add_argument("--page", choices=["browser", "events"], default="browser", help="what has the page open")
     p.add_argument("run_args", nargs="+", help="the `falconet run` arguments after `--`")
     args = p.parse_args(argv)
-    ratios: dict[str, list[float]] = {"steps/s": [], "cpu s": []}
+    if args.pairs < 1:
+        raise SystemExit(f"--pairs must be >= 1, got {args.pairs}")
+    ratios: dict[str, list[float]] = {"env steps/s": [], "run's cpu s": []}
+    browser: list[float] = []
     viewer = Viewer(args.page)
     with tempfile.TemporaryDirectory() as tmp:
         for pair in range(args.pairs):
             order = [True, False] if pair % 2 == 0 else [False, True]
             got = {live: run_once(args.run_args, live, viewer, Path(tmp) / f"p{pair}-{live}") for live in order}
-            (rate, cpu), (plain_rate, plain_cpu) = got[True], got[False]
-            ratios["steps/s"].append(rate / plain_rate)
-            ratios["cpu s"].append(cpu / plain_cpu)
+            (rate, cpu, page_cpu), (plain_rate, plain_cpu, _) = got[True], got[False]
+            ratios["env steps/s"].append(rate / plain_rate)
+            ratios["run's cpu s"].append(cpu / plain_cpu)
+            browser.append(page_cpu)
             print(
                 f"pair {pair + 1}: env steps/s live {rate:6.0f} plain {plain_rate:6.0f} ratio {rate / plain_rate:.3f} | "
-                f"run's cpu s live {cpu:6.1f} plain {plain_cpu:6.1f} ratio {cpu / plain_cpu:.3f}",
+                f"run's cpu s live {cpu:5.2f} plain {plain_cpu:5.2f} ratio {cpu / plain_cpu:.3f} | "
+                f"{args.page} cpu s {page_cpu:4.2f} | load {os.getloadavg()[0]:.2f}",
                 flush=True,
             )
     viewer.stop()
     for what, values in ratios.items():
+        low, high = median_interval(values)
+        interval = "95% interval" if len(values) >= 6 else "range (too few pairs for a 95% interval)"
         print(
-            f"{what}: median ratio live/plain {statistics.median(values):.3f} "
-            f"(min {min(values):.3f}, max {max(values):.3f}) over {len(values)} pairs"
+            f"{what}: median ratio live/plain {statistics.median(values):.3f} ({interval} {low:.3f}-{high:.3f}; "
+            f"min {min(values):.3f}, max {max(values):.3f}) over {len(values)} pairs"
         )
+    print(f"{args.page} cpu s while the page was open: median {statistics.median(browser):.2f}")
     return 0
 
 

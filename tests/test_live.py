@@ -36,6 +36,16 @@ from world_server.domains import make, trial_seed
 pytestmark = pytest.mark.timeout(240)
 
 PY = sys.executable
+# what the page's board canvas drew last: {kind: count} (its data-drawn attribute)
+DRAWN = "JSON.parse(document.getElementById('board').dataset.drawn)"
+# how many pixels of the board canvas have the colour [r, g, b]
+COLORED = """([r, g, b]) => {
+  const canvas = document.getElementById('board');
+  const data = canvas.getContext('2d').getImageData(0, 0, canvas.width, canvas.height).data;
+  let n = 0;
+  for (let i = 0; i < data.length; i += 4) if (data[i] === r && data[i + 1] === g && data[i + 2] === b) n++;
+  return n;
+}"""
 
 
 # ---------------------------------------------------------------------------------------------- parts
@@ -198,11 +208,9 @@ def test_page_of_an_inprocess_herding_run(browser, tmp_path):
         page.wait_for_function(
             f"parseInt(document.getElementById('success-curve').getAttribute('data-points')) > {points}"
         )
-        page.wait_for_function(
-            "document.querySelectorAll('#board .piece.shepherd').length === 3"
-            " && document.querySelectorAll('#board .piece.sheep').length === 1"
-        )
-        assert page.locator("#board .cell.corral").count() > 0
+        page.wait_for_function(f"{DRAWN}.shepherd === 3 && {DRAWN}.sheep === 1")
+        assert page.evaluate(DRAWN)["corral"] > 0
+        assert page.evaluate(COLORED, [0x1F, 0x77, 0xB4]) > 0  # the shepherds' blue is on the canvas
         assert "herding" in page.inner_text("#domain") and '"nam"' in page.inner_text("#config")
         assert "runner (in-process)" in page.inner_text("#health")
     finally:
@@ -220,7 +228,7 @@ def test_health_panel_lists_every_process_of_a_distributed_run(browser, tmp_path
             f"(document.querySelector('#health tr[data-process=\"{n}\"] td.alive') !== null)" for n in names
         )
         page.wait_for_function(condition)
-        page.wait_for_function("document.querySelectorAll('#board .piece.shepherd').length === 3")
+        page.wait_for_function(f"{DRAWN}.shepherd === 3")
         page.screenshot(path=str(tmp_path / "live.png"), full_page=True)
         rows = page.locator("#health tbody tr").all_inner_texts()
         assert len(rows) == len(names) and all("alive\t0" in r for r in rows), rows

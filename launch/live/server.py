@@ -41,7 +41,7 @@ class LiveServer:
         tick_s: seconds between two looks at the hub for each open page.
     """
 
-    def __init__(self, hub: LiveHub, host: str = "127.0.0.1", port: int = 0, secure: bool = False, tick_s: float = 0.5):
+    def __init__(self, hub: LiveHub, host: str = "127.0.0.1", port: int = 0, secure: bool = False, tick_s: float = 1.0):
         self.hub, self.tick_s = hub, float(tick_s)
         self.token = secrets.token_urlsafe(18) if secure or not is_loopback(host) else None
         self._files = {name: (resources.files("launch.live") / "static" / name).read_bytes() for name in STATIC}

@@ -1,34 +1,69 @@
-// The live view: applies the server-sent news of /events (launch/live/server.py) to the page.
+// The live view: applies the server-sent news of /events (launch/live/server.py) to the page. Everything is
+// drawn on canvases, and only in an animation frame after something changed, so an open page costs the browser
+// little: the curves at most once a second, the board once per animation step.
 "use strict";
 
-const SVG = "http://www.w3.org/2000/svg";
 const MAX_DRAWN = 800; // points drawn per curve (the curve is thinned beyond that)
 const CURVE_EVERY_MS = 1000;
-const state = { total: null, legend: {}, fps: 4, success: [], nodes: [], last: null, frames: [], frame: 0, timer: null,
-  curveTimer: null, curveDrawn: 0 };
+const CELL_PX = 20; // the board's canvas pixels per grid cell (the page scales it)
+const COLORS = { corral: "#8b5a2b", road: "#999", city: "#f0c040", mine: "#333", target: "#2ca02c",
+  shepherd: "#1f77b4", sheep: "#fff", vehicle: "#d62728" };
+const state = { total: null, legend: {}, fps: 4, success: [], nodes: [], frames: [], frame: 0, timer: null,
+  curveTimer: null, curveDrawn: 0, dirty: { board: false, curves: false }, pending: false };
 
-function el(tag, attrs, parent) {
-  const node = document.createElementNS(SVG, tag);
-  for (const [k, v] of Object.entries(attrs)) node.setAttribute(k, v);
-  if (parent) parent.appendChild(node);
-  return node;
+function requestDraw(what) {
+  state.dirty[what] = true;
+  if (state.pending) return;
+  state.pending = true;
+  requestAnimationFrame(() => {
+    state.pending = false;
+    if (state.dirty.board) { state.dirty.board = false; drawFrame(state.frames[state.frame]); }
+    if (state.dirty.curves) {
+      state.dirty.curves = false;
+      state.curveDrawn = Date.now();
+      drawCurve("success-curve", state.success, 1.0, "#1f77b4");
+      drawCurve("nodes-curve", state.nodes, 0, "#d62728");
+    }
+  });
 }
 
-function drawCurve(id, values, yMax) {
-  const svg = document.getElementById(id);
-  svg.replaceChildren();
-  svg.setAttribute("data-points", String(values.length));
+function sizedContext(canvas, width, height) {
+  // the canvas's bitmap follows its size on the page (sharp lines at any width)
+  const ratio = window.devicePixelRatio || 1;
+  const w = Math.round((width || canvas.clientWidth || 400) * ratio), h = Math.round(height * ratio);
+  if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
+  const ctx = canvas.getContext("2d");
+  ctx.setTransform(ratio, 0, 0, ratio, 0, 0);
+  return ctx;
+}
+
+function drawCurve(id, values, yMax, color) {
+  const canvas = document.getElementById(id);
+  canvas.setAttribute("data-points", String(values.length));
+  const width = canvas.clientWidth || 400, height = 160;
+  const ctx = sizedContext(canvas, width, height);
+  ctx.clearRect(0, 0, width, height);
   if (!values.length) return;
-  const top = yMax || Math.max(1, ...values);
+  let top = yMax;
+  if (!top) { top = 1; for (const v of values) if (v > top) top = v; }
   const stride = Math.max(1, Math.ceil(values.length / MAX_DRAWN));
-  const pts = [];
-  for (let i = 0; i < values.length; i += stride) pts.push([i, values[i]]);
-  if ((values.length - 1) % stride) pts.push([values.length - 1, values[values.length - 1]]);
   const span = Math.max(1, values.length - 1);
-  const points = pts.map(([i, v]) => `${(i / span) * 400},${160 - (v / top) * 150}`).join(" ");
-  el("polyline", { points }, svg);
-  el("text", { x: 2, y: 9 }, svg).textContent = yMax ? yMax.toFixed(1) : String(Math.round(top));
-  el("text", { x: 370, y: 157 }, svg).textContent = String(values.length);
+  const x = (i) => (i / span) * width, y = (v) => height - (v / top) * (height - 10);
+  ctx.strokeStyle = color;
+  ctx.lineWidth = 1.5;
+  ctx.beginPath();
+  ctx.moveTo(x(0), y(values[0]));
+  for (let i = stride; i < values.length; i += stride) ctx.lineTo(x(i), y(values[i]));
+  ctx.lineTo(x(values.length - 1), y(values[values.length - 1]));
+  ctx.stroke();
+  ctx.fillStyle = "#666";
+  ctx.font = "11px system-ui, sans-serif";
+  ctx.textBaseline = "top";
+  ctx.textAlign = "left";
+  ctx.fillText(yMax ? yMax.toFixed(1) : String(Math.round(top)), 3, 2);
+  ctx.textBaseline = "bottom";
+  ctx.textAlign = "right";
+  ctx.fillText(String(values.length), width - 3, height - 2);
 }
 
 function splitPicture(text) {
@@ -40,25 +75,37 @@ function splitPicture(text) {
 }
 
 function drawFrame(text) {
+  // draws one text picture (env.text()); the canvas's data-drawn counts what was drawn, per kind
   const { grid, caption } = splitPicture(text);
-  const svg = document.getElementById("board");
-  svg.replaceChildren();
+  const canvas = document.getElementById("board");
   document.getElementById("board-caption").textContent = caption;
-  if (!grid.length) return;
-  svg.setAttribute("viewBox", `0 0 ${grid[0].length} ${grid.length}`);
-  grid.forEach((row, y) => {
-    [...row].forEach((ch, x) => {
-      const entry = state.legend[ch];
-      if (!entry) return;
-      const [cls, kind] = entry;
-      if (kind === "cell") {
-        el("rect", { x, y, width: 1, height: 1, class: `cell ${cls}`, "data-char": ch }, svg);
-      } else {
-        el("circle", { cx: x + 0.5, cy: y + 0.5, r: 0.42, class: `piece ${cls}`, "data-char": ch }, svg);
-        if (cls !== "sheep") el("text", { x: x + 0.5, y: y + 0.52 }, svg).textContent = ch;
-      }
+  const drawn = {};
+  if (grid.length) {
+    const width = grid[0].length * CELL_PX, height = grid.length * CELL_PX;
+    if (canvas.width !== width || canvas.height !== height) { canvas.width = width; canvas.height = height; }
+    const ctx = canvas.getContext("2d");
+    ctx.clearRect(0, 0, width, height);
+    ctx.font = `bold ${Math.round(CELL_PX * 0.6)}px system-ui, sans-serif`;
+    ctx.textAlign = "center";
+    ctx.textBaseline = "middle";
+    grid.forEach((row, y) => {
+      [...row].forEach((ch, x) => {
+        const entry = state.legend[ch];
+        if (!entry) return;
+        const [cls, kind] = entry;
+        drawn[cls] = (drawn[cls] || 0) + 1;
+        ctx.fillStyle = COLORS[cls] || "#ccc";
+        if (kind === "cell") { ctx.fillRect(x * CELL_PX, y * CELL_PX, CELL_PX, CELL_PX); return; }
+        ctx.beginPath();
+        ctx.arc((x + 0.5) * CELL_PX, (y + 0.5) * CELL_PX, 0.42 * CELL_PX, 0, 2 * Math.PI);
+        ctx.fill();
+        if (cls === "sheep") { ctx.strokeStyle = "#555"; ctx.lineWidth = 1.5; ctx.stroke(); return; }
+        ctx.fillStyle = "#fff";
+        ctx.fillText(ch, (x + 0.5) * CELL_PX, (y + 0.53) * CELL_PX);
+      });
     });
-  });
+  }
+  canvas.setAttribute("data-drawn", JSON.stringify(drawn));
 }
 
 function showBoard(board) {
@@ -67,11 +114,11 @@ function showBoard(board) {
   document.getElementById("board-title").textContent =
     `board: seed ${board.seed} trial ${board.trial} (${board.outcome})`;
   if (state.timer) clearInterval(state.timer);
-  drawFrame(state.frames[0]);
+  requestDraw("board");
   state.timer = setInterval(() => {
     if (state.frame + 1 >= state.frames.length) { clearInterval(state.timer); state.timer = null; return; }
     state.frame += 1;
-    drawFrame(state.frames[state.frame]);
+    requestDraw("board");
   }, 1000 / state.fps);
 }
 
@@ -85,8 +132,7 @@ function showLegend() {
     const span = document.createElement("span");
     const swatch = document.createElement("i");
     swatch.className = `swatch ${cls}`;
-    swatch.style.background = { corral: "#8b5a2b", road: "#999", city: "#f0c040", mine: "#333", target: "#2ca02c",
-      shepherd: "#1f77b4", sheep: "#fff", vehicle: "#d62728" }[cls] || "#ccc";
+    swatch.style.background = COLORS[cls] || "#ccc";
     span.append(swatch, label);
     box.appendChild(span);
   }
@@ -125,12 +171,7 @@ function scheduleCurves() {
   // at most one redraw of the curves per CURVE_EVERY_MS, however often rows come
   if (state.curveTimer) return;
   const wait = Math.max(0, state.curveDrawn + CURVE_EVERY_MS - Date.now());
-  state.curveTimer = setTimeout(() => {
-    state.curveTimer = null;
-    state.curveDrawn = Date.now();
-    drawCurve("success-curve", state.success, 1.0);
-    drawCurve("nodes-curve", state.nodes, 0);
-  }, wait);
+  state.curveTimer = setTimeout(() => { state.curveTimer = null; requestDraw("curves"); }, wait);
 }
 
 function apply(news) {
@@ -146,8 +187,7 @@ function apply(news) {
   }
   if (news.rows && news.rows.length) {
     for (const [, , , moving, nodes] of news.rows) { state.success.push(moving); state.nodes.push(nodes); }
-    state.last = news.rows[news.rows.length - 1];
-    const [seed, trial, , moving, nodes] = state.last;
+    const [seed, trial, , moving, nodes] = news.rows[news.rows.length - 1];
     const of = state.total ? ` of ${state.total}` : "";
     document.getElementById("trial").textContent = `seed ${seed}: trial ${trial}${of}`;
     document.getElementById("success").textContent = `success ${moving.toFixed(3)}`;
