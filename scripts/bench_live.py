@@ -10,6 +10,9 @@ load average; then the median ratios live / plain with a 95% interval of the med
 statistics of the pairs' ratios).
 
     python scripts/bench_live.py --pairs 12 -- herding --trials 300 --mode inprocess
+
+With `--page-cost SECONDS` it runs nothing and measures the browser alone: its CPU seconds per second showing
+a page fed by a hub in this process (200 trials a second, a new board whenever the page wants one).
 """
 
 from __future__ import annotations
@@ -153,12 +156,67 @@ def median_interval(values: list[float]) -> tuple[float, float]:
     return ordered[k - 1], ordered[n - k]
 
 
+def page_cost(seconds: float, trials_per_s: float = 200.0) -> float:
+    """The browser's CPU seconds per second while it shows a page fed, with no run beside it, by a hub that
+    gains `trials_per_s` herding trials a second and a new board whenever the page wants one."""
+    import numpy as np
+
+    from launch.live.hub import LiveHub
+    from launch.live.server import LiveServer
+    from world_server.domains import make
+
+    env, rng = make("herding"), np.random.default_rng(0)
+    _, infos = env.reset(seed=1)
+    frames = [env.text()]
+    while env.agents:
+        _, _, _, _, infos = env.step({a: int(rng.choice(np.flatnonzero(infos[a]["action_mask"]))) for a in env.agents})
+        frames.append(env.text())
+    hub = LiveHub({"domain": "herding"}, "herding", None)
+    stop = threading.Event()
+
+    def feed() -> None:
+        trial = 0
+        while not stop.wait(0.1):
+            for _ in range(round(trials_per_s / 10)):
+                trial += 1
+                hub.trial(0, trial, float(rng.random() < 0.5), trial)
+            if hub.wants_board():
+                hub.board(0, trial, frames, "failure")
+
+    viewer = Viewer("browser")
+    with LiveServer(hub) as server:
+        feeder = threading.Thread(target=feed, daemon=True)
+        feeder.start()
+        viewer.open(server.url)
+        stop.wait(2.0)  # the page's first load is not part of the steady cost
+        before = browser_cpu_s()
+        stop.wait(seconds)
+        used = viewer.close() - before
+        stop.set()
+        feeder.join()
+    viewer.stop()
+    return used / seconds
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--pairs", type=int, default=12, help="A/B pairs (default 12)")
     p.add_argument("--page", choices=["browser", "events"], default="browser", help="what has the page open")
-    p.add_argument("run_args", nargs="+", help="the `falconet run` arguments after `--`")
+    p.add_argument(
+        "--page-cost",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="no runs: the browser's CPU s per s showing a page fed 200 trials/s and boards, over SECONDS",
+    )
+    p.add_argument("run_args", nargs="*", help="the `falconet run` arguments after `--`")
     args = p.parse_args(argv)
+    if args.page_cost is not None:
+        cost = page_cost(args.page_cost)
+        print(f"browser cpu s per s with the page open: {cost:.3f} (load {os.getloadavg()[0]:.2f})")
+        return 0
+    if not args.run_args:
+        p.error("give the `falconet run` arguments after `--` (or --page-cost SECONDS)")
     if args.pairs < 1:
         raise SystemExit(f"--pairs must be >= 1, got {args.pairs}")
     ratios: dict[str, list[float]] = {"env steps/s": [], "run's cpu s": []}
