@@ -211,6 +211,7 @@ def test_page_of_an_inprocess_herding_run(browser, tmp_path):
         page.wait_for_function(f"{DRAWN}.shepherd === 3 && {DRAWN}.sheep === 1")
         assert page.evaluate(DRAWN)["corral"] > 0
         assert page.evaluate(COLORED, [0x1F, 0x77, 0xB4]) > 0  # the shepherds' blue is on the canvas
+        assert re.fullmatch(r"step \d+/60", page.get_attribute("#board", "data-caption"))
         assert "herding" in page.inner_text("#domain") and '"nam"' in page.inner_text("#config")
         assert "runner (in-process)" in page.inner_text("#health")
     finally:

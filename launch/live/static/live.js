@@ -6,6 +6,9 @@
 const MAX_DRAWN = 800; // points drawn per curve (the curve is thinned beyond that)
 const CURVE_EVERY_MS = 1000;
 const CELL_PX = 20; // the board's canvas pixels per grid cell (the page scales it)
+const CAPTION_PX = 15; // the board's canvas pixels per caption line
+const CAPTION_FONT = `${CAPTION_PX - 3}px ui-monospace, monospace`;
+const BOARD_BACKGROUND = "#cfe8b8";
 const COLORS = { corral: "#8b5a2b", road: "#999", city: "#f0c040", mine: "#333", target: "#2ca02c",
   shepherd: "#1f77b4", sheep: "#fff", vehicle: "#d62728" };
 const state = { total: null, legend: {}, fps: 4, success: [], nodes: [], frames: [], frame: 0, timer: null,
@@ -75,37 +78,53 @@ function splitPicture(text) {
 }
 
 function drawFrame(text) {
-  // draws one text picture (env.text()); the canvas's data-drawn counts what was drawn, per kind
+  // draws one text picture (env.text()) with its caption (the step counter, ...) under the grid, all on the
+  // canvas (a changed text on the page would cost the browser a layout per frame); the canvas's data-drawn
+  // counts what was drawn, per kind, and data-caption holds the caption (both set only when they change)
   const { grid, caption } = splitPicture(text);
   const canvas = document.getElementById("board");
-  document.getElementById("board-caption").textContent = caption;
+  const notes = caption ? caption.split("\n") : [];
   const drawn = {};
-  if (grid.length) {
-    const width = grid[0].length * CELL_PX, height = grid.length * CELL_PX;
-    if (canvas.width !== width || canvas.height !== height) { canvas.width = width; canvas.height = height; }
-    const ctx = canvas.getContext("2d");
-    ctx.clearRect(0, 0, width, height);
-    ctx.font = `bold ${Math.round(CELL_PX * 0.6)}px system-ui, sans-serif`;
-    ctx.textAlign = "center";
-    ctx.textBaseline = "middle";
-    grid.forEach((row, y) => {
-      [...row].forEach((ch, x) => {
-        const entry = state.legend[ch];
-        if (!entry) return;
-        const [cls, kind] = entry;
-        drawn[cls] = (drawn[cls] || 0) + 1;
-        ctx.fillStyle = COLORS[cls] || "#ccc";
-        if (kind === "cell") { ctx.fillRect(x * CELL_PX, y * CELL_PX, CELL_PX, CELL_PX); return; }
-        ctx.beginPath();
-        ctx.arc((x + 0.5) * CELL_PX, (y + 0.5) * CELL_PX, 0.42 * CELL_PX, 0, 2 * Math.PI);
-        ctx.fill();
-        if (cls === "sheep") { ctx.strokeStyle = "#555"; ctx.lineWidth = 1.5; ctx.stroke(); return; }
-        ctx.fillStyle = "#fff";
-        ctx.fillText(ch, (x + 0.5) * CELL_PX, (y + 0.53) * CELL_PX);
-      });
+  const ctx = canvas.getContext("2d");
+  ctx.font = CAPTION_FONT;
+  const gridWidth = (grid.length ? grid[0].length : 0) * CELL_PX, gridHeight = grid.length * CELL_PX;
+  let width = Math.max(1, gridWidth);
+  for (const line of notes) width = Math.max(width, Math.ceil(ctx.measureText(line).width) + 4);
+  const height = gridHeight + (notes.length ? notes.length * CAPTION_PX + 4 : 0);
+  if (canvas.width !== width || canvas.height !== height) { canvas.width = width; canvas.height = height; }
+  ctx.clearRect(0, 0, width, height);
+  ctx.fillStyle = BOARD_BACKGROUND;
+  ctx.fillRect(0, 0, gridWidth, gridHeight);
+  ctx.font = `bold ${Math.round(CELL_PX * 0.6)}px system-ui, sans-serif`;
+  ctx.textAlign = "center";
+  ctx.textBaseline = "middle";
+  grid.forEach((row, y) => {
+    [...row].forEach((ch, x) => {
+      const entry = state.legend[ch];
+      if (!entry) return;
+      const [cls, kind] = entry;
+      drawn[cls] = (drawn[cls] || 0) + 1;
+      ctx.fillStyle = COLORS[cls] || "#ccc";
+      if (kind === "cell") { ctx.fillRect(x * CELL_PX, y * CELL_PX, CELL_PX, CELL_PX); return; }
+      ctx.beginPath();
+      ctx.arc((x + 0.5) * CELL_PX, (y + 0.5) * CELL_PX, 0.42 * CELL_PX, 0, 2 * Math.PI);
+      ctx.fill();
+      if (cls === "sheep") { ctx.strokeStyle = "#555"; ctx.lineWidth = 1.5; ctx.stroke(); return; }
+      ctx.fillStyle = "#fff";
+      ctx.fillText(ch, (x + 0.5) * CELL_PX, (y + 0.53) * CELL_PX);
     });
-  }
-  canvas.setAttribute("data-drawn", JSON.stringify(drawn));
+  });
+  ctx.fillStyle = "#222";
+  ctx.font = CAPTION_FONT;
+  ctx.textAlign = "left";
+  ctx.textBaseline = "top";
+  notes.forEach((line, i) => ctx.fillText(line, 2, gridHeight + 4 + i * CAPTION_PX));
+  setData(canvas, "drawn", JSON.stringify(drawn));
+  setData(canvas, "caption", caption);
+}
+
+function setData(node, key, value) {
+  if (node.dataset[key] !== value) node.dataset[key] = value;
 }
 
 function showBoard(board) {
