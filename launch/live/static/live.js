@@ -33,7 +33,7 @@ function requestDraw(what) {
 function sizedContext(canvas, width, height) {
   // the canvas's bitmap follows its size on the page (sharp lines at any width)
   const ratio = window.devicePixelRatio || 1;
-  const w = Math.round((width || canvas.clientWidth || 400) * ratio), h = Math.round(height * ratio);
+  const w = Math.round(width * ratio), h = Math.round(height * ratio);
   if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
   const ctx = canvas.getContext("2d");
   ctx.setTransform(ratio, 0, 0, ratio, 0, 0);
