@@ -74,12 +74,19 @@ def test_hub_hands_each_reader_what_it_has_not_seen():
         hub.trial(0, trial, float(trial % 2), 10 * trial)
     hub.board(0, 2, ["a"], "failure")
     hub.board(0, 3, ["b", "c"], "success")  # replaces the board not yet read
-    news = hub.news(first)
+    news = news_of(hub, first)
     assert [r[1] for r in news["rows"]] == [1, 2, 3] and news["rows"][2][3] == pytest.approx(2 / 3)
     assert news["board"]["trial"] == 3 and "config" not in news
     hub.trial(1, 1, 1.0, 5)  # a new seed: its own moving success
-    assert hub.news(first)["rows"] == [[1, 1, 1.0, 1.0, 5]]
-    assert len(hub.news(late)["rows"]) == 4
+    assert news_of(hub, first)["rows"] == [[1, 1, 1.0, 1.0, 5]]
+    assert len(news_of(hub, late)["rows"]) == 4
+
+
+def news_of(hub: LiveHub, cursor: Cursor) -> dict:
+    """The hub's news for `cursor`, which must have some."""
+    news = hub.news(cursor)
+    assert news is not None
+    return news
 
 
 def test_server_needs_the_token_when_secure():
@@ -129,9 +136,10 @@ class Live:
     def __init__(self, args: list[str]) -> None:
         self.proc = subprocess.Popen([PY, "-m", "launch", *args], stderr=subprocess.PIPE, text=True)
         self.lines: list[str] = []
-        assert self.proc.stderr is not None
+        stderr = self.proc.stderr
+        assert stderr is not None
         self.url = ""
-        for line in self.proc.stderr:
+        for line in stderr:
             self.lines.append(line)
             found = re.search(r"live view (?:of run \S+ )?at (\S+)", line)
             if found:
@@ -139,7 +147,7 @@ class Live:
                 break
         assert self.url, "".join(self.lines)
         # keep reading, so that a full pipe never blocks the run
-        self._drain = threading.Thread(target=lambda: self.lines.extend(self.proc.stderr), daemon=True)
+        self._drain = threading.Thread(target=lambda: self.lines.extend(stderr), daemon=True)
         self._drain.start()
 
     def state(self) -> dict:
@@ -200,7 +208,9 @@ def test_page_of_an_inprocess_herding_run(browser, tmp_path):
         page = browser
         page.goto(live.url)
         page.wait_for_function("/trial \\d+ of 100000/.test(document.getElementById('trial').textContent)")
-        trial = int(re.search(r"trial (\d+)", page.inner_text("#trial")).group(1))
+        found = re.search(r"trial (\d+)", page.inner_text("#trial"))
+        assert found is not None
+        trial = int(found.group(1))
         points = int(page.get_attribute("#success-curve", "data-points"))
         page.wait_for_function(
             f"parseInt(/trial (\\d+)/.exec(document.getElementById('trial').textContent)[1]) > {trial}"
