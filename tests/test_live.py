@@ -36,6 +36,16 @@ from world_server.domains import make, trial_seed
 pytestmark = pytest.mark.timeout(240)
 
 PY = sys.executable
+# what the page's board canvas drew last: {kind: count} (its data-drawn attribute)
+DRAWN = "JSON.parse(document.getElementById('board').dataset.drawn)"
+# how many pixels of the board canvas have the colour [r, g, b]
+COLORED = """([r, g, b]) => {
+  const canvas = document.getElementById('board');
+  const data = canvas.getContext('2d').getImageData(0, 0, canvas.width, canvas.height).data;
+  let n = 0;
+  for (let i = 0; i < data.length; i += 4) if (data[i] === r && data[i + 1] === g && data[i + 2] === b) n++;
+  return n;
+}"""
 
 
 # ---------------------------------------------------------------------------------------------- parts
@@ -64,12 +74,19 @@ def test_hub_hands_each_reader_what_it_has_not_seen():
         hub.trial(0, trial, float(trial % 2), 10 * trial)
     hub.board(0, 2, ["a"], "failure")
     hub.board(0, 3, ["b", "c"], "success")  # replaces the board not yet read
-    news = hub.news(first)
+    news = news_of(hub, first)
     assert [r[1] for r in news["rows"]] == [1, 2, 3] and news["rows"][2][3] == pytest.approx(2 / 3)
     assert news["board"]["trial"] == 3 and "config" not in news
     hub.trial(1, 1, 1.0, 5)  # a new seed: its own moving success
-    assert hub.news(first)["rows"] == [[1, 1, 1.0, 1.0, 5]]
-    assert len(hub.news(late)["rows"]) == 4
+    assert news_of(hub, first)["rows"] == [[1, 1, 1.0, 1.0, 5]]
+    assert len(news_of(hub, late)["rows"]) == 4
+
+
+def news_of(hub: LiveHub, cursor: Cursor) -> dict:
+    """The hub's news for `cursor`, which must have some."""
+    news = hub.news(cursor)
+    assert news is not None
+    return news
 
 
 def test_server_needs_the_token_when_secure():
@@ -119,9 +136,10 @@ class Live:
     def __init__(self, args: list[str]) -> None:
         self.proc = subprocess.Popen([PY, "-m", "launch", *args], stderr=subprocess.PIPE, text=True)
         self.lines: list[str] = []
-        assert self.proc.stderr is not None
+        stderr = self.proc.stderr
+        assert stderr is not None
         self.url = ""
-        for line in self.proc.stderr:
+        for line in stderr:
             self.lines.append(line)
             found = re.search(r"live view (?:of run \S+ )?at (\S+)", line)
             if found:
@@ -129,7 +147,7 @@ class Live:
                 break
         assert self.url, "".join(self.lines)
         # keep reading, so that a full pipe never blocks the run
-        self._drain = threading.Thread(target=lambda: self.lines.extend(self.proc.stderr), daemon=True)
+        self._drain = threading.Thread(target=lambda: self.lines.extend(stderr), daemon=True)
         self._drain.start()
 
     def state(self) -> dict:
@@ -190,7 +208,9 @@ def test_page_of_an_inprocess_herding_run(browser, tmp_path):
         page = browser
         page.goto(live.url)
         page.wait_for_function("/trial \\d+ of 100000/.test(document.getElementById('trial').textContent)")
-        trial = int(re.search(r"trial (\d+)", page.inner_text("#trial")).group(1))
+        found = re.search(r"trial (\d+)", page.inner_text("#trial"))
+        assert found is not None
+        trial = int(found.group(1))
         points = int(page.get_attribute("#success-curve", "data-points"))
         page.wait_for_function(
             f"parseInt(/trial (\\d+)/.exec(document.getElementById('trial').textContent)[1]) > {trial}"
@@ -198,11 +218,10 @@ def test_page_of_an_inprocess_herding_run(browser, tmp_path):
         page.wait_for_function(
             f"parseInt(document.getElementById('success-curve').getAttribute('data-points')) > {points}"
         )
-        page.wait_for_function(
-            "document.querySelectorAll('#board .piece.shepherd').length === 3"
-            " && document.querySelectorAll('#board .piece.sheep').length === 1"
-        )
-        assert page.locator("#board .cell.corral").count() > 0
+        page.wait_for_function(f"{DRAWN}.shepherd === 3 && {DRAWN}.sheep === 1")
+        assert page.evaluate(DRAWN)["corral"] > 0
+        assert page.evaluate(COLORED, [0x1F, 0x77, 0xB4]) > 0  # the shepherds' blue is on the canvas
+        assert re.fullmatch(r"step \d+/60", page.get_attribute("#board", "data-caption"))
         assert "herding" in page.inner_text("#domain") and '"nam"' in page.inner_text("#config")
         assert "runner (in-process)" in page.inner_text("#health")
     finally:
@@ -220,7 +239,7 @@ def test_health_panel_lists_every_process_of_a_distributed_run(browser, tmp_path
             f"(document.querySelector('#health tr[data-process=\"{n}\"] td.alive') !== null)" for n in names
         )
         page.wait_for_function(condition)
-        page.wait_for_function("document.querySelectorAll('#board .piece.shepherd').length === 3")
+        page.wait_for_function(f"{DRAWN}.shepherd === 3")
         page.screenshot(path=str(tmp_path / "live.png"), full_page=True)
         rows = page.locator("#health tbody tr").all_inner_texts()
         assert len(rows) == len(names) and all("alive\t0" in r for r in rows), rows
