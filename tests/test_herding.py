@@ -274,3 +274,23 @@ def test_encircling_sheep_needs_the_team():
         lone = policies.measure(policies.lone_herder(i), 50, first_seed=20_000, **ENCIRCLE)
         side = policies.measure(policies.alone(i, policies.side_policy(policies.SIDES[i])), 50, 20_000, **ENCIRCLE)
         assert lone["success"] + side["success"] <= 5
+
+
+def test_side_state_appends_own_side_and_the_sides_team_mates_close():
+    """side_state: after the 21 NAM (or CAT) floats, the shepherd's side of the sheep (N, E, S, W, by the larger
+    offset component at any distance, none on a diagonal) and the sides that other shepherds within the alert
+    radius close; off by default."""
+    assert HerdingWorld(sheep_model="encircle").observation_space("shepherd-0").shape == (21,)
+    for team in ("nam", "cat"):
+        w = world_at((7, 7), [(6, 7), (7, 6), (9, 9)], sheep_model="encircle", side_state=True, team=team)
+        obs = w.observations()
+        assert w.observation_space("shepherd-0").shape == obs["shepherd-0"].shape == (29,)
+        plain = world_at((7, 7), [(6, 7), (7, 6), (9, 9)], sheep_model="encircle", team=team).observations()
+        np.testing.assert_array_equal(obs["shepherd-1"][:21], plain["shepherd-1"])
+        np.testing.assert_array_equal(obs["shepherd-0"][21:], [0, 0, 0, 1, 1, 0, 0, 0])  # west; north closed
+        np.testing.assert_array_equal(obs["shepherd-1"][21:], [1, 0, 0, 0, 0, 0, 0, 1])  # north; west closed
+        np.testing.assert_array_equal(obs["shepherd-2"][21:], [0, 0, 0, 0, 1, 0, 0, 1])  # diagonal, far
+    far = world_at((7, 7), [(0, 9), (7, 0), (15, 7)], sheep_model="encircle", side_state=True).observations()
+    assert [list(far[a][21:25]) for a in SHEPHERDS] == [[0, 0, 0, 1], [1, 0, 0, 0], [0, 1, 0, 0]]
+    assert all(far[a][25:].sum() == 0 for a in SHEPHERDS)  # nobody within the alert radius
+    assert HerdingWorld(team="joint", side_state=True).observation_space("team").shape == (30,)

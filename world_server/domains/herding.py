@@ -35,12 +35,14 @@ after `max_steps` steps (a truncation). Rewards: the hybrid reward (world_server
 
 Teams (`team`): "nam" (one agent per shepherd, NAM state, sigma and epsilon as given), "cat" (one agent per
 shepherd, CAT state), "joint" (one agent "team" choosing all three moves as one of 5**3 actions, joint state,
-reward = the mean of the shepherds' rewards). Observation layouts: world_server/sensing.py.
+reward = the mean of the shepherds' rewards). Observation layouts: world_server/sensing.py; `side_state` (NAM
+and CAT, off by default) appends each shepherd's side of the sheep and the sides its team-mates close
+(side_features).
 """
 
 from __future__ import annotations
 
-from functools import cache
+from functools import cache, lru_cache
 from typing import Any
 
 import numpy as np
@@ -77,6 +79,8 @@ class HerdingWorld(ParallelWorld):
         sheep_model: "flee" (run away first), "nearest" (run for the nearest open border) or "encircle" (the
             same, a shepherd closing only the one side it stands on); module docstring.
         sigma, epsilon: NAM critical-point distance and dummy value.
+        side_state: NAM and CAT: append the shepherd's side of the sheep and the sides its team-mates close
+            to its state (side_features; off by default).
         render_mode: None or "ansi".
     """
 
@@ -94,6 +98,7 @@ class HerdingWorld(ParallelWorld):
         sheep_model: str = "flee",
         sigma: float = 2.0,
         epsilon: float = 0.001,
+        side_state: bool = False,
         render_mode: str | None = None,
     ) -> None:
         if team not in TEAMS:
@@ -116,7 +121,8 @@ class HerdingWorld(ParallelWorld):
         self.sheep_model = sheep_model
         self.alert_radius, self.sigma, self.epsilon = alert_radius, sigma, epsilon
         self.possible_agents = [JOINT_AGENT] if team == "joint" else list(SHEPHERDS)
-        dim = JOINT_MEMBER_DIM * len(SHEPHERDS) if team == "joint" else NAM_DIM
+        self.side_state = bool(side_state) and team != "joint"
+        dim = JOINT_MEMBER_DIM * len(SHEPHERDS) if team == "joint" else NAM_DIM + SIDE_DIM * self.side_state
         n_actions = len(MOVES) ** len(SHEPHERDS) if team == "joint" else len(MOVES)
         super().__init__(spaces.Box(0.0, 1.0, (dim,), np.float64), spaces.Discrete(n_actions), render_mode)
         self.sheep = (0, 0)
@@ -228,9 +234,21 @@ class HerdingWorld(ParallelWorld):
         team, sheep = self.shepherds, self.sheep
         if self.team == "joint":
             return {JOINT_AGENT: joint_state(team, sheep)}
+        if self.side_state:
+            return self._observations_with_sides()
         if self.team == "cat":
             return {a: cat_state(i, team, sheep, self.epsilon) for i, a in enumerate(SHEPHERDS)}
         return {a: nam_state(i, team, sheep, self.sigma, self.epsilon) for i, a in enumerate(SHEPHERDS)}
+
+    def _observations_with_sides(self) -> dict[str, np.ndarray]:
+        """NAM or CAT states with each shepherd's side of the sheep appended (option side_state)."""
+        team, sheep = self.shepherds, self.sheep
+        sides = [side_features(i, team, sheep, self.alert_radius) for i in range(len(team))]
+        if self.team == "cat":
+            return {
+                a: np.concatenate((cat_state(i, team, sheep, self.epsilon), sides[i])) for i, a in enumerate(SHEPHERDS)
+            }
+        return {a: nam_state(i, team, sheep, self.sigma, self.epsilon, sides[i]) for i, a in enumerate(SHEPHERDS)}
 
     def _infos(self) -> dict[str, dict[str, Any]]:
         bits = self._mask_bits()
@@ -258,6 +276,33 @@ def blocked_sides(offsets: list[tuple[int, int]], sheep_model: str) -> tuple[boo
     if sheep_model == "encircle":
         return tuple(any(dx * wx + dy * wy > abs(dx * wy) + abs(dy * wx) for dx, dy in offsets) for wx, wy in WAYS)
     return tuple(any(dx * wx + dy * wy > 0 for dx, dy in offsets) for wx, wy in WAYS)
+
+
+# ------------------------------------------------------------------ side state (option side_state)
+
+SIDE_DIM = 8
+
+
+def side_features(i: int, shepherds: list[tuple[int, int]], sheep: tuple[int, int], alert_radius: int) -> np.ndarray:
+    """Shepherd i's side of the sheep and the sides its team-mates close, SIDE_DIM floats (docs/worlds.md).
+
+    [0:4]  one-hot over N, E, S, W: the side of the sheep shepherd i stands on, by its larger offset
+           component at any distance (all zeros exactly on a diagonal);
+    [4:8]  per side N, E, S, W: 1 when another shepherd within the alert radius closes it (blocked_sides,
+           "encircle").
+    """
+    return _side_features(tuple(shepherds[i]), tuple(c for j, c in enumerate(shepherds) if j != i), sheep, alert_radius)
+
+
+@lru_cache(maxsize=65536)
+def _side_features(
+    me: tuple[int, int], others: tuple[tuple[int, int], ...], sheep: tuple[int, int], alert_radius: int
+) -> np.ndarray:
+    sx, sy = sheep
+    near = [(x - sx, y - sy) for x, y in others if max(abs(x - sx), abs(y - sy)) <= alert_radius]
+    out = np.array(blocked_sides([(me[0] - sx, me[1] - sy)], "encircle") + blocked_sides(near, "encircle"), float)
+    out.flags.writeable = False
+    return out
 
 
 @cache
