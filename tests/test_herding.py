@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from world_server.domains import herding_policies as policies
-from world_server.domains.herding import SHEPHERDS, HerdingWorld
+from world_server.domains.herding import SHEPHERDS, WAYS, HerdingWorld
 
 STAY, N, E, S, W = range(5)
 
@@ -294,3 +294,37 @@ def test_side_state_appends_own_side_and_the_sides_team_mates_close():
     assert [list(far[a][21:25]) for a in SHEPHERDS] == [[0, 0, 0, 1], [1, 0, 0, 0], [0, 1, 0, 0]]
     assert all(far[a][25:].sum() == 0 for a in SHEPHERDS)  # nobody within the alert radius
     assert HerdingWorld(team="joint", side_state=True).observation_space("team").shape == (30,)
+
+
+def _shared_side_policy(obs, mask, rng, see_team=True):
+    """One policy for every shepherd on its NAM + side_state floats: keep its own side of the sheep if no
+    team-mate closes it, else walk to the nearest of west, north and east that is still open."""
+    side, closed = obs[21:25], obs[25:29] if see_team else np.zeros(4)
+    (x, y), _ = policies._offset(obs)
+    mine = int(np.argmax(side)) if side.any() else None
+    free = [s for s in (3, 0, 1) if not closed[s]]  # indices into N, E, S, W
+    if not free:
+        return STAY
+    target = mine if mine in free else min(free, key=lambda s: abs(x - WAYS[s][0]) + abs(y - WAYS[s][1]))
+    return policies.side_policy(WAYS[target])(obs, mask, rng)
+
+
+def test_side_state_lets_one_shared_policy_encircle():
+    """With side_state, one hand-written policy shared by the three shepherds herds the encircling sheep
+    (measured 100% of 300 trials); blind to the sides its team-mates close, the same policy loses often
+    (63%): the roles swap when the sheep walks past the first shepherd to arrive."""
+    rng = np.random.default_rng(0)
+    w = HerdingWorld(sheep_model="encircle", side_state=True)
+
+    def wins(see_team):
+        won = 0
+        for seed in range(10_000, 10_100):
+            obs, infos = w.reset(seed=seed)
+            while w.agents:
+                moves = {a: _shared_side_policy(obs[a], infos[a]["action_mask"], rng, see_team) for a in w.agents}
+                obs, _, _, _, infos = w.step(moves)
+            won += infos["shepherd-0"]["success"]
+        return won / 100
+
+    assert wins(see_team=True) >= 0.95
+    assert wins(see_team=False) <= 0.85
