@@ -115,7 +115,8 @@ def _add_distributed_options(p: argparse.ArgumentParser) -> None:
             "run": "run name; seed s runs as NAME-s<s> under falconet/NAME-s<s>/ (default falconet-<random>)",
             "log_level": "logging level of the child processes, whose logs are files (default INFO, or $FALCONET_LOG)",
             "transport": "of store, world and agents: peer (direct links, the router for discovery) or client "
-            "(every message through the router); default $FALCONET_TRANSPORT or client; client with --secure "
+            "(every message through the router); default $FALCONET_TRANSPORT, else peer for --policy replica and "
+            "client for --policy central; client with --secure "
             '(docs/distributed.md, "Transport")',
         },
     )
