@@ -20,11 +20,13 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from policy_store import kernels
+from policy_store.exact_index import ExactStateIndex
 from policy_store.params import FieldParams
 
 SNAPSHOT_FORMAT = "falconet.cognitive_field"
 SNAPSHOT_VERSION = 1
 _DTYPE = np.float64
+_NO_CANDIDATES = np.empty(0, np.int64)
 
 
 class SnapshotError(ValueError):
@@ -67,6 +69,14 @@ class CognitiveField:
         # support(x) within support(w_S), so searches with state vigilance 1 score only those nodes.
         self._words = (self.state_dim + 63) // 64
         self._support = np.empty((self._words, 0), np.uint64)
+        # Searches with state vigilance 1 take their candidates from an exact-state index (docs/kernels.md,
+        # "The exact-state index"): which of predict, learn and direct access do, and the index if any does.
+        p = self.params
+        self._indexed_predict = self._mode == kernels.PREDICT_EXACT
+        self._indexed_learn = p.rho[0] >= 1.0
+        self._indexed_direct = p.direct_rho[0] >= 1.0
+        uses_index = self._indexed_predict or self._indexed_learn or self._indexed_direct
+        self._index = ExactStateIndex(self.state_dim) if uses_index else None
         self._grow(int(capacity))
         self._reset_row(0)
 
@@ -87,7 +97,12 @@ class CognitiveField:
         """
         xs = self._state(state)
         out = np.empty(self.n_actions)
-        if not self._k.predict(self._w, self._support, self._n, xs, self.n_actions, self._pv, self._mode, out):
+        cand = self._candidates(xs) if self._indexed_predict else None
+        indexed = cand is not None
+        if not self._k.predict(
+            self._w, self._support, self._n, xs, self.n_actions, self._pv, self._mode, out,
+            cand if indexed else _NO_CANDIDATES, indexed,
+        ):  # fmt: skip
             _raise_bad_state(xs)
         return out
 
@@ -121,11 +136,20 @@ class CognitiveField:
             raise
         if self._n + 2 > self._cap:
             self._grow(2 * self._cap)
-        j = self._k.learn(self._w, self._support, self._n, xs, self.n_actions, a, value, self._pv)
+        cand = self._candidates(xs) if self._indexed_learn else None
+        indexed = cand is not None
+        j = self._k.learn(
+            self._w, self._support, self._n, xs, self.n_actions, a, value, self._pv,
+            cand if indexed else _NO_CANDIDATES, indexed,
+        )  # fmt: skip
         if j < 0:
             _raise_bad_state(xs)
         if j == self._n:
             self._n += 1
+            if self._index is not None:
+                self._index.add(j, xs)  # the new node's w_S is xs, bit for bit
+        elif self._index is not None:
+            self._index.move(j, self._ws[:, j])
         return int(j)
 
     def direct_access(self, state: ArrayLike) -> int | None:
@@ -135,7 +159,12 @@ class CognitiveField:
         node or on a perfect state mismatch ("no idea": the caller acts at random).
         """
         xs = self._state(state)
-        best = self._k.direct_access(self._w, self._support, self._n, xs, self.n_actions, self._pv)
+        cand = self._candidates(xs) if self._indexed_direct else None
+        indexed = cand is not None
+        best = self._k.direct_access(
+            self._w, self._support, self._n, xs, self.n_actions, self._pv,
+            cand if indexed else _NO_CANDIDATES, indexed,
+        )  # fmt: skip
         if best == -2:
             _raise_bad_state(xs)
         return None if best < 0 else int(best)
@@ -193,6 +222,9 @@ class CognitiveField:
         field._n = n
         field._k.refresh_all(field._w, field._support, s, a, n, field._pv)
         field._reset_row(n)
+        if field._index is not None:
+            for j in range(n):
+                field._index.add(j, field._ws[:, j])
         return field
 
     # ------------------------------------------------------------------ internals
@@ -204,6 +236,21 @@ class CognitiveField:
         if x.shape != (self.state_dim,):
             raise ValueError(f"state must have shape ({self.state_dim},), got {x.shape}")
         return x if x.flags.c_contiguous else np.ascontiguousarray(x)
+
+    def _candidates(self, xs: np.ndarray) -> np.ndarray | None:
+        """The exact-state index's committed candidates for state xs, or None (the kernels then scan)."""
+        assert self._index is not None
+        return self._index.candidates(xs.tobytes())
+
+    def _node_written(self, j: int) -> None:
+        """Keep the exact-state index in step after node j's state template was written other than by learn()
+        (j == n_nodes - 1 for a node just committed that way)."""
+        if self._index is None:
+            return
+        if j == len(self._index):
+            self._index.add(j, self._ws[:, j])
+        else:
+            self._index.move(j, self._ws[:, j])
 
     def _reset_row(self, j: int) -> None:
         """Make column j the uncommitted node: all weights 1, value initial_q."""

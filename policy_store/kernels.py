@@ -194,6 +194,15 @@ def _covering(w: np.ndarray, sup: np.ndarray, x: np.ndarray, n: int) -> np.ndarr
 
 
 @njit(cache=True)
+def _with_uncommitted(cand: np.ndarray, n: int) -> np.ndarray:
+    """The committed candidates `cand` (ascending) followed by the uncommitted node n."""
+    cols = np.empty(cand.shape[0] + 1, np.int64)
+    cols[: cand.shape[0]] = cand
+    cols[cand.shape[0]] = n
+    return cols
+
+
+@njit(cache=True)
 def _state_overlap_all(w: np.ndarray, x: np.ndarray, m: int) -> np.ndarray:
     """|x ^ w_S| of nodes 0..m-1, each summed over the state entries in order."""
     num = np.zeros(m)
@@ -275,14 +284,17 @@ def search(
     rho: np.ndarray,
     psi: float,
     state_action: bool,
+    cand: np.ndarray,
+    indexed: bool,
 ) -> tuple[int, bool]:
     """Resonance search with match tracking on the state channel for input (xs, xa, (xr0, xr1)); xa is one-hot
     on `action`, or all ones when action < 0. Returns (winner, perfect_mismatch). With state vigilance 1 only the
-    nodes whose support covers the state's are candidates (match tracking cannot raise a vigilance of 1)."""
+    nodes whose support covers the state's are candidates (match tracking cannot raise a vigilance of 1), and
+    when `indexed` they are `cand`, the exact-state index's nodes with state match 1 (docs/kernels.md)."""
     s = xs.shape[0]
     ra, rr, rn, _, _, _ = _rows(s, a)
     if rho[0] >= 1.0:
-        cols = _covering(w, sup, xs, n)
+        cols = _with_uncommitted(cand, n) if indexed else _covering(w, sup, xs, n)
         if cols.shape[0] == 1:
             return n, False
         num_s = _state_overlap_cols(w, xs, cols)
@@ -330,10 +342,21 @@ def search(
 
 
 @njit(cache=True)
-def learn(w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, action: int, q: float, pv: np.ndarray) -> int:
+def learn(
+    w: np.ndarray,
+    sup: np.ndarray,
+    n: int,
+    xs: np.ndarray,
+    a: int,
+    action: int,
+    q: float,
+    pv: np.ndarray,
+    cand: np.ndarray,
+    indexed: bool,
+) -> int:
     """Present (xs, one-hot action, (q, 1 - q)) with the learning vigilances and learn. Returns the node that
     learned (n: a new node was committed, column n + 1 is the new uncommitted node; the caller provides the
-    capacity), or -1 when xs is outside [0, 1] (nothing changes)."""
+    capacity), or -1 when xs is outside [0, 1] (nothing changes). `cand` and `indexed`: as for search()."""
     if not in_unit(xs):
         return -1
     s = xs.shape[0]
@@ -341,7 +364,7 @@ def learn(w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, action
     xr1 = 1.0 - q
     j, stop = search(
         w, sup, n, xs, a, action, q, xr1, pv[ALPHA : ALPHA + 3], pv[GAMMA : GAMMA + 3], pv[RHO : RHO + 3], pv[PSI],
-        pv[STATE_ACTION] != 0.0,
+        pv[STATE_ACTION] != 0.0, cand, indexed,
     )  # fmt: skip
     if stop or j == n:
         for k in range(s):
@@ -370,16 +393,18 @@ def learn(w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, action
 
 
 @njit(cache=True)
-def direct_access(w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarray) -> int:
+def direct_access(
+    w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarray, cand: np.ndarray, indexed: bool
+) -> int:
     """Direct code access: the search with A = all ones, R = (1, 0) and the direct vigilance and alpha. Returns
     the argmax of the winner's action template; -1 when the search ends on the uncommitted node or on a perfect
-    state mismatch; -2 when xs is outside [0, 1]."""
+    state mismatch; -2 when xs is outside [0, 1]. `cand` and `indexed`: as for search()."""
     if not in_unit(xs):
         return -2
     alpha = np.full(3, pv[DIRECT_ALPHA])
     j, stop = search(
         w, sup, n, xs, a, -1, 1.0, 0.0, alpha, pv[GAMMA : GAMMA + 3], pv[DIRECT_RHO : DIRECT_RHO + 3], pv[PSI],
-        pv[STATE_ACTION] != 0.0,
+        pv[STATE_ACTION] != 0.0, cand, indexed,
     )  # fmt: skip
     if stop or j == n:
         return -1
@@ -421,13 +446,24 @@ def _predict_plain(w: np.ndarray, n: int, xs: np.ndarray, a: int, out: np.ndarra
 
 
 @njit(cache=True)
-def _predict_exact(w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarray, out: np.ndarray):
+def _predict_exact(
+    w: np.ndarray,
+    sup: np.ndarray,
+    n: int,
+    xs: np.ndarray,
+    a: int,
+    pv: np.ndarray,
+    out: np.ndarray,
+    cand: np.ndarray,
+    indexed: bool,
+) -> None:
     """State prediction vigilance 1: per action, the best node in choice order with state match 1 that either
     resonates or stops the search as a perfect mismatch ('state' overwrite: any such node; 'state_action': one
-    whose action match is also 1); the uncommitted node always qualifies."""
+    whose action match is also 1); the uncommitted node always qualifies. The candidates are the nodes whose
+    support covers the state's, or `cand` when `indexed` (as for search())."""
     s = xs.shape[0]
     ra, _, rn, ri, rc, rq = _rows(s, a)
-    cols = _covering(w, sup, xs, n)
+    cols = _with_uncommitted(cand, n) if indexed else _covering(w, sup, xs, n)
     if cols.shape[0] == 1:
         for k in range(a):
             out[k] = w[rq, n]
@@ -435,9 +471,7 @@ def _predict_exact(w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: in
     num_s = _state_overlap_cols(w, xs, cols)
     sum_s = num_s[cols.shape[0] - 1]
     state_action = pv[STATE_ACTION] != 0.0
-    reward_ok = np.empty(cols.shape[0], np.bool_)
-    for i in range(cols.shape[0]):
-        reward_ok[i] = w[rn + 2, cols[i]] / 2.0 >= pv[RHO_PREDICT + 2]
+    rho_a, rho_r = pv[RHO_PREDICT + 1], pv[RHO_PREDICT + 2]
     for k in range(a):
         best = -1
         best_c = -1.0
@@ -447,7 +481,7 @@ def _predict_exact(w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: in
             j = cols[i]
             if state_action:
                 wa = w[ra + k, j]
-                if not ((wa >= pv[RHO_PREDICT + 1] and reward_ok[i]) or wa >= 1.0):
+                if not (wa >= 1.0 or (wa >= rho_a and w[rn + 2, j] / 2.0 >= rho_r)):
                     continue
             cj = w[rc + k, j] + num_s[i] * w[ri, j]
             if cj > best_c:
@@ -467,20 +501,21 @@ def _predict_search(w: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarra
     sum_s = num_all[n]
     rho_s = pv[RHO_PREDICT]
     keep = np.empty(m, np.int64)
+    match_s = np.empty(m)
     c = 0
     for j in range(m):
         ms = num_all[j] / sum_s if sum_s > 0 else 1.0
         if ms >= rho_s:
             keep[c] = j
+            match_s[c] = ms
             c += 1
     keep = keep[:c]
-    match_s = np.empty(c)
+    match_s = match_s[:c]
     state_choice = np.empty(c)
     reward_fails = np.empty(c, np.bool_)
     exact = np.empty(c, np.bool_)
     for i in range(c):
         j = keep[i]
-        match_s[i] = num_all[j] / sum_s if sum_s > 0 else 1.0
         state_choice[i] = pv[GAMMA] * num_all[j] / (pv[ALPHA] + w[rn, j])
         reward_fails[i] = w[rn + 2, j] / 2.0 < pv[RHO_PREDICT + 2]
         exact[i] = num_all[j] >= sum_s
@@ -501,24 +536,42 @@ def _predict_search(w: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarra
 
 @njit(cache=True)
 def predict(
-    w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarray, mode: int, out: np.ndarray
+    w: np.ndarray,
+    sup: np.ndarray,
+    n: int,
+    xs: np.ndarray,
+    a: int,
+    pv: np.ndarray,
+    mode: int,
+    out: np.ndarray,
+    cand: np.ndarray,
+    indexed: bool,
 ) -> bool:
     """Write Q(xs, a) for every action into out, by the prediction path `mode`; False (and nothing written) when
-    xs is outside [0, 1]."""
+    xs is outside [0, 1]. `cand` and `indexed`: the exact path's candidates, as for search()."""
     if not in_unit(xs):
         return False
-    _predict_into(w, sup, n, xs, a, pv, mode, out)
+    _predict_into(w, sup, n, xs, a, pv, mode, out, cand, indexed)
     return True
 
 
 @njit(cache=True)
 def _predict_into(
-    w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarray, mode: int, out: np.ndarray
+    w: np.ndarray,
+    sup: np.ndarray,
+    n: int,
+    xs: np.ndarray,
+    a: int,
+    pv: np.ndarray,
+    mode: int,
+    out: np.ndarray,
+    cand: np.ndarray,
+    indexed: bool,
 ) -> None:
     if mode == PREDICT_PLAIN:
         _predict_plain(w, n, xs, a, out)
     elif mode == PREDICT_EXACT:
-        _predict_exact(w, sup, n, xs, a, pv, out)
+        _predict_exact(w, sup, n, xs, a, pv, out, cand, indexed)
     else:
         _predict_search(w, n, xs, a, pv, out)
 
@@ -527,16 +580,18 @@ def _predict_into(
 def predict_many(
     w: np.ndarray, sup: np.ndarray, n: int, xs: np.ndarray, a: int, pv: np.ndarray, mode: int, out: np.ndarray
 ) -> None:
-    """predict() for every row of xs (K, state_dim) into out (K, a). The caller has checked the rows."""
+    """predict() for every row of xs (K, state_dim) into out (K, a), scanning the field for each. The caller
+    has checked the rows."""
+    no_cand = np.empty(0, np.int64)
     for r in range(xs.shape[0]):
-        _predict_into(w, sup, n, xs[r], a, pv, mode, out[r])
+        _predict_into(w, sup, n, xs[r], a, pv, mode, out[r], no_cand, False)
 
 
 @njit(cache=True)
 def read_all(w: np.ndarray, s: int, a: int, n: int) -> float:
     """The sum of every template weight of nodes 0..n, read once each in the field's own order (one row of the
     buffer after the other, one running sum per node): the benchmark's lower bound for an operation that must
-    look at the whole field."""
+    look at the whole field. Only the benchmark compiles it (`read_all.compile(READ_ALL_SIGNATURE)`)."""
     acc = np.zeros(n + 1)
     for k in range(s + a + 2):
         row = w[k]
@@ -550,17 +605,17 @@ def read_all(w: np.ndarray, s: int, a: int, n: int) -> float:
 
 # ---------------------------------------------------------------------------------------------------- entry points
 
-_F2, _U2, _F1 = "float64[:, ::1]", "uint64[:, ::1]", "float64[::1]"
+_F2, _U2, _F1, _I1 = "float64[:, ::1]", "uint64[:, ::1]", "float64[::1]", "int64[::1]"
 SIGNATURES = {
     "in_unit": f"boolean({_F1})",
-    "predict": f"boolean({_F2}, {_U2}, int64, {_F1}, int64, {_F1}, int64, {_F1})",
+    "predict": f"boolean({_F2}, {_U2}, int64, {_F1}, int64, {_F1}, int64, {_F1}, {_I1}, boolean)",
     "predict_many": f"void({_F2}, {_U2}, int64, {_F2}, int64, {_F1}, int64, {_F2})",
-    "learn": f"int64({_F2}, {_U2}, int64, {_F1}, int64, int64, float64, {_F1})",
-    "direct_access": f"int64({_F2}, {_U2}, int64, {_F1}, int64, {_F1})",
+    "learn": f"int64({_F2}, {_U2}, int64, {_F1}, int64, int64, float64, {_F1}, {_I1}, boolean)",
+    "direct_access": f"int64({_F2}, {_U2}, int64, {_F1}, int64, {_F1}, {_I1}, boolean)",
     "refresh_all": f"void({_F2}, {_U2}, int64, int64, int64, {_F1})",
     "reset": f"void({_F2}, {_U2}, int64, int64, int64, {_F1})",
-    "read_all": f"float64({_F2}, int64, int64, int64)",
 }
+READ_ALL_SIGNATURE = f"float64({_F2}, int64, int64, int64)"
 
 
 class Kernels:
@@ -577,7 +632,6 @@ class Kernels:
     direct_access: Callable[..., int]
     refresh_all: Callable[..., None]
     reset: Callable[..., None]
-    read_all: Callable[..., float]
 
     def __init__(self) -> None:
         for name, signature in SIGNATURES.items():

@@ -396,11 +396,11 @@ def _bench_field(name: str, nodes: Nodes, seconds: float, rng: np.random.Generat
         (nodes.states[i], int(nodes.actions[i]), float(q)) for i, q in zip(picks, _jittered(nodes.values[picks], rng))
     ]
     predict_us, learn_us = _time_ops(field, states, learns, seconds)
-    k = kernels.compiled()
+    limit_pass = kernels.read_all.compile(kernels.READ_ALL_SIGNATURE)
     w, s = field._w, config.state_dim
 
     def read_all(i: int) -> None:
-        k.read_all(w, s, N_ACTIONS, n)
+        limit_pass(w, s, N_ACTIONS, n)
 
     limit_us = _per_call_us(read_all, seconds)
     row: dict[str, Any] = {
