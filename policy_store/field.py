@@ -97,12 +97,16 @@ class CognitiveField:
         """
         xs = self._state(state)
         out = np.empty(self.n_actions)
-        cand = self._candidates(xs) if self._indexed_predict else None
-        indexed = cand is not None
-        if not self._k.predict(
-            self._w, self._support, self._n, xs, self.n_actions, self._pv, self._mode, out,
-            cand if indexed else _NO_CANDIDATES, indexed,
-        ):  # fmt: skip
+        if self._mode == kernels.PREDICT_PLAIN:
+            ok = self._k.predict_plain(self._w, self._n, xs, self.n_actions, out)
+        else:
+            cand = self._candidates(xs) if self._indexed_predict else None
+            indexed = cand is not None
+            ok = self._k.predict(
+                self._w, self._support, self._n, xs, self.n_actions, self._pv, self._mode, out,
+                cand if indexed else _NO_CANDIDATES, indexed,
+            )  # fmt: skip
+        if not ok:
             _raise_bad_state(xs)
         return out
 

@@ -421,8 +421,8 @@ def direct_access(
 
 @njit(cache=True)
 def _predict_plain(w: np.ndarray, n: int, xs: np.ndarray, a: int, out: np.ndarray) -> None:
-    """No prediction vigilance: per action, the node of highest choice (first index on ties). One pass over the
-    nodes keeps the running best of every action."""
+    """No prediction vigilance: per action, the node of highest choice (first index on ties): the state term
+    once for all nodes, then one pass along each action's row of cached action terms."""
     s = xs.shape[0]
     _, _, _, ri, rc, rq = _rows(s, a)
     m = n + 1
@@ -430,19 +430,17 @@ def _predict_plain(w: np.ndarray, n: int, xs: np.ndarray, a: int, out: np.ndarra
     inv = w[ri]
     for j in range(m):
         term[j] *= inv[j]
-    best = np.zeros(a, np.int64)
-    best_c = np.empty(a)
+    values = w[rq]
     for k in range(a):
-        best_c[k] = w[rc + k, 0] + term[0]
-    for j in range(1, m):
-        t = term[j]
-        for k in range(a):
-            cj = w[rc + k, j] + t
-            if cj > best_c[k]:
-                best_c[k] = cj
-                best[k] = j
-    for k in range(a):
-        out[k] = w[rq, best[k]]
+        row = w[rc + k]
+        best = 0
+        best_c = row[0] + term[0]
+        for j in range(1, m):
+            cj = row[j] + term[j]
+            if cj > best_c:
+                best_c = cj
+                best = j
+        out[k] = values[best]
 
 
 @njit(cache=True)
@@ -556,6 +554,15 @@ def predict(
 
 
 @njit(cache=True)
+def predict_plain(w: np.ndarray, n: int, xs: np.ndarray, a: int, out: np.ndarray) -> bool:
+    """predict() on the no-vigilance path: the entry point with the fewest arguments, for the call overhead."""
+    if not in_unit(xs):
+        return False
+    _predict_plain(w, n, xs, a, out)
+    return True
+
+
+@njit(cache=True)
 def _predict_into(
     w: np.ndarray,
     sup: np.ndarray,
@@ -609,6 +616,7 @@ _F2, _U2, _F1, _I1 = "float64[:, ::1]", "uint64[:, ::1]", "float64[::1]", "int64
 SIGNATURES = {
     "in_unit": f"boolean({_F1})",
     "predict": f"boolean({_F2}, {_U2}, int64, {_F1}, int64, {_F1}, int64, {_F1}, {_I1}, boolean)",
+    "predict_plain": f"boolean({_F2}, int64, {_F1}, int64, {_F1})",
     "predict_many": f"void({_F2}, {_U2}, int64, {_F2}, int64, {_F1}, int64, {_F2})",
     "learn": f"int64({_F2}, {_U2}, int64, {_F1}, int64, int64, float64, {_F1}, {_I1}, boolean)",
     "direct_access": f"int64({_F2}, {_U2}, int64, {_F1}, int64, {_F1}, {_I1}, boolean)",
@@ -627,6 +635,7 @@ class Kernels:
 
     in_unit: Callable[[np.ndarray], bool]
     predict: Callable[..., bool]
+    predict_plain: Callable[..., bool]
     predict_many: Callable[..., None]
     learn: Callable[..., int]
     direct_access: Callable[..., int]
