@@ -3,15 +3,14 @@
 The learner knows nothing of domains or of the bus. Per decision it asks its field for Q(s, a) of every
 action once, and the same answer serves both the TD target of the previous step and the choice of the next
 action, so a remote field costs one blocking round trip per decision; the learn call that follows may be
-fire-and-forget. Its own arithmetic runs on Python floats (Q values as a list, valid actions cached per mask
-pattern): for a handful of actions that is faster than numpy's per-call overhead.
+fire-and-forget. Its own arithmetic runs on Python floats (the valid actions' Q values as a list, valid
+actions cached per mask pattern): for a handful of actions that is faster than numpy's per-call overhead.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from functools import cache, lru_cache
-from itertools import compress
 from typing import Any, Protocol
 
 import numpy as np
@@ -57,19 +56,17 @@ class TDFalconLearner:
     def start(self, state: np.ndarray, mask: np.ndarray | None = None) -> int:
         """First decision of a trial: no previous transition to learn from."""
         self._prev = None
-        q = self.field.predict(state).tolist()
-        action, _ = self._choose(q, mask)
-        self._prev = (state, action, q[action])
+        action, q_action, _ = self._choose(self.field.predict(state), mask)
+        self._prev = (state, action, q_action)
         return action
 
     def step(self, reward: float, state: np.ndarray, mask: np.ndarray | None = None) -> int:
         """Learn from (s, a, reward, state) and choose the next action in `state`."""
-        q = self.field.predict(state).tolist()
-        action, best_q = self._choose(q, mask)
+        action, q_action, best_q = self._choose(self.field.predict(state), mask)
         p = self.params
-        bootstrap = q[action] if p.td_rule == "sarsa" else best_q
+        bootstrap = q_action if p.td_rule == "sarsa" else best_q
         self._learn_prev(p.reward_scale * reward + p.discount * bootstrap)
-        self._prev = (state, action, q[action])
+        self._prev = (state, action, q_action)
         return action
 
     def finish(self, terminal_value: float) -> None:
@@ -119,27 +116,34 @@ class TDFalconLearner:
         state, action, q_sa = self._prev
         self.field.learn(state, action, self.td_update(q_sa, target))
 
-    def _choose(self, q: list[float], mask: np.ndarray | None) -> tuple[int, float]:
-        """Epsilon-greedy over valid actions, random tie-break among equal maxima; also the largest valid Q."""
+    def _choose(self, q: np.ndarray, mask: np.ndarray | None) -> tuple[int, float, float]:
+        """Epsilon-greedy over valid actions, random tie-break among equal maxima, given Q of every action.
+        Returns (action, its Q, the largest valid Q)."""
         if mask is None:
-            valid, qv = _all_actions(self.n_actions), q
+            valid: tuple[int, ...] = _all_actions(self.n_actions)
+            qv = q.tolist()
         else:
             m = np.asarray(mask)
             if m.shape != (self.n_actions,):
                 raise ValueError(f"action mask has shape {m.shape}, expected ({self.n_actions},)")
-            valid, bits = _valid_actions(m.dtype.str, m.tobytes())
+            valid, take = _valid_actions(m.dtype, m.tobytes())
             if not valid:
                 raise ValueError("no valid action: the action mask is all False")
-            qv = q if len(valid) == len(q) else list(compress(q, bits))
+            qv = q.tolist() if take is None else q[take].tolist()
         best_q = max(qv)
         rng = self.rng
-        if rng.random() < self.epsilon:
-            return valid[draw_below(rng, len(valid))], best_q
-        ties = qv.count(best_q)
-        if ties == 1:
-            return valid[qv.index(best_q)], best_q
-        best = valid if ties == len(valid) else [a for a, v in zip(valid, qv) if v == best_q]
-        return best[draw_below(rng, len(best))], best_q
+        c = rng.bit_generator.ctypes
+        if c.next_double(c.state) < self.epsilon:  # rng.random(), bit for bit, without the method's overhead
+            i = draw_below(rng, len(valid))
+        else:
+            ties = qv.count(best_q)
+            if ties == 1:
+                i = qv.index(best_q)
+            elif ties == len(qv):
+                i = draw_below(rng, ties)
+            else:
+                i = [i for i, v in enumerate(qv) if v == best_q][draw_below(rng, ties)]
+        return valid[i], qv[i], best_q
 
 
 def draw_below(rng: np.random.Generator, n: int) -> int:
@@ -167,7 +171,8 @@ def _all_actions(n_actions: int) -> tuple[int, ...]:
 
 
 @lru_cache(maxsize=65536)
-def _valid_actions(dtype: str, mask_bytes: bytes) -> tuple[tuple[int, ...], tuple[bool, ...]]:
-    """A mask given as its dtype and raw bytes: the indices of its nonzero entries, and one bool per entry."""
-    bits = np.frombuffer(mask_bytes, dtype) != 0
-    return tuple(int(i) for i in np.flatnonzero(bits)), tuple(bits.tolist())
+def _valid_actions(dtype: np.dtype, mask_bytes: bytes) -> tuple[tuple[int, ...], np.ndarray | None]:
+    """A mask given as its dtype and raw bytes: the indices of its nonzero entries, as a tuple and as an index
+    array (None when every entry is nonzero)."""
+    index = np.flatnonzero(np.frombuffer(mask_bytes, dtype) != 0)
+    return tuple(index.tolist()), None if len(index) == len(mask_bytes) // dtype.itemsize else index
