@@ -307,6 +307,7 @@ class CognitiveField:
             self._grow(2 * self._cap)
         self._w[:width, j] = w
         kernels.refresh(self._w, self._support, self.state_dim, self.n_actions, j, self._pv)
+        self._node_written(j)
         if j == self._n:
             self._n += 1
             self._reset_row(self._n)

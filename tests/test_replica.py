@@ -43,8 +43,8 @@ def _batch(keys: Keys, agent: str, source: str, first: int, learns: list[Learned
 class Follower:
     """Applies a store's delta payloads in order to a field of its own, as a replica does."""
 
-    def __init__(self) -> None:
-        self.field = CognitiveField(STATE_DIM, N_ACTIONS, PARAMS)
+    def __init__(self, params: FieldParams = PARAMS) -> None:
+        self.field = CognitiveField(STATE_DIM, N_ACTIONS, params)
         self.seq = 0
         self.applied: dict[str, int] = {}
 
@@ -93,6 +93,31 @@ def test_deltas_rebuild_the_store_field_and_a_resend_is_skipped():
     assert kind == "ok" and query.finalised
     assert (snap.field, snap.seq, snap.incarnation) == ("shared", follower.seq, store.incarnation)
     assert snap.blob == field.to_bytes() and snap.applied == {"b.1": store.applied["b.1"]}
+
+
+def test_deltas_keep_an_exact_field_and_its_state_index_in_step():
+    """Herding's exact table (state vigilance 1) searches known states through its state index: a replica
+    restored from a snapshot, then writing nodes from deltas, must answer those states as the store's field."""
+    params = FieldParams(rho=(1.0, 1.0, 1.0), rho_predict=(1.0, 1.0, 0.0), overwrite="state_action")
+    keys = Keys("exact")
+    store = service.PolicyStore(keys, {"a": "shared"}, params)
+    follower = Follower(params)
+    store._publish = follower
+    rng = np.random.default_rng(2)
+    states = _states(rng, 12)  # few distinct states, each visited many times
+    first = 1
+    for i in range(200):
+        if i == 40:  # the replica bootstraps from a snapshot, which indexes the states it holds
+            follower.field = CognitiveField.from_bytes(store.fields["shared"].to_bytes())
+        state, action = states[rng.integers(len(states))], int(rng.integers(N_ACTIONS))
+        learns = [Learned(state, action, float(rng.random())) for _ in range(1 + int(rng.integers(3)))]
+        store.handle([_batch(keys, "a", "a.1", first, learns)])
+        first += len(learns)
+    field = store.fields["shared"]
+    assert follower.field.to_bytes() == field.to_bytes()
+    for s in states:
+        assert np.array_equal(follower.field.predict(s), field.predict(s))
+        assert follower.field.direct_access(s) == field.direct_access(s)
 
 
 def test_snapshot_of_a_field_not_created_and_bad_requests():
