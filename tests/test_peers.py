@@ -193,17 +193,23 @@ def test_sixteen_echo_agents_complete_over_peers_with_no_missing_action(router, 
 
 @pytest.mark.slow
 @pytest.mark.integration
-def test_minefield_over_peers_plays_the_in_process_trials(router, tmp_path):
+@pytest.mark.parametrize("policy", ["central", "replica"])
+def test_minefield_over_peers_plays_the_in_process_trials(router, tmp_path, policy):
     """Over peers, one agent's learns and predicts share one link to the store, so the trials are the
-    in-process ones; the world's node count after a trial travels on its own link to the store and may miss
-    that trial's last learns, never more."""
+    in-process ones (a replica with --max-lag 0). The world's node count after a trial travels on its own link
+    to the store: a central agent's last learns of the trial may not be in it yet (never more than those), a
+    replica agent holds its done ack until the store has applied them, so its counts are the in-process ones."""
     config = RunConfig("minefield", trials=100, mode="distributed", out=str(tmp_path / "d"))
-    options = DistributedOptions(connect=[router.endpoint], run="peermf", transport="peer")
+    options = DistributedOptions(
+        connect=[router.endpoint], run=f"peermf-{policy}", transport="peer", policy=policy, max_lag=0
+    )
     (dist,), (summary,) = run_distributed(config, options, stream=io.StringIO())
     (local,) = run_inprocess(RunConfig("minefield", trials=100))
     assert summary["missing"] == 0
     same = lambda res: [(r.trial, r.success, r.steps, round(r.epsilon, 12)) for r in res.rows]  # noqa: E731
     assert same(dist) == same(local)
+    if policy == "replica":
+        assert [r.nodes for r in dist.rows] == [r.nodes for r in local.rows]
     previous = 0
     for d, lo in zip(dist.rows, local.rows):
         assert previous <= d.nodes <= lo.nodes, (d, lo)

@@ -239,7 +239,7 @@ def test_interrupted_distributed_run_resumes(tmp_path, policy):
     every process of the resumed run exits 0. The trials after the resume point are not compared with an
     uninterrupted run: a rejoining agent recomputes its epsilon and reseeds its RNG (agent_node.node); its
     replica starts from a snapshot of the store's loaded field."""
-    trials, out = 150, tmp_path / "run"
+    trials, out = 400, tmp_path / "run"
     command = [*CLI, "minefield", "--mode", "distributed", "--trials", str(trials), "--run", "rs", "--out", str(out)]
     command += ["--policy", policy]
     logs, snapshots = out / "logs" / "rs-s0", out / "snapshots" / "rs-s0"

@@ -152,7 +152,8 @@ class BusWatcher:
 
     def _start_sampling(self) -> None:
         k = self.keys
-        self._sample = {"trial": None, "seed": 0, "actions": {}, "done": {}}
+        # early: actions of a trial whose first observation has not arrived yet (it may come after them)
+        self._sample = {"trial": None, "seed": 0, "actions": {}, "done": {}, "ends": {}, "early": {}}
         self._sample_subs = [
             self.session.declare_subscriber(f"{k.root}/obs/*", callback(lambda s: self._post("obs", s))),
             self.session.declare_subscriber(k.act_all, callback(lambda s: self._post("act", s))),
@@ -176,23 +177,46 @@ class BusWatcher:
             if played is None:
                 return  # joined late and no trial row seen yet: which trial this is is not known
             sample["trial"], sample["played"], sample["seed"] = obs.trial, played, obs.seed
+            sample["actions"] = sample["early"].pop(obs.trial, {})
         if obs.trial != sample["trial"]:
             if obs.trial > sample["trial"]:  # the next attempt began before every done observation was seen
                 self._finish_sample()
             return
         if obs.done:
             sample["done"][agent] = bool(obs.success)
-            env_agents = self._env_agents()
-            if env_agents is not None and set(sample["done"]) >= set(env_agents):
-                self._finish_sample()
+            sample["ends"][agent] = obs.step
+            self._finish_when_complete()
+
+    def _finish_when_complete(self) -> None:
+        """Draw the sampled trial once every agent's done observation and every action before it are in: an
+        action can arrive after the world's next observation, as they come from different processes (over
+        peers, on different links); a trial whose actions never all arrive ends at the next one's start."""
+        sample = self._sample
+        assert sample is not None
+        env_agents = self._env_agents()
+        if env_agents is None or not set(sample["done"]) >= set(env_agents):
+            return
+        actions = sample["actions"]
+        if all(a in actions.get(s, {}) for a, end in sample["ends"].items() for s in range(end)):
+            self._finish_sample()
 
     def _on_act(self, agent: str, act: Act) -> None:
         if act.done and act.invalid is not None:
             self.agent_invalid[agent] = act.invalid
         sample = self._sample
-        if sample is None or act.done or act.trial != sample["trial"] or act.action is None:
+        if sample is None or act.done or act.action is None:
+            return
+        if sample["trial"] is None:
+            early = sample["early"]
+            if act.trial not in early:
+                early.clear()  # only the newest trial's actions can belong to the trial sampled next
+            early.setdefault(act.trial, {}).setdefault(act.step, {})[agent] = act.action
+            return
+        if act.trial != sample["trial"]:
             return
         sample["actions"].setdefault(act.step, {})[agent] = act.action
+        if sample["done"]:
+            self._finish_when_complete()
 
     def _env_agents(self) -> list[str] | None:
         """The world's agents (None while the domain is not known)."""
