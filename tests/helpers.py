@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from launch.results import TRIAL_COLUMNS
@@ -204,3 +205,22 @@ class FakeQuery:
 
     def __exit__(self, *exc: object) -> None:
         self.finalised = True
+
+
+def field_from_nodes(params: FieldParams, ws: Any, wa: Any, wr: Any, cls: Any = None) -> Any:
+    """A field (CognitiveField, or `cls`) holding exactly these templates (one row per node), loaded through a
+    snapshot, so that its caches and exact-state index are rebuilt as on load."""
+    from policy_store.field import CognitiveField, seal
+
+    ws, wa, wr = (np.asarray(t, float) for t in (ws, wa, wr))
+    body = {
+        "state_dim": ws.shape[1],
+        "n_actions": wa.shape[1],
+        "n_nodes": len(ws),
+        "params": params.to_dict(),
+        "dtype": "<f8",
+        "w_state": ws.tobytes(),
+        "w_action": wa.tobytes(),
+        "w_reward": wr.tobytes(),
+    }
+    return (cls or CognitiveField).from_bytes(seal("falconet.cognitive_field", 1, body))

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import field_from_nodes
 
 from policy_store import CognitiveField, FieldParams
-from policy_store.field import SNAPSHOT_FORMAT, SNAPSHOT_VERSION, seal
 from policy_store.field_reference import NumpyField
 
 STATE_DIM, N_ACTIONS = 8, 4
@@ -109,7 +109,7 @@ def test_tie_between_an_exact_and_a_covering_template_goes_to_the_lower_index(ov
     ws = [[1.0, 2e-17, 0.0, 0.0], x, [0.0, 0.0, 1.0, 0.0]]
     wa = [[1, 0], [1, 0], [1, 0]]
     wr = [[0.75, 0.25], [0.25, 0.75], [0.5, 0.5]]
-    fields = tuple(_field_from_nodes(params, ws, wa, wr, cls) for cls in (CognitiveField, CognitiveField, NumpyField))
+    fields = tuple(field_from_nodes(params, ws, wa, wr, cls) for cls in (CognitiveField, CognitiveField, NumpyField))
     _scanning(fields[1])
     index = fields[0]._index
     assert index is not None and index._above[index._slot_of[x.tobytes()]]  # node 0's key covers x's
@@ -135,22 +135,6 @@ def test_input_no_node_holds_scans_and_then_is_indexed():
     np.testing.assert_array_equal(f._candidates(narrow), [0, 1])
     np.testing.assert_array_equal(f.templates()[0][0], narrow)
     assert f._candidates(wide) is None  # no node holds wide any more
-
-
-def _field_from_nodes(params: FieldParams, ws, wa, wr, cls=CognitiveField):
-    """A field holding exactly these templates, loaded through a snapshot (its index rebuilt on load)."""
-    ws, wa, wr = (np.asarray(t, float) for t in (ws, wa, wr))
-    body = {
-        "state_dim": ws.shape[1],
-        "n_actions": wa.shape[1],
-        "n_nodes": len(ws),
-        "params": params.to_dict(),
-        "dtype": "<f8",
-        "w_state": ws.tobytes(),
-        "w_action": wa.tobytes(),
-        "w_reward": wr.tobytes(),
-    }
-    return cls.from_bytes(seal(SNAPSHOT_FORMAT, SNAPSHOT_VERSION, body))
 
 
 def test_fields_without_state_vigilance_one_keep_no_index():

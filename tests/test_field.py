@@ -22,9 +22,9 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
+from helpers import field_from_nodes
 
 from policy_store import CognitiveField, FieldParams, SnapshotError
-from policy_store.field import seal
 from policy_store.field_reference import NumpyField
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -1048,22 +1048,6 @@ def test_compiled_field_equals_numpy_reference_long_run(overwrite, name, rho, rh
     assert compiled.n_nodes > 100  # the field grew well beyond the first few nodes
 
 
-def _field_from_nodes(params: FieldParams, ws, wa, wr, cls=CognitiveField) -> CognitiveField:
-    """A field holding exactly these templates, loaded through a snapshot."""
-    ws, wa, wr = (np.asarray(t, float) for t in (ws, wa, wr))
-    body = {
-        "state_dim": ws.shape[1],
-        "n_actions": wa.shape[1],
-        "n_nodes": len(ws),
-        "params": params.to_dict(),
-        "dtype": "<f8",
-        "w_state": ws.tobytes(),
-        "w_action": wa.tobytes(),
-        "w_reward": wr.tobytes(),
-    }
-    return cls.from_bytes(seal("falconet.cognitive_field", 1, body))
-
-
 TIE_PATHS = [
     ("plain-predict", dict()),
     ("exact-predict", dict(rho=(1.0, 1.0, 1.0), rho_predict=(1.0, 0.0, 0.0))),
@@ -1080,7 +1064,7 @@ def test_choice_tie_goes_to_the_lowest_index_in_every_path(cls, path, params):
     the tied pair, in every path, as the reference loops do."""
     p = FieldParams(**params)
     state = [0.25, 0.75, 0.5, 0.5]
-    f = _field_from_nodes(
+    f = field_from_nodes(
         p,
         [[1.0, 0.0, 0.0, 1.0], state, state],
         [[0, 1], [1, 0], [1, 0]],
@@ -1102,7 +1086,7 @@ def test_direct_access_tie_goes_to_the_lowest_index(cls, rho_s):
     choice; both resonate, and the search takes node 0, so direct access answers node 0's action (1)."""
     p = FieldParams(direct_rho=(rho_s, 0.1, 0.5))
     state = [0.25, 0.75, 0.5, 0.5]
-    f = _field_from_nodes(p, [state, state], [[0, 1], [1, 0]], [[0.75, 0.25], [0.875, 0.125]], cls)
+    f = field_from_nodes(p, [state, state], [[0, 1], [1, 0]], [[0.75, 0.25], [0.875, 0.125]], cls)
     assert reference_direct_access(f, state) == 1
     assert f.direct_access(state) == 1
 
