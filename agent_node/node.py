@@ -275,9 +275,9 @@ class AgentNode:
         """Handle backlogged observations until one needs the store or waits for the replica (lock held)."""
         replica = self.replica
         if self._done_ack is not None:
-            if replica is not None and replica.lag > 0 and self._store_up:
+            if self._ack_waits(replica):
                 return
-            self._end_wait()
+            self._end_wait(record=False)  # the histogram is of predicts' waits
             self._act_pub.put(self._done_ack)
             self._done_ack = None
         while self._backlog and self._ready and not self._in_flight and self._exit is None and self._done_ack is None:
@@ -298,6 +298,11 @@ class AgentNode:
         self._begin_wait()
         return True
 
+    def _ack_waits(self, replica: Replica | None) -> bool:
+        """Whether a trial's done ack must wait: some of this agent's learns are not in its replica yet while the
+        store is up."""
+        return replica is not None and replica.lag > 0 and self._store_up
+
     def _begin_wait(self) -> None:
         """Start timing a wait for the replica, with a resynchronisation after WAIT_RESYNC seconds."""
         if self._wait_start is None:
@@ -306,10 +311,11 @@ class AgentNode:
             self._wait_timer.daemon = True
             self._wait_timer.start()
 
-    def _end_wait(self) -> None:
-        """Count the wait in progress, if any, in the wait histogram."""
+    def _end_wait(self, record: bool = True) -> None:
+        """End the wait in progress, if any; `record`: count it in the histogram of predicts' waits."""
         if self._wait_start is not None:
-            self.waits[round((time.monotonic() - self._wait_start) / WAIT_UNIT)] += 1
+            if record:
+                self.waits[round((time.monotonic() - self._wait_start) / WAIT_UNIT)] += 1
             self._wait_start = None
             if self._wait_timer is not None:
                 self._wait_timer.cancel()
@@ -348,7 +354,7 @@ class AgentNode:
             # before the ack: the world's stats query after the trial must see these learns
             (replica if replica is not None else self._remote()).flush()
             ack = Act(obs.trial, obs.step, None, learner.epsilon, done=True, invalid=self.invalid.count).encode()
-            if replica is not None and replica.lag > 0 and self._store_up:
+            if self._ack_waits(replica):
                 # the learns may reach the store by another link than the ack's (peers): _drain sends the ack
                 # once the replica shows them applied
                 self._done_ack = ack

@@ -3,8 +3,8 @@
 What it reads (wire.keys): the world's trial rows (``world/trials``) and control message, the liveliness tokens
 (``alive/**``: which of store, world and agents are up, and how often each came back, i.e. was restarted),
 the store's stats now and then (its invalid-message count), and, for one sampled trial at a time, every
-observation and action (``obs/*``, ``act/*``): from the first observation of a trial to the last agent's done
-observation. The board is that trial played again locally from its world seed and the actions seen, so it
+observation and action (``obs/*``, ``act/*``): from the first observation of a trial until every agent's done
+observation and every action before it are in (or the next trial begins). The board is that trial played again locally from its world seed and the actions seen, so it
 shows what the world computed (a missing action plays the domain's default, as in the world).
 The obs/act subscribers exist only while a trial is sampled, so between samples the run sends this process
 nothing but its rows. Zenoh's callbacks only append to a bounded inbox (the oldest item dropped when full);
