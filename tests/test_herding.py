@@ -328,3 +328,145 @@ def test_side_state_lets_one_shared_policy_encircle():
 
     assert wins(see_team=True) >= 0.95
     assert wins(see_team=False) <= 0.85
+
+
+# ------------------------------------------------------------------ bigger worlds: shepherds, sheep, size
+
+
+@pytest.mark.parametrize("shepherds,size", [(3, 16), (8, 16), (12, 32), (32, 48), (32, 13)])
+def test_start_positions_of_bigger_teams(shepherds, size):
+    """Shepherd i starts on the west, north or east border (i % 3), each in its own equal stretch of the border
+    (corners excluded), all on distinct cells; the ids are shepherd-0.. in order."""
+    w = HerdingWorld(shepherds=shepherds, size=size)
+    assert w.possible_agents == [f"shepherd-{i}" for i in range(shepherds)]
+    starts = set()
+    for seed in range(10):
+        w.reset(seed=seed)
+        assert len(set(w.shepherds)) == shepherds
+        for i, (x, y) in enumerate(w.shepherds):
+            border, along = [(x == 0, y), (y == 0, x), (x == size - 1, y)][i % 3]
+            assert border and 1 <= along <= size - 2
+            on_border = [j for j in range(shepherds) if j % 3 == i % 3]
+            k, m = on_border.index(i), len(on_border)
+            assert 1 + k * (size - 2) // m <= along < 1 + (k + 1) * (size - 2) // m
+        starts.add(tuple(w.shepherds))
+    assert len(starts) > 1  # seeded, not fixed
+
+
+def test_corral_and_step_limit_scale_with_the_size():
+    assert HerdingWorld().corral == (4, 11) and HerdingWorld().max_steps == 60
+    assert HerdingWorld(size=32).corral == (8, 23) and HerdingWorld(size=32).max_steps == 120
+    assert HerdingWorld(size=64).corral == (16, 47) and HerdingWorld(size=64, max_steps=9).max_steps == 9
+
+
+def test_several_sheep_start_apart_in_the_middle():
+    w = HerdingWorld(shepherds=6, sheep=8, size=32)
+    for seed in range(10):
+        w.reset(seed=seed)
+        assert w.flock[0] == (15, 15) and len(set(w.flock)) == 8 and w.fate == [None] * 8
+        assert all(8 <= x < 24 and 8 <= y < 24 for x, y in w.flock)
+
+
+def flock_at(flock, shepherds, steps=0, **kw) -> HerdingWorld:
+    w = HerdingWorld(sheep=len(flock), shepherds=len(shepherds), **kw)
+    w.reset(seed=0)
+    w.flock, w.shepherds, w.steps = list(flock), list(shepherds), steps
+    return w
+
+
+def test_each_sheep_is_corralled_and_leaves_the_field():
+    """A sheep in the corral leaves the field (no obstacle, not drawn as on the field) and the trial goes on;
+    it ends when no sheep is left, with the fraction corralled as every shepherd's reward; success only when
+    every sheep is in."""
+    flock = [(6, 14), (10, 14)]
+    w = flock_at(flock, [(6, 13), (0, 3), (15, 3)], steps=1)  # a shepherd north of the first sheep only
+    _, rew, term, trunc, info = w.step(dict.fromkeys(w.agents, STAY))
+    assert w.fate == ["corral", None] and w.flock[0] == (6, 15) and w.on_field() == [(10, 14)]
+    assert not any(term.values()) and "corralled" not in info["shepherd-0"]
+    assert w.action_masks()[0][S] == 1  # the corralled sheep's old cell is free
+    w.shepherds[0] = (10, 13)  # now push the second one out of the corral's way: east of it
+    w.shepherds[1] = (9, 14)
+    w.steps = 1
+    _, rew, term, trunc, info = w.step(dict.fromkeys(w.agents, STAY))
+    assert w.fate == ["corral", "corral"] and all(term.values()) and set(rew.values()) == {1.0}
+    assert info["shepherd-2"]["success"] and info["shepherd-2"]["corralled"] == 1.0
+
+
+def test_a_trial_with_one_sheep_lost_pays_the_fraction():
+    w = flock_at([(6, 14), (1, 7)], [(6, 13), (2, 7), (15, 3)], steps=1)
+    _, rew, term, _, info = w.step(dict.fromkeys(w.agents, STAY))
+    assert w.fate == ["corral", "escape"] and all(term.values()) and set(rew.values()) == {0.5}
+    assert not info["shepherd-0"]["success"] and info["shepherd-0"]["outcome"] == "escape"
+    assert info["shepherd-0"]["corralled"] == 0.5
+    w = flock_at([(6, 14), (7, 7)], [(6, 13), (0, 3), (15, 3)], steps=1, max_steps=2)
+    _, rew, _, trunc, info = w.step(dict.fromkeys(w.agents, STAY))
+    assert all(trunc.values()) and set(rew.values()) == {0.5} and info["shepherd-1"]["outcome"] == "timeout"
+
+
+def test_a_sheep_is_an_obstacle_to_sheep_and_shepherds():
+    """The flock's cells are masked for shepherds; a sheep does not step into another sheep's cell. Sheep move
+    in index order: the first, closed in on three sides with the second south of it, stays; the second then
+    takes its way south."""
+    w = flock_at([(7, 7), (7, 8)], [(6, 7), (7, 6), (8, 7), (6, 8)], steps=1, sheep_model="nearest")
+    assert w.action_masks()[3][E] == 0  # (7, 8) holds the second sheep
+    w.step(dict.fromkeys(w.agents, STAY))
+    assert w.flock == [(7, 7), (7, 9)]
+    alone = world_at((7, 7), [(6, 7), (7, 6), (8, 7)], steps=1, sheep_model="nearest")
+    alone.step(dict.fromkeys(alone.agents, STAY))
+    assert alone.sheep == (7, 8)
+
+
+def test_each_shepherd_senses_its_nearest_sheep_on_the_field():
+    w = flock_at([(3, 3), (11, 3)], [(2, 3), (12, 3), (7, 0)])
+    assert w.targets() == ((3, 3), (11, 3), (3, 3))  # the third is 4 from both: the lower index
+    obs = w.observations()
+    assert obs["shepherd-0"][0] == obs["shepherd-1"][0] == 0.5  # each is next to its own sheep
+    assert obs["shepherd-0"][2 + 2] == 1 and obs["shepherd-1"][2 + 6] == 1  # bearings E and W
+    assert obs["shepherd-0"].shape == obs["shepherd-2"].shape == (21,)
+    w.fate[0] = "corral"
+    assert w.targets() == ((11, 3),) * 3
+
+
+def test_many_shepherds_keep_the_state_size_and_joint_is_limited():
+    for team in ("nam", "cat"):
+        w = HerdingWorld(team=team, shepherds=32, sheep=4, size=48)
+        obs, infos = w.reset(seed=1)
+        assert len(obs) == 32 and all(o.shape == (21,) for o in obs.values())
+    joint = HerdingWorld(team="joint", shepherds=4)
+    obs, infos = joint.reset(seed=0)
+    assert obs["team"].shape == (40,) and infos["team"]["action_mask"].shape == (625,)
+    with pytest.raises(ValueError, match=r"team=joint takes shepherds <= 4"):
+        HerdingWorld(team="joint", shepherds=5)
+
+
+@pytest.mark.parametrize(
+    "kw,message",
+    [
+        (dict(shepherds=2), r"shepherds must be in 3\.\.32"),
+        (dict(shepherds=33), r"shepherds must be in 3\.\.32"),
+        (dict(sheep=0), r"sheep must be in 1\.\.8"),
+        (dict(sheep=9), r"sheep must be in 1\.\.8"),
+        (dict(size=65), r"size must be in 8\.\.64"),
+        (dict(size=8, shepherds=32), r"size must be >= 13 for 32 shepherds"),
+    ],
+)
+def test_bad_team_and_field_sizes(kw, message):
+    with pytest.raises(ValueError, match=message):
+        HerdingWorld(**kw)
+
+
+def test_options_parse_from_the_command_line():
+    from launch.config import parse_option
+
+    assert parse_option("herding", "shepherds=12") == ("shepherds", 12)
+    assert parse_option("herding", "sheep=2") == ("sheep", 2)
+    assert parse_option("herding", "size=32") == ("size", 32)
+    assert parse_option("herding", "corral=3,9") == ("corral", (3, 9))
+
+
+def test_hand_policies_herd_several_sheep():
+    """Each shepherd on its nearest sheep: 12 shepherds playing the fleeing sheep's nam_policy corral most of 2
+    sheep on a 32 field (measured 98 of 100 in 50 trials); random shepherds hardly any."""
+    big = dict(shepherds=12, sheep=2, size=32)
+    assert policies.measure(policies.each(policies.nam_policy), 20, **big)["corralled"] >= 30
+    assert policies.measure(policies.each(policies.random_policy), 20, **big)["corralled"] <= 4

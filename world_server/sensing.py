@@ -18,6 +18,8 @@ NAM: A_I is the centre of the other agents with d(i, j) < sigma. CAT: no cut-off
 whole team, i included.
 
 Joint state, 10 floats per member (JOINT_MEMBER_DIM): the member's [D_t, 1 - D_t, B_t[8]] with no cut-off.
+Where members have targets of their own (herding with several sheep), each state and reward is towards the
+agent's own target.
 """
 
 from __future__ import annotations
@@ -103,11 +105,30 @@ def _team_states(
 
 
 @njit(cache=True)
-def _joint_state(team: tuple, tx: float, ty: float) -> np.ndarray:
+def _joint_state(team: tuple, targets: tuple) -> np.ndarray:
     out = np.zeros(JOINT_MEMBER_DIM * len(team))
     for j in range(len(team)):
-        _target_part(out, JOINT_MEMBER_DIM * j, tx - team[j][0], ty - team[j][1], False, 0.0, 0.0)
+        dx, dy = targets[j][0] - team[j][0], targets[j][1] - team[j][1]
+        _target_part(out, JOINT_MEMBER_DIM * j, dx, dy, False, 0.0, 0.0)
     return out
+
+
+@njit(cache=True)
+def _nearest_cells(team: tuple, cells: tuple) -> np.ndarray:
+    out = np.zeros(len(team), np.int64)
+    for i in range(len(team)):
+        best = -1
+        for j in range(len(cells)):
+            d = max(abs(cells[j][0] - team[i][0]), abs(cells[j][1] - team[i][1]))
+            if best < 0 or d < best:
+                best, out[i] = d, j
+    return out
+
+
+def nearest_cells(team: tuple[tuple[int, int], ...], cells: tuple[tuple[int, int], ...]) -> list[int]:
+    """Per agent of `team`, the index of its nearest cell of `cells` (Chebyshev; ties: the lower index); both
+    non-empty tuples of (x, y) int tuples."""
+    return _nearest_cells(team, cells).tolist()
 
 
 def _cells(team: Cells) -> tuple:
@@ -155,7 +176,13 @@ def cat_state(i: int, team: Cells, target: Sequence[float], epsilon: float = 0.0
 
 def joint_state(team: Cells, target: Sequence[float]) -> np.ndarray:
     """The joint learner's state: every member's target features, concatenated (10 per member)."""
-    return _joint_state(_cells(team), target[0], target[1])
+    cells = _cells(team)
+    return _joint_state(cells, ((target[0], target[1]),) * len(cells))
+
+
+def joint_states(team: tuple[tuple[int, int], ...], targets: tuple[tuple[int, int], ...]) -> np.ndarray:
+    """joint_state with member j's features towards its own target targets[j] (tuples of (x, y) int tuples)."""
+    return _joint_state(team, targets)
 
 
 def joint_action_index(actions: tuple[int, ...], n_actions: int) -> int:
@@ -182,13 +209,19 @@ def joint_action_members(index: int, n_members: int, n_actions: int) -> tuple[in
 def hybrid_rewards(team: Cells, target: Sequence[float]) -> list[float]:
     """Every member's r_i = 1 / ((1 + d_i)(1 + d_c)): d_i from agent i and d_c from the team centre to the
     target."""
-    tx, ty = target
+    return hybrid_rewards_each(team, [target] * len(team))
+
+
+def hybrid_rewards_each(team: Cells, targets: Sequence[Sequence[float]]) -> list[float]:
+    """hybrid_rewards with member i's own target targets[i]: d_i and d_c both measured to targets[i]."""
     cx = cy = 0.0
     for x, y in team:
         cx, cy = cx + x, cy + y
     cx, cy = cx / len(team), cy / len(team)
-    centre = 1.0 + max(abs(tx - cx), abs(ty - cy))
-    return [1.0 / ((1.0 + max(abs(tx - x), abs(ty - y))) * centre) for x, y in team]
+    return [
+        1.0 / ((1.0 + max(abs(tx - x), abs(ty - y))) * (1.0 + max(abs(tx - cx), abs(ty - cy))))
+        for (x, y), (tx, ty) in zip(team, targets)
+    ]
 
 
 def hybrid_reward(i: int, team: Cells, target: Sequence[float]) -> float:
@@ -203,8 +236,11 @@ __all__ = [
     "cat_state",
     "team_states",
     "joint_state",
+    "joint_states",
     "joint_action_index",
     "joint_action_members",
     "hybrid_reward",
     "hybrid_rewards",
+    "hybrid_rewards_each",
+    "nearest_cells",
 ]

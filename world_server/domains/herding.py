@@ -1,21 +1,23 @@
-"""HerdingWorld: three shepherds push a sheep into a corral (paper §4.2; docs/worlds.md).
+"""HerdingWorld: shepherds push sheep into a corral (paper §4.2; docs/worlds.md).
 
-Field: `size` x `size` cells (default 16), (x, y) with x to the east and y to the south. The sheep starts at
-the centre cell (size//2 - 1, size//2 - 1); the shepherds start on the west, north and east borders, one
-each, at a seeded random cell of that border (corners excluded). The corral is the run of south-border
-cells with x in [corral[0], corral[1]].
+Field: `size` x `size` cells (default 16), (x, y) with x to the east and y to the south. The first sheep starts
+at the centre cell (size//2 - 1, size//2 - 1), any others at distinct seeded random cells of the central square
+[size//4, size - size//4); shepherd i starts on the west, north or east border (i modulo 3), the shepherds of
+one border each at a seeded random cell of its own equal stretch of that border (corners excluded). The corral
+is the run of south-border cells with x in [corral[0], corral[1]] (default: the middle half of the border).
 
 Each step every shepherd stays or moves one square (actions 0 stay, 1 N, 2 E, 3 S, 4 W). A move off the field
-or into the sheep's or another shepherd's cell is invalid (masked). Shepherds move in agent order; a valid
+or into a sheep's or another shepherd's cell is invalid (masked). Shepherds move in agent order; a valid
 move into a cell that an earlier shepherd has just entered is cancelled (the shepherd stays).
 
-Sheep model, applied on every second step (steps 2, 4, ...):
+Sheep model, applied to each sheep on the field in turn on every second step (steps 2, 4, ...):
 - The sheep is *alerted* when some shepherd is within `alert_radius` (Chebyshev; default 1, i.e. adjacent,
   which is also exactly what a NAM shepherd with sigma = 2 can tell). An unalerted sheep grazes (stays): it
   only runs for a border when it is being herded.
 - An alerted sheep looks at its four ways (N, E, S, W). A way is *blocked* when an alerting shepherd stands on
   that side of the sheep (north: dy < 0; east: dx > 0; south: dy > 0; west: dx < 0; a diagonal shepherd
-  blocks two ways) or when the next cell that way is occupied. Otherwise the path is *open*.
+  blocks two ways) or when the next cell that way is occupied (a shepherd or another sheep). Otherwise the
+  path is *open*.
 - sheep_model="flee" (default): of the open ways, the sheep keeps those that take it farthest (Euclidean)
   from the centre of the alerting shepherds, then takes the one towards the nearest border (remaining ties
   broken by the world's seeded RNG). sheep_model="nearest": it takes the open way towards the nearest border.
@@ -29,20 +31,24 @@ This keeps the paper's rules: shepherds stay or move one square; the sheep moves
 towards a border, when a path is open. Encircling from three sides leaves one open path and the sheep takes
 it, which is what "encircle and force" asks of the team.
 
-Outcome: success when the sheep stands in the corral; failure when it stands on any other border cell, or
-after `max_steps` steps (a truncation). Rewards: the hybrid reward (world_server/sensing.py) each step (target = the sheep),
-1 to every shepherd on success, 0 on failure.
+A sheep that reaches a border cell leaves the field: corralled when the cell is in the corral, escaped
+otherwise; it is no obstacle from then on. The trial ends when no sheep is left on the field, or after
+`max_steps` steps (a truncation; by default in proportion to the size, 60 on 16). It succeeds (info
+"success") when every sheep is corralled; info "corralled" is the fraction that is. Rewards: each step the
+hybrid reward (world_server/sensing.py) towards the shepherd's target T, its nearest sheep still on the field
+(Chebyshev; ties: the lower sheep index); at the end the fraction corralled, to every shepherd (1 or 0 with
+one sheep).
 
 Teams (`team`): "nam" (one agent per shepherd, NAM state, sigma and epsilon as given), "cat" (one agent per
-shepherd, CAT state), "joint" (one agent "team" choosing all three moves as one of 5**3 actions, joint state,
-reward = the mean of the shepherds' rewards). Observation layouts: world_server/sensing.py; `side_state` (NAM
-and CAT, off by default) appends each shepherd's side of the sheep and the sides its team-mates close
-(side_features).
+shepherd, CAT state), "joint" (one agent "team" choosing every shepherd's move as one of 5**shepherds actions,
+up to JOINT_MAX_SHEPHERDS shepherds, joint state, reward = the mean of the shepherds' rewards). Observation
+layouts: world_server/sensing.py; `side_state` (NAM and CAT, off by default) appends each shepherd's side of
+its target sheep and the sides its team-mates close (side_features).
 """
 
 from __future__ import annotations
 
-from functools import cache, lru_cache
+from functools import cache, lru_cache, reduce
 from typing import Any
 
 import numpy as np
@@ -52,14 +58,21 @@ from world_server.domains.base import ParallelWorld
 from world_server.sensing import (
     JOINT_MEMBER_DIM,
     NAM_DIM,
-    hybrid_rewards,
+    hybrid_rewards_each,
     joint_action_members,
-    joint_state,
+    joint_states,
+    nearest_cells,
     team_states,
 )
 
 MOVES: tuple[tuple[int, int], ...] = ((0, 0), (0, -1), (1, 0), (0, 1), (-1, 0))  # stay, N, E, S, W
-SHEPHERDS = ("shepherd-0", "shepherd-1", "shepherd-2")  # start on the west, north and east borders
+MAX_SHEPHERDS, MAX_SHEEP, MIN_SIZE, MAX_SIZE = 32, 8, 8, 64
+JOINT_MAX_SHEPHERDS = 4  # the joint agent has 5**shepherds actions
+SHEPHERD_IDS = tuple(f"shepherd-{i}" for i in range(MAX_SHEPHERDS))
+"""The agent ids in order; a world of N shepherds has the first N. Shepherd i starts on the west, north or
+east border for i modulo 3 = 0, 1, 2."""
+SHEPHERDS = SHEPHERD_IDS[:3]  # the default team: west, north, east
+SHEPHERD_MARKS = "0123456789ABCDEFGHIJKLMNOPQRSTUV"  # shepherd i's character in text()
 TEAMS = ("nam", "cat", "joint")
 SHEEP_MODELS = ("nearest", "flee", "encircle")
 JOINT_AGENT = "team"
@@ -67,20 +80,34 @@ WAYS: tuple[tuple[int, int], ...] = MOVES[1:]  # the sheep's ways N, E, S, W
 OFF_FIELD = (-1, -1)  # the cell a move off the field targets: always occupied, so the move is masked
 
 
+def default_corral(size: int) -> tuple[int, int]:
+    """The corral of a size x size field: the middle half of the south border ((4, 11) on 16)."""
+    return size // 4, size - 1 - size // 4
+
+
+def default_max_steps(size: int) -> int:
+    """The step limit of a size x size field: 60 on 16, in proportion to the side (the sheep walks the
+    distance to the corral at half speed)."""
+    return 60 * size // 16
+
+
 class HerdingWorld(ParallelWorld):
     """The herding game with the PettingZoo Parallel API (rules in the module docstring).
 
     Args:
         team: "nam", "cat" or "joint" (the sensing mechanism and agent layout).
-        size: side of the field in cells, >= 8.
-        corral: inclusive x range of the corral on the south border.
-        max_steps: step limit of a trial, >= 1.
-        alert_radius: Chebyshev distance within which a shepherd alerts the sheep and blocks a side, >= 1.
+        shepherds: team size, 3..32 (joint: up to 4); ids "shepherd-0", "shepherd-1", ...
+        sheep: sheep to corral, 1..8.
+        size: side of the field in cells, 8..64, and at least 2 + ceil(shepherds / 3) (each border holds its
+            shepherds on distinct cells).
+        corral: inclusive x range of the corral on the south border; None: default_corral(size).
+        max_steps: step limit of a trial, >= 1; None: default_max_steps(size) (60 on 16).
+        alert_radius: Chebyshev distance within which a shepherd alerts a sheep and blocks a side, >= 1.
         sheep_model: "flee" (run away first), "nearest" (run for the nearest open border) or "encircle" (the
             same, a shepherd closing only the one side it stands on); module docstring.
         sigma, epsilon: NAM critical-point distance and dummy value.
-        side_state: NAM and CAT: append the shepherd's side of the sheep and the sides its team-mates close
-            to its state (side_features; off by default).
+        side_state: NAM and CAT: append the shepherd's side of its target sheep and the sides its team-mates
+            close to its state (side_features; off by default).
         render_mode: None or "ansi".
     """
 
@@ -91,9 +118,11 @@ class HerdingWorld(ParallelWorld):
     def __init__(
         self,
         team: str = "nam",
+        shepherds: int = 3,
+        sheep: int = 1,
         size: int = 16,
-        corral: tuple[int, int] = (4, 11),
-        max_steps: int = 60,
+        corral: tuple[int, int] | None = None,
+        max_steps: int | None = None,
         alert_radius: int = 1,
         sheep_model: str = "flee",
         sigma: float = 2.0,
@@ -103,31 +132,55 @@ class HerdingWorld(ParallelWorld):
     ) -> None:
         if team not in TEAMS:
             raise ValueError(f"team must be one of {TEAMS}, got {team!r}")
-        if size < 8:
-            raise ValueError(f"size must be >= 8, got {size}")
-        bounds = tuple(int(c) for c in corral)
+        if not 3 <= shepherds <= MAX_SHEPHERDS:
+            raise ValueError(f"shepherds must be in 3..{MAX_SHEPHERDS}, got {shepherds}")
+        if team == "joint" and shepherds > JOINT_MAX_SHEPHERDS:
+            raise ValueError(
+                f"team=joint takes shepherds <= {JOINT_MAX_SHEPHERDS} (5**shepherds joint actions), got {shepherds}"
+            )
+        if not 1 <= sheep <= MAX_SHEEP:
+            raise ValueError(f"sheep must be in 1..{MAX_SHEEP}, got {sheep}")
+        if not MIN_SIZE <= size <= MAX_SIZE:
+            raise ValueError(f"size must be in {MIN_SIZE}..{MAX_SIZE}, got {size}")
+        if size - 2 < -(-shepherds // 3):
+            raise ValueError(f"size must be >= {2 - (-shepherds // 3)} for {shepherds} shepherds, got {size}")
+        bounds = default_corral(size) if corral is None else tuple(int(c) for c in corral)
         if len(bounds) != 2 or not 1 <= bounds[0] <= bounds[1] <= size - 2:
             raise ValueError(f"corral must be an x range [a, b] with 1 <= a <= b <= {size - 2}, got {bounds}")
-        corral = (bounds[0], bounds[1])
+        max_steps = default_max_steps(size) if max_steps is None else max_steps
         if max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
         if alert_radius < 1:
             raise ValueError(f"alert_radius must be >= 1, got {alert_radius}")
         if not sigma > 0 or not 0 < epsilon < 1:
             raise ValueError(f"sigma must be > 0 and epsilon in (0, 1), got {sigma}, {epsilon}")
-        self.team, self.size, self.corral, self.max_steps = team, size, corral, max_steps
         if sheep_model not in SHEEP_MODELS:
             raise ValueError(f"sheep_model must be one of {SHEEP_MODELS}, got {sheep_model!r}")
-        self.sheep_model = sheep_model
+        self.team, self.size, self.corral, self.max_steps = team, size, (bounds[0], bounds[1]), max_steps
+        self.n_shepherds, self.n_sheep, self.sheep_model = shepherds, sheep, sheep_model
         self.alert_radius, self.sigma, self.epsilon = alert_radius, sigma, epsilon
-        self.possible_agents = [JOINT_AGENT] if team == "joint" else list(SHEPHERDS)
+        self.shepherd_ids = list(SHEPHERD_IDS[:shepherds])
+        self.possible_agents = [JOINT_AGENT] if team == "joint" else list(self.shepherd_ids)
         self.side_state = bool(side_state) and team != "joint"
-        dim = JOINT_MEMBER_DIM * len(SHEPHERDS) if team == "joint" else NAM_DIM + SIDE_DIM * self.side_state
-        n_actions = len(MOVES) ** len(SHEPHERDS) if team == "joint" else len(MOVES)
+        dim = JOINT_MEMBER_DIM * shepherds if team == "joint" else NAM_DIM + SIDE_DIM * self.side_state
+        n_actions = len(MOVES) ** shepherds if team == "joint" else len(MOVES)
         super().__init__(spaces.Box(0.0, 1.0, (dim,), np.float64), spaces.Discrete(n_actions), render_mode)
-        self.sheep = (0, 0)
+        self.flock: list[tuple[int, int]] = [(0, 0)] * sheep
+        """Each sheep's cell (for a sheep that has left the field, the border cell where it left)."""
+        self.fate: list[str | None] = [None] * sheep
+        """Each sheep's state: None on the field, "corral" or "escape" once it has left it."""
         self.shepherds: list[tuple[int, int]] = []
         self.steps = 0
+        self._border_stretches = _border_stretches(shepherds, size)
+
+    @property
+    def sheep(self) -> tuple[int, int]:
+        """The first sheep's cell: the sheep of the one-sheep game."""
+        return self.flock[0]
+
+    @sheep.setter
+    def sheep(self, cell: tuple[int, int]) -> None:
+        self.flock[0] = cell
 
     # ------------------------------------------------------------------ episode
 
@@ -136,9 +189,18 @@ class HerdingWorld(ParallelWorld):
     ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
         self._seed(seed)
         n = self.size
-        y_w, x_n, y_e = (int(v) for v in self._rng.integers(1, n - 1, size=3))
-        self.shepherds = [(0, y_w), (x_n, 0), (n - 1, y_e)]
-        self.sheep = (n // 2 - 1, n // 2 - 1)
+        lows, highs, borders = self._border_stretches
+        spots = self._rng.integers(lows, highs)
+        self.shepherds = [
+            (0, int(v)) if b == 0 else (int(v), 0) if b == 1 else (n - 1, int(v)) for v, b in zip(spots, borders)
+        ]
+        centre = (n // 2 - 1, n // 2 - 1)
+        self.flock = [centre]
+        while len(self.flock) < self.n_sheep:
+            x, y = (int(v) for v in self._rng.integers(n // 4, n - n // 4, size=2))
+            if (x, y) not in self.flock:
+                self.flock.append((x, y))
+        self.fate = [None] * self.n_sheep
         self.steps = 0
         self.agents = list(self.possible_agents)
         return self.observations(), self._infos()
@@ -147,29 +209,35 @@ class HerdingWorld(ParallelWorld):
         if not self.agents:
             raise RuntimeError("step() called on a finished trial; call reset()")
         shepherds, n = self.shepherds, self.size
+        occupied = {*shepherds, *self.on_field()}
         for i, move in enumerate(self._member_actions(actions)):
             dx, dy = MOVES[move]
             x, y = shepherds[i][0] + dx, shepherds[i][1] + dy
-            if 0 <= x < n and 0 <= y < n and (x, y) not in shepherds and (x, y) != self.sheep:
+            if 0 <= x < n and 0 <= y < n and (x, y) not in occupied:
+                occupied.discard(shepherds[i])
+                occupied.add((x, y))
                 shepherds[i] = (x, y)
         self.steps += 1
         if self.steps % 2 == 0:
-            self.sheep = self.sheep_move()
-        x, y = self.sheep
-        in_corral = y == n - 1 and self.corral[0] <= x <= self.corral[1]
-        escaped = not in_corral and (x in (0, n - 1) or y in (0, n - 1))
-        terminated = in_corral or escaped
+            for k in range(self.n_sheep):
+                if self.fate[k] is None:
+                    self._move_sheep(k)
+        left = [k for k in range(self.n_sheep) if self.fate[k] is None]
+        corralled = self.fate.count("corral") / self.n_sheep
+        terminated = not left
         truncated = not terminated and self.steps >= self.max_steps
+        targets = self.targets()
         if terminated or truncated:
-            rewards = [1.0 if in_corral else 0.0] * len(SHEPHERDS)
+            rewards = [corralled] * len(shepherds)
         else:
-            rewards = hybrid_rewards(shepherds, self.sheep)
-        obs, infos = self.observations(), self._infos()
+            rewards = hybrid_rewards_each(shepherds, targets)
+        obs, infos = self._observations(targets), self._infos()
         agents = self.agents
         if terminated or truncated:
-            outcome = "success" if in_corral else ("escape" if escaped else "timeout")
+            success = corralled == 1.0
+            outcome = "success" if success else ("escape" if terminated else "timeout")
             for info in infos.values():
-                info.update(success=bool(in_corral), outcome=outcome)
+                info.update(success=success, outcome=outcome, corralled=corralled)
             self.agents = []
         if self.team == "joint":
             rewards = [sum(rewards) / len(rewards)]
@@ -183,25 +251,47 @@ class HerdingWorld(ParallelWorld):
 
     # ------------------------------------------------------------------ rules
 
-    def sheep_move(self) -> tuple[int, int]:
-        """The sheep's next cell under the sheep model (module docstring); its cell if it stays."""
-        sx, sy = self.sheep
+    def on_field(self) -> list[tuple[int, int]]:
+        """The cells of the sheep still on the field."""
+        return [c for c, f in zip(self.flock, self.fate) if f is None]
+
+    def targets(self) -> tuple[tuple[int, int], ...]:
+        """Each shepherd's target T: its nearest sheep still on the field (Chebyshev; ties: the lower index);
+        the first sheep's cell when none is left."""
+        flock = self.on_field()
+        if len(flock) <= 1:
+            return (flock[0] if flock else self.flock[0],) * len(self.shepherds)
+        return tuple(flock[j] for j in nearest_cells(tuple(self.shepherds), tuple(flock)))
+
+    def _move_sheep(self, k: int) -> None:
+        """Sheep k takes its step (sheep_move) and leaves the field if it lands on a border cell."""
+        self.flock[k] = x, y = self.sheep_move(k)
+        n = self.size - 1
+        if y == n and self.corral[0] <= x <= self.corral[1]:
+            self.fate[k] = "corral"
+        elif x in (0, n) or y in (0, n):
+            self.fate[k] = "escape"
+
+    def sheep_move(self, k: int = 0) -> tuple[int, int]:
+        """Sheep k's next cell under the sheep model (module docstring); its cell if it stays."""
+        sx, sy = self.flock[k]
         r = self.alert_radius
         near = [(x - sx, y - sy) for x, y in self.shepherds if max(abs(x - sx), abs(y - sy)) <= r]
         if self.sheep_model == "encircle":
             near = [(dx, dy) for dx, dy in near if abs(dx) != abs(dy)]  # a diagonal shepherd is on no side
         if not near:
-            return self.sheep
+            return sx, sy
         n = self.size - 1
+        blockers = set(self.shepherds)
+        if self.n_sheep > 1:
+            blockers.update(c for j, c in enumerate(self.flock) if j != k and self.fate[j] is None)
         # (step, distance to that border, blocked by a shepherd on that side) for N, E, S, W
         ways = zip(WAYS, (sy, n - sx, n - sy, sx), blocked_sides(near, self.sheep_model))
         open_ways = [
-            (dist, step)
-            for step, dist, blocked in ways
-            if not blocked and (sx + step[0], sy + step[1]) not in self.shepherds
+            (dist, step) for step, dist, blocked in ways if not blocked and (sx + step[0], sy + step[1]) not in blockers
         ]
         if not open_ways:
-            return self.sheep
+            return sx, sy
         if self.sheep_model == "flee":
             # away from the alerting shepherds first (squared distance of the new cell from their centre)
             cx, cy = sum(dx for dx, _ in near) / len(near), sum(dy for _, dy in near) / len(near)
@@ -214,13 +304,13 @@ class HerdingWorld(ParallelWorld):
         return sx + dx, sy + dy
 
     def action_masks(self) -> list[np.ndarray]:
-        """Per shepherd, the valid moves (read-only int8, 5): on the field and not into the sheep or another
+        """Per shepherd, the valid moves (read-only int8, 5): on the field and not into a sheep or another
         shepherd."""
         return [_MASKS[code] for code in self._mask_codes()]
 
     def _mask_codes(self) -> list[int]:
         """Per shepherd, its valid moves 1..4 (N, E, S, W) as the bits 0..3 of an int; stay is always valid."""
-        occupied = {OFF_FIELD, self.sheep, *self.shepherds}  # a move never targets the mover's own cell
+        occupied = {OFF_FIELD, *self.on_field(), *self.shepherds}  # a move never targets the mover's own cell
         neighbours = _neighbours(self.size)
         codes = []
         for pos in self.shepherds:
@@ -235,9 +325,9 @@ class HerdingWorld(ParallelWorld):
 
     def _member_actions(self, actions: dict[str, int]) -> tuple[int, ...]:
         if self.team == "joint":
-            return joint_action_members(int(actions[JOINT_AGENT]), len(SHEPHERDS), len(MOVES))
-        moves = tuple(int(actions[a]) for a in SHEPHERDS)
-        for agent, move in zip(SHEPHERDS, moves):
+            return joint_action_members(int(actions[JOINT_AGENT]), self.n_shepherds, len(MOVES))
+        moves = tuple(int(actions[a]) for a in self.shepherd_ids)
+        for agent, move in zip(self.shepherd_ids, moves):
             if not 0 <= move < len(MOVES):
                 raise ValueError(f"{agent}: action {move} out of range [0, {len(MOVES)})")
         return moves
@@ -245,40 +335,43 @@ class HerdingWorld(ParallelWorld):
     # ------------------------------------------------------------------ sensing
 
     def observations(self) -> dict[str, np.ndarray]:
-        team, sheep = tuple(self.shepherds), self.sheep
-        if self.team == "joint":
-            return {JOINT_AGENT: joint_state(team, sheep)}
-        if self.side_state:
-            return self._observations_with_sides()
-        # one kernel call for the three states; each agent gets its row
-        states = team_states(team, (sheep,) * len(team), self.sigma, self.epsilon, cat=self.team == "cat")
-        return dict(zip(SHEPHERDS, states))
+        return self._observations(self.targets())
 
-    def _observations_with_sides(self) -> dict[str, np.ndarray]:
-        """NAM or CAT states with each shepherd's side of the sheep appended (option side_state)."""
-        team, sheep = tuple(self.shepherds), self.sheep
-        states = team_states(team, (sheep,) * len(team), self.sigma, self.epsilon, cat=self.team == "cat")
-        return {
-            a: np.concatenate((states[i], side_features(i, list(team), sheep, self.alert_radius)))
-            for i, a in enumerate(SHEPHERDS)
-        }
+    def _observations(self, targets: tuple[tuple[int, int], ...]) -> dict[str, np.ndarray]:
+        """Every agent's observation, each shepherd's towards its target in `targets`."""
+        team = tuple(self.shepherds)
+        if self.team == "joint":
+            return {JOINT_AGENT: joint_states(team, targets)}
+        # one kernel call for every state; each agent gets its row
+        states = team_states(team, targets, self.sigma, self.epsilon, cat=self.team == "cat")
+        if self.side_state:
+            return {
+                a: np.concatenate((states[i], side_features(i, list(team), targets[i], self.alert_radius)))
+                for i, a in enumerate(self.shepherd_ids)
+            }
+        return dict(zip(self.shepherd_ids, states))
 
     def _infos(self) -> dict[str, dict[str, Any]]:
         codes = self._mask_codes()
         if self.team == "joint":
             return {JOINT_AGENT: {"action_mask": _joint_mask_array(tuple(codes))}}
-        return {a: {"action_mask": _MASKS[code]} for a, code in zip(SHEPHERDS, codes)}
+        return {a: {"action_mask": _MASKS[code]} for a, code in zip(self.shepherd_ids, codes)}
 
     # ------------------------------------------------------------------ rendering
 
     def text(self) -> str:
-        """Text picture: '.' grass, '=' corral, 'o' sheep, '0' '1' '2' shepherds."""
+        """Text picture: '.' grass, '=' corral, 'o' a sheep (one that has left the field where it left),
+        shepherd i as SHEPHERD_MARKS[i] ('0' '1' '2' ...)."""
         rows = [["." for _ in range(self.size)] for _ in range(self.size)]
         for x in range(self.corral[0], self.corral[1] + 1):
             rows[self.size - 1][x] = "="
+        for (x, y), fate in zip(self.flock, self.fate):
+            if fate is not None:  # where it left the field, under any shepherd that has come there since
+                rows[y][x] = "o"
         for i, (x, y) in enumerate(self.shepherds):
-            rows[y][x] = str(i)
-        rows[self.sheep[1]][self.sheep[0]] = "o"
+            rows[y][x] = SHEPHERD_MARKS[i]
+        for x, y in self.on_field():
+            rows[y][x] = "o"
         return "\n".join("".join(r) for r in rows) + f"\nstep {self.steps}/{self.max_steps}"
 
 
@@ -304,7 +397,8 @@ SIDE_DIM = 8
 
 
 def side_features(i: int, shepherds: list[tuple[int, int]], sheep: tuple[int, int], alert_radius: int) -> np.ndarray:
-    """Shepherd i's side of the sheep and the sides its team-mates close, SIDE_DIM floats (docs/worlds.md).
+    """Shepherd i's side of a sheep (its target) and the sides its team-mates close there, SIDE_DIM floats
+    (docs/worlds.md).
 
     [0:4]  one-hot over N, E, S, W: the side of the sheep shepherd i stands on, by its larger offset
            component at any distance (all zeros exactly on a diagonal);
@@ -353,4 +447,20 @@ shared array per pattern, so a step allocates no masks."""
 def _joint_mask_array(codes: tuple[int, ...]) -> np.ndarray:
     """The read-only int8 mask of the joint action (member 0 most significant) from the members' mask codes."""
     bits = [_MASKS[code] for code in codes]
-    return _read_only(np.einsum("i,j,k->ijk", *bits).reshape(-1).tolist())
+    return _read_only(reduce(np.multiply.outer, bits).reshape(-1).tolist())
+
+
+@cache
+def _border_stretches(shepherds: int, size: int) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+    """Where each shepherd starts: (lowest cell, one past the highest, border 0 W, 1 N, 2 E) along its border.
+
+    Shepherd i is on border i % 3; the m shepherds of a border split its cells 1..size - 2 (corners excluded)
+    into m equal stretches in index order, and each starts at a seeded random cell of its own stretch."""
+    lows, highs, borders = [], [], []
+    for i in range(shepherds):
+        border, k = i % 3, i // 3
+        m = len(range(border, shepherds, 3))
+        lows.append(1 + k * (size - 2) // m)
+        highs.append(1 + (k + 1) * (size - 2) // m)
+        borders.append(border)
+    return np.array(lows), np.array(highs), tuple(borders)

@@ -3,8 +3,8 @@
 A `Policy` is one shepherd's move from its own 21-float NAM state and its action mask; a `TeamPolicy` chooses
 every shepherd's move from the world. `stay_policy` and `random_policy` are the floor. `nam_policy` is
 written for the fleeing sheep (`sheep_model="flee"`); `team_policy` for the encircling sheep
-(`sheep_model="encircle"`): each shepherd takes its own side of the sheep (west, north, east: its index),
-seeing only its NAM state. `lone_herder` is one shepherd with full information trying to win alone while the
+(`sheep_model="encircle"`): each shepherd takes its own side (west, north, east: its index modulo 3) of its
+target sheep (the nearest one on the field), seeing only its NAM state. `lone_herder` is one shepherd with full information trying to win alone while the
 others stay. docs/worlds.md gives the measured figures (`falconet baselines herding`).
 """
 
@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from world_server.domains.herding import MOVES, SHEPHERDS, WAYS, HerdingWorld, blocked_sides
+from world_server.domains.herding import MOVES, SHEPHERD_IDS, WAYS, HerdingWorld, blocked_sides
 from world_server.grid import DIRECTIONS
 
 Policy = Callable[[np.ndarray, np.ndarray, np.random.Generator], int]
@@ -115,8 +115,8 @@ def _west_move(p: tuple[int, int], adjacent: bool) -> int:
 
 
 def team_policy(world: HerdingWorld, obs: dict, infos: dict, rng: np.random.Generator) -> dict[str, int]:
-    """Shepherd i takes side SIDES[i] of the sheep (side_policy), each from its own NAM state."""
-    return {a: _SIDE_POLICIES[i](obs[a], infos[a]["action_mask"], rng) for i, a in enumerate(SHEPHERDS)}
+    """Shepherd i takes side SIDES[i % 3] of its target sheep (side_policy), each from its own NAM state."""
+    return {a: _SIDE_POLICIES[i % 3](obs[a], infos[a]["action_mask"], rng) for i, a in enumerate(world.agents)}
 
 
 _SIDE_POLICIES = tuple(side_policy(s) for s in SIDES)
@@ -129,7 +129,7 @@ def each(policy: Policy) -> TeamPolicy:
 
 def alone(index: int, policy: Policy) -> TeamPolicy:
     """Shepherd `index` plays `policy`; the others stay."""
-    agent = SHEPHERDS[index]
+    agent = SHEPHERD_IDS[index]
     return lambda world, obs, infos, rng: {
         a: policy(obs[a], infos[a]["action_mask"], rng) if a == agent else STAY for a in world.agents
     }
@@ -143,18 +143,20 @@ def lone_herder(index: int) -> TeamPolicy:
     cell (the corral best, any other border worst, else farther south and nearer the corral's centre), walks
     there without stepping next to the sheep on another side, and waits there while that side is the best.
     """
-    agent = SHEPHERDS[index]
+    agent = SHEPHERD_IDS[index]
 
     def play(world: HerdingWorld, obs: dict, infos: dict, rng: np.random.Generator) -> dict[str, int]:
         actions = {a: STAY for a in world.agents}
-        sx, sy = world.sheep
+        sheep = world.targets()[index]
+        sx, sy = sheep
         me = world.shepherds[index]
         others = [c for i, c in enumerate(world.shepherds) if i != index]
+        flock = [c for c in world.on_field() if c != sheep]
         slots = [(sx + dx, sy + dy) for dx, dy in WAYS]  # the cells N, E, S, W of the sheep
-        free = [c for c in slots if _on_field(world, c) and c not in others]
+        free = [c for c in slots if _on_field(world, c) and c not in others and c not in flock]
         if not free:
             return actions
-        goal = max(free, key=lambda slot: _herding_value(world, _flight(world, slot, others)))
+        goal = max(free, key=lambda slot: _herding_value(world, _flight(world, sheep, slot, others, flock)))
         moves = [m for m in range(len(MOVES)) if infos[agent]["action_mask"][m]]
         actions[agent] = min(moves, key=lambda m: _walk_cost(me, m, goal, slots))
         return actions
@@ -166,10 +168,17 @@ def _on_field(world: HerdingWorld, cell: tuple[int, int]) -> bool:
     return 0 <= cell[0] < world.size and 0 <= cell[1] < world.size
 
 
-def _flight(world: HerdingWorld, blocker: tuple[int, int], others: list[tuple[int, int]]) -> tuple[int, int]:
-    """Where the encircling sheep goes when one shepherd stands at `blocker` beside it (the others where they
-    are): towards its nearest open border (ties broken by a fixed order of the ways)."""
-    sx, sy = world.sheep
+def _flight(
+    world: HerdingWorld,
+    sheep: tuple[int, int],
+    blocker: tuple[int, int],
+    others: list[tuple[int, int]],
+    flock: list[tuple[int, int]],
+) -> tuple[int, int]:
+    """Where the encircling sheep at `sheep` goes when one shepherd stands at `blocker` beside it (the other
+    shepherds and the other sheep of `flock` where they are): towards its nearest open border (ties broken by a
+    fixed order of the ways)."""
+    sx, sy = sheep
     n, r = world.size - 1, world.alert_radius
     shepherds = (blocker, *others)
     near = [(x - sx, y - sy) for x, y in shepherds if max(abs(x - sx), abs(y - sy)) <= r]
@@ -177,10 +186,10 @@ def _flight(world: HerdingWorld, blocker: tuple[int, int], others: list[tuple[in
     open_ways = [
         (dist, step)
         for step, dist, closed in zip(WAYS, (sy, n - sx, n - sy, sx), blocked)
-        if not closed and (sx + step[0], sy + step[1]) not in shepherds
+        if not closed and (sx + step[0], sy + step[1]) not in shepherds and (sx + step[0], sy + step[1]) not in flock
     ]
     if not open_ways:
-        return world.sheep
+        return sheep
     step = min(open_ways)[1]
     return sx + step[0], sy + step[1]
 
@@ -205,7 +214,8 @@ def _walk_cost(me: tuple[int, int], move: int, goal: tuple[int, int], slots: lis
 def measure(
     team: TeamPolicy, trials: int, first_seed: int = 10_000, frames: list[str] | None = None, **options
 ) -> collections.Counter[str]:
-    """Outcome counts ("success", "escape", "timeout") of `trials` trials of `team`.
+    """Outcome counts ("success", "escape", "timeout") of `trials` trials of `team`, and under "corralled" the
+    number of sheep corralled in all of them.
 
     Trial t uses world seed first_seed + t; the policies' coin flips come from one RNG seeded 0. With `frames`
     given, the text pictures of the first trial are appended to it.
@@ -221,5 +231,7 @@ def measure(
             obs, _, _, _, infos = world.step(team(world, obs, infos, rng))
             if record is not None:
                 record.append(world.text())
-        outcomes[infos[world.possible_agents[0]]["outcome"]] += 1
+        info = infos[world.possible_agents[0]]
+        outcomes[info["outcome"]] += 1
+        outcomes["corralled"] += round(info["corralled"] * world.n_sheep)
     return outcomes
