@@ -35,7 +35,7 @@ from launch.results import WINDOW, Progress, SeedResult, TrialsCsvRow, outcome_l
 from launch.tools.replay import recording
 from policy_store.field import CognitiveField
 from policy_store.mapping import policy_mapping
-from world_server.domains import make, trial_seed
+from world_server.domains import make, score, trial_seed
 
 
 @dataclass
@@ -99,7 +99,7 @@ def play_trial(env, team: Team, world_seed: int, frames: list[str] | None = None
         for agent, reward in rewards.items():
             if terminations[agent] or truncations[agent]:
                 learners[agent].finish(reward)
-                outcomes.append(bool(infos[agent].get("success", False)))
+                outcomes.append(score(infos[agent]))
             else:
                 actions[agent] = learners[agent].step(reward, obs[agent], infos[agent]["action_mask"])
         decisions += len(actions)

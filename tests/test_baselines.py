@@ -26,7 +26,21 @@ def test_herding_baselines_table_and_json(tmp_path, capsys):
         assert row["success"] == max(row["variants"].values())
     assert rows["stay"]["timeout"] == 1.0 and len(rows["lone"]["variants"]) == 9
     printed = capsys.readouterr().out
-    assert "| policy | success | escape | timeout |" in printed and "| team |" in printed
+    assert "| policy | success | corralled | escape | timeout |" in printed and "| team |" in printed
+
+
+def test_herding_baselines_of_a_bigger_world(tmp_path):
+    """The world options reach the policies: 6 shepherds, 2 sheep on a 24 field; the fleeing sheep's policy
+    corrals sheep there, the stay policy none; lone still tries the first three shepherds."""
+    out = tmp_path / "big.json"
+    argv = ["baselines", "herding", "--trials", "4", "--json", str(out)]
+    assert main([*argv, "--option", "shepherds=6", "--option", "sheep=2", "--option", "size=24"]) == Exit.OK
+    report = json.loads(out.read_text())
+    assert report["options"] == {"shepherds": 6, "sheep": 2, "size": 24}
+    rows = {r["policy"]: r for r in report["rows"]}
+    assert rows["stay"]["corralled"] == 0.0 and rows["flee-policy"]["corralled"] >= 0.5
+    assert rows["flee-policy"]["success"] <= rows["flee-policy"]["corralled"]
+    assert len(rows["lone"]["variants"]) == 9
 
 
 def test_traffic_baselines(tmp_path, capsys):
@@ -46,6 +60,7 @@ def test_traffic_baselines(tmp_path, capsys):
         (["baselines", "herding", "--trials", "0"], "--trials"),
         (["baselines", "herding", "--option", "sheep_model=wolf", "--trials", "1"], "sheep_model"),
         (["baselines", "herding", "--option", "colour=red"], "no option 'colour'"),
+        (["baselines", "herding", "--option", "shepherds=40"], "shepherds must be in 3..32"),
         (["baselines", "traffic", "--replay", "x.gif"], "herding option"),
     ],
 )

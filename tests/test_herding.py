@@ -382,14 +382,14 @@ def test_each_sheep_is_corralled_and_leaves_the_field():
     w = flock_at(flock, [(6, 13), (0, 3), (15, 3)], steps=1)  # a shepherd north of the first sheep only
     _, rew, term, trunc, info = w.step(dict.fromkeys(w.agents, STAY))
     assert w.fate == ["corral", None] and w.flock[0] == (6, 15) and w.on_field() == [(10, 14)]
-    assert not any(term.values()) and "corralled" not in info["shepherd-0"]
+    assert not any(term.values()) and "score" not in info["shepherd-0"]
     assert w.action_masks()[0][S] == 1  # the corralled sheep's old cell is free
     w.shepherds[0] = (10, 13)  # now push the second one out of the corral's way: east of it
     w.shepherds[1] = (9, 14)
     w.steps = 1
     _, rew, term, trunc, info = w.step(dict.fromkeys(w.agents, STAY))
     assert w.fate == ["corral", "corral"] and all(term.values()) and set(rew.values()) == {1.0}
-    assert info["shepherd-2"]["success"] and info["shepherd-2"]["corralled"] == 1.0
+    assert info["shepherd-2"]["success"] and info["shepherd-2"]["score"] == 1.0
 
 
 def test_a_trial_with_one_sheep_lost_pays_the_fraction():
@@ -397,10 +397,21 @@ def test_a_trial_with_one_sheep_lost_pays_the_fraction():
     _, rew, term, _, info = w.step(dict.fromkeys(w.agents, STAY))
     assert w.fate == ["corral", "escape"] and all(term.values()) and set(rew.values()) == {0.5}
     assert not info["shepherd-0"]["success"] and info["shepherd-0"]["outcome"] == "escape"
-    assert info["shepherd-0"]["corralled"] == 0.5
+    assert info["shepherd-0"]["score"] == 0.5
     w = flock_at([(6, 14), (7, 7)], [(6, 13), (0, 3), (15, 3)], steps=1, max_steps=2)
     _, rew, _, trunc, info = w.step(dict.fromkeys(w.agents, STAY))
     assert all(trunc.values()) and set(rew.values()) == {0.5} and info["shepherd-1"]["outcome"] == "timeout"
+
+
+def test_a_trial_success_is_the_fraction_corralled():
+    """The runners count a trial's success as the mean of its agents' score (world_server.domains.score):
+    herding's fraction of the sheep corralled; a world without a score counts success as 1 and 0."""
+    from world_server.domains import score
+
+    w = flock_at([(6, 14), (1, 7)], [(6, 13), (2, 7), (15, 3)], steps=1)
+    *_, info = w.step(dict.fromkeys(w.agents, STAY))
+    assert score(info["shepherd-1"]) == 0.5
+    assert score({"success": True}) == 1.0 and score({"success": False}) == score({}) == 0.0
 
 
 def test_a_sheep_is_an_obstacle_to_sheep_and_shepherds():

@@ -39,7 +39,7 @@ from wire import (
 from wire.cli import DEFAULTS, Exit, add_flag, run_service
 from wire.codec import MAX_ACTIONS, MAX_NUMBER, MAX_SEED, MAX_STATE_DIM
 from wire.invalid import InvalidMessages
-from world_server.domains import DOMAINS, make, trial_seed
+from world_server.domains import DOMAINS, make, score, trial_seed
 
 log = logging.getLogger("falconet.world")
 
@@ -325,7 +325,7 @@ class WorldServer:
             for agent, reward in rewards.items():
                 if terminations[agent] or truncations[agent]:
                     success = bool(infos[agent].get("success", False))
-                    outcomes.append(success)
+                    outcomes.append(score(infos[agent]))
                     self._pending_acks.add(agent)
                     self._finished.add(agent)
                     self._publish(

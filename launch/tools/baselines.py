@@ -26,8 +26,9 @@ HERDING_ROWS: dict[str, tuple[str, dict[str, hp.TeamPolicy]]] = {
     "stay": ("every shepherd stays", {"team": hp.each(hp.stay_policy)}),
     "random": ("every shepherd takes uniformly random valid moves", {"team": hp.each(hp.random_policy)}),
     "lone": (
-        "one shepherd alone, the others stay: the best of each shepherd herding with full information "
-        "(lone_herder), playing its team side, or playing the fleeing sheep's nam_policy",
+        "one shepherd alone, the others stay: the best of each of the first three shepherds (one per border) "
+        "herding with full information (lone_herder), playing its team side, or playing the fleeing sheep's "
+        "nam_policy",
         {
             **{f"{agent} lone_herder": hp.lone_herder(i) for i, agent in enumerate(SHEPHERDS)},
             **{f"{agent} side": hp.alone(i, hp.side_policy(hp.SIDES[i])) for i, agent in enumerate(SHEPHERDS)},
@@ -35,7 +36,8 @@ HERDING_ROWS: dict[str, tuple[str, dict[str, hp.TeamPolicy]]] = {
         },
     ),
     "team": (
-        "team_policy: each shepherd takes its side (west, north, east) from its NAM state",
+        "team_policy: each shepherd takes its side (west, north, east by its index modulo 3) of its nearest "
+        "sheep from its NAM state",
         {"team": hp.team_policy},
     ),
     "flee-policy": (
@@ -46,19 +48,20 @@ HERDING_ROWS: dict[str, tuple[str, dict[str, hp.TeamPolicy]]] = {
 
 
 def herding_baselines(trials: int, first_seed: int = FIRST_SEEDS["herding"], **options: Any) -> list[dict[str, Any]]:
-    """One row per HERDING_ROWS entry: success, escape and timeout fractions of its best variant, and every
-    variant's success."""
-    HerdingWorld(**options).close()  # bad options fail before any trial
+    """One row per HERDING_ROWS entry: success, escape and timeout fractions of its best variant (the one with
+    the most sheep corralled), the fraction of the sheep it corralled, and every variant's success."""
+    sheep = HerdingWorld(**options).n_sheep  # bad options fail before any trial
     rows = []
     for name, (what, variants) in HERDING_ROWS.items():
         start = time.perf_counter()
         counts = {v: hp.measure(team, trials, first_seed, **options) for v, team in variants.items()}
-        best = max(counts, key=lambda v: counts[v]["success"])
+        best = max(counts, key=lambda v: (counts[v]["corralled"], counts[v]["success"]))
         rows.append(
             {
                 "policy": name,
                 "what": what,
                 **{k: counts[best][k] / trials for k in ("success", "escape", "timeout")},
+                "corralled": counts[best]["corralled"] / (trials * sheep),
                 "best_variant": best,
                 "variants": {v: c["success"] / trials for v, c in counts.items()},
                 "wall_s": round(time.perf_counter() - start, 2),
@@ -101,7 +104,7 @@ def traffic_baselines(trials: int, first_seed: int = FIRST_SEEDS["traffic"], **o
 
 MEASURES: dict[str, Callable[..., list[dict[str, Any]]]] = {"herding": herding_baselines, "traffic": traffic_baselines}
 COLUMNS = {
-    "herding": ("success", "escape", "timeout"),
+    "herding": ("success", "corralled", "escape", "timeout"),
     "traffic": ("success", "collision", "timeout", "trials_with_collision"),
 }
 

@@ -31,6 +31,13 @@ def make(name: str, **options: Any) -> Any:
         raise ValueError(f"bad option for domain {name!r}: {exc}") from None
 
 
+def score(info: dict[str, Any]) -> float:
+    """An agent's share of its trial's success, from its final info: info["score"] when the world gives one
+    (herding: the fraction of the sheep corralled), else 1.0 on success and 0.0 otherwise. A trial's success is
+    the mean over its agents (docs/worlds.md)."""
+    return float(info.get("score", bool(info.get("success", False))))
+
+
 def trial_seed(seed: int, trial: int) -> int:
     """The world seed of trial `trial` (from 1) of seed `seed`'s run; both run modes use it."""
     return int(np.random.SeedSequence([seed, trial]).generate_state(1)[0])

@@ -34,7 +34,8 @@ it, which is what "encircle and force" asks of the team.
 A sheep that reaches a border cell leaves the field: corralled when the cell is in the corral, escaped
 otherwise; it is no obstacle from then on. The trial ends when no sheep is left on the field, or after
 `max_steps` steps (a truncation; by default in proportion to the size, 60 on 16). It succeeds (info
-"success") when every sheep is corralled; info "corralled" is the fraction that is. Rewards: each step the
+"success") when every sheep is corralled; info "score" is the fraction that is (the trial's success as the
+runner counts it). Rewards: each step the
 hybrid reward (world_server/sensing.py) towards the shepherd's target T, its nearest sheep still on the field
 (Chebyshev; ties: the lower sheep index); at the end the fraction corralled, to every shepherd (1 or 0 with
 one sheep).
@@ -237,7 +238,7 @@ class HerdingWorld(ParallelWorld):
             success = corralled == 1.0
             outcome = "success" if success else ("escape" if terminated else "timeout")
             for info in infos.values():
-                info.update(success=success, outcome=outcome, corralled=corralled)
+                info.update(success=success, outcome=outcome, score=corralled)
             self.agents = []
         if self.team == "joint":
             rewards = [sum(rewards) / len(rewards)]

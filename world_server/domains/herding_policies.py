@@ -233,5 +233,5 @@ def measure(
                 record.append(world.text())
         info = infos[world.possible_agents[0]]
         outcomes[info["outcome"]] += 1
-        outcomes["corralled"] += round(info["corralled"] * world.n_sheep)
+        outcomes["corralled"] += round(info["score"] * world.n_sheep)
     return outcomes
