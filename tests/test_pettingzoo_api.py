@@ -26,6 +26,10 @@ WORLDS = {
 if "traffic" in DOMAINS:
     WORLDS["traffic-3"] = lambda **kw: DOMAINS["traffic"](vehicles=3, **kw)
     WORLDS["traffic-4"] = lambda **kw: DOMAINS["traffic"](vehicles=4, **kw)
+    # generated grid maps: 6, 16 and 32 vehicles
+    WORLDS["traffic-grid3x3-6"] = lambda **kw: DOMAINS["traffic"](map="grid:3x3", vehicles=6, **kw)
+    WORLDS["traffic-grid5x5-16"] = lambda **kw: DOMAINS["traffic"](map="grid:5x5", vehicles=16, **kw)
+    WORLDS["traffic-grid9x9-32"] = lambda **kw: DOMAINS["traffic"](map="grid:9x9", vehicles=32, **kw)
 
 
 @pytest.fixture(params=sorted(WORLDS))

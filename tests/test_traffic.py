@@ -305,9 +305,12 @@ def test_custom_map_from_a_file(tmp_path):
 @pytest.mark.parametrize(
     "text,message",
     [
-        ("1#2#3\n#.#.#\n4#5##\n", "missing city 6"),
+        ("1#2#3\n#.#.#\n4#6##\n", "missing city 5"),
         ("1#2#3\n#.x.#\n4#5#6\n", "unknown character 'x'"),
-        ("1#2#3\n#.#.#\n4#5#7\n", "unknown character '7'"),
+        ("1#2#3\n#.#.#\n4#5#7\n", "missing city 6"),
+        ("1#2#3\n#.#.#\n4#5#A\n", "unknown character 'A'"),
+        ("1#2##\n", "at least 3 cities"),
+        ("1#2#3#4#5#6#7#8#9#b\n", "missing city a"),
         ("1#2#3\n#.#.#\n4#5#1\n", "city 1 appears twice"),
         ("1#2#3\n#.#\n4#5#6\n", "same length"),
         ("1#2#3\n#.#..\n4#5.6\n", "no road from city 1 to city 6"),
@@ -376,3 +379,73 @@ def test_baselines_bracket_the_game():
 def test_unknown_policy():
     with pytest.raises(ValueError, match="unknown policy"):
         make_policy("best", np.random.default_rng(0))
+
+
+# ----------------------------------------------------------------------------------------------- generated maps
+
+
+def test_grid_map_puts_cities_clockwise_on_the_outer_ring():
+    from world_server.domains.traffic import grid_map
+
+    assert grid_map(3, 3) == "1##2##3\n#..#..#\n#..#..#\n8#####4\n#..#..#\n#..#..#\n7##6##5\n"
+    assert grid_map(4, 2).splitlines() == ["1##2##3##4", "#..#..#..#", "#..#..#..#", "8##7##6##5"]
+    assert grid_map(6, 6) == grid_map(6, 6)  # deterministic
+    for spec, cities, side in (("grid:6x6", 20, 16), ("grid:9x9", 32, 25), ("grid:12x12", 32, 34)):
+        w = TrafficWorld(map=spec, vehicles=3)
+        assert len(w.map.cities) == cities and w.map.width == w.map.height == side
+    big = TrafficWorld(map="grid:12x12", vehicles=3).map
+    assert big.cities[10] == (27, 0) and big.rows[0][27] == "a" and big.cities[32] == (6, 33)
+
+
+def test_vehicle_targets_generalise_the_rotation():
+    from world_server.domains.traffic import vehicle_targets
+
+    assert [vehicle_targets(k, 6) for k in range(6)] == [(2, 3), (3, 1), (1, 2), (5, 6), (6, 4), (4, 5)]
+    assert [vehicle_targets(k, 8) for k in (6, 7)] == [(8, 1), (1, 2)]  # the incomplete last group: the next two
+    for cities in range(3, 33):
+        for k in range(cities):
+            targets = vehicle_targets(k, cities)
+            assert len(set(targets)) == 2 and k + 1 not in targets and all(1 <= t <= cities for t in targets)
+
+
+def test_thirty_two_vehicles_on_a_generated_grid():
+    w = TrafficWorld(map="grid:9x9", vehicles=32)
+    obs, infos = w.reset(seed=0)
+    assert w.possible_agents[:7] == ["A", "B", "C", "D", "E", "F", "V06"] and w.possible_agents[-1] == "V31"
+    assert w.starts["V31"] == w.map.cities[32] and w.targets["V31"] == (1, 2) and w.targets["V29"] == (28, 29)
+    assert len(obs) == 32 and all(o.shape == (OBS_DIM,) for o in obs.values())
+    assert "V" in w.text().splitlines()[0] and "V31 at (0, 3)" in w.text()
+
+
+def test_the_avoiding_policy_never_collides_on_a_grid():
+    w = TrafficWorld(map="grid:5x5", vehicles=16)
+    for seed in range(5):
+        outcomes = play(w, "avoiding", seed)
+        assert len(outcomes) == 16 and "collision" not in outcomes.values()
+
+
+def test_map_option_takes_a_grid_or_a_file(tmp_path):
+    from launch.config import parse_option
+
+    assert parse_option("traffic", "map=grid:6x6") == ("map", "grid:6x6")
+    path = tmp_path / "ten.txt"
+    path.write_text("1#2#3#4#5#6#7#8#9#a\n")  # city 10 is 'a'
+    w = TrafficWorld(map=str(path), vehicles=10)
+    assert w.map.cities[10] == (18, 0) and w.targets["V09"] == (1, 2)
+    assert TrafficWorld(map=None).map.rows == TrafficWorld().map.rows  # the default map
+
+
+@pytest.mark.parametrize(
+    "options,message",
+    [
+        ({"map": "grid:1x5"}, r"W and H in 2\.\.16"),
+        ({"map": "grid:6"}, "grid:WxH"),
+        ({"map": "nowhere.txt"}, "no file 'nowhere.txt'"),
+        ({"map": "grid:3x3", "map_path": "x.txt"}, "not both"),
+        ({"map": "grid:3x3", "vehicles": 9}, r"vehicles must be an integer in 1\.\.8 on this map \(8 cities\)"),
+        ({"map": "grid:12x12", "vehicles": 33}, r"in 1\.\.32"),
+    ],
+)
+def test_bad_generated_maps(options, message):
+    with pytest.raises(ValueError, match=message):
+        TrafficWorld(**options)

@@ -1,8 +1,10 @@
 """TrafficWorld: the traffic-control domain of the paper's §4.1.
 
-Map. A text file of equal-length rows: '1'..'6' are the six cities, '#' a single-lane road square, '.' empty.
-Cells are (x, y), x the column to the east, y the row to the south. A city counts as road for moving. Every city
-must appear exactly once and all six must be joined by roads. The default map (maps/traffic_default.txt):
+Map. A text file of equal-length rows: a city is one character of CITY_CHARS ('1'..'9' are cities 1-9, then
+'a'..'w' cities 10-32), '#' a single-lane road square, '.' empty. Cells are (x, y), x the column to the east,
+y the row to the south. A city counts as road for moving. A map has cities 1..n (n >= 3, each exactly once, none
+skipped), all joined by roads. `map="grid:WxH"` generates one (grid_map: a road grid with a city on every
+junction of its outer ring, up to 32). The default map (maps/traffic_default.txt):
     ..1#######2..      a ring road (9 x 5) with cities 1, 2, 3 eight squares apart along it;
     ..#.......#..      a cross road (row 2) from city 4 to city 5 that crosses the ring twice;
     4###########5      a side road (column 4) from the cross road through the ring's bottom row
@@ -15,8 +17,9 @@ first-listed-target rule below sends A, B and C clockwise round the ring (A 1 ->
 C 3 -> 1 -> 2); D's trips 4 -> 6 -> 5 cross the ring traffic at the junctions (2, 2), (4, 4) and (10, 2) or
 share its roads, and a vehicle that turns the other way meets the ring traffic head-on on a single lane.
 
-Vehicles. Agent ids "A".."F" (`vehicles` 1..6, default 4; the paper uses 3 and 4). Vehicle k starts at city k;
-A visits cities 2 and 3, B 3 and 1, C 1 and 2, D 5 and 6, and by the same rotation E 6 and 4, F 4 and 5; the two
+Vehicles. Agent ids "A".."F", then "V06".."V31" (`vehicles` 1..32 and at most the map's cities, default 4;
+the paper uses 3 and 4). Vehicle k starts at city k; A visits cities 2 and 3, B 3 and 1, C 1 and 2, D 5 and 6,
+and by the same rotation E 6 and 4, F 4 and 5, and so on in groups of three cities (vehicle_targets); the two
 targets may be visited in either order. The world has no randomness: `reset(seed)` accepts a seed for the API
 and every trial starts the same way; variety comes from the agents.
 
@@ -40,7 +43,7 @@ vehicles. A vehicle that follows another closely in the same direction does not 
 
 Targets. A target is visited when the vehicle ends a step on that city; driving through it at speed 2 does not
 count (a vehicle must arrive, as in the paper). The current target is the nearest unvisited target by road
-distance (BFS over road squares), ties to the first-listed target (A: 2, B: 3, C: 1, D: 5, E: 6, F: 4).
+distance (BFS over road squares), ties to the first-listed target (A: 2, B: 3, C: 1, D: 5, E: 6, F: 4, ...).
 
 Ends and rewards (per vehicle). Both targets visited: terminated, reward 1, info success True. Collision:
 terminated, reward 0 (a collision in the step that visits the last target is still a collision). Step limit
@@ -83,17 +86,68 @@ Cell = tuple[int, int]
 Route = tuple[Cell, ...]
 """The squares a move passes, in order: (start,), (start, end) or (start, middle, end)."""
 
-AGENT_IDS = ("A", "B", "C", "D", "E", "F")
-TARGETS: dict[str, tuple[int, int]] = {"A": (2, 3), "B": (3, 1), "C": (1, 2), "D": (5, 6), "E": (6, 4), "F": (4, 5)}
-"""The two target cities of each vehicle; vehicle number k (A = 1) starts at city k."""
+MAX_VEHICLES = 32
+AGENT_IDS = ("A", "B", "C", "D", "E", "F") + tuple(f"V{k:02d}" for k in range(6, MAX_VEHICLES))
+"""The vehicle ids in order: A..F, then V06..V31 (the number is the vehicle's index from 0); a team of N has the
+first N."""
 HEADINGS: tuple[Cell, ...] = ((0, -1), (1, 0), (0, 1), (-1, 0))  # N, E, S, W
 ACTIONS: tuple[tuple[int, int, int], ...] = ((0, 0, 0),) + tuple(
     (dx, dy, speed) for speed in (1, 2) for dx, dy in HEADINGS
 )
 """(dx, dy, speed) of actions 0..8: stay, N1, E1, S1, W1, N2, E2, S2, W2."""
+VEHICLE_MARKS = "ABCDEFV"  # a vehicle's character in text(): its id's first letter
 OBS_DIM = NAM_DIM + 4
 DEFAULT_MAP = Path(__file__).with_name("maps") / "traffic_default.txt"
-CITY_CHARS = "123456"
+CITY_CHARS = "123456789abcdefghijklmnopqrstuvw"
+"""The map characters of cities 1..32, in order: '1'..'9', then 'a' (city 10) .. 'w' (city 32)."""
+MAX_CITIES = len(CITY_CHARS)
+MIN_CITIES = 3
+GRID_SPACING = 3  # squares from one junction of a generated grid to the next
+
+
+def vehicle_targets(k: int, cities: int) -> tuple[int, int]:
+    """The two target cities of vehicle k (from 0; it starts at city k + 1) on a map of `cities` cities.
+
+    The cities go in groups of three (1-3, 4-6, ...) and a vehicle visits the other two cities of its group,
+    the next one round the group first (A: 2 and 3, B: 3 and 1, C: 1 and 2, D: 5 and 6, ...). A vehicle whose
+    group is incomplete (the last one or two cities when `cities` is not a multiple of three) visits the next
+    two cities after its own, counting on from the last city to city 1."""
+    base = 3 * (k // 3)
+    if base + 3 <= cities:
+        return base + (k + 1) % 3 + 1, base + (k + 2) % 3 + 1
+    return (k + 1) % cities + 1, (k + 2) % cities + 1
+
+
+def grid_map(columns: int, rows: int) -> str:
+    """The text of a generated map: a road grid of `columns` x `rows` junctions, GRID_SPACING squares apart,
+    with a city on each junction of its outer ring, numbered clockwise from the north-west corner, at most
+    MAX_CITIES (the first ones clockwise). Deterministic from its parameters; `map=grid:WxH` (docs/worlds.md)."""
+    if not 2 <= columns <= 16 or not 2 <= rows <= 16:
+        raise ValueError(f"map grid:WxH takes W and H in 2..16, got grid:{columns}x{rows}")
+    width, height = GRID_SPACING * (columns - 1) + 1, GRID_SPACING * (rows - 1) + 1
+    cells = [
+        ["#" if x % GRID_SPACING == 0 or y % GRID_SPACING == 0 else "." for x in range(width)] for y in range(height)
+    ]
+    ring = [(i, 0) for i in range(columns)] + [(columns - 1, j) for j in range(1, rows)]  # clockwise
+    ring += [(i, rows - 1) for i in reversed(range(columns - 1))] + [(0, j) for j in reversed(range(1, rows - 1))]
+    for number, (i, j) in enumerate(ring[:MAX_CITIES]):
+        cells[GRID_SPACING * j][GRID_SPACING * i] = CITY_CHARS[number]
+    return "\n".join("".join(row) for row in cells) + "\n"
+
+
+def load_map(spec: str | None) -> RoadMap:
+    """The RoadMap of a `map` option: None the default map, "grid:WxH" a generated grid (grid_map), else the
+    path of a map file."""
+    if spec is None:
+        return RoadMap.from_file(DEFAULT_MAP)
+    if spec.startswith("grid:"):
+        size = spec[len("grid:") :].lower().split("x")
+        if len(size) != 2 or not all(part.isdigit() for part in size):
+            raise ValueError(f"map must be grid:WxH (e.g. grid:6x6) or a map file, got {spec!r}")
+        return RoadMap(grid_map(int(size[0]), int(size[1])), spec)
+    if not Path(spec).is_file():
+        raise ValueError(f"map must be grid:WxH (e.g. grid:6x6) or a map file; no file {spec!r}")
+    return RoadMap.from_file(spec)
 
 
 class RoadMap:
@@ -102,7 +156,7 @@ class RoadMap:
     Attributes:
         rows: the map text, one string per row.
         width, height: size in squares.
-        cities: city number (1..6) -> its cell. city_at: the inverse.
+        cities: city number (1..n) -> its cell. city_at: the inverse.
         routes: road cell -> per action the Route of the move, or None where it is masked.
         masks: road cell -> read-only int8 action mask (1 = valid), shape (9,).
         road_bits: read-only float64 array, per road cell a row (N, E, S, W), 1.0 where the neighbour square is
@@ -129,26 +183,29 @@ class RoadMap:
         for y, line in enumerate(lines):
             for x, ch in enumerate(line):
                 if ch in CITY_CHARS:
-                    if int(ch) in self.cities:
+                    number = CITY_CHARS.index(ch) + 1
+                    if number in self.cities:
                         raise ValueError(
-                            f"traffic map {source}: city {ch} appears twice, at {self.cities[int(ch)]} and {(x, y)}"
+                            f"traffic map {source}: city {ch} appears twice, at {self.cities[number]} and {(x, y)}"
                         )
-                    self.cities[int(ch)] = (x, y)
+                    self.cities[number] = (x, y)
                 elif ch not in "#.":
                     raise ValueError(
-                        f"traffic map {source}: unknown character {ch!r} at (x={x}, y={y}); "
-                        f"use '1'..'6' for cities, '#' for road, '.' for empty"
+                        f"traffic map {source}: unknown character {ch!r} at (x={x}, y={y}); use '1'..'9' and then "
+                        f"'a'..'w' for cities 1..{MAX_CITIES}, '#' for road, '.' for empty"
                     )
                 if ch != ".":
                     road.add((x, y))
-        missing = [c for c in range(1, 7) if c not in self.cities]
+        missing = [CITY_CHARS[c - 1] for c in range(1, max(self.cities, default=0) + 1) if c not in self.cities]
         if missing:
-            raise ValueError(f"traffic map {source}: missing city {', '.join(map(str, missing))}")
+            raise ValueError(f"traffic map {source}: missing city {', '.join(missing)}")
+        if len(self.cities) < MIN_CITIES:
+            raise ValueError(f"traffic map {source}: needs at least {MIN_CITIES} cities, got {len(self.cities)}")
         self.city_at: dict[Cell, int] = {cell: c for c, cell in self.cities.items()}
         self.dist = {c: road_distances(cell, road) for c, cell in self.cities.items()}
-        cut_off = [c for c in range(2, 7) if self.cities[c] not in self.dist[1]]
+        cut_off = [CITY_CHARS[c - 1] for c in sorted(self.cities) if self.cities[c] not in self.dist[1]]
         if cut_off:
-            raise ValueError(f"traffic map {source}: no road from city 1 to city {', '.join(map(str, cut_off))}")
+            raise ValueError(f"traffic map {source}: no road from city 1 to city {', '.join(cut_off)}")
         self.routes: dict[Cell, tuple[Route | None, ...]] = {}
         self.masks: dict[Cell, np.ndarray] = {}
         self.road_row: dict[Cell, int] = {}
@@ -212,11 +269,12 @@ def collisions(routes: dict[str, Route], cities: dict[Cell, int] | set[Cell]) ->
 
 
 class TrafficWorld(ParallelWorld):
-    """Traffic control with the PettingZoo Parallel API (agents "A".."F"; rules in the module docstring).
+    """Traffic control with the PettingZoo Parallel API (agents "A".., AGENT_IDS; rules in the module docstring).
 
     Args:
-        map_path: a map file; None for the default map.
-        vehicles: team size, 1..6 (A.. in order).
+        map_path: a map file; None for the default map (or `map`).
+        map: "grid:WxH" for a generated grid (grid_map) or the path of a map file; None for the default map.
+        vehicles: team size, 1..32 and at most the map's cities (AGENT_IDS in order).
         max_steps: step limit of a trial, >= 1.
         sigma: NAM critical-point distance in squares, > 0.
         epsilon: NAM dummy value, in [0, 1).
@@ -233,13 +291,20 @@ class TrafficWorld(ParallelWorld):
         self,
         map_path: str | None = None,
         vehicles: int = 4,
+        map: str | None = None,
         max_steps: int = 40,
         sigma: float = 5.0,
         epsilon: float = 0.001,
         render_mode: str | None = None,
     ) -> None:
-        if isinstance(vehicles, bool) or not isinstance(vehicles, int) or not 1 <= vehicles <= 6:
-            raise ValueError(f"vehicles must be an integer in 1..6, got {vehicles!r}")
+        if map is not None and map_path is not None:
+            raise ValueError("give the traffic map as map or as map_path, not both")
+        road_map = load_map(map if map_path is None else map_path)
+        most = min(MAX_VEHICLES, len(road_map.cities))
+        if isinstance(vehicles, bool) or not isinstance(vehicles, int) or not 1 <= vehicles <= most:
+            raise ValueError(
+                f"vehicles must be an integer in 1..{most} on this map ({len(road_map.cities)} cities), got {vehicles!r}"
+            )
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
             raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
         if not sigma > 0:
@@ -247,12 +312,12 @@ class TrafficWorld(ParallelWorld):
         if not 0 <= epsilon < 1:
             raise ValueError(f"epsilon must be in [0, 1), got {epsilon!r}")
         super().__init__(spaces.Box(0.0, 1.0, (OBS_DIM,), np.float64), spaces.Discrete(len(ACTIONS)), render_mode)
-        self.map = RoadMap.from_file(DEFAULT_MAP if map_path is None else map_path)
+        self.map = road_map
         self.vehicles, self.max_steps = vehicles, max_steps
         self.sigma, self.epsilon = float(sigma), float(epsilon)
         self.possible_agents = list(AGENT_IDS[:vehicles])
         self.starts: dict[str, Cell] = {a: self.map.cities[k + 1] for k, a in enumerate(self.possible_agents)}
-        self.targets = {a: TARGETS[a] for a in self.possible_agents}
+        self.targets = {a: vehicle_targets(k, len(self.map.cities)) for k, a in enumerate(self.possible_agents)}
         self.pos: dict[str, Cell] = dict(self.starts)
         self.visited: dict[str, set[int]] = {a: set() for a in self.possible_agents}
         self.steps = 0
@@ -338,13 +403,14 @@ class TrafficWorld(ParallelWorld):
         return nam_state(0, team, target, self.sigma, self.epsilon, self.map.road_bits[self.map.road_row[here]])
 
     def text(self) -> str:
-        """The map with each vehicle on the road as its letter ('*' for several in one city), then one line
+        """The map with each vehicle on the road as its id's first letter (A..F, V beyond; '*' for several in one
+        city), then one line
         per vehicle on the road (cell, current target, visited targets) and the step count."""
         rows = [list(row) for row in self.map.rows]
         lines = []
         for agent in self.agents:
             x, y = self.pos[agent]
-            rows[y][x] = "*" if rows[y][x] in AGENT_IDS else agent
+            rows[y][x] = "*" if rows[y][x] in VEHICLE_MARKS else agent[0]
             visited = ",".join(map(str, sorted(self.visited[agent]))) or "-"
             lines.append(f"{agent} at {(x, y)} target {self.current_target(agent)} visited {visited}")
         picture = ["".join(r) for r in rows]

@@ -27,8 +27,10 @@ Policy = Callable[[TrafficWorld], dict[str, int]]
 POLICIES = ("random", "shortest", "avoiding")
 
 
-def make_policy(name: str, rng: np.random.Generator) -> Policy:
-    """A fresh policy of the named kind for one trial, drawing its randomness from `rng`."""
+def make_policy(name: str, rng: np.random.Generator, vehicles: int = 6) -> Policy:
+    """A fresh policy of the named kind for one trial of up to `vehicles` vehicles, drawing its randomness from
+    `rng` (the priority order of "avoiding" is a permutation of at least six, so a team of up to six draws the
+    same one whatever its size)."""
     if name == "random":
         return lambda world: {a: int(rng.choice(np.flatnonzero(world.map.masks[world.pos[a]]))) for a in world.agents}
     if name == "shortest":
@@ -36,7 +38,8 @@ def make_policy(name: str, rng: np.random.Generator) -> Policy:
             a: _greedy(world, a, world.map.dist[world.current_target(a)], {}, rng)[0] for a in world.agents
         }
     if name == "avoiding":
-        rank = dict(zip(AGENT_IDS, rng.permutation(len(AGENT_IDS))))
+        ranked = max(6, vehicles)
+        rank = dict(zip(AGENT_IDS[:ranked], rng.permutation(ranked)))
         return lambda world: _avoiding(world, sorted(world.agents, key=rank.__getitem__), rng)
     raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
 
@@ -78,7 +81,7 @@ def _avoiding(world: TrafficWorld, order: list[str], rng: np.random.Generator) -
 
 def play(world: TrafficWorld, name: str, seed: int) -> dict[str, str]:
     """Play one trial of policy `name` (randomness from `seed`); returns each vehicle's outcome."""
-    policy = make_policy(name, np.random.default_rng(seed))
+    policy = make_policy(name, np.random.default_rng(seed), len(world.possible_agents))
     world.reset(seed=seed)
     outcomes = {}
     while world.agents:
