@@ -384,17 +384,29 @@ def test_unknown_policy():
 # ----------------------------------------------------------------------------------------------- generated maps
 
 
-def test_grid_map_puts_cities_clockwise_on_the_outer_ring():
+def test_grid_map_puts_each_group_of_cities_a_third_of_the_ring_apart():
+    """Cities on the outer ring's junctions; the ring cut into three arcs, city 3g + m + 1 is the g-th junction
+    of arc m (clockwise from the north-west corner), the leftover junctions go to the last cities in ring
+    order; at most 32 cities."""
     from world_server.domains.traffic import grid_map
 
-    assert grid_map(3, 3) == "1##2##3\n#..#..#\n#..#..#\n8#####4\n#..#..#\n#..#..#\n7##6##5\n"
-    assert grid_map(4, 2).splitlines() == ["1##2##3##4", "#..#..#..#", "#..#..#..#", "8##7##6##5"]
+    assert grid_map(3, 3) == "1##4##2\n#..#..#\n#..#..#\n8#####5\n#..#..#\n#..#..#\n6##3##7\n"
+    assert grid_map(4, 2).splitlines() == ["1##4##2##5", "#..#..#..#", "#..#..#..#", "8##6##3##7"]
     assert grid_map(6, 6) == grid_map(6, 6)  # deterministic
     for spec, cities, side in (("grid:6x6", 20, 16), ("grid:9x9", 32, 25), ("grid:12x12", 32, 34)):
         w = TrafficWorld(map=spec, vehicles=3)
         assert len(w.map.cities) == cities and w.map.width == w.map.height == side
-    big = TrafficWorld(map="grid:12x12", vehicles=3).map
-    assert big.cities[10] == (27, 0) and big.rows[0][27] == "a" and big.cities[32] == (6, 33)
+    big = TrafficWorld(map="grid:12x12", vehicles=3).map  # 44 ring junctions: the first 32 clockwise
+    assert [big.cities[c] for c in (10, 11, 12, 31, 32)] == [(9, 0), (33, 6), (27, 33), (33, 27), (6, 33)]
+    assert big.rows[0][9] == "a"
+
+
+def test_step_limit_of_a_map_is_four_times_its_longest_tour():
+    from world_server.domains.traffic import default_max_steps, load_map
+
+    assert TrafficWorld().max_steps == TrafficWorld(vehicles=1).max_steps == default_max_steps(load_map(None)) == 40
+    assert TrafficWorld(map="grid:3x3").max_steps == 32  # longest tour 15 squares: 8 steps
+    assert TrafficWorld(map="grid:9x9", max_steps=50).max_steps == 50
 
 
 def test_vehicle_targets_generalise_the_rotation():

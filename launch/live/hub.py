@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from launch.results import WINDOW
+from world_server.domains.herding import SHEPHERD_MARKS
+from world_server.domains.traffic import CITY_CHARS, VEHICLE_MARKS
 
 # How the page draws a domain's text picture (env.text()): character -> (CSS class, "cell" or "piece", label).
 # Characters not listed are background.
@@ -22,12 +24,12 @@ LEGENDS: dict[str, dict[str, tuple[str, str, str]]] = {
     "herding": {
         "=": ("corral", "cell", "corral"),
         "o": ("sheep", "piece", "sheep"),
-        **{str(i): ("shepherd", "piece", "shepherd") for i in range(3)},
+        **{c: ("shepherd", "piece", "shepherd") for c in SHEPHERD_MARKS},
     },
     "traffic": {
         "#": ("road", "cell", "road"),
-        **{str(i): ("city", "cell", "city") for i in range(1, 7)},
-        **{c: ("vehicle", "piece", "vehicle") for c in "ABCDEF"},
+        **{c: ("city", "cell", "city") for c in CITY_CHARS},
+        **{c: ("vehicle", "piece", "vehicle") for c in VEHICLE_MARKS},
         "*": ("vehicle", "piece", "vehicles in a city"),
     },
     "minefield": {

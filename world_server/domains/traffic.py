@@ -61,8 +61,8 @@ their road distance, and hence their Chebyshev distance, is at most 4; a neighbo
 d < sigma, so sigma = 5 is the smallest value under which every vehicle that could collide with this one in the
 next step, speed-2 head-on included, is seen. The same sigma applies to the target distance D_t.
 
-max_steps = 40 (default): the shortest tours take 8 steps (A, B, C: 16 squares) and 10 steps (D: 20 squares)
-at full speed, and the collision-free hand policy of traffic_policies.py, which waits and detours, needed at
+max_steps = 40 (default; on another map four times its longest tour at full speed, default_max_steps): the
+shortest tours take 8 steps (A, B, C: 16 squares) and 10 steps (D: 20 squares) at full speed, and the collision-free hand policy of traffic_policies.py, which waits and detours, needed at
 most 21 in 1,000 trials; 40 leaves room for learners. Random driving rarely succeeds: a lone random vehicle
 (A) within 40 steps about 5% of the time, a team of four about 1%, most random vehicles colliding; even with
 200 steps a random team succeeds only ~7% (`falconet baselines traffic` measures these).
@@ -130,9 +130,21 @@ def grid_map(columns: int, rows: int) -> str:
     ]
     ring = [(i, 0) for i in range(columns)] + [(columns - 1, j) for j in range(1, rows)]  # clockwise
     ring += [(i, rows - 1) for i in reversed(range(columns - 1))] + [(0, j) for j in reversed(range(1, rows - 1))]
-    for number, (i, j) in enumerate(ring[:MAX_CITIES]):
+    ring = ring[:MAX_CITIES]
+    for number, k in enumerate(_spread_groups(len(ring))):
+        i, j = ring[k]
         cells[GRID_SPACING * j][GRID_SPACING * i] = CITY_CHARS[number]
     return "\n".join("".join(row) for row in cells) + "\n"
+
+
+def _spread_groups(n: int) -> list[int]:
+    """Positions 0..n-1 round a ring in city order, so that each group of three cities (vehicle_targets) lies
+    a third of the ring apart: the ring is cut into three equal arcs, city 3g + m + 1 is the g-th position of
+    arc m, and the n mod 3 positions left over go to the last cities in ring order."""
+    arcs = [list(range(m * n // 3, (m + 1) * n // 3)) for m in range(3)]
+    groups = n // 3
+    order = [arcs[m][g] for g in range(groups) for m in range(3)]
+    return order + sorted(p for arc in arcs for p in arc[groups:])
 
 
 def load_map(spec: str | None) -> RoadMap:
@@ -268,6 +280,20 @@ def collisions(routes: dict[str, Route], cities: dict[Cell, int] | set[Cell]) ->
     return hit
 
 
+def default_max_steps(road_map: RoadMap) -> int:
+    """The step limit of a map: four times the longest of the shortest tours (start, then both targets in the
+    better order) of every vehicle the map can hold, in steps at speed 2 (40 on the default map, whose longest
+    tour is 20 squares)."""
+    n, longest = len(road_map.cities), 0
+    for k in range(n):
+        here, (a, b) = road_map.cities[k + 1], vehicle_targets(k, n)
+        dist = road_map.dist
+        longest = max(
+            longest, min(dist[a][here] + dist[b][road_map.cities[a]], dist[b][here] + dist[a][road_map.cities[b]])
+        )
+    return 4 * -(-longest // 2)
+
+
 class TrafficWorld(ParallelWorld):
     """Traffic control with the PettingZoo Parallel API (agents "A".., AGENT_IDS; rules in the module docstring).
 
@@ -275,7 +301,7 @@ class TrafficWorld(ParallelWorld):
         map_path: a map file; None for the default map (or `map`).
         map: "grid:WxH" for a generated grid (grid_map) or the path of a map file; None for the default map.
         vehicles: team size, 1..32 and at most the map's cities (AGENT_IDS in order).
-        max_steps: step limit of a trial, >= 1.
+        max_steps: step limit of a trial, >= 1; None: default_max_steps of the map (40 on the default map).
         sigma: NAM critical-point distance in squares, > 0.
         epsilon: NAM dummy value, in [0, 1).
         render_mode: None or "ansi".
@@ -292,7 +318,7 @@ class TrafficWorld(ParallelWorld):
         map_path: str | None = None,
         vehicles: int = 4,
         map: str | None = None,
-        max_steps: int = 40,
+        max_steps: int | None = None,
         sigma: float = 5.0,
         epsilon: float = 0.001,
         render_mode: str | None = None,
@@ -305,7 +331,7 @@ class TrafficWorld(ParallelWorld):
             raise ValueError(
                 f"vehicles must be an integer in 1..{most} on this map ({len(road_map.cities)} cities), got {vehicles!r}"
             )
-        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1):
             raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
         if not sigma > 0:
             raise ValueError(f"sigma must be > 0, got {sigma!r}")
@@ -313,7 +339,8 @@ class TrafficWorld(ParallelWorld):
             raise ValueError(f"epsilon must be in [0, 1), got {epsilon!r}")
         super().__init__(spaces.Box(0.0, 1.0, (OBS_DIM,), np.float64), spaces.Discrete(len(ACTIONS)), render_mode)
         self.map = road_map
-        self.vehicles, self.max_steps = vehicles, max_steps
+        self.vehicles = vehicles
+        self.max_steps = default_max_steps(road_map) if max_steps is None else max_steps
         self.sigma, self.epsilon = float(sigma), float(epsilon)
         self.possible_agents = list(AGENT_IDS[:vehicles])
         self.starts: dict[str, Cell] = {a: self.map.cities[k + 1] for k, a in enumerate(self.possible_agents)}
