@@ -4,8 +4,9 @@ A `Policy` is one shepherd's move from its own 21-float NAM state and its action
 every shepherd's move from the world. `stay_policy` and `random_policy` are the floor. `nam_policy` is
 written for the fleeing sheep (`sheep_model="flee"`); `team_policy` for the encircling sheep
 (`sheep_model="encircle"`): each shepherd takes its own side (west, north, east: its index modulo 3) of its
-target sheep (the nearest one on the field), seeing only its NAM state. `lone_herder` is one shepherd with full information trying to win alone while the
-others stay. docs/worlds.md gives the measured figures (`falconet baselines herding`).
+target sheep (the nearest one on the field), seeing only its NAM state. `lone_herder` is one shepherd with full
+information trying to win alone while the others stay. docs/worlds.md gives the measured figures (`falconet
+baselines herding`).
 """
 
 from __future__ import annotations
@@ -136,7 +137,8 @@ def alone(index: int, policy: Policy) -> TeamPolicy:
 
 
 def lone_herder(index: int) -> TeamPolicy:
-    """Shepherd `index` herds alone with full information; the others stay.
+    """Shepherd `index` herds its target sheep (the nearest one on the field) alone with full information; the
+    others stay.
 
     It knows the sheep's rule for the encircling sheep: alone it can close one side, and the sheep then runs
     for its nearest other open border. Each step it picks the side whose closing sends the sheep to the best
