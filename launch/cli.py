@@ -127,6 +127,15 @@ def _add_distributed_options(p: argparse.ArgumentParser) -> None:
         metavar="ID,ID",
         help="agents not started here: they join with `falconet agent --connect ... --run NAME-s<s> --id ID`",
     )
+    g.add_argument(
+        "--hosts",
+        type=int,
+        default=1,
+        metavar="K",
+        help="spread the agent processes round-robin over K network namespaces, simulated hosts each behind "
+        "a veth pair, with router, store and world on this side (needs root and `ip`; docs/hosts.md; default "
+        "1: no namespaces)",
+    )
     add_flag(g, "join_timeout", help="seconds the world waits for the store and every agent")
     add_flag(g, "action_timeout")
     add_flag(g, "max_restarts")
@@ -209,6 +218,7 @@ def _distributed_options(config: RunConfig, args: argparse.Namespace) -> Distrib
         resume=args.resume is not None,
         policy=args.policy,
         max_lag=args.max_lag,
+        hosts=args.hosts,
         **({"transport": args.transport} if args.transport else {}),
     )
     if secure:

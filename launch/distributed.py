@@ -25,8 +25,9 @@ import zenoh
 
 from launch.checkpoint import read_run, start_run, write_run
 from launch.config import RunConfig
+from launch.hosts import MAX_HOSTS, Host, Hosts, HostsError
 from launch.results import WINDOW, Progress, SeedResult, TrialsCsvRow
-from launch.router import Router, local_router
+from launch.router import Router, free_port, local_router
 from launch.secure import SecureSetup
 from policy_store.replica import replica_figures
 from wire import (
@@ -73,6 +74,7 @@ class Child:
     module: str = ""
     args: list[str] = field(default_factory=list)
     restarts: int = 0
+    prefix: list[str] = field(default_factory=list)  # runs `python -m module` inside it (ip netns exec NS)
     exited: threading.Event = field(default_factory=threading.Event)
 
     @property
@@ -97,8 +99,17 @@ class ProcessGroup:
         self.children: list[Child] = []
         log_dir.mkdir(parents=True, exist_ok=True)
 
-    def spawn(self, name: str, role: str, module: str, args: list[str], restarts: int = 0, note: str = "") -> Child:
-        """Start `python -m module args`; a restart (restarts > 0) replaces the child of that name and appends
+    def spawn(
+        self,
+        name: str,
+        role: str,
+        module: str,
+        args: list[str],
+        restarts: int = 0,
+        note: str = "",
+        prefix: list[str] | None = None,
+    ) -> Child:
+        """Start `[prefix] python -m module args`; a restart (restarts > 0) replaces the child of that name and appends
         to its log after a marker line (`note`), as does every start of a resumed run (`append`)."""
         log_path, pid_path = self.log_dir / f"{name}.log", self.log_dir / f"{name}.pid"
         with open(log_path, "ab" if restarts or self.append else "wb") as log_file:
@@ -107,7 +118,7 @@ class ProcessGroup:
                 log_file.write(f"--- falconet launcher: {what} of {name}{note} ---\n".encode())
                 log_file.flush()
             popen = subprocess.Popen(
-                [sys.executable, "-m", module, *args, "--exit-with-parent", str(os.getpid())],
+                [*(prefix or []), sys.executable, "-m", module, *args, "--exit-with-parent", str(os.getpid())],
                 stdin=subprocess.DEVNULL,
                 stdout=log_file,
                 stderr=subprocess.STDOUT,
@@ -115,7 +126,7 @@ class ProcessGroup:
                 close_fds=True,
             )
         pid_path.write_text(f"{popen.pid}\n")
-        child = Child(name, role, popen, log_path, module, list(args), restarts)
+        child = Child(name, role, popen, log_path, module, list(args), restarts, list(prefix or []))
         self.children = [c for c in self.children if c.name != name] + [child]
 
         def wait() -> None:
@@ -220,7 +231,7 @@ class Supervisor:
                 note = f" (previous exit status {_status(old.popen.returncode)})"
                 started.append(
                     self.group.spawn(
-                        name, old.role, old.module, restart_args(old.role, old.args), old.restarts + 1, note
+                        name, old.role, old.module, restart_args(old.role, old.args), old.restarts + 1, note, old.prefix
                     )
                 )
         return started
@@ -287,9 +298,18 @@ class DistributedOptions:
     # replica runs and client for central ones (over peers a central agent's last learns of a trial may reach
     # the store after the world reads the trial's node counts; a replica agent waits until its learns are in)
     transport: str | None = None
+    # the local agents spread round-robin over this many network namespaces (launch.hosts, docs/hosts.md);
+    # 1: every process on this host, no namespaces
+    hosts: int = 1
 
     def __post_init__(self) -> None:
         self.run = check_name("--run", self.run or f"falconet-{secrets.token_hex(3)}")
+        if isinstance(self.hosts, bool) or not isinstance(self.hosts, int) or not 1 <= self.hosts <= MAX_HOSTS:
+            raise ValueError(f"--hosts must be an integer from 1 to {MAX_HOSTS}, got {self.hosts!r}")
+        if self.hosts > 1 and self.connect:
+            raise ValueError(
+                "--hosts K > 1 runs its own router, listening on the namespaces' veths; leave out --connect"
+            )
         if self.transport is None:
             self.transport = default_transport("peer" if self.policy == "replica" else "client")
         if self.transport not in TRANSPORTS:
@@ -366,8 +386,18 @@ def run_distributed(
     # Ctrl-C (or `kill -INT`) must still stop it so that --resume can continue, as in the in-process runner.
     previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     router: Router | None = None
+    hosts = Hosts(options.hosts)
+    placed: dict[str, tuple[Host, list[str]]] = {}  # local agent -> its host and the router endpoint there
     try:
-        if options.connect:
+        if options.hosts > 1:
+            try:
+                hosts.open()
+            except HostsError as exc:
+                raise RunFailed(str(exc)) from None
+            router, endpoints, placed = _hosts_router(hosts, [a for a in agents if a not in options.remote_agents])
+            session = router.session
+            assert session is not None  # an open router has its session
+        elif options.connect:
             configure_runtime()  # the launcher's own session: callbacks that only enqueue
             session = zenoh.open(
                 make_config("client", options.connect, [], options.config_file("launcher"), options.connect_timeout)
@@ -386,7 +416,7 @@ def run_distributed(
             results, summaries = [], []
             for seed in config.seed_list:
                 result, summary = _run_seed(
-                    session, endpoints, config, world_options, agents, seed, options, out, stream, live
+                    session, endpoints, config, world_options, agents, seed, options, out, stream, live, placed
                 )
                 results.append(result)
                 summaries.append(summary)
@@ -397,8 +427,27 @@ def run_distributed(
     finally:
         if router is not None:
             router.close()
+        hosts.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def _hosts_router(hosts: Hosts, agents: list[str]) -> tuple[Router, list[str], dict[str, tuple[Host, list[str]]]]:
+    """The embedded router of a run over `hosts`: one port on loopback and on every veth's host end; returns
+    it, the endpoint of store and world (the first host end: peers listen on the address they reach the router
+    from, and every namespace routes to it) and each agent's host and router endpoint (round-robin)."""
+    for attempt in range(5):
+        port = free_port()
+        listen = [f"tcp/127.0.0.1:{port}", *(f"tcp/{h.host_ip}:{port}" for h in hosts.hosts)]
+        try:
+            router = Router(listen).open()
+            break
+        except Exception:  # the port was taken meanwhile
+            if attempt == 4:
+                raise
+    log.info("router listening on %s", ", ".join(listen))
+    placed = {agent: (host, [f"tcp/{host.host_ip}:{port}"]) for agent, host in hosts.assign(agents).items()}
+    return router, [f"tcp/{hosts.hosts[0].host_ip}:{port}"], placed
 
 
 def resume_run(config: RunConfig, run: str | None = None) -> str:
@@ -466,7 +515,9 @@ def _run_seed(
     out: Path,
     stream,
     live: Callable[[zenoh.Session, str], Callable[[], None]] | None = None,
+    placed: dict[str, tuple[Host, list[str]]] | None = None,
 ) -> tuple[SeedResult, dict]:
+    placed = placed or {}
     run = f"{options.run}-s{seed}"
     keys = Keys(run)
     log_dir, rows = out / "logs" / run, rows_path(out, run)
@@ -483,10 +534,9 @@ def _run_seed(
     detach_live = live(session, run) if live is not None else None
     group = ProcessGroup(log_dir, events, append=bool(done))
     transport = child_transport(options, endpoints)
-    common = ["--run", run, "--log-level", options.log_level, "--connect-timeout", str(options.connect_timeout)]
-    common += ["--transport", transport]
-    for ep in endpoints:
-        common += ["--connect", ep]
+    base = ["--run", run, "--log-level", options.log_level, "--connect-timeout", str(options.connect_timeout)]
+    base += ["--transport", transport]
+    common = [*base, *_connect_args(endpoints)]
     progress = Progress(f"{config.domain} seed {seed} (distributed)", config.trials, stream=stream)
     progress.recent = [r.success for r in done[-WINDOW:]]  # the moving success continues across a resume
     bus_rows: list[TrialRecord] = []
@@ -516,12 +566,14 @@ def _run_seed(
         )
         for agent in agents:
             if agent not in options.remote_agents:
+                host, host_endpoints = placed.get(agent, (None, endpoints))
                 group.spawn(
                     f"agent-{agent}",
                     "agent",
                     "agent_node",
                     [
-                        *common,
+                        *base,
+                        *_connect_args(host_endpoints),
                         *options.config_args("agent", agent),
                         "--id",
                         agent,
@@ -539,6 +591,7 @@ def _run_seed(
                             else []
                         ),
                     ],
+                    prefix=host.exec_prefix() if host else None,
                 )
         if options.remote_agents:
             print(
@@ -641,9 +694,24 @@ def _run_seed(
         raise RunFailed(f"run {run}: the world reported {len(records[0])} of {config.trials} trials")
     if options.policy == "replica":
         summary = {**summary, "replica": _replica_figures(log_dir, agents, options)}
+    if placed:
+        summary = {**summary, "hosts": _hosts_record(placed)}
     return _seed_result(
         run, seed, records, agents, options, bus_rows, summary, invalid.count, supervisor.restarts(), len(done)
     )
+
+
+def _connect_args(endpoints: list[str]) -> list[str]:
+    return [arg for ep in endpoints for arg in ("--connect", ep)]
+
+
+def _hosts_record(placed: dict[str, tuple[Host, list[str]]]) -> dict:
+    """distributed.json's `hosts`: every namespace with its veth and addresses, and each agent's namespace."""
+    hosts = sorted({host for host, _ in placed.values()}, key=lambda h: h.index)
+    return {
+        "namespaces": [h.to_dict() for h in hosts],
+        "agents": {agent: host.ns for agent, (host, _) in placed.items()},
+    }
 
 
 def _stats_path(log_dir: Path, agent: str, resumed: bool) -> Path:

@@ -1,27 +1,25 @@
 """Separate hosts, simulated: the agents run in a network namespace of their own.
 
-The test creates a namespace `falconet-<random>` and a veth pair with a private /30 (10.203.<x>.0/30, x
-random and not in use here): the host end 10.203.<x>.1 stays in this namespace, the other end 10.203.<x>.2
-goes into the new one. The router listens on the host end only, the launcher (store and world) connects to it
-there, and the three shepherds are started inside the namespace with `ip netns exec`, so their only way to
-the router is the veth link, as from another machine. The namespace and the veth pair are always removed.
-Skipped, with the reason, when `ip` is missing or the namespace cannot be created (not root, no
-CAP_NET_ADMIN).
+The fixtures create network namespaces `falconet-<random>` joined to this one by veth pairs on private /30s
+(launch.hosts, docs/hosts.md): the host end stays in this namespace, the other end goes into the new one. Here
+the router listens on the host end only, the launcher (store and world) connects to it there, and the three
+shepherds are started inside the namespace with `ip netns exec`, so their only way to the router is the veth
+link, as from another machine. The namespaces and veth pairs are always removed. Skipped, with the reason,
+when `ip` is missing or a namespace cannot be created (not root, no CAP_NET_ADMIN).
 """
 
 from __future__ import annotations
 
-import random
 import secrets
-import shutil
 import signal
-import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from types import SimpleNamespace
 
 import pytest
 from helpers import falconet
 
+from launch.hosts import Host, Hosts, ip, unavailable
 from launch.router import free_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.netns, pytest.mark.slow, pytest.mark.timeout(150)]
@@ -30,57 +28,39 @@ REPO = Path(__file__).resolve().parents[1]
 AGENTS = ["shepherd-0", "shepherd-1", "shepherd-2"]
 
 
-def _ip(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30)
+def skip_without_namespaces() -> None:
+    """Skip the test, with the reason, where no network namespace can be created."""
+    why = unavailable()
+    if why is not None:
+        pytest.skip(f"cannot simulate other hosts: {why}")
 
 
-def _free_subnet() -> int:
-    """x such that no address of this namespace lies in 10.203.x.0/24."""
-    used = _ip("-4", "-o", "addr", "show").stdout
-    for _ in range(50):
-        x = random.randint(1, 254)
-        if f" 10.203.{x}." not in used:
-            return x
-    pytest.skip("no free 10.203.x.0/24 subnet for the test's veth pair")
+def assert_removed(names: list[str], veths: list[str]) -> None:
+    """None of these namespaces and veths is left."""
+    namespaces, links = ip("netns", "list").stdout, ip("-o", "link", "show").stdout
+    for ns in names:
+        assert ns not in namespaces, f"network namespace {ns} left behind"
+    for veth in veths:
+        assert veth not in links, f"veth {veth} left behind"
+
+
+@contextmanager
+def simulated_hosts(count: int) -> Iterator[Hosts]:
+    """`count` namespaces (launch.hosts.Hosts), checked to be gone afterwards; skips where none can be made."""
+    skip_without_namespaces()
+    hosts = Hosts(count).open()
+    try:
+        yield hosts
+    finally:
+        hosts.close()
+        assert_removed([h.ns for h in hosts.hosts], [h.host_if for h in hosts.hosts])
 
 
 @pytest.fixture
-def two_hosts():
-    """A network namespace joined to this one by a veth pair; yields its name and both addresses."""
-    if shutil.which("ip") is None:
-        pytest.skip("`ip` (iproute2) is not installed: cannot simulate a second host")
-    tag = secrets.token_hex(3)
-    ns, host_if, ns_if = f"falconet-{tag}", f"fh{tag}", f"fn{tag}"
-    made_ns = made_link = False
-    try:
-        r = _ip("netns", "add", ns)
-        if r.returncode != 0:
-            pytest.skip(f"cannot create a network namespace (needs root or CAP_NET_ADMIN): {r.stderr.strip()}")
-        made_ns = True
-        r = _ip("link", "add", host_if, "type", "veth", "peer", "name", ns_if)
-        if r.returncode != 0:
-            pytest.skip(f"cannot create a veth pair: {r.stderr.strip()}")
-        made_link = True
-        x = _free_subnet()
-        host_ip, ns_ip = f"10.203.{x}.1", f"10.203.{x}.2"
-        for cmd in (
-            ["link", "set", ns_if, "netns", ns],
-            ["addr", "add", f"{host_ip}/30", "dev", host_if],
-            ["link", "set", host_if, "up"],
-            ["netns", "exec", ns, "ip", "addr", "add", f"{ns_ip}/30", "dev", ns_if],
-            ["netns", "exec", ns, "ip", "link", "set", ns_if, "up"],
-            ["netns", "exec", ns, "ip", "link", "set", "lo", "up"],
-        ):
-            r = _ip(*cmd)
-            assert r.returncode == 0, f"ip {' '.join(cmd)}: {r.stderr.strip()}"
-        yield SimpleNamespace(ns=ns, host_ip=host_ip, ns_ip=ns_ip)
-    finally:
-        if made_link:
-            _ip("link", "del", host_if)  # removes both ends (the peer is in the namespace, if it got there)
-        if made_ns:
-            _ip("netns", "del", ns)
-        assert ns not in _ip("netns", "list").stdout, f"network namespace {ns} left behind"
-        assert host_if not in _ip("-o", "link", "show").stdout, f"veth {host_if} left behind"
+def two_hosts() -> Iterator[Host]:
+    """A network namespace joined to this one by a veth pair (its name `ns`, addresses `host_ip`, `ns_ip`)."""
+    with simulated_hosts(1) as hosts:
+        yield hosts.hosts[0]
 
 
 def test_herding_with_agents_on_another_host(two_hosts, processes, tmp_path):
