@@ -394,7 +394,8 @@ def run_distributed(
                 hosts.open()
             except HostsError as exc:
                 raise RunFailed(str(exc)) from None
-            router, endpoints, placed = _hosts_router(hosts, [a for a in agents if a not in options.remote_agents])
+            local = [a for a in agents if a not in options.remote_agents]
+            router, endpoints, placed = _hosts_router(hosts, local, options.config_file("router"))
             session = router.session
             assert session is not None  # an open router has its session
         elif options.connect:
@@ -432,7 +433,9 @@ def run_distributed(
             signal.signal(sig, handler)
 
 
-def _hosts_router(hosts: Hosts, agents: list[str]) -> tuple[Router, list[str], dict[str, tuple[Host, list[str]]]]:
+def _hosts_router(
+    hosts: Hosts, agents: list[str], config_file: str | None
+) -> tuple[Router, list[str], dict[str, tuple[Host, list[str]]]]:
     """The embedded router of a run over `hosts`: one port on loopback and on every veth's host end; returns
     it, the endpoint of store and world (the first host end: peers listen on the address they reach the router
     from, and every namespace routes to it) and each agent's host and router endpoint (round-robin)."""
@@ -440,7 +443,7 @@ def _hosts_router(hosts: Hosts, agents: list[str]) -> tuple[Router, list[str], d
         port = free_port()
         listen = [f"tcp/127.0.0.1:{port}", *(f"tcp/{h.host_ip}:{port}" for h in hosts.hosts)]
         try:
-            router = Router(listen).open()
+            router = Router(listen, config_file=config_file).open()
             break
         except Exception:  # the port was taken meanwhile
             if attempt == 4:
