@@ -13,7 +13,8 @@ What a run keeps under its output directory OUT:
   `CheckpointError` naming the file, never loaded.
 - `OUT/checkpoint/seed<k>/rows.csv`: that seed's trial rows so far (the trials.csv columns), appended and
   fsynced before each state.ckpt; only its first `trial` rows count (a crash between the two leaves extra
-  rows, which the next checkpoint drops).
+  rows, which the next checkpoint drops). An append that fails (a full disk) is truncated away again, and the
+  error names the file and the free space.
 
 Nothing else needs saving: the world is reseeded at every reset with `trial_seed(seed, trial)` (it carries
 no randomness across trials), and a learner holds nothing between trials besides epsilon and its RNG.
@@ -34,7 +35,7 @@ from typing import Any
 from launch.config import SENSING_OPTION, RunConfig
 from launch.results import TRIAL_COLUMNS, TrialsCsvRow
 from policy_store.field import CognitiveField, SnapshotError, seal, unseal
-from policy_store.wal import write_atomic
+from policy_store.wal import write_atomic, write_failed
 from wire.cli import DEFAULTS
 
 RUN_FILE = "run.json"
@@ -98,10 +99,18 @@ class SeedCheckpoint:
         if not self._rows_on_disk:  # fresh, or the file may hold rows past the loaded checkpoint
             write_atomic(self.rows_path, _csv_text(state.rows, header=True).encode())
         elif len(state.rows) > self._rows_on_disk:
-            with open(self.rows_path, "a", newline="") as fh:
-                fh.write(_csv_text(state.rows[self._rows_on_disk :], header=False))
-                fh.flush()
-                os.fsync(fh.fileno())
+            size = self.rows_path.stat().st_size
+            try:
+                with open(self.rows_path, "a", newline="") as fh:
+                    fh.write(_csv_text(state.rows[self._rows_on_disk :], header=False))
+                    fh.flush()
+                    os.fsync(fh.fileno())
+            except OSError as exc:  # a full disk: no partial row may stay for the next append to follow
+                try:
+                    os.truncate(self.rows_path, size)
+                except OSError:
+                    self._rows_on_disk = None  # the next save rewrites the file whole
+                raise write_failed(exc, self.rows_path) from None
         self._rows_on_disk = len(state.rows)
         write_atomic(self.state_path, _encode(state))
 

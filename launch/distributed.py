@@ -60,7 +60,10 @@ class RunFailed(RuntimeError):
 
 
 # exit statuses a restart would only repeat
-NO_RESTART: dict[int, str] = {Exit.USAGE: "bad arguments", Exit.NEVER_CAME: "what it waited for never came"}
+NO_RESTART: dict[int, str] = {
+    Exit.USAGE: "bad arguments, or files it cannot start from",
+    Exit.NEVER_CAME: "what it waited for never came",
+}
 
 
 @dataclass

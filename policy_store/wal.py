@@ -8,6 +8,7 @@ from corruption, `replay_entries` which entries rebuild each field. Pure: files,
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 import re
@@ -235,22 +236,61 @@ def fsync_dir(directory: str | Path) -> None:
         os.close(fd)
 
 
+def free_space(path: str | Path) -> str:
+    """What is left on the file system of `path` (a directory or a file in one), e.g. "4.0 KiB free of 1.0 MiB
+    on the file system of DIR", for the message of a write that failed."""
+    directory = Path(path) if Path(path).is_dir() else Path(path).parent
+    try:
+        st = os.statvfs(directory)
+    except OSError as exc:
+        return f"free space of {directory} unknown ({exc.strerror or exc})"
+    return f"{_size(st.f_bavail * st.f_frsize)} free of {_size(st.f_blocks * st.f_frsize)} on the file system of {directory}"
+
+
+def _size(n: int) -> str:
+    if n < 1024:
+        return f"{n} bytes"
+    value = n / 1024
+    for unit in ("KiB", "MiB"):
+        if value < 1024:
+            return f"{value:.1f} {unit}"
+        value /= 1024
+    return f"{value:.1f} GiB"
+
+
+def write_failed(exc: OSError, path: str | Path) -> OSError:
+    """`exc` (a failed write to `path`) as an OSError of the same errno whose message names the path and, for
+    a full disk or quota, the free space."""
+    what = exc.strerror or str(exc)
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        what += f"; {free_space(path)}"
+    return OSError(exc.errno, what, str(path))
+
+
 def write_atomic(path: str | Path, blob: bytes) -> None:
-    """Replace `path` by `blob` atomically: a temporary file, fsync, os.replace, fsync of the directory."""
+    """Replace `path` by `blob` atomically: a temporary file, fsync, os.replace, fsync of the directory. When a
+    step fails (a full disk) the temporary file is removed and `path` is left as it was; the OSError names the
+    file and the free space (write_failed)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(blob)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(blob)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise write_failed(exc, path) from None
     fsync_dir(path.parent)
 
 
 class WalWriter:
     """Appends to one log file: `learn` and `create_field` buffer entries, `commit` writes the buffer as one frame
-    with one os.write (then fdatasync with `fsync`). After an OSError the writer refuses further commits (the
-    file may end in a torn frame, which must stay its last).
+    with one os.write (then fdatasync with `fsync`). A write that fails (a full disk) is cut off again: the file
+    is truncated to the frames before it, so it never ends in a torn frame that a later frame would follow, and
+    the writer refuses further commits (its entries were never acknowledged). Should the truncation fail too,
+    the torn frame stays the file's last, which read_log drops.
 
     A frame's payload is a msgpack list of entries, oldest first, each [0, field, action, q, state] (a learn;
     state as raw little-endian float64; [0, field, action, q, state, source, number] for a numbered one) or [1, field, state_dim, n_actions, params] (a field created, with its
@@ -264,6 +304,7 @@ class WalWriter:
         self.path, self._fd, self.fsync = path, fd, fsync
         self._pending: list[list] = []
         self._broken: OSError | None = None
+        self._size = os.fstat(fd).st_size  # bytes of whole frames in the file
 
     @classmethod
     def start(
@@ -291,14 +332,19 @@ class WalWriter:
             },
             use_bin_type=True,
         )
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
+        except OSError as exc:
+            raise write_failed(exc, path) from None
         try:
             _write_all(fd, MAGIC + frame(header))
             os.fsync(fd)
             fsync_dir(path.parent)
-        except BaseException:
+        except BaseException as exc:
             os.close(fd)
             path.unlink(missing_ok=True)  # else the next rotation would find it in its way
+            if isinstance(exc, OSError):
+                raise write_failed(exc, path) from None
             raise
         return cls(path, fd, fsync)
 
@@ -330,8 +376,13 @@ class WalWriter:
             if self.fsync:
                 os.fdatasync(self._fd)
         except OSError as exc:
-            self._broken = exc
-            raise
+            self._broken = write_failed(exc, self.path)
+            try:
+                os.ftruncate(self._fd, self._size)  # the frames before this one stay whole and last
+            except OSError:
+                pass
+            raise self._broken from None
+        self._size += len(data)
         return len(data)
 
     def close(self) -> None:
@@ -403,6 +454,8 @@ __all__ = [
     "applied_sources",
     "remove_logs",
     "write_atomic",
+    "write_failed",
+    "free_space",
     "fsync_dir",
     "snapshot_hash",
     "frame",
