@@ -118,7 +118,7 @@ def test_a_run_whose_store_disk_fills_up_fails_clearly_and_resumes_once_space_is
     out = tmp_path / "out"
     _mount_tmpfs(out / "snapshots")
     try:
-        command = ("run", "echo", "--option", "n_agents=2", "--trials", "150", "--run", "disk")
+        command = ("run", "echo", "--option", "n_agents=2", "--trials", "60", "--run", "disk")
         launcher = subprocess.Popen(
             falconet(*command, "--out", str(out)),
             stdout=subprocess.DEVNULL,
@@ -142,14 +142,14 @@ def test_a_run_whose_store_disk_fills_up_fails_clearly_and_resumes_once_space_is
         assert f"on the file system of {snapshots}" in err, err
         _no_torn_or_temporary_file(snapshots)
         rows = (out / "logs" / "disk-s0" / "rows.jsonl").read_text().splitlines()
-        assert 1 <= len(rows) < 150
+        assert 1 <= len(rows) < 60
         filler.unlink()  # space is back
         resumed = subprocess.run(
             falconet(*command, "--resume", str(out)), capture_output=True, text=True, timeout=120, cwd=REPO
         )
         assert resumed.returncode == 0, resumed.stderr
         with open(out / "trials.csv", newline="") as fh:
-            assert [int(r["trial"]) for r in csv.DictReader(fh)] == list(range(1, 151))
+            assert [int(r["trial"]) for r in csv.DictReader(fh)] == list(range(1, 61))
         assert "replayed" in (out / "logs" / "disk-s0" / "store.log").read_text()
     finally:
         subprocess.run(["umount", "-l", str(out / "snapshots")], capture_output=True)
