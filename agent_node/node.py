@@ -43,6 +43,7 @@ from wire.invalid import InvalidMessages
 log = logging.getLogger("falconet.agent")
 
 WAIT_RESYNC = 1.0  # seconds an observation waits for the replica before the learns are sent again
+WAIT_CHECK = 0.25  # seconds between the watchdog's looks at a wait in progress
 WAIT_UNIT = 1e-5  # seconds: the resolution of the wait histogram
 
 
@@ -91,7 +92,7 @@ class AgentNode:
         self._store_up = False
         self._store_seen = 0  # appearances of the store's token
         self._wait_start: float | None = None  # when the observation in front began to wait for the replica
-        self._wait_timer: threading.Timer | None = None
+        self._watchdog: threading.Thread | None = None  # resynchronises after a long wait; started by the first
         self._done_ack: bytes | None = None  # a trial's done ack held until the store has applied its learns
         self.lags: collections.Counter[int] = collections.Counter()  # own learns not reflected, per predict
         self.waits: collections.Counter[int] = collections.Counter()  # wait durations in WAIT_UNITs
@@ -180,8 +181,6 @@ class AgentNode:
             with self._lock:  # from now on callbacks leave the field alone
                 if self._exit is None:
                     self._exit = Exit.OK
-                if self._wait_timer is not None:
-                    self._wait_timer.cancel()
             # not under the lock: a callback waiting for it would hold Zenoh's only thread
             if self.field is not None:
                 self.field.close()
@@ -304,12 +303,12 @@ class AgentNode:
         return replica is not None and replica.lag > 0 and self._store_up
 
     def _begin_wait(self) -> None:
-        """Start timing a wait for the replica, with a resynchronisation after WAIT_RESYNC seconds."""
+        """Start timing a wait for the replica; the watchdog resynchronises after WAIT_RESYNC seconds of it."""
         if self._wait_start is None:
             self._wait_start = time.monotonic()
-            self._wait_timer = threading.Timer(WAIT_RESYNC, self._waited_long, (self._wait_start,))
-            self._wait_timer.daemon = True
-            self._wait_timer.start()
+            if self._watchdog is None:
+                self._watchdog = threading.Thread(target=self._watch_waits, name="wait-watchdog", daemon=True)
+                self._watchdog.start()
 
     def _end_wait(self, record: bool = True) -> None:
         """End the wait in progress, if any; `record`: count it in the histogram of predicts' waits."""
@@ -317,15 +316,22 @@ class AgentNode:
             if record:
                 self.waits[round((time.monotonic() - self._wait_start) / WAIT_UNIT)] += 1
             self._wait_start = None
-            if self._wait_timer is not None:
-                self._wait_timer.cancel()
 
-    def _waited_long(self, since: float) -> None:
-        """An observation has waited WAIT_RESYNC seconds for the replica: learns may be lost; resynchronise."""
-        with self._lock:
-            if self._wait_start == since and self.replica is not None and self._exit is None:
-                log.info("waited %g s for the replica (lag %d); resynchronising", WAIT_RESYNC, self.replica.lag)
-                self.replica.resync()
+    def _watch_waits(self) -> None:
+        """The watchdog thread: an observation that has waited WAIT_RESYNC seconds for the replica means learns
+        may be lost, so the replica resynchronises (once per wait)."""
+        resynced: float | None = None
+        while not self.stop.wait(WAIT_CHECK):
+            with self._lock:
+                since = self._wait_start
+                if self._exit is not None:
+                    return
+                if since is None or since == resynced or time.monotonic() - since < WAIT_RESYNC:
+                    continue
+                if self.replica is not None:
+                    log.info("waited %g s for the replica (lag %d); resynchronising", WAIT_RESYNC, self.replica.lag)
+                    self.replica.resync()
+                resynced = since
 
     def _fail(self, exc: Exception) -> None:
         if isinstance(exc, RemoteFieldError):
@@ -351,8 +357,11 @@ class AgentNode:
                 learner.finish(obs.terminal)
                 self.trials += 1
             self._trial = None
-            # before the ack: the world's stats query after the trial must see these learns
-            (replica if replica is not None else self._remote()).flush()
+            # before the ack: the world's stats query after the trial must see these learns (the ack waits for them)
+            if replica is not None:
+                replica.flush(obs.trial, obs.step, urgent=True)
+            else:
+                self._remote().flush()
             ack = Act(obs.trial, obs.step, None, learner.epsilon, done=True, invalid=self.invalid.count).encode()
             if self._ack_waits(replica):
                 # the learns may reach the store by another link than the ack's (peers): _drain sends the ack
@@ -377,7 +386,9 @@ class AgentNode:
             self.outage_decisions += 1
         replica.ensure(obs.state_dim, obs.n_actions)
         if self._act(obs):
-            replica.flush()
+            # the next observation waits for these learns only if they alone exceed the bound: the store
+            # publishes a source's earlier learns at the latest when its next batch comes
+            replica.flush(obs.trial, obs.step, urgent=replica.unsent > self.max_lag)
 
     def _on_predict_error(self, exc: RemoteFieldError) -> None:
         with self._lock:

@@ -312,6 +312,28 @@ class CognitiveField:
             self._n += 1
             self._reset_row(self._n)
 
+    def set_nodes(self, nodes: list[int], weights: list[np.ndarray]) -> None:
+        """set_node for each (node, weights) pair in order (a replica's delta), with one range check of all the
+        weights; a ValueError leaves the field unchanged."""
+        width = self.state_dim + self.n_actions + 2
+        w = np.asarray(weights, _DTYPE).reshape(len(nodes), -1) if nodes else np.empty((0, width))
+        if w.shape[1] != width or (w.size and not (w.min() >= 0.0 and w.max() <= 1.0)):  # NaN fails too
+            raise ValueError(f"node weights must be {width} values in [0, 1] each, got shape {w.shape}")
+        n = self._n
+        for j in nodes:
+            if not 0 <= j <= n:
+                raise ValueError(f"node {j} out of range [0, {n}]")
+            n += j == n
+        if n + 1 > self._cap:
+            self._grow(max(2 * self._cap, n + 1))
+        for j, row in zip(nodes, w):
+            self._w[:width, j] = row
+            kernels.refresh(self._w, self._support, self.state_dim, self.n_actions, j, self._pv)
+            self._node_written(j)
+            if j == self._n:
+                self._n += 1
+                self._reset_row(self._n)
+
 
 def _check_state(x: np.ndarray, state_dim: int) -> np.ndarray:
     if x.shape != (state_dim,):

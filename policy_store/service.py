@@ -109,6 +109,10 @@ class PolicyStore:
         self._seq: dict[str, int] = {}  # field -> sequence number of its last delta
         self._changed: dict[str, dict[int, None]] = {}  # field -> nodes changed since its last delta, in order
         self._touched: dict[str, dict[str, int]] = {}  # field -> sources of the learns since its last delta
+        self._expected: dict[str, set[str]] = {}  # field -> the team of a step: sources of its last two deltas
+        self._last_team: dict[str, set[str]] = {}  # field -> sources of its last delta
+        self._round: dict[str, tuple[int, int]] = {}  # field -> latest (trial, step) of the learns since its delta
+        self._urgent: set[str] = set()  # fields whose next delta a replica waits for
         self._published_n: dict[str, int] = {}  # field -> committed nodes as of its last delta
         self._publish: Callable[[str, bytes], None] | None = None  # (field, payload): set by serve
         self.deltas = self.skipped = 0  # deltas published; numbered learns skipped as already applied
@@ -339,7 +343,7 @@ class PolicyStore:
         for name, items in pending.items():
             self._flush(name, items)
         self._durable()  # standalone learns after the last reply
-        self._publish_deltas()
+        self._publish_deltas(self._ready_fields())
         if self._small:
             self._update_small()
 
@@ -369,6 +373,11 @@ class PolicyStore:
                 msg.first - 1,
             )
             return
+        if self.policy == "replica":
+            step, round_step = (msg.trial, msg.step), self._round.get(name)
+            if round_step is not None and (step > round_step or msg.source in self._touched.get(name, ())):
+                self._publish_deltas([name])  # the learns of a later step: the last step's delta goes first
+            self._round[name] = max(step, self._round.get(name, step))
         last = msg.first - 1 if known is None else known
         for number, learned in enumerate(msg.learns, msg.first):
             if number <= last:
@@ -380,15 +389,40 @@ class PolicyStore:
         if self.policy == "replica":
             self._changed.setdefault(name, {})
             self._touched.setdefault(name, {})[msg.source] = last
+            if msg.urgent:
+                self._urgent.add(name)
 
-    def _publish_deltas(self) -> None:
-        """Publish what changed in each field since its last delta, once it is in the log (in pieces of at most
-        MAX_DELTA_NODES nodes and DELTA_WEIGHT_BYTES of weights, each with the field's next sequence number)."""
+    def _ready_fields(self) -> list[str]:
+        """The changed fields whose delta goes out now (docs/distributed.md, "Replicas"): every source of the
+        field's last delta has sent its learns since (the step's team is complete), or a replica waits for it,
+        or no source numbers the learns (not coalesced). A field's first learns wait for a later step's."""
+        ready = []
+        for name in self._changed:
+            touched, expected = self._touched.get(name), self._expected.get(name)
+            if name in self._urgent or not touched or (expected is not None and expected.issubset(touched)):
+                ready.append(name)
+        return ready
+
+    def _publish_deltas(self, names: list[str] | None = None) -> None:
+        """Publish what changed in each field (of `names`; None: every field) since its last delta, once it is in
+        the log (in pieces of at most MAX_DELTA_NODES nodes and DELTA_WEIGHT_BYTES of weights, each with the
+        field's next sequence number); the sources of its learns are the team its next delta waits for."""
         if not self._changed or not self._durable():
             return
-        changed, self._changed = self._changed, {}
-        touched, self._touched = self._touched, {}
-        for name, nodes in changed.items():
+        for name in list(self._changed) if names is None else names:
+            nodes = self._changed.pop(name, None)
+            if nodes is None:
+                continue
+            sources = self._touched.pop(name, {})
+            # a step's team: the sources of the last two deltas (a source late for one step stays in it; one
+            # that has left drops out after two), unless one went out early for a waiting replica
+            if name in self._urgent and name in self._expected:
+                self._expected[name].update(sources)
+            else:
+                self._expected[name] = self._last_team.get(name, set()) | set(sources)
+                self._last_team[name] = set(sources)
+            self._urgent.discard(name)
+            self._round.pop(name, None)
             field = self.fields[name]
             order = list(nodes)
             n = self._published_n.get(name, 0)
@@ -405,7 +439,7 @@ class PolicyStore:
                     field.n_actions,
                     n,
                     [NodeDelta(j, field.node_weights(j)) for j in part],
-                    touched.get(name, {}) if start == 0 else {},
+                    sources if start == 0 else {},
                 )
                 self.deltas += 1
                 if self._publish is not None:

@@ -35,8 +35,8 @@ def _learns(rng: np.random.Generator, n: int) -> list[Learned]:
     return [Learned(s, int(rng.integers(N_ACTIONS)), float(rng.random())) for s in _states(rng, n)]
 
 
-def _batch(keys: Keys, agent: str, source: str, first: int, learns: list[Learned]) -> tuple:
-    payload = LearnBatch(source, first, STATE_DIM, N_ACTIONS, learns).encode()
+def _batch(keys: Keys, agent: str, source: str, first: int, learns: list[Learned], urgent: bool = False) -> tuple:
+    payload = LearnBatch(source, first, STATE_DIM, N_ACTIONS, learns, urgent=urgent).encode()
     return (service._LEARNS, keys.learns(agent), payload)
 
 
@@ -47,6 +47,7 @@ class Follower:
         self.field = CognitiveField(STATE_DIM, N_ACTIONS, params)
         self.seq = 0
         self.applied: dict[str, int] = {}
+        self.last: dict[str, int] = {}  # the applied map of the latest delta
 
     def __call__(self, name: str, payload: bytes) -> None:
         delta = Delta.decode(payload, f"delta/{name}")
@@ -56,6 +57,7 @@ class Follower:
         assert self.field.n_nodes == delta.n_nodes
         self.seq = delta.seq
         self.applied.update(delta.applied)
+        self.last = delta.applied
 
 
 def test_deltas_rebuild_the_store_field_and_a_resend_is_skipped():
@@ -81,9 +83,10 @@ def test_deltas_rebuild_the_store_field_and_a_resend_is_skipped():
     for s in _states(rng, 50):
         assert np.array_equal(follower.field.predict(s), field.predict(s))
     assert follower.applied == {source: n - 1 for source, n in first.items()}
-    # a resend of learns already applied changes nothing, yet its delta says they are in
+    # a resend (urgent: its replica waits for it) of learns already applied changes nothing, yet its delta says
+    # they are in
     seq, before = follower.seq, field.to_bytes()
-    store.handle([_batch(keys, "a", "a.1", 1, _learns(rng, 3))])
+    store.handle([_batch(keys, "a", "a.1", 1, _learns(rng, 3), urgent=True)])
     assert field.to_bytes() == before and store.skipped == 3 and follower.seq == seq + 1
     # the snapshot: the field after every delta published, with that delta's number
     query = FakeQuery(keys.snapshot("b"), b"")
@@ -93,6 +96,55 @@ def test_deltas_rebuild_the_store_field_and_a_resend_is_skipped():
     assert kind == "ok" and query.finalised
     assert (snap.field, snap.seq, snap.incarnation) == ("shared", follower.seq, store.incarnation)
     assert snap.blob == field.to_bytes() and snap.applied == {"b.1": store.applied["b.1"]}
+
+
+def test_a_step_of_a_team_is_one_delta():
+    """The store coalesces a field's learns of one step into one delta: it publishes once every source of the
+    last delta has sent its learns of the step, earlier when learns of a later step come or a batch is urgent,
+    so each replica applies O(1) deltas a step whatever the team size; every learn is acknowledged."""
+    keys = Keys("coalesce")
+    team = [f"agent_{i}" for i in range(8)]
+    store = service.PolicyStore(keys, dict.fromkeys(team, "shared"), PARAMS)
+    follower = Follower()
+    store._publish = follower
+    rng = np.random.default_rng(6)
+    reference = CognitiveField(STATE_DIM, N_ACTIONS, PARAMS)
+    first = dict.fromkeys(team, 1)
+
+    def send(agent: str, step: int, urgent: bool = False) -> None:
+        learned = _learns(rng, 1)
+        reference.learn(learned[0].state, learned[0].action, learned[0].q)
+        payload = LearnBatch(f"{agent}.1", first[agent], STATE_DIM, N_ACTIONS, learned, 1, step, urgent).encode()
+        store.handle([(service._LEARNS, keys.learns(agent), payload)])  # one arrival each, as inline
+        first[agent] += 1
+
+    def acked(agents: list[str]) -> dict[str, int]:
+        return {f"{a}.1": first[a] - 1 for a in agents}
+
+    for agent in team:  # the first step: the store learns the team when the next step's learns come
+        send(agent, 1)
+    assert follower.seq == 0
+    for step in range(2, 7):
+        for agent in reversed(team) if step % 2 else team:
+            send(agent, step)
+        assert follower.seq == step and follower.last == acked(team)
+    stayed = team[:-1]  # agent_7 has left: step 7 waits for it until step 8's learns come
+    for agent in stayed:
+        send(agent, 7)
+    assert follower.seq == 6
+    send("agent_3", 8)
+    assert follower.seq == 7 and follower.last == {**acked(stayed), "agent_3.1": first["agent_3"] - 2}
+    for agent in stayed[1:]:  # step 8 still waits for agent_7 (the team is that of the last two steps)
+        if agent != "agent_3":
+            send(agent, 8)
+    send("agent_0", 8)
+    assert follower.seq == 7
+    for agent in stayed:  # step 9 closes step 8; from then on the team is the seven
+        send(agent, 9)
+    assert follower.seq == 9 and follower.last == acked(stayed)
+    send("agent_1", 10, urgent=True)  # its sender waits for it: published at once
+    assert follower.seq == 10 and follower.last == acked(["agent_1"])
+    assert follower.field.to_bytes() == store.fields["shared"].to_bytes() == reference.to_bytes()
 
 
 def test_deltas_keep_an_exact_field_and_its_state_index_in_step():
@@ -233,7 +285,7 @@ def test_replicas_follow_the_store_through_a_gap_and_bootstrap(router, procs):
             for m in _learns(rng, 2):
                 a.replica.learn(m.state, m.action, m.q)
                 reference.learn(m.state, m.action, m.q)
-            a.replica.flush()
+            a.replica.flush(urgent=True)
         a.wait(lambda: a.replica.lag == 0, "every learn reflected")
     with a.cond:
         field = a.replica.field
@@ -255,7 +307,7 @@ def test_replicas_follow_the_store_through_a_gap_and_bootstrap(router, procs):
         for m in _learns(rng, 5):
             b.replica.learn(m.state, m.action, m.q)
             reference.learn(m.state, m.action, m.q)
-        b.replica.flush()
+        b.replica.flush(urgent=True)
     b.wait(lambda: b.replica.lag == 0, "b's learns reflected")
     a.wait(lambda: a.replica.field is not None and a.replica.field.n_nodes == reference.n_nodes, "a sees b's")
     for w in (a, b):

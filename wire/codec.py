@@ -314,13 +314,19 @@ SourceCounts = Annotated[dict[Source, Count], Meta(max_length=MAX_SOURCES)]
 class LearnBatch(Message, tag="learns"):
     """Agent -> store in replica mode, put on store/learns/<agent> (reliable, BLOCK): the learns of one step,
     oldest first. `source` names the agent process (one per incarnation) and `first` numbers its first learn
-    (from 1, consecutive), so the store skips a learn it already applied and the deltas can say which it has."""
+    (from 1, consecutive), so the store skips a learn it already applied and the deltas can say which it has.
+    `trial` and `step` are those of the observation whose decision made the learns (0, 0: not given; the store
+    coalesces a team's learns of one step into one delta); `urgent`: the agent waits for these learns' delta,
+    so the store publishes it at once."""
 
     source: Source
     first: Annotated[int, Meta(ge=1)]
     state_dim: StateDim
     n_actions: NActions
     learns: Annotated[list[Learned], Meta(min_length=1, max_length=MAX_LEARNS)]
+    trial: Number = 0
+    step: Number = 0
+    urgent: bool = False
 
     def __post_init__(self) -> None:
         self.learns = [_learned(i, m, self.state_dim, self.n_actions, "batch") for i, m in enumerate(self.learns)]
