@@ -378,17 +378,14 @@ class AgentNode:
         self._remote().predict_async(obs.state, lambda q: self._decide(obs, q), self._on_predict_error)
 
     def _decide_on_replica(self, replica: Replica, obs: Obs) -> None:
-        """Decide with the replica at once (lock held; _waits said it may), then send the step's learns."""
+        """Decide with the replica at once (lock held; _waits said it may); the step's learns go with the action."""
         self._end_wait()
         lag = replica.lag
         self.lags[lag] += 1
         if lag > self.max_lag:
             self.outage_decisions += 1
         replica.ensure(obs.state_dim, obs.n_actions)
-        if self._act(obs):
-            # the next observation waits for these learns only if they alone exceed the bound: the store
-            # publishes a source's earlier learns at the latest when its next batch comes
-            replica.flush(obs.trial, obs.step, urgent=replica.unsent > self.max_lag)
+        self._act(obs)
 
     def _on_predict_error(self, exc: RemoteFieldError) -> None:
         with self._lock:
@@ -424,6 +421,12 @@ class AgentNode:
             else:
                 action = learner.step(0.0 if obs.reward is None else obs.reward, obs.state, obs.mask)
             self.decisions += 1
+            replica = self.replica
+            if replica is not None:
+                # before the action, so the step's learns of the whole team reach the store before the next
+                # step's: it publishes them as one delta. The next observation waits for these learns only if
+                # they alone exceed the bound (the store publishes a source's earlier learns when its next come)
+                replica.flush(obs.trial, obs.step, urgent=replica.unsent > self.max_lag)
             self._act_pub.put(Act(obs.trial, obs.step, action, learner.epsilon).encode())
         except Exception as exc:
             self._fail(exc)

@@ -66,6 +66,7 @@ log = logging.getLogger("falconet.store")
 _PREDICT, _LEARN, _INFO, _STATS, _STOP, _LEARNS, _SNAPSHOT = range(7)
 SNAPSHOT_SUFFIX = ".field"
 MAX_BATCH = 4096
+URGENT_WAIT = 0.002  # seconds an urgent delta waits for the rest of its step's team while serving
 INLINE_MAX_NODES = 1000
 
 
@@ -112,7 +113,9 @@ class PolicyStore:
         self._expected: dict[str, set[str]] = {}  # field -> the team of a step: sources of its last two deltas
         self._last_team: dict[str, set[str]] = {}  # field -> sources of its last delta
         self._round: dict[str, tuple[int, int]] = {}  # field -> latest (trial, step) of the learns since its delta
-        self._urgent: set[str] = set()  # fields whose next delta a replica waits for
+        self._urgent: dict[str, float] = {}  # field -> when its next delta goes out at the latest: a replica waits
+        self.urgent_wait = 0.0  # seconds an urgent delta waits for its step's team (serve: URGENT_WAIT)
+        self._urgent_due = threading.Event()  # wakes the thread that publishes urgent deltas at their deadline
         self._published_n: dict[str, int] = {}  # field -> committed nodes as of its last delta
         self._publish: Callable[[str, bytes], None] | None = None  # (field, payload): set by serve
         self.deltas = self.skipped = 0  # deltas published; numbered learns skipped as already applied
@@ -183,6 +186,10 @@ class PolicyStore:
             entities += publishers.values()
             self._publish = lambda name, payload: publishers[name].put(payload)
         stop.on_set(lambda: self._queue.put((_STOP,)))
+        if self.policy == "replica":
+            self.urgent_wait = URGENT_WAIT
+            stop.on_set(self._urgent_due.set)
+            threading.Thread(target=self._publish_urgent, args=(stop,), name="store-urgent", daemon=True).start()
         self._on_fatal = stop.set
         self._worker = threading.Thread(target=self._work, name="store-worker", daemon=True)
         self._worker.start()
@@ -389,8 +396,10 @@ class PolicyStore:
         if self.policy == "replica":
             self._changed.setdefault(name, {})
             self._touched.setdefault(name, {})[msg.source] = last
-            if msg.urgent:
-                self._urgent.add(name)
+            if msg.urgent and name not in self._urgent:
+                self._urgent[name] = time.monotonic() + self.urgent_wait
+                if self.urgent_wait:
+                    self._urgent_due.set()
 
     def _ready_fields(self) -> list[str]:
         """The changed fields whose delta goes out now (docs/distributed.md, "Replicas"): every source of the
@@ -399,9 +408,27 @@ class PolicyStore:
         ready = []
         for name in self._changed:
             touched, expected = self._touched.get(name), self._expected.get(name)
-            if name in self._urgent or not touched or (expected is not None and expected.issubset(touched)):
+            due = self._urgent.get(name)
+            if (
+                not touched
+                or (expected is not None and expected.issubset(touched))
+                or (due is not None and time.monotonic() >= due)
+            ):
                 ready.append(name)
         return ready
+
+    def _publish_urgent(self, stop: StopFlag) -> None:
+        """Thread: publish each urgent delta whose step's team has not completed it by its deadline."""
+        while not stop.is_set():
+            self._urgent_due.wait()
+            self._urgent_due.clear()
+            while not stop.is_set():
+                with self._busy:
+                    self._publish_deltas(self._ready_fields())
+                    due = min(self._urgent.values(), default=None)
+                if due is None:
+                    break
+                time.sleep(max(0.0, due - time.monotonic()))
 
     def _publish_deltas(self, names: list[str] | None = None) -> None:
         """Publish what changed in each field (of `names`; None: every field) since its last delta, once it is in
@@ -421,7 +448,7 @@ class PolicyStore:
             else:
                 self._expected[name] = self._last_team.get(name, set()) | set(sources)
                 self._last_team[name] = set(sources)
-            self._urgent.discard(name)
+            self._urgent.pop(name, None)
             self._round.pop(name, None)
             field = self.fields[name]
             order = list(nodes)

@@ -357,6 +357,8 @@ class Delta(Message, tag="delta"):
 
     def __post_init__(self) -> None:
         width = self.state_dim + self.n_actions + 2
+        if self._weights_fit(width):
+            return
         for i, d in enumerate(self.nodes):
             try:
                 d.weights, _ = _vector(d.weights, width, "weights", unit=True)
@@ -366,6 +368,26 @@ class Delta(Message, tag="delta"):
                 raise ValueError(f"nodes[{i}]: {len(d.weights)} weights for a node of {width}")
             if d.node > self.n_nodes:
                 raise ValueError(f"nodes[{i}]: node {d.node} beyond the {self.n_nodes} committed nodes")
+
+    def _weights_fit(self, width: int) -> bool:
+        """The fast path of a delta from the wire: every node's weights as rows of one checked array (one copy,
+        one range check for all); False when any node needs the per-node checks, which name the problem."""
+        nodes = self.nodes
+        if not nodes or any(type(d.weights) is not bytes or d.node > self.n_nodes for d in nodes):
+            return False
+        blob = b"".join([d.weights for d in nodes])
+        if len(blob) != len(nodes) * width * 8 or any(len(d.weights) != width * 8 for d in nodes):
+            return False
+        rows = np.frombuffer(blob, _F64).reshape(len(nodes), width)
+        if rows.size <= 512:  # Python is faster than numpy on a few values; a finite sum: all are finite
+            values = rows.ravel().tolist()
+            if not (math.isfinite(sum(values)) and min(values) >= 0.0 and max(values) <= 1.0):
+                return False
+        elif not (rows.min() >= 0.0 and rows.max() <= 1.0):  # NaN fails too
+            return False
+        for d, row in zip(nodes, rows.copy()):
+            d.weights = row
+        return True
 
 
 class Snapshot(Message, tag="snapshot"):
