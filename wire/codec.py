@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import sys
-from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar, get_args
+from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar, cast, get_args
 
 import msgspec
 import numpy as np
@@ -373,11 +373,12 @@ class Delta(Message, tag="delta"):
         """The fast path of a delta from the wire: every node's weights as rows of one checked array (one copy,
         one range check for all); False when any node needs the per-node checks, which name the problem."""
         nodes = self.nodes
-        if not nodes or any(type(d.weights) is not bytes or d.node > self.n_nodes for d in nodes):
+        raw = [d.weights for d in nodes]
+        if not nodes or any(type(w) is not bytes or len(w) != width * 8 for w in raw):
             return False
-        blob = b"".join([d.weights for d in nodes])
-        if len(blob) != len(nodes) * width * 8 or any(len(d.weights) != width * 8 for d in nodes):
+        if any(d.node > self.n_nodes for d in nodes):
             return False
+        blob = b"".join(cast(list[bytes], raw))
         rows = np.frombuffer(blob, _F64).reshape(len(nodes), width)
         if rows.size <= 512:  # Python is faster than numpy on a few values; a finite sum: all are finite
             values = rows.ravel().tolist()
