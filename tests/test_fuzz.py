@@ -120,7 +120,7 @@ def _templates() -> dict[str, bytes]:
 
 
 def _learns(source: str, first: int, n_actions: int) -> bytes:
-    return LearnBatch(source, first, DIM, n_actions, [Learned(_state(1), 2, 0.5)]).encode()
+    return LearnBatch(source, first, DIM, n_actions, [Learned(_state(1), 2, 0.5)], trial=4, step=2).encode()
 
 
 def _delta(field: str) -> bytes:

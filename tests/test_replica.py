@@ -52,8 +52,7 @@ class Follower:
     def __call__(self, name: str, payload: bytes) -> None:
         delta = Delta.decode(payload, f"delta/{name}")
         assert delta.seq == self.seq + 1, "deltas of a field come in sequence"
-        for nd in delta.nodes:
-            self.field.set_node(nd.node, nd.weights)
+        self.field.set_nodes([nd.node for nd in delta.nodes], [nd.weights for nd in delta.nodes])  # as a replica
         assert self.field.n_nodes == delta.n_nodes
         self.seq = delta.seq
         self.applied.update(delta.applied)
@@ -239,6 +238,22 @@ def test_delta_problems_are_named():
     raw["nodes"][0][1] = np.full(5, 2.0).tobytes()
     with pytest.raises(WireError, match="weights values must lie in \\[0, 1\\]"):
         Delta.decode(msgpack.packb(raw), "k")
+    # several nodes are checked in one pass; a bad one still gets its own message
+    rows = np.random.default_rng(7).random((4, 5))
+    many = msgpack.unpackb(Delta("f", 1, 1, 2, 1, 4, [NodeDelta(j, rows[j]) for j in range(4)]).encode())
+    decoded = Delta.decode(msgpack.packb(many), "k")
+    assert np.array_equal(np.stack([nd.weights for nd in decoded.nodes]), rows)
+    assert all(nd.weights.flags.writeable for nd in decoded.nodes)
+    for bad, match in ((np.nan, "non-finite"), (1.5, "must lie in \\[0, 1\\]; index 3")):
+        row = rows[1].copy()
+        row[3] = bad
+        many["nodes"][1][1] = row.tobytes()
+        with pytest.raises(WireError, match=f"nodes\\[1\\]: .*{match}"):
+            Delta.decode(msgpack.packb(many), "k")
+    many["nodes"][1][1] = rows[1].tobytes()
+    many["nodes"][2][0] = 9
+    with pytest.raises(WireError, match="nodes\\[2\\]: node 9 beyond the 4 committed nodes"):
+        Delta.decode(msgpack.packb(many), "k")
     with pytest.raises(WireError, match="Expected `int` >= 1 - at `\\$.first`"):
         LearnBatch.decode(msgpack.packb({**msgpack.unpackb(_batch(Keys("r"), "a", "s", 1, [])[2]), "first": 0}), "k")
 
@@ -409,3 +424,25 @@ def test_cli_refuses_a_bad_max_lag(tmp_path):
         "run", "minefield", "--trials", "2", "--out", str(tmp_path / "o"), "--max-lag", "-2", timeout=60
     )
     assert done.returncode == 2 and "--max-lag must be an integer >= 0, got -2" in done.stderr
+
+
+def test_set_nodes_writes_all_or_nothing():
+    """A replica writes a delta's nodes with one CognitiveField.set_nodes call: the same field as set_node one
+    by one, and a bad node or weight leaves the field as it was."""
+    rng = np.random.default_rng(8)
+    source = CognitiveField(STATE_DIM, N_ACTIONS, PARAMS)
+    for m in _learns(rng, 40):
+        source.learn(m.state, m.action, m.q)
+    nodes = list(range(source.n_nodes))
+    weights = [source.node_weights(j) for j in nodes]
+    one_by_one, at_once = CognitiveField(STATE_DIM, N_ACTIONS, PARAMS), CognitiveField(STATE_DIM, N_ACTIONS, PARAMS)
+    for j, w in zip(nodes, weights):
+        one_by_one.set_node(j, w)
+    at_once.set_nodes(nodes, weights)
+    assert at_once.to_bytes() == one_by_one.to_bytes() == source.to_bytes()
+    before = at_once.to_bytes()
+    with pytest.raises(ValueError, match="out of range"):
+        at_once.set_nodes([0, at_once.n_nodes + 1], weights[:2])
+    with pytest.raises(ValueError, match="values in \\[0, 1\\]"):
+        at_once.set_nodes([0, 1], [weights[0], np.full_like(weights[1], np.nan)])
+    assert at_once.to_bytes() == before

@@ -92,6 +92,7 @@ class WorldServer:
         self.rows_path = Path(rows_path) if rows_path else None
         self.agents: list[str] = list(self.env.possible_agents)
         self.index = {a: i for i, a in enumerate(self.agents)}
+        self._act_keys = {str(keys.act(a)): a for a in self.agents}  # act key -> agent: no parse per action
         self.default_action = int(getattr(self.env, "default_action", 0))
         self.n_actions = {a: int(self.env.action_space(a).n) for a in self.agents}
         self._alive_key = {a: keys.alive_agent(a) for a in self.agents}
@@ -388,7 +389,7 @@ class WorldServer:
     def _on_act(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         try:
-            agent = self.keys.agent_of(key, "act")
+            agent = self._act_keys.get(key) or self.keys.agent_of(key, "act")
             if agent not in self.index:
                 raise WireError(key, f"{agent!r} is not an agent of this world")
             msg = Act.decode(payload_bytes(sample.payload), key)

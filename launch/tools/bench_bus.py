@@ -40,7 +40,7 @@ from wire import (
     payload_bytes,
 )
 
-DEFAULT_AGENTS = (1, 3, 8, 16)
+DEFAULT_AGENTS = (1, 3, 8, 16, 32)
 TRANSPORTS = ("client", "peer")
 SYSTEM_MODES: tuple[tuple[str, dict[str, Any]], ...] = (
     ("central over clients", {"policy": "central", "transport": "client"}),
@@ -488,6 +488,7 @@ def bench_system(
     )
     _, summaries = run_distributed(config, options, stream=io.StringIO())
     s = summaries[0]
+    cpu_per_step = cpu.close() if cpu is not None else {}
     return {
         "mode": label,
         "options": overrides,
@@ -499,8 +500,16 @@ def bench_system(
         "step_p99_ms": s["step_p99_ms"],
         "env_steps_per_s": s["env_steps_per_s"],
         "decisions_per_s": s["decisions_per_s"],
-        "cpu_per_step": cpu.close() if cpu is not None else {},
+        "cpu_per_step": cpu_per_step,
+        "cpu_per_decision": per_decision(cpu_per_step, s["decisions_per_s"] / s["env_steps_per_s"]),
     }
+
+
+def per_decision(cpu_per_step: dict[str, float], decisions_per_step: float) -> dict[str, float]:
+    """The CPU per env step of each process (`<role>_ms`, `total_ms`) divided by the decisions of a step."""
+    if not cpu_per_step or decisions_per_step <= 0:
+        return {}
+    return {k: v / decisions_per_step for k, v in cpu_per_step.items() if k.endswith("_ms")}
 
 
 def bench_bus(
@@ -608,6 +617,16 @@ def format_bus(result: dict[str, Any]) -> str:
                 f"{c.get('store_ms', 0):6.3f} | {c.get('agents_ms', 0):6.3f} | {c.get('router_ms', 0):6.3f} | "
                 f"{c['total_ms']:6.3f} | {c['cores_busy']:5.2f} of {os.cpu_count()}"
             )
+        lines.append("")
+        lines.append("CPU per decision (ms)                   world |  store | agents | router |  total")
+        for s in cpu_rows:
+            c = s.get("cpu_per_decision") or {}
+            if c:
+                lines.append(
+                    f"  {s['agents']:>2} agent(s), {s['mode']:<24} {c.get('world_ms', 0):6.3f} | "
+                    f"{c.get('store_ms', 0):6.3f} | {c.get('agents_ms', 0):6.3f} | {c.get('router_ms', 0):6.3f} | "
+                    f"{c['total_ms']:6.3f}"
+                )
     t = result["targets"]
     if t:
         ok = lambda flag: "PASS" if flag else "FAIL"  # noqa: E731
@@ -631,7 +650,9 @@ def bus_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="falconet bench bus", description="Raw Zenoh latencies and the distributed system's step rate."
     )
-    p.add_argument("--agents", type=int, nargs="+", default=list(DEFAULT_AGENTS), help="team sizes (default 1 3 8 16)")
+    p.add_argument(
+        "--agents", type=int, nargs="+", default=list(DEFAULT_AGENTS), help="team sizes (default 1 3 8 16 32)"
+    )
     p.add_argument("--seconds", type=float, default=2.0, help="seconds per raw measurement (default 2)")
     p.add_argument("--trials", type=int, default=200, help="echo trials (10 steps each) per team size (default 200)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the numbers to FILE")
