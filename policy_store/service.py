@@ -66,7 +66,8 @@ log = logging.getLogger("falconet.store")
 _PREDICT, _LEARN, _INFO, _STATS, _STOP, _LEARNS, _SNAPSHOT = range(7)
 SNAPSHOT_SUFFIX = ".field"
 MAX_BATCH = 4096
-URGENT_WAIT = 0.002  # seconds an urgent delta waits for the rest of its step's team while serving
+URGENT_WAIT = 0.002  # seconds without learns of its field after which an urgent delta goes out (serving)
+URGENT_MAX = 0.01  # seconds after which an urgent delta goes out however many learns still come (serving)
 INLINE_MAX_NODES = 1000
 
 
@@ -113,8 +114,8 @@ class PolicyStore:
         self._expected: dict[str, set[str]] = {}  # field -> the team of a step: sources of its last two deltas
         self._last_team: dict[str, set[str]] = {}  # field -> sources of its last delta
         self._round: dict[str, tuple[int, int]] = {}  # field -> latest (trial, step) of the learns since its delta
-        self._urgent: dict[str, float] = {}  # field -> when its next delta goes out at the latest: a replica waits
-        self.urgent_wait = 0.0  # seconds an urgent delta waits for its step's team (serve: URGENT_WAIT)
+        self._urgent: dict[str, tuple[float, float]] = {}  # field -> (since, deadline) of a delta a replica waits for
+        self.urgent_wait = self.urgent_max = 0.0  # serve: URGENT_WAIT, URGENT_MAX (0: urgent deltas go out at once)
         self._urgent_due = threading.Event()  # wakes the thread that publishes urgent deltas at their deadline
         self._published_n: dict[str, int] = {}  # field -> committed nodes as of its last delta
         self._publish: Callable[[str, bytes], None] | None = None  # (field, payload): set by serve
@@ -187,7 +188,7 @@ class PolicyStore:
             self._publish = lambda name, payload: publishers[name].put(payload)
         stop.on_set(lambda: self._queue.put((_STOP,)))
         if self.policy == "replica":
-            self.urgent_wait = URGENT_WAIT
+            self.urgent_wait, self.urgent_max = URGENT_WAIT, URGENT_MAX
             stop.on_set(self._urgent_due.set)
             threading.Thread(target=self._publish_urgent, args=(stop,), name="store-urgent", daemon=True).start()
         self._on_fatal = stop.set
@@ -382,8 +383,10 @@ class PolicyStore:
             return
         if self.policy == "replica":
             step, round_step = (msg.trial, msg.step), self._round.get(name)
-            if round_step is not None and (step > round_step or msg.source in self._touched.get(name, ())):
+            if round_step is not None and step > round_step:
                 self._publish_deltas([name])  # the learns of a later step: the last step's delta goes first
+            elif msg.source in self._touched.get(name, ()):  # steps overlap at the store: the source may wait
+                self._mark_urgent(name)
             self._round[name] = max(step, self._round.get(name, step))
         last = msg.first - 1 if known is None else known
         for number, learned in enumerate(msg.learns, msg.first):
@@ -396,19 +399,26 @@ class PolicyStore:
         if self.policy == "replica":
             self._changed.setdefault(name, {})
             self._touched.setdefault(name, {})[msg.source] = last
-            if msg.urgent and name not in self._urgent:
-                self._urgent[name] = time.monotonic() + self.urgent_wait
-                if self.urgent_wait:
-                    self._urgent_due.set()
+            if msg.urgent or name in self._urgent:
+                self._mark_urgent(name)
+
+    def _mark_urgent(self, name: str) -> None:
+        """A replica waits for the field's next delta: it goes out when its step is complete, or urgent_wait
+        after the field's latest learns, or urgent_max after the first mark (docs/distributed.md, "Replicas")."""
+        now = time.monotonic()
+        since = self._urgent[name][0] if name in self._urgent else now
+        self._urgent[name] = (since, min(since + self.urgent_max, now + self.urgent_wait))
+        if self.urgent_wait:
+            self._urgent_due.set()
 
     def _ready_fields(self) -> list[str]:
         """The changed fields whose delta goes out now (docs/distributed.md, "Replicas"): every source of the
-        field's last delta has sent its learns since (the step's team is complete), or a replica waits for it,
-        or no source numbers the learns (not coalesced). A field's first learns wait for a later step's."""
+        field's last delta has sent its learns since (the step's team is complete), or its urgent deadline has
+        passed, or no source numbers the learns (not coalesced). A field's first learns wait for a later step's."""
         ready = []
         for name in self._changed:
             touched, expected = self._touched.get(name), self._expected.get(name)
-            due = self._urgent.get(name)
+            due = self._urgent.get(name, (0.0, None))[1]
             if (
                 not touched
                 or (expected is not None and expected.issubset(touched))
@@ -418,14 +428,14 @@ class PolicyStore:
         return ready
 
     def _publish_urgent(self, stop: StopFlag) -> None:
-        """Thread: publish each urgent delta whose step's team has not completed it by its deadline."""
+        """Thread: publish each urgent delta whose step has not completed by its deadline (_mark_urgent)."""
         while not stop.is_set():
             self._urgent_due.wait()
             self._urgent_due.clear()
             while not stop.is_set():
                 with self._busy:
                     self._publish_deltas(self._ready_fields())
-                    due = min(self._urgent.values(), default=None)
+                    due = min((deadline for _, deadline in self._urgent.values()), default=None)
                 if due is None:
                     break
                 time.sleep(max(0.0, due - time.monotonic()))
