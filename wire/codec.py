@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import sys
-from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar, get_args
+from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar, cast, get_args
 
 import msgspec
 import numpy as np
@@ -314,13 +314,19 @@ SourceCounts = Annotated[dict[Source, Count], Meta(max_length=MAX_SOURCES)]
 class LearnBatch(Message, tag="learns"):
     """Agent -> store in replica mode, put on store/learns/<agent> (reliable, BLOCK): the learns of one step,
     oldest first. `source` names the agent process (one per incarnation) and `first` numbers its first learn
-    (from 1, consecutive), so the store skips a learn it already applied and the deltas can say which it has."""
+    (from 1, consecutive), so the store skips a learn it already applied and the deltas can say which it has.
+    `trial` and `step` are those of the observation whose decision made the learns (0, 0: not given; the store
+    coalesces a team's learns of one step into one delta); `urgent`: the agent waits for these learns' delta,
+    so the store publishes it at once."""
 
     source: Source
     first: Annotated[int, Meta(ge=1)]
     state_dim: StateDim
     n_actions: NActions
     learns: Annotated[list[Learned], Meta(min_length=1, max_length=MAX_LEARNS)]
+    trial: Number = 0
+    step: Number = 0
+    urgent: bool = False
 
     def __post_init__(self) -> None:
         self.learns = [_learned(i, m, self.state_dim, self.n_actions, "batch") for i, m in enumerate(self.learns)]
@@ -351,6 +357,8 @@ class Delta(Message, tag="delta"):
 
     def __post_init__(self) -> None:
         width = self.state_dim + self.n_actions + 2
+        if self._weights_fit(width):
+            return
         for i, d in enumerate(self.nodes):
             try:
                 d.weights, _ = _vector(d.weights, width, "weights", unit=True)
@@ -360,6 +368,27 @@ class Delta(Message, tag="delta"):
                 raise ValueError(f"nodes[{i}]: {len(d.weights)} weights for a node of {width}")
             if d.node > self.n_nodes:
                 raise ValueError(f"nodes[{i}]: node {d.node} beyond the {self.n_nodes} committed nodes")
+
+    def _weights_fit(self, width: int) -> bool:
+        """The fast path of a delta from the wire: every node's weights as rows of one checked array (one copy,
+        one range check for all); False when any node needs the per-node checks, which name the problem."""
+        nodes = self.nodes
+        raw = [d.weights for d in nodes]
+        if not nodes or any(type(w) is not bytes or len(w) != width * 8 for w in raw):
+            return False
+        if any(d.node > self.n_nodes for d in nodes):
+            return False
+        blob = b"".join(cast(list[bytes], raw))
+        rows = np.frombuffer(blob, _F64).reshape(len(nodes), width)
+        if rows.size <= 512:  # Python is faster than numpy on a few values; a finite sum: all are finite
+            values = rows.ravel().tolist()
+            if not (math.isfinite(sum(values)) and min(values) >= 0.0 and max(values) <= 1.0):
+                return False
+        elif not (rows.min() >= 0.0 and rows.max() <= 1.0):  # NaN fails too
+            return False
+        for d, row in zip(nodes, rows.copy()):
+            d.weights = row
+        return True
 
 
 class Snapshot(Message, tag="snapshot"):
