@@ -1,4 +1,4 @@
-"""The `falconet` command (also `python -m launch`): run, sweep, figures, secure-config, replay, baselines,
+"""The `falconet` command (also `python -m launch`): run, sweep, figures, scale, secure-config, replay, baselines,
 bench, watch, and the services world, store, agent and router; docs/cli.md lists every command, flag and exit code."""
 
 from __future__ import annotations
@@ -285,6 +285,22 @@ def cmd_figures(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_scale(args: argparse.Namespace) -> int:
+    from launch.tools.scale import parse_sizes, run_scale, table
+
+    for name in ("trials", "seeds", "workers"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name} must be a positive integer, got {getattr(args, name)}")
+    only = [name.strip() for text in args.only for name in text.split(",") if name.strip()]
+    out = Path(args.out)
+    reuse = Path(args.reuse) if args.reuse else None
+    report = run_scale(parse_sizes(args.sizes), args.trials, args.seeds, out, args.workers, only, reuse)
+    (out / "scale.md").write_text(table(report))
+    print(table(report))
+    print(f"wall {report['wall_s']:.0f}s | scale.csv, scale.json, scale.md and figures in {out}/")
+    return 0
+
+
 def cmd_secure_config(args: argparse.Namespace) -> int:
     from launch.secure import generate, team_agents
 
@@ -436,6 +452,39 @@ def build_parser() -> argparse.ArgumentParser:
         help="the --out of an earlier figures run: runs there with exactly this configuration "
         "are copied, not run again",
     )
+    from launch.tools.scale import DEFAULT_SEEDS, DEFAULT_SIZES, DEFAULT_TRIALS
+
+    scale = sub.add_parser(
+        "scale",
+        help="herding and traffic at growing team sizes: success, nodes and trials to 80% against team size",
+        description="In-process runs of herding (NAM vs CAT, shared vs individual fields) and traffic (shared vs "
+        "individual) at each team size, the world grown with the team; writes scale.csv, scale.json, scale.md "
+        'and scale_*.png into --out, each run\'s results under --out/runs/ (docs/results.md, "Scaling the team").',
+    )
+    scale.add_argument(
+        "--sizes",
+        default=",".join(map(str, DEFAULT_SIZES)),
+        metavar="N,N",
+        help=f"team sizes (default {','.join(map(str, DEFAULT_SIZES))})",
+    )
+    scale.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, help=f"seeds 0..N-1 (default {DEFAULT_SEEDS})")
+    scale.add_argument("--trials", type=int, default=DEFAULT_TRIALS, help=f"trials per seed (default {DEFAULT_TRIALS})")
+    scale.add_argument(
+        "--only",
+        action="append",
+        default=[],
+        metavar="NAME[,NAME]",
+        help="run only these settings: herding, traffic or a setting's name, e.g. herding-nam-shared (repeatable)",
+    )
+    scale.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
+    scale.add_argument("--out", default="results/scale", help="output directory (default results/scale)")
+    scale.add_argument(
+        "--reuse",
+        default=None,
+        metavar="DIR",
+        help="the --out of an earlier scale run (may be this --out): runs there with exactly this configuration "
+        "are read back, not run again",
+    )
     sc = sub.add_parser(
         "secure-config",
         help="credentials and router ACL for a secured run on several hosts",
@@ -507,6 +556,7 @@ COMMANDS = {
     "run": cmd_run,
     "sweep": cmd_sweep,
     "figures": cmd_figures,
+    "scale": cmd_scale,
     "secure-config": cmd_secure_config,
     "replay": cmd_replay,
     "baselines": cmd_baselines,
