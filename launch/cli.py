@@ -365,6 +365,10 @@ def cmd_bench(args: argparse.Namespace, rest: list[str]) -> int:
         from launch.tools.bench_modes import modes_main
 
         return modes_main(rest)
+    if args.what == "scale":
+        from launch.tools.bench_scale import scale_main
+
+        return scale_main(rest)
     raise ValueError(f"unknown benchmark {args.what!r}")
 
 
@@ -526,9 +530,11 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument(
         "--replay", default=None, metavar="FILE", help="herding: also draw the team policy's first trial (GIF or PNG)"
     )
-    b = sub.add_parser("bench", help="benchmarks that print numbers (engine, bus, step, modes)", add_help=False)
+    b = sub.add_parser("bench", help="benchmarks that print numbers (engine, bus, step, modes, scale)", add_help=False)
     b.add_argument(
-        "what", choices=["engine", "bus", "step", "modes"], help="which benchmark; `falconet bench engine --help`"
+        "what",
+        choices=["engine", "bus", "step", "modes", "scale"],
+        help="which benchmark; `falconet bench engine --help`",
     )
     for name, what in SERVICES.items():
         sub.add_parser(name, help=f"{what[1]}; `falconet {name} --help`", add_help=False)
