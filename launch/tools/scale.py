@@ -13,15 +13,24 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
+from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from launch.config import RunConfig
-from launch.inprocess import run_tasks
-from launch.results import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CI_LEVEL, bootstrap_interval, write_results
+from launch.inprocess import _ignore_sigint, run_seed
+from launch.results import (
+    BOOTSTRAP_RESAMPLES,
+    BOOTSTRAP_SEED,
+    CI_LEVEL,
+    SeedResult,
+    bootstrap_interval,
+    write_results,
+)
 from launch.tools.figures import _copy_run, _reusable, judge, per_seed
 
 DEFAULT_SIZES = (3, 6, 12, 24)
@@ -38,13 +47,21 @@ class Setting:
     domain: str
     sharing: str
     sensing: str = "nam"
+    max_team: int | None = None  # the largest team size it runs at (None: every size)
 
+    def runs_at(self, team: int) -> bool:
+        return self.max_team is None or team <= self.max_team
+
+
+CAT_MAX_TEAM = 12
+"""CAT runs up to 12 shepherds: its field holds a node per visited (exact team-centre state, action), which at 24
+shepherds on their 45 x 45 field grows by over 1,500 nodes a trial and slows its decisions tenfold, beyond any
+budget of this command (docs/results.md, "Scaling the team")."""
 
 SETTINGS = (
     Setting("herding-nam-shared", "herding NAM, shared", "herding", "shared", "nam"),
     Setting("herding-nam-individual", "herding NAM, individual", "herding", "individual", "nam"),
-    Setting("herding-cat-shared", "herding CAT, shared", "herding", "shared", "cat"),
-    Setting("herding-cat-individual", "herding CAT, individual", "herding", "individual", "cat"),
+    Setting("herding-cat-shared", "herding CAT, shared", "herding", "shared", "cat", CAT_MAX_TEAM),
     Setting("traffic-shared", "traffic, shared", "traffic", "shared"),
     Setting("traffic-individual", "traffic, individual", "traffic", "individual"),
 )
@@ -62,12 +79,13 @@ def herding_world(team: int) -> dict[str, Any]:
 
 
 def traffic_world(team: int) -> dict[str, Any]:
-    """The traffic world of `team` vehicles: a generated grid map of about as many cities as vehicles (at least
-    4), as square as it goes, so that the cities per vehicle stay the same as the team grows."""
-    cities = max(4, team)
-    width = math.ceil(math.sqrt(cities))
-    height = math.ceil(cities / width)
-    return {"vehicles": team, "map": f"grid:{width}x{height}"}
+    """The traffic world of `team` vehicles: a generated grid map (`map=grid:WxH`, W x H junctions, a city off
+    each of its 2W + 2H - 4 border junctions) with as many cities as vehicles (at least 4, rounded up to even),
+    as square as it goes, so that the cities per vehicle stay the same as the team grows."""
+    cities = max(4, team + team % 2)
+    junctions = cities // 2 + 2  # W + H
+    width = math.ceil(junctions / 2)
+    return {"vehicles": team, "map": f"grid:{width}x{junctions - width}"}
 
 
 WORLD_RULES: dict[str, Callable[[int], dict[str, Any]]] = {"herding": herding_world, "traffic": traffic_world}
@@ -227,13 +245,21 @@ def _growth_ratio(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray
     return (a1.mean(axis=1) / a0.mean(axis=1)) / (b1.mean(axis=1) / b0.mean(axis=1))
 
 
-def predictions(rows: list[dict[str, Any]], sizes: Sequence[int], trials: int) -> list[dict[str, Any]]:
-    """The paper's argument as bounds on statistics over seeds, between the smallest and largest team:
-    NAM's nodes per agent grow by a smaller factor than CAT's (shared fields); shared fields reach 0.8 in fewer
-    trials than individual ones at each size, and by a larger margin at the largest team than at the smallest."""
-    small, large = min(sizes), max(sizes)
+def _teams(rows: list[dict[str, Any]], *settings: str) -> list[int]:
+    """The team sizes at which every one of `settings` ran."""
+    present = [{r["team"] for r in rows if r["setting"] == s} for s in settings]
+    return sorted(set.intersection(*present))
+
+
+def predictions(rows: list[dict[str, Any]], trials: int) -> list[dict[str, Any]]:
+    """The paper's argument as bounds on statistics over seeds: NAM's nodes per agent grow by a smaller factor
+    than CAT's from the smallest to the largest team both ran at (shared fields); shared fields reach 0.8 in
+    fewer trials than individual ones at each size, and by a larger margin at the largest team than at the
+    smallest."""
     found: list[dict[str, Any] | None] = []
-    if small != large:
+    teams = _teams(rows, "herding-nam-shared", "herding-cat-shared")
+    if len(teams) >= 2:
+        small, large = teams[0], teams[-1]
         found.append(
             _statistic(
                 f"herding: NAM / CAT growth of nodes per agent, {small} -> {large} shepherds (shared)",
@@ -249,7 +275,8 @@ def predictions(rows: list[dict[str, Any]], sizes: Sequence[int], trials: int) -
         )
     for domain, prefix in (("herding", "herding-nam"), ("traffic", "traffic")):
         shared, individual = (f"{prefix}-shared", f"{prefix}-individual")
-        for team in sizes:
+        teams = _teams(rows, shared, individual)
+        for team in teams:
             found.append(
                 _statistic(
                     f"{domain}: shared / individual trials_to_80 at {team}",
@@ -262,7 +289,8 @@ def predictions(rows: list[dict[str, Any]], sizes: Sequence[int], trials: int) -
                     trials,
                 )
             )
-        if small != large:
+        if len(teams) >= 2:
+            small, large = teams[0], teams[-1]
             found.append(
                 _statistic(
                     f"{domain}: the shared / individual trials_to_80 ratio at {large} over that at {small}",
@@ -321,7 +349,7 @@ def plot(aggregates: list[dict[str, Any]], out: Path, trials: int, seeds: int) -
                 ax.axhline(trials + 1, color="grey", lw=0.8, ls=":")
             elif measure.startswith("nodes"):
                 ax.set_yscale("log")
-            if ax.has_data():
+            if ax.get_legend_handles_labels()[0]:
                 ax.legend(loc="best", fontsize=8)
         axes[0].set_ylabel(ylabel)
         note = f"; never reaching 80% counts as {trials + 1}" if measure == "trials_to_80" else ""
@@ -342,6 +370,33 @@ def _say(line: str) -> None:
     print(f"[scale] {line}", file=sys.stderr, flush=True)
 
 
+def _run_pool(configs: dict[str, RunConfig], workers: int, done: Callable[[str, list[SeedResult]], None]) -> None:
+    """Every seed of every run on up to `workers` spawned processes, the runs in the order given (put the
+    costliest first); `done(name, results)` is called as soon as all seeds of a run are in, so each run's
+    results are written while the others go on."""
+    tasks = [(name, config, seed) for name, config in configs.items() for seed in config.seed_list]
+    pending: dict[str, dict[int, SeedResult]] = {name: {} for name in configs}  # name -> seed -> its result
+    if workers == 1:
+        for name, config, seed in tasks:
+            pending[name][seed] = run_seed(config, seed)
+            if len(pending[name]) == config.seeds:
+                done(name, [pending[name][s] for s in config.seed_list])
+        return
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_ignore_sigint) as pool:
+        futures = {pool.submit(run_seed, config, seed): (name, seed) for name, config, seed in tasks}
+        try:
+            for future in as_completed(futures):
+                name, seed = futures[future]
+                pending[name][seed] = future.result()
+                config = configs[name]
+                if len(pending[name]) == config.seeds:
+                    done(name, [pending[name][s] for s in config.seed_list])
+        except KeyboardInterrupt:
+            for f in futures:
+                f.cancel()
+            raise
+
+
 def run_scale(
     sizes: Sequence[int],
     trials: int,
@@ -351,53 +406,60 @@ def run_scale(
     only: Sequence[str] = (),
     reuse: Path | None = None,
 ) -> dict[str, Any]:
-    """Every selected setting at every team size, one size after another (smallest first, every seed of every
-    setting of a size on the worker pool), then scale.csv, scale.json and the figures in `out`; returns the
-    content of scale.json. A run whose identical configuration already lies in reuse/runs/ (an earlier `falconet
-    scale --out REUSE`, possibly this very --out) is read back, not run again."""
+    """Every selected setting at every team size it runs at (Setting.max_team), all seeds of all runs on one
+    worker pool, the largest teams first; each run's results contract is written under out/runs/NAME-nTEAM as
+    soon as its seeds are done; then scale.csv, scale.json and the figures in `out`. Returns the content of
+    scale.json. A run whose identical configuration already lies in reuse/runs/ (an earlier `falconet scale
+    --out REUSE`, possibly this very --out) is read back, not run again."""
     chosen = select_settings(only)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    rows: list[dict[str, Any]] = []
+    plan = {  # run name -> (setting, team, config), the largest teams first
+        f"{s.name}-n{team}": (s, team, run_config(s, team, trials, seeds, out, workers))
+        for team in sorted(sizes, reverse=True)
+        for s in chosen
+        if s.runs_at(team)
+    }
+    summaries: dict[str, dict[str, Any]] = {}
     reused: list[str] = []
-    for team in sizes:
-        configs = {s: run_config(s, team, trials, seeds, out, workers) for s in chosen}
-        summaries: dict[Setting, dict[str, Any]] = {}
-        for s, config in configs.items():
-            name = Path(config.out).name
-            earlier = _reusable(reuse / "runs" / name, config) if reuse is not None else None
-            if reuse is not None and earlier is not None:
-                summaries[s] = earlier[0]
-                _copy_run(reuse / "runs" / name, Path(config.out))
-                reused.append(name)
-        fresh = [s for s in chosen if s not in summaries]
-        if fresh:
-            _say(f"team {team}: {len(fresh)} setting(s) x {seeds} seed(s) of {trials} trials on {workers} worker(s)")
-            results = run_tasks([(configs[s], seed) for s in fresh for seed in configs[s].seed_list], workers)
-            for i, s in enumerate(fresh):
-                config = configs[s]
-                seed_results = results[i * seeds : (i + 1) * seeds]
-                info = {**config.to_dict(), "params": config.params.to_dict()}
-                summaries[s] = write_results(Path(config.out), info, seed_results, sum(r.wall_s for r in seed_results))
-        for s in chosen:
-            rows += seed_rows(s, team, summaries[s])
-            summary = summaries[s]
-            _say(
-                f"team {team} {s.name}: final_success {summary['final_success']:.3f} | trials_to_80 "
-                f"{summary['trials_to_80']} | nodes {summary['nodes_total_final']:.0f} | "
-                f"{summary['wall_s']:.0f}s | options {configs[s].domain_options}"
-            )
-        _say(f"team {team} done after {time.perf_counter() - start:.0f}s")
+    for name, (_, _, config) in plan.items():
+        earlier = _reusable(reuse / "runs" / name, config) if reuse is not None else None
+        if reuse is not None and earlier is not None:
+            summaries[name] = earlier[0]
+            _copy_run(reuse / "runs" / name, Path(config.out))
+            reused.append(name)
+
+    def done(name: str, results: list[SeedResult]) -> None:
+        setting, team, config = plan[name]
+        info = {**config.to_dict(), "params": config.params.to_dict()}
+        summary = write_results(Path(config.out), info, results, sum(r.wall_s for r in results))
+        summaries[name] = summary
+        _say(
+            f"{name} done ({len(summaries)}/{len(plan)} runs, {time.perf_counter() - start:.0f}s): final_success "
+            f"{summary['final_success']:.3f} | trials_to_80 {summary['trials_to_80']} | nodes "
+            f"{summary['nodes_total_final']:.0f} | options {config.domain_options}"
+        )
+
+    fresh = {name: plan[name][2] for name in plan if name not in summaries}
+    if reused:
+        _say(f"{len(reused)} run(s) reused from {reuse}")
+    _say(f"{len(fresh)} run(s) x {seeds} seed(s) of {trials} trials on {workers} worker(s), the largest teams first")
+    _run_pool(fresh, workers, done)
+    rows = [
+        r
+        for name, (s, team, _) in sorted(plan.items(), key=lambda kv: (kv[1][1], kv[0]))
+        for r in seed_rows(s, team, summaries[name])
+    ]
     aggregates = aggregate(rows, trials)
     report = {
         "sizes": list(sizes),
         "trials": trials,
         "seeds": list(range(seeds)),
-        "settings": [s.name for s in chosen],
+        "settings": {s.name: [t for t in sizes if s.runs_at(t)] for s in chosen},
         "worlds": {d: {t: world_options(d, t) for t in sizes} for d in sorted({s.domain for s in chosen})},
         "rows": rows,
         "aggregates": aggregates,
-        "predictions": predictions(rows, sizes, trials),
+        "predictions": predictions(rows, trials),
         "bootstrap": {"level": CI_LEVEL, "resamples": BOOTSTRAP_RESAMPLES, "seed": BOOTSTRAP_SEED},
         "reused": reused,
         "wall_s": time.perf_counter() - start,
