@@ -87,3 +87,28 @@ def test_artlib_shortcut_build_equals_fitting_one_by_one() -> None:
         fast.get_actions_and_rewards(query, np.eye(N_ACTIONS))[1],
         slow.get_actions_and_rewards(query, np.eye(N_ACTIONS))[1],
     )
+
+
+def test_bench_scale_reports_cost_per_agent_and_the_acceptance_lines(tmp_path) -> None:
+    """Two tiny distributed echo runs (real processes over a real router): every figure is there and the
+    acceptance compares the larger team with the smaller."""
+    import json
+
+    from launch.tools.bench_scale import CPU_RATIO_LIMIT, RSS_LIMIT_MB, scale_main
+
+    out = tmp_path / "scale.json"
+    assert scale_main(["--agents", "1", "2", "--domains", "echo", "--trials", "40", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["placement"] == "every process on this host"
+    assert [r["agents"] for r in result["runs"]] == [1, 2]
+    for r in result["runs"]:
+        assert r["missing"] == 0 and r["decisions_per_s"] > 0
+        assert r["memory_mb"]["agents"]["processes"] == r["agents"]
+        assert 0 < r["memory_mb"]["agents"]["uss_max"] <= r["memory_mb"]["agents"]["rss_max"]
+        assert {"world", "store"} <= r["memory_mb"].keys()
+        assert r["replica_lag"]["max"] is not None and r["replica_lag"]["max"] >= 0
+    checks = {a["check"]: a for a in result["acceptance"]}
+    assert checks["agent RSS (MB), largest process"]["limit"] == RSS_LIMIT_MB
+    if result["runs"][0]["cpu_per_decision"]:  # the runs outlasted a sample of /proc
+        ratio = checks["CPU per decision, 2 / 1 agents"]
+        assert ratio["limit"] == CPU_RATIO_LIMIT and ratio["value"] > 0
