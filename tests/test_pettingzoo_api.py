@@ -15,10 +15,21 @@ WORLDS = {
     "herding-cat": lambda **kw: DOMAINS["herding"](team="cat", **kw),
     "herding-joint": lambda **kw: DOMAINS["herding"](team="joint", **kw),
     "herding-encircle": lambda **kw: DOMAINS["herding"](team="nam", sheep_model="encircle", **kw),
+    # bigger worlds: shepherds 3/8/32, sheep 1/4, size 16/48/64
+    "herding-nam-8x4-48": lambda **kw: DOMAINS["herding"](team="nam", shepherds=8, sheep=4, size=48, **kw),
+    "herding-cat-32x1-64": lambda **kw: DOMAINS["herding"](team="cat", shepherds=32, size=64, **kw),
+    "herding-nam-32x4-16": lambda **kw: DOMAINS["herding"](
+        team="nam", shepherds=32, sheep=4, sheep_model="encircle", **kw
+    ),
+    "herding-joint-4x4-16": lambda **kw: DOMAINS["herding"](team="joint", shepherds=4, sheep=4, **kw),
 }
 if "traffic" in DOMAINS:
     WORLDS["traffic-3"] = lambda **kw: DOMAINS["traffic"](vehicles=3, **kw)
     WORLDS["traffic-4"] = lambda **kw: DOMAINS["traffic"](vehicles=4, **kw)
+    # generated grid maps: 6, 16 and 32 vehicles
+    WORLDS["traffic-grid3x3-6"] = lambda **kw: DOMAINS["traffic"](map="grid:3x3", vehicles=6, **kw)
+    WORLDS["traffic-grid5x5-16"] = lambda **kw: DOMAINS["traffic"](map="grid:5x5", vehicles=16, **kw)
+    WORLDS["traffic-grid9x9-32"] = lambda **kw: DOMAINS["traffic"](map="grid:9x9", vehicles=32, **kw)
 
 
 @pytest.fixture(params=sorted(WORLDS))
