@@ -392,8 +392,7 @@ def _run_pool(configs: dict[str, RunConfig], workers: int, done: Callable[[str, 
                 if len(pending[name]) == config.seeds:
                     done(name, [pending[name][s] for s in config.seed_list])
         except KeyboardInterrupt:
-            for f in futures:
-                f.cancel()
+            pool.shutdown(wait=False, cancel_futures=True)
             raise
 
 
