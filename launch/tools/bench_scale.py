@@ -20,11 +20,11 @@ from typing import Any
 
 import numpy as np
 
-from launch.tools.bench_bus import _cpu_snapshot, _machine, _role
+from launch.tools.bench_bus import _cpu_s, _machine, _role
 
 DEFAULT_AGENTS = (4, 8, 16, 32)
 DOMAINS = ("echo", "herding")
-DEFAULT_TRIALS = {"echo": 200, "herding": 20}  # echo trials are 10 steps, herding trials up to 60
+DEFAULT_TRIALS = {"echo": 200, "herding": 20}  # echo trials are 10 steps; herding 60 on 16 x 16, more on bigger fields
 CPU_RATIO_LIMIT = 1.5  # CPU per decision at the largest team / at the smallest, at most
 RSS_LIMIT_MB = 80.0  # resident memory of one agent process, at most
 SAMPLE_S = 0.2  # how often the sampler reads /proc
@@ -60,50 +60,75 @@ def _memory_mb(pid: int) -> tuple[float, float] | None:
 
 
 class _Sampler:
-    """Reads /proc every SAMPLE_S seconds while a run goes: each child's peak RSS and USS by role, and the CPU of every
-    process by role (bench_bus's snapshot) at the first sample after the world's first trial row and at the
-    last sample that sees all `trials` rows, with the env steps between them (from the rows file)."""
+    """Reads /proc every SAMPLE_S seconds while a run goes: each child's peak RSS and USS by role, and each
+    process's CPU (user + system) with the env steps and decisions of the world's rows file. The CPU window runs
+    from the first sample after the world's first trial row to the last sample at which every process of the
+    first one was still there (they exit right after the last trial), so the CPU and the decisions counted
+    cover the same steps."""
 
-    def __init__(self, rows: Path, trials: int) -> None:
-        self.rows, self.trials = rows, trials
+    def __init__(self, rows: Path) -> None:
+        self.rows = rows
         self.peak: dict[int, tuple[str, float, float]] = {}  # pid -> role, peak RSS, peak USS (MB)
-        self.window: dict[str, Any] = {}
+        self._start: _Sample | None = None
+        self._end: _Sample | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._watch, daemon=True)
         self._thread.start()
 
-    def _read_rows(self) -> list[dict[str, Any]]:
+    def _counts(self) -> tuple[int, int, int]:
+        """(trial rows, env steps, decisions) of the rows file so far (complete lines only)."""
         try:
             data = self.rows.read_bytes()
         except OSError:
-            return []
-        return [json.loads(line) for line in data[: data.rfind(b"\n") + 1].decode().splitlines() if line.strip()]
+            return 0, 0, 0
+        rows = [json.loads(line) for line in data[: data.rfind(b"\n") + 1].decode().splitlines() if line.strip()]
+        return len(rows), sum(int(r["steps"]) for r in rows), sum(int(r.get("decisions", 0)) for r in rows)
 
     def _watch(self) -> None:
-        start: tuple[dict[str, float], float, int] | None = None
         while not self._stop.wait(SAMPLE_S):
+            cpu: dict[int | str, tuple[str, float]] = {}
             for pid in _children():
-                memory = _memory_mb(pid)
-                if memory is not None:
-                    _, rss, uss = self.peak.get(pid, ("", 0.0, 0.0))
-                    self.peak[pid] = (_role(pid), max(rss, memory[0]), max(uss, memory[1]))
-            rows = self._read_rows()
-            if start is None and rows:
-                start = (_cpu_snapshot(), time.perf_counter(), len(rows))
-            elif start is not None and len(rows) >= self.trials and not self.window:
-                cpu0, t0, first = start
-                cpu1, wall = _cpu_snapshot(), time.perf_counter() - t0
-                later = rows[first:]
-                self.window = {
-                    "cpu_s": {k: max(0.0, cpu1.get(k, 0.0) - cpu0.get(k, 0.0)) for k in cpu1},
-                    "wall_s": wall,
-                    "steps": sum(int(r["steps"]) for r in later),
-                    "decisions": sum(int(r.get("decisions", 0)) for r in later),
-                }
+                memory, used = _memory_mb(pid), _cpu_s(pid)
+                if memory is None or used is None:
+                    continue
+                role, rss, uss = self.peak.get(pid, (_role(pid), 0.0, 0.0))
+                self.peak[pid] = (role, max(rss, memory[0]), max(uss, memory[1]))
+                cpu[pid] = (role, used)
+            cpu["self"] = ("router", _cpu_s("self") or 0.0)
+            rows, steps, decisions = self._counts()
+            sample = _Sample(cpu, steps, decisions, time.perf_counter())
+            if self._start is None:
+                if rows:
+                    self._start = sample
+            elif self._start.cpu.keys() <= cpu.keys():
+                self._end = sample
+
+    def window(self) -> dict[str, Any]:
+        """CPU seconds by role, wall seconds, env steps and decisions of the window; {} if it is empty."""
+        start, end = self._start, self._end
+        if start is None or end is None or end.decisions <= start.decisions:
+            return {}
+        used: dict[str, float] = {}
+        for pid, (role, before) in start.cpu.items():
+            used[role] = used.get(role, 0.0) + end.cpu[pid][1] - before
+        return {
+            "cpu_s": used,
+            "wall_s": end.time - start.time,
+            "steps": end.steps - start.steps,
+            "decisions": end.decisions - start.decisions,
+        }
 
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=10)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Sample:
+    cpu: dict[int | str, tuple[str, float]]  # pid (or "self") -> role, CPU seconds
+    steps: int
+    decisions: int
+    time: float
 
 
 def _domain_options(domain: str, agents: int) -> dict[str, Any]:
@@ -140,15 +165,14 @@ def bench_run(domain: str, agents: int, trials: int, out: Path, hosts: int = 1) 
     )
     spread: dict[str, Any] = {"hosts": hosts} if hosts > 1 else {}
     options = DistributedOptions(run=f"bench{tag}", log_level="WARNING", **spread)
-    sampler = _Sampler(rows_path(Path(config.out), f"{options.run}-s0"), trials)
+    sampler = _Sampler(rows_path(Path(config.out), f"{options.run}-s0"))
     try:
         _, summaries = run_distributed(config, options, stream=io.StringIO())
     finally:
         sampler.close()
     s = summaries[0]
-    w = sampler.window
-    decisions = w.get("decisions") or s["decisions_per_s"] / max(s["env_steps_per_s"], 1e-9) * w.get("steps", 0)
-    cpu_ms = {f"{k}_ms": 1e3 * v / decisions for k, v in w.get("cpu_s", {}).items()} if decisions else {}
+    w = sampler.window()
+    cpu_ms = {f"{k}_ms": 1e3 * v / w["decisions"] for k, v in w["cpu_s"].items()} if w else {}
     if cpu_ms:
         cpu_ms["total_ms"] = sum(cpu_ms.values())
     memory: dict[str, list[tuple[float, float]]] = {}
