@@ -41,7 +41,8 @@ def test_scale_writes_rows_aggregates_and_figures(tmp_path: Path) -> None:
     assert {r["domain"] for r in rows} == {"herding", "traffic"}
     for r in rows:
         assert 0.0 <= float(r["final_success"]) <= 1.0
-        assert r["trials_to_80"] == "" or 100 <= float(r["trials_to_80"]) <= trials
+        for measure in ("trials_to_80", "trials_to_50"):
+            assert r[measure] == "" or 100 <= float(r[measure]) <= trials
         assert float(r["nodes_total"]) > 0
         assert float(r["nodes_per_agent"]) * int(r["team"]) == pytest.approx(float(r["nodes_total"]))
         assert int(r["fields"]) == (1 if r["sharing"] == "shared" else int(r["team"]))
@@ -83,6 +84,7 @@ def _rows(setting: str, team: int, nodes: float, t80: float | None) -> list[dict
             "seed": seed,
             "nodes_per_agent": nodes * (1 + 0.01 * seed),
             "trials_to_80": None if t80 is None else t80 * (1 + 0.01 * seed),
+            "trials_to_50": None if t80 is None else t80 / 2 * (1 + 0.01 * seed),
         }
         for seed in range(3)
     ]
@@ -104,4 +106,5 @@ def test_predictions_hold_and_fail_on_hand_made_rows() -> None:
     assert found["traffic: shared / individual trials_to_80 at 3"]["holds"] is True
     assert found["traffic: shared / individual trials_to_80 at 24"]["holds"] is False
     assert found["traffic: the shared / individual trials_to_80 ratio at 24 over that at 3"]["holds"] is False
+    assert found["traffic: shared / individual trials_to_50 at 3"]["holds"] is True
     assert not any(name.startswith("herding: shared") for name in found)  # no individual herding rows

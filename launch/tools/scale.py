@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import inspect
+import itertools
 import json
 import math
 import sys
@@ -29,6 +30,8 @@ from launch.results import (
     CI_LEVEL,
     SeedResult,
     bootstrap_interval,
+    read_trials,
+    trials_to_threshold,
     write_results,
 )
 from launch.tools.figures import _copy_run, _reusable, judge, per_seed
@@ -150,16 +153,23 @@ ROW_COLUMNS = (
     "seed",
     "final_success",
     "trials_to_80",
+    "trials_to_50",
     "nodes_total",
     "nodes_per_agent",
     "fields",
 )
-MEASURES = ("final_success", "trials_to_80", "nodes_total", "nodes_per_agent")
+TRIAL_MEASURES = {"trials_to_80": 0.8, "trials_to_50": 0.5}
+"""The first trial at which the 100-trial moving success reaches the threshold; None: it never does. Trials to
+50% tells the teams apart where the budget is too short for 80%."""
+MEASURES = ("final_success", *TRIAL_MEASURES, "nodes_total", "nodes_per_agent")
 
 
-def seed_rows(setting: Setting, team: int, summary: dict[str, Any]) -> list[dict[str, Any]]:
-    """One row per seed of a run: final success, trials to 80% (None: never), total nodes, nodes per agent."""
-    finals, t80s, totals = (per_seed(summary, m) for m in ("final_success", "trials_to_80", "nodes_total"))
+def seed_rows(
+    setting: Setting, team: int, summary: dict[str, Any], success: dict[int, np.ndarray]
+) -> list[dict[str, Any]]:
+    """One row per seed of a run: final success, trials to 80% and to 50% (None: never; from `success`, each
+    seed's per-trial success), total nodes, nodes per agent."""
+    finals, totals = (per_seed(summary, m) for m in ("final_success", "nodes_total"))
     return [
         {
             "team": team,
@@ -169,23 +179,23 @@ def seed_rows(setting: Setting, team: int, summary: dict[str, Any]) -> list[dict
             "sharing": setting.sharing,
             "seed": seed,
             "final_success": final,
-            "trials_to_80": t80,
+            **{m: trials_to_threshold(success[seed], threshold) for m, threshold in TRIAL_MEASURES.items()},
             "nodes_total": total,
             "nodes_per_agent": (total or 0.0) / team,
             "fields": len(fields),
         }
-        for seed, final, t80, total, fields in zip(summary["seeds"], finals, t80s, totals, summary["field_nodes_final"])
+        for seed, final, total, fields in zip(summary["seeds"], finals, totals, summary["field_nodes_final"])
     ]
 
 
 def _samples(rows: list[dict[str, Any]], measure: str, trials: int) -> np.ndarray:
-    """Per-seed values of a measure; a seed that never reached 0.8 counts at trials + 1."""
+    """Per-seed values of a measure; a seed that never reached a trial measure's threshold counts at trials + 1."""
     return np.array([trials + 1 if r[measure] is None else r[measure] for r in rows], float)
 
 
 def aggregate(rows: list[dict[str, Any]], trials: int) -> list[dict[str, Any]]:
-    """Per (team, setting): each measure's mean over seeds and its bootstrap interval of the mean; for
-    trials_to_80 also the seeds that never reached 0.8 (counted at trials + 1)."""
+    """Per (team, setting): each measure's mean over seeds and its bootstrap interval of the mean; for the trial
+    measures also the seeds that never reached the threshold (counted at trials + 1)."""
     groups: dict[tuple[int, str], list[dict[str, Any]]] = {}
     for r in rows:
         groups.setdefault((r["team"], r["setting"]), []).append(r)
@@ -196,7 +206,8 @@ def aggregate(rows: list[dict[str, Any]], trials: int) -> list[dict[str, Any]]:
             values = _samples(group, m, trials)
             low, high = bootstrap_interval([values], lambda a: a.mean(axis=1))
             entry[m] = {"mean": float(values.mean()), "ci": [low, high]}
-        entry["trials_to_80"]["never"] = [r["seed"] for r in group if r["trials_to_80"] is None]
+        for m in TRIAL_MEASURES:
+            entry[m]["never"] = [r["seed"] for r in group if r[m] is None]
         out.append(entry)
     return out
 
@@ -225,7 +236,7 @@ def _statistic(
     samples = [_samples(g, measure, trials) for g in groups]
     estimate = float(fn(*(a[None, :] for a in samples))[0])
     low, high = bootstrap_interval(samples, fn)
-    never = measure == "trials_to_80" and any(r["trials_to_80"] is None for g in groups for r in g)
+    never = measure in TRIAL_MEASURES and any(r[measure] is None for g in groups for r in g)
     return {
         "statistic": text,
         "runs": [f"{s}-n{t}" for s, t in runs],
@@ -253,9 +264,9 @@ def _teams(rows: list[dict[str, Any]], *settings: str) -> list[int]:
 
 def predictions(rows: list[dict[str, Any]], trials: int) -> list[dict[str, Any]]:
     """The paper's argument as bounds on statistics over seeds: NAM's nodes per agent grow by a smaller factor
-    than CAT's from the smallest to the largest team both ran at (shared fields); shared fields reach 0.8 in
-    fewer trials than individual ones at each size, and by a larger margin at the largest team than at the
-    smallest."""
+    than CAT's from the smallest to the largest team both ran at (shared fields); shared fields reach 0.8 (and
+    0.5) in fewer trials than individual ones at each size, and by a larger margin at the largest team than at
+    the smallest."""
     found: list[dict[str, Any] | None] = []
     teams = _teams(rows, "herding-nam-shared", "herding-cat-shared")
     if len(teams) >= 2:
@@ -273,16 +284,18 @@ def predictions(rows: list[dict[str, Any]], trials: int) -> list[dict[str, Any]]
                 trials,
             )
         )
-    for domain, prefix in (("herding", "herding-nam"), ("traffic", "traffic")):
+    for (domain, prefix), measure in itertools.product(
+        (("herding", "herding-nam"), ("traffic", "traffic")), TRIAL_MEASURES
+    ):
         shared, individual = (f"{prefix}-shared", f"{prefix}-individual")
         teams = _teams(rows, shared, individual)
         for team in teams:
             found.append(
                 _statistic(
-                    f"{domain}: shared / individual trials_to_80 at {team}",
+                    f"{domain}: shared / individual {measure} at {team}",
                     rows,
                     [(shared, team), (individual, team)],
-                    "trials_to_80",
+                    measure,
                     _ratio,
                     "<=",
                     1.0,
@@ -293,10 +306,10 @@ def predictions(rows: list[dict[str, Any]], trials: int) -> list[dict[str, Any]]
             small, large = teams[0], teams[-1]
             found.append(
                 _statistic(
-                    f"{domain}: the shared / individual trials_to_80 ratio at {large} over that at {small}",
+                    f"{domain}: the shared / individual {measure} ratio at {large} over that at {small}",
                     rows,
                     [(shared, small), (individual, small), (shared, large), (individual, large)],
-                    "trials_to_80",
+                    measure,
                     lambda s0, i0, s1, i1: _ratio(s1, i1) / _ratio(s0, i0),
                     "<=",
                     1.0,
@@ -311,6 +324,7 @@ PLOTS = (  # file stem, measure, y label
     ("scale_nodes_total", "nodes_total", "cognitive nodes (total, end of run)"),
     ("scale_nodes_per_agent", "nodes_per_agent", "cognitive nodes per agent (end of run)"),
     ("scale_trials_to_80", "trials_to_80", "trials to 80% success"),
+    ("scale_trials_to_50", "trials_to_50", "trials to 50% success"),
 )
 
 
@@ -328,7 +342,7 @@ def plot(aggregates: list[dict[str, Any]], out: Path, trials: int, seeds: int) -
         fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), dpi=110)
         for ax, domain in zip(axes, ("herding", "traffic")):
             for s in SETTINGS:
-                if s.domain != domain or (measure == "trials_to_80" and s.sensing == "cat"):
+                if s.domain != domain or (measure in TRIAL_MEASURES and s.sensing == "cat"):
                     continue
                 points = [a for a in aggregates if a["setting"] == s.name]
                 if not points:
@@ -345,14 +359,14 @@ def plot(aggregates: list[dict[str, Any]], out: Path, trials: int, seeds: int) -
             ax.grid(alpha=0.3)
             if measure == "final_success":
                 ax.set_ylim(0, 1.02)
-            elif measure == "trials_to_80":
+            elif measure in TRIAL_MEASURES:
                 ax.axhline(trials + 1, color="grey", lw=0.8, ls=":")
             elif measure.startswith("nodes"):
                 ax.set_yscale("log")
             if ax.get_legend_handles_labels()[0]:
                 ax.legend(loc="best", fontsize=8)
         axes[0].set_ylabel(ylabel)
-        note = f"; never reaching 80% counts as {trials + 1}" if measure == "trials_to_80" else ""
+        note = f"; never reaching it counts as {trials + 1}" if measure in TRIAL_MEASURES else ""
         fig.suptitle(
             f"{ylabel} vs team size: mean of {seeds} seed(s), {trials} trials, "
             f"bars = {CI_LEVEL:.0%} bootstrap interval of the mean{note}",
@@ -444,11 +458,10 @@ def run_scale(
         _say(f"{len(reused)} run(s) reused from {reuse}")
     _say(f"{len(fresh)} run(s) x {seeds} seed(s) of {trials} trials on {workers} worker(s), the largest teams first")
     _run_pool(fresh, workers, done)
-    rows = [
-        r
-        for name, (s, team, _) in sorted(plan.items(), key=lambda kv: (kv[1][1], kv[0]))
-        for r in seed_rows(s, team, summaries[name])
-    ]
+    rows = []
+    for name, (s, team, config) in sorted(plan.items(), key=lambda kv: (kv[1][1], kv[0])):
+        success = {seed: cols["success"] for seed, cols in read_trials(Path(config.out) / "trials.csv").items()}
+        rows += seed_rows(s, team, summaries[name], success)
     aggregates = aggregate(rows, trials)
     report = {
         "sizes": list(sizes),
@@ -476,21 +489,19 @@ def table(report: dict[str, Any]) -> str:
     """The aggregates and the predictions as markdown tables (the numbers of docs/results.md)."""
     level = f"{report['bootstrap']['level']:.0%}"
     lines = [
-        f"| team | setting | final_success [{level}] | trials_to_80 [{level}] | nodes total [{level}] | "
-        f"nodes per agent [{level}] |",
-        "|---|---|---|---|---|---|",
+        f"| team | setting | final_success [{level}] | trials_to_80 [{level}] | trials_to_50 [{level}] | "
+        f"nodes total [{level}] | nodes per agent [{level}] |",
+        "|---|---|---|---|---|---|---|",
     ]
     for a in report["aggregates"]:
         cells = []
-        for m, fmt in (("final_success", ".3f"), ("trials_to_80", ",.0f"), ("nodes_total", ",.0f")):
-            cells.append(_cell(a[m], fmt))
-        cells.append(_cell(a["nodes_per_agent"], ",.1f"))
-        if a["trials_to_80"]["never"]:
-            cells[1] += f" (never: seed {', '.join(map(str, a['trials_to_80']['never']))})"
+        for m, fmt in (("final_success", ".3f"), ("trials_to_80", ",.0f"), ("trials_to_50", ",.0f")):
+            cells.append(_cell(a[m], fmt) + _never(a[m]))
+        cells += [_cell(a["nodes_total"], ",.0f"), _cell(a["nodes_per_agent"], ",.1f")]
         lines.append(f"| {a['team']} | {a['setting']} | " + " | ".join(cells) + " |")
     lines += ["", f"| prediction | holds | estimate [{level} interval] |", "|---|---|---|"]
     for p in report["predictions"]:
-        verdict = {True: "yes", False: "no", None: "n/a (a seed never reached 0.8)"}[p["holds"]]
+        verdict = {True: "yes", False: "no", None: "n/a (a seed never reached the threshold)"}[p["holds"]]
         if p["holds"] is False and p["ci"][0] < p["bound"] < p["ci"][1]:
             verdict = "no (the interval straddles the bound)"
         lines.append(
@@ -498,6 +509,11 @@ def table(report: dict[str, Any]) -> str:
             f"{p['estimate']:.2f} [{p['ci'][0]:.2f}, {p['ci'][1]:.2f}] |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _never(value: dict[str, Any]) -> str:
+    never = value.get("never")
+    return f" (never: seed {', '.join(map(str, never))})" if never else ""
 
 
 def _cell(value: dict[str, Any], fmt: str) -> str:
