@@ -91,7 +91,8 @@ class _Sampler:
                 memory, used = _memory_mb(pid), _cpu_s(pid)
                 if memory is None or used is None:
                     continue
-                role, rss, uss = self.peak.get(pid, (_role(pid), 0.0, 0.0))
+                role = _role(pid)  # read again each time: a child just forked still shows the launcher's command
+                _, rss, uss = self.peak.get(pid, (role, 0.0, 0.0))
                 self.peak[pid] = (role, max(rss, memory[0]), max(uss, memory[1]))
                 cpu[pid] = (role, used)
             cpu["self"] = ("router", _cpu_s("self") or 0.0)
