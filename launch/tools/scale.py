@@ -59,8 +59,8 @@ class Setting:
 CAT_MAX_TEAM = 6
 """CAT runs up to 6 shepherds: its field holds a node per visited (exact team-centre state, action) and grows with
 the field and the team (after 100 trials about 16,000 nodes at 6 shepherds, 51,000 at 12 and 167,000 at 24),
-and its decisions slow down with it (a 600-trial seed at 12 shepherds takes longer than every NAM run of the
-command together), beyond the budget of this command (docs/results.md, "Scaling the team")."""
+and its decisions slow down as it grows, so that CAT at 12 and 24 shepherds costs more than the budget of this
+command (docs/results.md, "Scaling the team")."""
 
 SETTINGS = (
     Setting("herding-nam-shared", "herding NAM, shared", "herding", "shared", "nam"),
