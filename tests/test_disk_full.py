@@ -25,6 +25,7 @@ from policy_store.wal import log_files, read_log, write_atomic
 from wire import Keys
 
 SIZE = "256k"
+RUN_ROOM = 32 * 1024  # bytes the whole-run test leaves free on the tmpfs
 
 
 def _mount_tmpfs(directory: Path) -> None:
@@ -50,10 +51,14 @@ def small_disk(tmp_path: Path) -> Iterator[Path]:
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)
 
 
-def fill(directory: Path) -> Path:
-    """A file that takes every free byte of `directory`'s file system; returns it."""
+def fill(directory: Path, leave: int = 0) -> Path:
+    """A file that takes every free byte of `directory`'s file system but about `leave` bytes; returns it."""
     filler = directory / "filler"
     with open(filler, "wb", buffering=0) as fh:
+        if leave:
+            st = os.statvfs(directory)
+            fh.write(b"\0" * max(0, st.f_bavail * st.f_frsize - leave))
+            return filler
         for size in (65536, 4096, 512, 64, 1):
             try:
                 while True:
@@ -119,23 +124,17 @@ def test_a_run_whose_store_disk_fills_up_fails_clearly_and_resumes_once_space_is
     _mount_tmpfs(out / "snapshots")
     try:
         command = ("run", "echo", "--option", "n_agents=2", "--trials", "60", "--run", "disk")
-        launcher = subprocess.Popen(
+        # room for the first trials' log records (a few KiB each) but not for the run's 1,200 learns
+        filler = fill(out / "snapshots", leave=RUN_ROOM)
+        launcher = subprocess.run(
             falconet(*command, "--out", str(out)),
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
+            timeout=120,
             cwd=REPO,
         )
-        try:
-            assert launcher.stderr is not None
-            for line in launcher.stderr:  # the first progress line: the store logs learns
-                if "] trial " in line:
-                    break
-            filler = fill(out / "snapshots")
-            _, err = launcher.communicate(timeout=120)
-        finally:
-            if launcher.poll() is None:
-                launcher.kill()
+        err = launcher.stderr
         assert launcher.returncode == 1, err
         snapshots = out / "snapshots" / "disk-s0"
         assert "store" in err and "No space left on device" in err, err
