@@ -1,5 +1,7 @@
 """MinefieldWorld rules and sensing on hand-built positions."""
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -81,6 +83,27 @@ def test_same_seed_same_layout_different_seed_differs():
     assert a.mines == b.mines and np.array_equal(oa[AGENT], ob[AGENT])
     assert a.mines != c.mines
     assert len(a.mines) == 10 and a.pos not in a.mines and a.target not in a.mines
+
+
+def numpy_layout(rng: np.random.Generator, size: int = 16, n_mines: int = 10) -> tuple:
+    """The layout numpy's Generator draws: the cells of vehicle, target and mines, then the heading."""
+    cells = rng.choice(size * size, n_mines + 2, replace=False).tolist()
+    xy = [(c % size, c // size) for c in cells]
+    return xy[0], xy[1], frozenset(xy[2:]), int(rng.integers(8))
+
+
+@pytest.mark.parametrize("size, n_mines", [(16, 10), (4, 13), (120, 400)])
+def test_layouts_are_those_of_numpys_generator(size, n_mines):
+    """reset(seed) places what np.random.default_rng(seed).choice and .integers draw, seed for seed (ints in
+    and beyond the compiled seeding's range, and a SeedSequence), and reset() continues that stream."""
+    seeds: list[Any] = [0, 1, 7, 2**32 - 1, 2**32, 2**70, np.random.SeedSequence(5)]
+    seeds += np.random.default_rng(3).integers(0, 2**32, 40).tolist()
+    w = MinefieldWorld(size=size, n_mines=n_mines)
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        for s in (seed, None, None):
+            w.reset(seed=s)
+            assert (w.pos, w.target, w.mines, w.heading) == numpy_layout(rng, size, n_mines)
 
 
 def test_observations_are_fresh_arrays():

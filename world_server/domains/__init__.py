@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 
+from world_server import rng
 from world_server.domains.echo import EchoWorld
 from world_server.domains.herding import HerdingWorld
 from world_server.domains.minefield import MinefieldWorld
@@ -33,4 +34,11 @@ def make(name: str, **options: Any) -> Any:
 
 def trial_seed(seed: int, trial: int) -> int:
     """The world seed of trial `trial` (from 1) of seed `seed`'s run; both run modes use it."""
+    if (
+        isinstance(seed, int)
+        and isinstance(trial, int)
+        and 0 <= seed <= rng.MAX_FAST_SEED
+        and 0 <= trial <= rng.MAX_FAST_SEED
+    ):
+        return int(rng.sequence_word(seed, trial))  # the same word, without numpy's per-call overhead
     return int(np.random.SeedSequence([seed, trial]).generate_state(1)[0])

@@ -21,6 +21,7 @@ import numpy as np
 from gymnasium import spaces
 from numba import njit
 
+from world_server import rng
 from world_server.domains.base import ParallelWorld
 from world_server.grid import BEARING_OF_SIGNS, DIRECTIONS, SAME_PLACE
 
@@ -83,6 +84,12 @@ class MinefieldWorld(ParallelWorld):
         self._blocked = bytearray(self._border)
         self._blocked_view = np.frombuffer(self._blocked, np.uint8)
         self._ray_step = np.array([dy * width + dx for dx, dy in DIRECTIONS], np.int64)  # index step per bearing
+        # The random stream of the layouts: the PCG64 state of `np.random.default_rng(seed)` at the last reset,
+        # drawn from by compiled code (world_server/rng.py) with the same results as the Generator's choice and
+        # integers; an unseeded world continues the base class's unseeded stream.
+        self._rng_state = rng.new_state()
+        rng.load_state(self._rng_state, self._rng.bit_generator.state)
+        self._cells = np.empty(n_mines + 2, np.int64)
         self.mines: frozenset[Cell] = frozenset()  # (x, y) cells
         self.pos = (0, 0)
         self.target = (0, 0)
@@ -93,12 +100,15 @@ class MinefieldWorld(ParallelWorld):
         self, seed: int | None = None, options: dict | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
         """Place vehicle, target and mines on distinct random cells; random heading."""
-        self._seed(seed)
+        st = self._rng_state
+        if seed is not None:
+            rng.seed_any(st, seed)
         n = self.size
-        cells = self._rng.choice(n * n, self.n_mines + 2, replace=False).tolist()
+        rng.sample(st, n * n, self._cells)
+        cells = self._cells.tolist()
         self.pos, self.target = (cells[0] % n, cells[0] // n), (cells[1] % n, cells[1] // n)
         self.set_mines([(c % n, c // n) for c in cells[2:]])
-        self.heading = int(self._rng.integers(8))
+        self.heading = int(rng.below(st, 8))
         self.steps = 0
         self.agents = [AGENT]
         return {AGENT: self.observe()}, {AGENT: self._info()}
