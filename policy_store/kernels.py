@@ -204,14 +204,29 @@ def _with_uncommitted(cand: np.ndarray, n: int) -> np.ndarray:
 
 @njit(cache=True)
 def _state_overlap_all(w: np.ndarray, x: np.ndarray, m: int) -> np.ndarray:
-    """|x ^ w_S| of nodes 0..m-1, each summed over the state entries in order."""
+    """|x ^ w_S| of nodes 0..m-1, each summed over the state entries in order. Four rows per pass over the
+    nodes (the same additions in the same order), so the partial sums are loaded and stored a quarter as
+    often."""
     num = np.zeros(m)
-    for k in range(x.shape[0]):
+    s = x.shape[0]
+    k = 0
+    while k + 4 <= s:
+        x0, x1, x2, x3 = x[k], x[k + 1], x[k + 2], x[k + 3]
+        r0, r1, r2, r3 = w[k], w[k + 1], w[k + 2], w[k + 3]
+        for j in range(m):
+            v0, v1, v2, v3 = r0[j], r1[j], r2[j], r3[j]
+            t = num[j] + (v0 if v0 < x0 else x0)
+            t += v1 if v1 < x1 else x1
+            t += v2 if v2 < x2 else x2
+            num[j] = t + (v3 if v3 < x3 else x3)
+        k += 4
+    while k < s:
         xk = x[k]
         row = w[k]
         for j in range(m):
             v = row[j]
             num[j] += v if v < xk else xk
+        k += 1
     return num
 
 
@@ -236,27 +251,86 @@ def _sequential_sum(x: np.ndarray) -> float:
     return total
 
 
+BLOCK = 8
+"""Width of the blocks of the argmax passes: the maximum of a block is a chain of selects the compiler turns
+into vector instructions; only the block holding the maximum is then searched for its first index."""
+
+
+@njit(cache=True)
+def _first_max(v: np.ndarray, m: int) -> int:
+    """The first index of the maximum of v[0 .. m-1] (m >= 1), found block by block."""
+    best_c = -np.inf
+    best_block = 0
+    j0 = 0
+    while j0 + BLOCK <= m:
+        mx = v[j0]
+        for t in range(1, BLOCK):
+            c = v[j0 + t]
+            mx = c if c > mx else mx
+        if mx > best_c:
+            best_c, best_block = mx, j0
+        j0 += BLOCK
+    best = -1
+    for j in range(best_block, min(best_block + BLOCK, j0)):
+        if v[j] == best_c:
+            best = j
+            break
+    for j in range(j0, m):
+        if v[j] > best_c:
+            best_c, best = v[j], j
+    return best
+
+
+@njit(cache=True)
+def _first_max_sum(row: np.ndarray, term: np.ndarray, m: int) -> int:
+    """The first index of the maximum of row[j] + term[j] over j < m (m >= 1): `_first_max` of the sums,
+    without storing them."""
+    best_c = -np.inf
+    best_block = 0
+    j0 = 0
+    while j0 + BLOCK <= m:
+        mx = row[j0] + term[j0]
+        for t in range(1, BLOCK):
+            c = row[j0 + t] + term[j0 + t]
+            mx = c if c > mx else mx
+        if mx > best_c:
+            best_c, best_block = mx, j0
+        j0 += BLOCK
+    best = -1
+    for j in range(best_block, min(best_block + BLOCK, j0)):
+        if row[j] + term[j] == best_c:
+            best = j
+            break
+    for j in range(j0, m):
+        c = row[j] + term[j]
+        if c > best_c:
+            best_c, best = c, j
+    return best
+
+
 @njit(cache=True)
 def _walk(
     choice: np.ndarray, match_s: np.ndarray, fails: np.ndarray, perfect: np.ndarray, rho_s: float, psi: float
 ) -> tuple[int, bool]:
     """Visit the candidates in choice order (first index on ties) from one event to the next: a resonance ends
     the walk, a failure with a perfect match stops it, any other failure with state match above the vigilance
-    raises the vigilance (match tracking). Returns (position of the last visit, whether it was a stop)."""
+    raises the vigilance (match tracking). Returns (position of the last visit, whether it was a stop).
+
+    Each event is the first maximum of the choice over the candidates not yet passed in choice order that
+    can end the walk or raise the vigilance (the others count as -1; choice values are >= 0)."""
     c = choice.shape[0]
     last_c = np.inf
     last_k = c
+    events = np.empty(c)
     while True:
-        best = -1
-        best_c = -1.0
         for i in range(c):
             ci = choice[i]
-            if ci > last_c or (ci == last_c and i <= last_k):
-                continue  # visited already: at or before the last visit in choice order
             ms = match_s[i]
-            if ms >= rho_s and (not fails[i] or perfect[i] or ms > rho_s) and ci > best_c:
-                best, best_c = i, ci
-        if best < 0:
+            passed = ci > last_c or (ci == last_c and i <= last_k)
+            can_end = ms >= rho_s and (not fails[i] or perfect[i] or ms > rho_s)
+            events[i] = ci if can_end and not passed else -1.0
+        best = _first_max(events, c)
+        if events[best] < 0.0:
             raise RuntimeError("resonance search ran out of candidates")
         if not fails[best]:
             return best, False
@@ -267,6 +341,27 @@ def _walk(
 
 
 # ---------------------------------------------------------------------------------------------------- search
+
+
+@njit(cache=True)
+def _gather(row: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """row[cols] as a new contiguous array."""
+    out = np.empty(cols.shape[0])
+    for i in range(cols.shape[0]):
+        out[i] = row[cols[i]]
+    return out
+
+
+@njit(cache=True)
+def _action_overlap(w: np.ndarray, ra: int, a: int, cols: np.ndarray) -> np.ndarray:
+    """|xa ^ w_A| for xa all ones (the sum of w_A, in order of the actions) of the nodes `cols`."""
+    num_a = np.zeros(cols.shape[0])
+    for k in range(a):
+        row = w[ra + k]
+        for i in range(cols.shape[0]):
+            v = row[cols[i]]
+            num_a[i] += v if v < 1.0 else 1.0
+    return num_a
 
 
 @njit(cache=True)
@@ -298,47 +393,44 @@ def search(
         if cols.shape[0] == 1:
             return n, False
         num_s = _state_overlap_cols(w, xs, cols)
-    else:
-        cols = np.arange(n + 1)
-        num_s = _state_overlap_all(w, xs, n + 1)
-    c = cols.shape[0]
+        norm_s, norm_a, norm_r = _gather(w[rn], cols), _gather(w[rn + 1], cols), _gather(w[rn + 2], cols)
+        wr0, wr1 = _gather(w[rr], cols), _gather(w[rr + 1], cols)
+        wa = _gather(w[ra + max(action, 0)], cols)
+        num_a = wa if action >= 0 else _action_overlap(w, ra, a, cols)
+    else:  # every node is a candidate: the rows themselves, read in place
+        c = n + 1
+        cols = np.empty(0, np.int64)
+        num_s = _state_overlap_all(w, xs, c)
+        norm_s, norm_a, norm_r = w[rn][:c], w[rn + 1][:c], w[rn + 2][:c]
+        wr0, wr1 = w[rr][:c], w[rr + 1][:c]
+        num_a = w[ra + action][:c] if action >= 0 else _action_overlap(w, ra, a, np.arange(c))
+    c = num_s.shape[0]
     sum_s = _sequential_sum(xs)
     sum_r = xr0 + xr1
-    if action >= 0:  # one-hot xa: |xa ^ w_A| is w_A[action] and |xa| = 1
-        num_a = np.empty(c)
-        for i in range(c):
-            num_a[i] = w[ra + action, cols[i]]
-        sum_a = 1.0
-    else:  # xa all ones: |xa ^ w_A| = |w_A| summed in order, |xa| = a
-        num_a = np.zeros(c)
-        for k in range(a):
-            for i in range(c):
-                v = w[ra + k, cols[i]]
-                num_a[i] += v if v < 1.0 else 1.0
-        sum_a = float(a)
-    choice = np.empty(c)
-    match_s = np.empty(c)
-    fails = np.empty(c, np.bool_)
-    perfect = np.empty(c, np.bool_)
+    sum_a = 1.0 if action >= 0 else float(a)  # one-hot xa: |xa ^ w_A| is w_A[action]; all ones: |w_A| in order
     g0, g1, g2 = gamma[0], gamma[1], gamma[2]
     a0, a1, a2 = alpha[0], alpha[1], alpha[2]
     rho_a, rho_r = rho[1], rho[2]
+    choice = np.empty(c)
+    for i in range(c):
+        choice[i] = g0 * num_s[i] / (a0 + norm_s[i]) + g1 * num_a[i] / (a1 + norm_a[i])
+    match_s = np.empty(c)
+    for i in range(c):
+        match_s[i] = num_s[i] / sum_s if sum_s > 0 else 1.0
+    fails = np.empty(c, np.bool_)
+    perfect = np.empty(c, np.bool_)
     divide_a = sum_a != 1.0  # x / 1 is x: skip the division
     for i in range(c):
-        j = cols[i]
-        w0, w1 = w[rr, j], w[rr + 1, j]
+        w0, w1 = wr0[i], wr1[i]
         num_r = (w0 if w0 < xr0 else xr0) + (w1 if w1 < xr1 else xr1)
-        ch = g0 * num_s[i] / (a0 + w[rn, j]) + g1 * num_a[i] / (a1 + w[rn + 1, j])
         if g2 != 0.0:  # else the term is +0, which adds nothing
-            ch += g2 * num_r / (a2 + w[rn + 2, j])
-        choice[i] = ch
-        match_s[i] = num_s[i] / sum_s if sum_s > 0 else 1.0
+            choice[i] += g2 * num_r / (a2 + norm_r[i])
         match_a = num_a[i] / sum_a if divide_a else num_a[i]
         match_r = num_r / sum_r if sum_r > 0 else 1.0
         fails[i] = (match_a < rho_a) | (match_r < rho_r)
         perfect[i] = (num_s[i] >= sum_s) & (~state_action | (match_a >= 1.0))
     k, stop = _walk(choice, match_s, fails, perfect, rho[0], psi)
-    return cols[k], stop
+    return (cols[k] if cols.shape[0] > 0 else k), stop
 
 
 @njit(cache=True)
@@ -432,15 +524,7 @@ def _predict_plain(w: np.ndarray, n: int, xs: np.ndarray, a: int, out: np.ndarra
         term[j] *= inv[j]
     values = w[rq]
     for k in range(a):
-        row = w[rc + k]
-        best = 0
-        best_c = row[0] + term[0]
-        for j in range(1, m):
-            cj = row[j] + term[j]
-            if cj > best_c:
-                best_c = cj
-                best = j
-        out[k] = values[best]
+        out[k] = values[_first_max_sum(w[rc + k], term, m)]
 
 
 @njit(cache=True)
