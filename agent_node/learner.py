@@ -3,8 +3,9 @@
 The learner knows nothing of domains or of the bus. Per decision it asks its field for Q(s, a) of every
 action once, and the same answer serves both the TD target of the previous step and the choice of the next
 action, so a remote field costs one blocking round trip per decision; the learn call that follows may be
-fire-and-forget. Its own arithmetic runs on Python floats (the valid actions' Q values as a list, valid
-actions cached per mask pattern): for a handful of actions that is faster than numpy's per-call overhead.
+fire-and-forget. The greedy choice is one compiled pass over the valid actions' Q values (the valid actions
+of a mask pattern are cached as an index array), and the TD arithmetic runs on Python floats: for a handful
+to a hundred actions both cost less than numpy's per-call overhead.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from functools import cache, lru_cache
 from typing import Any, Protocol
 
 import numpy as np
+from numba import njit
 
 from policy_store.params import FieldParams
 
@@ -120,30 +122,25 @@ class TDFalconLearner:
         """Epsilon-greedy over valid actions, random tie-break among equal maxima, given Q of every action.
         Returns (action, its Q, the largest valid Q)."""
         if mask is None:
-            valid: tuple[int, ...] = _all_actions(self.n_actions)
-            qv = q.tolist()
+            valid = _all_actions(self.n_actions)
         else:
             m = np.asarray(mask)
             if m.shape != (self.n_actions,):
                 raise ValueError(f"action mask has shape {m.shape}, expected ({self.n_actions},)")
-            valid, take = _valid_actions(m.dtype, m.tobytes())
-            if not valid:
+            valid = _valid_actions(m.dtype, m.tobytes())
+            if len(valid) == 0:
                 raise ValueError("no valid action: the action mask is all False")
-            qv = q.tolist() if take is None else q[take].tolist()
-        best_q = max(qv)
+        best_q, ties, first = _greedy(q, valid)
         rng = self.rng
         c = rng.bit_generator.ctypes
         if c.next_double(c.state) < self.epsilon:  # rng.random(), bit for bit, without the method's overhead
             i = draw_below(rng, len(valid))
+        elif ties == 1:
+            i = first
         else:
-            ties = qv.count(best_q)
-            if ties == 1:
-                i = qv.index(best_q)
-            elif ties == len(qv):
-                i = draw_below(rng, ties)
-            else:
-                i = [i for i, v in enumerate(qv) if v == best_q][draw_below(rng, ties)]
-        return valid[i], qv[i], best_q
+            i = _nth_max(q, valid, best_q, draw_below(rng, ties))
+        action = int(valid[i])
+        return action, float(q[action]), float(best_q)
 
 
 def draw_below(rng: np.random.Generator, n: int) -> int:
@@ -165,14 +162,37 @@ def draw_below(rng: np.random.Generator, n: int) -> int:
     return m >> 32
 
 
+@njit(cache=True)
+def _greedy(q: np.ndarray, valid: np.ndarray) -> tuple[float, int, int]:
+    """Over the valid actions' Q values: the largest, how many valid actions have it, and the position (in
+    `valid`) of the first of them."""
+    best, ties, first = q[valid[0]], 1, 0
+    for i in range(1, valid.shape[0]):
+        v = q[valid[i]]
+        if v > best:
+            best, ties, first = v, 1, i
+        elif v == best:
+            ties += 1
+    return best, ties, first
+
+
+@njit(cache=True)
+def _nth_max(q: np.ndarray, valid: np.ndarray, best: float, k: int) -> int:
+    """The position (in `valid`) of the k-th (from 0) valid action whose Q equals `best`."""
+    for i in range(valid.shape[0]):
+        if q[valid[i]] == best:
+            if k == 0:
+                return i
+            k -= 1
+    raise ValueError("fewer maxima than asked for")
+
+
 @cache
-def _all_actions(n_actions: int) -> tuple[int, ...]:
-    return tuple(range(n_actions))
+def _all_actions(n_actions: int) -> np.ndarray:
+    return np.arange(n_actions)
 
 
 @lru_cache(maxsize=65536)
-def _valid_actions(dtype: np.dtype, mask_bytes: bytes) -> tuple[tuple[int, ...], np.ndarray | None]:
-    """A mask given as its dtype and raw bytes: the indices of its nonzero entries, as a tuple and as an index
-    array (None when every entry is nonzero)."""
-    index = np.flatnonzero(np.frombuffer(mask_bytes, dtype) != 0)
-    return tuple(index.tolist()), None if len(index) == len(mask_bytes) // dtype.itemsize else index
+def _valid_actions(dtype: np.dtype, mask_bytes: bytes) -> np.ndarray:
+    """A mask given as its dtype and raw bytes: the indices of its nonzero entries (int64, ascending)."""
+    return np.flatnonzero(np.frombuffer(mask_bytes, dtype) != 0).astype(np.int64)
