@@ -26,6 +26,7 @@ from policy_store.params import FieldParams
 SNAPSHOT_FORMAT = "falconet.cognitive_field"
 SNAPSHOT_VERSION = 1
 _DTYPE = np.float64
+_DTYPE_OBJ = np.dtype(_DTYPE)
 _NO_CANDIDATES = np.empty(0, np.int64)
 
 
@@ -51,6 +52,7 @@ class CognitiveField:
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
         self.state_dim = int(state_dim)
+        self._shape = (self.state_dim,)
         self.n_actions = int(n_actions)
         self.params = params if params is not None else FieldParams()
         if not isinstance(self.params, FieldParams):
@@ -236,6 +238,9 @@ class CognitiveField:
     def _state(self, state: Any) -> np.ndarray:
         """The state as a C-contiguous float64 vector of the right shape (the range is checked by the kernels,
         which report a bad one by their return value)."""
+        if type(state) is np.ndarray and state.dtype is _DTYPE_OBJ and state.shape == self._shape:
+            if state.flags.c_contiguous:
+                return state  # the usual case, without asarray's argument handling
         x = np.asarray(state, dtype=_DTYPE)
         if x.shape != (self.state_dim,):
             raise ValueError(f"state must have shape ({self.state_dim},), got {x.shape}")

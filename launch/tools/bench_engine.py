@@ -434,10 +434,12 @@ def _bench_field(name: str, nodes: Nodes, seconds: float, rng: np.random.Generat
 def _time_ops(
     field: CognitiveField, states: np.ndarray, learns: list[tuple[np.ndarray, int, float]], seconds: float
 ) -> tuple[float, float]:
-    """(predict us, learn us) per call on `field`."""
+    """(predict us, learn us) per call on `field`. The states are split into rows beforehand, so that a timed
+    call does not also make a view of the pool."""
+    rows = list(states)
 
     def predict(i: int) -> None:
-        field.predict(states[i % POOL])
+        field.predict(rows[i % POOL])
 
     def learn(i: int) -> None:
         field.learn(*learns[i % POOL])
