@@ -36,7 +36,7 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(180
 RUN = "soak"
 AGENTS = ("agent_0", "agent_1", "agent_2")
 CHILDREN = ("store", "world", *(f"agent-{a}" for a in AGENTS))
-TRIALS = 4000  # the run's bound: more trials than an idle machine plays in BUDGET_S
+TRIALS = 20_000  # the run's bound: several times what an idle machine plays in BUDGET_S
 BUDGET_S = float(os.environ.get("FALCONET_SOAK_S", "50"))  # seconds of sampling from the first row; then SIGTERM
 WARMUP = 0.25  # fraction of the run (of BUDGET_S or of TRIALS, whichever is reached first)
 EVERY = 10  # trial rows between two samples
@@ -104,7 +104,7 @@ def test_no_process_memory_grows_after_warm_up(tmp_path):
                     assert now < first_row_by, f"no trial row within {FIRST_ROW_S} s:\n{err_path.read_text()}"
                     continue
                 start, pids = now, {"launcher (router)": proc.pid, **_pids(logs)}
-            if now - start >= BUDGET_S:
+            if now - start >= BUDGET_S and n < TRIALS:  # a run with every trial played ends by itself
                 proc.send_signal(signal.SIGTERM)
                 stopped, code = True, proc.wait(30)
                 break
