@@ -302,27 +302,14 @@ class CognitiveField:
     def set_node(self, j: int, weights: np.ndarray) -> None:
         """Give node j (j <= n_nodes) the templates `weights` (as node_weights returns them) and recompute its
         cached rows; j == n_nodes commits it as a new node, as learn() does (docs/distributed.md, "Replicas")."""
-        width = self.state_dim + self.n_actions + 2
-        w = np.asarray(weights, _DTYPE)
-        if not 0 <= j <= self._n:
-            raise ValueError(f"node {j} out of range [0, {self._n}]")
-        if w.shape != (width,) or not (np.all(w >= 0.0) and np.all(w <= 1.0)):
-            raise ValueError(f"node weights must be {width} values in [0, 1], got shape {w.shape}")
-        if self._n + 2 > self._cap:
-            self._grow(2 * self._cap)
-        self._w[:width, j] = w
-        kernels.refresh(self._w, self._support, self.state_dim, self.n_actions, j, self._pv)
-        self._node_written(j)
-        if j == self._n:
-            self._n += 1
-            self._reset_row(self._n)
+        self.set_nodes([j], [weights])
 
     def set_nodes(self, nodes: list[int], weights: list[np.ndarray]) -> None:
         """set_node for each (node, weights) pair in order (a replica's delta), with one range check of all the
         weights; a ValueError leaves the field unchanged."""
         width = self.state_dim + self.n_actions + 2
-        w = np.asarray(weights, _DTYPE).reshape(len(nodes), -1) if nodes else np.empty((0, width))
-        if w.shape[1] != width or (w.size and not (w.min() >= 0.0 and w.max() <= 1.0)):  # NaN fails too
+        w = np.asarray(weights, _DTYPE) if nodes else np.empty((0, width))
+        if w.shape != (len(nodes), width) or (w.size and not (w.min() >= 0.0 and w.max() <= 1.0)):  # NaN fails too
             raise ValueError(f"node weights must be {width} values in [0, 1] each, got shape {w.shape}")
         n = self._n
         for j in nodes:

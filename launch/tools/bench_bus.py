@@ -290,14 +290,8 @@ def bench_raw(session: zenoh.Session, endpoint: str, seconds: float) -> dict[str
     second client process (client -> router -> helper -> router -> client, 4 crossings): the cheapest round
     trip any two falconet processes (all clients) can make.
     """
-    run = f"raw{int(time.time() * 1e3) % 10**8}"
-    root = f"bench/{run}"
-    helper = subprocess.Popen(_helper_argv(endpoint, run, "client"), stdin=subprocess.DEVNULL)
+    run, root, helper = _start_helper(session, endpoint, "raw", "client")
     try:
-        members = Membership(session, f"{root}/alive")
-        if members.wait_for([f"{root}/alive"], 30.0):
-            raise RuntimeError("bench helper did not come up within 30 s")
-        members.close()
         pongs: list[bytes] = []
         got = threading.Condition()
 
@@ -349,17 +343,29 @@ def bench_raw(session: zenoh.Session, endpoint: str, seconds: float) -> dict[str
         _reap([helper])
 
 
+def _start_helper(
+    session: zenoh.Session, endpoint: str, prefix: str, transport: str
+) -> tuple[str, str, subprocess.Popen]:
+    """Start the echo helper as a `transport` session on a fresh run name `prefix<n>`, and wait (30 s at most)
+    until it is up; returns the run, its key root bench/<run> and the helper process."""
+    run = f"{prefix}{int(time.time() * 1e3) % 10**8}"
+    root = f"bench/{run}"
+    helper = subprocess.Popen(_helper_argv(endpoint, run, transport), stdin=subprocess.DEVNULL)
+    members = Membership(session, f"{root}/alive")
+    up = not members.wait_for([f"{root}/alive"], 30.0)
+    members.close()
+    if not up:
+        helper.kill()
+        helper.wait(5)
+        raise RuntimeError(f"{transport} bench helper did not come up within 30 s")
+    return run, root, helper
+
+
 def _peer_get(session: zenoh.Session, endpoint: str, seconds: float) -> list[float]:
     """Get round trips between two peer processes linked directly (the echo helper and a get client, both
     peers of the router): the peer counterpart of R."""
-    run = f"rawp{int(time.time() * 1e3) % 10**8}"
-    root = f"bench/{run}"
-    helper = subprocess.Popen(_helper_argv(endpoint, run, "peer"), stdin=subprocess.DEVNULL)
+    run, root, helper = _start_helper(session, endpoint, "rawp", "peer")
     try:
-        members = Membership(session, f"{root}/alive")
-        if members.wait_for([f"{root}/alive"], 30.0):
-            raise RuntimeError("peer bench helper did not come up within 30 s")
-        members.close()
         return _run_get_client(session, endpoint, run, seconds, transport="peer")
     finally:
         session.put(f"{root}/quit", b"q")
