@@ -37,6 +37,7 @@ from policy_store.wal import (
     write_atomic,
 )
 from wire import (
+    ActLearns,
     Delta,
     ErrorReply,
     Info,
@@ -63,7 +64,7 @@ from wire.invalid import InvalidMessages
 
 log = logging.getLogger("falconet.store")
 
-_PREDICT, _LEARN, _INFO, _STATS, _STOP, _LEARNS, _SNAPSHOT = range(7)
+_PREDICT, _LEARN, _INFO, _STATS, _STOP, _LEARNS, _SNAPSHOT, _STEP = range(8)
 SNAPSHOT_SUFFIX = ".field"
 MAX_BATCH = 4096
 URGENT_WAIT = 0.002  # seconds without learns of its field after which an urgent delta goes out (serving)
@@ -179,6 +180,11 @@ class PolicyStore:
             session.declare_queryable(k.snapshot_all, callback(lambda q: arrive((_SNAPSHOT, q)))),
         ]
         if self.policy == "replica":
+            entities.append(
+                session.declare_subscriber(
+                    k.step_all, callback(lambda s: arrive((_STEP, str(s.key_expr), payload_bytes(s.payload))))
+                )
+            )
             # DROP: a callback must never block on Zenoh; a lost delta is a gap, which a snapshot repairs
             publishers = {
                 name: session.declare_publisher(k.delta(name), congestion_control=zenoh.CongestionControl.DROP)
@@ -298,8 +304,10 @@ class PolicyStore:
         The caller holds the handling lock (or is the only thread, as in tests).
         """
         pending: dict[str, list[tuple[Any, np.ndarray]]] = {}
+        standalone = False  # a learn or predict whose learns no delta acknowledges was applied
         for item in batch:
             kind = item[0]
+            standalone = standalone or kind in (_PREDICT, _LEARN)
             if kind == _PREDICT:
                 query = item[1]
                 try:
@@ -330,10 +338,14 @@ class PolicyStore:
                 except Exception as exc:
                     self.invalid.record("learn", key, exc)
                     continue
-            elif kind == _LEARNS:
+            elif kind == _LEARNS or kind == _STEP:
                 _, key, payload = item
                 try:
-                    agent = self._agent_of(key, "store/learns")
+                    if kind == _STEP:  # an action with its learns: the action is the world's
+                        agent = self._agent_of(key, "step")
+                        payload = ActLearns.decode(payload, key).learns
+                    else:
+                        agent = self._agent_of(key, "store/learns")
                     batch_msg = LearnBatch.decode(payload, key)
                     name = self._field_for(agent, batch_msg.state_dim, batch_msg.n_actions)
                 except Exception as exc:
@@ -350,7 +362,8 @@ class PolicyStore:
                 self._stats(item[1])
         for name, items in pending.items():
             self._flush(name, items)
-        self._durable()  # standalone learns after the last reply
+        if standalone:  # standalone learns after the last reply (numbered ones wait for the write of their delta)
+            self._durable()
         self._publish_deltas(self._ready_fields())
         if self._small:
             self._update_small()
@@ -406,9 +419,10 @@ class PolicyStore:
         """A replica waits for the field's next delta: it goes out when its step is complete, or urgent_wait
         after the field's latest learns, or urgent_max after the first mark (docs/distributed.md, "Replicas")."""
         now = time.monotonic()
-        since = self._urgent[name][0] if name in self._urgent else now
+        marked = self._urgent.get(name)
+        since = now if marked is None else marked[0]
         self._urgent[name] = (since, min(since + self.urgent_max, now + self.urgent_wait))
-        if self.urgent_wait:
+        if marked is None and self.urgent_wait:  # a marked field's deadline only moves later: the thread knows it
             self._urgent_due.set()
 
     def _ready_fields(self) -> list[str]:
@@ -429,16 +443,14 @@ class PolicyStore:
 
     def _publish_urgent(self, stop: StopFlag) -> None:
         """Thread: publish each urgent delta whose step has not completed by its deadline (_mark_urgent)."""
+        timeout: float | None = None  # until the earliest deadline (None: no field is urgent)
         while not stop.is_set():
-            self._urgent_due.wait()
+            self._urgent_due.wait(timeout)  # a field newly urgent (its deadline may be the earliest) or a deadline
             self._urgent_due.clear()
-            while not stop.is_set():
-                with self._busy:
-                    self._publish_deltas(self._ready_fields())
-                    due = min((deadline for _, deadline in self._urgent.values()), default=None)
-                if due is None:
-                    break
-                time.sleep(max(0.0, due - time.monotonic()))
+            with self._busy:
+                self._publish_deltas(self._ready_fields())
+                due = min((deadline for _, deadline in self._urgent.values()), default=None)
+            timeout = None if due is None else max(0.0, due - time.monotonic())
 
     def _publish_deltas(self, names: list[str] | None = None) -> None:
         """Publish what changed in each field (of `names`; None: every field) since its last delta, once it is in
