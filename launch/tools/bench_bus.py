@@ -258,7 +258,8 @@ def bench_floor(
         if not all_steps:
             raise RuntimeError(f"the bare floor run with {n_agents} agent(s) timed out on a step")
         steps = all_steps[len(all_steps) // 10 :]
-        out = {"transport": transport, "agents": n_agents, **_pct(steps), "steps_per_s": len(steps) / sum(steps)}
+        out: dict[str, Any] = {"transport": transport, "agents": n_agents, **_pct(steps)}
+        out["steps_per_s"] = len(steps) / sum(steps)
         if None not in cpu0 + cpu1:
             used = [b - a for a, b in zip(cast(list[float], cpu0), cast(list[float], cpu1))]
             per_step = {
@@ -266,8 +267,8 @@ def bench_floor(
                 "agents_ms": sum(used[1:]),
                 "router_ms": used[0],
             }
-            out["cpu_per_step"] = {k: 1e3 * v / len(all_steps) for k, v in per_step.items()}
-            out["cpu_per_step"]["total_ms"] = sum(out["cpu_per_step"].values())
+            cpu = {k: 1e3 * v / len(all_steps) for k, v in per_step.items()}
+            out["cpu_per_step"] = {**cpu, "total_ms": sum(cpu.values())}
         return out
     finally:
         session.put(f"{root}/quit", b"q")
