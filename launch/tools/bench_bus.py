@@ -385,6 +385,24 @@ def _cpu_s(pid: int | str) -> float | None:
         return None
 
 
+def _switches(pid: int | str) -> int:
+    """Context switches (voluntary and not) of every thread of a process so far (Linux /proc; 0 if it is gone):
+    each is a wake-up or a preemption, what a lock-step message costs beyond its Python."""
+    total = 0
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return 0
+    for task in tasks:
+        try:
+            for line in (task / "status").read_text().splitlines():
+                if "ctxt_switches:" in line:
+                    total += int(line.split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+    return total
+
+
 def _role(pid: int) -> str:
     try:
         argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
@@ -395,9 +413,10 @@ def _role(pid: int) -> str:
 
 
 def _cpu_snapshot() -> dict[str, float]:
-    """CPU seconds of this process ("router") and of its children by role."""
+    """CPU seconds of this process ("router") and of its children by role, and their context switches
+    (`<role>_switches`)."""
     me = os.getpid()
-    out = {"router": _cpu_s("self") or 0.0}
+    out = {"router": _cpu_s("self") or 0.0, "router_switches": float(_switches("self"))}
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
             continue
@@ -410,16 +429,19 @@ def _cpu_snapshot() -> dict[str, float]:
         if cpu is not None:
             role = _role(int(entry.name))
             out[role] = out.get(role, 0.0) + cpu
+            out[f"{role}_switches"] = out.get(f"{role}_switches", 0.0) + _switches(entry.name)
     return out
 
 
 class _CpuPerStep:
-    """CPU per env step of every process of a run, between its first and its last trial row (Linux only)."""
+    """CPU per env step of every process of a run, between its first and its last trial row, and their context
+    switches per env step (Linux only)."""
 
     def __init__(self, session: zenoh.Session, run: str, trials: int) -> None:
         self.trials = trials
         self.rows: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self.result: dict[str, float] = {}
+        self.switches: dict[str, float] = {}  # context switches per env step, by role
         self._sub = session.declare_subscriber(
             Keys(run).trials, callback(lambda smp: self.rows.put(payload_bytes(smp.payload)))
         )
@@ -442,13 +464,15 @@ class _CpuPerStep:
             if rec.trial >= self.trials:
                 end, wall = _cpu_snapshot(), time.perf_counter() - t0
                 used = {k: max(0.0, end.get(k, 0.0) - start.get(k, 0.0)) for k in end}
-                total = sum(used.values())
+                cpu = {k: v for k, v in used.items() if not k.endswith("_switches")}
+                total = sum(cpu.values())
                 self.result = {
-                    **{f"{k}_ms": 1e3 * v / steps for k, v in used.items()},
+                    **{f"{k}_ms": 1e3 * v / steps for k, v in cpu.items()},
                     "total_ms": 1e3 * total / steps,
                     "cores_busy": total / wall,
                     "steps": steps,
                 }
+                self.switches = {k[:-9]: v / steps for k, v in used.items() if k.endswith("_switches")}
                 return
 
     def close(self) -> dict[str, float]:
@@ -496,6 +520,7 @@ def bench_system(
     _, summaries = run_distributed(config, options, stream=io.StringIO())
     s = summaries[0]
     cpu_per_step = cpu.close() if cpu is not None else {}
+    switches = cpu.switches if cpu is not None else {}
     return {
         "mode": label,
         "options": overrides,
@@ -509,6 +534,7 @@ def bench_system(
         "decisions_per_s": s["decisions_per_s"],
         "cpu_per_step": cpu_per_step,
         "cpu_per_decision": per_decision(cpu_per_step, s["decisions_per_s"] / s["env_steps_per_s"]),
+        "switches_per_step": switches,
     }
 
 
@@ -634,6 +660,16 @@ def format_bus(result: dict[str, Any]) -> str:
                     f"{c.get('store_ms', 0):6.3f} | {c.get('agents_ms', 0):6.3f} | {c.get('router_ms', 0):6.3f} | "
                     f"{c['total_ms']:6.3f}"
                 )
+    switch_rows = [s for s in result["system"] if s.get("switches_per_step")]
+    if switch_rows:
+        lines.append("")
+        lines.append("context switches per env step            world |  store | agents | router |  total")
+        for s in switch_rows:
+            c = s["switches_per_step"]
+            lines.append(
+                f"  {s['agents']:>2} agent(s), {s['mode']:<24} {c.get('world', 0):6.1f} | {c.get('store', 0):6.1f} | "
+                f"{c.get('agents', 0):6.1f} | {c.get('router', 0):6.1f} | {sum(c.values()):6.1f}"
+            )
     t = result["targets"]
     if t:
         ok = lambda flag: "PASS" if flag else "FAIL"  # noqa: E731
