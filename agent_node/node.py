@@ -24,7 +24,6 @@ from policy_store.params import FieldParams
 from policy_store.replica import Replica, lag_summary
 from wire import (
     Act,
-    ActLearns,
     Control,
     Keys,
     Membership,
@@ -124,8 +123,6 @@ class AgentNode:
             s.declare_subscriber(k.control, callback(self._on_control)),
         ]
         self._act_pub = s.declare_publisher(k.act(agent), congestion_control=zenoh.CongestionControl.BLOCK)
-        if self.policy == "replica":  # actions with their learns (to the world and the store)
-            self._step_pub = s.declare_publisher(k.step(agent), congestion_control=zenoh.CongestionControl.BLOCK)
         if self.policy == "central":
             self.field = RemoteField(
                 s, k, agent, None, self.predict_timeout, defer_learns=True, store_wait=self.store_wait
@@ -426,14 +423,10 @@ class AgentNode:
             self.decisions += 1
             replica = self.replica
             if replica is not None:
-                # in the action's own message (one put that reaches the world and the store), so the step's
-                # learns of the whole team reach the store before the next step's: it publishes them as one
-                # delta. The next observation waits for these learns only if they alone exceed the bound (the
-                # store publishes a source's earlier learns when its next come)
-                batch = replica.flush(obs.trial, obs.step, urgent=replica.unsent > self.max_lag, carry=True)
-                if batch is not None:
-                    self._step_pub.put(ActLearns(obs.trial, obs.step, action, learner.epsilon, learns=batch).encode())
-                    return True
+                # before the action, so the step's learns of the whole team reach the store before the next
+                # step's: it publishes them as one delta. The next observation waits for these learns only if
+                # they alone exceed the bound (the store publishes a source's earlier learns when its next come)
+                replica.flush(obs.trial, obs.step, urgent=replica.unsent > self.max_lag)
             self._act_pub.put(Act(obs.trial, obs.step, action, learner.epsilon).encode())
         except Exception as exc:
             self._fail(exc)

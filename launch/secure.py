@@ -42,7 +42,7 @@ _WATCH = ("declare_liveliness_subscriber", "liveliness_query")
 
 # What each role may send to the router (ingress), as (messages, keys under falconet/<run>/); "{agent}" is
 # the agent's own id. Every role may watch liveliness tokens and subscribe to the control message. What an
-# identity sends is the security boundary: an agent may publish only its own action, step and learn keys, query only
+# identity sends is the security boundary: an agent may publish only its own action and learn keys, query only
 # its own predict, info and snapshot keys, subscribe only to its own observations and the fields' deltas and
 # declare only its own liveliness token; only the store may declare the store's queryables, reply or publish
 # deltas; only the world may publish observations
@@ -58,18 +58,18 @@ ROLE_RULES: dict[str, tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]] = {
     ),
     "store": (
         (("declare_queryable", "reply"), ("store/predict/*", "store/info/*", "store/snapshot/*", "store/stats")),
-        (("declare_subscriber",), ("store/learn/*", "store/learns/*", "step/*", "control")),
+        (("declare_subscriber",), ("store/learn/*", "store/learns/*", "control")),
         (("put",), ("store/delta/*",)),
         (("liveliness_token",), ("alive/store",)),
     ),
     "world": (
         (("put",), ("obs/*", "world/trials", "control")),
-        (("declare_subscriber",), ("act/*", "step/*", "control")),
+        (("declare_subscriber",), ("act/*", "control")),
         (("query",), ("store/stats",)),
         (("liveliness_token",), ("alive/world",)),
     ),
     "agent": (
-        (("put",), ("act/{agent}", "step/{agent}", "store/learn/{agent}", "store/learns/{agent}")),
+        (("put",), ("act/{agent}", "store/learn/{agent}", "store/learns/{agent}")),
         (("declare_subscriber",), ("obs/{agent}", "store/delta/*", "control")),
         (("query",), ("store/predict/{agent}", "store/info/{agent}", "store/snapshot/{agent}")),
         (("liveliness_token",), ("alive/agent/{agent}",)),

@@ -109,34 +109,27 @@ class Replica:
         """The learns kept for the next flush."""
         return len(self._unsent)
 
-    def flush(self, trial: int = 0, step: int = 0, urgent: bool = False, carry: bool = False) -> bytes | None:
+    def flush(self, trial: int = 0, step: int = 0, urgent: bool = False) -> None:
         """Put the kept learns, oldest first, as learn batches of the observation (trial, step) that made them;
         they wait for their acknowledgement. The store coalesces a step's learns of the whole team into one
         delta; `urgent`: the caller will wait for these, so it publishes their delta at once. While a resync is
-        under way they only wait: the resend after its snapshot carries them, in order. `carry`: return the
-        encoded batch instead of putting it, when there is one of at most MAX_LEARNS learns (the caller sends
-        it inside its action, codec.ActLearns); None: nothing to carry (put, waiting, or no learns)."""
+        under way they only wait: the resend after its snapshot carries them, in order."""
         if not self._unsent:
-            return None
+            return
         first = self.numbered - len(self._unsent) + 1
         learns, self._unsent = self._unsent, []
         self._unacked.extend(enumerate(learns, first))
-        if self._resend_due:
-            return None
-        if carry and len(learns) <= MAX_LEARNS:
-            return self._batch(first, learns, trial, step, urgent).encode()
-        self._put(first, learns, trial, step, urgent)
-        return None
-
-    def _batch(self, first: int, learns: list[Learned], trial: int, step: int, urgent: bool) -> LearnBatch:
-        field = self.field
-        assert field is not None  # a learn follows a predict, which needs the field
-        return LearnBatch(self.source, first, field.state_dim, field.n_actions, learns, trial, step, urgent)
+        if not self._resend_due:
+            self._put(first, learns, trial, step, urgent)
 
     def _put(self, first: int, learns: list[Learned], trial: int, step: int, urgent: bool) -> None:
+        field = self.field
+        assert field is not None  # a learn follows a predict, which needs the field
+        dims = (field.state_dim, field.n_actions)
         for start in range(0, len(learns), MAX_LEARNS):
             part = learns[start : start + MAX_LEARNS]
-            self._publisher.put(self._batch(first + start, part, trial, step, urgent).encode())
+            batch = LearnBatch(self.source, first + start, *dims, part, trial=trial, step=step, urgent=urgent)
+            self._publisher.put(batch.encode())
 
     def _ack(self, applied: int) -> None:
         if applied > self.reflected:

@@ -37,7 +37,6 @@ from policy_store.wal import (
     write_atomic,
 )
 from wire import (
-    ActLearns,
     Delta,
     ErrorReply,
     Info,
@@ -64,7 +63,7 @@ from wire.invalid import InvalidMessages
 
 log = logging.getLogger("falconet.store")
 
-_PREDICT, _LEARN, _INFO, _STATS, _STOP, _LEARNS, _SNAPSHOT, _STEP = range(8)
+_PREDICT, _LEARN, _INFO, _STATS, _STOP, _LEARNS, _SNAPSHOT = range(7)
 SNAPSHOT_SUFFIX = ".field"
 MAX_BATCH = 4096
 URGENT_WAIT = 0.002  # seconds without learns of its field after which an urgent delta goes out (serving)
@@ -180,11 +179,6 @@ class PolicyStore:
             session.declare_queryable(k.snapshot_all, callback(lambda q: arrive((_SNAPSHOT, q)))),
         ]
         if self.policy == "replica":
-            entities.append(
-                session.declare_subscriber(
-                    k.step_all, callback(lambda s: arrive((_STEP, str(s.key_expr), payload_bytes(s.payload))))
-                )
-            )
             # DROP: a callback must never block on Zenoh; a lost delta is a gap, which a snapshot repairs
             publishers = {
                 name: session.declare_publisher(k.delta(name), congestion_control=zenoh.CongestionControl.DROP)
@@ -338,14 +332,10 @@ class PolicyStore:
                 except Exception as exc:
                     self.invalid.record("learn", key, exc)
                     continue
-            elif kind == _LEARNS or kind == _STEP:
+            elif kind == _LEARNS:
                 _, key, payload = item
                 try:
-                    if kind == _STEP:  # an action with its learns: the action is the world's
-                        agent = self._agent_of(key, "step")
-                        payload = ActLearns.decode(payload, key).learns
-                    else:
-                        agent = self._agent_of(key, "store/learns")
+                    agent = self._agent_of(key, "store/learns")
                     batch_msg = LearnBatch.decode(payload, key)
                     name = self._field_for(agent, batch_msg.state_dim, batch_msg.n_actions)
                 except Exception as exc:

@@ -10,6 +10,7 @@ import json
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -545,3 +546,6 @@ def test_bench_bus_smoke():
     assert result["targets"] == {}  # no 3-agent row
     text = format_bus(result)
     assert "client -> router -> client (R)" in text and "bare step, no falconet code" in text
+    if Path("/proc/self/task").exists():  # Linux: every process's context switches per env step
+        assert all(s["switches_per_step"]["world"] > 0 for s in result["system"])
+        assert "context switches per env step" in text

@@ -2,11 +2,11 @@
 
 A real run (`falconet run echo`, 3 agents, individual fields: every field is touched by one agent only, so with
 replicas that wait for every learn of their own (--max-lag 0) the run is deterministic and equals the in-process
-run of the same seed) plays while this test's session (the router itself) puts and queries ~4,000 random,
+run of the same seed) plays while this test's session (the router itself) puts and queries ~3,700 random,
 truncated, oversized, wrong-version, wrong-kind, wrong-typed, wrong-shaped and out-of-range payloads on every
-key a process listens to: each agent's observation key and its field's delta key, the action and step keys
-(also of an agent the world does not have), the store's predict, learn, learns, snapshot, info and stats
-keys, the control key and the trial rows. Every payload is first checked to be invalid (its decoder raises WireError, or
+key a process listens to: each agent's observation key and its field's delta key, the action keys (also of an
+agent the world does not have), the store's predict, learn, learns, snapshot, info and stats keys, the control
+key and the trial rows. Every payload is first checked to be invalid (its decoder raises WireError, or
 the store must refuse it: another agent, other dimensions), so no fuzzed message can change the run; a decoder
 raising anything but WireError fails the test.
 
@@ -45,7 +45,6 @@ import zenoh
 from launch.router import local_router
 from wire import (
     Act,
-    ActLearns,
     Control,
     Delta,
     ErrorReply,
@@ -97,8 +96,8 @@ WRONG: list[Any] = [
     b"",
 ]
 ABSURD = [-1, -(2**40), 2**31, 2**40, 2**63, 2**64 - 1]
-KINDS = ["obs", "act", "step", "predict", "q", "learn", "learns", "delta", "snapshot", "info", "stats", "error"]
-KINDS += ["trial", "control", "", "OBS"]
+KINDS = ["obs", "act", "predict", "q", "learn", "learns", "delta", "snapshot", "info", "stats", "error", "trial"]
+KINDS += ["control", "", "OBS"]
 
 
 def _state(hot: int) -> np.ndarray:
@@ -114,7 +113,6 @@ def _templates() -> dict[str, bytes]:
         "predict": PredictRequest(_state(2), N_ACTIONS, [learn]).encode(),
         "learn": learn.encode(),
         "learns": _learns("agent_0.fuzz", 1, N_ACTIONS),
-        "step": ActLearns(4, 2, 1, 0.25, learns=_learns("agent_0.fuzz", 1, N_ACTIONS)).encode(),
         "delta": _delta("agent_0"),
         "control": Control("done", summary={"env_steps": 5}).encode(),
         "trial": TrialRecord(0, 4, 1.0, 10, 9, 0.4, 1.5, 30, 0, {"agent_0": 3}).encode(),
@@ -237,8 +235,6 @@ def _plan(keys: Keys) -> Plan:
     for agent in AGENTS:
         plan.fuzz("put", k.obs(agent), "obs", lambda p, key=k.obs(agent): Obs.decode(p, key), 250, [agent])
         plan.fuzz("put", k.act(agent), "act", lambda p, key=k.act(agent): Act.decode(p, key), 150, ["world"])
-        step = k.step(agent)  # both decode it as ActLearns first: one invalid message for each
-        plan.fuzz("put", step, "step", lambda p, key=step: ActLearns.decode(p, key), 80, ["world", "store"])
         plan.fuzz(
             "get",
             k.predict(agent),
@@ -271,7 +267,6 @@ def _plan(keys: Keys) -> Plan:
     t = plan.templates
     for _ in range(20):
         plan.add("put", k.act("ghost"), t["act"], ["world"])
-        plan.add("put", k.step("ghost"), t["step"], ["world", "store"])
         plan.add("get", k.predict("ghost"), t["predict"], ["store"])
         plan.add("get", k.predict("agent_0"), PredictRequest(np.zeros(DIM + 1), N_ACTIONS).encode(), ["store"])
         plan.add("put", k.learn("ghost"), t["learn"], ["store"])

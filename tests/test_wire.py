@@ -12,7 +12,6 @@ import pytest
 from wire import (
     PROTOCOL_VERSION,
     Act,
-    ActLearns,
     Control,
     Delta,
     ErrorReply,
@@ -339,7 +338,6 @@ def _valid_messages() -> dict[str, tuple[bytes, type]]:
     return {
         "obs": (_obs().encode(), Obs),
         "act": (Act(1, 0, 1, 0.5).encode(), Act),
-        "step": (ActLearns(1, 0, 1, 0.5, learns=b"\x80").encode(), ActLearns),
         "predict": (PredictRequest(np.ones(2), 3, [Learn(np.zeros(2), 3, 1, 0.5)]).encode(), PredictRequest),
         "q": (PredictReply(np.array([0.5, 0.1]), "f", 3).encode(), PredictReply),
         "learn": (Learn(np.ones(3), 2, 1, 0.5).encode(), Learn),
@@ -571,19 +569,3 @@ def test_invalid_messages_are_counted_and_logged_rate_limited(caplog):
     assert first.getMessage().startswith("predict dropped: falconet/r/store/predict/z: agent 'z' is not")
     assert first.exc_info is None and second.exc_info is not None  # a bug, not a bad message: its traceback
     assert "RuntimeError: boom" in second.getMessage()
-
-
-def test_act_learns_carries_a_batch_and_is_no_act():
-    """An action with its learns (step/<agent>) decodes to the action and the encoded batch; it is not an Act,
-    an Act is not one, and it never is a done ack."""
-    batch = LearnBatch("a.1", 1, 2, 3, [Learned(np.zeros(2), 1, 0.5)], trial=1, step=1).encode()
-    msg = ActLearns.decode(ActLearns(1, 1, 2, 0.5, learns=batch).encode(), "k")
-    assert (msg.trial, msg.step, msg.action, msg.epsilon) == (1, 1, 2, 0.5)
-    assert LearnBatch.decode(msg.learns, "k").learns[0].action == 1
-    with pytest.raises(WireError, match="expected kind 'act', got 'step'"):
-        Act.decode(ActLearns(1, 1, 2, 0.5, learns=batch).encode(), "k")
-    with pytest.raises(WireError, match="expected kind 'step', got 'act'"):
-        ActLearns.decode(Act(1, 1, 2, 0.5).encode(), "k")
-    with pytest.raises(WireError, match="never with learns"):
-        done = {"v": 2, "kind": "step", "trial": 1, "step": 1, "action": None, "epsilon": 0.5, "done": True}
-        ActLearns.decode(msgpack.packb({**done, "learns": batch}), "k")

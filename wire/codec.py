@@ -18,8 +18,7 @@ PROTOCOL_VERSION = 2
 
 KIB, MIB = 1024, 1024 * 1024
 MAX_PAYLOAD = dict.fromkeys(("obs", "learn", "q", "info", "error"), 64 * KIB) | {"act": KIB, "control": 256 * KIB}
-MAX_PAYLOAD |= dict.fromkeys(("predict", "stats", "trial", "learns", "step"), MIB)
-MAX_PAYLOAD |= {"delta": 4 * MIB, "snapshot": 64 * MIB}
+MAX_PAYLOAD |= dict.fromkeys(("predict", "stats", "trial", "learns"), MIB) | {"delta": 4 * MIB, "snapshot": 64 * MIB}
 _MAX_ANY = max(MAX_PAYLOAD.values())  # before the kind is known (peek_kind)
 MAX_NUMBER = 2**31 - 1  # trial, step, agent index
 MAX_SEED = 2**63 - 1
@@ -194,7 +193,7 @@ class Message(msgspec.Struct, tag_field="kind", kw_only=True):
             raise WireError(key, f"{kind}: {_clip(str(exc))}") from None
         except msgspec.DecodeError as exc:
             raise WireError(key, f"not valid msgpack ({_clip(str(exc))})") from None
-        if type(msg) is cls and msg.v is not _VERSION and msg.v == PROTOCOL_VERSION:
+        if isinstance(msg, cls) and msg.v is not _VERSION and msg.v == PROTOCOL_VERSION:
             return msg
         _envelope(raw, key, kind)  # another kind, or no or another version: named there
         raise WireError(key, f"not a {kind!r} message of protocol version {PROTOCOL_VERSION}")
@@ -240,19 +239,6 @@ class Act(Message, tag="act"):
             raise ValueError(
                 f"a done ack has action null, any other act an action: got action {self.action}, done {self.done}"
             )
-
-
-class ActLearns(Act, tag="step", kw_only=True):
-    """Agent -> world and store in replica mode, on step/<agent>: an action (never a done ack) with `learns`,
-    the encoded LearnBatch of the learns its decision made. One put reaches both: the world reads the action and
-    leaves `learns` alone; the store decodes `learns` as it decodes a put on store/learns/<agent>."""
-
-    learns: Annotated[bytes, Meta(min_length=1)]
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.done:
-            raise ValueError("a done ack goes on act/<agent>, never with learns")
 
 
 class Learned(msgspec.Struct, array_like=True, forbid_unknown_fields=True):
@@ -481,7 +467,6 @@ _ENCODER = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
 _DECODER = msgspec.msgpack.Decoder(
     Obs
     | Act
-    | ActLearns
     | PredictRequest
     | PredictReply
     | Learn

@@ -7,8 +7,6 @@ key                            who writes -> who reads      what
 =============================  ===========================  ==============================================
 ``obs/<agent>``                world -> agent (put)         observation of one step (codec.Obs)
 ``act/<agent>``                agent -> world (put)         action of one step, or the done ack (codec.Act)
-``step/<agent>``               agent -> world, store (put)  replica mode: an action with its decision's learns
-                                                            (codec.ActLearns)
 ``store/predict/<agent>``      agent -> store (get)         Q of every action (codec.PredictRequest/Reply)
 ``store/learn/<agent>``        agent -> store (put, BLOCK)  one learning presentation (codec.Learn)
 ``store/info/<agent>``         any -> store (get)           the agent's field and FieldParams (codec.Info)
@@ -67,13 +65,6 @@ class Keys:
     @property
     def act_all(self) -> str:
         return f"{self.root}/act/*"
-
-    def step(self, agent: str) -> str:
-        return self._agent("step", agent)
-
-    @property
-    def step_all(self) -> str:
-        return f"{self.root}/step/*"
 
     # agents -> store
     def predict(self, agent: str) -> str:

@@ -21,7 +21,6 @@ import zenoh
 
 from wire import (
     Act,
-    ActLearns,
     Control,
     ErrorReply,
     Keys,
@@ -93,9 +92,7 @@ class WorldServer:
         self.rows_path = Path(rows_path) if rows_path else None
         self.agents: list[str] = list(self.env.possible_agents)
         self.index = {a: i for i, a in enumerate(self.agents)}
-        # act and step key -> (agent, codec): no parse per action
-        self._act_keys: dict[str, tuple[str, type[Act]]] = {str(keys.act(a)): (a, Act) for a in self.agents}
-        self._act_keys.update((str(keys.step(a)), (a, ActLearns)) for a in self.agents)
+        self._act_keys = {str(keys.act(a)): a for a in self.agents}  # act key -> agent: no parse per action
         self.default_action = int(getattr(self.env, "default_action", 0))
         self.n_actions = {a: int(self.env.action_space(a).n) for a in self.agents}
         self._alive_key = {a: keys.alive_agent(a) for a in self.agents}
@@ -122,10 +119,7 @@ class WorldServer:
     def run(self) -> int:
         k, s = self.keys, self.session
         self.stop.on_set(lambda: self._post((_STOP,)))
-        act_subs = [
-            s.declare_subscriber(k.act_all, callback(lambda sample: self._on_act(sample, "act", Act))),
-            s.declare_subscriber(k.step_all, callback(lambda sample: self._on_act(sample, "step", ActLearns))),
-        ]
+        act_sub = s.declare_subscriber(k.act_all, callback(self._on_act))
         self.members = Membership(s, k.alive_all, lambda key, alive: self._post((_ALIVE, key, alive)))
         block = zenoh.CongestionControl.BLOCK
         self._obs_pub = {a: s.declare_publisher(k.obs(a), congestion_control=block) for a in self.agents}
@@ -168,8 +162,7 @@ class WorldServer:
         finally:
             token.undeclare()
             self.members.close()
-            for sub in act_subs:
-                sub.undeclare()
+            act_sub.undeclare()
 
     def _join(self) -> None:
         want = {self.keys.alive_store, *self._alive_key.values()}
@@ -393,14 +386,13 @@ class WorldServer:
             self._wake = True
             self._cv.notify()
 
-    def _on_act(self, sample: zenoh.Sample, section: str, codec: type[Act]) -> None:
-        """An action on act/<agent> (codec Act) or step/<agent> (ActLearns: its learns are the store's)."""
+    def _on_act(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         try:
-            agent, codec = self._act_keys.get(key) or (self.keys.agent_of(key, section), codec)
+            agent = self._act_keys.get(key) or self.keys.agent_of(key, "act")
             if agent not in self.index:
                 raise WireError(key, f"{agent!r} is not an agent of this world")
-            msg = codec.decode(payload_bytes(sample.payload), key)
+            msg = Act.decode(payload_bytes(sample.payload), key)
         except (WireError, ValueError) as exc:
             self.invalid.record("action", key, exc)
             return
