@@ -20,6 +20,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, cast
 
@@ -598,6 +599,24 @@ def _machine() -> str:
     )
 
 
+def _by_role(
+    title: str,
+    rows: list[tuple[dict[str, Any], dict[str, float]]],
+    suffix: str,
+    fmt: str = "6.3f",
+    extra: Callable[[dict[str, float]], str] | None = None,
+) -> list[str]:
+    """A table of one figure per process role (`<role><suffix>` of each run's figures) and its total
+    (`total<suffix>`, else their sum), a line per system run, after a blank line and `title`."""
+    lines = ["", title]
+    for s, c in rows:
+        cells = [c.get(f"{role}{suffix}", 0.0) for role in ("world", "store", "agents", "router")]
+        cells.append(c.get(f"total{suffix}", sum(cells)))
+        text = " | ".join(format(v, fmt) for v in cells)
+        lines.append(f"  {s['agents']:>2} agent(s), {s['mode']:<24} {text}{extra(c) if extra else ''}")
+    return lines
+
+
 def format_bus(result: dict[str, Any]) -> str:
     raw, lines = result["raw"], []
     lines.append("raw Zenoh through the Python router (ms)      p50      p99")
@@ -639,37 +658,24 @@ def format_bus(result: dict[str, Any]) -> str:
             f"  {s['agents']:>2} agent(s), {s['mode']:<24} {s['step_p50_ms']:11.3f} | {s['step_p99_ms']:11.3f} | "
             f"{s['env_steps_per_s']:11,.0f} | {s['decisions_per_s']:11,.0f} | {s['missing']:>7}"
         )
-    cpu_rows = [s for s in result["system"] if s.get("cpu_per_step")]
+    system = result["system"]
+    cpu_rows = [(s, s["cpu_per_step"]) for s in system if s.get("cpu_per_step")]
     if cpu_rows:
-        lines.append("")
-        lines.append("CPU per env step (ms)                   world |  store | agents | router |  total | cores busy")
-        for s in cpu_rows:
-            c = s["cpu_per_step"]
-            lines.append(
-                f"  {s['agents']:>2} agent(s), {s['mode']:<24} {c.get('world_ms', 0):6.3f} | "
-                f"{c.get('store_ms', 0):6.3f} | {c.get('agents_ms', 0):6.3f} | {c.get('router_ms', 0):6.3f} | "
-                f"{c['total_ms']:6.3f} | {c['cores_busy']:5.2f} of {os.cpu_count()}"
-            )
-        lines.append("")
-        lines.append("CPU per decision (ms)                   world |  store | agents | router |  total")
-        for s in cpu_rows:
-            c = s.get("cpu_per_decision") or {}
-            if c:
-                lines.append(
-                    f"  {s['agents']:>2} agent(s), {s['mode']:<24} {c.get('world_ms', 0):6.3f} | "
-                    f"{c.get('store_ms', 0):6.3f} | {c.get('agents_ms', 0):6.3f} | {c.get('router_ms', 0):6.3f} | "
-                    f"{c['total_ms']:6.3f}"
-                )
-    switch_rows = [s for s in result["system"] if s.get("switches_per_step")]
+        lines += _by_role(
+            "CPU per env step (ms)                   world |  store | agents | router |  total | cores busy",
+            cpu_rows,
+            "_ms",
+            "6.3f",
+            lambda c: f" | {c['cores_busy']:5.2f} of {os.cpu_count()}",
+        )
+        rows = [(s, s["cpu_per_decision"]) for s in system if s.get("cpu_per_decision")]
+        lines += _by_role(
+            "CPU per decision (ms)                   world |  store | agents | router |  total", rows, "_ms"
+        )
+    switch_rows = [(s, s["switches_per_step"]) for s in system if s.get("switches_per_step")]
     if switch_rows:
-        lines.append("")
-        lines.append("context switches per env step            world |  store | agents | router |  total")
-        for s in switch_rows:
-            c = s["switches_per_step"]
-            lines.append(
-                f"  {s['agents']:>2} agent(s), {s['mode']:<24} {c.get('world', 0):6.1f} | {c.get('store', 0):6.1f} | "
-                f"{c.get('agents', 0):6.1f} | {c.get('router', 0):6.1f} | {sum(c.values()):6.1f}"
-            )
+        title = "context switches per env step            world |  store | agents | router |  total"
+        lines += _by_role(title, switch_rows, "", "6.1f")
     t = result["targets"]
     if t:
         ok = lambda flag: "PASS" if flag else "FAIL"  # noqa: E731
