@@ -15,9 +15,11 @@ from functools import cache, lru_cache
 from typing import Any, Protocol
 
 import numpy as np
-from numba import njit
 
+from policy_store.aot import njit
 from policy_store.params import FieldParams
+
+_F64 = np.dtype(np.float64)
 
 
 def agent_rng(seed: int, agent_index: int) -> np.random.Generator:
@@ -130,6 +132,10 @@ class TDFalconLearner:
             valid = _valid_actions(m.dtype, m.tobytes())
             if len(valid) == 0:
                 raise ValueError("no valid action: the action mask is all False")
+        if type(q) is not np.ndarray or q.dtype is not _F64 or not q.flags.c_contiguous:
+            q = np.ascontiguousarray(q, np.float64)  # the kernels' type (a field's own answer already is)
+        if q.shape != (self.n_actions,):
+            raise ValueError(f"the field answered Q of shape {q.shape}, expected ({self.n_actions},)")
         best_q, ties, first = _greedy(q, valid)
         rng = self.rng
         c = rng.bit_generator.ctypes
@@ -185,6 +191,14 @@ def _nth_max(q: np.ndarray, valid: np.ndarray, best: float, k: int) -> int:
                 return i
             k -= 1
     raise ValueError("fewer maxima than asked for")
+
+
+SIGNATURES = {
+    "_greedy": "Tuple((float64, int64, int64))(float64[::1], int64[::1])",
+    "_nth_max": "int64(float64[::1], int64[::1], float64, int64)",
+}
+"""The greedy choice's kernels with their signatures (exported by the ahead-of-time module, policy_store/aot.py):
+Q values as a C-contiguous float64 vector (what every field interface returns), valid actions as int64."""
 
 
 @cache

@@ -1,5 +1,5 @@
 """The `falconet` command (also `python -m launch`): run, sweep, figures, scale, secure-config, replay, baselines,
-bench, watch, and the services world, store, agent and router; docs/cli.md lists every command, flag and exit code."""
+build-kernels, bench, watch, and the services world, store, agent and router; docs/cli.md lists every command, flag and exit code."""
 
 from __future__ import annotations
 
@@ -349,6 +349,17 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_build_kernels(args: argparse.Namespace) -> int:
+    from policy_store import aot
+
+    path, reason = aot.ensure_built(force=True)
+    if path is None:
+        print(f"falconet: {reason}; agents fall back to numba JIT", file=sys.stderr)
+        return 1
+    print(f"ahead-of-time kernels: {path}")
+    return 0
+
+
 def cmd_baselines(args: argparse.Namespace) -> int:
     from launch.tools.baselines import run_baselines
 
@@ -540,6 +551,13 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument(
         "--replay", default=None, metavar="FILE", help="herding: also draw the team policy's first trial (GIF or PNG)"
     )
+    sub.add_parser(
+        "build-kernels",
+        help="build the ahead-of-time kernels that agent processes load (once per machine and version)",
+        description="Compile the kernels of policy_store/aot.py's MODULES into one extension module in the cache "
+        "directory ($FALCONET_KERNEL_DIR, default ~/.cache/falconet/kernels) unless it is there; retries a failed "
+        'build (docs/kernels.md, "Ahead-of-time kernels").',
+    )
     b = sub.add_parser("bench", help="benchmarks that print numbers (engine, bus, step, modes, scale)", add_help=False)
     b.add_argument(
         "what",
@@ -576,6 +594,7 @@ COMMANDS = {
     "secure-config": cmd_secure_config,
     "replay": cmd_replay,
     "baselines": cmd_baselines,
+    "build-kernels": cmd_build_kernels,
 }
 
 

@@ -29,6 +29,7 @@ from launch.hosts import MAX_HOSTS, Host, Hosts, HostsError
 from launch.results import WINDOW, Progress, SeedResult, TrialsCsvRow
 from launch.router import Router, free_port, local_router
 from launch.secure import SecureSetup
+from policy_store import aot
 from policy_store.replica import replica_figures
 from wire import (
     TRANSPORTS,
@@ -385,6 +386,10 @@ def run_distributed(
     out = Path(config.out)
     if not options.resume:
         start_run(config, options.run)
+    if len(options.remote_agents) < len(agents):  # local agents load the ahead-of-time kernels: build them once
+        _, reason = aot.ensure_built()
+        if reason:
+            log.warning("agents run their kernels on numba JIT: %s", reason)
     # SIGINT too, explicitly: a launcher started in the background by a shell inherits SIGINT ignored, and
     # Ctrl-C (or `kill -INT`) must still stop it so that --resume can continue, as in the in-process runner.
     previous = {sig: signal.signal(sig, _raise_interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}

@@ -14,7 +14,8 @@ from __future__ import annotations
 from bisect import insort
 
 import numpy as np
-from numba import njit
+
+from policy_store.aot import njit
 
 _EMPTY = np.empty(0, np.int64)
 
@@ -67,6 +68,14 @@ def _relations(keys: np.ndarray, bits: np.ndarray, alive: np.ndarray, slot: int)
             below[nb] = t
             nb += 1
     return above[:na], below[:nb]
+
+
+SIGNATURES = {
+    "_support": "uint64[::1](float64[::1], int64)",
+    "_relations": "Tuple((int64[::1], int64[::1]))(float64[:, ::1], uint64[:, ::1], boolean[::1], int64)",
+}
+"""The kernels the index calls from Python, with their signatures (exported by the ahead-of-time module,
+policy_store/aot.py); the index passes exactly these types."""
 
 
 class ExactStateIndex:

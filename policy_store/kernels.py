@@ -12,8 +12,8 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from numba import njit
 
+from policy_store.aot import entry_point, njit
 from policy_store.params import FieldParams
 
 # Offsets into the parameter vector.
@@ -706,7 +706,10 @@ SIGNATURES = {
     "direct_access": f"int64({_F2}, {_U2}, int64, {_F1}, int64, {_F1}, {_I1}, boolean)",
     "refresh_all": f"void({_F2}, {_U2}, int64, int64, int64, {_F1})",
     "reset": f"void({_F2}, {_U2}, int64, int64, int64, {_F1})",
+    "refresh": f"void({_F2}, {_U2}, int64, int64, int64, {_F1})",
 }
+"""The entry points Python calls (`Kernels`, and `refresh` directly), with the one signature each is compiled
+for; the ahead-of-time module exports exactly these (policy_store/aot.py)."""
 READ_ALL_SIGNATURE = f"float64({_F2}, int64, int64, int64)"
 
 
@@ -725,17 +728,19 @@ class Kernels:
     direct_access: Callable[..., int]
     refresh_all: Callable[..., None]
     reset: Callable[..., None]
+    refresh: Callable[..., None]
 
     def __init__(self) -> None:
         for name, signature in SIGNATURES.items():
-            setattr(self, name, globals()[name].compile(signature))
+            setattr(self, name, entry_point(globals()[name], signature))
 
 
 _compiled: Kernels | None = None
 
 
 def compiled() -> Kernels:
-    """The entry points, compiled (or loaded from numba's on-disk cache) on the first call in a process."""
+    """The entry points, resolved on the first call in a process: the ahead-of-time module's functions, or
+    numba's (compiled, or loaded from its on-disk cache)."""
     global _compiled
     if _compiled is None:
         _compiled = Kernels()

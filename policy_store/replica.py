@@ -14,7 +14,7 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
-from policy_store import kernels
+from policy_store import aot, kernels
 from policy_store.client import direct_callback, error_text, is_timeout
 from policy_store.field import CognitiveField, SnapshotError
 from policy_store.params import FieldParams
@@ -53,6 +53,8 @@ class Replica:
         timeout: float = 10.0,
     ) -> None:
         kernels.compiled()  # loaded here, before the agent declares itself ready, not at its first observation
+        if aot.mode().module is None:
+            log.warning("agent %s runs its kernels on numba JIT: %s", agent, aot.mode().reason)
         self.agent, self.field_name, self.params = agent, field_name, params
         self.source = f"{agent}.{secrets.token_hex(6)}"
         self.field: CognitiveField | None = None

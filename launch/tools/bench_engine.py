@@ -47,10 +47,11 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any, NamedTuple
 
+import numba
 import numpy as np
 
 from launch.config import DOMAIN_PARAMS
-from policy_store import kernels
+from policy_store import aot, kernels
 from policy_store.field import SNAPSHOT_FORMAT, SNAPSHOT_VERSION, CognitiveField, seal
 from policy_store.field_reference import NumpyField
 from policy_store.params import FieldParams
@@ -268,7 +269,7 @@ def format_engine_table(rows: list[dict]) -> str:
     m = machine_info()
     lines.append(
         f"machine: {m['platform']}; CPU {m['cpu']}, {m['cores']} logical cores; load {m['load']}; "
-        f"numpy {m['numpy']}; numba {m['numba']}; Python {m['python']}"
+        f"numpy {m['numpy']}; numba {m['numba']}; Python {m['python']}; kernels {m['kernels']}"
     )
     return "\n".join(lines)
 
@@ -330,9 +331,8 @@ def engine_main(argv: list[str] | None = None) -> int:
 
 
 def machine_info() -> dict[str, Any]:
-    """Platform, CPU model (from /proc/cpuinfo when present), logical cores, load average, library versions."""
-    import numba
-
+    """Platform, CPU model (from /proc/cpuinfo when present), logical cores, load average, library versions, and
+    whether the field kernels are the ahead-of-time module or numba JIT."""
     cpu = platform.processor() or "unknown"
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as f:
@@ -351,6 +351,7 @@ def machine_info() -> dict[str, Any]:
         "numpy": np.__version__,
         "numba": numba.__version__,
         "python": platform.python_version(),
+        "kernels": aot.mode().name,  # ahead-of-time module or numba JIT (policy_store/aot.py)
     }
 
 
@@ -396,7 +397,7 @@ def _bench_field(name: str, nodes: Nodes, seconds: float, rng: np.random.Generat
         (nodes.states[i], int(nodes.actions[i]), float(q)) for i, q in zip(picks, _jittered(nodes.values[picks], rng))
     ]
     predict_us, learn_us = _time_ops(field, states, learns, seconds)
-    limit_pass = kernels.read_all.compile(kernels.READ_ALL_SIGNATURE)
+    limit_pass = numba.njit(cache=True)(kernels.read_all.py_func).compile(kernels.READ_ALL_SIGNATURE)  # either mode
     w, s = field._w, config.state_dim
 
     def read_all(i: int) -> None:
