@@ -22,11 +22,8 @@ import importlib.machinery
 import importlib.util
 import logging
 import os
-import shutil
-import subprocess
 import sys
 import sysconfig
-import tempfile
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -172,6 +169,8 @@ def build() -> Path:
     renames the result into place, so a concurrent reader sees the whole module or none."""
     if mode().module is not None:
         raise RuntimeError(f"build() needs a process in JIT mode ({ENV_MODE}=jit)")
+    import shutil  # here, not at the top: every process imports this module, few build
+    import tempfile
     import warnings
 
     from numba.core import codegen
@@ -206,6 +205,8 @@ def ensure_built(force: bool = False) -> tuple[Path | None, str]:
     (None, the reason it is not there). A failed build leaves `failure_path()` with its reason, and later calls
     report it without building again unless `force` (`falconet build-kernels` forces). Concurrent callers take
     a lock file: one builds, the others wait and find the module."""
+    import subprocess
+
     target, failed = module_path(), failure_path()
     if target.exists():
         return target, ""
