@@ -682,7 +682,7 @@ def predict_many(
 def read_all(w: np.ndarray, s: int, a: int, n: int) -> float:
     """The sum of every template weight of nodes 0..n, read once each in the field's own order (one row of the
     buffer after the other, one running sum per node): the benchmark's lower bound for an operation that must
-    look at the whole field. Only the benchmark compiles it (`read_all.compile(READ_ALL_SIGNATURE)`)."""
+    look at the whole field. Only the benchmark compiles it, with numba from `read_all.py_func` (in either mode)."""
     acc = np.zeros(n + 1)
     for k in range(s + a + 2):
         row = w[k]
