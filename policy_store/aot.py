@@ -211,7 +211,10 @@ def ensure_built(force: bool = False) -> tuple[Path | None, str]:
     if target.exists():
         return target, ""
     if failed.exists() and not force:
-        return None, f"the ahead-of-time build failed earlier: {failed.read_text().strip()} ({failed})"
+        return (
+            None,
+            f"the ahead-of-time build failed earlier: {failed.read_text().strip()} ({failed}; `falconet build-kernels` tries again)",
+        )
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         with _locked(cache_dir() / f"{EXTENSION}-{key()}.lock"):
@@ -221,7 +224,7 @@ def ensure_built(force: bool = False) -> tuple[Path | None, str]:
             log.info("building the ahead-of-time kernels into %s", target)
             env = {**os.environ, ENV_MODE: "jit"}
             proc = subprocess.run(
-                [sys.executable, "-c", f"from {__name__} import build; build()"],
+                [sys.executable, "-c", f"from {__name__} import _build_child; _build_child()"],
                 env=env,
                 capture_output=True,
                 text=True,
@@ -237,6 +240,15 @@ def ensure_built(force: bool = False) -> tuple[Path | None, str]:
     except (OSError, subprocess.TimeoutExpired) as exc:
         reason = f"{type(exc).__name__}: {exc}"
     return None, f"the ahead-of-time build failed: {reason}"
+
+
+def _build_child() -> None:
+    """build() in the child of ensure_built: a failure ends it with its reason as the last line of stderr."""
+    try:
+        build()
+    except Exception as exc:  # the reason goes to the caller, whatever failed (compiler, disk, numba)
+        print(f"{type(exc).__name__}: {' '.join(str(exc).split())}", file=sys.stderr)
+        sys.exit(1)
 
 
 @contextlib.contextmanager
