@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from launch.tools.bench_bus import _cpu_s, _machine, _role
+from policy_store import aot
 
 DEFAULT_AGENTS = (4, 8, 16, 32)
 DOMAINS = ("echo", "herding")
@@ -251,6 +252,10 @@ def bench_scale(
     """Every (domain, team size) run, on this host or over `hosts` namespaces (one host, with a note, when this
     build has no namespaces), and the acceptance checks."""
     machine = _machine()
+    _, reason = aot.ensure_built()  # as the launcher does before its agents start
+    if os.environ.get(aot.ENV_MODE) == "jit":
+        reason = f"{aot.ENV_MODE}=jit"
+    kernels = f"numba JIT ({reason})" if reason else "ahead-of-time module"
     note = ""
     if hosts > 1 and not hosts_available():
         note = f"--hosts {hosts}: this build has no network namespaces (DistributedOptions.hosts); ran on one host"
@@ -261,12 +266,20 @@ def bench_scale(
             for n in agents:
                 runs.append(bench_run(domain, n, trials[domain], Path(tmp), hosts))
     placement = f"agents over {hosts} network namespaces" if hosts > 1 else "every process on this host"
-    return {"placement": placement, "note": note, "runs": runs, "acceptance": acceptance(runs), "machine": machine}
+    return {
+        "placement": placement,
+        "note": note,
+        "kernels": kernels,
+        "runs": runs,
+        "acceptance": acceptance(runs),
+        "machine": machine,
+    }
 
 
 def format_scale(result: dict[str, Any]) -> str:
     """The table of `falconet bench scale`, the acceptance lines after it."""
     lines = [f"placement: {result['placement']}" + (f" ({result['note']})" if result["note"] else "")]
+    lines.append(f"agent kernels: {result['kernels']}")
     lines.append(
         "domain   agents | decisions/s | CPU ms per decision: agents  world  store router  total | "
         "agent MB: RSS mean/max, USS mean | store cores | lag p99/max | missing"
