@@ -131,7 +131,7 @@ class Internal:
     def __call__(self, *args: Any) -> Any:
         raise RuntimeError(
             f"{self.py_func.__module__}.{self.py_func.__name__} is not an entry point of the ahead-of-time kernels: "
-            "add it to its module's SIGNATURES to call it from Python"
+            "add it to its module's SIGNATURES (and the module to aot.MODULES) to call it from Python"
         )
 
 
