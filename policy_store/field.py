@@ -27,6 +27,7 @@ SNAPSHOT_FORMAT = "falconet.cognitive_field"
 SNAPSHOT_VERSION = 1
 _DTYPE = np.float64
 _DTYPE_OBJ = np.dtype(_DTYPE)
+_NDARRAY, _EMPTY = np.ndarray, np.empty  # one global look-up each in predict instead of two
 _NO_CANDIDATES = np.empty(0, np.int64)
 
 
@@ -60,6 +61,7 @@ class CognitiveField:
         self._k = kernels.compiled()
         self._pv = kernels.param_vector(self.params)
         self._mode = kernels.predict_mode(self.params)
+        self._plain = self._mode == kernels.PREDICT_PLAIN
         self._layout = kernels.Layout(self.state_dim, self.n_actions)
         self._n = 0
         self._cap = 0
@@ -97,19 +99,22 @@ class CognitiveField:
         vigilance of 1 scores only the nodes whose support covers the state's. Other nonzero prediction
         vigilances run one resonance search per action, sharing the state term.
         """
-        xs = self._state(state)
-        out = np.empty(self.n_actions)
-        if self._mode == kernels.PREDICT_PLAIN:
-            ok = self._k.predict_plain(self._w, self._n, xs, self.n_actions, out)
+        # The usual case, a float64 vector, goes straight to the kernels, which check its length and range
+        # (and take any stride); anything else is converted and checked first.
+        if type(state) is not _NDARRAY or state.dtype is not _DTYPE_OBJ or state.ndim != 1:
+            state = self._state(state)
+        out = _EMPTY(self.n_actions)
+        if self._plain:
+            ok = self._k.predict_plain(self._w, self._n, state, out)
         else:
-            cand = self._candidates(xs) if self._indexed_predict else None
+            cand = self._candidates(state) if self._indexed_predict else None
             indexed = cand is not None
             ok = self._k.predict(
-                self._w, self._support, self._n, xs, self.n_actions, self._pv, self._mode, out,
+                self._w, self._support, self._n, state, self._pv, self._mode, out,
                 cand if indexed else _NO_CANDIDATES, indexed,
             )  # fmt: skip
         if not ok:
-            _raise_bad_state(xs)
+            _raise_bad_state(self._state(state))
         return out
 
     def predict_many(self, states: ArrayLike) -> np.ndarray:

@@ -76,6 +76,13 @@ def in_unit(x: np.ndarray) -> bool:
 
 
 @njit(cache=True)
+def _is_state(w: np.ndarray, xs: np.ndarray, a: int) -> bool:
+    """Whether xs is a state of the field whose buffer is w, with a actions: state_dim entries (the length
+    that gives w its rows) in [0, 1]."""
+    return _rows(xs.shape[0], a)[5] + 1 == w.shape[0] and in_unit(xs)
+
+
+@njit(cache=True)
 def _block_sum(w: np.ndarray, first: int, count: int, col: int) -> float:
     """numpy's sum of at most 128 contiguous entries: sequential below 8, else eight interleaved partial sums."""
     if count < 8:
@@ -207,9 +214,21 @@ def _state_overlap_all(w: np.ndarray, x: np.ndarray, m: int) -> np.ndarray:
     """|x ^ w_S| of nodes 0..m-1, each summed over the state entries in order. Four rows per pass over the
     nodes (the same additions in the same order), so the partial sums are loaded and stored a quarter as
     often."""
-    num = np.zeros(m)
+    num = np.empty(m)
     s = x.shape[0]
     k = 0
+    if s >= 4:  # the first four rows start the sums (0.0 + first term, as the sum from zero gives it)
+        x0, x1, x2, x3 = x[0], x[1], x[2], x[3]
+        r0, r1, r2, r3 = w[0], w[1], w[2], w[3]
+        for j in range(m):
+            v0, v1, v2, v3 = r0[j], r1[j], r2[j], r3[j]
+            t = 0.0 + (v0 if v0 < x0 else x0)
+            t += v1 if v1 < x1 else x1
+            t += v2 if v2 < x2 else x2
+            num[j] = t + (v3 if v3 < x3 else x3)
+        k = 4
+    else:
+        num[:] = 0.0
     while k + 4 <= s:
         x0, x1, x2, x3 = x[k], x[k + 1], x[k + 2], x[k + 3]
         r0, r1, r2, r3 = w[k], w[k + 1], w[k + 2], w[k + 3]
@@ -284,7 +303,8 @@ def _first_max(v: np.ndarray, m: int) -> int:
 @njit(cache=True)
 def _first_max_sum(row: np.ndarray, term: np.ndarray, m: int) -> int:
     """The first index of the maximum of row[j] + term[j] over j < m (m >= 1): `_first_max` of the sums,
-    without storing them."""
+    without storing them. Branch-free but for the loops: which block, and which entry of it, holds the maximum
+    depends on the state, so branches on them would be mispredicted."""
     best_c = -np.inf
     best_block = 0
     j0 = 0
@@ -293,14 +313,15 @@ def _first_max_sum(row: np.ndarray, term: np.ndarray, m: int) -> int:
         for t in range(1, BLOCK):
             c = row[j0 + t] + term[j0 + t]
             mx = c if c > mx else mx
-        if mx > best_c:
-            best_c, best_block = mx, j0
+        better = mx > best_c
+        best_block = j0 if better else best_block
+        best_c = mx if better else best_c
         j0 += BLOCK
     best = -1
-    for j in range(best_block, min(best_block + BLOCK, j0)):
-        if row[j] + term[j] == best_c:
-            best = j
-            break
+    if j0 > 0:  # the first entry of the winning block that holds its maximum: scan it from the end
+        for t in range(BLOCK - 1, -1, -1):
+            j = best_block + t
+            best = j if row[j] + term[j] == best_c else best
     for j in range(j0, m):
         c = row[j] + term[j]
         if c > best_c:
@@ -622,25 +643,27 @@ def predict(
     sup: np.ndarray,
     n: int,
     xs: np.ndarray,
-    a: int,
     pv: np.ndarray,
     mode: int,
     out: np.ndarray,
     cand: np.ndarray,
     indexed: bool,
 ) -> bool:
-    """Write Q(xs, a) for every action into out, by the prediction path `mode`; False (and nothing written) when
-    xs is outside [0, 1]. `cand` and `indexed`: the exact path's candidates, as for search()."""
-    if not in_unit(xs):
+    """Write Q(xs, a) for every action a < len(out) into out, by the prediction path `mode`; False (and nothing
+    written) when xs is not a state of the field (`_is_state`). xs may be strided. `cand` and `indexed`: the
+    exact path's candidates, as for search()."""
+    a = out.shape[0]
+    if not _is_state(w, xs, a):
         return False
     _predict_into(w, sup, n, xs, a, pv, mode, out, cand, indexed)
     return True
 
 
 @njit(cache=True)
-def predict_plain(w: np.ndarray, n: int, xs: np.ndarray, a: int, out: np.ndarray) -> bool:
+def predict_plain(w: np.ndarray, n: int, xs: np.ndarray, out: np.ndarray) -> bool:
     """predict() on the no-vigilance path: the entry point with the fewest arguments, for the call overhead."""
-    if not in_unit(xs):
+    a = out.shape[0]
+    if not _is_state(w, xs, a):
         return False
     _predict_plain(w, n, xs, a, out)
     return True
@@ -697,10 +720,11 @@ def read_all(w: np.ndarray, s: int, a: int, n: int) -> float:
 # ---------------------------------------------------------------------------------------------------- entry points
 
 _F2, _U2, _F1, _I1 = "float64[:, ::1]", "uint64[:, ::1]", "float64[::1]", "int64[::1]"
+_FA = "float64[:]"  # any stride: the state of predict, whose caller checks only type, dtype and ndim
 SIGNATURES = {
     "in_unit": f"boolean({_F1})",
-    "predict": f"boolean({_F2}, {_U2}, int64, {_F1}, int64, {_F1}, int64, {_F1}, {_I1}, boolean)",
-    "predict_plain": f"boolean({_F2}, int64, {_F1}, int64, {_F1})",
+    "predict": f"boolean({_F2}, {_U2}, int64, {_FA}, {_F1}, int64, {_F1}, {_I1}, boolean)",
+    "predict_plain": f"boolean({_F2}, int64, {_FA}, {_F1})",
     "predict_many": f"void({_F2}, {_U2}, int64, {_F2}, int64, {_F1}, int64, {_F2})",
     "learn": f"int64({_F2}, {_U2}, int64, {_F1}, int64, int64, float64, {_F1}, {_I1}, boolean)",
     "direct_access": f"int64({_F2}, {_U2}, int64, {_F1}, int64, {_F1}, {_I1}, boolean)",

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import itertools
 import json
 import os
 import platform
@@ -397,12 +398,7 @@ def _bench_field(name: str, nodes: Nodes, seconds: float, rng: np.random.Generat
     ]
     predict_us, learn_us = _time_ops(field, states, learns, seconds)
     limit_pass = kernels.read_all.compile(kernels.READ_ALL_SIGNATURE)
-    w, s = field._w, config.state_dim
-
-    def read_all(i: int) -> None:
-        limit_pass(w, s, N_ACTIONS, n)
-
-    limit_us = _per_call_us(read_all, seconds)
+    limit_us = _per_call_us(limit_pass, [(field._w, config.state_dim, N_ACTIONS, n)], seconds)
     row: dict[str, Any] = {
         "build_s": build_s,
         "predict_us": predict_us,
@@ -435,16 +431,8 @@ def _time_ops(
     field: CognitiveField, states: np.ndarray, learns: list[tuple[np.ndarray, int, float]], seconds: float
 ) -> tuple[float, float]:
     """(predict us, learn us) per call on `field`. The states are split into rows beforehand, so that a timed
-    call does not also make a view of the pool."""
-    rows = list(states)
-
-    def predict(i: int) -> None:
-        field.predict(rows[i % POOL])
-
-    def learn(i: int) -> None:
-        field.learn(*learns[i % POOL])
-
-    return _per_call_us(predict, seconds), _per_call_us(learn, seconds)
+    call does not also make a view of the pool; the calls go to the bound methods directly."""
+    return _per_call_us(field.predict, [(x,) for x in states], seconds), _per_call_us(field.learn, learns, seconds)
 
 
 # ---------------------------------------------------------------------------------------------------- artlib
@@ -487,16 +475,11 @@ def _bench_artlib(art: ModuleType, nodes: Nodes, seconds: float, rng: np.random.
     states = fusion.modules[0].prepare_data(_uniform_states(rng, POOL))
     action_space = np.eye(N_ACTIONS)
 
-    def predict(k: int) -> None:
-        falcon.get_actions_and_rewards(states[k % POOL], action_space)
-
-    def learn(k: int) -> None:
-        falcon.partial_fit(*learn_args[k % POOL])
-
-    predict(0)  # first calls outside the timing (numba compiles on first use)
-    learn(0)
-    predict_us = _per_call_us(predict, seconds)
-    learn_us = _per_call_us(learn, seconds)
+    predicts = [(x, action_space) for x in states]
+    falcon.get_actions_and_rewards(*predicts[0])  # first calls outside the timing (numba compiles on first use)
+    falcon.partial_fit(*learn_args[0])
+    predict_us = _per_call_us(falcon.get_actions_and_rewards, predicts, seconds)
+    learn_us = _per_call_us(falcon.partial_fit, learn_args, seconds)
     _log(f"generic N={n:,} artlib: build {build_s:.2f} s, predict {predict_us:,.1f} us, learn {learn_us:,.1f} us")
     return {
         "artlib_build_s": build_s,
@@ -547,15 +530,21 @@ def _skipped_artlib(reason: str | None) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------------- helpers
 
 
-def _per_call_us(call: Callable[[int], None], seconds: float) -> float:
-    """Median CPU microseconds per call of call(0), call(1), ... over the timing windows (see the module doc)."""
+def _per_call_us(op: Callable[..., Any], inputs: list[tuple[Any, ...]], seconds: float) -> float:
+    """Median CPU microseconds per call op(*args), args cycling through `inputs`, over the timing windows (see
+    the module doc). The loop around the calls costs about 20 ns per call (an iterator step and the argument
+    unpacking), which the times include."""
     clock = time.process_time
-    k, batch = 0, 1
+    feed = itertools.cycle(inputs)
+
+    def run(count: int) -> None:
+        for args in itertools.islice(feed, count):
+            op(*args)
+
+    batch = 1
     while True:  # calibrate: a batch that takes at least a millisecond (this also warms the caches)
         t0 = clock()
-        for _ in range(batch):
-            call(k)
-            k += 1
+        run(batch)
         if clock() - t0 >= 1e-3 or batch >= 1 << 20:
             break
         batch *= 2
@@ -565,9 +554,7 @@ def _per_call_us(call: Callable[[int], None], seconds: float) -> float:
     while len(times) < REPEATS and (not times or clock() - start < seconds):
         calls, t0 = 0, clock()
         while True:
-            for _ in range(batch):
-                call(k)
-                k += 1
+            run(batch)
             calls += batch
             elapsed = clock() - t0
             if elapsed >= window:
