@@ -105,7 +105,7 @@ class CognitiveField:
             state = self._state(state)
         out = _EMPTY(self.n_actions)
         if self._plain:
-            ok = self._k.predict_plain(self._w, self._n, state, out)
+            ok = self._k.predict_plain(self._w, self._n, state, out, self._scratch)
         else:
             cand = self._candidates(state) if self._indexed_predict else None
             indexed = cand is not None
@@ -277,6 +277,7 @@ class CognitiveField:
         support = np.zeros((self._words, capacity), np.uint64)
         support[:, : self._cap] = self._support
         self._w, self._support, self._cap = w, support, capacity
+        self._scratch = np.empty(capacity)  # the kernels' per-node working row (predict_plain)
         self._bind_views()
 
     def _bind_views(self) -> None:

@@ -211,42 +211,56 @@ def _with_uncommitted(cand: np.ndarray, n: int) -> np.ndarray:
 
 @njit(cache=True)
 def _state_overlap_all(w: np.ndarray, x: np.ndarray, m: int) -> np.ndarray:
-    """|x ^ w_S| of nodes 0..m-1, each summed over the state entries in order. Four rows per pass over the
-    nodes (the same additions in the same order), so the partial sums are loaded and stored a quarter as
-    often."""
+    """|x ^ w_S| of nodes 0..m-1 (`_overlap_into`), as a new array."""
     num = np.empty(m)
+    _overlap_into(w, x, m, num)
+    return num
+
+
+@njit(cache=True)
+def _overlap_into(w: np.ndarray, x: np.ndarray, m: int, num: np.ndarray) -> None:
+    """num[j] = |x ^ w_S| of node j, for j < m, summed over the state entries in order. Four rows per pass over
+    the nodes (the same additions in the same order), so the partial sums are loaded and stored a quarter as
+    often. A zero entry of x adds min(w, 0) = 0, which leaves every sum as it is (the sums are >= +0), so its
+    row is not read: a one-hot part of the state costs one row, not one per position. Allocates nothing."""
     s = x.shape[0]
+    for j in range(m):
+        num[j] = 0.0
     k = 0
-    if s >= 4:  # the first four rows start the sums (0.0 + first term, as the sum from zero gives it)
-        x0, x1, x2, x3 = x[0], x[1], x[2], x[3]
-        r0, r1, r2, r3 = w[0], w[1], w[2], w[3]
-        for j in range(m):
-            v0, v1, v2, v3 = r0[j], r1[j], r2[j], r3[j]
-            t = 0.0 + (v0 if v0 < x0 else x0)
-            t += v1 if v1 < x1 else x1
-            t += v2 if v2 < x2 else x2
-            num[j] = t + (v3 if v3 < x3 else x3)
-        k = 4
-    else:
-        num[:] = 0.0
-    while k + 4 <= s:
-        x0, x1, x2, x3 = x[k], x[k + 1], x[k + 2], x[k + 3]
-        r0, r1, r2, r3 = w[k], w[k + 1], w[k + 2], w[k + 3]
+    while True:  # the next four rows with x > 0 (an index >= s: no such row)
+        while k < s and x[k] == 0.0:
+            k += 1
+        k0 = k
+        k += 1
+        while k < s and x[k] == 0.0:
+            k += 1
+        k1 = k
+        k += 1
+        while k < s and x[k] == 0.0:
+            k += 1
+        k2 = k
+        k += 1
+        while k < s and x[k] == 0.0:
+            k += 1
+        k3 = k
+        k += 1
+        if k3 >= s:
+            break
+        x0, x1, x2, x3 = x[k0], x[k1], x[k2], x[k3]
+        r0, r1, r2, r3 = w[k0], w[k1], w[k2], w[k3]
         for j in range(m):
             v0, v1, v2, v3 = r0[j], r1[j], r2[j], r3[j]
             t = num[j] + (v0 if v0 < x0 else x0)
             t += v1 if v1 < x1 else x1
             t += v2 if v2 < x2 else x2
             num[j] = t + (v3 if v3 < x3 else x3)
-        k += 4
-    while k < s:
-        xk = x[k]
-        row = w[k]
-        for j in range(m):
-            v = row[j]
-            num[j] += v if v < xk else xk
-        k += 1
-    return num
+    for kk in (k0, k1, k2):  # fewer than four rows left
+        if kk < s:
+            xk = x[kk]
+            row = w[kk]
+            for j in range(m):
+                v = row[j]
+                num[j] += v if v < xk else xk
 
 
 @njit(cache=True)
@@ -533,13 +547,14 @@ def direct_access(
 
 
 @njit(cache=True)
-def _predict_plain(w: np.ndarray, n: int, xs: np.ndarray, a: int, out: np.ndarray) -> None:
+def _predict_plain(w: np.ndarray, n: int, xs: np.ndarray, a: int, out: np.ndarray, term: np.ndarray) -> None:
     """No prediction vigilance: per action, the node of highest choice (first index on ties): the state term
-    once for all nodes, then one pass along each action's row of cached action terms."""
+    once for all nodes (into the scratch `term`, >= n + 1 entries), then one pass along each action's row of
+    cached action terms. Allocates nothing."""
     s = xs.shape[0]
     _, _, _, ri, rc, rq = _rows(s, a)
     m = n + 1
-    term = _state_overlap_all(w, xs, m)
+    _overlap_into(w, xs, m, term)
     inv = w[ri]
     for j in range(m):
         term[j] *= inv[j]
@@ -659,13 +674,16 @@ def predict(
     return True
 
 
-@njit(cache=True)
-def predict_plain(w: np.ndarray, n: int, xs: np.ndarray, out: np.ndarray) -> bool:
-    """predict() on the no-vigilance path: the entry point with the fewest arguments, for the call overhead."""
+@njit(cache=True, _nrt=False)
+def predict_plain(w: np.ndarray, n: int, xs: np.ndarray, out: np.ndarray, scratch: np.ndarray) -> bool:
+    """predict() on the no-vigilance path, the entry point with the least call overhead: few arguments, and
+    compiled without numba's reference counting (`_nrt=False`), so it takes its arrays without a reference-
+    counted wrapper each (about 0.1 us less per call) and must not allocate: `scratch` (>= n + 1 entries) holds
+    the state term."""
     a = out.shape[0]
     if not _is_state(w, xs, a):
         return False
-    _predict_plain(w, n, xs, a, out)
+    _predict_plain(w, n, xs, a, out, scratch)
     return True
 
 
@@ -683,7 +701,7 @@ def _predict_into(
     indexed: bool,
 ) -> None:
     if mode == PREDICT_PLAIN:
-        _predict_plain(w, n, xs, a, out)
+        _predict_plain(w, n, xs, a, out, np.empty(n + 1))
     elif mode == PREDICT_EXACT:
         _predict_exact(w, sup, n, xs, a, pv, out, cand, indexed)
     else:
@@ -724,7 +742,7 @@ _FA = "float64[:]"  # any stride: the state of predict, whose caller checks only
 SIGNATURES = {
     "in_unit": f"boolean({_F1})",
     "predict": f"boolean({_F2}, {_U2}, int64, {_FA}, {_F1}, int64, {_F1}, {_I1}, boolean)",
-    "predict_plain": f"boolean({_F2}, int64, {_FA}, {_F1})",
+    "predict_plain": f"boolean({_F2}, int64, {_FA}, {_F1}, {_F1})",
     "predict_many": f"void({_F2}, {_U2}, int64, {_F2}, int64, {_F1}, int64, {_F2})",
     "learn": f"int64({_F2}, {_U2}, int64, {_F1}, int64, int64, float64, {_F1}, {_I1}, boolean)",
     "direct_access": f"int64({_F2}, {_U2}, int64, {_F1}, int64, {_F1}, {_I1}, boolean)",

@@ -825,6 +825,7 @@ def test_snapshot_not_bytes():
 # ---------------------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("as_array", [False, True], ids=["list", "float64"])
 @pytest.mark.parametrize("method", ["predict", "direct_access", "learn"])
 @pytest.mark.parametrize(
     "state, message",
@@ -837,14 +838,42 @@ def test_snapshot_not_bytes():
         ([0.5, np.inf, 0.5], r"state values must lie in \[0, 1\]; index 1 is .*inf"),
     ],
 )
-def test_bad_state_rejected(method, state, message):
-    """predict, direct_access and learn reject a state of the wrong shape, with NaN or outside [0, 1]."""
+def test_bad_state_rejected(as_array, method, state, message):
+    """predict, direct_access and learn reject a state of the wrong shape, with NaN or outside [0, 1], given as
+    a list or as a float64 array (which predict hands to the kernels unconverted, and they check)."""
     f = _field(3, 2)
     f.learn([0.5, 0.5, 0.5], 0, 0.5)
+    if as_array:
+        state = np.array(state, np.float64)
     args = (state, 0, 0.5) if method == "learn" else (state,)
     with pytest.raises(ValueError, match=message):
         getattr(f, method)(*args)
     assert f.n_nodes == 1
+
+
+@pytest.mark.parametrize("params", [{}, {"rho_predict": (1.0, 0.0, 0.0)}, {"rho_predict": (0.5, 0.0, 0.0)}])
+def test_predict_takes_any_float64_vector_and_converts_the_rest(params):
+    """A strided, read-only or non-float64 state gives the predictions of its contiguous float64 copy, on every
+    prediction path (no vigilance, state vigilance 1, a search); each result is an array of its own."""
+    rng = np.random.default_rng(5)
+    f = _field(4, 3, rho=(0.7, 0.2, 0.5), **params)
+    for _ in range(40):
+        f.learn(np.round(rng.random(4), 1), int(rng.integers(3)), float(rng.random()))
+    for x in np.round(rng.random((10, 4)), 1):
+        want = f.predict(x.copy())
+        strided = np.repeat(x, 2)[::2]
+        readonly = x.copy()
+        readonly.flags.writeable = False
+        for state in (strided, readonly, list(x), x[None, :][0]):
+            np.testing.assert_array_equal(f.predict(state), want)
+        assert f.predict(x) is not f.predict(x)
+    exact = [0.5, 0.25, 0.0, 1.0]  # float32 holds these exactly
+    np.testing.assert_array_equal(f.predict(np.array(exact, np.float32)), f.predict(np.array(exact)))
+    np.testing.assert_array_equal(f.predict(np.zeros(4, np.int64)), f.predict(np.zeros(4)))
+    with pytest.raises(ValueError, match=r"state must have shape \(4,\), got \(2, 2\)"):
+        f.predict(np.full((2, 2), 0.5))
+    with pytest.raises(ValueError, match=r"index 3 is 1\.5"):
+        f.predict(np.array([0.5, 9.0, 0.5, 9.0, 0.5, 9.0, 1.5, 9.0])[::2])  # strided: the kernel checks it
 
 
 @pytest.mark.parametrize(
