@@ -226,24 +226,11 @@ def _overlap_into(w: np.ndarray, x: np.ndarray, m: int, num: np.ndarray) -> None
     s = x.shape[0]
     for j in range(m):
         num[j] = 0.0
-    k = 0
+    k0 = _next_nonzero(x, 0)
     while True:  # the next four rows with x > 0 (an index >= s: no such row)
-        while k < s and x[k] == 0.0:
-            k += 1
-        k0 = k
-        k += 1
-        while k < s and x[k] == 0.0:
-            k += 1
-        k1 = k
-        k += 1
-        while k < s and x[k] == 0.0:
-            k += 1
-        k2 = k
-        k += 1
-        while k < s and x[k] == 0.0:
-            k += 1
-        k3 = k
-        k += 1
+        k1 = _next_nonzero(x, k0 + 1)
+        k2 = _next_nonzero(x, k1 + 1)
+        k3 = _next_nonzero(x, k2 + 1)
         if k3 >= s:
             break
         x0, x1, x2, x3 = x[k0], x[k1], x[k2], x[k3]
@@ -254,6 +241,7 @@ def _overlap_into(w: np.ndarray, x: np.ndarray, m: int, num: np.ndarray) -> None
             t += v1 if v1 < x1 else x1
             t += v2 if v2 < x2 else x2
             num[j] = t + (v3 if v3 < x3 else x3)
+        k0 = _next_nonzero(x, k3 + 1)
     for kk in (k0, k1, k2):  # fewer than four rows left
         if kk < s:
             xk = x[kk]
@@ -261,6 +249,14 @@ def _overlap_into(w: np.ndarray, x: np.ndarray, m: int, num: np.ndarray) -> None
             for j in range(m):
                 v = row[j]
                 num[j] += v if v < xk else xk
+
+
+@njit(cache=True)
+def _next_nonzero(x: np.ndarray, k: int) -> int:
+    """The first index >= k where x is not 0, or an index >= len(x) when there is none."""
+    while k < x.shape[0] and x[k] == 0.0:
+        k += 1
+    return k
 
 
 @njit(cache=True)

@@ -872,6 +872,10 @@ def test_predict_takes_any_float64_vector_and_converts_the_rest(params):
     np.testing.assert_array_equal(f.predict(np.zeros(4, np.int64)), f.predict(np.zeros(4)))
     with pytest.raises(ValueError, match=r"state must have shape \(4,\), got \(2, 2\)"):
         f.predict(np.full((2, 2), 0.5))
+    with pytest.raises(ValueError, match=r"state must have shape \(4,\), got \(3,\)"):
+        f.predict(np.full(3, 0.5))
+    with pytest.raises(ValueError, match="state contains NaN at index 2"):
+        f.predict(np.array([0.5, 0.5, np.nan, 0.5]))
     with pytest.raises(ValueError, match=r"index 3 is 1\.5"):
         f.predict(np.array([0.5, 9.0, 0.5, 9.0, 0.5, 9.0, 1.5, 9.0])[::2])  # strided: the kernel checks it
 

@@ -24,7 +24,9 @@ What is timed (CPU time of this process per call, one thread):
 
 A measurement runs batches of calls, doubling the batch until one takes a millisecond, then up to REPEATS
 windows of seconds / REPEATS each (at least one batch each, no new window once `seconds` have passed); the
-reported time is the median of the windows' per-call times. CPU time rather than wall time keeps the other
+reported time is the median of the windows' per-call times. The calls go to the bound methods directly, their
+arguments prepared beforehand; the loop around them (an iterator step and the argument unpacking, about 20 ns
+a call) is in the times. CPU time rather than wall time keeps the other
 load of a shared machine out of the numbers as far as it can be kept out (caches and memory bandwidth are
 still shared).
 
