@@ -670,7 +670,8 @@ def predict(
     return True
 
 
-@njit(cache=True, _nrt=False)
+# _nrt is a numba option that its type stubs do not list.
+@njit(cache=True, _nrt=False)  # type: ignore[call-overload]
 def predict_plain(w: np.ndarray, n: int, xs: np.ndarray, out: np.ndarray, scratch: np.ndarray) -> bool:
     """predict() on the no-vigilance path, the entry point with the least call overhead: few arguments, and
     compiled without numba's reference counting (`_nrt=False`), so it takes its arrays without a reference-
