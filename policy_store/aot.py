@@ -135,16 +135,17 @@ class Internal:
         )
 
 
-def njit(*, cache: bool = True) -> Callable[[Callable[..., Any]], Any]:
-    """The kernel decorator: numba's `njit(cache=cache)` in JIT mode; in AOT mode the AOT module's function for
-    an entry point of SIGNATURES, an `Internal` for any other kernel."""
+def njit(*, cache: bool = True, **options: Any) -> Callable[[Callable[..., Any]], Any]:
+    """The kernel decorator: numba's `njit(cache=cache, **options)` in JIT mode; in AOT mode the AOT module's
+    function for an entry point of SIGNATURES (compiled with pycc's own options), an `Internal` for any other
+    kernel."""
 
     def decorate(func: Callable[..., Any]) -> Any:
         m = mode()
         if m.module is None:
             import numba
 
-            return numba.njit(cache=cache)(func)
+            return numba.njit(cache=cache, **options)(func)
         compiled = getattr(m.module, symbol(func.__module__, func.__name__), None)
         return compiled if compiled is not None else Internal(func)
 

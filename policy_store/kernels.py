@@ -76,6 +76,13 @@ def in_unit(x: np.ndarray) -> bool:
 
 
 @njit(cache=True)
+def _is_state(w: np.ndarray, xs: np.ndarray, a: int) -> bool:
+    """Whether xs is a state of the field whose buffer is w, with a actions: state_dim entries (the length
+    that gives w its rows) in [0, 1]."""
+    return _rows(xs.shape[0], a)[5] + 1 == w.shape[0] and in_unit(xs)
+
+
+@njit(cache=True)
 def _block_sum(w: np.ndarray, first: int, count: int, col: int) -> float:
     """numpy's sum of at most 128 contiguous entries: sequential below 8, else eight interleaved partial sums."""
     if count < 8:
@@ -204,30 +211,52 @@ def _with_uncommitted(cand: np.ndarray, n: int) -> np.ndarray:
 
 @njit(cache=True)
 def _state_overlap_all(w: np.ndarray, x: np.ndarray, m: int) -> np.ndarray:
-    """|x ^ w_S| of nodes 0..m-1, each summed over the state entries in order. Four rows per pass over the
-    nodes (the same additions in the same order), so the partial sums are loaded and stored a quarter as
-    often."""
-    num = np.zeros(m)
+    """|x ^ w_S| of nodes 0..m-1 (`_overlap_into`), as a new array."""
+    num = np.empty(m)
+    _overlap_into(w, x, m, num)
+    return num
+
+
+@njit(cache=True)
+def _overlap_into(w: np.ndarray, x: np.ndarray, m: int, num: np.ndarray) -> None:
+    """num[j] = |x ^ w_S| of node j, for j < m, summed over the state entries in order. Four rows per pass over
+    the nodes (the same additions in the same order), so the partial sums are loaded and stored a quarter as
+    often. A zero entry of x adds min(w, 0) = 0, which leaves every sum as it is (the sums are >= +0), so its
+    row is not read: a one-hot part of the state costs one row, not one per position. Allocates nothing."""
     s = x.shape[0]
-    k = 0
-    while k + 4 <= s:
-        x0, x1, x2, x3 = x[k], x[k + 1], x[k + 2], x[k + 3]
-        r0, r1, r2, r3 = w[k], w[k + 1], w[k + 2], w[k + 3]
+    for j in range(m):
+        num[j] = 0.0
+    k0 = _next_nonzero(x, 0)
+    while True:  # the next four rows with x > 0 (an index >= s: no such row)
+        k1 = _next_nonzero(x, k0 + 1)
+        k2 = _next_nonzero(x, k1 + 1)
+        k3 = _next_nonzero(x, k2 + 1)
+        if k3 >= s:
+            break
+        x0, x1, x2, x3 = x[k0], x[k1], x[k2], x[k3]
+        r0, r1, r2, r3 = w[k0], w[k1], w[k2], w[k3]
         for j in range(m):
             v0, v1, v2, v3 = r0[j], r1[j], r2[j], r3[j]
             t = num[j] + (v0 if v0 < x0 else x0)
             t += v1 if v1 < x1 else x1
             t += v2 if v2 < x2 else x2
             num[j] = t + (v3 if v3 < x3 else x3)
-        k += 4
-    while k < s:
-        xk = x[k]
-        row = w[k]
-        for j in range(m):
-            v = row[j]
-            num[j] += v if v < xk else xk
+        k0 = _next_nonzero(x, k3 + 1)
+    for kk in (k0, k1, k2):  # fewer than four rows left
+        if kk < s:
+            xk = x[kk]
+            row = w[kk]
+            for j in range(m):
+                v = row[j]
+                num[j] += v if v < xk else xk
+
+
+@njit(cache=True)
+def _next_nonzero(x: np.ndarray, k: int) -> int:
+    """The first index >= k where x is not 0, or an index >= len(x) when there is none."""
+    while k < x.shape[0] and x[k] == 0.0:
         k += 1
-    return num
+    return k
 
 
 @njit(cache=True)
@@ -284,7 +313,8 @@ def _first_max(v: np.ndarray, m: int) -> int:
 @njit(cache=True)
 def _first_max_sum(row: np.ndarray, term: np.ndarray, m: int) -> int:
     """The first index of the maximum of row[j] + term[j] over j < m (m >= 1): `_first_max` of the sums,
-    without storing them."""
+    without storing them. Branch-free but for the loops: which block, and which entry of it, holds the maximum
+    depends on the state, so branches on them would be mispredicted."""
     best_c = -np.inf
     best_block = 0
     j0 = 0
@@ -293,14 +323,15 @@ def _first_max_sum(row: np.ndarray, term: np.ndarray, m: int) -> int:
         for t in range(1, BLOCK):
             c = row[j0 + t] + term[j0 + t]
             mx = c if c > mx else mx
-        if mx > best_c:
-            best_c, best_block = mx, j0
+        better = mx > best_c
+        best_block = j0 if better else best_block
+        best_c = mx if better else best_c
         j0 += BLOCK
     best = -1
-    for j in range(best_block, min(best_block + BLOCK, j0)):
-        if row[j] + term[j] == best_c:
-            best = j
-            break
+    if j0 > 0:  # the first entry of the winning block that holds its maximum: scan it from the end
+        for t in range(BLOCK - 1, -1, -1):
+            j = best_block + t
+            best = j if row[j] + term[j] == best_c else best
     for j in range(j0, m):
         c = row[j] + term[j]
         if c > best_c:
@@ -512,13 +543,14 @@ def direct_access(
 
 
 @njit(cache=True)
-def _predict_plain(w: np.ndarray, n: int, xs: np.ndarray, a: int, out: np.ndarray) -> None:
+def _predict_plain(w: np.ndarray, n: int, xs: np.ndarray, a: int, out: np.ndarray, term: np.ndarray) -> None:
     """No prediction vigilance: per action, the node of highest choice (first index on ties): the state term
-    once for all nodes, then one pass along each action's row of cached action terms."""
+    once for all nodes (into the scratch `term`, >= n + 1 entries), then one pass along each action's row of
+    cached action terms. Allocates nothing."""
     s = xs.shape[0]
     _, _, _, ri, rc, rq = _rows(s, a)
     m = n + 1
-    term = _state_overlap_all(w, xs, m)
+    _overlap_into(w, xs, m, term)
     inv = w[ri]
     for j in range(m):
         term[j] *= inv[j]
@@ -622,27 +654,32 @@ def predict(
     sup: np.ndarray,
     n: int,
     xs: np.ndarray,
-    a: int,
     pv: np.ndarray,
     mode: int,
     out: np.ndarray,
     cand: np.ndarray,
     indexed: bool,
 ) -> bool:
-    """Write Q(xs, a) for every action into out, by the prediction path `mode`; False (and nothing written) when
-    xs is outside [0, 1]. `cand` and `indexed`: the exact path's candidates, as for search()."""
-    if not in_unit(xs):
+    """Write Q(xs, a) for every action a < len(out) into out, by the prediction path `mode`; False (and nothing
+    written) when xs is not a state of the field (`_is_state`). xs may be strided. `cand` and `indexed`: the
+    exact path's candidates, as for search()."""
+    a = out.shape[0]
+    if not _is_state(w, xs, a):
         return False
     _predict_into(w, sup, n, xs, a, pv, mode, out, cand, indexed)
     return True
 
 
-@njit(cache=True)
-def predict_plain(w: np.ndarray, n: int, xs: np.ndarray, a: int, out: np.ndarray) -> bool:
-    """predict() on the no-vigilance path: the entry point with the fewest arguments, for the call overhead."""
-    if not in_unit(xs):
+@njit(cache=True, _nrt=False)
+def predict_plain(w: np.ndarray, n: int, xs: np.ndarray, out: np.ndarray, scratch: np.ndarray) -> bool:
+    """predict() on the no-vigilance path, the entry point with the least call overhead: few arguments, and
+    compiled without numba's reference counting (`_nrt=False`), so it takes its arrays without a reference-
+    counted wrapper each (about 0.1 us less per call) and must not allocate: `scratch` (>= n + 1 entries) holds
+    the state term."""
+    a = out.shape[0]
+    if not _is_state(w, xs, a):
         return False
-    _predict_plain(w, n, xs, a, out)
+    _predict_plain(w, n, xs, a, out, scratch)
     return True
 
 
@@ -660,7 +697,7 @@ def _predict_into(
     indexed: bool,
 ) -> None:
     if mode == PREDICT_PLAIN:
-        _predict_plain(w, n, xs, a, out)
+        _predict_plain(w, n, xs, a, out, np.empty(n + 1))
     elif mode == PREDICT_EXACT:
         _predict_exact(w, sup, n, xs, a, pv, out, cand, indexed)
     else:
@@ -697,10 +734,11 @@ def read_all(w: np.ndarray, s: int, a: int, n: int) -> float:
 # ---------------------------------------------------------------------------------------------------- entry points
 
 _F2, _U2, _F1, _I1 = "float64[:, ::1]", "uint64[:, ::1]", "float64[::1]", "int64[::1]"
+_FA = "float64[:]"  # any stride: the state of predict, whose caller checks only type, dtype and ndim
 SIGNATURES = {
     "in_unit": f"boolean({_F1})",
-    "predict": f"boolean({_F2}, {_U2}, int64, {_F1}, int64, {_F1}, int64, {_F1}, {_I1}, boolean)",
-    "predict_plain": f"boolean({_F2}, int64, {_F1}, int64, {_F1})",
+    "predict": f"boolean({_F2}, {_U2}, int64, {_FA}, {_F1}, int64, {_F1}, {_I1}, boolean)",
+    "predict_plain": f"boolean({_F2}, int64, {_FA}, {_F1}, {_F1})",
     "predict_many": f"void({_F2}, {_U2}, int64, {_F2}, int64, {_F1}, int64, {_F2})",
     "learn": f"int64({_F2}, {_U2}, int64, {_F1}, int64, int64, float64, {_F1}, {_I1}, boolean)",
     "direct_access": f"int64({_F2}, {_U2}, int64, {_F1}, int64, {_F1}, {_I1}, boolean)",
