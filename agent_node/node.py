@@ -37,7 +37,7 @@ from wire import (
     open_session,
     payload_bytes,
 )
-from wire.cli import DEFAULTS, POLICIES, Exit, add_flag, run_service
+from wire.cli import DEFAULTS, POLICIES, Exit, add_flag, add_policy_flag, run_service
 from wire.invalid import InvalidMessages
 
 log = logging.getLogger("falconet.agent")
@@ -556,21 +556,12 @@ def build_parser(prog: str = "python -m agent_node") -> argparse.ArgumentParser:
         f"how long the agent decides alone while the store is gone); 0: the agent exits 1 at once; the "
         f"launcher passes {DEFAULTS.supervised_store_wait:g}",
     )
-    p.add_argument(
-        "--policy",
-        choices=POLICIES,
-        default=DEFAULTS.policy,
-        help="replica: predict with this process's replica of the field, learns go to the store; central: "
-        "every predict asks the store (default replica)",
+    add_policy_flag(
+        p,
+        "replica: predict with this process's replica of the field, learns go to the store; central: every "
+        "predict asks the store",
     )
-    p.add_argument(
-        "--max-lag",
-        type=int,
-        default=DEFAULTS.max_lag,
-        metavar="K",
-        help=f"replica: never predict with more than K of this agent's learns not yet in the replica; it waits "
-        f"for the store's deltas (default {DEFAULTS.max_lag})",
-    )
+    add_flag(p, "max_lag")
     p.add_argument(
         "--stats-file",
         default=None,

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from launch.config import MODES, SENSINGS, SHARINGS, RunConfig, parse_option, parse_param
-from wire.cli import DEFAULTS, POLICIES, Exit, add_flag, add_zenoh_args
+from wire.cli import DEFAULTS, Exit, add_flag, add_policy_flag, add_zenoh_args
 
 if TYPE_CHECKING:
     from launch.distributed import DistributedOptions
@@ -147,21 +147,12 @@ def _add_distributed_options(p: argparse.ArgumentParser) -> None:
         help="seconds an agent waits for the store to come back before a failed predict goes again",
         default=DEFAULTS.supervised_store_wait,
     )
-    g.add_argument(
-        "--policy",
-        choices=POLICIES,
-        default=DEFAULTS.policy,
-        help="replica: every agent predicts on its own replica of its field, the store applies the learns and "
-        "publishes node deltas; central: every predict is a round trip to the store (default replica)",
+    add_policy_flag(
+        g,
+        "replica: every agent predicts on its own replica of its field, the store applies the learns and "
+        "publishes node deltas; central: every predict is a round trip to the store",
     )
-    g.add_argument(
-        "--max-lag",
-        type=int,
-        default=DEFAULTS.max_lag,
-        metavar="K",
-        help=f"replica: an agent never predicts with more than K of its own learns not yet in its replica "
-        f"(default {DEFAULTS.max_lag}; 0: a 1-agent run equals the in-process one)",
-    )
+    add_flag(g, "max_lag")
     g.add_argument(
         "--secure",
         action="store_true",

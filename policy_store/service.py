@@ -57,7 +57,7 @@ from wire import (
     open_session,
     payload_bytes,
 )
-from wire.cli import DEFAULTS, POLICIES, Exit, add_flag, run_service
+from wire.cli import DEFAULTS, POLICIES, Exit, add_flag, add_policy_flag, run_service
 from wire.codec import DELTA_WEIGHT_BYTES, MAX_DELTA_NODES, check_no_payload
 from wire.invalid import InvalidMessages
 
@@ -856,12 +856,10 @@ def build_parser(prog: str = "python -m policy_store") -> argparse.ArgumentParse
         help=f"callbacks answer requests themselves while no field has more than N nodes; 0: always hand "
         f"requests to the worker thread (default {INLINE_MAX_NODES})",
     )
-    p.add_argument(
-        "--policy",
-        choices=POLICIES,
-        default=DEFAULTS.policy,
-        help="replica: publish every field's node deltas for the agents' replicas; central: agents predict "
-        "here and no deltas are published (default replica)",
+    add_policy_flag(
+        p,
+        "replica: publish every field's node deltas for the agents' replicas; central: agents predict here and no "
+        "deltas are published",
     )
     add_zenoh_args(p)
     return p

@@ -74,6 +74,12 @@ _FLAGS: dict[str, tuple[type, str, str]] = {
     "max_restarts": (int, "N", "restarts allowed per child process that crashed or was killed"),
     "restart_backoff": (float, "S", "seconds before a child's first restart, doubled for each further one"),
     "checkpoint_every": (int, "N", "in-process: checkpoint each seed every N trials"),
+    "max_lag": (
+        int,
+        "K",
+        "replica: an agent never predicts with more than K of its own learns not yet in its replica; it waits for "
+        "the store's deltas (0: a 1-agent run equals the in-process one)",
+    ),
 }
 
 
@@ -92,6 +98,13 @@ def add_flag(
         default=value,
         metavar=metavar,
         help=f"{help or text} (default {value:g})",
+    )
+
+
+def add_policy_flag(parser: argparse.ArgumentParser | argparse._ArgumentGroup, help: str) -> None:
+    """Add `--policy` (one of POLICIES, default DEFAULTS.policy); `help` says what each choice means here."""
+    parser.add_argument(
+        "--policy", choices=POLICIES, default=DEFAULTS.policy, help=f"{help} (default {DEFAULTS.policy})"
     )
 
 
