@@ -20,7 +20,7 @@ def test_herding_baselines_table_and_json(tmp_path, capsys):
     assert report["trials"] == 3 and report["first_seed"] == 20_000
     assert report["options"] == {"sheep_model": "encircle"}
     rows = {r["policy"]: r for r in report["rows"]}
-    assert set(rows) == {"stay", "random", "lone", "team", "flee-policy"}
+    assert set(rows) == {"stay", "random", "lone", "team", "ego-shared", "flee-policy"}
     for row in rows.values():
         assert row["success"] + row["escape"] + row["timeout"] == pytest.approx(1.0)
         assert row["success"] == max(row["variants"].values())

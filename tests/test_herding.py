@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from world_server.domains import herding_policies as policies
-from world_server.domains.herding import SHEPHERDS, WAYS, HerdingWorld
+from world_server.domains.herding import MOVES, SHEPHERDS, WAYS, HerdingWorld, _ego_moves, to_ego
+from world_server.grid import DIRECTIONS
 
 STAY, N, E, S, W = range(5)
 
@@ -265,6 +266,19 @@ def test_encircled_sheep_walks_south_and_a_pushed_one_keeps_going():
     assert w.sheep == (7, 10)
 
 
+def test_progress_reward_is_the_flock_potential_difference():
+    """progress=w adds Phi(s') - Phi(s), Phi = -w (the sheep's distance to the corral) / 15, to every shepherd's
+    per-step reward; hybrid weighs the hybrid reward (0: progress alone)."""
+    cells = [(6, 7), (7, 6), (8, 7)]
+    _, plain, *_ = act(world_at((7, 7), cells, steps=1, **ENCIRCLE), STAY, STAY, STAY)
+    _, shaped, *_ = act(world_at((7, 7), cells, steps=1, progress=15.0, **ENCIRCLE), STAY, STAY, STAY)
+    _, alone, *_ = act(world_at((7, 7), cells, steps=1, progress=15.0, hybrid=0.0, **ENCIRCLE), STAY, STAY, STAY)
+    for agent in SHEPHERDS:  # the sheep walks from (7, 7) to (7, 8): 8 rows from the corral to 7
+        assert alone[agent] == pytest.approx(1.0) and shaped[agent] == pytest.approx(plain[agent] + 1.0)
+    with pytest.raises(ValueError, match="progress"):
+        HerdingWorld(progress=-1.0)
+
+
 def test_encircling_sheep_needs_the_team():
     """On fixed seeds 20,000 on (1,000 trials each in docs/worlds.md): the hand-written team policy wins
     almost always; random shepherds, and one shepherd alone (full information, or its team side) never."""
@@ -328,6 +342,67 @@ def test_side_state_lets_one_shared_policy_encircle():
 
     assert wins(see_team=True) >= 0.95
     assert wins(see_team=False) <= 0.85
+
+
+# ------------------------------------------------------------------ ego frames (option frame)
+
+
+@pytest.mark.parametrize("home", [0, 1, 2])
+def test_ego_frame_is_a_bijection_with_the_home_border_behind(home):
+    """Each ego frame permutes the four ways and the eight bearings; the home border (W, N, E) is ego north
+    and the corral side ego west for the west and east shepherds, ego south for the north one."""
+    ways = [to_ego(home, step) for step in WAYS]
+    assert sorted(ways) == sorted(WAYS)
+    assert sorted(to_ego(home, d) for d in DIRECTIONS) == sorted(DIRECTIONS)
+    assert to_ego(home, ((-1, 0), (0, -1), (1, 0))[home]) == (0, -1)
+    assert to_ego(home, (0, 1)) == ((-1, 0), (0, 1), (-1, 0))[home]
+    moves = _ego_moves(home)
+    assert moves[0] == 0 and sorted(moves) == [0, 1, 2, 3, 4]
+    assert all(to_ego(home, MOVES[moves[a]]) == MOVES[a] for a in range(5))
+
+
+def test_ego_actions_move_each_shepherd_in_its_frame():
+    """Ego forward (S) is east for the west shepherd, south for the north one, west for the east one; ego
+    east is north for the side shepherds (the east frame is mirrored)."""
+    w = world_at((7, 7), [(2, 5), (9, 2), (13, 10)], frame="ego")
+    act(w, S, S, S)
+    assert w.shepherds == [(3, 5), (9, 3), (12, 10)]
+    act(w, E, E, E)
+    assert w.shepherds == [(3, 4), (10, 3), (12, 9)]
+
+
+def test_ego_masks_and_states_are_the_world_ones_turned():
+    """A shepherd on its home border cannot step back (ego N); three shepherds on the W, N and E sides of the
+    sheep see it straight ahead, and the west and east ones, mirror images, see the same state."""
+    w = world_at((7, 7), [(0, 5), (9, 0), (15, 10)], frame="ego")
+    for agent, info in w._infos().items():
+        assert info["action_mask"][N] == 0 and info["action_mask"][S] == 1, agent
+    w = world_at((7, 7), [(6, 7), (7, 6), (8, 7)], frame="ego", sheep_model="encircle")
+    ego, world = w.observations(), world_at((7, 7), [(6, 7), (7, 6), (8, 7)], sheep_model="encircle").observations()
+    for agent in SHEPHERDS:
+        assert np.argmax(ego[agent][2:10]) == 4 and ego[agent][0] == world[agent][0]  # the sheep ego south
+        assert sorted(ego[agent]) == sorted(world[agent])
+    np.testing.assert_array_equal(ego["shepherd-0"], ego["shepherd-2"])
+    np.testing.assert_array_equal(ego["shepherd-1"], world["shepherd-1"])  # the north frame is the world's
+    side = world_at((7, 7), [(6, 7), (7, 6), (8, 7)], frame="ego", sheep_model="encircle", side_state=True)
+    sides = side.observations()
+    for agent in SHEPHERDS:  # each on its own ego-north side
+        assert list(sides[agent][21:25]) == [1, 0, 0, 0]
+    # closed by team-mates: the north shepherd's W and E; for the side ones ego E (world N) and S (the far side)
+    assert list(sides["shepherd-1"][25:]) == [0, 1, 0, 1]
+    assert list(sides["shepherd-0"][25:]) == list(sides["shepherd-2"][25:]) == [0, 1, 1, 0]
+    joint = world_at((7, 7), [(6, 7), (7, 6), (8, 7)], team="joint", frame="ego").observations()["team"]
+    assert [int(np.argmax(joint[10 * j + 2 : 10 * j + 10])) for j in range(3)] == [4, 4, 4]
+
+
+def test_one_shared_policy_herds_in_ego_frames():
+    """ego_policy played by every shepherd in its ego frame herds the encircling sheep (1,000 of 1,000 trials
+    in docs/worlds.md); in the world frame the same policy (everyone takes the north side) never does."""
+    ego = policies.measure(policies.each(policies.ego_policy), 100, 20_000, sheep_model="encircle", frame="ego")
+    world = policies.measure(policies.each(policies.ego_policy), 100, 20_000, sheep_model="encircle")
+    assert ego["success"] >= 95 and world["success"] <= 5
+    with pytest.raises(ValueError, match="frame"):
+        HerdingWorld(frame="mine")
 
 
 # ------------------------------------------------------------------ bigger worlds: shepherds, sheep, size

@@ -15,6 +15,8 @@ WORLDS = {
     "herding-cat": lambda **kw: DOMAINS["herding"](team="cat", **kw),
     "herding-joint": lambda **kw: DOMAINS["herding"](team="joint", **kw),
     "herding-encircle": lambda **kw: DOMAINS["herding"](team="nam", sheep_model="encircle", **kw),
+    "herding-ego": lambda **kw: DOMAINS["herding"](team="nam", sheep_model="encircle", frame="ego", **kw),
+    "herding-joint-ego": lambda **kw: DOMAINS["herding"](team="joint", frame="ego", **kw),
     # bigger worlds: shepherds 3/8/32, sheep 1/4, size 16/48/64
     "herding-nam-8x4-48": lambda **kw: DOMAINS["herding"](team="nam", shepherds=8, sheep=4, size=48, **kw),
     "herding-cat-32x1-64": lambda **kw: DOMAINS["herding"](team="cat", shepherds=32, size=64, **kw),

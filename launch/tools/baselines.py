@@ -21,14 +21,16 @@ from world_server.domains.traffic_policies import POLICIES, play
 DOMAINS = ("herding", "traffic")
 FIRST_SEEDS = {"herding": 10_000, "traffic": 0}
 
-# name -> (what it is, its variants: one team policy each; a row reports the best variant)
-HERDING_ROWS: dict[str, tuple[str, dict[str, hp.TeamPolicy]]] = {
-    "stay": ("every shepherd stays", {"team": hp.each(hp.stay_policy)}),
-    "random": ("every shepherd takes uniformly random valid moves", {"team": hp.each(hp.random_policy)}),
+# name -> (what it is, the frame its policies see and move in, its variants: one team policy each; a row reports
+# the best variant)
+HERDING_ROWS: dict[str, tuple[str, str, dict[str, hp.TeamPolicy]]] = {
+    "stay": ("every shepherd stays", "world", {"team": hp.each(hp.stay_policy)}),
+    "random": ("every shepherd takes uniformly random valid moves", "world", {"team": hp.each(hp.random_policy)}),
     "lone": (
         "one shepherd alone, the others stay: the best of each of the first three shepherds (one per border) "
         "herding with full information (lone_herder), playing its team side, or playing the fleeing sheep's "
         "nam_policy",
+        "world",
         {
             **{f"{agent} lone_herder": hp.lone_herder(i) for i, agent in enumerate(SHEPHERDS)},
             **{f"{agent} side": hp.alone(i, hp.side_policy(hp.SIDES[i])) for i, agent in enumerate(SHEPHERDS)},
@@ -38,10 +40,17 @@ HERDING_ROWS: dict[str, tuple[str, dict[str, hp.TeamPolicy]]] = {
     "team": (
         "team_policy: each shepherd takes its side (west, north, east by its index modulo 3) of its nearest "
         "sheep from its NAM state",
+        "world",
         {"team": hp.team_policy},
+    ),
+    "ego-shared": (
+        "ego_policy: one policy played by every shepherd in its own ego frame (frame=ego), no index",
+        "ego",
+        {"team": hp.each(hp.ego_policy)},
     ),
     "flee-policy": (
         "nam_policy, written for the fleeing sheep, played by every shepherd",
+        "world",
         {"team": hp.each(hp.nam_policy)},
     ),
 }
@@ -52,9 +61,10 @@ def herding_baselines(trials: int, first_seed: int = FIRST_SEEDS["herding"], **o
     the most sheep corralled), the fraction of the sheep it corralled, and every variant's success."""
     sheep = HerdingWorld(**options).n_sheep  # bad options fail before any trial
     rows = []
-    for name, (what, variants) in HERDING_ROWS.items():
+    for name, (what, frame, variants) in HERDING_ROWS.items():
         start = time.perf_counter()
-        counts = {v: hp.measure(team, trials, first_seed, **options) for v, team in variants.items()}
+        framed = {**options, "frame": frame}  # a policy sees the frame it is written for, whatever --option says
+        counts = {v: hp.measure(team, trials, first_seed, **framed) for v, team in variants.items()}
         best = max(counts, key=lambda v: (counts[v]["corralled"], counts[v]["success"]))
         rows.append(
             {
@@ -148,6 +158,6 @@ def run_baselines(
         from launch.tools.replay import recording, render
 
         frames: list[str] = []
-        counts = hp.measure(hp.team_policy, 1, first, frames=frames, **options)
+        counts = hp.measure(hp.team_policy, 1, first, frames=frames, **{**options, "frame": "world"})
         render(recording("herding", first, 0, frames, f"team policy, {next(iter(counts))}"), replay)
     return report

@@ -40,6 +40,14 @@ hybrid reward (world_server/sensing.py) towards the shepherd's target T, its nea
 (Chebyshev; ties: the lower sheep index); at the end the fraction corralled, to every shepherd (1 or 0 with
 one sheep).
 
+Frames (`frame`): "world" (default): every agent senses and acts in the field's compass frame above. "ego": each
+shepherd senses and acts in its own frame, turned so that its home border (the one it starts on: west, north
+or east for i modulo 3) is ego north, "behind" it, and the corral side is ego west for the west and east
+shepherds (the east one's frame is mirrored) and ego south for the north one. The bearings of its state, its
+action mask and its 5 actions (stay and the ego N, E, S, W) are in that frame; the world maps them back
+(EGO_FRAMES). Distances and rewards do not change. With it "stand between the sheep and your home border and
+follow it" is one policy for every shepherd, which one shared field can learn.
+
 Teams (`team`): "nam" (one agent per shepherd, NAM state, sigma and epsilon as given), "cat" (one agent per
 shepherd, CAT state), "joint" (one agent "team" choosing every shepherd's move as one of 5**shepherds actions,
 up to JOINT_MAX_SHEPHERDS shepherds, joint state, reward = the mean of the shepherds' rewards). Observation
@@ -56,6 +64,7 @@ import numpy as np
 from gymnasium import spaces
 
 from world_server.domains.base import ParallelWorld
+from world_server.grid import DIRECTIONS, SAME_PLACE
 from world_server.sensing import (
     JOINT_MEMBER_DIM,
     NAM_DIM,
@@ -76,6 +85,15 @@ SHEPHERDS = SHEPHERD_IDS[:3]  # the default team: west, north, east
 SHEPHERD_MARKS = "0123456789ABCDEFGHIJKLMNOPQRSTUV"  # shepherd i's character in text()
 TEAMS = ("nam", "cat", "joint")
 SHEEP_MODELS = ("nearest", "flee", "encircle")
+FRAMES = ("world", "ego")
+EGO_FRAMES: tuple[tuple[tuple[int, int], tuple[int, int]], ...] = (
+    ((0, -1), (1, 0)),
+    ((1, 0), (0, 1)),
+    ((0, -1), (-1, 0)),
+)
+"""The ego frame of a shepherd whose home border is west, north or east (index i % 3): the matrix ((a, b), (c, d))
+taking a world offset (dx, dy) to the ego offset (a dx + b dy, c dx + d dy). West: a quarter turn (west to ego
+north, south to ego west); north: the world frame; east: a reflection (east to ego north, south to ego west)."""
 JOINT_AGENT = "team"
 WAYS: tuple[tuple[int, int], ...] = MOVES[1:]  # the sheep's ways N, E, S, W
 OFF_FIELD = (-1, -1)  # the cell a move off the field targets: always occupied, so the move is masked
@@ -109,6 +127,12 @@ class HerdingWorld(ParallelWorld):
         sigma, epsilon: NAM critical-point distance and dummy value.
         side_state: NAM and CAT: append the shepherd's side of its target sheep and the sides its team-mates
             close to its state (side_features; off by default).
+        frame: "world" (default) or "ego": each shepherd's state, mask and actions in its own frame (module
+            docstring; EGO_FRAMES).
+        hybrid: weight of the hybrid reward in a shepherd's per-step reward, >= 0 (default 1).
+        progress: weight w of the flock's progress in the per-step reward, >= 0 (default 0): the potential-based
+            term Phi(s') - Phi(s), with Phi = -w times the mean Chebyshev distance of the sheep to the corral
+            over size - 1 (sheep_potential), the same for every shepherd.
         render_mode: None or "ansi".
     """
 
@@ -129,6 +153,9 @@ class HerdingWorld(ParallelWorld):
         sigma: float = 2.0,
         epsilon: float = 0.001,
         side_state: bool = False,
+        frame: str = "world",
+        hybrid: float = 1.0,
+        progress: float = 0.0,
         render_mode: str | None = None,
     ) -> None:
         if team not in TEAMS:
@@ -157,6 +184,10 @@ class HerdingWorld(ParallelWorld):
             raise ValueError(f"sigma must be > 0 and epsilon in (0, 1), got {sigma}, {epsilon}")
         if sheep_model not in SHEEP_MODELS:
             raise ValueError(f"sheep_model must be one of {SHEEP_MODELS}, got {sheep_model!r}")
+        if not (hybrid >= 0 and progress >= 0):
+            raise ValueError(f"hybrid and progress must be >= 0, got {hybrid}, {progress}")
+        if frame not in FRAMES:
+            raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
         self.team, self.size, self.corral, self.max_steps = team, size, (bounds[0], bounds[1]), max_steps
         self.n_shepherds, self.n_sheep, self.sheep_model = shepherds, sheep, sheep_model
         self.alert_radius, self.sigma, self.epsilon = alert_radius, sigma, epsilon
@@ -173,6 +204,15 @@ class HerdingWorld(ParallelWorld):
         self.shepherds: list[tuple[int, int]] = []
         self.steps = 0
         self._border_stretches = _border_stretches(shepherds, size)
+        self.frame, self.hybrid, self.progress = frame, float(hybrid), float(progress)
+        homes = tuple(i % 3 for i in range(shepherds)) if frame == "ego" else (WORLD_FRAME,) * shepherds
+        self._world_moves = tuple(_ego_moves(h) for h in homes)
+        """Per shepherd, the world move of each of its 5 actions."""
+        self._ego_codes = tuple(_ego_codes(h) for h in homes)
+        """Per shepherd, its mask code in its frame of each world mask code."""
+        self._columns = _ego_columns(homes, team, dim) if frame == "ego" else None
+        """The observation columns in each agent's frame: row i of the world observations taken at these
+        columns (one row per agent)."""
 
     @property
     def sheep(self) -> tuple[int, int]:
@@ -210,9 +250,10 @@ class HerdingWorld(ParallelWorld):
         if not self.agents:
             raise RuntimeError("step() called on a finished trial; call reset()")
         shepherds, n = self.shepherds, self.size
+        potential = self.sheep_potential() if self.progress else 0.0
         occupied = {*shepherds, *self.on_field()}
-        for i, move in enumerate(self._member_actions(actions)):
-            dx, dy = MOVES[move]
+        for i, action in enumerate(self._member_actions(actions)):
+            dx, dy = MOVES[self._world_moves[i][action]]
             x, y = shepherds[i][0] + dx, shepherds[i][1] + dy
             if 0 <= x < n and 0 <= y < n and (x, y) not in occupied:
                 occupied.discard(shepherds[i])
@@ -232,6 +273,9 @@ class HerdingWorld(ParallelWorld):
             rewards = [corralled] * len(shepherds)
         else:
             rewards = hybrid_rewards_each(shepherds, targets)
+            if self.hybrid != 1.0 or self.progress:
+                shaping = self.sheep_potential() - potential if self.progress else 0.0
+                rewards = [self.hybrid * r + shaping for r in rewards]
         obs, infos = self._observations(targets), self._infos()
         agents = self.agents
         if terminated or truncated:
@@ -263,6 +307,13 @@ class HerdingWorld(ParallelWorld):
         if len(flock) <= 1:
             return (flock[0] if flock else self.flock[0],) * len(self.shepherds)
         return tuple(flock[j] for j in nearest_cells(tuple(self.shepherds), tuple(flock)))
+
+    def sheep_potential(self) -> float:
+        """Phi of the progress reward: -progress times the mean over the sheep of the Chebyshev distance from its
+        cell (where it left, for one that has left the field) to the nearest corral cell, over size - 1."""
+        n, (a, b) = self.size - 1, self.corral
+        far = sum(max(n - y, max(a - x, x - b, 0)) for x, y in self.flock)
+        return -self.progress * far / (len(self.flock) * n)
 
     def _move_sheep(self, k: int) -> None:
         """Sheep k takes its step (sheep_move) and leaves the field if it lands on a border cell."""
@@ -342,18 +393,18 @@ class HerdingWorld(ParallelWorld):
         """Every agent's observation, each shepherd's towards its target in `targets`."""
         team = tuple(self.shepherds)
         if self.team == "joint":
-            return {JOINT_AGENT: joint_states(team, targets)}
-        # one kernel call for every state; each agent gets its row
-        states = team_states(team, targets, self.sigma, self.epsilon, cat=self.team == "cat")
-        if self.side_state:
-            return {
-                a: np.concatenate((states[i], side_features(i, list(team), targets[i], self.alert_radius)))
-                for i, a in enumerate(self.shepherd_ids)
-            }
-        return dict(zip(self.shepherd_ids, states))
+            states = joint_states(team, targets)[None]
+        else:  # one kernel call for every state; each agent gets its row
+            states = team_states(team, targets, self.sigma, self.epsilon, cat=self.team == "cat")
+            if self.side_state:
+                sides = [side_features(i, list(team), targets[i], self.alert_radius) for i in range(len(team))]
+                states = np.concatenate((states, np.array(sides)), axis=1)
+        if self._columns is not None:
+            states = np.take_along_axis(states, self._columns, axis=1)
+        return dict(zip(self.possible_agents, states))
 
     def _infos(self) -> dict[str, dict[str, Any]]:
-        codes = self._mask_codes()
+        codes = [ego[code] for ego, code in zip(self._ego_codes, self._mask_codes())]
         if self.team == "joint":
             return {JOINT_AGENT: {"action_mask": _joint_mask_array(tuple(codes))}}
         return {a: {"action_mask": _MASKS[code]} for a, code in zip(self.shepherd_ids, codes)}
@@ -416,6 +467,59 @@ def _side_features(
     sx, sy = sheep
     near = [(x - sx, y - sy) for x, y in others if max(abs(x - sx), abs(y - sy)) <= alert_radius]
     out = np.array(blocked_sides([(me[0] - sx, me[1] - sy)], "encircle") + blocked_sides(near, "encircle"), float)
+    out.flags.writeable = False
+    return out
+
+
+# ------------------------------------------------------------------ frames (option frame)
+
+WORLD_FRAME = 1  # the north shepherd's ego frame is the world frame
+
+
+def to_ego(home: int, offset: tuple[int, int]) -> tuple[int, int]:
+    """A world offset (dx, dy) in the ego frame of a shepherd with home border `home` (0 W, 1 N, 2 E)."""
+    (a, b), (c, d) = EGO_FRAMES[home]
+    return a * offset[0] + b * offset[1], c * offset[0] + d * offset[1]
+
+
+@cache
+def _ego_moves(home: int) -> tuple[int, ...]:
+    """The world move (index into MOVES) of each ego action 0..4 of a shepherd with home border `home`."""
+    return tuple(next(m for m in range(len(MOVES)) if to_ego(home, MOVES[m]) == step) for step in MOVES)
+
+
+@cache
+def _ego_codes(home: int) -> tuple[int, ...]:
+    """Per world mask code (bits 0..3: moves N, E, S, W valid), the same mask in the ego frame of `home`."""
+    moves = _ego_moves(home)
+    return tuple(sum(((code >> (moves[k + 1] - 1)) & 1) << k for k in range(4)) for code in range(16))
+
+
+def _bearing_columns(home: int, at: int, nine: bool) -> list[int]:
+    """The world columns of a one-hot 8-way (or 9-way, with the same place last) bearing at column `at`, in the
+    order of the ego bearings of `home`: ego bearing e reads world column at + (the world bearing of e)."""
+    world = {to_ego(home, step): b for b, step in enumerate(DIRECTIONS)}
+    return [at + world[step] for step in DIRECTIONS] + ([at + SAME_PLACE] if nine else [])
+
+
+@cache
+def _ego_columns(homes: tuple[int, ...], team: str, dim: int) -> np.ndarray:
+    """Per agent, the world observation columns of its observation in its ego frame (rows: the agents)."""
+    rows = []
+    if team == "joint":  # one agent; member j's [D_t, 1 - D_t, B_t] at JOINT_MEMBER_DIM * j
+        row: list[int] = []
+        for j, home in enumerate(homes):
+            at = JOINT_MEMBER_DIM * j
+            row += [at, at + 1, *_bearing_columns(home, at + 2, False)]
+        rows.append(row)
+    else:
+        for home in homes:
+            ways = [next(w for w, s in enumerate(WAYS) if to_ego(home, s) == e) for e in WAYS]  # of each ego way
+            row = [0, 1, *_bearing_columns(home, 2, False), 10, 11, *_bearing_columns(home, 12, True)]
+            if dim > NAM_DIM:  # side_state: own side and closed sides, each over the ways N, E, S, W
+                row += [NAM_DIM + w for w in ways] + [NAM_DIM + 4 + w for w in ways]
+            rows.append(row)
+    out = np.array(rows, np.intp)
     out.flags.writeable = False
     return out
 

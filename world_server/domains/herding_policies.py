@@ -4,7 +4,9 @@ A `Policy` is one shepherd's move from its own 21-float NAM state and its action
 every shepherd's move from the world. `stay_policy` and `random_policy` are the floor. `nam_policy` is
 written for the fleeing sheep (`sheep_model="flee"`); `team_policy` for the encircling sheep
 (`sheep_model="encircle"`): each shepherd takes its own side (west, north, east: its index modulo 3) of its
-target sheep (the nearest one on the field), seeing only its NAM state. `lone_herder` is one shepherd with full
+target sheep (the nearest one on the field), seeing only its NAM state; `ego_policy` is one policy that every
+shepherd plays in its own ego frame (`frame="ego"`): the north side of the sheep there is the side of its
+home border. `lone_herder` is one shepherd with full
 information trying to win alone while the others stay. docs/worlds.md gives the measured figures (`falconet
 baselines herding`).
 """
@@ -113,6 +115,12 @@ def _west_move(p: tuple[int, int], adjacent: bool) -> int:
     if y == 0:  # on the east side: round by the north
         return N
     return (N if y < 0 else S) if adjacent else W  # east of the sheep: round it at a distance
+
+
+ego_policy = side_policy((0, -1))
+"""The one shared policy of a team in ego frames (HerdingWorld frame="ego", each shepherd's home border ego
+north): take the sheep's ego-north side and follow it (side_policy of the north side). Played by every
+shepherd it is the team policy without an index."""
 
 
 def team_policy(world: HerdingWorld, obs: dict, infos: dict, rng: np.random.Generator) -> dict[str, int]:
