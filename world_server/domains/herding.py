@@ -131,8 +131,8 @@ class HerdingWorld(ParallelWorld):
             docstring; EGO_FRAMES).
         hybrid: weight of the hybrid reward in a shepherd's per-step reward, >= 0 (default 1).
         progress: weight w of the flock's progress in the per-step reward, >= 0 (default 0): the potential-based
-            term Phi(s') - Phi(s), with Phi = -w times the mean Chebyshev distance of the sheep to the corral
-            over size - 1 (sheep_potential), the same for every shepherd.
+            term Phi(s') - Phi(s) on every step but the last, with Phi = -w times the mean Chebyshev distance of
+            the sheep to the corral over size - 1 (sheep_potential), the same for every shepherd.
         render_mode: None or "ansi".
     """
 
@@ -209,7 +209,7 @@ class HerdingWorld(ParallelWorld):
         self._world_moves = tuple(_ego_moves(h) for h in homes)
         """Per shepherd, the world move of each of its 5 actions."""
         self._ego_codes = tuple(_ego_codes(h) for h in homes)
-        """Per shepherd, its mask code in its frame of each world mask code."""
+        """Per shepherd, its mask code in its frame of each world mask code (used in ego frames only)."""
         self._columns = _ego_columns(homes, team, dim) if frame == "ego" else None
         """The observation columns in each agent's frame: row i of the world observations taken at these
         columns (one row per agent)."""
@@ -404,7 +404,9 @@ class HerdingWorld(ParallelWorld):
         return dict(zip(self.possible_agents, states))
 
     def _infos(self) -> dict[str, dict[str, Any]]:
-        codes = [ego[code] for ego, code in zip(self._ego_codes, self._mask_codes())]
+        codes = self._mask_codes()
+        if self._columns is not None:  # ego frames
+            codes = [ego[code] for ego, code in zip(self._ego_codes, codes)]
         if self.team == "joint":
             return {JOINT_AGENT: {"action_mask": _joint_mask_array(tuple(codes))}}
         return {a: {"action_mask": _MASKS[code]} for a, code in zip(self.shepherd_ids, codes)}
