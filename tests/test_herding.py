@@ -371,6 +371,15 @@ def test_ego_actions_move_each_shepherd_in_its_frame():
     assert w.shepherds == [(3, 4), (10, 3), (12, 9)]
 
 
+def test_ego_frames_of_a_bigger_team_follow_the_home_border():
+    """With 6 shepherds, shepherd i has the frame of border i % 3: ego forward is E, S, W, E, S, W."""
+    w = HerdingWorld(shepherds=6, frame="ego")
+    w.reset(seed=0)
+    start = list(w.shepherds)
+    w.step(dict.fromkeys(w.agents, S))
+    assert [(x - x0, y - y0) for (x, y), (x0, y0) in zip(w.shepherds, start)] == [(1, 0), (0, 1), (-1, 0)] * 2
+
+
 def test_ego_masks_and_states_are_the_world_ones_turned():
     """A shepherd on its home border cannot step back (ego N); three shepherds on the W, N and E sides of the
     sheep see it straight ahead, and the west and east ones, mirror images, see the same state."""
