@@ -69,7 +69,7 @@ PY = sys.executable
 RUN = "fuzz"
 AGENTS = ["agent_0", "agent_1", "agent_2"]
 DIM = N_ACTIONS = 3  # echo's defaults: a one-hot cue of 3 symbols, 3 actions
-TRIALS = 150  # long enough that the fuzz ends with trials to spare (it took ~30 here; asserted)
+TRIALS = 400  # long enough that the fuzz ends with trials to spare (it took 30-55 here; asserted)
 SEED = 20240606
 BLOCK = zenoh.CongestionControl.BLOCK
 
