@@ -414,6 +414,34 @@ def test_one_shared_policy_herds_in_ego_frames():
         HerdingWorld(frame="mine")
 
 
+# ------------------------------------------------------------------ team weight (option team_weight)
+
+
+@pytest.mark.parametrize("team,frame", [("nam", "world"), ("cat", "world"), ("nam", "ego")])
+def test_team_weight_scales_exactly_the_team_part(team, frame):
+    """team_weight 1 is today's state bit for bit; W scales the team part [10:21] by W and leaves the target
+    part [0:10] and the side state as they are (in ego frames too); W 0 drops the team-mates."""
+    cells = [(6, 7), (7, 6), (9, 8)]
+    plain = world_at((7, 7), cells, team=team, frame=frame, side_state=True).observations()
+    same = world_at((7, 7), cells, team=team, frame=frame, side_state=True, team_weight=1.0).observations()
+    for w in (0.0, 0.25, 0.5):
+        scaled = world_at((7, 7), cells, team=team, frame=frame, side_state=True, team_weight=w).observations()
+        for agent in SHEPHERDS:
+            np.testing.assert_array_equal(same[agent], plain[agent])
+            np.testing.assert_array_equal(scaled[agent][:10], plain[agent][:10])
+            np.testing.assert_array_equal(scaled[agent][10:21], w * plain[agent][10:21])
+            np.testing.assert_array_equal(scaled[agent][21:], plain[agent][21:])
+            assert plain[agent][10:21].sum() > 0
+
+
+def test_team_weight_is_checked():
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="team_weight"):
+            HerdingWorld(team_weight=bad)
+    with pytest.raises(ValueError, match="team_weight"):
+        HerdingWorld(team="joint", team_weight=0.5)
+
+
 # ------------------------------------------------------------------ bigger worlds: shepherds, sheep, size
 
 

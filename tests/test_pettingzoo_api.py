@@ -16,6 +16,9 @@ WORLDS = {
     "herding-joint": lambda **kw: DOMAINS["herding"](team="joint", **kw),
     "herding-encircle": lambda **kw: DOMAINS["herding"](team="nam", sheep_model="encircle", **kw),
     "herding-ego": lambda **kw: DOMAINS["herding"](team="nam", sheep_model="encircle", frame="ego", **kw),
+    "herding-ego-team-weight": lambda **kw: DOMAINS["herding"](
+        team="nam", sheep_model="encircle", frame="ego", team_weight=0.25, **kw
+    ),
     "herding-joint-ego": lambda **kw: DOMAINS["herding"](team="joint", frame="ego", **kw),
     # bigger worlds: shepherds 3/8/32, sheep 1/4, size 16/48/64
     "herding-nam-8x4-48": lambda **kw: DOMAINS["herding"](team="nam", shepherds=8, sheep=4, size=48, **kw),

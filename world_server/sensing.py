@@ -15,7 +15,8 @@ NAM / CAT state of agent i, 21 floats in [0, 1] (NAM_DIM):
     [12:21]  B_o       one-hot 9-way bearing from A_I to i (index 8: A_I coincides with i, within 0.5);
                        all zeros when no agent is detectable
 NAM: A_I is the centre of the other agents with d(i, j) < sigma. CAT: no cut-off, and A_I is the centre of the
-whole team, i included.
+whole team, i included. [0:10] is the target part, [10:21] (TEAM_PART) the team part; team_states can scale the
+team part by a weight, so that in a fuzzy-ART match |x ^ w| / |x| the team-mates count less.
 
 Joint state, 10 floats per member (JOINT_MEMBER_DIM): the member's [D_t, 1 - D_t, B_t[8]] with no cut-off.
 Where members have targets of their own (herding with several sheep), each state and reward is towards the
@@ -33,6 +34,8 @@ from world_server.grid import BEARING_OF_SIGNS
 
 NAM_DIM = 21
 JOINT_MEMBER_DIM = 10
+TEAM_PART = slice(10, NAM_DIM)
+"""The team part [D_o, 1 - D_o, B_o[9]] of a NAM / CAT state."""
 
 Cells = Sequence[Sequence[float]] | np.ndarray
 
@@ -158,15 +161,22 @@ def team_states(
     cat: bool = False,
     extra: np.ndarray = _NO_EXTRA_ROWS,
     rows: tuple[int, ...] | None = None,
+    team_weight: float = 1.0,
 ) -> np.ndarray:
     """Every agent's NAM state (CAT state with `cat`; sigma is then unused) in one call: row i is nam_state(i,
-    team, targets[i], sigma, epsilon) followed by row rows[i] of the 2-D `extra` (default: nothing). The team
-    and the targets are tuples of (x, y) int tuples."""
+    team, targets[i], sigma, epsilon), its team part (TEAM_PART) times team_weight in [0, 1] (1: unchanged),
+    followed by row rows[i] of the 2-D `extra` (default: nothing). The team and the targets are tuples of
+    (x, y) int tuples."""
+    if not 0.0 <= team_weight <= 1.0:
+        raise ValueError(f"team_weight must be in [0, 1], got {team_weight}")
     if not team:  # no agents: no rows (the kernel types a tuple by its length and cannot take an empty one)
         return np.zeros((0, NAM_DIM + extra.shape[1]))
     if rows is None:
         rows = (0,) * len(team)
-    return _team_states(team, targets, float(sigma), float(epsilon), cat, extra, rows)
+    states = _team_states(team, targets, float(sigma), float(epsilon), cat, extra, rows)
+    if team_weight != 1.0:
+        states[:, TEAM_PART] *= team_weight
+    return states
 
 
 def cat_state(i: int, team: Cells, target: Sequence[float], epsilon: float = 0.001) -> np.ndarray:
@@ -231,6 +241,7 @@ def hybrid_reward(i: int, team: Cells, target: Sequence[float]) -> float:
 
 __all__ = [
     "NAM_DIM",
+    "TEAM_PART",
     "JOINT_MEMBER_DIM",
     "nam_state",
     "cat_state",

@@ -129,6 +129,8 @@ class HerdingWorld(ParallelWorld):
             close to its state (side_features; off by default).
         frame: "world" (default) or "ego": each shepherd's state, mask and actions in its own frame (module
             docstring; EGO_FRAMES).
+        team_weight: NAM and CAT: the factor in [0, 1] of the team part of the state (sensing.TEAM_PART; default
+            1, the state unchanged; 0 drops the team-mates), so that a field's state match weighs them less.
         hybrid: weight of the hybrid reward in a shepherd's per-step reward, >= 0 (default 1).
         progress: weight w of the flock's progress in the per-step reward, >= 0 (default 0): the potential-based
             term Phi(s') - Phi(s) on every step but the last, with Phi = -w times the mean Chebyshev distance of
@@ -154,6 +156,7 @@ class HerdingWorld(ParallelWorld):
         epsilon: float = 0.001,
         side_state: bool = False,
         frame: str = "world",
+        team_weight: float = 1.0,
         hybrid: float = 1.0,
         progress: float = 0.0,
         render_mode: str | None = None,
@@ -188,6 +191,8 @@ class HerdingWorld(ParallelWorld):
             raise ValueError(f"hybrid and progress must be >= 0, got {hybrid}, {progress}")
         if frame not in FRAMES:
             raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
+        if not 0.0 <= team_weight <= 1.0 or (team == "joint" and team_weight != 1.0):
+            raise ValueError(f"team_weight must be in [0, 1] and 1 for team=joint (no team part), got {team_weight}")
         self.team, self.size, self.corral, self.max_steps = team, size, (bounds[0], bounds[1]), max_steps
         self.n_shepherds, self.n_sheep, self.sheep_model = shepherds, sheep, sheep_model
         self.alert_radius, self.sigma, self.epsilon = alert_radius, sigma, epsilon
@@ -205,6 +210,7 @@ class HerdingWorld(ParallelWorld):
         self.steps = 0
         self._border_stretches = _border_stretches(shepherds, size)
         self.frame, self.hybrid, self.progress = frame, float(hybrid), float(progress)
+        self.team_weight = float(team_weight)
         homes = tuple(i % 3 for i in range(shepherds)) if frame == "ego" else (WORLD_FRAME,) * shepherds
         self._world_moves = tuple(_ego_moves(h) for h in homes)
         """Per shepherd, the world move of each of its 5 actions."""
@@ -395,7 +401,9 @@ class HerdingWorld(ParallelWorld):
         if self.team == "joint":
             states = joint_states(team, targets)[None]
         else:  # one kernel call for every state; each agent gets its row
-            states = team_states(team, targets, self.sigma, self.epsilon, cat=self.team == "cat")
+            states = team_states(
+                team, targets, self.sigma, self.epsilon, cat=self.team == "cat", team_weight=self.team_weight
+            )
             if self.side_state:
                 sides = [side_features(i, list(team), targets[i], self.alert_radius) for i in range(len(team))]
                 states = np.concatenate((states, np.array(sides)), axis=1)
