@@ -294,7 +294,8 @@ def _send(session: zenoh.Session, plan: Plan) -> int:
         if op == "put":
             session.put(key, payload, congestion_control=BLOCK)
             continue
-        replies = list(session.get(key, payload=payload, timeout=10.0))
+        # BLOCK as the puts: a query dropped by a full link queue (the plan sends MiB payloads) is no answer
+        replies = list(session.get(key, payload=payload, timeout=10.0, congestion_control=BLOCK))
         if not receivers:
             assert replies == [], f"{key}: nobody serves it, yet {len(replies)} replies"
             continue

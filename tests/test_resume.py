@@ -66,7 +66,8 @@ def _interrupt_when(command: list[str], ready, what: str, timeout: float = 60.0)
     "domain,trials,seeds,workers",
     [
         ("herding", 80, 1, 1),  # three shepherds on one shared field
-        ("minefield", 600, 2, 2),  # two seeds in two worker processes: Ctrl-C reaches both
+        ("minefield", 4000, 2, 2),  # two seeds in two worker processes: Ctrl-C reaches both (4,000 trials: a
+        # seed takes seconds, so neither can finish before the other has checkpointed)
     ],
 )
 @pytest.mark.slow
