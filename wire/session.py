@@ -7,11 +7,9 @@ config file is the base; falconet then sets the mode (``peer`` or ``client`` for
 ``router`` for the router), turns multicast scouting off (a stray router on the host must not join a run),
 turns gossip scouting on for routers and peers only (peers learn each other's endpoints from the router and
 link directly; clients send everything through the router), raises the link's queue of data batches to at
-least TX_QUEUE_BATCHES (see configure_runtime), turns Zenoh's shared memory off (falconet sends plain bytes;
-Zenoh's default copies every message above 3 KB into a 16 MB pool on the host that each process maps and
-touches, a fifth of an agent's resident memory at 32 agents: docs/performance.md, "Scaling the team"), and
-sets the endpoints given on the command line; a peer without ``--listen`` listens on a free port of the
-address its host routes the router's address from (peer_listen). docs/distributed.md, "Transport", says which to use when.
+least TX_QUEUE_BATCHES (see configure_runtime), and sets the endpoints given on the command line; a peer
+without ``--listen`` listens on a free port of the address its host routes the router's address from
+(peer_listen). docs/distributed.md, "Transport", says which to use when.
 """
 
 from __future__ import annotations
@@ -190,7 +188,6 @@ def make_config(
     connect, listen = list(connect or []), list(listen or [])
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("transport/shared_memory/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", json.dumps(mode != "client"))
     if mode != "client":
         conf.insert_json5("scouting/gossip/multihop", "false")
