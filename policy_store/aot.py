@@ -3,11 +3,12 @@ numpy at run time.
 
 The kernel modules (`MODULES`) decorate their loops with `njit` from here, and each names the functions that
 Python calls in a table `SIGNATURES` (name -> numba signature). `build()` compiles every table's functions,
-with everything they call, into one CPython extension module with numba.pycc, from the same njit functions;
-the module lives in a cache directory under a file name that hashes the kernel sources, the versions of
-Python, numpy and numba, and the CPU. A process resolves its mode once, at the first `njit`: when the module
-for the current key exists (and FALCONET_KERNELS is not "jit"), every table entry is the module's function and
-numba is never imported; otherwise every kernel is numba's `njit(cache=True)`. docs/kernels.md, "Ahead-of-time
+with everything they call, into CPython extension modules with numba.pycc, from the same njit functions:
+one for the entries compiled without numba's reference counting (`_nrt=False`), one for the others. The
+modules live in a cache directory under file names that hash the kernel sources, the versions of Python,
+numpy and numba, and the CPU. A process resolves its mode once, at the first `njit`: when the modules for the
+current key exist (and FALCONET_KERNELS is not "jit"), every table entry is a module's function and numba is
+never imported; otherwise every kernel is numba's `njit(cache=True)`. docs/kernels.md, "Ahead-of-time
 kernels", says who builds it and what each process loads.
 """
 
@@ -37,6 +38,8 @@ log = logging.getLogger("falconet.kernels")
 MODULES = ("policy_store.kernels", "policy_store.exact_index", "agent_node.learner")
 """The modules whose `SIGNATURES` tables the AOT module exports (their njit functions come from `njit` here)."""
 EXTENSION = "falconet_kernels"
+EXTENSION_NO_REFCOUNT = "falconet_kernels_norc"
+"""The module of the entries compiled without reference counting: pycc sets that for a whole module."""
 ENV_MODE = "FALCONET_KERNELS"
 """'auto' (the default): the AOT module when it is built for the current key, else numba JIT; 'jit': numba JIT."""
 ENV_DIR = "FALCONET_KERNEL_DIR"
@@ -46,11 +49,12 @@ BUILD_TIMEOUT = 900.0  # seconds a build may take (about 50 s of wall time on th
 
 @dataclass(frozen=True)
 class Mode:
-    """How this process runs its kernels: `module` is the loaded AOT module, or None with `reason` saying why
-    the kernels are numba JIT."""
+    """How this process runs its kernels: `module` and `no_refcount` are the loaded AOT modules, or None with
+    `reason` saying why the kernels are numba JIT."""
 
     module: Any
     reason: str
+    no_refcount: Any = None
 
     @property
     def name(self) -> str:
@@ -80,9 +84,13 @@ def key() -> str:
     return h.hexdigest()[:20]
 
 
-def module_path() -> Path:
-    """The AOT module's file for the current key."""
-    return cache_dir() / f"{EXTENSION}-{key()}{importlib.machinery.EXTENSION_SUFFIXES[0]}"
+def module_path(extension: str = EXTENSION) -> Path:
+    """The file of AOT module `extension` (EXTENSION or EXTENSION_NO_REFCOUNT) for the current key."""
+    return cache_dir() / f"{extension}-{key()}{importlib.machinery.EXTENSION_SUFFIXES[0]}"
+
+
+def _built() -> bool:
+    return all(module_path(extension).exists() for extension in (EXTENSION, EXTENSION_NO_REFCOUNT))
 
 
 def failure_path() -> Path:
@@ -92,27 +100,39 @@ def failure_path() -> Path:
 
 @functools.cache
 def mode() -> Mode:
-    """This process's kernels, resolved once: the AOT module if it is built for the current key."""
+    """This process's kernels, resolved once: the AOT modules if they are built for the current key."""
     setting = os.environ.get(ENV_MODE, "auto")
     if setting not in ("auto", "jit"):
         raise ValueError(f"{ENV_MODE} must be 'auto' or 'jit', got {setting!r}")
     if setting == "jit":
         return Mode(None, f"{ENV_MODE}=jit")
-    path = module_path()
-    if not path.exists():
+    paths = [module_path(EXTENSION), module_path(EXTENSION_NO_REFCOUNT)]
+    missing = [p for p in paths if not p.exists()]
+    if missing:
         failed = failure_path()
         if failed.exists():
             return Mode(None, f"the ahead-of-time build failed: {failed.read_text().strip()} ({failed})")
-        return Mode(None, f"no ahead-of-time module for these sources at {path} (`falconet build-kernels` builds it)")
-    loader = importlib.machinery.ExtensionFileLoader(EXTENSION, str(path))
-    spec = importlib.util.spec_from_file_location(EXTENSION, path, loader=loader)
+        return Mode(
+            None, f"no ahead-of-time module for these sources at {missing[0]} (`falconet build-kernels` builds it)"
+        )
+    try:
+        module, no_refcount = (_load(name, path) for name, path in zip((EXTENSION, EXTENSION_NO_REFCOUNT), paths))
+    except ImportError as exc:
+        return Mode(None, f"the ahead-of-time module {exc.path} does not load: {exc}")
+    return Mode(module, "", no_refcount)
+
+
+def _load(name: str, path: Path) -> Any:
+    """Import the extension module `name` from `path` (ImportError, with its path, if it does not load)."""
+    loader = importlib.machinery.ExtensionFileLoader(name, str(path))
+    spec = importlib.util.spec_from_file_location(name, path, loader=loader)
     assert spec is not None
     try:
         module = importlib.util.module_from_spec(spec)
         loader.exec_module(module)
     except ImportError as exc:
-        return Mode(None, f"the ahead-of-time module {path} does not load: {exc}")
-    return Mode(module, "")
+        raise ImportError(str(exc), path=str(path)) from exc
+    return module
 
 
 def symbol(module: str, name: str) -> str:
@@ -135,18 +155,27 @@ class Internal:
         )
 
 
+NO_REFCOUNT: set[tuple[str, str]] = set()
+"""(module, name) of every kernel decorated with `_nrt=False`: build() exports those of SIGNATURES into
+EXTENSION_NO_REFCOUNT. Everything such a kernel calls must be `inline="always"`: a call to a reference-counted
+kernel would leave that module with an undefined NRT symbol, which build() reports."""
+
+
 def njit(*, cache: bool = True, **options: Any) -> Callable[[Callable[..., Any]], Any]:
     """The kernel decorator: numba's `njit(cache=cache, **options)` in JIT mode; in AOT mode the AOT module's
-    function for an entry point of SIGNATURES (compiled with pycc's own options), an `Internal` for any other
-    kernel."""
+    function for an entry point of SIGNATURES (compiled with pycc's options, reference counting on unless
+    `_nrt=False`), an `Internal` for any other kernel."""
 
     def decorate(func: Callable[..., Any]) -> Any:
+        if options.get("_nrt") is False:
+            NO_REFCOUNT.add((func.__module__, func.__name__))
         m = mode()
         if m.module is None:
             import numba
 
             return numba.njit(cache=cache, **options)(func)
-        compiled = getattr(m.module, symbol(func.__module__, func.__name__), None)
+        module = m.no_refcount if (func.__module__, func.__name__) in NO_REFCOUNT else m.module
+        compiled = getattr(module, symbol(func.__module__, func.__name__), None)
         return compiled if compiled is not None else Internal(func)
 
     return decorate
@@ -163,11 +192,14 @@ def entry_point(func: Any, signature: str) -> Callable[..., Any]:
 
 
 def build() -> Path:
-    """Compile every SIGNATURES entry of MODULES into the AOT module at module_path() and return that path.
+    """Compile every SIGNATURES entry of MODULES into the AOT modules and return module_path().
 
     Runs in a process in JIT mode (FALCONET_KERNELS=jit; `ensure_built` starts one): the exported functions
-    are the modules' njit functions themselves. Compiles into a temporary directory beside the target and
-    renames the result into place, so a concurrent reader sees the whole module or none."""
+    are the modules' njit functions themselves, those of NO_REFCOUNT into EXTENSION_NO_REFCOUNT (compiled
+    without reference counting, as numba's `_nrt=False`), the others into EXTENSION. Compiles into a temporary
+    directory beside the targets, loads the reference-count-free module once (an undefined NRT symbol there
+    names a kernel that should be inline="always") and renames it, then the other module, into place: a
+    reader that finds module_path() finds both whole."""
     if mode().module is not None:
         raise RuntimeError(f"build() needs a process in JIT mode ({ENV_MODE}=jit)")
     import shutil  # here, not at the top: every process imports this module, few build
@@ -183,19 +215,31 @@ def build() -> Path:
     # The AOT code generator targets the host CPU model by name only; give it the host's feature flags as
     # numba's JIT does, so the module is compiled exactly for the CPU it runs on (key() includes the CPU).
     codegen.AOTCPUCodegen._customize_tm_features = codegen.CPUCodegen._get_host_cpu_features  # type: ignore[method-assign]
-    target = module_path()
-    target.parent.mkdir(parents=True, exist_ok=True)
-    cc = CC(EXTENSION)
-    cc.target_cpu = "host"
+    ccs = {EXTENSION: CC(EXTENSION), EXTENSION_NO_REFCOUNT: CC(EXTENSION_NO_REFCOUNT)}
+    ccs[EXTENSION_NO_REFCOUNT].use_nrt = False
     for name in MODULES:
         mod = importlib.import_module(name)
         for func_name, signature in mod.SIGNATURES.items():
-            cc.export(symbol(name, func_name), signature)(getattr(mod, func_name))
+            extension = EXTENSION_NO_REFCOUNT if (name, func_name) in NO_REFCOUNT else EXTENSION
+            ccs[extension].export(symbol(name, func_name), signature)(getattr(mod, func_name))
+    target = module_path()
+    target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".build-", dir=target.parent))
     try:
-        cc.output_dir = str(tmp)
-        cc.compile()
-        os.replace(tmp / cc.output_file, target)
+        for cc in ccs.values():
+            cc.target_cpu = "host"
+            cc.output_dir = str(tmp)
+            cc.compile()
+        no_refcount = tmp / ccs[EXTENSION_NO_REFCOUNT].output_file
+        try:
+            _load(EXTENSION_NO_REFCOUNT, no_refcount)
+        except ImportError as exc:
+            raise RuntimeError(
+                f"the kernels compiled without reference counting ({sorted(NO_REFCOUNT)}) call a kernel that is "
+                f'not inline="always": {exc}'
+            ) from exc
+        os.replace(no_refcount, module_path(EXTENSION_NO_REFCOUNT))
+        os.replace(tmp / ccs[EXTENSION].output_file, target)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return target
@@ -209,7 +253,7 @@ def ensure_built(force: bool = False) -> tuple[Path | None, str]:
     import subprocess
 
     target, failed = module_path(), failure_path()
-    if target.exists():
+    if _built():
         return target, ""
     if failed.exists() and not force:
         return (
@@ -219,7 +263,7 @@ def ensure_built(force: bool = False) -> tuple[Path | None, str]:
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         with _locked(cache_dir() / f"{EXTENSION}-{key()}.lock"):
-            if target.exists():
+            if _built():
                 return target, ""
             start = time.monotonic()
             log.info("building the ahead-of-time kernels into %s", target)
@@ -231,7 +275,7 @@ def ensure_built(force: bool = False) -> tuple[Path | None, str]:
                 text=True,
                 timeout=BUILD_TIMEOUT,
             )
-            if proc.returncode == 0 and target.exists():
+            if proc.returncode == 0 and _built():
                 failed.unlink(missing_ok=True)
                 log.info("built the ahead-of-time kernels in %.1f s", time.monotonic() - start)
                 return target, ""

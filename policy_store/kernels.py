@@ -75,7 +75,7 @@ def in_unit(x: np.ndarray) -> bool:
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _is_state(w: np.ndarray, xs: np.ndarray, a: int) -> bool:
     """Whether xs is a state of the field whose buffer is w, with a actions: state_dim entries (the length
     that gives w its rows) in [0, 1]."""
@@ -217,7 +217,7 @@ def _state_overlap_all(w: np.ndarray, x: np.ndarray, m: int) -> np.ndarray:
     return num
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _overlap_into(w: np.ndarray, x: np.ndarray, m: int, num: np.ndarray) -> None:
     """num[j] = |x ^ w_S| of node j, for j < m, summed over the state entries in order. Four rows per pass over
     the nodes (the same additions in the same order), so the partial sums are loaded and stored a quarter as
@@ -251,7 +251,7 @@ def _overlap_into(w: np.ndarray, x: np.ndarray, m: int, num: np.ndarray) -> None
                 num[j] += v if v < xk else xk
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _next_nonzero(x: np.ndarray, k: int) -> int:
     """The first index >= k where x is not 0, or an index >= len(x) when there is none."""
     while k < x.shape[0] and x[k] == 0.0:
@@ -310,7 +310,7 @@ def _first_max(v: np.ndarray, m: int) -> int:
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _first_max_sum(row: np.ndarray, term: np.ndarray, m: int) -> int:
     """The first index of the maximum of row[j] + term[j] over j < m (m >= 1): `_first_max` of the sums,
     without storing them. Branch-free but for the loops: which block, and which entry of it, holds the maximum
@@ -542,7 +542,7 @@ def direct_access(
 # ---------------------------------------------------------------------------------------------------- predict
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _predict_plain(w: np.ndarray, n: int, xs: np.ndarray, a: int, out: np.ndarray, term: np.ndarray) -> None:
     """No prediction vigilance: per action, the node of highest choice (first index on ties): the state term
     once for all nodes (into the scratch `term`, >= n + 1 entries), then one pass along each action's row of

@@ -150,15 +150,22 @@ def test_without_the_module_the_kernels_are_jit_and_say_why(tmp_path: Path) -> N
 
     env = {**os.environ, aot.ENV_DIR: str(tmp_path)}
     names = subprocess.run(
-        [sys.executable, "-c", "from policy_store import aot; print(aot.module_path()); print(aot.failure_path())"],
+        [sys.executable, "-c", "from policy_store import aot; print(aot.failure_path()); "
+         "print(aot.module_path()); print(aot.module_path(aot.EXTENSION_NO_REFCOUNT))"],
         cwd=ROOT, env=env, capture_output=True, text=True, check=True,
     ).stdout.split()  # fmt: skip
-    Path(names[0]).write_bytes(b"not a shared object")
+    failure, modules = Path(names[0]), [Path(name) for name in names[1:]]
+    for path in modules:
+        path.write_bytes(b"not a shared object")
     broken = _run(AGENT, FALCONET_KERNEL_DIR=str(tmp_path))
-    assert broken["mode"] == "jit" and "does not load" in broken["reason"]
+    assert broken["mode"] == "jit" and "does not load" in broken["reason"] and str(modules[0]) in broken["reason"]
 
-    Path(names[0]).unlink()
-    Path(names[1]).write_text("error: command 'gcc' failed: No such file or directory\n")
+    modules[0].unlink()  # one module of the two is not a module
+    half = _run(AGENT, FALCONET_KERNEL_DIR=str(tmp_path))
+    assert half["mode"] == "jit" and "no ahead-of-time module" in half["reason"] and str(modules[0]) in half["reason"]
+
+    modules[1].unlink()
+    failure.write_text("error: command 'gcc' failed: No such file or directory\n")
     failed = _run(AGENT, FALCONET_KERNEL_DIR=str(tmp_path))
     assert failed["mode"] == "jit" and "command 'gcc' failed" in failed["reason"]
     again = subprocess.run(  # a failed build is reported, not retried, by the launcher's ensure_built
