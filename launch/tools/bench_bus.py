@@ -2,8 +2,9 @@
 
 Three parts, each against a router that this process hosts as the launcher does: raw pub/sub and get latencies
 against helper subprocesses (`bench_raw`), the bare step of the system's shape with no falconet code over
-clients and over peers (`bench_floor`), and real distributed echo runs in each of SYSTEM_MODES
-(`bench_system`); `bench_bus` checks the 3-agent runs against the bare peer floor of the same run. All use
+clients and over peers, and over peers the message patterns of a replica step and of a relaying world
+(`bench_floor`), and real distributed echo runs in each of SYSTEM_MODES (`bench_system`); `bench_bus` checks
+the 3-agent runs against the bare peer floor of the same run. All use
 direct callbacks (wire.callback), as every falconet process does. docs/performance.md explains the numbers.
 """
 
@@ -54,15 +55,30 @@ STEP_TARGET_X = 2.0
 """Target for 3 agents: the world's step p50 at most this many times the bare peer floor's step p50."""
 RATE_TARGET = 0.5
 """Target for 3 agents: env steps/s at least this fraction of the bare peer floor's steps/s."""
+FLOOR_PATTERNS = ("bare", "replica", "relay")
+"""The message patterns of the floor (bench_floor): the bare step, and those of a replica step and of a world
+relaying learns and deltas, with echo-sized payloads."""
+OBS_BYTES, ACT_BYTES, LEARNS_BYTES = 144, 66, 141
+"""Payload sizes (bytes) of an echo step's observation, action and one agent's learn batch of one learn, as
+the system sends them (counted on the bus, 3 and 8 agents, replica over peers)."""
+
+
+def delta_bytes(n_agents: int) -> int:
+    """The size (bytes) of the one delta of an echo step of n agents on a shared field (311 with 3 agents, 467
+    with 8, counted like OBS_BYTES)."""
+    return 218 + 31 * n_agents
 
 
 def _helper(argv: list[str]) -> int:
     """The answering side of the raw measurements (python -m launch.tools.bench_bus --helper ...): the echo of the
-    raw figures, or with --bare-agent I one bare agent of the floor, or with --bare-world N its bare world."""
+    raw figures, or with --bare-agent I one bare agent of the floor, with --bare-world N its bare world, with
+    --bare-store N the store stand-in of a floor of N agents (--pattern: the floor's message pattern)."""
     p = argparse.ArgumentParser()
     p.add_argument("--helper", action="store_true")
     p.add_argument("--bare-agent", type=int, default=None)
     p.add_argument("--bare-world", type=int, default=None)
+    p.add_argument("--bare-store", type=int, default=None)
+    p.add_argument("--pattern", choices=FLOOR_PATTERNS, default="bare")
     p.add_argument("--get-client", action="store_true")
     p.add_argument("--seconds", type=float, default=2.0)
     add_zenoh_args(p)
@@ -74,9 +90,11 @@ def _helper(argv: list[str]) -> int:
     mode = args.transport or "client"
     with zenoh.open(make_config(mode, args.connect, [], args.zenoh_config, args.connect_timeout)) as session:
         if args.bare_agent is not None:
-            return _bare_agent(session, root, args.bare_agent, stop)
+            return _bare_agent(session, root, args.bare_agent, stop, args.pattern)
         if args.bare_world is not None:
-            return _bare_world(session, root, args.bare_world, args.seconds)
+            return _bare_world(session, root, args.bare_world, args.seconds, args.pattern)
+        if args.bare_store is not None:
+            return _bare_store(session, root, args.bare_store, stop, args.pattern)
         if args.get_client:
             return _get_client(session, root, args.seconds)
         pong = session.declare_publisher(f"{root}/pong", express=True)
@@ -117,11 +135,25 @@ def _get_client(session: zenoh.Session, root: str, seconds: float) -> int:
     return 0 if rtt else 1
 
 
-def _bare_agent(session: zenoh.Session, root: str, index: int, stop: StopFlag) -> int:
-    """A floor agent: answers every observation on obs/<index> with an 8-byte action on act/<index>, from the
-    callback (like agent_node, with no decoding, learner or store)."""
+def _bare_agent(session: zenoh.Session, root: str, index: int, stop: StopFlag, pattern: str = "bare") -> int:
+    """A floor agent: answers every observation on obs/<index> with an action on act/<index>, from the callback
+    (like agent_node, with no decoding, learner or store): 8 bytes in the "bare" pattern; in "replica" an
+    echo-sized learn batch to the store stand-in first, then an echo-sized action (and it receives the step's
+    delta); in "relay" one action of the size of an echo action carrying its learn batch."""
     act = session.declare_publisher(f"{root}/act/{index}")
-    session.declare_subscriber(f"{root}/obs/{index}", callback(lambda _s: act.put(b"a" * 8)))
+    if pattern == "replica":
+        learns = session.declare_publisher(f"{root}/learns/{index}")
+        session.declare_subscriber(f"{root}/delta", callback(lambda _s: None))
+        action = b"a" * ACT_BYTES
+
+        def on_obs(_sample: zenoh.Sample) -> None:
+            learns.put(b"l" * LEARNS_BYTES)
+            act.put(action)
+
+        session.declare_subscriber(f"{root}/obs/{index}", callback(on_obs))
+    else:
+        payload = b"a" * (ACT_BYTES + LEARNS_BYTES if pattern == "relay" else 8)
+        session.declare_subscriber(f"{root}/obs/{index}", callback(lambda _s: act.put(payload)))
     session.declare_subscriber(f"{root}/quit", callback(lambda _s: stop.set("quit")))
     token = session.liveliness().declare_token(f"{root}/bare/{index}")
     stop.wait(120.0)
@@ -129,21 +161,63 @@ def _bare_agent(session: zenoh.Session, root: str, index: int, stop: StopFlag) -
     return 0
 
 
-def _bare_world(session: zenoh.Session, root: str, n_agents: int, seconds: float) -> int:
-    """The floor world: puts a 64-byte observation to each of n bare agents, waits for all n actions, repeats
-    for `seconds`; puts {"steps": latencies (s), "cpu_s": its own CPU time over them} to <root>/floor as JSON."""
+def _bare_store(session: zenoh.Session, root: str, n_agents: int, stop: StopFlag, pattern: str) -> int:
+    """The store stand-in of a floor pattern, answering from the callback: in "replica" one delta-sized put to
+    every agent once the n learn batches of a step are in, in "relay" one delta-sized answer to the world for
+    every message of it (the team's learns of a step)."""
+    size = delta_bytes(n_agents)
+    if pattern == "replica":
+        delta = session.declare_publisher(f"{root}/delta")
+        count = [0]
+        lock = threading.Lock()
+
+        def on_learns(_sample: zenoh.Sample) -> None:
+            with lock:
+                count[0] += 1
+                if count[0] < n_agents:
+                    return
+                count[0] = 0
+            delta.put(b"d" * size)
+
+        session.declare_subscriber(f"{root}/learns/*", callback(on_learns))
+    else:
+        out = session.declare_publisher(f"{root}/relay/out")
+        session.declare_subscriber(f"{root}/relay/in", callback(lambda _s: out.put(b"d" * size)))
+    session.declare_subscriber(f"{root}/quit", callback(lambda _s: stop.set("quit")))
+    token = session.liveliness().declare_token(f"{root}/bare/store")
+    stop.wait(120.0)
+    token.undeclare()
+    return 0
+
+
+def _bare_world(session: zenoh.Session, root: str, n_agents: int, seconds: float, pattern: str = "bare") -> int:
+    """The floor world: puts an observation to each of n bare agents, waits for all n actions, repeats for
+    `seconds`; puts {"steps": latencies (s), "cpu_s": its own CPU time over them} to <root>/floor as JSON.
+
+    The observations are 64 bytes in the "bare" pattern and echo-sized in "replica". In "relay" (a world that
+    relays the team's learns and the store's deltas) they carry a delta too, and at the start of each step,
+    beside them, one message of the team's learn batches goes to the store stand-in, whose one delta-sized
+    answer the step waits for as well (the store's round trip overlaps the agents' decisions: its delta goes
+    out with the next observations)."""
+    relay = pattern == "relay"
+    size = {"bare": 64, "replica": OBS_BYTES}.get(pattern, OBS_BYTES + delta_bytes(n_agents))
     obs = [session.declare_publisher(f"{root}/obs/{i}") for i in range(n_agents)]
+    learns = b"l" * (LEARNS_BYTES * n_agents)
+    to_store = session.declare_publisher(f"{root}/relay/in") if relay else None
     got = threading.Condition()
     count = [0]
+    awaited = n_agents + relay  # the actions, and the store's answer
 
-    def on_act(_sample: zenoh.Sample) -> None:
+    def on_message(_sample: zenoh.Sample) -> None:
         with got:
             count[0] += 1
             got.notify()
 
-    session.declare_subscriber(f"{root}/act/*", callback(on_act))
+    session.declare_subscriber(f"{root}/act/*", callback(on_message))
+    if relay:
+        session.declare_subscriber(f"{root}/relay/out", callback(on_message))
     members = Membership(session, f"{root}/bare/*")
-    missing = members.wait_for([f"{root}/bare/{i}" for i in range(n_agents)], 30.0)
+    missing = members.wait_for(_floor_members(root, n_agents, pattern), 30.0)
     members.close()
     steps: list[float] = []
     cpu0 = time.process_time()
@@ -153,13 +227,20 @@ def _bare_world(session: zenoh.Session, root: str, n_agents: int, seconds: float
             with got:
                 count[0] = 0
                 t0 = time.perf_counter()
+                if to_store is not None:
+                    to_store.put(learns)
                 for pub in obs:
-                    pub.put(b"o" * 64)
-                if not got.wait_for(lambda: count[0] >= n_agents, timeout=2.0):
+                    pub.put(b"o" * size)
+                if not got.wait_for(lambda: count[0] >= awaited, timeout=2.0):
                     break
                 steps.append(time.perf_counter() - t0)
     session.put(f"{root}/floor", json.dumps({"steps": steps, "cpu_s": time.process_time() - cpu0}))
     return 0 if steps else 1
+
+
+def _floor_members(root: str, n_agents: int, pattern: str) -> list[str]:
+    """The liveliness tokens of a floor's agents (and store stand-in) that its world waits for."""
+    return [f"{root}/bare/{i}" for i in range(n_agents)] + ([f"{root}/bare/store"] if pattern != "bare" else [])
 
 
 class _Report:
@@ -228,22 +309,35 @@ def _run_get_client(
 
 
 def bench_floor(
-    session: zenoh.Session, endpoint: str, n_agents: int, seconds: float, transport: str = "client"
+    session: zenoh.Session,
+    endpoint: str,
+    n_agents: int,
+    seconds: float,
+    transport: str = "client",
+    pattern: str = "bare",
 ) -> dict[str, Any]:
     """The bare step of the system's shape, without falconet code: a world process puts one observation to each
     of n agent processes and waits for their n actions (no store, no learner, no codec), all of them Zenoh
     clients of the router or peers linked directly (`transport`). It bounds from below what any design of this
     shape (one process per agent, one world) can reach over that transport. The first 10% of steps are
     dropped as warm-up. On Linux, also the CPU time per step of each of its processes (world, agents, this
-    process: the router), over every step."""
-    run = f"floor{n_agents}{transport[0]}-{int(time.time() * 1e3) % 10**8}"
+    process: the router, and the store stand-in), over every step.
+
+    `pattern` (FLOOR_PATTERNS): "bare" as above; "replica" and "relay" add a store stand-in process and the
+    messages of a replica step or of a world relaying learns and deltas, with echo-sized payloads (_bare_agent,
+    _bare_store, _bare_world): the floor of each design."""
+    if pattern not in FLOOR_PATTERNS:
+        raise ValueError(f"pattern must be one of {', '.join(FLOOR_PATTERNS)}, got {pattern!r}")
+    run = f"floor{n_agents}{transport[0]}{pattern[:2]}-{int(time.time() * 1e3) % 10**8}"
     root = f"bench/{run}"
-    base = _helper_argv(endpoint, run, transport)
+    base = _helper_argv(endpoint, run, transport, "--pattern", pattern)
     report = _Report(session, f"{root}/floor")
     procs = [subprocess.Popen(base + ["--bare-agent", str(i)], stdin=subprocess.DEVNULL) for i in range(n_agents)]
+    if pattern != "bare":
+        procs.append(subprocess.Popen(base + ["--bare-store", str(n_agents)], stdin=subprocess.DEVNULL))
     try:
         members = Membership(session, f"{root}/bare/*")
-        missing = members.wait_for([f"{root}/bare/{i}" for i in range(n_agents)], 30.0)
+        missing = members.wait_for(_floor_members(root, n_agents, pattern), 30.0)
         members.close()
         if missing:
             raise RuntimeError(f"bare agents did not come up within 30 s: {sorted(missing)}")
@@ -259,13 +353,14 @@ def bench_floor(
         if not all_steps:
             raise RuntimeError(f"the bare floor run with {n_agents} agent(s) timed out on a step")
         steps = all_steps[len(all_steps) // 10 :]
-        out: dict[str, Any] = {"transport": transport, "agents": n_agents, **_pct(steps)}
+        out: dict[str, Any] = {"transport": transport, "pattern": pattern, "agents": n_agents, **_pct(steps)}
         out["steps_per_s"] = len(steps) / sum(steps)
         if None not in cpu0 + cpu1:
             used = [b - a for a, b in zip(cast(list[float], cpu0), cast(list[float], cpu1))]
             per_step = {
                 "world_ms": floor["cpu_s"],
-                "agents_ms": sum(used[1:]),
+                "store_ms": sum(used[1 + n_agents :]),
+                "agents_ms": sum(used[1 : 1 + n_agents]),
                 "router_ms": used[0],
             }
             cpu = {k: 1e3 * v / len(all_steps) for k, v in per_step.items()}
@@ -560,12 +655,15 @@ def bench_bus(
     try:
         raw = bench_raw(session, router.endpoint, seconds)
         floor = [bench_floor(session, router.endpoint, n, seconds, t) for t in TRANSPORTS for n in agents]
+        floor += [
+            bench_floor(session, router.endpoint, n, seconds, "peer", p) for p in FLOOR_PATTERNS[1:] for n in agents
+        ]
         with tempfile.TemporaryDirectory(prefix="falconet-bench-") as tmp:
             system = [bench_system(n, trials, Path(tmp), router.endpoint, session, m) for m in modes for n in agents]
     finally:
         router.close()
     targets: dict[str, Any] = {}
-    bare = next((f for f in floor if f["agents"] == 3 and f["transport"] == "peer"), None)
+    bare = next((f for f in floor if f["agents"] == 3 and f["transport"] == "peer" and f["pattern"] == "bare"), None)
     if bare is not None:
         targets = {
             "floor_step_p50_ms": bare["p50_ms"],
@@ -573,6 +671,19 @@ def bench_bus(
             "step_ratio_max": STEP_TARGET_X,
             "rate_ratio_min": RATE_TARGET,
             "modes": {},
+        }
+        targets["patterns"] = {  # what each design's message pattern alone costs against the target's floor
+            f["pattern"]: {
+                "step_p50_ms": f["p50_ms"],
+                "step_ratio": f["p50_ms"] / bare["p50_ms"],
+                "steps_per_s": f["steps_per_s"],
+                "rate_ratio": f["steps_per_s"] / bare["steps_per_s"],
+                "cpu_ratio": f["cpu_per_step"]["total_ms"] / bare["cpu_per_step"]["total_ms"]
+                if "cpu_per_step" in f and "cpu_per_step" in bare
+                else None,
+            }
+            for f in floor
+            if f["agents"] == 3 and f["transport"] == "peer" and f["pattern"] != "bare"
         }
         for s in system:
             if s["agents"] == 3:
@@ -635,19 +746,20 @@ def format_bus(result: dict[str, Any]) -> str:
     lines.append("")
     lines.append("bare step, no falconet code: world -> N agents -> world   step p50 ms | step p99 ms | steps/s")
     for f in result.get("floor", []):
+        label = _floor_label(f)
         lines.append(
-            f"  {f['agents']:>2} agent(s), {f['transport'] + 's':<42} {f['p50_ms']:11.3f} | {f['p99_ms']:11.3f} | "
+            f"  {f['agents']:>2} agent(s), {label:<42} {f['p50_ms']:11.3f} | {f['p99_ms']:11.3f} | "
             f"{f['steps_per_s']:7,.0f}"
         )
     cpu_floor = [f for f in result.get("floor", []) if f.get("cpu_per_step")]
     if cpu_floor:
         lines.append("")
-        lines.append("CPU per bare step (ms)                    world | agents | router |  total")
+        lines.append("CPU per bare step (ms)                    world | agents |  store | router |  total")
         for f in cpu_floor:
             c = f["cpu_per_step"]
             lines.append(
-                f"  {f['agents']:>2} agent(s), {f['transport'] + 's':<24} {c['world_ms']:6.3f} | "
-                f"{c['agents_ms']:6.3f} | {c['router_ms']:6.3f} | {c['total_ms']:6.3f}"
+                f"  {f['agents']:>2} agent(s), {_floor_label(f):<24} {c['world_ms']:6.3f} | "
+                f"{c['agents_ms']:6.3f} | {c['store_ms']:6.3f} | {c['router_ms']:6.3f} | {c['total_ms']:6.3f}"
             )
     lines.append("")
     lines.append(
@@ -684,6 +796,12 @@ def format_bus(result: dict[str, Any]) -> str:
             f"targets (3 agents), against the bare 3-agent peer step of this run: p50 {t['floor_step_p50_ms']:.3f} ms, "
             f"{t['floor_steps_per_s']:,.0f} steps/s"
         )
+        for pattern, r in t.get("patterns", {}).items():
+            cpu = f"; CPU per step {r['cpu_ratio']:.2f}x the floor's" if r["cpu_ratio"] is not None else ""
+            lines.append(
+                f"  {'floor, ' + pattern + ' pattern':<24} step p50 {r['step_p50_ms']:.3f} ms = {r['step_ratio']:.2f}x "
+                f"the floor; {r['steps_per_s']:,.0f} steps/s = {100 * r['rate_ratio']:.1f}% of the floor's rate{cpu}"
+            )
         for label, m in t["modes"].items():
             lines.append(
                 f"  {label:<24} step p50 {m['step_p50_ms']:.3f} ms = {m['step_ratio']:.2f}x the floor "
@@ -693,6 +811,11 @@ def format_bus(result: dict[str, Any]) -> str:
             )
     lines.append(f"machine: {result['machine']}")
     return "\n".join(lines)
+
+
+def _floor_label(f: dict[str, Any]) -> str:
+    pattern = f.get("pattern", "bare")
+    return f"{f['transport']}s" + ("" if pattern == "bare" else f", {pattern} pattern")
 
 
 def bus_main(argv: list[str] | None = None) -> int:
