@@ -270,16 +270,18 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_figures(args: argparse.Namespace) -> int:
-    from launch.tools.figures import run_figures, seed_range, select
+    from launch.tools.figures import parse_overrides, run_figures, seed_range, select
 
     for name in ("trials", "workers"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name} must be a positive integer, got {getattr(args, name)}")
     seeds = seed_range(args.seeds, args.seed_list, args.holdout_seeds)
     only = [name.strip() for text in args.only for name in text.split(",") if name.strip()]
-    select(only)  # an unknown name stops the command before any run
+    names = select(only)  # an unknown name stops the command before any run
+    options = parse_overrides(args.option, "--option", names)
+    params = parse_overrides(args.param, "--param", names)
     reuse = Path(args.reuse) if args.reuse else None
-    report = run_figures(args.trials, seeds, args.mode, Path(args.out), args.workers, reuse, only)
+    report = run_figures(args.trials, seeds, args.mode, Path(args.out), args.workers, reuse, only, options, params)
     print((Path(args.out) / "results.md").read_text())
     held = sum(1 for c in report["claims"] if c["holds"])
     print(f"{held}/{len(report['claims'])} claims hold | wall {report['wall_s']:.0f}s | figures in {args.out}/")
@@ -458,6 +460,22 @@ def build_parser() -> argparse.ArgumentParser:
         choices=MODES,
         default="inprocess",
         help="inprocess (default) or distributed (every agent its own process)",
+    )
+    figures.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="[NAME:]KEY=VALUE",
+        help="a world option of the experiments whose world has KEY, or only of NAME (an experiment or a "
+        "domain), e.g. --option herding:sheep_model=encircle (repeatable)",
+    )
+    figures.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="[NAME:]KEY=VALUE",
+        help="a FieldParams value for every experiment, or only for NAME, e.g. --param herding-cat:eta=0.1 "
+        "(repeatable)",
     )
     figures.add_argument("--workers", type=int, default=2, help="inprocess: parallel processes (default 2)")
     figures.add_argument("--out", default="results/figures", help="output directory (default results/figures)")

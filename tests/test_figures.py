@@ -5,13 +5,23 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
 from launch.cli import main
-from launch.tools.figures import CURVE_CSV_COLUMNS, EXPERIMENTS, FIGURES, check_claims, markdown
+from launch.tools.figures import (
+    CURVE_CSV_COLUMNS,
+    EXPERIMENTS,
+    FIGURES,
+    check_claims,
+    configs,
+    markdown,
+    parse_overrides,
+    select,
+)
 
 SPREAD = np.array([-0.02, -0.01, 0.0, 0.01, 0.02])  # per-seed values spread +-2% around a run's mean
 
@@ -167,6 +177,8 @@ def test_figures_command_writes_pngs_csvs_table_and_runs(tmp_path, capsys) -> No
 def test_figures_rejects_bad_counts(capsys) -> None:
     assert main(["figures", "--trials", "0"]) == 2
     assert "--trials must be a positive integer" in capsys.readouterr().err
+    assert main(["figures", "--only", "traffic", "--option", "sheep_model=encircle"]) == 2
+    assert "no experiment run here has a world option 'sheep_model'" in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -195,3 +207,39 @@ def test_figures_reuse_copies_identical_runs_and_reruns_changed_ones(tmp_path, c
     for stem, _column, _names in FIGURES:
         assert (second / f"{stem}.csv").read_text() == (first / f"{stem}.csv").read_text()
     assert "Reused from an identical earlier run" in (second / "results.md").read_text()
+
+
+def test_figures_options_and_params_go_to_the_experiments_they_name() -> None:
+    """--option KEY=VALUE goes to every experiment whose world has KEY, NAME:KEY=VALUE only to NAME's
+    experiments (a domain or one experiment), --param KEY=VALUE to all; each lands in its RunConfig."""
+    names = select([])
+    options = parse_overrides(
+        ["sheep_model=encircle", "herding:frame=ego", "herding-cat:team_weight=0.5"], "--option", names
+    )
+    params = parse_overrides(["discount=0.97", "herding-joint:eta=0.1"], "--param", names)
+    runs = configs(10, range(2), "inprocess", Path("unused"), 1, names=names, options=options, params=params)
+    assert runs["herding-cat"].domain_options == {"sheep_model": "encircle", "frame": "ego", "team_weight": 0.5}
+    assert runs["herding-nam"].domain_options == {"sheep_model": "encircle", "frame": "ego"}
+    assert runs["traffic-shared"].domain_options == {"vehicles": 4}
+    assert runs["herding-joint"].param_overrides == {"discount": 0.97, "eta": 0.1}
+    assert runs["traffic-shared"].param_overrides == {"discount": 0.97}
+    report = {"trials": 10, "seeds": [0, 1], "mode": "inprocess", "wall_s": 1.0, "runs": {}, "claims": []}
+    report |= {"bootstrap": {"level": 0.95, "resamples": 10, "seed": 1}}
+    report["settings"] = {"herding-cat": {"options": options["herding-cat"], "params": {"rho": (0.8, 1.0, 1.0)}}}
+    assert "herding-cat sheep_model=encircle, frame=ego, team_weight=0.5, rho=0.8,1.0,1.0" in markdown(report)
+
+
+@pytest.mark.parametrize(
+    "flag, text, message",
+    [
+        ("--option", "nope=1", "no experiment run here has a world option 'nope'"),
+        ("--option", "herding:nope=1", "herding has no option 'nope'"),
+        ("--option", "sheep:frame=ego", "unknown experiment 'sheep'"),
+        ("--option", "herding:max_steps=x", "expected int"),
+        ("--param", "herding-cat:eta", "takes KEY=VALUE"),
+        ("--param", "nope=1", "unknown parameter 'nope'"),
+    ],
+)
+def test_figures_refuses_bad_options_and_params(flag, text, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        parse_overrides([text], flag, select([]))

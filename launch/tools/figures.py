@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from launch.config import RunConfig
+from launch.config import RunConfig, option_types, parse_option, parse_param
 from launch.results import (
     BOOTSTRAP_RESAMPLES,
     BOOTSTRAP_SEED,
@@ -112,6 +112,39 @@ def select(only: list[str] | None) -> tuple[str, ...]:
     return tuple(e.name for e in EXPERIMENTS if e.name in only or e.domain in only)
 
 
+Overrides = dict[str, dict[str, Any]]
+"""Per experiment name, KEY -> value: world options (`--option`) or FieldParams values (`--param`)."""
+
+
+def parse_overrides(texts: list[str], flag: str, names: tuple[str, ...]) -> Overrides:
+    """`falconet figures --option`/`--param` [NAME:]KEY=VALUE, for the experiments `names`: NAME (an
+    experiment or a domain, as --only spells them) restricts a setting to those experiments; without it an
+    option goes to every experiment whose world has KEY (at least one must), a parameter to all; a later
+    setting of a KEY wins. VALUE is parsed as launch.config parses `falconet run`'s (ValueError naming what was
+    wrong)."""
+    out: Overrides = {name: {} for name in names}
+    for text in texts:
+        head, eq, tail = text.partition("=")
+        prefix, colon, key = (part.strip() for part in head.rpartition(":"))
+        setting = key + eq + tail
+        if colon:
+            target = [e for e in EXPERIMENTS if prefix in (e.name, e.domain)]
+            if not target:
+                known = sorted({e.name for e in EXPERIMENTS} | {e.domain for e in EXPERIMENTS})
+                raise ValueError(f"{flag} {text!r}: unknown experiment {prefix!r}; choose from {', '.join(known)}")
+        elif flag == "--option":
+            target = [e for e in EXPERIMENTS if e.name in names and key in option_types(e.domain)]
+            if not target:
+                raise ValueError(f"--option {text!r}: no experiment run here has a world option {key!r}")
+        else:
+            target = list(EXPERIMENTS)
+        k, v = parse_param(setting) if flag == "--param" else parse_option(target[0].domain, setting)
+        for e in target:
+            if e.name in out:
+                out[e.name][k] = v
+    return out
+
+
 def configs(
     trials: int,
     seeds: range,
@@ -120,11 +153,15 @@ def configs(
     workers: int,
     vehicles: int = 4,
     names: tuple[str, ...] | None = None,
+    options: Overrides | None = None,
+    params: Overrides | None = None,
 ) -> dict[str, RunConfig]:
     """The RunConfig of every experiment (or of those in `names`) on the consecutive seeds `seeds`, with the
-    domain defaults (launch.config.DOMAIN_PARAMS)."""
+    domain defaults (launch.config.DOMAIN_PARAMS) and, per experiment name, the world `options` and FieldParams
+    `params` given (parse_overrides)."""
     if seeds.step != 1 or len(seeds) < 1:
         raise ValueError(f"the figures run on consecutive seeds, got {list(seeds)}")
+    options, params = options or {}, params or {}
     return {
         e.name: RunConfig(
             domain=e.domain,
@@ -136,7 +173,8 @@ def configs(
             sensing=e.sensing,
             workers=workers,
             out=str(out / "runs" / e.name),
-            domain_options={"vehicles": vehicles} if e.domain == "traffic" else {},
+            domain_options={**({"vehicles": vehicles} if e.domain == "traffic" else {}), **options.get(e.name, {})},
+            param_overrides=dict(params.get(e.name, {})),
         )
         for e in EXPERIMENTS
         if names is None or e.name in names
@@ -151,8 +189,11 @@ def run_figures(
     workers: int = 2,
     reuse: Path | None = None,
     only: list[str] | None = None,
+    options: Overrides | None = None,
+    params: Overrides | None = None,
 ) -> dict[str, Any]:
     """Run the five experiments (or those `only` names, see select; or reuse identical earlier runs) on `seeds`,
+    with the per-experiment world `options` and FieldParams `params` on top of the defaults (parse_overrides),
     write the figures, their CSVs, results.md and figures.json; return the latter.
 
     `reuse`: a run whose reuse/runs/NAME/summary.json (of an earlier `falconet figures --out REUSE`) records the
@@ -162,7 +203,7 @@ def run_figures(
     distributed run is copied as it was measured); a run whose configuration differs in anything is run
     afresh. figures.json lists the reused runs.
     """
-    runs = configs(trials, seeds, mode, out, workers, names=select(only))
+    runs = configs(trials, seeds, mode, out, workers, names=select(only), options=options, params=params)
     start = time.perf_counter()
     summaries, results = {}, {}
     for name, config in runs.items():
@@ -189,6 +230,11 @@ def run_figures(
         "mode": mode,
         "wall_s": time.perf_counter() - start,
         "runs": {n: _headline(summaries[n]) for n in runs},
+        "settings": {  # what --option and --param changed, per run
+            n: {"options": (options or {}).get(n, {}), "params": (params or {}).get(n, {})}
+            for n in runs
+            if (options or {}).get(n) or (params or {}).get(n)
+        },
         "claims": claims,
         "bootstrap": {"level": CI_LEVEL, "resamples": BOOTSTRAP_RESAMPLES, "seed": BOOTSTRAP_SEED},
         "reused": {n: str(reuse / "runs" / n) for n in runs if n not in fresh and reuse is not None},
@@ -462,6 +508,16 @@ def markdown(report: dict[str, Any]) -> str:
         needs = "; ".join(_bound_needs(b) for b in c["bounds"])
         means = "; ".join(_bound_means(b) for b in c["bounds"])
         lines.append(f"| {c['claim']} | {verdict} | {stats} | {needs} | {means} |")
+    if report.get("settings"):
+        lines += [
+            "",
+            "Changed from the domain defaults: "
+            + "; ".join(
+                f"{n} " + ", ".join(f"{k}={_setting(v)}" for k, v in {**s["options"], **s["params"]}.items())
+                for n, s in report["settings"].items()
+            )
+            + ".",
+        ]
     if report.get("reused"):
         lines += [
             "",
@@ -482,6 +538,11 @@ def markdown(report: dict[str, Any]) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _setting(value: Any) -> str:
+    """A setting's value as --option and --param spell it (tuples comma-separated)."""
+    return ",".join(map(str, value)) if isinstance(value, (tuple, list)) else str(value)
 
 
 def _bound_estimate(b: dict[str, Any]) -> str:
