@@ -113,7 +113,7 @@ class NumpyField(CognitiveField):
                 j,
                 (1 - b) * ws + b * np.minimum(xs, ws),
                 (1 - b) * wa + b * np.minimum(xa, wa),
-                (1 - b) * wr + b * np.minimum(xr, wr),
+                (1 - b) * wr + b * (xr if p.value_learning == "move" else np.minimum(xr, wr)),
             )
         return j
 

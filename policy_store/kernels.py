@@ -19,8 +19,8 @@ from policy_store.params import FieldParams
 # Offsets into the parameter vector.
 ALPHA, GAMMA, RHO, RHO_PREDICT = 0, 3, 6, 9
 PSI, BETA, INITIAL_Q, MIDPOINT, STATE_ACTION = 12, 13, 14, 15, 16
-DIRECT_RHO, DIRECT_ALPHA = 17, 20
-N_PARAMS = 21
+DIRECT_RHO, DIRECT_ALPHA, VALUE_MOVE = 17, 20, 21
+N_PARAMS = 22
 
 # Prediction paths (`predict_mode`).
 PREDICT_PLAIN, PREDICT_EXACT, PREDICT_SEARCH = 0, 1, 2
@@ -38,6 +38,7 @@ def param_vector(p: FieldParams) -> np.ndarray:
     v[STATE_ACTION] = p.overwrite == "state_action"
     v[DIRECT_RHO : DIRECT_RHO + 3] = p.direct_rho
     v[DIRECT_ALPHA] = p.direct_alpha
+    v[VALUE_MOVE] = p.value_learning == "move"
     return v
 
 
@@ -505,10 +506,13 @@ def learn(
             v = w[ra + k, j]
             xa = 1.0 if k == action else 0.0
             w[ra + k, j] = keep * v + b * (xa if xa < v else v)
-        v = w[rr, j]
-        w[rr, j] = keep * v + b * (q if q < v else v)
-        v = w[rr + 1, j]
-        w[rr + 1, j] = keep * v + b * (xr1 if xr1 < v else v)
+        v0, v1 = w[rr, j], w[rr + 1, j]
+        if pv[VALUE_MOVE] != 0.0:  # the value moves to q (value_learning 'move')
+            w[rr, j] = keep * v0 + b * q
+            w[rr + 1, j] = keep * v1 + b * xr1
+        else:  # the value box widens to cover q (fuzzy AND)
+            w[rr, j] = keep * v0 + b * (q if q < v0 else v0)
+            w[rr + 1, j] = keep * v1 + b * (xr1 if xr1 < v1 else v1)
     refresh(w, sup, s, a, j, pv)
     if j == n and not stop:
         reset(w, sup, s, a, n + 1, pv)

@@ -15,6 +15,11 @@ Triple = tuple[float, float, float]
 TD_RULES = ("q_learning", "sarsa")
 READOUTS = ("lower", "midpoint")
 OVERWRITES = ("state", "state_action")
+VALUE_LEARNINGS = ("widen", "move")
+DEFAULT_OMITTED = {"value_learning": "widen"}
+"""Keys that to_dict() leaves out while they hold this default: they were added after fields, checkpoints and
+run summaries were first written, so a record at the default is written as before (the same run identity for
+a resumed run, the same bytes for a snapshot) and a record without the key reads as the default."""
 
 
 @dataclass(frozen=True)
@@ -44,6 +49,11 @@ class FieldParams:
     """Value read from the uncommitted node, in [0, 1]."""
     readout: Literal["lower", "midpoint"] = "lower"
     """Value readout of a node: 'lower' is w_R[0]; 'midpoint' is (w_R[0] + 1 - w_R[1]) / 2."""
+    value_learning: Literal["widen", "move"] = "widen"
+    """How a resonating node's reward template learns the new value x_R = (q, 1 - q): 'widen' (plain fuzzy ART,
+    w_R <- (1 - beta) w_R + beta (x_R ^ w_R): the value box only grows to cover q) or 'move'
+    (w_R <- (1 - beta) w_R + beta x_R: the node's value moves to q, with beta 1 it becomes q), so a node that
+    covers several states tracks the TD value as it changes (docs/model.md, section 1.7)."""
     direct_rho: Triple = (0.25, 0.1, 0.5)
     """Vigilance of direct code access."""
     direct_alpha: float = 0.001
@@ -100,6 +110,9 @@ class FieldParams:
         _check(0 <= self.initial_q <= 1, "initial_q", self.initial_q, "in [0, 1]")
         _check(self.readout in READOUTS, "readout", self.readout, f"one of {READOUTS}")
         _check(self.overwrite in OVERWRITES, "overwrite", self.overwrite, f"one of {OVERWRITES}")
+        _check(
+            self.value_learning in VALUE_LEARNINGS, "value_learning", self.value_learning, f"one of {VALUE_LEARNINGS}"
+        )
         _check(self.direct_alpha > 0, "direct_alpha", self.direct_alpha, "> 0")
         _check(0 < self.eta <= 1, "eta", self.eta, "in (0, 1]")
         _check(0 <= self.discount <= 1, "discount", self.discount, "in [0, 1]")
@@ -111,8 +124,13 @@ class FieldParams:
         _check(0 <= self.epsilon_min <= 1, "epsilon_min", self.epsilon_min, "in [0, 1]")
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-data form (lists for triples), for JSON and msgpack."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        """Plain-data form (lists for triples), for JSON and msgpack; a key of DEFAULT_OMITTED at its default is
+        left out."""
+        return {
+            k: list(v) if isinstance(v, tuple) else v
+            for k, v in asdict(self).items()
+            if not (k in DEFAULT_OMITTED and v == DEFAULT_OMITTED[k])
+        }
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> FieldParams:
@@ -142,4 +160,4 @@ def _check(ok: bool, name: str, value: Any, rule: str) -> None:
         raise ValueError(f"FieldParams.{name} must be {rule}, got {value!r}")
 
 
-__all__ = ["FieldParams", "TD_RULES", "READOUTS", "OVERWRITES"]
+__all__ = ["FieldParams", "TD_RULES", "READOUTS", "OVERWRITES", "VALUE_LEARNINGS"]

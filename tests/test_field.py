@@ -113,7 +113,8 @@ def reference_learn(templates, xs, action: int, q: float, params: FieldParams):
         b = params.beta
         ws[J] = (1 - b) * ws[J] + b * np.minimum(xs, ws[J])
         wa[J] = (1 - b) * wa[J] + b * np.minimum(xa, wa[J])
-        wr[J] = (1 - b) * wr[J] + b * np.minimum(xr, wr[J])
+        # value_learning 'widen': the value box grows to cover q; 'move': the value moves to q
+        wr[J] = (1 - b) * wr[J] + b * (xr if params.value_learning == "move" else np.minimum(xr, wr[J]))
         kind = "resonance"
     return J, kind, (ws, wa, wr)
 
@@ -444,6 +445,38 @@ def test_resonance_never_raises_the_value():
     np.testing.assert_array_equal(f.node_values(), [0.5])
 
 
+@pytest.mark.parametrize(
+    "beta, w_s, w_r",
+    [
+        (1.0, [0.5, 0.5, 0.25], [0.5, 0.5]),  # w_S = x ^ w_S; w_R = x_R
+        (0.5, [0.625, 0.5, 0.25], [0.625, 0.375]),  # w_R = 0.5 (3/4, 1/4) + 0.5 (1/2, 1/2)
+    ],
+)
+def test_value_moves_at_resonance(beta, w_s, w_r):
+    """value_learning 'move': w_R <- (1 - beta) w_R + beta (q, 1 - q) on the resonating node, while the state
+    and action templates learn by fuzzy AND as with 'widen' (the inputs of test_learning_at_resonance)."""
+    f = _field(3, 2, beta=beta, value_learning="move")
+    f.learn([0.75, 0.5, 0.25], 0, 0.75)
+    assert f.learn([0.5, 0.75, 0.25], 0, 0.5) == 0
+    _assert_templates(f, [w_s], [[1, 0]], [w_r])
+
+
+def test_moved_value_follows_the_latest_q_up_and_down():
+    """With 'move' and reward vigilance 0 a node that covers two states takes each new value, higher or lower
+    (with 'widen' resonance never raises it: test_resonance_never_raises_the_value), and prediction in either
+    state reads it."""
+    f = _field(3, 2, value_learning="move", rho=(0.5, 1.0, 0.0))
+    f.learn([0.75, 0.5, 0.25], 0, 0.25)
+    # x = (1/2, 3/4, 1/4): m_S = 1.25 / 1.5 >= 0.5 on node 0 (before and after its box grows to (1/2, 1/2, 1/4)),
+    # T_0 = 1.25/1.6 + 1/1.1 = 1.69 > T_unc = 0.96: node 0 resonates every time
+    for q in (0.75, 0.125, 0.875):
+        assert f.learn([0.5, 0.75, 0.25], 0, q) == 0
+        np.testing.assert_array_equal(f.node_values(), [q])
+    assert f.n_nodes == 1
+    # action 0 reads node 0 in the first state too; action 1 reads the uncommitted node (initial_q)
+    np.testing.assert_array_equal(f.predict([0.75, 0.5, 0.25]), [0.875, 0.5])
+
+
 @pytest.mark.parametrize("beta", [1.0, 0.5])
 def test_commitment_and_growth(beta):
     """The field starts empty (only the uncommitted node); the first learn commits node 0 with w = x exactly
@@ -566,6 +599,13 @@ CONFIGS = [
         "discrete",
         dict(rho=(1.0, 1.0, 1.0), rho_predict=(0.7, 1.0, 0.0), overwrite="state_action"),
     ),
+    (
+        "value-move",
+        8,
+        3,
+        "discrete",
+        dict(rho=(0.6, 1.0, 0.5), rho_predict=(0.6, 1.0, 0.0), overwrite="state_action", value_learning="move"),
+    ),
 ]
 CONFIG_IDS = [c[0] for c in CONFIGS]
 
@@ -629,8 +669,11 @@ def test_learn_matches_reference_search(config):
 def test_weights_stay_in_unit_interval_and_never_rise(config):
     """After every learn all weights lie in [0, 1]; no weight of an existing committed node rises, except on the
     returned node when it was overwritten (its state match was 1, i.e. x_S <= w_S, and it now equals the input)
-    or newly committed (n_nodes grew by one, the new node equals the input); every other node is untouched."""
+    or newly committed (n_nodes grew by one, the new node equals the input); every other node is untouched.
+    With value_learning 'move' a resonating node's reward template moves to (q, 1 - q) and may rise: the rule
+    then holds for the state and action templates."""
     f, stream = _make(config, seed=2)
+    channels = 2 if f.params.value_learning == "move" else 3
     eye = np.eye(f.n_actions)
     for step in range(300):
         s, a, q = stream.sample()
@@ -648,7 +691,7 @@ def test_weights_stay_in_unit_interval_and_never_rise(config):
                 np.testing.assert_array_equal(after[k][j], x[k])
             continue
         assert f.n_nodes == n
-        if not all(np.all(after[k][j] <= before[k][j]) for k in range(3)):
+        if not all(np.all(after[k][j] <= before[k][j]) for k in range(channels)):
             assert np.all(s <= before[0][j]), f"step {step}: node {j} rose without a perfect state match"
             for k in range(3):
                 np.testing.assert_array_equal(after[k][j], x[k])
@@ -939,6 +982,7 @@ def test_bad_field_construction_rejected(kwargs, message):
         (dict(psi=1.0), r"FieldParams\.psi must be in \[0, 1\)"),
         (dict(initial_q=1.5), r"FieldParams\.initial_q"),
         (dict(readout="upper"), r"FieldParams\.readout must be one of"),
+        (dict(value_learning="track"), r"FieldParams\.value_learning must be one of \('widen', 'move'\)"),
         (dict(td_rule="td_lambda"), r"FieldParams\.td_rule must be one of \('q_learning', 'sarsa'\)"),
         (dict(eta=float("nan")), r"FieldParams\.eta must be a finite number"),
         (dict(discount="0.9"), r"FieldParams\.discount must be a finite number"),
@@ -960,6 +1004,18 @@ def test_field_params_dict_round_trip_and_unknown_key():
         FieldParams.from_dict({**p.to_dict(), "zeta": 1, "bogus": 2})
     with pytest.raises(ValueError, match=r"FieldParams\.rho"):
         p.replace(rho=(0.2, 0.2, 1.5))
+
+
+def test_field_params_dict_leaves_out_value_learning_at_its_default():
+    """to_dict() leaves value_learning out while it is 'widen' (a field, run identity or summary at the default
+    is written as before it existed) and from_dict() without it reads 'widen', so a snapshot written before
+    loads; 'move' is written and read back."""
+    assert "value_learning" not in FieldParams().to_dict()
+    assert FieldParams.from_dict(FieldParams().to_dict()).value_learning == "widen"
+    moved = FieldParams(value_learning="move", rho=(0.8, 1.0, 0.0))
+    assert moved.to_dict()["value_learning"] == "move"
+    assert FieldParams.from_dict(moved.to_dict()) == moved
+    assert moved.replace(value_learning="widen").to_dict() == FieldParams(rho=(0.8, 1.0, 0.0)).to_dict()
 
 
 def test_predict_many_equals_predict_one_by_one():
