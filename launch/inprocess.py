@@ -44,6 +44,10 @@ class Team:
 
     learners: dict[str, TDFalconLearner]
     fields: dict[str, CognitiveField]
+    field_of: dict[str, str]
+    """The field each agent maps onto."""
+    visited: dict[str, set[tuple[bytes, int]]] | None = None
+    """Per field, the distinct (state, action) pairs its agents chose, when counted (run_seed counts them)."""
 
     def node_counts(self) -> dict[str, int]:
         return {name: f.n_nodes for name, f in self.fields.items()}
@@ -76,7 +80,7 @@ def build_team(config: RunConfig, env, seed: int, restored: dict[str, CognitiveF
                 f"{fields[name].n_actions}; agent {agent!r} needs {state_dim} and {n_actions}"
             )
         learners[agent] = TDFalconLearner(fields[name], n_actions, params, agent_rng(seed, index))
-    return Team(learners, fields)
+    return Team(learners, fields, mapping)
 
 
 def play_trial(env, team: Team, world_seed: int, frames: list[str] | None = None) -> tuple[float, int, int]:
@@ -91,6 +95,9 @@ def play_trial(env, team: Team, world_seed: int, frames: list[str] | None = None
     actions = {a: learners[a].start(obs[a], infos[a]["action_mask"]) for a in env.agents}
     decisions, steps, outcomes = len(actions), 0, []
     while actions:
+        if team.visited is not None:
+            for agent, action in actions.items():
+                team.visited[team.field_of[agent]].add((obs[agent].tobytes(), action))
         obs, rewards, terminations, truncations, infos = step(actions)
         steps += 1
         if frames is not None:
@@ -127,6 +134,7 @@ def run_seed(
         _say(f"[{label}] resuming after trial {saved.trial} from {store.directory}")
     else:
         team, rows, steps_total, decisions_total, elapsed = build_team(config, env, seed), [], 0, 0, 0.0
+        team.visited = {name: set() for name in team.fields}  # not kept in checkpoints: a resumed seed has none
     progress = Progress(label, config.trials, stream=sys.stderr)
     start = progress.start = time.perf_counter() - elapsed  # wall_s (and the ETA) continue from the checkpoint
     progress.recent = [r.success for r in rows[-WINDOW:]]
@@ -175,7 +183,10 @@ def run_seed(
                 _say(f"[{label}] stopped after trial {trial}{where}")
                 raise KeyboardInterrupt
     progress.close()
-    return SeedResult(seed, rows, team.node_counts(), steps_total, decisions_total, time.perf_counter() - start)
+    pairs = None if team.visited is None else sum(len(v) for v in team.visited.values())
+    return SeedResult(
+        seed, rows, team.node_counts(), steps_total, decisions_total, time.perf_counter() - start, pairs_visited=pairs
+    )
 
 
 def _say(line: str) -> None:

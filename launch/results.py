@@ -52,6 +52,7 @@ class SeedResult:
     wall_s: float
     invalid_messages: dict[str, Any] | None = None  # distributed: invalid messages each process received
     faults: dict[str, Any] | None = None  # distributed: voided trials, restarts, missing actions
+    pairs_visited: int | None = None  # in-process, not resumed: distinct (state, action) pairs chosen, over fields
 
 
 class Progress:
@@ -132,6 +133,10 @@ def summarize(config: dict[str, Any], results: list[SeedResult], wall_s: float) 
         "env_steps_per_s": steps / busy if busy > 0 else 0.0,
         "decisions_per_s": decisions / busy if busy > 0 else 0.0,
     }
+    pairs = [r.pairs_visited for r in results if r.pairs_visited is not None]
+    if len(pairs) == len(results):  # in-process runs of no resumed seed: what an exact table's nodes would be
+        summary["pairs_visited_final"] = float(np.mean(pairs))
+        summary["pairs_visited_per_seed"] = pairs
     counted = [r.invalid_messages for r in results if r.invalid_messages is not None]
     if counted:  # distributed runs: summed over seeds, and per seed
         summary["invalid_messages"] = _sum_counts(counted)

@@ -61,6 +61,16 @@ def test_same_seed_same_run():
     assert [(r.steps, r.nodes) for r in other.rows] != [(r.steps, r.nodes) for r in runs[0].rows]
 
 
+def test_pairs_visited_are_the_exact_tables_nodes():
+    """A run counts the distinct (state, action) pairs its agents chose: with the herding defaults (an exact
+    table: one node per learnt pair) they are the field's nodes; a generalising field has fewer nodes."""
+    (exact,) = run_inprocess(RunConfig("herding", trials=25, seeds=1))
+    assert exact.pairs_visited == exact.field_nodes["shared"] > 0
+    merging = {"rho": (0.8, 1.0, 0.0), "rho_predict": (0.8, 1.0, 0.0), "value_learning": "move"}
+    (general,) = run_inprocess(RunConfig("herding", trials=25, seeds=1, param_overrides=merging))
+    assert general.pairs_visited is not None and 0 < general.field_nodes["shared"] < general.pairs_visited
+
+
 def test_trials_to_threshold_uses_full_windows():
     s = np.zeros(300)
     s[150:] = 1.0
