@@ -7,9 +7,9 @@ config file is the base; falconet then sets the mode (``peer`` or ``client`` for
 ``router`` for the router), turns multicast scouting off (a stray router on the host must not join a run),
 turns gossip scouting on for routers and peers only (peers learn each other's endpoints from the router and
 link directly; clients send everything through the router), raises the link's queue of data batches to at
-least TX_QUEUE_BATCHES (see configure_runtime), and sets the endpoints given on the command line; a peer
-without ``--listen`` listens on a free port of the address its host routes the router's address from
-(peer_listen). docs/distributed.md, "Transport", says which to use when.
+least TX_QUEUE_BATCHES (see configure_runtime), turns Zenoh's shared memory off (SHARED_MEMORY), and sets
+the endpoints given on the command line; a peer without ``--listen`` listens on a free port of the address its
+host routes the router's address from (peer_listen). docs/distributed.md, "Transport", says which to use when.
 """
 
 from __future__ import annotations
@@ -32,13 +32,20 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 # Zenoh's runtime threads (the ZENOH_RUNTIME environment variable, read when a process opens its first
 # session). Zenoh's default is five tokio runtimes of up to two threads each (rx, tx, app, net, acc): a message
 # then crosses several threads in every process, and each thread wake-up can cost more than the Python work of
-# a step. falconet's default, "single", runs all of Zenoh on one thread: a direct callback runs in the thread
-# that read the message, and what it sends is written when it returns (docs/performance.md has the step times
-# of both). The price: a callback must never block on Zenoh, since
-# the thread that would unblock it is the one it occupies; falconet's callbacks only enqueue, or (agent,
-# store) send at most a few small non-express messages, which fit in the link's current batch.
+# a step. Store, world and agents run "single", all of Zenoh on one thread: a direct callback runs in the
+# thread that read the message, and what it sends is written when it returns (docs/performance.md has the step
+# times of both). The price: a callback must never block on Zenoh, since the thread that would unblock it is
+# the one it occupies; falconet's callbacks only enqueue, or (agent, store) send at most a few small
+# non-express messages, which fit in the link's queue.
+# A process with a router runs "router": the same thread reads, routes and runs callbacks, and a second one
+# writes the links. A router forwards what it reads with the sender's congestion control, and a BLOCK message
+# for a link whose queue is full (16 batches of 64 KB: a MiB payload fills it) waits until the queue drains;
+# on one thread the waiting thread is the one that drains it, so the router stops reading and routing until
+# Zenoh gives up after 5 s and closes that link (docs/performance.md, "Scaling the team").
 RUNTIME_PROFILES = {
     "single": "(rx: (handover: app), tx: (handover: app), net: (handover: app), acc: (handover: app), "
+    "app: (worker_threads: 1))",
+    "router": "(rx: (handover: app), tx: (worker_threads: 1), net: (handover: app), acc: (handover: app), "
     "app: (worker_threads: 1))",
 }
 _RUNTIME_MARK = "FALCONET_ZENOH_RUNTIME_SET"  # the ZENOH_RUNTIME value falconet set (a child may redo it)
@@ -47,12 +54,19 @@ _RUNTIME_MARK = "FALCONET_ZENOH_RUNTIME_SET"  # the ZENOH_RUNTIME value falconet
 # three express puts blocks (until Zenoh's 5 s congestion timeout). falconet's callbacks send no express
 # messages, and the queue is raised to this many batches (Zenoh's maximum) as a margin.
 TX_QUEUE_BATCHES = 16
+# Zenoh's shared memory (transport/shared_memory), off: on by default, Zenoh copies every message above 3 KB
+# (a 32-shepherd field's delta, a snapshot) into a 16 MB pool on the host, which each receiving process maps
+# and, as the pool's ring turns, touches whole: 16-20 MB of every agent's resident memory at 32 agents, and a
+# watchdog thread per process. falconet's messages are plain bytes that the receiver decodes at once, so the
+# copy it would save is small (docs/performance.md, "Scaling the team").
+SHARED_MEMORY = False
 
 
-def configure_runtime() -> str | None:
-    """Choose Zenoh's runtime threads for this process before its first session opens (see above).
+def configure_runtime(profile: str = "single") -> str | None:
+    """Choose Zenoh's runtime threads for this process before its first session opens (see above): `profile`,
+    "single" or (a process that opens a router) "router"; the last call before the first session counts.
 
-    $FALCONET_ZENOH_RUNTIME overrides the default "single": a profile name, "zenoh" (Zenoh's own default
+    $FALCONET_ZENOH_RUNTIME overrides `profile`: a profile name, "zenoh" (Zenoh's own default
     threads), or a ZENOH_RUNTIME value. A ZENOH_RUNTIME set by the user (not inherited from a falconet
     parent) is left alone. Returns the ZENOH_RUNTIME value in effect (None: Zenoh's default). Without effect
     once the process has opened a session.
@@ -60,7 +74,7 @@ def configure_runtime() -> str | None:
     current = os.environ.get("ZENOH_RUNTIME")
     if current is not None and current != os.environ.get(_RUNTIME_MARK):
         return current  # the user's
-    choice = os.environ.get("FALCONET_ZENOH_RUNTIME", "").strip() or "single"
+    choice = os.environ.get("FALCONET_ZENOH_RUNTIME", "").strip() or profile
     if choice == "zenoh":
         os.environ.pop("ZENOH_RUNTIME", None)
         os.environ.pop(_RUNTIME_MARK, None)
@@ -188,6 +202,7 @@ def make_config(
     connect, listen = list(connect or []), list(listen or [])
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(SHARED_MEMORY))
     conf.insert_json5("scouting/gossip/enabled", json.dumps(mode != "client"))
     if mode != "client":
         conf.insert_json5("scouting/gossip/multihop", "false")
