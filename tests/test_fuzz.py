@@ -21,6 +21,10 @@ the world that arrives after that; the world sends the next trial's messages aft
 behind the fuzz on every link, and the next trial's done acks (agents' counts), stats reply (store's) and the
 world's own count are taken after every fuzzed message was handled. The run must therefore still have a
 trial to play then, which is asserted.
+
+The MiB payloads travel on the links (Zenoh's shared memory is off), so they fill the router's link queues:
+the run also shows that a router keeps routing while it forwards BLOCK messages into a full queue (on one
+Zenoh thread it waited for itself and closed the link after 5 s; wire/session.py, the profile "router").
 """
 
 from __future__ import annotations
