@@ -56,7 +56,7 @@ class Router:
 
     def open(self) -> Router:
         conf = make_config("router", self.connect, self.listen, self.config_file)
-        configure_runtime("router")  # a thread that writes the links (wire.session); none once a session is open
+        configure_runtime()  # no effect if this process already opened a session
         try:
             self.session = zenoh.open(conf)
         except Exception as exc:

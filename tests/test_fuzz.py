@@ -22,9 +22,8 @@ behind the fuzz on every link, and the next trial's done acks (agents' counts), 
 world's own count are taken after every fuzzed message was handled. The run must therefore still have a
 trial to play then, which is asserted.
 
-The MiB payloads travel on the links (Zenoh's shared memory is off), so they fill the router's link queues:
-the run also shows that a router keeps routing while it forwards BLOCK messages into a full queue (on one
-Zenoh thread it waited for itself and closed the link after 5 s; wire/session.py, the profile "router").
+With Zenoh's shared memory off the MiB payloads travel on the links and fill the router's link queues, and a
+router on one Zenoh thread then stalls (wire/session.py, RUNTIME_PROFILES): this test is what showed it.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ config file is the base; falconet then sets the mode (``peer`` or ``client`` for
 ``router`` for the router), turns multicast scouting off (a stray router on the host must not join a run),
 turns gossip scouting on for routers and peers only (peers learn each other's endpoints from the router and
 link directly; clients send everything through the router), raises the link's queue of data batches to at
-least TX_QUEUE_BATCHES (see configure_runtime), turns Zenoh's shared memory off (SHARED_MEMORY), and sets
+least TX_QUEUE_BATCHES (see configure_runtime), sets Zenoh's shared memory (SHARED_MEMORY), and sets
 the endpoints given on the command line; a peer without ``--listen`` listens on a free port of the address its
 host routes the router's address from (peer_listen). docs/distributed.md, "Transport", says which to use when.
 """
@@ -37,11 +37,11 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 # times of both). The price: a callback must never block on Zenoh, since the thread that would unblock it is
 # the one it occupies; falconet's callbacks only enqueue, or (agent, store) send at most a few small
 # non-express messages, which fit in the link's queue.
-# A process with a router runs "router": the same thread reads, routes and runs callbacks, and a second one
-# writes the links. A router forwards what it reads with the sender's congestion control, and a BLOCK message
-# for a link whose queue is full (16 batches of 64 KB: a MiB payload fills it) waits until the queue drains;
-# on one thread the waiting thread is the one that drains it, so the router stops reading and routing until
-# Zenoh gives up after 5 s and closes that link (docs/performance.md, "Scaling the team").
+# Routers run "single" too. The profile "router" ($FALCONET_ZENOH_RUNTIME=router) adds a thread that writes
+# the links: a router forwards with the sender's congestion control, and a BLOCK message for a link whose queue
+# is full (16 batches of 64 KB: a MiB payload without shared memory fills it) waits until the queue drains; on
+# one thread the waiting thread is the one that drains it, so the router stops for Zenoh's 5 s and closes the
+# link (docs/performance.md, "Scaling the team": why shared memory stays on until routers run "router").
 RUNTIME_PROFILES = {
     "single": "(rx: (handover: app), tx: (handover: app), net: (handover: app), acc: (handover: app), "
     "app: (worker_threads: 1))",
@@ -54,12 +54,11 @@ _RUNTIME_MARK = "FALCONET_ZENOH_RUNTIME_SET"  # the ZENOH_RUNTIME value falconet
 # three express puts blocks (until Zenoh's 5 s congestion timeout). falconet's callbacks send no express
 # messages, and the queue is raised to this many batches (Zenoh's maximum) as a margin.
 TX_QUEUE_BATCHES = 16
-# Zenoh's shared memory (transport/shared_memory), off: on by default, Zenoh copies every message above 3 KB
-# (a 32-shepherd field's delta, a snapshot) into a 16 MB pool on the host, which each receiving process maps
-# and, as the pool's ring turns, touches whole: 16-20 MB of every agent's resident memory at 32 agents, and a
-# watchdog thread per process. falconet's messages are plain bytes that the receiver decodes at once, so the
-# copy it would save is small (docs/performance.md, "Scaling the team").
-SHARED_MEMORY = False
+# Zenoh's shared memory (transport/shared_memory), on: Zenoh copies every message above 3 KB (a 32-shepherd
+# field's delta, a snapshot) into a 16 MB pool on the host, which each receiving process maps and, as the
+# pool's ring turns, touches whole: 16-20 MB of every agent's resident memory at 32 agents. Off, MiB messages
+# fill the routers' link queues, which a router on one thread does not survive (see RUNTIME_PROFILES).
+SHARED_MEMORY = True
 
 
 def configure_runtime(profile: str = "single") -> str | None:
