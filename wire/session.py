@@ -63,7 +63,7 @@ SHARED_MEMORY = True
 
 def configure_runtime(profile: str = "single") -> str | None:
     """Choose Zenoh's runtime threads for this process before its first session opens (see above): `profile`,
-    "single" or (a process that opens a router) "router"; the last call before the first session counts.
+    "single" or "router"; the last call before the first session counts.
 
     $FALCONET_ZENOH_RUNTIME overrides `profile`: a profile name, "zenoh" (Zenoh's own default
     threads), or a ZENOH_RUNTIME value. A ZENOH_RUNTIME set by the user (not inherited from a falconet
