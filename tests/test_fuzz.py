@@ -21,6 +21,9 @@ the world that arrives after that; the world sends the next trial's messages aft
 behind the fuzz on every link, and the next trial's done acks (agents' counts), stats reply (store's) and the
 world's own count are taken after every fuzzed message was handled. The run must therefore still have a
 trial to play then, which is asserted.
+
+With Zenoh's shared memory off the MiB payloads travel on the links and fill the router's link queues, and a
+router on one Zenoh thread then stalls (wire/session.py, RUNTIME_PROFILES): this test is what showed it.
 """
 
 from __future__ import annotations
