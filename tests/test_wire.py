@@ -309,8 +309,8 @@ def test_runtime_choice(monkeypatch):
     for var in ("ZENOH_RUNTIME", "FALCONET_ZENOH_RUNTIME", "FALCONET_ZENOH_RUNTIME_SET"):
         monkeypatch.delenv(var, raising=False)
     assert configure_runtime() == RUNTIME_PROFILES["single"] == os.environ["ZENOH_RUNTIME"]
-    # a router's links are written by a thread of their own; the later call, before any session, counts
-    assert configure_runtime("router") == RUNTIME_PROFILES["router"] == os.environ["ZENOH_RUNTIME"]
+    monkeypatch.setenv("FALCONET_ZENOH_RUNTIME", "router")  # links written by a thread of their own
+    assert configure_runtime() == RUNTIME_PROFILES["router"] == os.environ["ZENOH_RUNTIME"]
     assert "tx: (worker_threads: 1)" in RUNTIME_PROFILES["router"]
     monkeypatch.setenv("FALCONET_ZENOH_RUNTIME", "zenoh")  # a child of a falconet process may still choose
     assert configure_runtime() is None and "ZENOH_RUNTIME" not in os.environ

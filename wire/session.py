@@ -61,19 +61,18 @@ TX_QUEUE_BATCHES = 16
 SHARED_MEMORY = True
 
 
-def configure_runtime(profile: str = "single") -> str | None:
-    """Choose Zenoh's runtime threads for this process before its first session opens (see above): `profile`,
-    "single" or "router"; the last call before the first session counts.
+def configure_runtime() -> str | None:
+    """Choose Zenoh's runtime threads for this process before its first session opens (see above).
 
-    $FALCONET_ZENOH_RUNTIME overrides `profile`: a profile name, "zenoh" (Zenoh's own default
-    threads), or a ZENOH_RUNTIME value. A ZENOH_RUNTIME set by the user (not inherited from a falconet
+    $FALCONET_ZENOH_RUNTIME overrides the default "single": a profile name ("single", "router"), "zenoh"
+    (Zenoh's own default threads), or a ZENOH_RUNTIME value. A ZENOH_RUNTIME set by the user (not inherited from a falconet
     parent) is left alone. Returns the ZENOH_RUNTIME value in effect (None: Zenoh's default). Without effect
     once the process has opened a session.
     """
     current = os.environ.get("ZENOH_RUNTIME")
     if current is not None and current != os.environ.get(_RUNTIME_MARK):
         return current  # the user's
-    choice = os.environ.get("FALCONET_ZENOH_RUNTIME", "").strip() or profile
+    choice = os.environ.get("FALCONET_ZENOH_RUNTIME", "").strip() or "single"
     if choice == "zenoh":
         os.environ.pop("ZENOH_RUNTIME", None)
         os.environ.pop(_RUNTIME_MARK, None)
