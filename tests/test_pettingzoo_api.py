@@ -43,7 +43,9 @@ def make_world(request):
 
 
 def test_parallel_api(make_world):
-    parallel_api_test(make_world(), num_cycles=200)
+    world = make_world()
+    # the checks run per agent and step: a team of 16-32 covers in 50 cycles what 3-8 agents do in 200
+    parallel_api_test(world, num_cycles=200 if len(world.possible_agents) <= 8 else 50)
 
 
 def test_parallel_seed(make_world):
