@@ -40,6 +40,8 @@ MODULES = ("policy_store.kernels", "policy_store.exact_index", "agent_node.learn
 EXTENSION = "falconet_kernels"
 EXTENSION_NO_REFCOUNT = "falconet_kernels_norc"
 """The module of the entries compiled without reference counting: pycc sets that for a whole module."""
+EXTENSIONS = (EXTENSION, EXTENSION_NO_REFCOUNT)
+"""Both modules, in the order a process loads them; it needs both."""
 ENV_MODE = "FALCONET_KERNELS"
 """'auto' (the default): the AOT module when it is built for the current key, else numba JIT; 'jit': numba JIT."""
 ENV_DIR = "FALCONET_KERNEL_DIR"
@@ -90,7 +92,8 @@ def module_path(extension: str = EXTENSION) -> Path:
 
 
 def _built() -> bool:
-    return all(module_path(extension).exists() for extension in (EXTENSION, EXTENSION_NO_REFCOUNT))
+    """Whether both AOT modules exist for the current key."""
+    return all(module_path(extension).exists() for extension in EXTENSIONS)
 
 
 def failure_path() -> Path:
@@ -106,7 +109,7 @@ def mode() -> Mode:
         raise ValueError(f"{ENV_MODE} must be 'auto' or 'jit', got {setting!r}")
     if setting == "jit":
         return Mode(None, f"{ENV_MODE}=jit")
-    paths = [module_path(EXTENSION), module_path(EXTENSION_NO_REFCOUNT)]
+    paths = [module_path(extension) for extension in EXTENSIONS]
     missing = [p for p in paths if not p.exists()]
     if missing:
         failed = failure_path()
@@ -116,7 +119,7 @@ def mode() -> Mode:
             None, f"no ahead-of-time module for these sources at {missing[0]} (`falconet build-kernels` builds it)"
         )
     try:
-        module, no_refcount = (_load(name, path) for name, path in zip((EXTENSION, EXTENSION_NO_REFCOUNT), paths))
+        module, no_refcount = (_load(name, path) for name, path in zip(EXTENSIONS, paths))
     except ImportError as exc:
         return Mode(None, f"the ahead-of-time module {exc.path} does not load: {exc}")
     return Mode(module, "", no_refcount)
