@@ -73,7 +73,7 @@ def run(
 
         seeds = run_inprocess(config, Checkpointing(checkpoint_every, resume=resume), live)
     out = Path(config.out)
-    info = {**config.to_dict(), "params": config.params.to_dict()}
+    info = config.info()
     summary = write_results(out, info, seeds, time.perf_counter() - start)
     return RunResult(config, summary, seeds, out)
 

@@ -10,7 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from launch.config import MODES, SENSINGS, SHARINGS, RunConfig, parse_option, parse_param
+from launch.config import MODES, PRESETS, SENSINGS, SHARINGS, RunConfig, parse_option, parse_param, preset_settings
 from wire.cli import DEFAULTS, Exit, add_flag, add_policy_flag, add_zenoh_args
 
 if TYPE_CHECKING:
@@ -51,6 +51,7 @@ def _add_run_options(p: argparse.ArgumentParser, default_mode: str = "distribute
         metavar="KEY=VALUE",
         help="domain option, parsed as its type, e.g. --option n_mines=10, --option sheep_model=nearest (repeatable)",
     )
+    _add_preset(p)
     p.add_argument("--vehicles", type=int, default=None, help="traffic: team size (default 4)")
     p.add_argument(
         "--record",
@@ -73,6 +74,18 @@ def _add_sensing(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_preset(p: argparse.ArgumentParser) -> None:
+    names = "; ".join(f"{name} ({', '.join(sorted(PRESETS[name]))})" for name in PRESETS)
+    p.add_argument(
+        "--preset",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help=f"a named group of --option/--param values, under those given (repeatable; later wins): {names} "
+        '(docs/cli.md, "Presets")',
+    )
+
+
 def _domain_options(args: argparse.Namespace) -> dict:
     options = dict(parse_option(args.domain, text) for text in args.option)
     if args.vehicles is not None:
@@ -83,7 +96,8 @@ def _domain_options(args: argparse.Namespace) -> dict:
 
 
 def _config(args: argparse.Namespace) -> RunConfig:
-    options = _domain_options(args)
+    preset_options, preset_params = preset_settings(args.preset, args.domain)
+    options = {**preset_options, **_domain_options(args)}
     if args.record and args.mode != "inprocess":
         raise ValueError("--record needs --mode inprocess (replays are not recorded over the bus yet)")
     return RunConfig(
@@ -98,7 +112,7 @@ def _config(args: argparse.Namespace) -> RunConfig:
         record=args.record,
         out=args.out or f"results/{args.domain}",
         domain_options=options,
-        param_overrides=dict(parse_param(p) for p in args.param),
+        param_overrides={**preset_params, **dict(parse_param(p) for p in args.param)},
     )
 
 
@@ -270,7 +284,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_figures(args: argparse.Namespace) -> int:
-    from launch.tools.figures import parse_overrides, run_figures, seed_range, select
+    from launch.tools.figures import merged, parse_overrides, preset_overrides, run_figures, seed_range, select
 
     for name in ("trials", "workers"):
         if getattr(args, name) < 1:
@@ -278,8 +292,9 @@ def cmd_figures(args: argparse.Namespace) -> int:
     seeds = seed_range(args.seeds, args.seed_list, args.holdout_seeds)
     only = [name.strip() for text in args.only for name in text.split(",") if name.strip()]
     names = select(only)  # an unknown name stops the command before any run
-    options = parse_overrides(args.option, "--option", names)
-    params = parse_overrides(args.param, "--param", names)
+    preset_options, preset_params = preset_overrides(args.preset, names)
+    options = merged(preset_options, parse_overrides(args.option, "--option", names))
+    params = merged(preset_params, parse_overrides(args.param, "--param", names))
     reuse = Path(args.reuse) if args.reuse else None
     report = run_figures(args.trials, seeds, args.mode, Path(args.out), args.workers, reuse, only, options, params)
     print((Path(args.out) / "results.md").read_text())
@@ -477,6 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a FieldParams value for every experiment, or only for NAME, e.g. --param herding-cat:eta=0.1 "
         "(repeatable)",
     )
+    _add_preset(figures)
     figures.add_argument("--workers", type=int, default=2, help="inprocess: parallel processes (default 2)")
     figures.add_argument("--out", default="results/figures", help="output directory (default results/figures)")
     figures.add_argument(

@@ -3,8 +3,9 @@
 keyword argument of the domain's world): `rho=0.2,0.2,0.9` is a triple of floats, `n_mines=15` an int,
 `sheep_model=nearest` a str (docs/cli.md).
 
-Per-domain default learning parameters live here (DOMAIN_PARAMS): they were chosen by measurement
-(docs/tuning.md), and every run writes the values it used into summary.json.
+Per-domain default learning parameters (DOMAIN_PARAMS) and world options (DOMAIN_OPTIONS) live here, per
+sensing where one differs, with the named groups of them a run can ask for (PRESETS, `--preset`): they were
+chosen by measurement (docs/tuning.md), and every run writes the values it used into summary.json.
 """
 
 from __future__ import annotations
@@ -23,6 +24,33 @@ SHARINGS = ("shared", "individual")
 SENSINGS = ("nam", "cat", "joint")
 SENSING_OPTION = "team"  # the keyword of the herding world that takes the sensing choice
 
+# Herding, the exact table: vigilance 1 when learning, and on state and action when predicting, with overwriting
+# only within the same action: one node per visited (state, action) with its exact value. A TD learning rate of
+# 0.2 keeps the learnt policy; an initial Q of 0.2 (little optimism about untried pairs) lets CAT's fine-grained
+# states learn. Every key the generalising setting changes is here, so that this table restores it whole.
+HERDING_EXACT_TABLE: dict[str, Any] = {
+    "rho": (1.0, 1.0, 1.0),
+    "rho_predict": (1.0, 1.0, 0.0),
+    "overwrite": "state_action",
+    "reward_scale": 0.1,
+    "alpha": (0.5, 0.5, 0.5),
+    "readout": "midpoint",
+    "eta": 0.2,
+    "initial_q": 0.2,
+    "value_learning": "widen",
+    "epsilon_min": 0.005,
+}
+# Herding, the generalising field (V2 of docs/tuning.md, "exploration that lets a stuck field leave"): state
+# vigilance 0.85 with reward vigilance 0, nodes that move toward the value they learn, a slower TD rate and an
+# exploration floor of 0.02 that lets a field stuck on holding the sheep leave it.
+HERDING_GENERALISING: dict[str, Any] = {
+    "rho": (0.85, 1.0, 0.0),
+    "rho_predict": (0.85, 1.0, 0.0),
+    "value_learning": "move",
+    "eta": 0.1,
+    "epsilon_min": 0.02,
+}
+
 DOMAIN_PARAMS: dict[str, dict[str, Any]] = {
     # A reward vigilance of 0.9: with 0.5 the field stays too coarse to separate good moves from bad ones.
     "minefield": {"rho": (0.2, 0.2, 0.9), "alpha": (0.5, 0.5, 0.5), "readout": "midpoint"},
@@ -36,21 +64,52 @@ DOMAIN_PARAMS: dict[str, dict[str, Any]] = {
         "td_rule": "sarsa",
         "epsilon_decay": 0.006,
     },
-    # Vigilance 1 when learning, and on state and action when predicting, with overwriting only within the same
-    # action: one node per visited (state, action) with its exact value. A TD learning rate of 0.2 keeps the
-    # learnt policy; an initial Q of 0.2 (little optimism about untried pairs) lets CAT's fine-grained states
-    # learn.
-    "herding": {
-        "rho": (1.0, 1.0, 1.0),
-        "rho_predict": (1.0, 1.0, 0.0),
-        "overwrite": "state_action",
-        "reward_scale": 0.1,
-        "alpha": (0.5, 0.5, 0.5),
-        "readout": "midpoint",
-        "eta": 0.2,
-        "initial_q": 0.2,
-    },
+    "herding": {**HERDING_EXACT_TABLE, **HERDING_GENERALISING},
+    # The joint team keeps the exact table: with a prediction vigilance below 1 each of its decisions is 125
+    # resonance searches (hours a seed), and its generalising field learns nothing either (docs/tuning.md).
+    "herding:joint": HERDING_EXACT_TABLE,
 }
+"""Per domain, and per DOMAIN:SENSING where one sensing differs (merged over the domain's; domain_defaults)."""
+
+DOMAIN_OPTIONS: dict[str, dict[str, Any]] = {
+    # The encircling sheep in ego frames, the team part of the state weighed 0.25 (docs/worlds.md): a game that
+    # needs the team. The world's own constructor keeps the fleeing sheep (its documented PettingZoo keywords).
+    "herding": {"sheep_model": "encircle", "frame": "ego", "team_weight": 0.25},
+    "herding:joint": {"team_weight": 1.0},  # the joint state has no team part: the world takes 1 only
+}
+"""The world options of runs (under the user's --option), per domain and per DOMAIN:SENSING as DOMAIN_PARAMS."""
+
+PRESETS: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
+    # preset -> domain -> {"options": world options, "params": FieldParams values}, over the defaults and under
+    # the user's --option/--param (docs/cli.md, "Presets").
+    "exact-table": {"herding": {"params": HERDING_EXACT_TABLE}},
+    "flee": {"herding": {"options": {"sheep_model": "flee", "frame": "world", "team_weight": 1.0}}},
+}
+
+
+def domain_defaults(table: dict[str, dict[str, Any]], domain: str, sensing: str) -> dict[str, Any]:
+    """A domain's defaults from DOMAIN_PARAMS or DOMAIN_OPTIONS: its own entry, then its DOMAIN:SENSING one."""
+    return {**table.get(domain, {}), **table.get(f"{domain}:{sensing}", {})}
+
+
+def check_preset(name: str) -> None:
+    """A ValueError unless `name` is one of PRESETS."""
+    if name not in PRESETS:
+        raise ValueError(f"--preset: unknown preset {name!r}; choose from {', '.join(sorted(PRESETS))}")
+
+
+def preset_settings(names: list[str] | tuple[str, ...], domain: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The world options and FieldParams values the PRESETS `names` set for `domain` (later names win); a
+    ValueError names an unknown preset or one that says nothing of `domain`."""
+    options: dict[str, Any] = {}
+    params: dict[str, Any] = {}
+    for name in names:
+        check_preset(name)
+        if domain not in PRESETS[name]:
+            raise ValueError(f"--preset {name}: a preset of {', '.join(sorted(PRESETS[name]))}, not of {domain}")
+        options.update(PRESETS[name][domain].get("options", {}))
+        params.update(PRESETS[name][domain].get("params", {}))
+    return options, params
 
 
 @dataclass
@@ -71,7 +130,9 @@ class RunConfig:
     record: int = 0
     """Record every `record`-th trial (and the last) as a replay under out/replays/; 0 records none."""
     domain_options: dict[str, Any] = field(default_factory=dict)
+    """The world options given (--option, and those of --preset), over DOMAIN_OPTIONS."""
     param_overrides: dict[str, Any] = field(default_factory=dict)
+    """The FieldParams values given (--param, and those of --preset), over DOMAIN_PARAMS."""
 
     def __post_init__(self) -> None:
         from world_server.domains import DOMAINS, make
@@ -94,18 +155,20 @@ class RunConfig:
 
     @property
     def params(self) -> FieldParams:
-        """The domain defaults with the user's overrides applied."""
-        return FieldParams().replace(**{**DOMAIN_PARAMS.get(self.domain, {}), **self.param_overrides})
+        """The domain's (and sensing's) defaults with the user's overrides applied."""
+        defaults = domain_defaults(DOMAIN_PARAMS, self.domain, self.sensing)
+        return FieldParams().replace(**{**defaults, **self.param_overrides})
 
     @property
     def world_options(self) -> dict[str, Any]:
-        """Keyword arguments of the world: the domain options, plus the sensing choice for the domain that
-        takes one."""
+        """Keyword arguments of the world: DOMAIN_OPTIONS with the domain options given over them, plus the
+        sensing choice for the domain that takes one."""
         from world_server.domains import DOMAINS
 
+        options = {**domain_defaults(DOMAIN_OPTIONS, self.domain, self.sensing), **self.domain_options}
         if hasattr(DOMAINS[self.domain], "teams"):
-            return {**self.domain_options, SENSING_OPTION: self.sensing}
-        return dict(self.domain_options)
+            return {**options, SENSING_OPTION: self.sensing}
+        return options
 
     def records(self, trial: int) -> bool:
         """Whether trial `trial` (from 1) is recorded."""
@@ -117,6 +180,11 @@ class RunConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def info(self) -> dict[str, Any]:
+        """What a run's summary.json records of its configuration: the fields, the merged FieldParams
+        (`params`) and the merged world options (`world_options`)."""
+        return {**self.to_dict(), "params": self.params.to_dict(), "world_options": self.world_options}
 
 
 def parse_param(text: str) -> tuple[str, Any]:

@@ -122,6 +122,7 @@ def summarize(config: dict[str, Any], results: list[SeedResult], wall_s: float) 
         "seeds": [r.seed for r in results],
         "params": config["params"],
         "domain_options": config.get("domain_options", {}),
+        "world_options": config.get("world_options", {}),
         "final_success": float(np.mean(finals)),
         "final_success_per_seed": finals,
         "trials_to_80": None if None in t80 else float(np.mean([t for t in t80 if t is not None])),

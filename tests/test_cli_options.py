@@ -159,6 +159,31 @@ def test_options_and_params_reach_the_run_config(tmp_path, monkeypatch):
     assert config.domain_options == {"map_path": str(map_path)} and config.params.rho == (0.2, 0.2, 0.8)
 
 
+def test_the_herding_defaults_and_presets_reach_the_run_config(tmp_path, capsys, monkeypatch):
+    """Herding runs default to the encircling sheep in ego frames on the generalising field (joint: team weight
+    1, the exact table); --preset sets named options and parameters under those given; an unknown preset, or
+    one of another domain, exits 2 naming it."""
+    argv = ["run", "herding", "--mode", "inprocess", "--trials", "2", "--out", str(tmp_path / "out")]
+    seen = _capture_run(monkeypatch)
+    assert main(argv) == Exit.OK
+    nam = seen["config"]
+    assert nam.world_options == {"sheep_model": "encircle", "frame": "ego", "team_weight": 0.25, "team": "nam"}
+    assert nam.params.rho == (0.85, 1.0, 0.0) and nam.params.value_learning == "move"
+    assert main([*argv, "--sensing", "joint"]) == Exit.OK
+    joint = seen["config"]
+    assert joint.world_options["team_weight"] == 1.0 and joint.params.rho == (1.0, 1.0, 1.0)
+    assert main([*argv, "--preset", "flee", "--preset", "exact-table", "--option", "team_weight=0.5"]) == Exit.OK
+    old = seen["config"]
+    assert old.world_options == {"sheep_model": "flee", "frame": "world", "team_weight": 0.5, "team": "nam"}
+    assert old.params == joint.params
+    assert main([*argv, "--preset", "exact-table", "--param", "eta=0.3"]) == Exit.OK
+    assert seen["config"].params.eta == 0.3 and seen["config"].params.rho == (1.0, 1.0, 1.0)
+    assert main([*argv, "--preset", "nope"]) == Exit.USAGE
+    assert "unknown preset 'nope'; choose from exact-table, flee" in capsys.readouterr().err
+    assert main(["run", "minefield", "--mode", "inprocess", "--preset", "flee"]) == Exit.USAGE
+    assert "--preset flee: a preset of herding, not of minefield" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "args, words",
     [

@@ -19,7 +19,9 @@ from launch.tools.figures import (
     check_claims,
     configs,
     markdown,
+    merged,
     parse_overrides,
+    preset_overrides,
     select,
 )
 
@@ -184,7 +186,8 @@ def test_figures_rejects_bad_counts(capsys) -> None:
 @pytest.mark.slow
 def test_figures_reuse_copies_identical_runs_and_reruns_changed_ones(tmp_path, capsys) -> None:
     """--reuse: a run recorded with exactly this configuration is copied, one whose recorded configuration
-    differs (here herding-nam's eta) is run again; the curves come out the same either way."""
+    differs (here herding-nam's eta and herding-cat's world) is run again; the curves come out the same either
+    way."""
     first, second = tmp_path / "first", tmp_path / "second"
     args = ["figures", "--trials", "12", "--seeds", "1", "--workers", "1"]
     assert main(args + ["--out", str(first)]) == 0
@@ -192,16 +195,20 @@ def test_figures_reuse_copies_identical_runs_and_reruns_changed_ones(tmp_path, c
     summary = json.loads(changed.read_text())
     summary["params"]["eta"] = 0.99
     changed.write_text(json.dumps(summary))
+    game = first / "runs" / "herding-cat" / "summary.json"  # an earlier run of another game is not reused
+    summary = json.loads(game.read_text())
+    summary["world_options"]["sheep_model"] = "flee"
+    game.write_text(json.dumps(summary))
     assert main(args + ["--out", str(second), "--reuse", str(first)]) == 0
     report = json.loads((second / "figures.json").read_text())
-    assert set(report["reused"]) == {e.name for e in EXPERIMENTS} - {"herding-nam"}
+    assert set(report["reused"]) == {e.name for e in EXPERIMENTS} - {"herding-nam", "herding-cat"}
 
     def trials(out, name, strip_wall):
         with open(out / "runs" / name / "trials.csv", newline="") as fh:
             return [row[:-1] if strip_wall else row for row in csv.reader(fh)]  # wall_s is the last column
 
     for e in EXPERIMENTS:  # copied byte for byte, or (deterministic) rerun to the same trials but wall time
-        rerun = e.name == "herding-nam"
+        rerun = e.name in ("herding-nam", "herding-cat")
         assert trials(second, e.name, rerun) == trials(first, e.name, rerun)
     assert json.loads((second / "runs" / "herding-nam" / "summary.json").read_text())["params"]["eta"] != 0.99
     for stem, _column, _names in FIGURES:
@@ -227,6 +234,28 @@ def test_figures_options_and_params_go_to_the_experiments_they_name() -> None:
     report |= {"bootstrap": {"level": 0.95, "resamples": 10, "seed": 1}}
     report["settings"] = {"herding-cat": {"options": options["herding-cat"], "params": {"rho": (0.8, 1.0, 1.0)}}}
     assert "herding-cat sheep_model=encircle, frame=ego, team_weight=0.5, rho=0.8,1.0,1.0" in markdown(report)
+
+
+def test_figures_presets_go_to_the_experiments_of_their_domain() -> None:
+    """--preset NAME sets its options and parameters on the experiments of its domain, under --option and
+    --param; a preset of no experiment run, or an unknown one, is refused."""
+    names = select([])
+    preset_options, preset_params = preset_overrides(["flee", "exact-table"], names)
+    options = merged(preset_options, parse_overrides(["herding-cat:team_weight=0.5"], "--option", names))
+    runs = configs(10, range(2), "inprocess", Path("unused"), 1, names=names, options=options, params=preset_params)
+    assert runs["herding-nam"].world_options == {
+        "sheep_model": "flee",
+        "frame": "world",
+        "team_weight": 1.0,
+        "team": "nam",
+    }
+    assert runs["herding-cat"].world_options["team_weight"] == 0.5
+    assert runs["herding-nam"].params == runs["herding-joint"].params  # the exact table, joint's default
+    assert runs["traffic-shared"].domain_options == {"vehicles": 4} and not runs["traffic-shared"].param_overrides
+    with pytest.raises(ValueError, match="a preset of herding; no such run here"):
+        preset_overrides(["flee"], select(["traffic"]))
+    with pytest.raises(ValueError, match="unknown preset 'nope'"):
+        preset_overrides(["nope"], names)
 
 
 @pytest.mark.parametrize(

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from helpers import check_results_contract, run_falconet
 
-from launch.config import RunConfig
+from launch.config import RunConfig, preset_settings
 from launch.inprocess import run_inprocess
 from launch.results import trials_to_threshold
 
@@ -24,14 +24,15 @@ def test_minefield_learns():
 
 @pytest.mark.slow
 def test_herding_nam_team_learns():
-    """Herding, NAM, shared field, herding defaults, seed 0, 1,000 trials: the last 100 trials succeed far more
-    often than the first 200 (measured 0.92 against 0.125; random shepherds win 0.1%), on a field of one node
-    per visited pair."""
-    (result,) = run_inprocess(RunConfig("herding", trials=1000, seeds=1))
+    """Herding, NAM, shared field, the herding defaults (the encircling sheep, the generalising field), seed 1,
+    1,000 trials: the last 100 trials succeed far more often than the first 200 (measured 0.99 against 0.015;
+    random shepherds never win), on a field of far fewer nodes than the (state, action) pairs it chose (152
+    nodes measured)."""
+    (result,) = run_inprocess(RunConfig("herding", trials=1000, seeds=1, first_seed=1))
     success = np.array([r.success for r in result.rows])
     first, last = success[:200].mean(), success[-100:].mean()
     assert last >= 0.6 and last >= first + 0.4, (first, last)
-    assert 300 < result.field_nodes["shared"] < 3000
+    assert result.pairs_visited is not None and 50 < result.field_nodes["shared"] < result.pairs_visited / 3
 
 
 @pytest.mark.slow
@@ -62,12 +63,12 @@ def test_same_seed_same_run():
 
 
 def test_pairs_visited_are_the_exact_tables_nodes():
-    """A run counts the distinct (state, action) pairs its agents chose: with the herding defaults (an exact
-    table: one node per learnt pair) they are the field's nodes; a generalising field has fewer nodes."""
-    (exact,) = run_inprocess(RunConfig("herding", trials=25, seeds=1))
+    """A run counts the distinct (state, action) pairs its agents chose: on the exact table (one node per learnt
+    pair) they are the field's nodes; the generalising herding default has fewer nodes."""
+    exact_table = preset_settings(["exact-table"], "herding")[1]
+    (exact,) = run_inprocess(RunConfig("herding", trials=25, seeds=1, param_overrides=exact_table))
     assert exact.pairs_visited == exact.field_nodes["shared"] > 0
-    merging = {"rho": (0.8, 1.0, 0.0), "rho_predict": (0.8, 1.0, 0.0), "value_learning": "move"}
-    (general,) = run_inprocess(RunConfig("herding", trials=25, seeds=1, param_overrides=merging))
+    (general,) = run_inprocess(RunConfig("herding", trials=25, seeds=1))
     assert general.pairs_visited is not None and 0 < general.field_nodes["shared"] < general.pairs_visited
 
 

@@ -61,7 +61,7 @@ def test_scale_writes_rows_aggregates_and_figures(tmp_path: Path) -> None:
 
 
 def test_world_rules_keep_the_default_world_at_the_default_team() -> None:
-    assert world_options("herding", 3) == {}
+    assert world_options("herding", 3) == {"sheep_model": "flee", "frame": "world", "team_weight": 1.0}  # PINNED
     assert herding_world(24) == {"shepherds": 24, "sheep": 4, "size": 45}
     for team, grid in ((3, "grid:2x2"), (6, "grid:3x2"), (12, "grid:4x4"), (24, "grid:7x7")):
         assert traffic_world(team) == {"vehicles": team, "map": grid}  # 2W + 2H - 4 cities: 4, 6, 12, 24

@@ -42,7 +42,7 @@ def live_for_run(args: argparse.Namespace, config: RunConfig) -> LiveHub | None:
     if getattr(args, "live", None) is None:
         return None
     secure = bool(getattr(args, "secure", False) or getattr(args, "secure_dir", None))
-    shown = {**config.to_dict(), "params": config.params.to_dict()}
+    shown = config.info()
     hub, _ = start_live(args.live, shown, config.domain, config.trials, secure)
     if config.mode == "inprocess":
         hub.health({"runner (in-process)": {"alive": True, "restarts": 0, "invalid": None}})

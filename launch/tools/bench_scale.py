@@ -155,6 +155,7 @@ def bench_run(domain: str, agents: int, trials: int, out: Path, hosts: int = 1) 
     the store's share of a core, and the replicas' lag at predict time."""
     from launch.config import RunConfig
     from launch.distributed import DistributedOptions, rows_path, run_distributed
+    from launch.tools.scale import pinned_params
 
     tag = f"{domain}{agents}h{hosts}"
     config = RunConfig(
@@ -164,6 +165,7 @@ def bench_run(domain: str, agents: int, trials: int, out: Path, hosts: int = 1) 
         mode="distributed",
         out=str(out / tag),
         domain_options=_domain_options(domain, agents),
+        param_overrides=pinned_params(domain),
     )
     spread: dict[str, Any] = {"hosts": hosts} if hosts > 1 else {}
     options = DistributedOptions(run=f"bench{tag}", log_level="WARNING", **spread)

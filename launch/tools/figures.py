@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from launch.config import RunConfig, option_types, parse_option, parse_param
+from launch.config import PRESETS, RunConfig, check_preset, option_types, parse_option, parse_param, preset_settings
 from launch.results import (
     BOOTSTRAP_RESAMPLES,
     BOOTSTRAP_SEED,
@@ -145,6 +145,30 @@ def parse_overrides(texts: list[str], flag: str, names: tuple[str, ...]) -> Over
     return out
 
 
+def preset_overrides(presets: list[str], names: tuple[str, ...]) -> tuple[Overrides, Overrides]:
+    """The world options and FieldParams values of the PRESETS `presets` (`falconet figures --preset`), per
+    experiment of `names` whose domain a preset covers; a ValueError names an unknown preset or one that covers
+    none of the experiments run."""
+    options: Overrides = {name: {} for name in names}
+    params: Overrides = {name: {} for name in names}
+    domains = {e.name: e.domain for e in EXPERIMENTS}
+    for preset in presets:
+        check_preset(preset)
+        covered = [name for name in names if domains[name] in PRESETS[preset]]
+        if not covered:
+            raise ValueError(f"--preset {preset}: a preset of {', '.join(sorted(PRESETS[preset]))}; no such run here")
+        for name in covered:
+            preset_options, preset_params = preset_settings([preset], domains[name])
+            options[name].update(preset_options)
+            params[name].update(preset_params)
+    return options, params
+
+
+def merged(under: Overrides, over: Overrides) -> Overrides:
+    """Per experiment, the settings of `over` on top of those of `under`."""
+    return {name: {**under.get(name, {}), **over.get(name, {})} for name in {**under, **over}}
+
+
 def configs(
     trials: int,
     seeds: range,
@@ -198,7 +222,7 @@ def run_figures(
 
     `reuse`: a run whose reuse/runs/NAME/summary.json (of an earlier `falconet figures --out REUSE`) records the
     very configuration this command would run (domain, team, sharing, mode, trials, seeds, every learning
-    parameter and domain option) is not run again: its trials.csv and summary.json are copied and its curves
+    parameter and merged world option) is not run again: its trials.csv and summary.json are copied and its curves
     read back. In-process runs are deterministic given their seeds, so this changes nothing but the time (a
     distributed run is copied as it was measured); a run whose configuration differs in anything is run
     afresh. figures.json lists the reused runs.
@@ -215,7 +239,7 @@ def run_figures(
     if fresh:
         results.update(_run_all(fresh, workers))
     for name, config in fresh.items():
-        info = {**config.to_dict(), "params": config.params.to_dict()}
+        info = config.info()
         summaries[name] = write_results(Path(config.out), info, results[name], sum(r.wall_s for r in results[name]))
     labels = {e.name: e.label for e in EXPERIMENTS}
     for stem, column, names in FIGURES:
@@ -259,7 +283,7 @@ def _reusable(run_dir: Path, config: RunConfig) -> tuple[dict[str, Any], list[Se
         "trials": config.trials,
         "seeds": config.seed_list,
         "params": config.params.to_dict(),
-        "domain_options": config.domain_options,
+        "world_options": config.world_options,
     }
     if any(summary.get(k) != v for k, v in wanted.items()) or sorted(trials) != config.seed_list:
         return None

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from launch.config import RunConfig
+from launch.config import RunConfig, preset_settings
 from launch.inprocess import _ignore_sigint, run_seed
 from launch.results import (
     BOOTSTRAP_RESAMPLES,
@@ -93,11 +93,21 @@ def traffic_world(team: int) -> dict[str, Any]:
 
 
 WORLD_RULES: dict[str, Callable[[int], dict[str, Any]]] = {"herding": herding_world, "traffic": traffic_world}
+PINNED: dict[str, tuple[str, ...]] = {"herding": ("flee", "exact-table")}
+"""Per domain, the PRESETS this command and `falconet bench scale` run under: the game and field they were
+measured on (herding: the fleeing sheep in world frames on the exact table, not the herding defaults;
+docs/results.md, "Scaling the team")."""
+
+
+def pinned_params(domain: str) -> dict[str, Any]:
+    """The FieldParams values of `domain`'s PINNED presets."""
+    return preset_settings(PINNED.get(domain, ()), domain)[1]
 
 
 def world_options(domain: str, team: int) -> dict[str, Any]:
-    """The domain options of `domain` for a team of `team` agents, without those equal to the world's defaults
-    (a run at the default team size is the very run `falconet run DOMAIN` makes)."""
+    """The domain options of `domain` for a team of `team` agents: those of its PINNED presets, then the
+    WORLD_RULES' without those equal to the world's defaults (a run at the default team size is the very run
+    `falconet run DOMAIN` with the PINNED presets makes)."""
     from world_server.domains import DOMAINS
 
     defaults = {
@@ -105,7 +115,8 @@ def world_options(domain: str, team: int) -> dict[str, Any]:
         for name, p in inspect.signature(vars(DOMAINS[domain])["__init__"]).parameters.items()
         if p.default is not inspect.Parameter.empty
     }
-    return {k: v for k, v in WORLD_RULES[domain](team).items() if k not in defaults or defaults[k] != v}
+    grown = {k: v for k, v in WORLD_RULES[domain](team).items() if k not in defaults or defaults[k] != v}
+    return {**preset_settings(PINNED.get(domain, ()), domain)[0], **grown}
 
 
 def parse_sizes(text: str) -> tuple[int, ...]:
@@ -142,6 +153,7 @@ def run_config(setting: Setting, team: int, trials: int, seeds: int, out: Path, 
         workers=workers,
         out=str(out / "runs" / f"{setting.name}-n{team}"),
         domain_options=world_options(setting.domain, team),
+        param_overrides=pinned_params(setting.domain),
     )
 
 
@@ -445,7 +457,7 @@ def run_scale(
 
     def done(name: str, results: list[SeedResult]) -> None:
         setting, team, config = plan[name]
-        info = {**config.to_dict(), "params": config.params.to_dict()}
+        info = config.info()
         summary = write_results(Path(config.out), info, results, sum(r.wall_s for r in results))
         summaries[name] = summary
         _say(

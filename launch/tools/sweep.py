@@ -49,7 +49,7 @@ def run_sweep(base: RunConfig, axes: list[tuple[str, list[Any]]], out: Path) -> 
     rows = []
     for i, (setting, config) in enumerate(zip(settings, configs)):
         mine = results[i * base.seeds : (i + 1) * base.seeds]
-        info = {**config.to_dict(), "params": config.params.to_dict()}
+        info = config.info()
         summary = summarize(info, mine, sum(r.wall_s for r in mine))
         rows.append(
             {
