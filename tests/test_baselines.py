@@ -13,12 +13,12 @@ pytestmark = pytest.mark.timeout(60)
 
 def test_herding_baselines_table_and_json(tmp_path, capsys):
     out = tmp_path / "b" / "herding.json"
-    argv = ["baselines", "herding", "--trials", "3", "--first-seed", "20000", "--option", "sheep_model=encircle"]
+    argv = ["baselines", "herding", "--trials", "3", "--first-seed", "20000"]
     assert main([*argv, "--json", str(out), "--replay", str(tmp_path / "team.png")]) == Exit.OK
     assert (tmp_path / "team.png").stat().st_size > 0
     report = json.loads(out.read_text())
     assert report["trials"] == 3 and report["first_seed"] == 20_000
-    assert report["options"] == {"sheep_model": "encircle"}
+    assert report["options"] == {"sheep_model": "encircle", "frame": "ego", "team_weight": 0.25}  # the default game
     rows = {r["policy"]: r for r in report["rows"]}
     assert set(rows) == {"stay", "random", "lone", "team", "ego-shared", "flee-policy"}
     for row in rows.values():
@@ -30,13 +30,18 @@ def test_herding_baselines_table_and_json(tmp_path, capsys):
 
 
 def test_herding_baselines_of_a_bigger_world(tmp_path):
-    """The world options reach the policies: 6 shepherds, 2 sheep on a 24 field; the fleeing sheep's policy
-    corrals sheep there, the stay policy none; lone still tries the first three shepherds."""
+    """The world options reach the policies over the default game: 6 shepherds, 2 fleeing sheep on a 24 field;
+    the fleeing sheep's policy corrals sheep there, the stay policy none; lone still tries the first three
+    shepherds."""
     out = tmp_path / "big.json"
-    argv = ["baselines", "herding", "--trials", "4", "--json", str(out)]
+    argv = ["baselines", "herding", "--trials", "4", "--json", str(out), "--option", "sheep_model=flee"]
     assert main([*argv, "--option", "shepherds=6", "--option", "sheep=2", "--option", "size=24"]) == Exit.OK
     report = json.loads(out.read_text())
-    assert report["options"] == {"shepherds": 6, "sheep": 2, "size": 24}
+    assert report["options"] == {"sheep_model": "flee", "frame": "ego", "team_weight": 0.25} | {
+        "shepherds": 6,
+        "sheep": 2,
+        "size": 24,
+    }
     rows = {r["policy"]: r for r in report["rows"]}
     assert rows["stay"]["corralled"] == 0.0 and rows["flee-policy"]["corralled"] >= 0.5
     assert rows["flee-policy"]["success"] <= rows["flee-policy"]["corralled"]

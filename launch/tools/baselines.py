@@ -13,6 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from launch.config import DOMAIN_OPTIONS, domain_defaults
 from world_server.domains import herding_policies as hp
 from world_server.domains.herding import SHEPHERDS, HerdingWorld
 from world_server.domains.traffic import TrafficWorld
@@ -136,7 +137,8 @@ def run_baselines(
     json_path: Path | None,
     replay: Path | None = None,
 ) -> dict[str, Any]:
-    """Measure `domain`'s baselines, print the table, write the report to `json_path` when given and, for
+    """Measure `domain`'s baselines in the world a default run plays (launch.config.DOMAIN_OPTIONS, NAM sensing)
+    with `options` over it, print the table and the options, write the report to `json_path` when given and, for
     herding, the first trial of the team policy as a GIF (or PNG strip) to `replay`; returns the report."""
     if domain not in MEASURES:
         raise ValueError(f"baselines: no baselines for {domain!r}; choose one of {', '.join(DOMAINS)}")
@@ -147,6 +149,7 @@ def run_baselines(
     first = FIRST_SEEDS[domain] if first_seed is None else first_seed
     if first < 0:
         raise ValueError(f"--first-seed must be >= 0, got {first}")
+    options = {**domain_defaults(DOMAIN_OPTIONS, domain, "nam"), **options}  # the game a default run plays
     rows = MEASURES[domain](trials, first, **options)
     report = {"domain": domain, "trials": trials, "first_seed": first, "options": options, "rows": rows}
     print(f"{domain} baselines: {trials} trials per policy, seeds {first}-{first + trials - 1}, options {options}")
