@@ -53,7 +53,7 @@ from typing import Any, NamedTuple
 import numba
 import numpy as np
 
-from launch.config import DOMAIN_PARAMS
+from launch.config import DOMAIN_PARAMS, HERDING_EXACT_TABLE
 from policy_store import aot, kernels
 from policy_store.field import SNAPSHOT_FORMAT, SNAPSHOT_VERSION, CognitiveField, seal
 from policy_store.field_reference import NumpyField
@@ -123,7 +123,8 @@ class Config(NamedTuple):
 CONFIGS = {
     "generic": Config(PARAMS, STATE_DIM, _uniform_states),
     "minefield": Config(FieldParams().replace(**DOMAIN_PARAMS["minefield"]), 18, _minefield_states),
-    "herding": Config(FieldParams().replace(**DOMAIN_PARAMS["herding"]), 21, _herding_states),
+    # the exact table the herding numbers of docs/performance.md were measured on (the default before issue 15)
+    "herding": Config(FieldParams().replace(**HERDING_EXACT_TABLE), 21, _herding_states),
 }
 
 
