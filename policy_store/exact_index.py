@@ -129,9 +129,27 @@ class ExactStateIndex:
     def move(self, j: int, template: np.ndarray) -> None:
         """Node j's state template is now `template`."""
         key = template.tobytes()
+        if self._bytes[self._node_slot[j]] != key:
+            self._move(j, template, key)
+
+    def write(self, nodes: np.ndarray, templates: np.ndarray) -> None:
+        """Node nodes[i]'s state template is now templates[i] (K rows), in order: `add` for the next node, `move`
+        for any other. A replica's delta mostly rewrites nodes whose template stays, which cost one comparison."""
+        raw, size = templates.tobytes(), templates.shape[1] * templates.itemsize
+        slots, keys = self._node_slot, self._bytes
+        for i, j in enumerate(nodes.tolist()):
+            key = raw[i * size : (i + 1) * size]
+            if j == len(slots):
+                slots.append(-1)
+                self._place(j, templates[i], key)
+            elif keys[slots[j]] != key:
+                self._move(j, templates[i], key)
+
+    # ------------------------------------------------------------------ internals
+
+    def _move(self, j: int, template: np.ndarray, key: bytes) -> None:
+        """Node j leaves its key for `key`, another one."""
         old = self._node_slot[j]
-        if self._bytes[old] == key:
-            return
         nodes = self._nodes[old]
         nodes.remove(j)
         if nodes:
@@ -139,8 +157,6 @@ class ExactStateIndex:
         else:
             self._drop(old)
         self._place(j, template, key)
-
-    # ------------------------------------------------------------------ internals
 
     def _place(self, j: int, template: np.ndarray, key: bytes) -> None:
         slot = self._slot_of.get(key)

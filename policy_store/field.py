@@ -256,16 +256,6 @@ class CognitiveField:
         assert self._index is not None
         return self._index.candidates(xs.tobytes())
 
-    def _node_written(self, j: int) -> None:
-        """Keep the exact-state index in step after node j's state template was written other than by learn()
-        (j == n_nodes - 1 for a node just committed that way)."""
-        if self._index is None:
-            return
-        if j == len(self._index):
-            self._index.add(j, self._ws[:, j])
-        else:
-            self._index.move(j, self._ws[:, j])
-
     def _reset_row(self, j: int) -> None:
         """Make column j the uncommitted node: all weights 1, value initial_q."""
         self._k.reset(self._w, self._support, self.state_dim, self.n_actions, j, self._pv)
@@ -310,27 +300,26 @@ class CognitiveField:
         cached rows; j == n_nodes commits it as a new node, as learn() does (docs/distributed.md, "Replicas")."""
         self.set_nodes([j], [weights])
 
-    def set_nodes(self, nodes: list[int], weights: list[np.ndarray]) -> None:
-        """set_node for each (node, weights) pair in order (a replica's delta), with one range check of all the
-        weights; a ValueError leaves the field unchanged."""
+    def set_nodes(self, nodes: ArrayLike, weights: ArrayLike) -> None:
+        """set_node for each (node, weights) pair in order (a replica's delta: K indices and K rows of weights),
+        as one compiled call after one range check of all the weights; a ValueError leaves the field unchanged."""
         width = self.state_dim + self.n_actions + 2
-        w = np.asarray(weights, _DTYPE) if nodes else np.empty((0, width))
-        if w.shape != (len(nodes), width) or (w.size and not (w.min() >= 0.0 and w.max() <= 1.0)):  # NaN fails too
+        idx = np.ascontiguousarray(nodes, np.int64).reshape(-1)
+        w = np.ascontiguousarray(weights, _DTYPE) if len(idx) else np.empty((0, width))
+        if w.shape != (len(idx), width) or not self._k.in_unit(w.ravel()):  # NaN fails too
             raise ValueError(f"node weights must be {width} values in [0, 1] each, got shape {w.shape}")
-        n = self._n
-        for j in nodes:
-            if not 0 <= j <= n:
-                raise ValueError(f"node {j} out of range [0, {n}]")
-            n += j == n
-        if n + 1 > self._cap:
-            self._grow(max(2 * self._cap, n + 1))
-        for j, row in zip(nodes, w):
-            self._w[:width, j] = row
-            kernels.refresh(self._w, self._support, self.state_dim, self.n_actions, j, self._pv)
-            self._node_written(j)
-            if j == self._n:
-                self._n += 1
-                self._reset_row(self._n)
+        if self._n + len(idx) + 1 > self._cap:
+            self._grow(max(2 * self._cap, self._n + len(idx) + 1))
+        n = self._k.write_nodes(self._w, self._support, self.state_dim, self.n_actions, self._n, idx, w, self._pv)
+        if n < 0:
+            n = self._n
+            for j in idx.tolist():
+                if not 0 <= j <= n:
+                    raise ValueError(f"node {j} out of range [0, {n}]")
+                n += j == n
+        if self._index is not None:
+            self._index.write(idx, w[:, : self.state_dim])
+        self._n = n
 
 
 def _check_state(x: np.ndarray, state_dim: int) -> np.ndarray:

@@ -170,6 +170,32 @@ def refresh_all(w: np.ndarray, sup: np.ndarray, s: int, a: int, n: int, pv: np.n
 
 
 @njit(cache=True)
+def write_nodes(
+    w: np.ndarray, sup: np.ndarray, s: int, a: int, n: int, nodes: np.ndarray, rows: np.ndarray, pv: np.ndarray
+) -> int:
+    """Give node nodes[i] the templates rows[i] (w_S, w_A, w_R: s + a + 2 values), in order, and refresh() it; an
+    index equal to the committed count at its turn commits the node and makes the next column the uncommitted
+    one (reset). Returns the new committed count, or -1, with nothing written, when an index is negative or
+    beyond the count at its turn. The buffer must have room for n + len(nodes) + 1 columns (a replica's delta)."""
+    m = n
+    for i in range(nodes.shape[0]):
+        j = nodes[i]
+        if j < 0 or j > m:
+            return -1
+        if j == m:
+            m += 1
+    for i in range(nodes.shape[0]):
+        j = nodes[i]
+        for k in range(s + a + 2):
+            w[k, j] = rows[i, k]
+        refresh(w, sup, s, a, j, pv)
+        if j == n:
+            n += 1
+            reset(w, sup, s, a, n, pv)
+    return n
+
+
+@njit(cache=True)
 def reset(w: np.ndarray, sup: np.ndarray, s: int, a: int, j: int, pv: np.ndarray) -> None:
     """Make column j the uncommitted node: all weights 1, value initial_q."""
     for k in range(s + a + 2):
@@ -748,9 +774,9 @@ SIGNATURES = {
     "direct_access": f"int64({_F2}, {_U2}, int64, {_F1}, int64, {_F1}, {_I1}, boolean)",
     "refresh_all": f"void({_F2}, {_U2}, int64, int64, int64, {_F1})",
     "reset": f"void({_F2}, {_U2}, int64, int64, int64, {_F1})",
-    "refresh": f"void({_F2}, {_U2}, int64, int64, int64, {_F1})",
+    "write_nodes": f"int64({_F2}, {_U2}, int64, int64, int64, {_I1}, {_F2}, {_F1})",
 }
-"""The entry points Python calls (`Kernels`, and `refresh` directly), with the one signature each is compiled
+"""The entry points Python calls (`Kernels`), with the one signature each is compiled
 for; the ahead-of-time module exports exactly these (policy_store/aot.py)."""
 READ_ALL_SIGNATURE = f"float64({_F2}, int64, int64, int64)"
 
@@ -770,7 +796,7 @@ class Kernels:
     direct_access: Callable[..., int]
     refresh_all: Callable[..., None]
     reset: Callable[..., None]
-    refresh: Callable[..., None]
+    write_nodes: Callable[..., int]
 
     def __init__(self) -> None:
         for name, signature in SIGNATURES.items():

@@ -183,7 +183,7 @@ class Replica:
         self.ensure(delta.state_dim, delta.n_actions)
         field = self.field
         assert field is not None
-        field.set_nodes([nd.node for nd in delta.nodes], [nd.weights for nd in delta.nodes])
+        field.set_nodes(delta.nodes, delta.weights)
         self.seq = delta.seq
         self.deltas += 1
         self._ack(delta.applied.get(self.source, 0))
@@ -195,10 +195,10 @@ class Replica:
         if field is not None and (field.state_dim, field.n_actions) != (delta.state_dim, delta.n_actions):
             return False
         n = field.n_nodes if field is not None else 0
-        for nd in delta.nodes:
-            if nd.node > n:
+        for j in delta.nodes.tolist():
+            if j > n:
                 return False
-            n += nd.node == n
+            n += j == n
         return n == delta.n_nodes
 
     def resync(self) -> None:

@@ -43,7 +43,6 @@ from wire import (
     Keys,
     Learn,
     LearnBatch,
-    NodeDelta,
     PredictReply,
     PredictRequest,
     Snapshot,
@@ -465,7 +464,8 @@ class PolicyStore:
             field = self.fields[name]
             order = list(nodes)
             n = self._published_n.get(name, 0)
-            size = max(1, min(MAX_DELTA_NODES, DELTA_WEIGHT_BYTES // (8 * (field.state_dim + field.n_actions + 2))))
+            width = field.state_dim + field.n_actions + 2
+            size = max(1, min(MAX_DELTA_NODES, DELTA_WEIGHT_BYTES // (8 * width)))
             for start in range(0, max(len(order), 1), size):
                 part = order[start : start + size]
                 n = max([n, *(j + 1 for j in part)])
@@ -477,7 +477,8 @@ class PolicyStore:
                     field.state_dim,
                     field.n_actions,
                     n,
-                    [NodeDelta(j, field.node_weights(j)) for j in part],
+                    np.array(part, np.uint32),
+                    np.array([field.node_weights(j) for j in part]).reshape(len(part), width),
                     sources if start == 0 else {},
                 )
                 self.deltas += 1

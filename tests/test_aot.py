@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # A random stream through every entry point, printed as one digest per kind of operation: predict and
 # predict_many on a generalising (minefield) and an indexed (herding, state vigilance 1) field, learn, direct
-# access, snapshot rebuild (refresh_all) and set_nodes (refresh), the exact index's key relations, and the
+# access, snapshot rebuild (refresh_all) and set_nodes (write_nodes), the exact index's key relations, and the
 # learner's greedy choice on Q values with ties.
 STREAM = r"""
 import hashlib, json, sys

@@ -55,7 +55,6 @@ from wire import (
     Learn,
     LearnBatch,
     Learned,
-    NodeDelta,
     Obs,
     PredictRequest,
     TrialRecord,
@@ -127,7 +126,7 @@ def _learns(source: str, first: int, n_actions: int) -> bytes:
 
 
 def _delta(field: str) -> bytes:
-    return Delta(field, 1, 1, DIM, N_ACTIONS, 1, [NodeDelta(0, np.ones(DIM + N_ACTIONS + 2))]).encode()
+    return Delta(field, 1, 1, DIM, N_ACTIONS, 1, [0], np.ones((1, DIM + N_ACTIONS + 2))).encode()
 
 
 def _mutate_value(rng: random.Random, value: Any) -> Any:

@@ -16,11 +16,12 @@ import numpy as np
 import pytest
 from helpers import FakeQuery, store_args, wait_tokens
 
+from launch.config import DOMAIN_PARAMS
 from policy_store import service
 from policy_store.field import CognitiveField
 from policy_store.params import FieldParams
 from policy_store.replica import Replica, replica_figures
-from wire import Delta, Keys, LearnBatch, Learned, Membership, NodeDelta, Snapshot, WireError
+from wire import Delta, Keys, LearnBatch, Learned, Membership, Snapshot, WireError
 from wire.invalid import InvalidMessages
 
 PARAMS = FieldParams(rho=(0.5, 0.2, 0.5))
@@ -52,7 +53,7 @@ class Follower:
     def __call__(self, name: str, payload: bytes) -> None:
         delta = Delta.decode(payload, f"delta/{name}")
         assert delta.seq == self.seq + 1, "deltas of a field come in sequence"
-        self.field.set_nodes([nd.node for nd in delta.nodes], [nd.weights for nd in delta.nodes])  # as a replica
+        self.field.set_nodes(delta.nodes, delta.weights)  # as a replica
         assert self.field.n_nodes == delta.n_nodes
         self.seq = delta.seq
         self.applied.update(delta.applied)
@@ -225,35 +226,40 @@ def test_replica_figures_merge_the_processes():
 
 
 def test_delta_problems_are_named():
-    good = Delta("f", 1, 1, 2, 1, 1, [NodeDelta(0, np.ones(5))])
-    assert Delta.decode(good.encode(), "k").nodes[0].weights.tolist() == [1.0] * 5
+    good = Delta("f", 1, 1, 2, 1, 1, [0], np.ones((1, 5)))
+    assert Delta.decode(good.encode(), "k").weights.tolist() == [[1.0] * 5]
     with pytest.raises(ValueError, match="node 2 beyond the 1 committed nodes"):
-        Delta("f", 1, 1, 2, 1, 1, [NodeDelta(2, np.ones(5))])
+        Delta("f", 1, 1, 2, 1, 1, [2], np.ones((1, 5)))
+    with pytest.raises(ValueError, match="field 'weights' must be 1 nodes x 5 float64 values \\(40 bytes\\), got 32"):
+        Delta("f", 1, 1, 2, 1, 1, [0], np.ones(4))
     import msgpack
 
-    raw = msgpack.unpackb(good.encode())
-    raw["nodes"][0][1] = np.ones(4).tobytes()
-    with pytest.raises(WireError, match="nodes\\[0\\]: field 'weights' must be 5 float64 values"):
-        Delta.decode(msgpack.packb(raw), "k")
-    raw["nodes"][0][1] = np.full(5, 2.0).tobytes()
-    with pytest.raises(WireError, match="weights values must lie in \\[0, 1\\]"):
-        Delta.decode(msgpack.packb(raw), "k")
-    # several nodes are checked in one pass; a bad one still gets its own message
+    # the nodes' indices are one uint32 field and their weights one float64 field, checked in one pass; a bad
+    # value is named by its node and its place in the node's row
     rows = np.random.default_rng(7).random((4, 5))
-    many = msgpack.unpackb(Delta("f", 1, 1, 2, 1, 4, [NodeDelta(j, rows[j]) for j in range(4)]).encode())
+    many = msgpack.unpackb(Delta("f", 1, 1, 2, 1, 4, np.arange(4), rows).encode())
+    assert len(many["nodes"]) == 16 and len(many["weights"]) == 4 * 5 * 8
     decoded = Delta.decode(msgpack.packb(many), "k")
-    assert np.array_equal(np.stack([nd.weights for nd in decoded.nodes]), rows)
-    assert all(nd.weights.flags.writeable for nd in decoded.nodes)
-    for bad, match in ((np.nan, "non-finite"), (1.5, "must lie in \\[0, 1\\]; index 3")):
-        row = rows[1].copy()
-        row[3] = bad
-        many["nodes"][1][1] = row.tobytes()
-        with pytest.raises(WireError, match=f"nodes\\[1\\]: .*{match}"):
-            Delta.decode(msgpack.packb(many), "k")
-    many["nodes"][1][1] = rows[1].tobytes()
-    many["nodes"][2][0] = 9
-    with pytest.raises(WireError, match="nodes\\[2\\]: node 9 beyond the 4 committed nodes"):
-        Delta.decode(msgpack.packb(many), "k")
+    assert decoded.nodes.tolist() == [0, 1, 2, 3] and np.array_equal(decoded.weights, rows)
+    assert decoded.weights.flags.writeable
+    for bad in (np.nan, 1.5, -0.5):
+        changed = rows.copy()
+        changed[1, 3] = bad
+        with pytest.raises(WireError, match=f"nodes\\[1\\]: weight 3 is {bad}, not in \\[0, 1\\]"):
+            Delta.decode(msgpack.packb({**many, "weights": changed.tobytes()}), "k")
+    zero = rows.copy()
+    zero[2, 0] = -0.0  # in [0, 1] as the fields compare
+    assert Delta.decode(msgpack.packb({**many, "weights": zero.tobytes()}), "k").weights[2, 0] == 0.0
+    for field, value, match in (
+        ("weights", rows[:3].tobytes(), "field 'weights' must be 4 nodes x 5 float64 values \\(160 bytes\\), got 120"),
+        ("weights", rows.tobytes()[:-3], "field 'weights' must be 4 nodes x 5 float64 values \\(160 bytes\\), got 157"),
+        ("nodes", b"\x00" * 15, "field 'nodes' must be uint32 values \\(4 bytes each\\), got 15 bytes"),
+        ("nodes", np.array([0, 1, 9, 3], "<u4").tobytes(), "nodes\\[2\\]: node 9 beyond the 4 committed nodes"),
+        ("nodes", b"\x00" * 4 * 1025, "Expected `bytes` of length <= 4096 - at `\\$.nodes`"),
+        ("nodes", [[0, rows[0].tobytes()]], "Expected `bytes`, got `array` - at `\\$.nodes`"),
+    ):
+        with pytest.raises(WireError, match=match):
+            Delta.decode(msgpack.packb({**many, field: value}), "k")
     with pytest.raises(WireError, match="Expected `int` >= 1 - at `\\$.first`"):
         LearnBatch.decode(msgpack.packb({**msgpack.unpackb(_batch(Keys("r"), "a", "s", 1, [])[2]), "first": 0}), "k")
 
@@ -446,3 +452,20 @@ def test_set_nodes_writes_all_or_nothing():
     with pytest.raises(ValueError, match="values in \\[0, 1\\]"):
         at_once.set_nodes([0, 1], [weights[0], np.full_like(weights[1], np.nan)])
     assert at_once.to_bytes() == before
+
+
+def test_set_nodes_keeps_the_exact_index_of_a_follower():
+    """With state vigilance 1 (herding's params: the exact-state index), a follower that applies each learn's
+    changed node as a delta predicts and learns exactly as the field it follows: the index's commits, moved
+    templates and unchanged rewrites (several nodes per call, a node twice) match the learns' own."""
+    params = FieldParams().replace(**DOMAIN_PARAMS["herding"])
+    rng = np.random.default_rng(3)
+    states = rng.choice(np.linspace(0.0, 1.0, 3), size=(30, STATE_DIM))
+    source, follower = CognitiveField(STATE_DIM, N_ACTIONS, params), CognitiveField(STATE_DIM, N_ACTIONS, params)
+    for _ in range(60):
+        changed = [source.learn(states[rng.integers(30)], int(rng.integers(N_ACTIONS)), rng.random()) for _ in range(4)]
+        changed.append(changed[0])
+        follower.set_nodes(changed, [source.node_weights(j) for j in changed])
+    assert follower.to_bytes() == source.to_bytes()
+    assert np.array_equal(follower.predict_many(states), source.predict_many(states))
+    assert [follower.learn(x, 1, 0.5) for x in states] == [source.learn(x, 1, 0.5) for x in states]

@@ -20,7 +20,6 @@ from wire import (
     Learn,
     LearnBatch,
     Learned,
-    NodeDelta,
     Obs,
     PredictReply,
     PredictRequest,
@@ -350,7 +349,7 @@ def _valid_messages() -> dict[str, tuple[bytes, type]]:
         "trial": (TrialRecord(0, 1, 1.0, 1, 1, 0.1, 0.0).encode(), TrialRecord),
         "control": (Control("done").encode(), Control),
         "learns": (LearnBatch("a.1", 1, 2, 3, [Learned(np.zeros(2), 1, 0.5)]).encode(), LearnBatch),
-        "delta": (Delta("f", 7, 1, 2, 3, 1, [NodeDelta(0, np.ones(7))], {"a.1": 1}).encode(), Delta),
+        "delta": (Delta("f", 7, 1, 2, 3, 1, [0], np.ones((1, 7)), {"a.1": 1}).encode(), Delta),
         "snapshot": (Snapshot("f", 7, 0, b"", {"a.1": 1}).encode(), Snapshot),
     }
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import sys
-from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar, cast, get_args
+from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar, get_args
 
 import msgspec
 import numpy as np
@@ -30,7 +30,10 @@ DELTA_WEIGHT_BYTES = 2 * MIB  # at most this many bytes of weights in one delta 
 MAX_SOURCES = 4096  # learn sources named in one delta or snapshot
 SHOW_MAX = 80  # characters of an offending value shown in a problem's text
 
-_F64, _BOOL = np.dtype("<f8"), np.dtype(np.bool_)
+_F64, _U32, _BOOL = np.dtype("<f8"), np.dtype("<u4"), np.dtype(np.bool_)
+# The bits of 1.0: a float64 whose bits, read as a uint64, are at most these is in [0, 1] (NaN, negative values and
+# those above 1 read higher; so does -0.0, which the float comparison after it accepts). One reduction instead of two.
+_U64, _ONE_BITS = np.dtype("<u8"), np.float64(1.0).view(np.uint64)
 _Sized = tuple[np.ndarray, int]  # a vector and its length
 if TYPE_CHECKING:
     Vector = np.ndarray  # what a vector field holds
@@ -332,19 +335,13 @@ class LearnBatch(Message, tag="learns"):
         self.learns = [_learned(i, m, self.state_dim, self.n_actions, "batch") for i, m in enumerate(self.learns)]
 
 
-class NodeDelta(msgspec.Struct, array_like=True, forbid_unknown_fields=True):
-    """One node a delta changes: its index and its templates w_S, w_A, w_R (float64 x state_dim + n_actions + 2);
-    an index equal to the field's committed count commits a new node. On the wire the pair [node, weights]."""
-
-    node: Count
-    weights: Vector
-
-
 class Delta(Message, tag="delta"):
     """Store -> replicas, put on store/delta/<field>: what the learns the store applied since the field's
     previous delta changed. `seq` counts the field's deltas from 1 within one store incarnation (`incarnation`,
-    random per store start); `n_nodes` is the committed count after it; `applied` holds, for every source whose
-    learns are in it, the number of that source's last learn applied."""
+    random per store start); `n_nodes` is the committed count after it; `nodes` holds the K indices of the
+    nodes it changes, in order (uint32; an index equal to the committed count at its turn commits a new node),
+    `weights` their templates w_S, w_A, w_R as K rows of state_dim + n_actions + 2 float64 values; `applied`
+    holds, for every source whose learns are in it, the number of that source's last learn applied."""
 
     field: str
     incarnation: Seed
@@ -352,43 +349,36 @@ class Delta(Message, tag="delta"):
     state_dim: StateDim
     n_actions: NActions
     n_nodes: Count
-    nodes: Annotated[list[NodeDelta], Meta(max_length=MAX_DELTA_NODES)]
+    nodes: Annotated[Vector, Meta(max_length=_U32.itemsize * MAX_DELTA_NODES)] = b""
+    weights: Annotated[Vector, Meta(max_length=DELTA_WEIGHT_BYTES)] = b""
     applied: SourceCounts = {}
 
     def __post_init__(self) -> None:
+        """From the wire: the byte counts, the weights in [0, 1] (one check of all) and every index at most
+        n_nodes, then the nodes as an array and the weights as a writable (K, width) copy; from a caller: the
+        arrays converted, their shapes and indices checked."""
         width = self.state_dim + self.n_actions + 2
-        if self._weights_fit(width):
-            return
-        for i, d in enumerate(self.nodes):
-            try:
-                d.weights, _ = _vector(d.weights, width, "weights", unit=True)
-            except ValueError as exc:
-                raise ValueError(f"nodes[{i}]: {exc}") from None
-            if len(d.weights) != width:
-                raise ValueError(f"nodes[{i}]: {len(d.weights)} weights for a node of {width}")
-            if d.node > self.n_nodes:
-                raise ValueError(f"nodes[{i}]: node {d.node} beyond the {self.n_nodes} committed nodes")
-
-    def _weights_fit(self, width: int) -> bool:
-        """The fast path of a delta from the wire: every node's weights as rows of one checked array (one copy,
-        one range check for all); False when any node needs the per-node checks, which name the problem."""
-        nodes = self.nodes
-        raw = [d.weights for d in nodes]
-        if not nodes or any(type(w) is not bytes or len(w) != width * 8 for w in raw):
-            return False
-        if any(d.node > self.n_nodes for d in nodes):
-            return False
-        blob = b"".join(cast(list[bytes], raw))
-        rows = np.frombuffer(blob, _F64).reshape(len(nodes), width)
-        if rows.size <= 512:  # Python is faster than numpy on a few values; a finite sum: all are finite
-            values = rows.ravel().tolist()
-            if not (math.isfinite(sum(values)) and min(values) >= 0.0 and max(values) <= 1.0):
-                return False
-        elif not (rows.min() >= 0.0 and rows.max() <= 1.0):  # NaN fails too
-            return False
-        for d, row in zip(nodes, rows.copy()):
-            d.weights = row
-        return True
+        if type(self.nodes) is not bytes:
+            nodes = np.asarray(self.nodes, _U32).reshape(-1)
+        elif len(self.nodes) % _U32.itemsize:
+            raise ValueError(f"field 'nodes' must be uint32 values (4 bytes each), got {len(self.nodes)} bytes")
+        else:
+            nodes = np.frombuffer(self.nodes, _U32)
+        wire = type(self.weights) is bytes
+        got = len(self.weights) if wire else np.asarray(self.weights, _F64).size * 8
+        if got != len(nodes) * width * 8:
+            raise ValueError(
+                f"field 'weights' must be {len(nodes)} nodes x {width} float64 values "
+                f"({len(nodes) * width * 8} bytes), got {got} bytes"
+            )
+        rows = (np.frombuffer(self.weights, _F64) if wire else np.asarray(self.weights, _F64)).reshape(-1, width)
+        if wire and len(nodes) and rows.view(_U64).max() > _ONE_BITS and not (rows.min() >= 0.0 and rows.max() <= 1.0):
+            bad = int(np.flatnonzero(~((rows >= 0.0) & (rows <= 1.0)))[0])
+            raise ValueError(f"nodes[{bad // width}]: weight {bad % width} is {rows.flat[bad]}, not in [0, 1]")
+        if len(nodes) and int(nodes.max()) > self.n_nodes:
+            i = int(np.argmax(nodes > self.n_nodes))
+            raise ValueError(f"nodes[{i}]: node {nodes[i]} beyond the {self.n_nodes} committed nodes")
+        self.nodes, self.weights = nodes, rows.copy() if wire else rows
 
 
 class Snapshot(Message, tag="snapshot"):
