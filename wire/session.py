@@ -7,8 +7,8 @@ config file is the base; falconet then sets the mode (``peer`` or ``client`` for
 ``router`` for the router), turns multicast scouting off (a stray router on the host must not join a run),
 turns gossip scouting on for routers and peers only (peers learn each other's endpoints from the router and
 link directly; clients send everything through the router), raises the link's queue of data batches to at
-least TX_QUEUE_BATCHES (see configure_runtime), sets Zenoh's shared memory (SHARED_MEMORY), and sets
-the endpoints given on the command line; a peer without ``--listen`` listens on a free port of the address its
+least TX_QUEUE_BATCHES (see configure_runtime), sets Zenoh's shared memory and its threshold (SHARED_MEMORY,
+SHARED_MEMORY_THRESHOLD), and sets the endpoints given on the command line; a peer without ``--listen`` listens on a free port of the address its
 host routes the router's address from (peer_listen). docs/distributed.md, "Transport", says which to use when.
 """
 
@@ -59,6 +59,10 @@ TX_QUEUE_BATCHES = 16
 # pool's ring turns, touches whole: 16-20 MB of every agent's resident memory at 32 agents. Off, MiB messages
 # fill the routers' link queues, which a router on one thread does not survive (see RUNTIME_PROFILES).
 SHARED_MEMORY = True
+# The size above which a message goes through that pool (Zenoh's default: 3 KB). Above every step message (a
+# 32-shepherd delta is 5-8 KB) and below the MiB ones that need the pool: an agent maps the pool but touches only
+# what its snapshots use (docs/performance.md, "Agent memory").
+SHARED_MEMORY_THRESHOLD = 64 * 1024
 
 
 def configure_runtime() -> str | None:
@@ -201,6 +205,9 @@ def make_config(
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(SHARED_MEMORY))
+    conf.insert_json5(
+        "transport/shared_memory/transport_optimization/message_size_threshold", str(SHARED_MEMORY_THRESHOLD)
+    )
     conf.insert_json5("scouting/gossip/enabled", json.dumps(mode != "client"))
     if mode != "client":
         conf.insert_json5("scouting/gossip/multihop", "false")
