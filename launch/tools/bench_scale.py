@@ -208,6 +208,12 @@ def bench_run(domain: str, agents: int, trials: int, out: Path, hosts: int = 1) 
             "p99_max": max((lag["p99"] for lag in lags), default=None),
             "max": max((lag["max"] for lag in lags), default=None),
             "wait_share_mean": float(np.mean([a["wait_share"] for a in replica.values()])) if replica else None,
+            # what each replica receives a step: its share of the agent's CPU grows with the team
+            "deltas_per_step": (
+                float(np.mean([a.get("deltas", 0) for a in replica.values()])) / s["env_steps"]
+                if replica and s.get("env_steps")
+                else None
+            ),
         },
     }
 
@@ -282,17 +288,18 @@ def format_scale(result: dict[str, Any]) -> str:
     lines.append(f"agent kernels: {result['kernels']}")
     lines.append(
         "domain   agents | decisions/s | CPU ms per decision: agents  world  store router  total | "
-        "agent MB: RSS mean/max, USS mean | store cores | lag p99/max | missing"
+        "agent MB: RSS mean/max, USS mean | store cores | lag p99/max | deltas/step | missing"
     )
     for r in result["runs"]:
         c, mem, lag = r["cpu_per_decision"], r["memory_mb"].get("agents", {}), r["replica_lag"]
         cpu = " ".join(f"{c.get(k + '_ms', 0.0):6.3f}" for k in ("agents", "world", "store", "router", "total"))
         store = "   n/a" if r["store_cores"] is None else f"{r['store_cores']:6.2f}"
         lag_text = "n/a" if lag["max"] is None else f"{lag['p99_max']:g}/{lag['max']:g}"
+        per_step = "n/a" if lag.get("deltas_per_step") is None else f"{lag['deltas_per_step']:.2f}"
         lines.append(
             f"{r['domain']:<8} {r['agents']:>6} | {r['decisions_per_s']:11,.0f} | {' ' * 20}{cpu} | "
             f"{mem.get('rss_mean', 0.0):12.1f}/{mem.get('rss_max', 0.0):5.1f}, {mem.get('uss_mean', 0.0):5.1f} | {store:>11} | {lag_text:>11} | "
-            f"{r['missing']:>7}"
+            f"{per_step:>11} | {r['missing']:>7}"
         )
     lines.append("")
     lines.append("acceptance")
