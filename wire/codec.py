@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import sys
-from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar, get_args
+from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar, cast, get_args
 
 import msgspec
 import numpy as np
@@ -39,6 +39,7 @@ if TYPE_CHECKING:
     Vector = np.ndarray  # what a vector field holds
 else:
     Vector = bytes  # what msgspec reads it as; the class's __post_init__ checks it and makes the array
+_NO_VALUES = cast(Vector, b"")  # an empty vector field from the wire (a delta that changes no node)
 _FLOAT_MAX = sys.float_info.max
 
 Trial = Annotated[int, Meta(ge=1, le=MAX_NUMBER)]
@@ -349,8 +350,8 @@ class Delta(Message, tag="delta"):
     state_dim: StateDim
     n_actions: NActions
     n_nodes: Count
-    nodes: Annotated[Vector, Meta(max_length=_U32.itemsize * MAX_DELTA_NODES)] = b""
-    weights: Annotated[Vector, Meta(max_length=DELTA_WEIGHT_BYTES)] = b""
+    nodes: Annotated[Vector, Meta(max_length=_U32.itemsize * MAX_DELTA_NODES)] = _NO_VALUES
+    weights: Annotated[Vector, Meta(max_length=DELTA_WEIGHT_BYTES)] = _NO_VALUES
     applied: SourceCounts = {}
 
     def __post_init__(self) -> None:
