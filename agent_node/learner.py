@@ -56,6 +56,11 @@ class TDFalconLearner:
         self.rng = rng
         self.epsilon = params.epsilon_start
         self._prev: tuple[np.ndarray, int, float] | None = None  # (state, action, Q(state, action))
+        # What every decision reads, looked up once: the TD rule's constants and the shape of Q and of a mask.
+        self._sarsa = params.td_rule == "sarsa"
+        self._reward_scale, self._discount = params.reward_scale, params.discount
+        self._eta, self._bounded = params.eta, params.bounded
+        self._shape = (self.n_actions,)
 
     def start(self, state: np.ndarray, mask: np.ndarray | None = None) -> int:
         """First decision of a trial: no previous transition to learn from."""
@@ -67,9 +72,8 @@ class TDFalconLearner:
     def step(self, reward: float, state: np.ndarray, mask: np.ndarray | None = None) -> int:
         """Learn from (s, a, reward, state) and choose the next action in `state`."""
         action, q_action, best_q = self._choose(self.field.predict(state), mask)
-        p = self.params
-        bootstrap = q_action if p.td_rule == "sarsa" else best_q
-        self._learn_prev(p.reward_scale * reward + p.discount * bootstrap)
+        bootstrap = q_action if self._sarsa else best_q
+        self._learn_prev(self._reward_scale * reward + self._discount * bootstrap)
         self._prev = (state, action, q_action)
         return action
 
@@ -110,9 +114,8 @@ class TDFalconLearner:
 
     def td_update(self, q_sa: float, target: float) -> float:
         """The new value of Q(s, a) given the TD target, in [0, 1] (the bounded or unbounded rule)."""
-        p = self.params
         delta = target - q_sa
-        new = q_sa + p.eta * delta * ((1.0 - q_sa) if p.bounded else 1.0)
+        new = q_sa + self._eta * delta * ((1.0 - q_sa) if self._bounded else 1.0)
         return min(max(new, 0.0), 1.0)
 
     def _learn_prev(self, target: float) -> None:
@@ -123,18 +126,19 @@ class TDFalconLearner:
     def _choose(self, q: np.ndarray, mask: np.ndarray | None) -> tuple[int, float, float]:
         """Epsilon-greedy over valid actions, random tie-break among equal maxima, given Q of every action.
         Returns (action, its Q, the largest valid Q)."""
+        shape = self._shape
         if mask is None:
             valid = _all_actions(self.n_actions)
         else:
-            m = np.asarray(mask)
-            if m.shape != (self.n_actions,):
+            m = mask if type(mask) is np.ndarray else np.asarray(mask)
+            if m.shape != shape:
                 raise ValueError(f"action mask has shape {m.shape}, expected ({self.n_actions},)")
             valid = _valid_actions(m.dtype, m.tobytes())
             if len(valid) == 0:
                 raise ValueError("no valid action: the action mask is all False")
         if type(q) is not np.ndarray or q.dtype is not _F64 or not q.flags.c_contiguous:
             q = np.ascontiguousarray(q, np.float64)  # the kernels' type (a field's own answer already is)
-        if q.shape != (self.n_actions,):
+        if q.shape != shape:
             raise ValueError(f"the field answered Q of shape {q.shape}, expected ({self.n_actions},)")
         best_q, ties, first = _greedy(q, valid)
         rng = self.rng

@@ -58,10 +58,10 @@ class CognitiveField:
         self.params = params if params is not None else FieldParams()
         if not isinstance(self.params, FieldParams):
             raise ValueError(f"params must be a FieldParams, got {type(self.params).__name__}")
-        self._k = kernels.compiled()
         self._pv = kernels.param_vector(self.params)
         self._mode = kernels.predict_mode(self.params)
         self._plain = self._mode == kernels.PREDICT_PLAIN
+        self._bind_kernels()
         self._layout = kernels.Layout(self.state_dim, self.n_actions)
         self._n = 0
         self._cap = 0
@@ -105,17 +105,17 @@ class CognitiveField:
             state = self._state(state)
         out = _EMPTY(self.n_actions)
         if self._plain:
-            ok = self._k.predict_plain(self._w, self._n, state, out, self._scratch)
+            ok = self._predict_plain(self._w, self._n, state, out, self._scratch)
         else:
-            cand = self._candidates(state) if self._indexed_predict else None
+            cand = self._index.candidates(state.tobytes()) if self._indexed_predict else None  # type: ignore[union-attr]
             indexed = cand is not None
-            ok = self._k.predict(
+            ok = self._predict(
                 self._w, self._support, self._n, state, self._pv, self._mode, out,
                 cand if indexed else _NO_CANDIDATES, indexed,
             )  # fmt: skip
-        if not ok:
-            _raise_bad_state(self._state(state))
-        return out
+        if ok:
+            return out
+        _raise_bad_state(self._state(state))
 
     def predict_many(self, states: ArrayLike) -> np.ndarray:
         """predict() for a batch of states (K, state_dim); returns (K, n_actions)."""
@@ -138,18 +138,33 @@ class CognitiveField:
         Returns the index of the node that learned: a committed node that resonated, a node overwritten on a
         perfect state match, or the newly committed node (then n_nodes grows by one).
         """
-        xs = self._state(state)
-        try:
-            a = _check_action(action, self.n_actions)
-            value = _check_unit("q", q)
-        except ValueError:
-            _check_state(xs, self.state_dim)  # a bad state is reported first
-            raise
+        # The usual case (a C-contiguous float64 vector of the right length, an int action in range and a float q
+        # in [0, 1]) skips the converting checks; anything else takes them (the kernel checks the state's range).
+        if (
+            type(state) is _NDARRAY
+            and state.dtype is _DTYPE_OBJ
+            and state.shape == self._shape
+            and state.flags.c_contiguous
+            and type(action) is int
+            and 0 <= action < self.n_actions
+            and type(q) is float
+            and 0.0 <= q <= 1.0
+        ):
+            xs, a, value = state, action, q
+        else:
+            xs = self._state(state)
+            try:
+                a = _check_action(action, self.n_actions)
+                value = _check_unit("q", q)
+            except ValueError:
+                _check_state(xs, self.state_dim)  # a bad state is reported first
+                raise
         if self._n + 2 > self._cap:
             self._grow(2 * self._cap)
-        cand = self._candidates(xs) if self._indexed_learn else None
+        index = self._index
+        cand = index.candidates(xs.tobytes()) if self._indexed_learn else None  # type: ignore[union-attr]
         indexed = cand is not None
-        j = self._k.learn(
+        j = self._learn(
             self._w, self._support, self._n, xs, self.n_actions, a, value, self._pv,
             cand if indexed else _NO_CANDIDATES, indexed,
         )  # fmt: skip
@@ -157,10 +172,10 @@ class CognitiveField:
             _raise_bad_state(xs)
         if j == self._n:
             self._n += 1
-            if self._index is not None:
-                self._index.add(j, xs)  # the new node's w_S is xs, bit for bit
-        elif self._index is not None:
-            self._index.move(j, self._ws[:, j])
+            if index is not None:
+                index.add(j, xs)  # the new node's w_S is xs, bit for bit
+        elif index is not None:
+            index.move(j, self._ws[:, j])
         return int(j)
 
     def direct_access(self, state: ArrayLike) -> int | None:
@@ -280,6 +295,11 @@ class CognitiveField:
         self._scratch = np.empty(capacity)  # the kernels' per-node working row (predict_plain)
         self._bind_views()
 
+    def _bind_kernels(self) -> None:
+        """The process's compiled kernels, and the two entry points of every step bound once."""
+        self._k = kernels.compiled()
+        self._predict_plain, self._predict, self._learn = self._k.predict_plain, self._k.predict, self._k.learn
+
     def _bind_views(self) -> None:
         """Point the per-channel views at the buffer."""
         lay, w = self._layout, self._w
@@ -287,14 +307,15 @@ class CognitiveField:
         self._inv_s, self._act, self._q = w[lay.inv_s], w[lay.act], w[lay.q]
 
     _VIEWS = ("_ws", "_wa", "_wr", "_norm", "_inv_s", "_act", "_q")
+    _KERNELS = ("_k", "_predict_plain", "_predict", "_learn")
 
     def __getstate__(self) -> dict[str, Any]:
         """Pickle and deepcopy state: the buffers, without the views into them and the compiled entry points."""
-        return {k: v for k, v in self.__dict__.items() if k != "_k" and k not in self._VIEWS}
+        return {k: v for k, v in self.__dict__.items() if k not in self._KERNELS and k not in self._VIEWS}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
-        self._k = kernels.compiled()
+        self._bind_kernels()
         self._bind_views()
 
     # ------------------------------------------------------------------ one node's row (replicas)
