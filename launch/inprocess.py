@@ -93,11 +93,13 @@ def play_trial(env, team: Team, world_seed: int, frames: list[str] | None = None
     if frames is not None:
         frames.append(env.text())
     actions = {a: learners[a].start(obs[a], infos[a]["action_mask"]) for a in env.agents}
+    visited = team.visited
+    seen = None if visited is None else {a: visited[team.field_of[a]].add for a in learners}  # per agent
     decisions, steps, outcomes = len(actions), 0, []
     while actions:
-        if team.visited is not None:
+        if seen is not None:
             for agent, action in actions.items():
-                team.visited[team.field_of[agent]].add((obs[agent].tobytes(), action))
+                seen[agent]((obs[agent].tobytes(), action))
         obs, rewards, terminations, truncations, infos = step(actions)
         steps += 1
         if frames is not None:

@@ -270,11 +270,11 @@ class HerdingWorld(ParallelWorld):
             for k in range(self.n_sheep):
                 if self.fate[k] is None:
                     self._move_sheep(k)
-        left = [k for k in range(self.n_sheep) if self.fate[k] is None]
+        flock = self.on_field()
         corralled = self.fate.count("corral") / self.n_sheep
-        terminated = not left
+        terminated = not flock
         truncated = not terminated and self.steps >= self.max_steps
-        targets = self.targets()
+        targets = self.targets(flock)
         if terminated or truncated:
             rewards = [corralled] * len(shepherds)
         else:
@@ -282,7 +282,7 @@ class HerdingWorld(ParallelWorld):
             if self.hybrid != 1.0 or self.progress:
                 shaping = self.sheep_potential() - potential if self.progress else 0.0
                 rewards = [self.hybrid * r + shaping for r in rewards]
-        obs, infos = self._observations(targets), self._infos()
+        obs, infos = self._observations(targets), self._infos(flock)
         agents = self.agents
         if terminated or truncated:
             success = corralled == 1.0
@@ -306,10 +306,11 @@ class HerdingWorld(ParallelWorld):
         """The cells of the sheep still on the field."""
         return [c for c, f in zip(self.flock, self.fate) if f is None]
 
-    def targets(self) -> tuple[tuple[int, int], ...]:
+    def targets(self, flock: list[tuple[int, int]] | None = None) -> tuple[tuple[int, int], ...]:
         """Each shepherd's target T: its nearest sheep still on the field (Chebyshev; ties: the lower index);
-        the first sheep's cell when none is left."""
-        flock = self.on_field()
+        the first sheep's cell when none is left. `flock`: on_field(), when the caller has it."""
+        if flock is None:
+            flock = self.on_field()
         if len(flock) <= 1:
             return (flock[0] if flock else self.flock[0],) * len(self.shepherds)
         return tuple(flock[j] for j in nearest_cells(tuple(self.shepherds), tuple(flock)))
@@ -366,9 +367,12 @@ class HerdingWorld(ParallelWorld):
         shepherd."""
         return [_MASKS[code] for code in self._mask_codes()]
 
-    def _mask_codes(self) -> list[int]:
-        """Per shepherd, its valid moves 1..4 (N, E, S, W) as the bits 0..3 of an int; stay is always valid."""
-        occupied = {OFF_FIELD, *self.on_field(), *self.shepherds}  # a move never targets the mover's own cell
+    def _mask_codes(self, flock: list[tuple[int, int]] | None = None) -> list[int]:
+        """Per shepherd, its valid moves 1..4 (N, E, S, W) as the bits 0..3 of an int; stay is always valid.
+        `flock`: on_field(), when the caller has it."""
+        if flock is None:
+            flock = self.on_field()
+        occupied = {OFF_FIELD, *flock, *self.shepherds}  # a move never targets the mover's own cell
         neighbours = _neighbours(self.size)
         codes = []
         for pos in self.shepherds:
@@ -411,8 +415,8 @@ class HerdingWorld(ParallelWorld):
             states = np.take_along_axis(states, self._columns, axis=1)
         return dict(zip(self.possible_agents, states))
 
-    def _infos(self) -> dict[str, dict[str, Any]]:
-        codes = self._mask_codes()
+    def _infos(self, flock: list[tuple[int, int]] | None = None) -> dict[str, dict[str, Any]]:
+        codes = self._mask_codes(flock)
         if self._columns is not None:  # ego frames
             codes = [ego[code] for ego, code in zip(self._ego_codes, codes)]
         if self.team == "joint":
