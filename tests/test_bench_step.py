@@ -22,8 +22,9 @@ def test_bench_step_rows_split_every_configuration(tmp_path, capsys) -> None:
         for part in PARTS:
             assert math.isfinite(row[f"{part}_us"]) and row[f"{part}_us"] >= 0
         assert row["field_us"] > 0 and row["sensing_us"] > 0
+        assert math.isfinite(row["first_trial_ms"]) and row["first_trial_ms"] > 0
     printed = capsys.readouterr().out
-    assert "herding-joint" in printed and "learner/dec" in printed
+    assert "herding-joint" in printed and "learner/dec" in printed and "first ms" in printed
 
 
 def test_bench_step_same_trials_in_both_passes() -> None:

@@ -2,8 +2,10 @@
 
 For each configuration (minefield, herding with NAM, CAT and joint sensing, traffic with 4 vehicles) one seed
 plays a fixed number of trials twice with the in-process runner's own pieces (RunConfig, build_team and
-play_trial). The first pass is untimed inside: it gives steps/s (wall clock) and the CPU time per step. The
-second pass, the same trials again from a fresh team, times every part of a step:
+play_trial), after one warm-up trial from a throwaway team whose CPU time is reported on its own ("first ms":
+in a fresh process it loads the world's compiled kernels from numba's cache, which the passes would otherwise
+count as step time). The first pass is untimed inside: it gives steps/s (wall clock) and the CPU time per
+step. The second pass, the same trials again from a fresh team, times every part of a step:
 - sensing: the world's observation method (the NAM / CAT / joint state, the minefield sonar),
 - world: env.reset and env.step without their sensing (moves, rules, rewards, masks),
 - field: the fields' predict and learn calls,
@@ -107,6 +109,15 @@ def _instrument(env: Any, domain: str, team: Team, clock: Clock) -> None:
             setattr(learner, name, clock.timed("learner", getattr(learner, name), inner=("field",)))
 
 
+def _warm_up(config: RunConfig) -> float:
+    """CPU seconds of trial 1 of seed SEED played by a throwaway world and team (the process's first calls of
+    this configuration's kernels)."""
+    env = make(config.domain, **config.world_options)
+    start = clock()
+    play_trial(env, build_team(config, env, SEED), trial_seed(SEED, 1))
+    return clock() - start
+
+
 def _play(config: RunConfig, trials: int, timers: Clock | None) -> tuple[float, float, int, int]:
     """Play `trials` trials of seed SEED from a fresh team: (wall seconds, CPU seconds, env steps, decisions)."""
     env = make(config.domain, **config.world_options)
@@ -126,6 +137,7 @@ def bench_config(name: str, trials: int) -> dict[str, Any]:
     per decision) from the timed pass."""
     domain, kwargs = CONFIGS[name]
     config = RunConfig(domain, trials=trials, **kwargs)
+    first = _warm_up(config)
     wall, cpu, steps, decisions = _play(config, trials, None)
     inside, outside = timer_cost()
     timers = Clock()
@@ -146,6 +158,7 @@ def bench_config(name: str, trials: int) -> dict[str, Any]:
         "decisions": decisions,
         "steps_per_s": steps / wall,
         "cpu_us_per_step": 1e6 * cpu / steps,
+        "first_trial_ms": 1e3 * first,
     }
     row.update({f"{p}_us": 1e6 * max(shares[p], 0.0) / steps for p in PARTS})
     row["learner_us_per_decision"] = 1e6 * max(shares["learner"], 0.0) / decisions
@@ -154,15 +167,16 @@ def bench_config(name: str, trials: int) -> dict[str, Any]:
 
 def format_table(rows: list[dict[str, Any]]) -> str:
     header = f"{'config':<14} {'steps':>7} {'steps/s':>9} {'cpu us':>8}" + "".join(f" {p:>8}" for p in PARTS)
-    lines = [header + f" {'learner/dec':>11}"]
+    lines = [header + f" {'learner/dec':>11} {'first ms':>8}"]
     for r in rows:
         shares = "".join(f" {r[p + '_us']:>8.1f}" for p in PARTS)
         lines.append(
             f"{r['config']:<14} {r['steps']:>7} {r['steps_per_s']:>9.0f} {r['cpu_us_per_step']:>8.1f}"
-            f"{shares} {r['learner_us_per_decision']:>11.1f}"
+            f"{shares} {r['learner_us_per_decision']:>11.1f} {r['first_trial_ms']:>8.1f}"
         )
     lines.append(
-        "steps/s: wall clock; the rest: CPU µs per env step (learner/dec: per decision); "
+        "steps/s: wall clock; the rest: CPU µs per env step (learner/dec: per decision), but first ms: CPU ms of "
+        "the warm-up trial; "
         f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs"
     )
     return "\n".join(lines)
