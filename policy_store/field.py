@@ -27,6 +27,7 @@ SNAPSHOT_FORMAT = "falconet.cognitive_field"
 SNAPSHOT_VERSION = 1
 _DTYPE = np.float64
 _DTYPE_OBJ = np.dtype(_DTYPE)
+_F64_SCALAR = np.float64
 _NDARRAY, _EMPTY = np.ndarray, np.empty  # one global look-up each in predict instead of two
 _NO_CANDIDATES = np.empty(0, np.int64)
 
@@ -138,8 +139,9 @@ class CognitiveField:
         Returns the index of the node that learned: a committed node that resonated, a node overwritten on a
         perfect state match, or the newly committed node (then n_nodes grows by one).
         """
-        # The usual case (a C-contiguous float64 vector of the right length, an int action in range and a float q
-        # in [0, 1]) skips the converting checks; anything else takes them (the kernel checks the state's range).
+        # The usual case (a C-contiguous float64 vector of the right length, an int action in range and a float
+        # or numpy float64 q in [0, 1]) skips the converting checks; anything else takes them (the kernel checks
+        # the state's range).
         if (
             type(state) is _NDARRAY
             and state.dtype is _DTYPE_OBJ
@@ -147,7 +149,7 @@ class CognitiveField:
             and state.flags.c_contiguous
             and type(action) is int
             and 0 <= action < self.n_actions
-            and type(q) is float
+            and (type(q) is float or type(q) is _F64_SCALAR)
             and 0.0 <= q <= 1.0
         ):
             xs, a, value = state, action, q
