@@ -101,8 +101,13 @@ class CognitiveField:
         vigilances run one resonance search per action, sharing the state term.
         """
         # The usual case, a float64 vector, goes straight to the kernels, which check its length and range
-        # (and take any stride); anything else is converted and checked first.
-        if type(state) is not _NDARRAY or state.dtype is not _DTYPE_OBJ or state.ndim != 1:
+        # (and take any stride); anything else is converted and checked first. A float64 dtype need not be numpy's
+        # own instance (arrays made by numba kernels, the worlds' observations, carry an equal copy): `is`, then ==.
+        if (
+            type(state) is not _NDARRAY
+            or state.ndim != 1
+            or (state.dtype is not _DTYPE_OBJ and state.dtype != _DTYPE_OBJ)
+        ):
             state = self._state(state)
         out = _EMPTY(self.n_actions)
         if self._plain:
@@ -144,7 +149,7 @@ class CognitiveField:
         # the state's range).
         if (
             type(state) is _NDARRAY
-            and state.dtype is _DTYPE_OBJ
+            and (state.dtype is _DTYPE_OBJ or state.dtype == _DTYPE_OBJ)  # see predict
             and state.shape == self._shape
             and state.flags.c_contiguous
             and type(action) is int
@@ -260,7 +265,7 @@ class CognitiveField:
     def _state(self, state: Any) -> np.ndarray:
         """The state as a C-contiguous float64 vector of the right shape (the range is checked by the kernels,
         which report a bad one by their return value)."""
-        if type(state) is np.ndarray and state.dtype is _DTYPE_OBJ and state.shape == self._shape:
+        if type(state) is np.ndarray and _is_f64(state.dtype) and state.shape == self._shape:
             if state.flags.c_contiguous:
                 return state  # the usual case, without asarray's argument handling
         x = np.asarray(state, dtype=_DTYPE)
@@ -354,6 +359,11 @@ class CognitiveField:
             if j == self._n:
                 self._n += 1
                 self._reset_row(self._n)
+
+
+def _is_f64(dtype: np.dtype) -> bool:
+    """Whether `dtype` is native float64: numpy's own instance (the usual case, one identity test) or an equal one."""
+    return dtype is _DTYPE_OBJ or dtype == _DTYPE_OBJ
 
 
 def _check_state(x: np.ndarray, state_dim: int) -> np.ndarray:
