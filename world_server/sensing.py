@@ -84,35 +84,68 @@ def _write_agent_state(
         out[12 + BEARING_OF_SIGNS[3 * sx + sy + 4]] = 1.0
 
 
+# The state kernels write into a zeroed array the caller allocates: a kernel that returned a new array would
+# cost numba an unpickle of the array's type per call (about 0.7 us), and its arrays would carry a copy of the
+# float64 dtype instead of numpy's own, which fast paths that test the dtype by identity miss.
+
+
 @njit(cache=True)
 def _agent_state(
-    i: int, team: tuple, tx: float, ty: float, sigma: float, epsilon: float, whole_team: bool, extra: np.ndarray
-) -> np.ndarray:
-    """The NAM or CAT state of agent i (_write_agent_state), followed by the floats of `extra`."""
-    out = np.zeros(NAM_DIM + extra.size)
+    out: np.ndarray,
+    i: int,
+    team: tuple,
+    tx: float,
+    ty: float,
+    sigma: float,
+    epsilon: float,
+    whole_team: bool,
+    extra: np.ndarray,
+) -> None:
+    """Write the NAM or CAT state of agent i (_write_agent_state), followed by the floats of `extra`, into out
+    (NAM_DIM + extra.size zeros)."""
     _write_agent_state(out, i, team, tx, ty, sigma, epsilon, whole_team)
     out[NAM_DIM:] = extra
-    return out
 
 
 @njit(cache=True)
 def _team_states(
-    team: tuple, targets: tuple, sigma: float, epsilon: float, whole_team: bool, extra: np.ndarray, rows: tuple
-) -> np.ndarray:
-    """Row i: the NAM or CAT state of agent i towards targets[i], followed by row rows[i] of `extra`."""
-    out = np.zeros((len(team), NAM_DIM + extra.shape[1]))
+    out: np.ndarray,
+    team: tuple,
+    targets: tuple,
+    sigma: float,
+    epsilon: float,
+    whole_team: bool,
+    extra: np.ndarray,
+    rows: tuple,
+) -> None:
+    """Write row i of out (len(team) rows of NAM_DIM + extra.shape[1] zeros): the NAM or CAT state of agent i
+    towards targets[i], followed by row rows[i] of `extra`."""
     for i in range(len(team)):
         _write_agent_state(out[i], i, team, targets[i][0], targets[i][1], sigma, epsilon, whole_team)
         out[i, NAM_DIM:] = extra[rows[i]]
-    return out
 
 
 @njit(cache=True)
-def _joint_state(team: tuple, targets: tuple) -> np.ndarray:
-    out = np.zeros(JOINT_MEMBER_DIM * len(team))
+def _joint_state(out: np.ndarray, team: tuple, targets: tuple) -> None:
+    """Write the joint state (JOINT_MEMBER_DIM per member) into out (that many zeros)."""
     for j in range(len(team)):
         dx, dy = targets[j][0] - team[j][0], targets[j][1] - team[j][1]
         _target_part(out, JOINT_MEMBER_DIM * j, dx, dy, False, 0.0, 0.0)
+
+
+def _agent_state_of(
+    i: int, team: tuple, target: Sequence[float], sigma: float, epsilon: float, whole_team: bool, extra: np.ndarray
+) -> np.ndarray:
+    """A new array with the NAM or CAT state of agent i (_agent_state)."""
+    out = np.zeros(NAM_DIM + extra.size)
+    _agent_state(out, i, team, target[0], target[1], sigma, epsilon, whole_team, extra)
+    return out
+
+
+def _joint_state_of(team: tuple, targets: tuple) -> np.ndarray:
+    """A new array with the joint state of `team` towards `targets` (_joint_state)."""
+    out = np.zeros(JOINT_MEMBER_DIM * len(team))
+    _joint_state(out, team, targets)
     return out
 
 
@@ -150,7 +183,7 @@ def nam_state(
     extra: np.ndarray = _NO_EXTRA,
 ) -> np.ndarray:
     """The neighbouring-agent state of agent i (layout in the module docstring), then the floats of `extra`."""
-    return _agent_state(i, _cells(team), target[0], target[1], float(sigma), float(epsilon), False, extra)
+    return _agent_state_of(i, _cells(team), target, float(sigma), float(epsilon), False, extra)
 
 
 def team_states(
@@ -173,7 +206,8 @@ def team_states(
         return np.zeros((0, NAM_DIM + extra.shape[1]))
     if rows is None:
         rows = (0,) * len(team)
-    states = _team_states(team, targets, float(sigma), float(epsilon), cat, extra, rows)
+    states = np.zeros((len(team), NAM_DIM + extra.shape[1]))
+    _team_states(states, team, targets, float(sigma), float(epsilon), cat, extra, rows)
     if team_weight != 1.0:
         states[:, TEAM_PART] *= team_weight
     return states
@@ -181,18 +215,18 @@ def team_states(
 
 def cat_state(i: int, team: Cells, target: Sequence[float], epsilon: float = 0.001) -> np.ndarray:
     """The centre-of-agent-team state of agent i: no cut-off, A_I the centre of the whole team."""
-    return _agent_state(i, _cells(team), target[0], target[1], 0.0, float(epsilon), True, _NO_EXTRA)
+    return _agent_state_of(i, _cells(team), target, 0.0, float(epsilon), True, _NO_EXTRA)
 
 
 def joint_state(team: Cells, target: Sequence[float]) -> np.ndarray:
     """The joint learner's state: every member's target features, concatenated (10 per member)."""
     cells = _cells(team)
-    return _joint_state(cells, ((target[0], target[1]),) * len(cells))
+    return _joint_state_of(cells, ((target[0], target[1]),) * len(cells))
 
 
 def joint_states(team: tuple[tuple[int, int], ...], targets: tuple[tuple[int, int], ...]) -> np.ndarray:
     """joint_state with member j's features towards its own target targets[j] (tuples of (x, y) int tuples)."""
-    return _joint_state(team, targets)
+    return _joint_state_of(team, targets)
 
 
 def joint_action_index(actions: tuple[int, ...], n_actions: int) -> int:

@@ -33,10 +33,12 @@ Cell = tuple[int, int]
 
 
 @njit(cache=True)
-def _observation(blocked: np.ndarray, start: int, heading: int, ray_step: np.ndarray, dx: int, dy: int) -> np.ndarray:
-    """The observation of a vehicle at flat index `start` of `blocked` (the field in its ring, 1 = mine or off
-    the field) with the target at offset (dx, dy). A compiled loop: the rays are most of a step's work."""
-    out = np.zeros(OBS_DIM)
+def _observation(
+    out: np.ndarray, blocked: np.ndarray, start: int, heading: int, ray_step: np.ndarray, dx: int, dy: int
+) -> None:
+    """Write into out (OBS_DIM zeros, allocated by the caller: world_server/sensing.py says why) the observation
+    of a vehicle at flat index `start` of `blocked` (the field in its ring, 1 = mine or off the field) with the
+    target at offset (dx, dy). A compiled loop: the rays are most of a step's work."""
     for k in range(len(SONAR)):
         step = ray_step[(heading + SONAR[k]) % 8]
         d, at = 1, start + step
@@ -47,7 +49,6 @@ def _observation(blocked: np.ndarray, start: int, heading: int, ray_step: np.nda
     if bearing == SAME_PLACE:
         raise ValueError("no target bearing: the vehicle stands on the target")
     out[10 + (bearing - heading) % 8] = 1.0
-    return out
 
 
 class MinefieldWorld(ParallelWorld):
@@ -156,9 +157,11 @@ class MinefieldWorld(ParallelWorld):
         """The 18-float sensory state of the vehicle (layout in the module docstring)."""
         x, y = self.pos
         start = (y + 1) * (self.size + 2) + x + 1
-        return _observation(
-            self._blocked_view, start, self.heading, self._ray_step, self.target[0] - x, self.target[1] - y
+        out = np.zeros(OBS_DIM)
+        _observation(
+            out, self._blocked_view, start, self.heading, self._ray_step, self.target[0] - x, self.target[1] - y
         )
+        return out
 
     def text(self) -> str:
         """Text picture: '.' free, '*' mine, 'T' target, vehicle as an arrow of its heading."""
