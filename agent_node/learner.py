@@ -73,8 +73,7 @@ class TDFalconLearner:
         """Learn from (s, a, reward, state) and choose the next action in `state`."""
         action, q_action, best_q = self._choose(self.field.predict(state), mask)
         bootstrap = q_action if self._sarsa else best_q
-        # float(): a numpy scalar reward (traffic's) would make the TD arithmetic numpy's, the same values slower
-        self._learn_prev(self._reward_scale * float(reward) + self._discount * bootstrap)
+        self._learn_prev(self._reward_scale * reward + self._discount * bootstrap)
         self._prev = (state, action, q_action)
         return action
 

@@ -39,8 +39,8 @@ CONFIGS: dict[str, tuple[str, dict[str, Any]]] = {
     "herding-joint": ("herding", {"sensing": "joint"}),
     "traffic-4": ("traffic", {"domain_options": {"vehicles": 4}}),
 }
-SENSING_METHOD = {"minefield": "observe", "herding": "observations", "traffic": "observations"}
-"""The world method that computes observations, per domain: its time is the sensing share."""
+SENSING_METHOD = {"minefield": "observe", "herding": "_observations", "traffic": "observations"}
+"""The world method that computes observations, per domain, in reset and in step: its time is the sensing share."""
 PARTS = ("world", "sensing", "learner", "field", "loop")
 PARENT = {"world": "loop", "sensing": "world", "learner": "loop", "field": "learner"}
 """The share whose timed call encloses each timed part's calls."""
