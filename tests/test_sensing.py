@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from world_server.domains import make
 from world_server.sensing import (
     NAM_DIM,
     cat_state,
@@ -139,3 +140,18 @@ def test_team_states_are_the_single_agent_states_row_by_row():
                 assert np.array_equal(cat[i], cat_state(i, team, targets[i], 0.01))
             assert nam.flags.writeable and nam.shape == (n, NAM_DIM + 4)
     assert team_states((), (), 2.0, 0.001).shape == (0, NAM_DIM)
+
+
+@pytest.mark.parametrize("domain", ["minefield", "herding", "traffic"])
+def test_world_states_carry_numpys_own_float64_dtype(domain) -> None:
+    """The field's fast paths test a state's dtype by identity first; an array returned by a numba kernel would
+    carry a copy of the dtype (the sensing kernels write into arrays the Python side allocates instead)."""
+    env = make(domain, **({"team": "joint"} if domain == "herding" else {}))
+    obs, _ = env.reset(seed=0)
+    obs2 = env.step({a: 0 for a in env.agents})[0]
+    for state in [*obs.values(), *obs2.values()]:
+        assert state.dtype is np.dtype(np.float64)
+    if domain == "herding":  # NAM as well as joint
+        env = make(domain)
+        obs, _ = env.reset(seed=0)
+        assert all(state.dtype is np.dtype(np.float64) for state in obs.values())
