@@ -64,10 +64,8 @@ DOMAIN_PARAMS: dict[str, dict[str, Any]] = {
         "td_rule": "sarsa",
         "epsilon_decay": 0.006,
     },
+    # All three teams (NAM, CAT, joint) learn on the same field setting, as in the paper.
     "herding": {**HERDING_EXACT_TABLE, **HERDING_GENERALISING},
-    # The joint team keeps the exact table: with a prediction vigilance below 1 each of its decisions is 125
-    # resonance searches (hours a seed), and its generalising field learns nothing either (docs/tuning.md).
-    "herding:joint": HERDING_EXACT_TABLE,
 }
 """Per domain, and per DOMAIN:SENSING where one sensing differs (merged over the domain's; domain_defaults)."""
 

@@ -161,8 +161,8 @@ def test_options_and_params_reach_the_run_config(tmp_path, monkeypatch):
 
 def test_the_herding_defaults_and_presets_reach_the_run_config(tmp_path, capsys, monkeypatch):
     """Herding runs default to the encircling sheep in ego frames on the generalising field (joint: team weight
-    1, the exact table); --preset sets named options and parameters under those given; an unknown preset, or
-    one of another domain, exits 2 naming it."""
+    1, no team part); --preset sets named options and parameters under those given; an unknown preset, or one
+    of another domain, exits 2 naming it."""
     argv = ["run", "herding", "--mode", "inprocess", "--trials", "2", "--out", str(tmp_path / "out")]
     seen = _capture_run(monkeypatch)
     assert main(argv) == Exit.OK
@@ -171,11 +171,11 @@ def test_the_herding_defaults_and_presets_reach_the_run_config(tmp_path, capsys,
     assert nam.params.rho == (0.85, 1.0, 0.0) and nam.params.value_learning == "move"
     assert main([*argv, "--sensing", "joint"]) == Exit.OK
     joint = seen["config"]
-    assert joint.world_options["team_weight"] == 1.0 and joint.params.rho == (1.0, 1.0, 1.0)
+    assert joint.world_options["team_weight"] == 1.0 and joint.params == nam.params
     assert main([*argv, "--preset", "flee", "--preset", "exact-table", "--option", "team_weight=0.5"]) == Exit.OK
     old = seen["config"]
     assert old.world_options == {"sheep_model": "flee", "frame": "world", "team_weight": 0.5, "team": "nam"}
-    assert old.params == joint.params
+    assert old.params.rho == (1.0, 1.0, 1.0) and old.params.value_learning == "widen" and old.params.eta == 0.2
     assert main([*argv, "--preset", "exact-table", "--param", "eta=0.3"]) == Exit.OK
     assert seen["config"].params.eta == 0.3 and seen["config"].params.rho == (1.0, 1.0, 1.0)
     assert main([*argv, "--preset", "nope"]) == Exit.USAGE

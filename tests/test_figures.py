@@ -250,7 +250,7 @@ def test_figures_presets_go_to_the_experiments_of_their_domain() -> None:
         "team": "nam",
     }
     assert runs["herding-cat"].world_options["team_weight"] == 0.5
-    assert runs["herding-nam"].params == runs["herding-joint"].params  # the exact table, joint's default
+    assert runs["herding-nam"].params == runs["herding-joint"].params and runs["herding-nam"].params.rho[0] == 1.0
     assert runs["traffic-shared"].domain_options == {"vehicles": 4} and not runs["traffic-shared"].param_overrides
     with pytest.raises(ValueError, match="a preset of herding; no such run here"):
         preset_overrides(["flee"], select(["traffic"]))
