@@ -205,7 +205,7 @@ def herding_run(tmp_path_factory) -> Path:
     "args,message",
     [
         (["--sharing", "individual"], "--sharing is 'individual' here, 'shared' in the run"),
-        (["--param", "eta=0.3"], "--param eta is 0.3 here, 0.2 in the run"),
+        (["--param", "eta=0.3"], f"--param eta is 0.3 here, {RunConfig('herding').params.eta} in the run"),
         (["--team", "cat"], "--sensing is 'cat' here, 'nam' in the run"),
         (["--seeds", "2"], "--seeds is 2 here, 1 in the run"),
         (["--trials", "10"], "seed 0 has already played 20 trials, more than --trials 10"),

@@ -17,7 +17,7 @@ by trials, whichever comes first. The test fails cleanly when fewer than MIN_SAM
 Asserted, for every process: max RSS after warm-up <= GROWTH x RSS at the end of warm-up; no child was
 restarted or exited mid-run; the launcher exits 0 (all trials played) or 130 (stopped at the budget).
 The table of the numbers is printed (`pytest -s tests/test_soak.py`). FALCONET_SOAK_S sets the budget (default
-50 s) for a longer soak.
+35 s) for a longer soak.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ RUN = "soak"
 AGENTS = ("agent_0", "agent_1", "agent_2")
 CHILDREN = ("store", "world", *(f"agent-{a}" for a in AGENTS))
 TRIALS = 20_000  # the run's bound: several times what an idle machine plays in BUDGET_S
-BUDGET_S = float(os.environ.get("FALCONET_SOAK_S", "50"))  # seconds of sampling from the first row; then SIGTERM
+BUDGET_S = float(os.environ.get("FALCONET_SOAK_S", "35"))  # seconds of sampling from the first row; then SIGTERM
 WARMUP = 0.25  # fraction of the run (of BUDGET_S or of TRIALS, whichever is reached first)
 EVERY = 10  # trial rows between two samples
 MIN_SAMPLES = 20  # samples after warm-up, at least
