@@ -54,10 +54,11 @@ _RUNTIME_MARK = "FALCONET_ZENOH_RUNTIME_SET"  # the ZENOH_RUNTIME value falconet
 # three express puts blocks (until Zenoh's 5 s congestion timeout). falconet's callbacks send no express
 # messages, and the queue is raised to this many batches (Zenoh's maximum) as a margin.
 TX_QUEUE_BATCHES = 16
-# Zenoh's shared memory (transport/shared_memory), on: Zenoh copies every message above 3 KB (a 32-shepherd
-# field's delta, a snapshot) into a 16 MB pool on the host, which each receiving process maps and, as the
-# pool's ring turns, touches whole: 16-20 MB of every agent's resident memory at 32 agents. Off, MiB messages
-# fill the routers' link queues, which a router on one thread does not survive (see RUNTIME_PROFILES).
+# Zenoh's shared memory (transport/shared_memory), on: Zenoh copies every message above the threshold below
+# (a snapshot, a MiB payload) into a 16 MB pool on the host, which each receiving process maps; a process that
+# receives such messages all the time touches the whole pool as its ring turns (16-20 MB of resident memory).
+# Off, MiB messages fill the routers' link queues, which a router on one thread does not survive (see
+# RUNTIME_PROFILES).
 SHARED_MEMORY = True
 # The size above which a message goes through that pool (Zenoh's default: 3 KB). Above every step message (a
 # 32-shepherd delta is 5-8 KB) and below the MiB ones that need the pool: an agent maps the pool but touches only

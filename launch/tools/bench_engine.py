@@ -123,7 +123,7 @@ class Config(NamedTuple):
 CONFIGS = {
     "generic": Config(PARAMS, STATE_DIM, _uniform_states),
     "minefield": Config(FieldParams().replace(**DOMAIN_PARAMS["minefield"]), 18, _minefield_states),
-    # the exact table the herding numbers of docs/performance.md were measured on (the default before issue 15)
+    # the exact table (--preset exact-table), on which the herding numbers of docs/performance.md were measured
     "herding": Config(FieldParams().replace(**HERDING_EXACT_TABLE), 21, _herding_states),
 }
 
