@@ -359,7 +359,7 @@ class AgentNode:
             self._trial = None
             # before the ack: the world's stats query after the trial must see these learns (the ack waits for them)
             if replica is not None:
-                replica.flush(obs.trial, obs.step, urgent=True)
+                replica.flush(obs.trial, obs.step, urgent=True, last=True)
             else:
                 self._remote().flush()
             ack = Act(obs.trial, obs.step, None, learner.epsilon, done=True, invalid=self.invalid.count).encode()

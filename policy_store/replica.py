@@ -111,26 +111,27 @@ class Replica:
         """The learns kept for the next flush."""
         return len(self._unsent)
 
-    def flush(self, trial: int = 0, step: int = 0, urgent: bool = False) -> None:
+    def flush(self, trial: int = 0, step: int = 0, urgent: bool = False, last: bool = False) -> None:
         """Put the kept learns, oldest first, as learn batches of the observation (trial, step) that made them;
         they wait for their acknowledgement. The store coalesces a step's learns of the whole team into one
-        delta; `urgent`: the caller will wait for these, so it publishes their delta at once. While a resync is
-        under way they only wait: the resend after its snapshot carries them, in order."""
+        delta; `urgent`: the caller will wait for these, so it publishes their delta soon; `last`: the trial's
+        last learns of this agent (its later steps do not wait for it). While a resync is under way they only
+        wait: the resend after its snapshot carries them, in order."""
         if not self._unsent:
             return
         first = self.numbered - len(self._unsent) + 1
         learns, self._unsent = self._unsent, []
         self._unacked.extend(enumerate(learns, first))
         if not self._resend_due:
-            self._put(first, learns, trial, step, urgent)
+            self._put(first, learns, trial, step, urgent, last)
 
-    def _put(self, first: int, learns: list[Learned], trial: int, step: int, urgent: bool) -> None:
+    def _put(self, first: int, learns: list[Learned], trial: int, step: int, urgent: bool, last: bool) -> None:
         field = self.field
         assert field is not None  # a learn follows a predict, which needs the field
         dims = (field.state_dim, field.n_actions)
         for start in range(0, len(learns), MAX_LEARNS):
             part = learns[start : start + MAX_LEARNS]
-            batch = LearnBatch(self.source, first + start, *dims, part, trial=trial, step=step, urgent=urgent)
+            batch = LearnBatch(self.source, first + start, *dims, part, trial, step, urgent, last)
             self._publisher.put(batch.encode())
 
     def _ack(self, applied: int) -> None:
@@ -257,7 +258,7 @@ class Replica:
                 if self._unacked:
                     self.resent += len(self._unacked)
                     log.info("sending %d unacknowledged learn(s) again", len(self._unacked))
-                    self._put(self._unacked[0][0], [learned for _, learned in self._unacked], 0, 0, urgent=True)
+                    self._put(self._unacked[0][0], [learned for _, learned in self._unacked], 0, 0, True, False)
             # the deltas that came meanwhile and continue the snapshot; one that does not is dropped with the
             # rest (the next delta fetches a snapshot again), so a stray delta cannot make the replica loop
             buffered, self._buffer = sorted(self._buffer, key=lambda d: d.seq), []

@@ -7,6 +7,7 @@ docs/distributed.md, "Semantics" ("Store threads"), persistence and acknowledgem
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import logging
 import queue
@@ -65,8 +66,10 @@ log = logging.getLogger("falconet.store")
 _PREDICT, _LEARN, _INFO, _STATS, _STOP, _LEARNS, _SNAPSHOT = range(7)
 SNAPSHOT_SUFFIX = ".field"
 MAX_BATCH = 4096
-URGENT_WAIT = 0.002  # seconds without learns of its field after which an urgent delta goes out (serving)
-URGENT_MAX = 0.01  # seconds after which an urgent delta goes out however many learns still come (serving)
+URGENT_MAX = 0.01  # seconds, at least, after which an urgent delta goes out although its step is not complete
+URGENT_CAP = 0.1  # seconds, at most, of that wait (it is the field's step period when that is longer)
+PERIOD_WEIGHT = 0.1  # weight of the latest interval in the mean step period of a field
+TEAM_ABSENCES = 2  # deltas in a row without a source's learns after which it leaves the field's team
 INLINE_MAX_NODES = 1000
 
 
@@ -110,11 +113,18 @@ class PolicyStore:
         self._seq: dict[str, int] = {}  # field -> sequence number of its last delta
         self._changed: dict[str, dict[int, None]] = {}  # field -> nodes changed since its last delta, in order
         self._touched: dict[str, dict[str, int]] = {}  # field -> sources of the learns since its last delta
-        self._expected: dict[str, set[str]] = {}  # field -> the team of a step: sources of its last two deltas
-        self._last_team: dict[str, set[str]] = {}  # field -> sources of its last delta
-        self._round: dict[str, tuple[int, int]] = {}  # field -> latest (trial, step) of the learns since its delta
+        # the team of a step: source -> deltas in a row without its learns (it leaves the team at TEAM_ABSENCES)
+        self._team: dict[str, dict[str, int]] = {}
+        self._latest: dict[str, dict[str, tuple[int, int]]] = {}  # field -> source -> latest (trial, step) sent
+        self._finished: dict[str, dict[str, int]] = {}  # field -> source -> trial whose last learns it has sent
+        self._open: dict[str, tuple[tuple[int, int], bool]] = {}  # field -> (step, strict) the next delta closes
+        self._missing: dict[str, set[str]] = {}  # field -> sources of the team the open step still waits for
+        self._period: dict[str, float] = {}  # field -> mean seconds between the deltas of complete steps
+        self._closed_at: dict[str, float] = {}  # field -> when its last complete step's delta went out
+        self._closed: dict[str, tuple[int, int]] = {}  # field -> the step its last delta closed
         self._urgent: dict[str, tuple[float, float]] = {}  # field -> (since, deadline) of a delta a replica waits for
-        self.urgent_wait = self.urgent_max = 0.0  # serve: URGENT_WAIT, URGENT_MAX (0: urgent deltas go out at once)
+        self.urgent_max = 0.0  # serve: URGENT_MAX (0: urgent deltas go out at once)
+        self.published_by: collections.Counter[str] = collections.Counter()  # why each delta went out
         self._urgent_due = threading.Event()  # wakes the thread that publishes urgent deltas at their deadline
         self._published_n: dict[str, int] = {}  # field -> committed nodes as of its last delta
         self._publish: Callable[[str, bytes], None] | None = None  # (field, payload): set by serve
@@ -187,7 +197,7 @@ class PolicyStore:
             self._publish = lambda name, payload: publishers[name].put(payload)
         stop.on_set(lambda: self._queue.put((_STOP,)))
         if self.policy == "replica":
-            self.urgent_wait, self.urgent_max = URGENT_WAIT, URGENT_MAX
+            self.urgent_max = URGENT_MAX
             stop.on_set(self._urgent_due.set)
             threading.Thread(target=self._publish_urgent, args=(stop,), name="store-urgent", daemon=True).start()
         self._on_fatal = stop.set
@@ -217,13 +227,14 @@ class PolicyStore:
                 self.close()
             log.info(
                 "stopped (%s): %d learns (%d inside predicts, %d skipped as applied before), %d predicts, "
-                "%d deltas; %d requests handled inline, %d batches by the worker; nodes %s",
+                "%d deltas (%s); %d requests handled inline, %d batches by the worker; nodes %s",
                 stop.reason,
                 self.learns,
                 self.piggybacked,
                 self.skipped,
                 self.predicts,
                 self.deltas,
+                ", ".join(f"{n} {reason}" for reason, n in sorted(self.published_by.items())) or "none",
                 self.inline,
                 self.batches,
                 self.node_counts(),
@@ -353,7 +364,7 @@ class PolicyStore:
             self._flush(name, items)
         if standalone:  # standalone learns after the last reply (numbered ones wait for the write of their delta)
             self._durable()
-        self._publish_deltas(self._ready_fields())
+        self._publish_ready()
         if self._small:
             self._update_small()
 
@@ -384,12 +395,7 @@ class PolicyStore:
             )
             return
         if self.policy == "replica":
-            step, round_step = (msg.trial, msg.step), self._round.get(name)
-            if round_step is not None and step > round_step:
-                self._publish_deltas([name])  # the learns of a later step: the last step's delta goes first
-            elif msg.source in self._touched.get(name, ()):  # steps overlap at the store: the source may wait
-                self._mark_urgent(name)
-            self._round[name] = max(step, self._round.get(name, step))
+            self._note_step(name, msg)
         last = msg.first - 1 if known is None else known
         for number, learned in enumerate(msg.learns, msg.first):
             if number <= last:
@@ -401,33 +407,73 @@ class PolicyStore:
         if self.policy == "replica":
             self._changed.setdefault(name, {})
             self._touched.setdefault(name, {})[msg.source] = last
-            if msg.urgent or name in self._urgent:
+            if msg.urgent:
                 self._mark_urgent(name)
 
+    def _note_step(self, name: str, msg: LearnBatch) -> None:
+        """Where the batch's source is in the field's steps, before its learns are applied: the step its
+        field's next delta closes (docs/distributed.md, "Replicas") opens with the first learns since the last
+        delta, and waits for every source of the team that has sent no learns of it or a later step (nor the
+        last learns of its trial). A field's first step, whose team is not known yet, closes when learns of a
+        later step come; a source's second batch since the last delta makes the delta urgent (its replica
+        may wait for the first)."""
+        step = (msg.trial, msg.step)
+        team = self._team.get(name)
+        opened = self._open.get(name)
+        if not team and opened is not None and step > opened[0]:
+            self._publish_deltas([name], "first step")
+            opened = None
+        if msg.source in self._touched.get(name, ()):
+            self._mark_urgent(name)
+        latest = self._latest.setdefault(name, {})
+        if step > latest.get(msg.source, (-1, -1)):
+            latest[msg.source] = step
+        if msg.last:
+            self._finished.setdefault(name, {})[msg.source] = msg.trial
+        if opened is None:
+            closed = self._closed.get(name)
+            opened = self._open[name] = (step, False) if closed is None or step > closed else (closed, True)
+            team = self._team.get(name, {})
+            self._missing[name] = {source for source in team if self._behind(name, source, opened)}
+        else:
+            missing = self._missing[name]
+            if msg.source in missing and not self._behind(name, msg.source, opened):
+                missing.discard(msg.source)
+
+    def _behind(self, name: str, source: str, opened: tuple[tuple[int, int], bool]) -> bool:
+        """Whether the open step still waits for `source`: its latest learns are of an earlier step (or, strict,
+        of the step the last delta closed) and it has not sent the last learns of that step's trial."""
+        (trial, step), strict = opened
+        latest = self._latest.get(name, {}).get(source, (-1, -1))
+        if latest > (trial, step) or (latest == (trial, step) and not strict):
+            return False
+        return self._finished.get(name, {}).get(source) != trial
+
     def _mark_urgent(self, name: str) -> None:
-        """A replica waits for the field's next delta: it goes out when its step is complete, or urgent_wait
-        after the field's latest learns, or urgent_max after the first mark (docs/distributed.md, "Replicas")."""
+        """A replica waits for the field's next delta: it goes out when its step is complete, or urgent_max (or
+        the field's step period, when longer, up to URGENT_CAP) after the first mark (docs/distributed.md,
+        "Replicas")."""
+        if name in self._urgent:
+            return
         now = time.monotonic()
-        marked = self._urgent.get(name)
-        since = now if marked is None else marked[0]
-        self._urgent[name] = (since, min(since + self.urgent_max, now + self.urgent_wait))
-        if marked is None and self.urgent_wait:  # a marked field's deadline only moves later: the thread knows it
+        wait = min(URGENT_CAP, max(self.urgent_max, self._period.get(name, 0.0))) if self.urgent_max else 0.0
+        self._urgent[name] = (now, now + wait)
+        if wait:
             self._urgent_due.set()
 
-    def _ready_fields(self) -> list[str]:
-        """The changed fields whose delta goes out now (docs/distributed.md, "Replicas"): every source of the
-        field's last delta has sent its learns since (the step's team is complete), or its urgent deadline has
-        passed, or no source numbers the learns (not coalesced). A field's first learns wait for a later step's."""
+    def _ready_fields(self) -> list[tuple[str, str]]:
+        """The changed fields whose delta goes out now, with the reason (docs/distributed.md, "Replicas"): every
+        source of the team has sent its learns of the open step (the step is complete), or its urgent deadline
+        has passed, or no source numbers the learns (not coalesced)."""
         ready = []
         for name in self._changed:
-            touched, expected = self._touched.get(name), self._expected.get(name)
             due = self._urgent.get(name, (0.0, None))[1]
-            if (
-                not touched
-                or (expected is not None and expected.issubset(touched))
-                or (due is not None and time.monotonic() >= due)
-            ):
-                ready.append(name)
+            if not self._touched.get(name):
+                ready.append((name, "unnumbered"))
+            elif self._team.get(name) and not self._missing.get(name):
+                ready.append((name, "complete"))
+            elif due is not None and time.monotonic() >= due:
+                ready.append((name, "urgent"))
         return ready
 
     def _publish_urgent(self, stop: StopFlag) -> None:
@@ -437,30 +483,28 @@ class PolicyStore:
             self._urgent_due.wait(timeout)  # a field newly urgent (its deadline may be the earliest) or a deadline
             self._urgent_due.clear()
             with self._busy:
-                self._publish_deltas(self._ready_fields())
+                self._publish_ready()
                 due = min((deadline for _, deadline in self._urgent.values()), default=None)
             timeout = None if due is None else max(0.0, due - time.monotonic())
 
-    def _publish_deltas(self, names: list[str] | None = None) -> None:
+    def _publish_ready(self) -> None:
+        for name, reason in self._ready_fields():
+            self._publish_deltas([name], reason)
+
+    def _publish_deltas(self, names: list[str] | None = None, reason: str = "snapshot") -> None:
         """Publish what changed in each field (of `names`; None: every field) since its last delta, once it is in
         the log (in pieces of at most MAX_DELTA_NODES nodes and DELTA_WEIGHT_BYTES of weights, each with the
-        field's next sequence number); the sources of its learns are the team its next delta waits for."""
+        field's next sequence number); `reason` is counted in published_by."""
         if not self._changed or not self._durable():
             return
         for name in list(self._changed) if names is None else names:
             nodes = self._changed.pop(name, None)
             if nodes is None:
                 continue
+            self.published_by[reason] += 1
             sources = self._touched.pop(name, {})
-            # a step's team: the sources of the last two deltas (a source late for one step stays in it; one
-            # that has left drops out after two), unless one went out early for a waiting replica
-            if name in self._urgent and name in self._expected:
-                self._expected[name].update(sources)
-            else:
-                self._expected[name] = self._last_team.get(name, set()) | set(sources)
-                self._last_team[name] = set(sources)
             self._urgent.pop(name, None)
-            self._round.pop(name, None)
+            self._next_team(name, sources, reason)
             field = self.fields[name]
             order = list(nodes)
             n = self._published_n.get(name, 0)
@@ -488,6 +532,31 @@ class PolicyStore:
                     except Exception as exc:  # the replicas see the gap and fetch a snapshot
                         log.warning("delta %d of field %r not published: %s", seq, name, exc)
             self._published_n[name] = n
+
+    def _next_team(self, name: str, sources: Mapping[str, int], reason: str) -> None:
+        """After a delta of `name` with the learns of `sources`: they are in the team of its next step, and a
+        source absent from TEAM_ABSENCES deltas in a row leaves it; the step period's mean is updated when the
+        delta closed a complete step."""
+        team = self._team.setdefault(name, {})
+        for source in list(team):
+            if source not in sources:
+                team[source] += 1
+                if team[source] >= TEAM_ABSENCES:
+                    del team[source]
+                    self._latest.get(name, {}).pop(source, None)
+                    self._finished.get(name, {}).pop(source, None)
+        team.update(dict.fromkeys(sources, 0))
+        opened = self._open.pop(name, None)
+        self._missing.pop(name, None)
+        if opened is not None:
+            self._closed[name] = opened[0]
+        if reason == "complete":
+            now = time.monotonic()
+            before = self._closed_at.get(name)
+            if before is not None:
+                mean = self._period.get(name, now - before)
+                self._period[name] = mean + PERIOD_WEIGHT * (now - before - mean)
+            self._closed_at[name] = now
 
     def _snapshot_reply(self, query: Any) -> None:
         """The agent's field as it is after every delta published so far, with that delta's sequence number and

@@ -100,8 +100,9 @@ def test_deltas_rebuild_the_store_field_and_a_resend_is_skipped():
 
 def test_a_step_of_a_team_is_one_delta():
     """The store coalesces a field's learns of one step into one delta: it publishes once every source of the
-    last delta has sent its learns of the step, earlier when learns of a later step come or a batch is urgent,
-    so each replica applies O(1) deltas a step whatever the team size; every learn is acknowledged."""
+    team has sent learns of the step or a later one (or its trial's last learns), earlier only for an urgent
+    batch or a source's second batch since the last delta (here at once: urgent_max is 0 outside serve), so
+    each replica applies O(1) deltas a step whatever the team size; every learn is acknowledged."""
     keys = Keys("coalesce")
     team = [f"agent_{i}" for i in range(8)]
     store = service.PolicyStore(keys, dict.fromkeys(team, "shared"), PARAMS)
@@ -111,11 +112,11 @@ def test_a_step_of_a_team_is_one_delta():
     reference = CognitiveField(STATE_DIM, N_ACTIONS, PARAMS)
     first = dict.fromkeys(team, 1)
 
-    def send(agent: str, step: int, urgent: bool = False) -> None:
+    def send(agent: str, step: int, trial: int = 1, urgent: bool = False, last: bool = False) -> None:
         learned = _learns(rng, 1)
         reference.learn(learned[0].state, learned[0].action, learned[0].q)
-        payload = LearnBatch(f"{agent}.1", first[agent], STATE_DIM, N_ACTIONS, learned, 1, step, urgent).encode()
-        store.handle([(service._LEARNS, keys.learns(agent), payload)])  # one arrival each, as inline
+        batch = LearnBatch(f"{agent}.1", first[agent], STATE_DIM, N_ACTIONS, learned, trial, step, urgent, last)
+        store.handle([(service._LEARNS, keys.learns(agent), batch.encode())])  # one arrival each, as inline
         first[agent] += 1
 
     def acked(agents: list[str]) -> dict[str, int]:
@@ -128,22 +129,35 @@ def test_a_step_of_a_team_is_one_delta():
         for agent in reversed(team) if step % 2 else team:
             send(agent, step)
         assert follower.seq == step and follower.last == acked(team)
-    stayed = team[:-1]  # agent_7 has left: step 7 waits for it until step 8's learns come
-    for agent in stayed:
+    for agent in team[:6] + team[7:]:  # agent_6 has no learns of step 7: its step-8 learns close the step
         send(agent, 7)
     assert follower.seq == 6
-    send("agent_3", 8)
-    assert follower.seq == 7 and follower.last == {**acked(stayed), "agent_3.1": first["agent_3"] - 2}
-    for agent in stayed[1:]:  # step 8 still waits for agent_7 (the team is that of the last two steps)
-        if agent != "agent_3":
-            send(agent, 8)
-    send("agent_0", 8)
-    assert follower.seq == 7
-    for agent in stayed:  # step 9 closes step 8; from then on the team is the seven
-        send(agent, 9)
-    assert follower.seq == 9 and follower.last == acked(stayed)
-    send("agent_1", 10, urgent=True)  # its sender waits for it: published at once
-    assert follower.seq == 10 and follower.last == acked(["agent_1"])
+    send("agent_6", 8)
+    assert follower.seq == 7 and follower.last == acked(team)
+    for agent in team[:6] + team[7:]:
+        send(agent, 8)
+    assert follower.seq == 8 and follower.last == acked(team[:6] + team[7:])
+    for agent in team:  # agent_7's trial ends: the trial's later steps do not wait for it
+        send(agent, 9, last=agent == "agent_7")
+    assert follower.seq == 9
+    stayed = team[:-1]
+    for agent in stayed:
+        send(agent, 10)
+    assert follower.seq == 10 and follower.last == acked(stayed)
+    for agent in stayed:  # agent_7 has gone: trial 2 waits for it ...
+        send(agent, 1, trial=2)
+    assert follower.seq == 10
+    send("agent_0", 2, trial=2)  # ... until a source's second batch (its replica may wait for the first)
+    assert follower.seq == 11 and follower.last == {**acked(stayed[1:]), "agent_0.1": first["agent_0"] - 1}
+    for agent in stayed[1:]:  # two deltas without agent_7's learns: the team is the seven
+        send(agent, 2, trial=2)
+    assert follower.seq == 12 and follower.last == acked(stayed[1:])
+    for agent in stayed:
+        send(agent, 3, trial=2)
+    assert follower.seq == 13 and follower.last == acked(stayed)
+    send("agent_1", 4, trial=2, urgent=True)  # its sender waits for it: published at once
+    assert follower.seq == 14 and follower.last == acked(["agent_1"])
+    assert store.published_by == {"first step": 1, "complete": 11, "urgent": 2}
     assert follower.field.to_bytes() == store.fields["shared"].to_bytes() == reference.to_bytes()
 
 

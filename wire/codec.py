@@ -321,7 +321,8 @@ class LearnBatch(Message, tag="learns"):
     (from 1, consecutive), so the store skips a learn it already applied and the deltas can say which it has.
     `trial` and `step` are those of the observation whose decision made the learns (0, 0: not given; the store
     coalesces a team's learns of one step into one delta); `urgent`: the agent waits for these learns' delta,
-    so the store publishes it at once."""
+    so the store publishes it without waiting long for the rest of the step; `last`: the last learns of the
+    source's trial (a done observation's), so the store's later steps of that trial do not wait for it."""
 
     source: Source
     first: Annotated[int, Meta(ge=1)]
@@ -331,6 +332,7 @@ class LearnBatch(Message, tag="learns"):
     trial: Number = 0
     step: Number = 0
     urgent: bool = False
+    last: bool = False
 
     def __post_init__(self) -> None:
         self.learns = [_learned(i, m, self.state_dim, self.n_actions, "batch") for i, m in enumerate(self.learns)]
