@@ -163,12 +163,12 @@ def test_a_step_of_a_team_is_one_delta():
     send("agent_1", 5, trial=2, urgent=True)  # its sender waits for it: published at once
     assert follower.seq == 15 and follower.last == acked(["agent_1"])
     assert store.published_by == {"first step": 1, "complete": 12, "urgent": 2}
+    assert follower.field.to_bytes() == store.fields["shared"].to_bytes() == reference.to_bytes()
     # serving, an urgent delta whose step is not complete waits the field's step period: 10 ms to 100 ms
     store.urgent_max = service.URGENT_MAX
     send("agent_2", 6, trial=2, urgent=True)
     since, deadline = store._urgent["shared"]
     assert follower.seq == 15 and service.URGENT_MAX <= deadline - since <= service.URGENT_CAP
-    assert follower.field.to_bytes() == store.fields["shared"].to_bytes() == reference.to_bytes()
 
 
 def test_deltas_keep_an_exact_field_and_its_state_index_in_step():
