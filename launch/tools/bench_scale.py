@@ -290,7 +290,7 @@ def format_scale(result: dict[str, Any]) -> str:
     lines.append(f"agent kernels: {result['kernels']}")
     lines.append(
         "domain   agents | decisions/s | CPU ms per decision: agents  world  store router  total | "
-        "agent MB: RSS mean/max, USS mean | store cores | lag p99/max | deltas/step | missing"
+        "agent MB: RSS mean/max, USS mean | store cores | lag p99/max | deltas/step | waits | missing"
     )
     for r in result["runs"]:
         c, mem, lag = r["cpu_per_decision"], r["memory_mb"].get("agents", {}), r["replica_lag"]
@@ -298,10 +298,11 @@ def format_scale(result: dict[str, Any]) -> str:
         store = "   n/a" if r["store_cores"] is None else f"{r['store_cores']:6.2f}"
         lag_text = "n/a" if lag["max"] is None else f"{lag['p99_max']:g}/{lag['max']:g}"
         per_step = "n/a" if lag.get("deltas_per_step") is None else f"{lag['deltas_per_step']:.2f}"
+        waits = "n/a" if lag.get("wait_share_mean") is None else f"{100 * lag['wait_share_mean']:.1f}%"
         lines.append(
             f"{r['domain']:<8} {r['agents']:>6} | {r['decisions_per_s']:11,.0f} | {' ' * 20}{cpu} | "
             f"{mem.get('rss_mean', 0.0):12.1f}/{mem.get('rss_max', 0.0):5.1f}, {mem.get('uss_mean', 0.0):5.1f} | {store:>11} | {lag_text:>11} | "
-            f"{per_step:>11} | {r['missing']:>7}"
+            f"{per_step:>11} | {waits:>5} | {r['missing']:>7}"
         )
     lines.append("")
     lines.append("acceptance")
