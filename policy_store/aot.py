@@ -35,8 +35,16 @@ import numpy as np
 
 log = logging.getLogger("falconet.kernels")
 
-MODULES = ("policy_store.kernels", "policy_store.exact_index", "agent_node.learner")
-"""The modules whose `SIGNATURES` tables the AOT module exports (their njit functions come from `njit` here)."""
+MODULES = (
+    "policy_store.kernels",
+    "policy_store.exact_index",
+    "agent_node.learner",
+    "world_server.rng",
+    "world_server.sensing",
+    "world_server.domains.minefield",
+)
+"""The modules whose `SIGNATURES` tables the AOT module exports (their njit functions come from `njit` here): the
+field's, the learner's, and the worlds' (seeding, sensing, the minefield sonar)."""
 EXTENSION = "falconet_kernels"
 EXTENSION_NO_REFCOUNT = "falconet_kernels_norc"
 """The module of the entries compiled without reference counting: pycc sets that for a whole module."""
@@ -310,10 +318,17 @@ def _locked(path: Path) -> Iterator[None]:
 
 
 def _source(module: str) -> bytes:
-    spec = importlib.util.find_spec(module)
-    if spec is None or spec.origin is None:
+    """The source of kernel module `module`, found from its top-level package's location without importing any
+    package: a package's __init__ may import kernel modules, whose `njit` would resolve mode() inside key()."""
+    top, *rest = module.split(".")
+    spec = importlib.util.find_spec(top)
+    if spec is None or not spec.submodule_search_locations:
         raise RuntimeError(f"kernel module {module} not found")
-    return Path(spec.origin).read_bytes()
+    for location in spec.submodule_search_locations:
+        path = Path(location).joinpath(*rest).with_suffix(".py")
+        if path.exists():
+            return path.read_bytes()
+    raise RuntimeError(f"kernel module {module} not found")
 
 
 def _cpu_flags() -> str:

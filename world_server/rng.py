@@ -12,7 +12,8 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-from numba import njit
+
+from policy_store.aot import njit
 
 # A PCG64 state as a uint64 array: the 128-bit LCG state and increment as (high, low) halves, then
 # has_uint32 and uinteger (the buffered upper half of the last 64-bit draw, which next_uint32 returns next).
@@ -169,6 +170,20 @@ def sample(st: np.ndarray, population: int, out: np.ndarray) -> None:
     for i in range(size - 1, 0, -1):
         k = below(st, i + 1)
         out[i], out[k] = out[k], out[i]
+
+
+_U1, _I1 = "uint64[::1]", "int64[::1]"
+SIGNATURES = {
+    "seed_sequence_words": f"{_U1}({_U1}, int64)",
+    "sequence_word": "int64(int64, int64)",
+    "seed_state": f"void({_U1}, int64)",
+    "next_uint64": f"uint64({_U1})",
+    "below": f"int64({_U1}, int64)",
+    "sample": f"void({_U1}, int64, {_I1})",
+}
+"""The functions Python calls, with the signatures the ahead-of-time module exports them with (policy_store/aot.py):
+a state is a C-contiguous uint64 array (`new_state`), `sample`'s output a C-contiguous int64 array; in that module
+nothing checks these types, so the callers pass exactly them."""
 
 
 def new_state() -> np.ndarray:

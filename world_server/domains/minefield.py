@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 from gymnasium import spaces
-from numba import njit
 
+from policy_store.aot import njit
 from world_server import rng
 from world_server.domains.base import ParallelWorld
 from world_server.grid import BEARING_OF_SIGNS, DIRECTIONS, SAME_PLACE
@@ -49,6 +49,11 @@ def _observation(
     if bearing == SAME_PLACE:
         raise ValueError("no target bearing: the vehicle stands on the target")
     out[10 + (bearing - heading) % 8] = 1.0
+
+
+SIGNATURES = {"_observation": "void(float64[::1], uint8[::1], int64, int64, int64[::1], int64, int64)"}
+"""The observation kernel with the signature the ahead-of-time module exports it with (policy_store/aot.py):
+`observe` passes exactly these types."""
 
 
 class MinefieldWorld(ParallelWorld):
