@@ -25,7 +25,8 @@ agent's own target.
 
 from __future__ import annotations
 
-import contextlib
+import functools
+import struct
 from collections.abc import Sequence
 
 import numpy as np
@@ -43,15 +44,18 @@ Cells = Sequence[Sequence[int]] | np.ndarray
 _NO_EXTRA = np.zeros(0)
 _NO_EXTRA_ROWS = np.zeros((1, 0))
 
-# The kernels take cells as one flat C-contiguous int64 array, x then y per cell (`cells[2 j]`, `cells[2 j + 1]`),
-# groups of cells one after the other (the team, then the targets, ...): a signature of the ahead-of-time module
-# (policy_store/aot.py) fixes every argument's type, and a tuple's type includes its length, the team's size.
+# The kernels take the cells of a call as one flat, read-only int64 buffer (a memoryview of packed bytes,
+# `_flat`): x then y per cell, groups of cells one after the other (the team, then the targets, ...). A
+# signature of the ahead-of-time module (policy_store/aot.py) fixes every argument's type, and a tuple's type
+# includes its length (the team's size); packing the ints with a cached struct costs a third of numpy's
+# conversion of a tuple (docs/kernels.md, "The worlds' kernels"). Each kernel checks the buffer's length, so a
+# wrong one is an error, not a read past its end.
 # They write into a zeroed array the caller allocates: a kernel that returned a new array would cost numba an
 # unpickle of the array's type per call (about 0.7 us), and its arrays would carry a copy of the float64 dtype
 # instead of numpy's own, which fast paths that test the dtype by identity miss.
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _target_part(out: np.ndarray, at: int, dx: int, dy: int, cut_off: bool, sigma: float, epsilon: float) -> None:
     """Write [D_t, 1 - D_t, B_t[8]] of the offset (dx, dy) to the target into out[at:at + 10] (zeros there);
     with cut_off, D_t is epsilon from distance sigma on."""
@@ -65,11 +69,12 @@ def _target_part(out: np.ndarray, at: int, dx: int, dy: int, cut_off: bool, sigm
         out[at + 2 + b] = 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _write_agent_state(
     out: np.ndarray,
     i: int,
-    team: np.ndarray,
+    cells: np.ndarray,
+    base: int,
     n: int,
     tx: int,
     ty: int,
@@ -78,13 +83,13 @@ def _write_agent_state(
     whole_team: bool,
 ) -> None:
     """Write the NAM (whole_team False: others within sigma) or CAT (whole_team True: everyone, no cut-off)
-    state of agent i of the n cells at the start of `team` into out[:NAM_DIM] (zeros there)."""
-    mx, my = team[2 * i], team[2 * i + 1]
+    state of agent i of the team of n cells from cells[base] on into out[:NAM_DIM] (zeros there)."""
+    mx, my = cells[base + 2 * i], cells[base + 2 * i + 1]
     _target_part(out, 0, tx - mx, ty - my, not whole_team, sigma, epsilon)
     cx = cy = 0.0
     k = 0
     for j in range(n):
-        dx, dy = team[2 * j] - mx, team[2 * j + 1] - my
+        dx, dy = cells[base + 2 * j] - mx, cells[base + 2 * j + 1] - my
         if whole_team or (j != i and max(abs(dx), abs(dy)) < sigma):
             cx += dx
             cy += dy
@@ -100,7 +105,7 @@ def _write_agent_state(
         out[12 + BEARING_OF_SIGNS[3 * sx + sy + 4]] = 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _agent_state(
     out: np.ndarray,
     i: int,
@@ -111,75 +116,102 @@ def _agent_state(
     epsilon: float,
     whole_team: bool,
     extra: np.ndarray,
-) -> None:
+) -> bool:
     """Write the NAM or CAT state of agent i of `team` (its cells) towards (tx, ty) (_write_agent_state),
-    followed by the floats of `extra`, into out (NAM_DIM + extra.size zeros)."""
-    _write_agent_state(out, i, team, team.shape[0] // 2, tx, ty, sigma, epsilon, whole_team)
-    out[NAM_DIM:] = extra
+    followed by the floats of `extra`, into out (NAM_DIM + extra.size zeros). False, with nothing written, when
+    i is not an agent of the team or out is not that size."""
+    n = team.shape[0] // 2
+    if not 0 <= i < n or out.shape[0] != NAM_DIM + extra.shape[0]:
+        return False
+    _write_agent_state(out, i, team, 0, n, tx, ty, sigma, epsilon, whole_team)
+    for k in range(extra.shape[0]):  # a loop, not a slice assignment: that needs numba's reference counting
+        out[NAM_DIM + k] = extra[k]
+    return True
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _team_states(
     out: np.ndarray, cells: np.ndarray, sigma: float, epsilon: float, whole_team: bool, extra: np.ndarray
 ) -> bool:
     """Write row i of out (n = out.shape[0] rows of NAM_DIM + extra.shape[1] zeros): the NAM or CAT state of
     agent i towards its target, followed by row rows[i] of `extra`. `cells`: the n rows, the n team cells, then
-    the n target cells. False, with nothing written, when a row is not one of extra's."""
+    the n target cells. False, with nothing written, when `cells` is not that long or a row is not one of
+    extra's."""
     n = out.shape[0]
+    if cells.shape[0] != 5 * n or out.shape[1] != NAM_DIM + extra.shape[1]:
+        return False
     for i in range(n):
         if not 0 <= cells[i] < extra.shape[0]:
             return False
-    team = cells[n : 3 * n]
     for i in range(n):
         tx, ty = cells[3 * n + 2 * i], cells[3 * n + 2 * i + 1]
-        _write_agent_state(out[i], i, team, n, tx, ty, sigma, epsilon, whole_team)
-        out[i, NAM_DIM:] = extra[cells[i]]
+        _write_agent_state(out[i], i, cells, n, n, tx, ty, sigma, epsilon, whole_team)
+        for k in range(extra.shape[1]):
+            out[i, NAM_DIM + k] = extra[cells[i], k]
     return True
 
 
-@njit(cache=True)
-def _joint_state(out: np.ndarray, cells: np.ndarray) -> None:
+@njit(cache=True, _nrt=False)
+def _joint_state(out: np.ndarray, cells: np.ndarray) -> bool:
     """Write the joint state (JOINT_MEMBER_DIM per member) into out (that many zeros); `cells`: the members'
-    cells, then their targets'."""
-    n = cells.shape[0] // 4
+    cells, then their targets'. False, with nothing written, when out or cells is not the right size."""
+    n = out.shape[0] // JOINT_MEMBER_DIM
+    if cells.shape[0] != 4 * n or out.shape[0] != JOINT_MEMBER_DIM * n:
+        return False
     for j in range(n):
         dx, dy = cells[2 * n + 2 * j] - cells[2 * j], cells[2 * n + 2 * j + 1] - cells[2 * j + 1]
         _target_part(out, JOINT_MEMBER_DIM * j, dx, dy, False, 0.0, 0.0)
+    return True
 
 
-@njit(cache=True)
-def _nearest_cells(out: np.ndarray, cells: np.ndarray) -> None:
+@njit(cache=True, _nrt=False)
+def _nearest_cells(out: np.ndarray, cells: np.ndarray) -> bool:
     """Write into out[i], for each of the n = out.shape[0] team cells at the start of `cells`, the index of its
-    nearest cell among the cells that follow them."""
+    nearest cell among the cells that follow them. False when `cells` holds no such cell or half a cell."""
     n = out.shape[0]
     m = cells.shape[0] // 2 - n
+    if m < 1 or cells.shape[0] % 2 != 0:
+        return False
     for i in range(n):
         best = -1
         for j in range(m):
             d = max(abs(cells[2 * (n + j)] - cells[2 * i]), abs(cells[2 * (n + j) + 1] - cells[2 * i + 1]))
             if best < 0 or d < best:
                 best, out[i] = d, j
+    return True
 
 
 _F1, _F2, _I1 = "float64[::1]", "float64[:, ::1]", "int64[::1]"
+_CELLS = "MemoryView(int64, 1, 'C', readonly=True)"  # what _flat returns
 SIGNATURES = {
-    "_agent_state": f"void({_F1}, int64, {_I1}, int64, int64, float64, float64, boolean, {_F1})",
-    "_team_states": f"boolean({_F2}, {_I1}, float64, float64, boolean, {_F2})",
-    "_joint_state": f"void({_F1}, {_I1})",
-    "_nearest_cells": f"void({_I1}, {_I1})",
+    "_agent_state": f"boolean({_F1}, int64, {_CELLS}, int64, int64, float64, float64, boolean, {_F1})",
+    "_team_states": f"boolean({_F2}, {_CELLS}, float64, float64, boolean, {_F2})",
+    "_joint_state": f"boolean({_F1}, {_CELLS})",
+    "_nearest_cells": f"boolean({_I1}, {_CELLS})",
 }
 """The kernels Python calls, with the signatures the ahead-of-time module exports them with (policy_store/aot.py):
-nothing checks the types there, so the functions below pass exactly these (C-contiguous arrays of these dtypes)."""
+nothing checks the types there, so the functions below pass exactly these (C-contiguous arrays of these dtypes,
+cells from `_flat`)."""
 
 
-def _flat(*groups: Cells, head: tuple[int, ...] = ()) -> np.ndarray:
-    """The ints of `head`, then the cells of `groups`, one group after the other, as the kernels' flat int64
-    array (x, y per cell)."""
-    if all(type(group) is tuple for group in groups):  # tuples of (x, y) tuples, as the worlds pass them
-        with contextlib.suppress(TypeError):  # TypeError: a cell that is not a tuple
-            return np.array(sum(sum(groups, ()), head), np.int64)  # the quickest flattening of a few cells
-    parts = [np.array(head, np.int64)] + [np.asarray(group, np.int64).reshape(-1) for group in groups]
-    return np.concatenate(parts)
+@functools.cache
+def _packer(n: int) -> struct.Struct:
+    return struct.Struct(f"{n}q")
+
+
+def _flat(team: Cells, targets: Cells = (), head: tuple[int, ...] = ()) -> memoryview:
+    """The ints of `head`, then the cells of `team`, then those of `targets` (each a sequence of (x, y) int
+    cells or an (n, 2) array), as the kernels' flat int64 buffer (x, y per cell)."""
+    ints = None
+    if type(team) is tuple and type(targets) is tuple:  # tuples of (x, y) tuples, as the worlds pass them
+        try:
+            ints = sum(team + targets, head)  # the quickest flattening of a few cells
+        except (TypeError, ValueError):  # a cell that is not a tuple (a list; an array: numpy's + of a tuple)
+            pass
+    if type(ints) is not tuple:
+        pairs = [np.asarray(group, np.int64).reshape(len(group), 2) for group in (team, targets)]
+        ints = head + tuple(np.concatenate(pairs).reshape(-1).tolist())
+    return memoryview(_packer(len(ints)).pack(*ints)).cast("q")
 
 
 def _extra(extra: np.ndarray, ndim: int) -> np.ndarray:
@@ -193,20 +225,19 @@ def _agent_state_of(
     i: int, team: Cells, target: Sequence[int], sigma: float, epsilon: float, whole_team: bool, extra: np.ndarray
 ) -> np.ndarray:
     """A new array with the NAM or CAT state of agent i (_agent_state)."""
-    cells = _flat(team)
-    if not 0 <= i < cells.shape[0] // 2:
-        raise ValueError(f"agent {i} is not in a team of {cells.shape[0] // 2}")
     extra = _extra(extra, 1)
     out = np.zeros(NAM_DIM + extra.shape[0])
-    _agent_state(out, i, cells, int(target[0]), int(target[1]), float(sigma), float(epsilon), whole_team, extra)
+    tx, ty = int(target[0]), int(target[1])
+    if not _agent_state(out, i, _flat(team), tx, ty, float(sigma), float(epsilon), whole_team, extra):
+        raise ValueError(f"agent {i} is not one of a team of {len(team)}")
     return out
 
 
 def _joint_state_of(team: Cells, targets: Cells) -> np.ndarray:
     """A new array with the joint state of `team` towards `targets` (_joint_state)."""
-    cells = _flat(team, targets)
-    out = np.zeros(JOINT_MEMBER_DIM * (cells.shape[0] // 4))
-    _joint_state(out, cells)
+    out = np.zeros(JOINT_MEMBER_DIM * len(team))
+    if not _joint_state(out, _flat(team, targets)):
+        raise ValueError(f"{len(team)} members and {len(targets)} targets")
     return out
 
 
@@ -214,7 +245,8 @@ def nearest_cells(team: tuple[tuple[int, int], ...], cells: tuple[tuple[int, int
     """Per agent of `team`, the index of its nearest cell of `cells` (Chebyshev; ties: the lower index); both
     non-empty tuples of (x, y) int tuples."""
     out = np.zeros(len(team), np.int64)
-    _nearest_cells(out, _flat(team, cells))
+    if not _nearest_cells(out, _flat(team, cells)):
+        raise ValueError(f"no cells to be nearest to: {cells}")
     return out.tolist()
 
 
@@ -246,16 +278,15 @@ def team_states(
     (x, y) int tuples, as many targets as agents; rows index extra's rows."""
     if not 0.0 <= team_weight <= 1.0:
         raise ValueError(f"team_weight must be in [0, 1], got {team_weight}")
-    if len(targets) != len(team):
-        raise ValueError(f"{len(team)} agents and {len(targets)} targets")
     extra = _extra(extra, 2)
     if rows is None:
         rows = (0,) * len(team)
-    elif len(rows) != len(team):
-        raise ValueError(f"{len(team)} agents and {len(rows)} rows")
     states = np.zeros((len(team), NAM_DIM + extra.shape[1]))
-    if not _team_states(states, _flat(team, targets, head=tuple(rows)), float(sigma), float(epsilon), cat, extra):
-        raise ValueError(f"rows must index extra's {extra.shape[0]} rows, got {rows}")
+    if not _team_states(states, _flat(team, targets, head=tuple(rows)), sigma, epsilon, cat, extra):
+        raise ValueError(
+            f"{len(team)} agents need as many targets and rows of extra's {extra.shape[0]}: got {len(targets)} "
+            f"targets and rows {rows}"
+        )
     if team_weight != 1.0:
         states[:, TEAM_PART] *= team_weight
     return states

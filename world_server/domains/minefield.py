@@ -32,7 +32,7 @@ OBS_DIM = 18
 Cell = tuple[int, int]
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _observation(
     out: np.ndarray, blocked: np.ndarray, start: int, heading: int, ray_step: np.ndarray, dx: int, dy: int
 ) -> None:
