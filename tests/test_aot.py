@@ -102,6 +102,54 @@ print(json.dumps({
 """
 
 
+# In-process trials of every domain's world (each shepherd sensing mode, the traffic world, the minefield), the
+# worlds' kernels called directly (seeding and draws, every sensing function), then one digest per domain and
+# which modules the process holds: the worlds' kernels (world_server/rng.py, sensing.py, minefield.py) come from
+# the same ahead-of-time module as the field's.
+WORLDS = r"""
+import hashlib, json, sys
+import numpy as np
+from launch.config import RunConfig
+from launch.inprocess import build_team, play_trial
+from policy_store import aot
+from world_server import rng, sensing
+from world_server.domains import make, trial_seed
+
+digests = {}
+def put(kind, value):
+    digests.setdefault(kind, hashlib.sha256()).update(np.asarray(value, np.float64).tobytes())
+
+for domain, options in (("minefield", {}), ("herding", {"sensing": "nam"}), ("herding", {"sensing": "cat"}),
+                        ("herding", {"sensing": "joint"}), ("traffic", {"domain_options": {"vehicles": 4}})):
+    config = RunConfig(domain, trials=8, **options)
+    env = make(config.domain, **config.world_options)
+    team = build_team(config, env, 0)
+    for trial in range(1, 9):
+        put(domain, play_trial(env, team, trial_seed(0, trial)))
+    put(domain, [field.n_nodes for field in team.fields.values()])
+st = rng.new_state()
+for seed in (0, 5, 2**32 - 1):
+    rng.seed_state(st, seed)
+    out = np.empty(12, np.int64)
+    rng.sample(st, 256, out)
+    put("rng", [*out, rng.below(st, 7), rng.next_uint64(st) >> 12, rng.sequence_word(seed, 3)])
+    put("rng", rng.seed_sequence_words(np.array([seed, 1], np.uint64), 9))
+r = np.random.default_rng(1)
+for n in (1, 2, 5):
+    team = tuple((int(x), int(y)) for x, y in r.integers(0, 9, (n, 2)))
+    targets = tuple((int(x), int(y)) for x, y in r.integers(0, 9, (n, 2)))
+    put("sensing", sensing.team_states(team, targets, 2.0, 0.01, extra=r.random((3, 2)), rows=(1,) * n))
+    put("sensing", [sensing.cat_state(i, team, targets[i]) for i in range(n)])
+    put("sensing", sensing.joint_states(team, targets))
+    put("sensing", sensing.nearest_cells(team, targets))
+print(json.dumps({
+    "mode": aot.mode().name,
+    "modules": sorted(m for m in sys.modules if m.split(".")[0] in ("numba", "llvmlite")),
+    "digests": {k: v.hexdigest() for k, v in sorted(digests.items())},
+}))
+"""
+
+
 @pytest.fixture(scope="session")
 def aot_module() -> Path:
     """The AOT module for the current sources, built once if missing (skips where it cannot be built)."""
@@ -139,6 +187,16 @@ def test_an_agent_process_loads_no_numba(aot_module: Path) -> None:
     assert info["mode"] == "aot", info["reason"]
     assert info["modules"] == []
     assert not info["llvm_mapped"]
+
+
+@pytest.mark.integration
+def test_the_worlds_run_on_the_module_without_numba_and_give_the_jit_bits(aot_module: Path) -> None:
+    jit = _run(WORLDS, FALCONET_KERNELS="jit")
+    compiled = _run(WORLDS, FALCONET_KERNELS="auto")
+    assert (jit["mode"], compiled["mode"]) == ("jit", "aot")
+    assert compiled["modules"] == [] and "numba" in jit["modules"]
+    assert len(jit["digests"]) == 5
+    assert compiled["digests"] == jit["digests"]
 
 
 @pytest.mark.integration
