@@ -2,9 +2,9 @@
 
 Positions are (x, y) cells, x to the east, y to the south; `team` is a sequence of the agents' cells ((x, y)
 tuples or an (n, 2) array) and `target` the target's cell. Distances are Chebyshev. All functions are pure. The
-states come from small numba kernels on a tuple of cell tuples (on arrays this small, numpy's per-call
-overhead would dominate; docs/performance.md); the hybrid reward is plain Python. docs/model.md gives the
-equations.
+states come from small compiled kernels (policy_store/aot.py) on the cells packed into one int64 buffer (on
+arrays this small, numpy's per-call overhead would dominate; docs/performance.md); the hybrid reward is plain
+Python. docs/model.md gives the equations.
 
 NAM / CAT state of agent i, 21 floats in [0, 1] (NAM_DIM):
     [0]      D_t       1/(1 + d(i, T)); NAM: only if d < sigma, else epsilon
