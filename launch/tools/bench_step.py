@@ -3,8 +3,8 @@
 For each configuration (minefield, herding with NAM, CAT and joint sensing, traffic with 4 vehicles) one seed
 plays a fixed number of trials twice with the in-process runner's own pieces (RunConfig, build_team and
 play_trial), after one warm-up trial from a throwaway team whose CPU time is reported on its own ("first ms":
-in a fresh process it loads the world's compiled kernels from numba's cache, which the passes would otherwise
-count as step time). The first pass is untimed inside: it gives steps/s (wall clock) and the CPU time per
+in a fresh process it loads the compiled kernels, from numba's cache in JIT mode, which the passes would
+otherwise count as step time). The first pass is untimed inside: it gives steps/s (wall clock) and the CPU time per
 step. The second pass, the same trials again from a fresh team, times every part of a step:
 - sensing: the world's observation method (the NAM / CAT / joint state, the minefield sonar),
 - world: env.reset and env.step without their sensing (moves, rules, rewards, masks),
