@@ -228,7 +228,8 @@ def _agent_state_of(
     extra = _extra(extra, 1)
     out = np.zeros(NAM_DIM + extra.shape[0])
     tx, ty = int(target[0]), int(target[1])
-    if not _agent_state(out, i, _flat(team), tx, ty, float(sigma), float(epsilon), whole_team, extra):
+    cells = _flat(tuple(team) if type(team) is list else team)  # a list of tuples (traffic's) takes the fast path
+    if not _agent_state(out, i, cells, tx, ty, float(sigma), float(epsilon), whole_team, extra):
         raise ValueError(f"agent {i} is not one of a team of {len(team)}")
     return out
 
