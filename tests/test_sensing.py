@@ -11,7 +11,9 @@ from world_server.sensing import (
     joint_action_index,
     joint_action_members,
     joint_state,
+    joint_states,
     nam_state,
+    nearest_cells,
     team_states,
 )
 
@@ -140,6 +142,21 @@ def test_team_states_are_the_single_agent_states_row_by_row():
                 assert np.array_equal(cat[i], cat_state(i, team, targets[i], 0.01))
             assert nam.flags.writeable and nam.shape == (n, NAM_DIM + 4)
     assert team_states((), (), 2.0, 0.001).shape == (0, NAM_DIM)
+
+
+def test_bad_cells_and_rows_are_named():
+    """The kernels check the packed cells' length and the rows (nothing checks an index in compiled code)."""
+    team, extra = ((1, 1), (2, 2)), np.zeros((3, 2))
+    with pytest.raises(ValueError, match="rows"):
+        team_states(team, ((0, 0), (0, 0)), 2.0, 0.01, extra=extra, rows=(0, 3))
+    with pytest.raises(ValueError, match="1 targets"):
+        team_states(team, ((0, 0),), 2.0, 0.01)
+    with pytest.raises(ValueError, match="agent 2 is not one of a team of 2"):
+        nam_state(2, team, (0, 0))
+    with pytest.raises(ValueError, match="members"):
+        joint_states(team, ((0, 0),))
+    with pytest.raises(ValueError, match="no cells"):
+        nearest_cells(team, ())
 
 
 @pytest.mark.parametrize("domain", ["minefield", "herding", "traffic"])

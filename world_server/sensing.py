@@ -283,7 +283,7 @@ def team_states(
     if rows is None:
         rows = (0,) * len(team)
     states = np.zeros((len(team), NAM_DIM + extra.shape[1]))
-    if not _team_states(states, _flat(team, targets, head=tuple(rows)), sigma, epsilon, cat, extra):
+    if not _team_states(states, _flat(team, targets, head=tuple(rows)), float(sigma), float(epsilon), cat, extra):
         raise ValueError(
             f"{len(team)} agents need as many targets and rows of extra's {extra.shape[0]}: got {len(targets)} "
             f"targets and rows {rows}"
