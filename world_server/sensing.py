@@ -2,9 +2,9 @@
 
 Positions are (x, y) cells, x to the east, y to the south; `team` is a sequence of the agents' cells ((x, y)
 tuples or an (n, 2) array) and `target` the target's cell. Distances are Chebyshev. All functions are pure. The
-states come from small numba kernels on a tuple of cell tuples (on arrays this small, numpy's per-call
-overhead would dominate; docs/performance.md); the hybrid reward is plain Python. docs/model.md gives the
-equations.
+states come from small compiled kernels (policy_store/aot.py) on the cells packed into one int64 buffer (on
+arrays this small, numpy's per-call overhead would dominate; docs/performance.md); the hybrid reward is plain
+Python. docs/model.md gives the equations.
 
 NAM / CAT state of agent i, 21 floats in [0, 1] (NAM_DIM):
     [0]      D_t       1/(1 + d(i, T)); NAM: only if d < sigma, else epsilon
@@ -25,11 +25,13 @@ agent's own target.
 
 from __future__ import annotations
 
+import functools
+import struct
 from collections.abc import Sequence
 
 import numpy as np
-from numba import njit
 
+from policy_store.aot import njit
 from world_server.grid import BEARING_OF_SIGNS
 
 NAM_DIM = 21
@@ -37,14 +39,24 @@ JOINT_MEMBER_DIM = 10
 TEAM_PART = slice(10, NAM_DIM)
 """The team part [D_o, 1 - D_o, B_o[9]] of a NAM / CAT state."""
 
-Cells = Sequence[Sequence[float]] | np.ndarray
+Cells = Sequence[Sequence[int]] | np.ndarray
 
 _NO_EXTRA = np.zeros(0)
 _NO_EXTRA_ROWS = np.zeros((1, 0))
 
+# The kernels take the cells of a call as one flat, read-only int64 buffer (a memoryview of packed bytes,
+# `_flat`): x then y per cell, groups of cells one after the other (the team, then the targets, ...). A
+# signature of the ahead-of-time module (policy_store/aot.py) fixes every argument's type, and a tuple's type
+# includes its length (the team's size); packing the ints with a cached struct costs a third of numpy's
+# conversion of a tuple (docs/kernels.md, "The worlds' kernels"). Each kernel checks the buffer's length, so a
+# wrong one is an error, not a read past its end.
+# They write into a zeroed array the caller allocates: a kernel that returned a new array would cost numba an
+# unpickle of the array's type per call (about 0.7 us), and its arrays would carry a copy of the float64 dtype
+# instead of numpy's own, which fast paths that test the dtype by identity miss.
 
-@njit(cache=True)
-def _target_part(out: np.ndarray, at: int, dx: float, dy: float, cut_off: bool, sigma: float, epsilon: float) -> None:
+
+@njit(cache=True, inline="always")
+def _target_part(out: np.ndarray, at: int, dx: int, dy: int, cut_off: bool, sigma: float, epsilon: float) -> None:
     """Write [D_t, 1 - D_t, B_t[8]] of the offset (dx, dy) to the target into out[at:at + 10] (zeros there);
     with cut_off, D_t is epsilon from distance sigma on."""
     d = max(abs(dx), abs(dy))
@@ -57,18 +69,27 @@ def _target_part(out: np.ndarray, at: int, dx: float, dy: float, cut_off: bool, 
         out[at + 2 + b] = 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _write_agent_state(
-    out: np.ndarray, i: int, team: tuple, tx: float, ty: float, sigma: float, epsilon: float, whole_team: bool
+    out: np.ndarray,
+    i: int,
+    cells: np.ndarray,
+    base: int,
+    n: int,
+    tx: int,
+    ty: int,
+    sigma: float,
+    epsilon: float,
+    whole_team: bool,
 ) -> None:
     """Write the NAM (whole_team False: others within sigma) or CAT (whole_team True: everyone, no cut-off)
-    state of agent i into out[:NAM_DIM] (zeros there)."""
-    mx, my = team[i]
+    state of agent i of the team of n cells from cells[base] on into out[:NAM_DIM] (zeros there)."""
+    mx, my = cells[base + 2 * i], cells[base + 2 * i + 1]
     _target_part(out, 0, tx - mx, ty - my, not whole_team, sigma, epsilon)
     cx = cy = 0.0
     k = 0
-    for j in range(len(team)):
-        dx, dy = team[j][0] - mx, team[j][1] - my
+    for j in range(n):
+        dx, dy = cells[base + 2 * j] - mx, cells[base + 2 * j + 1] - my
         if whole_team or (j != i and max(abs(dx), abs(dy)) < sigma):
             cx += dx
             cy += dy
@@ -84,106 +105,162 @@ def _write_agent_state(
         out[12 + BEARING_OF_SIGNS[3 * sx + sy + 4]] = 1.0
 
 
-# The state kernels write into a zeroed array the caller allocates: a kernel that returned a new array would
-# cost numba an unpickle of the array's type per call (about 0.7 us), and its arrays would carry a copy of the
-# float64 dtype instead of numpy's own, which fast paths that test the dtype by identity miss.
-
-
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _agent_state(
     out: np.ndarray,
     i: int,
-    team: tuple,
-    tx: float,
-    ty: float,
+    team: np.ndarray,
+    tx: int,
+    ty: int,
     sigma: float,
     epsilon: float,
     whole_team: bool,
     extra: np.ndarray,
-) -> None:
-    """Write the NAM or CAT state of agent i (_write_agent_state), followed by the floats of `extra`, into out
-    (NAM_DIM + extra.size zeros)."""
-    _write_agent_state(out, i, team, tx, ty, sigma, epsilon, whole_team)
-    out[NAM_DIM:] = extra
+) -> bool:
+    """Write the NAM or CAT state of agent i of `team` (its cells) towards (tx, ty) (_write_agent_state),
+    followed by the floats of `extra`, into out (NAM_DIM + extra.size zeros). False, with nothing written, when
+    i is not an agent of the team or out is not that size."""
+    n = team.shape[0] // 2
+    if not 0 <= i < n or out.shape[0] != NAM_DIM + extra.shape[0]:
+        return False
+    _write_agent_state(out, i, team, 0, n, tx, ty, sigma, epsilon, whole_team)
+    for k in range(extra.shape[0]):  # a loop, not a slice assignment: that needs numba's reference counting
+        out[NAM_DIM + k] = extra[k]
+    return True
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _team_states(
-    out: np.ndarray,
-    team: tuple,
-    targets: tuple,
-    sigma: float,
-    epsilon: float,
-    whole_team: bool,
-    extra: np.ndarray,
-    rows: tuple,
-) -> None:
-    """Write row i of out (len(team) rows of NAM_DIM + extra.shape[1] zeros): the NAM or CAT state of agent i
-    towards targets[i], followed by row rows[i] of `extra`."""
-    for i in range(len(team)):
-        _write_agent_state(out[i], i, team, targets[i][0], targets[i][1], sigma, epsilon, whole_team)
-        out[i, NAM_DIM:] = extra[rows[i]]
+    out: np.ndarray, cells: np.ndarray, sigma: float, epsilon: float, whole_team: bool, extra: np.ndarray
+) -> bool:
+    """Write row i of out (n = out.shape[0] rows of NAM_DIM + extra.shape[1] zeros): the NAM or CAT state of
+    agent i towards its target, followed by row rows[i] of `extra`. `cells`: the n rows, the n team cells, then
+    the n target cells. False, with nothing written, when `cells` is not that long or a row is not one of
+    extra's."""
+    n = out.shape[0]
+    if cells.shape[0] != 5 * n or out.shape[1] != NAM_DIM + extra.shape[1]:
+        return False
+    for i in range(n):
+        if not 0 <= cells[i] < extra.shape[0]:
+            return False
+    for i in range(n):
+        tx, ty = cells[3 * n + 2 * i], cells[3 * n + 2 * i + 1]
+        _write_agent_state(out[i], i, cells, n, n, tx, ty, sigma, epsilon, whole_team)
+        for k in range(extra.shape[1]):
+            out[i, NAM_DIM + k] = extra[cells[i], k]
+    return True
 
 
-@njit(cache=True)
-def _joint_state(out: np.ndarray, team: tuple, targets: tuple) -> None:
-    """Write the joint state (JOINT_MEMBER_DIM per member) into out (that many zeros)."""
-    for j in range(len(team)):
-        dx, dy = targets[j][0] - team[j][0], targets[j][1] - team[j][1]
+@njit(cache=True, _nrt=False)
+def _joint_state(out: np.ndarray, cells: np.ndarray) -> bool:
+    """Write the joint state (JOINT_MEMBER_DIM per member) into out (that many zeros); `cells`: the members'
+    cells, then their targets'. False, with nothing written, when out or cells is not the right size."""
+    n = out.shape[0] // JOINT_MEMBER_DIM
+    if cells.shape[0] != 4 * n or out.shape[0] != JOINT_MEMBER_DIM * n:
+        return False
+    for j in range(n):
+        dx, dy = cells[2 * n + 2 * j] - cells[2 * j], cells[2 * n + 2 * j + 1] - cells[2 * j + 1]
         _target_part(out, JOINT_MEMBER_DIM * j, dx, dy, False, 0.0, 0.0)
+    return True
+
+
+@njit(cache=True, _nrt=False)
+def _nearest_cells(out: np.ndarray, cells: np.ndarray) -> bool:
+    """Write into out[i], for each of the n = out.shape[0] team cells at the start of `cells`, the index of its
+    nearest cell among the cells that follow them. False when `cells` holds no such cell or half a cell."""
+    n = out.shape[0]
+    m = cells.shape[0] // 2 - n
+    if m < 1 or cells.shape[0] % 2 != 0:
+        return False
+    for i in range(n):
+        best = -1
+        for j in range(m):
+            d = max(abs(cells[2 * (n + j)] - cells[2 * i]), abs(cells[2 * (n + j) + 1] - cells[2 * i + 1]))
+            if best < 0 or d < best:
+                best, out[i] = d, j
+    return True
+
+
+_F1, _F2, _I1 = "float64[::1]", "float64[:, ::1]", "int64[::1]"
+_CELLS = "MemoryView(int64, 1, 'C', readonly=True)"  # what _flat returns
+SIGNATURES = {
+    "_agent_state": f"boolean({_F1}, int64, {_CELLS}, int64, int64, float64, float64, boolean, {_F1})",
+    "_team_states": f"boolean({_F2}, {_CELLS}, float64, float64, boolean, {_F2})",
+    "_joint_state": f"boolean({_F1}, {_CELLS})",
+    "_nearest_cells": f"boolean({_I1}, {_CELLS})",
+}
+"""The kernels Python calls, with the signatures the ahead-of-time module exports them with (policy_store/aot.py):
+nothing checks the types there, so the functions below pass exactly these (C-contiguous arrays of these dtypes,
+cells from `_flat`)."""
+
+
+@functools.cache
+def _packer(n: int) -> struct.Struct:
+    return struct.Struct(f"{n}q")
+
+
+def _flat(team: Cells, targets: Cells = (), head: tuple[int, ...] = ()) -> memoryview:
+    """The ints of `head`, then the cells of `team`, then those of `targets` (each a sequence of (x, y) int
+    cells or an (n, 2) array), as the kernels' flat int64 buffer (x, y per cell)."""
+    ints = None
+    if type(team) is tuple and type(targets) is tuple:  # tuples of (x, y) tuples, as the worlds pass them
+        try:
+            ints = sum(team + targets, head)  # the quickest flattening of a few cells
+        except (TypeError, ValueError):  # a cell that is not a tuple (a list; an array: numpy's + of a tuple)
+            pass
+    if type(ints) is not tuple:
+        pairs = [np.asarray(group, np.int64).reshape(len(group), 2) for group in (team, targets)]
+        ints = head + tuple(np.concatenate(pairs).reshape(-1).tolist())
+    return memoryview(_packer(len(ints)).pack(*ints)).cast("q")
+
+
+def _extra(extra: np.ndarray, ndim: int) -> np.ndarray:
+    """`extra` as a C-contiguous float64 array of `ndim` dimensions (the kernels' type), else a ValueError."""
+    if extra.ndim != ndim:
+        raise ValueError(f"extra must have {ndim} dimension(s), got shape {extra.shape}")
+    return np.ascontiguousarray(extra, np.float64)
 
 
 def _agent_state_of(
-    i: int, team: tuple, target: Sequence[float], sigma: float, epsilon: float, whole_team: bool, extra: np.ndarray
+    i: int, team: Cells, target: Sequence[int], sigma: float, epsilon: float, whole_team: bool, extra: np.ndarray
 ) -> np.ndarray:
     """A new array with the NAM or CAT state of agent i (_agent_state)."""
-    out = np.zeros(NAM_DIM + extra.size)
-    _agent_state(out, i, team, target[0], target[1], sigma, epsilon, whole_team, extra)
+    extra = _extra(extra, 1)
+    out = np.zeros(NAM_DIM + extra.shape[0])
+    tx, ty = int(target[0]), int(target[1])
+    cells = _flat(tuple(team) if type(team) is list else team)  # a list of tuples (traffic's) takes the fast path
+    if not _agent_state(out, i, cells, tx, ty, float(sigma), float(epsilon), whole_team, extra):
+        raise ValueError(f"agent {i} is not one of a team of {len(team)}")
     return out
 
 
-def _joint_state_of(team: tuple, targets: tuple) -> np.ndarray:
+def _joint_state_of(team: Cells, targets: Cells) -> np.ndarray:
     """A new array with the joint state of `team` towards `targets` (_joint_state)."""
     out = np.zeros(JOINT_MEMBER_DIM * len(team))
-    _joint_state(out, team, targets)
-    return out
-
-
-@njit(cache=True)
-def _nearest_cells(team: tuple, cells: tuple) -> np.ndarray:
-    out = np.zeros(len(team), np.int64)
-    for i in range(len(team)):
-        best = -1
-        for j in range(len(cells)):
-            d = max(abs(cells[j][0] - team[i][0]), abs(cells[j][1] - team[i][1]))
-            if best < 0 or d < best:
-                best, out[i] = d, j
+    if not _joint_state(out, _flat(team, targets)):
+        raise ValueError(f"{len(team)} members and {len(targets)} targets")
     return out
 
 
 def nearest_cells(team: tuple[tuple[int, int], ...], cells: tuple[tuple[int, int], ...]) -> list[int]:
     """Per agent of `team`, the index of its nearest cell of `cells` (Chebyshev; ties: the lower index); both
     non-empty tuples of (x, y) int tuples."""
-    return _nearest_cells(team, cells).tolist()
-
-
-def _cells(team: Cells) -> tuple:
-    """The team as a tuple of (x, y) tuples, the argument type the compiled kernels take."""
-    if isinstance(team, np.ndarray):
-        return tuple(map(tuple, team.tolist()))
-    return tuple(team) if all(type(c) is tuple for c in team) else tuple(tuple(c) for c in team)
+    out = np.zeros(len(team), np.int64)
+    if not _nearest_cells(out, _flat(team, cells)):
+        raise ValueError(f"no cells to be nearest to: {cells}")
+    return out.tolist()
 
 
 def nam_state(
     i: int,
     team: Cells,
-    target: Sequence[float],
+    target: Sequence[int],
     sigma: float = 2.0,
     epsilon: float = 0.001,
     extra: np.ndarray = _NO_EXTRA,
 ) -> np.ndarray:
     """The neighbouring-agent state of agent i (layout in the module docstring), then the floats of `extra`."""
-    return _agent_state_of(i, _cells(team), target, float(sigma), float(epsilon), False, extra)
+    return _agent_state_of(i, team, target, sigma, epsilon, False, extra)
 
 
 def team_states(
@@ -199,29 +276,31 @@ def team_states(
     """Every agent's NAM state (CAT state with `cat`; sigma is then unused) in one call: row i is nam_state(i,
     team, targets[i], sigma, epsilon), its team part (TEAM_PART) times team_weight in [0, 1] (1: unchanged),
     followed by row rows[i] of the 2-D `extra` (default: nothing). The team and the targets are tuples of
-    (x, y) int tuples."""
+    (x, y) int tuples, as many targets as agents; rows index extra's rows."""
     if not 0.0 <= team_weight <= 1.0:
         raise ValueError(f"team_weight must be in [0, 1], got {team_weight}")
-    if not team:  # no agents: no rows (the kernel types a tuple by its length and cannot take an empty one)
-        return np.zeros((0, NAM_DIM + extra.shape[1]))
+    extra = _extra(extra, 2)
     if rows is None:
         rows = (0,) * len(team)
     states = np.zeros((len(team), NAM_DIM + extra.shape[1]))
-    _team_states(states, team, targets, float(sigma), float(epsilon), cat, extra, rows)
+    if not _team_states(states, _flat(team, targets, head=tuple(rows)), float(sigma), float(epsilon), cat, extra):
+        raise ValueError(
+            f"{len(team)} agents need as many targets and rows of extra's {extra.shape[0]}: got {len(targets)} "
+            f"targets and rows {rows}"
+        )
     if team_weight != 1.0:
         states[:, TEAM_PART] *= team_weight
     return states
 
 
-def cat_state(i: int, team: Cells, target: Sequence[float], epsilon: float = 0.001) -> np.ndarray:
+def cat_state(i: int, team: Cells, target: Sequence[int], epsilon: float = 0.001) -> np.ndarray:
     """The centre-of-agent-team state of agent i: no cut-off, A_I the centre of the whole team."""
-    return _agent_state_of(i, _cells(team), target, 0.0, float(epsilon), True, _NO_EXTRA)
+    return _agent_state_of(i, team, target, 0.0, epsilon, True, _NO_EXTRA)
 
 
-def joint_state(team: Cells, target: Sequence[float]) -> np.ndarray:
+def joint_state(team: Cells, target: Sequence[int]) -> np.ndarray:
     """The joint learner's state: every member's target features, concatenated (10 per member)."""
-    cells = _cells(team)
-    return _joint_state_of(cells, ((target[0], target[1]),) * len(cells))
+    return _joint_state_of(team, [(target[0], target[1])] * len(team))
 
 
 def joint_states(team: tuple[tuple[int, int], ...], targets: tuple[tuple[int, int], ...]) -> np.ndarray:
