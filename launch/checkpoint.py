@@ -27,13 +27,13 @@ import io
 import json
 import os
 import shutil
-from dataclasses import astuple, dataclass
+from dataclasses import dataclass
 from itertools import islice
 from pathlib import Path
 from typing import Any
 
 from launch.config import SENSING_OPTION, RunConfig
-from launch.results import TRIAL_COLUMNS, TrialsCsvRow
+from launch.results import TRIAL_COLUMNS, TrialsCsvRow, trial_values
 from policy_store.field import CognitiveField, SnapshotError, seal, unseal
 from policy_store.wal import write_atomic, write_failed
 from wire.cli import DEFAULTS
@@ -315,5 +315,5 @@ def _csv_text(rows: list[TrialsCsvRow], header: bool) -> str:
     writer = csv.writer(buf)
     if header:
         writer.writerow(TRIAL_COLUMNS)
-    writer.writerows(astuple(r) for r in rows)
+    writer.writerows(map(trial_values, rows))
     return buf.getvalue()

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import csv
 import json
+import operator
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import astuple, dataclass, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -38,6 +39,8 @@ class TrialsCsvRow:
 
 
 TRIAL_COLUMNS = [f.name for f in fields(TrialsCsvRow)]
+trial_values = operator.attrgetter(*TRIAL_COLUMNS)
+"""A TrialsCsvRow's values in TRIAL_COLUMNS order (dataclasses.astuple deep-copies: ~10 times slower)."""
 
 
 @dataclass
@@ -168,7 +171,7 @@ def write_results(out: Path, config: dict[str, Any], results: list[SeedResult], 
         writer = csv.writer(fh)
         writer.writerow(TRIAL_COLUMNS)
         for res in results:
-            writer.writerows(astuple(row) for row in res.rows)
+            writer.writerows(map(trial_values, res.rows))
     summary = summarize(config, results, wall_s)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     label = f"{config['domain']} ({config['mode']}, {config['sharing']}"
