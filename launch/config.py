@@ -64,8 +64,12 @@ DOMAIN_PARAMS: dict[str, dict[str, Any]] = {
         "td_rule": "sarsa",
         "epsilon_decay": 0.006,
     },
-    # All three teams (NAM, CAT, joint) learn on the same field setting, as in the paper.
+    # NAM and CAT learn on one field setting; the joint team's differs in one value (docs/tuning.md, "the joint
+    # team with progress reward, optimism, vigilance and horizon"): an untried joint action reads 0.1, above the
+    # values far from the sheep and below those near it, so the greedy team tries new joint moves where it
+    # gets nowhere and keeps what brings it close (0.2 tries untried moves everywhere: a random walk).
     "herding": {**HERDING_EXACT_TABLE, **HERDING_GENERALISING},
+    "herding:joint": {"initial_q": 0.1},
 }
 """Per domain, and per DOMAIN:SENSING where one sensing differs (merged over the domain's; domain_defaults)."""
 

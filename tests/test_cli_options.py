@@ -161,8 +161,8 @@ def test_options_and_params_reach_the_run_config(tmp_path, monkeypatch):
 
 def test_the_herding_defaults_and_presets_reach_the_run_config(tmp_path, capsys, monkeypatch):
     """Herding runs default to the encircling sheep in ego frames on the generalising field (joint: team weight
-    1, no team part); --preset sets named options and parameters under those given; an unknown preset, or one
-    of another domain, exits 2 naming it."""
+    1, no team part, initial Q 0.1); --preset sets named options and parameters under those given; an unknown
+    preset, or one of another domain, exits 2 naming it."""
     argv = ["run", "herding", "--mode", "inprocess", "--trials", "2", "--out", str(tmp_path / "out")]
     seen = _capture_run(monkeypatch)
     assert main(argv) == Exit.OK
@@ -171,7 +171,7 @@ def test_the_herding_defaults_and_presets_reach_the_run_config(tmp_path, capsys,
     assert nam.params.rho == (0.85, 1.0, 0.0) and nam.params.value_learning == "move"
     assert main([*argv, "--sensing", "joint"]) == Exit.OK
     joint = seen["config"]
-    assert joint.world_options["team_weight"] == 1.0 and joint.params == nam.params
+    assert joint.world_options["team_weight"] == 1.0 and joint.params == nam.params.replace(initial_q=0.1)
     assert main([*argv, "--preset", "flee", "--preset", "exact-table", "--option", "team_weight=0.5"]) == Exit.OK
     old = seen["config"]
     assert old.world_options == {"sheep_model": "flee", "frame": "world", "team_weight": 0.5, "team": "nam"}
