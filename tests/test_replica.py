@@ -168,7 +168,7 @@ def test_a_step_of_a_team_is_one_delta():
     store.urgent_max = service.URGENT_MAX
     send("agent_2", 6, trial=2, urgent=True)
     since, deadline = store._urgent["shared"]
-    assert follower.seq == 15 and service.URGENT_MAX <= deadline - since <= service.URGENT_CAP
+    assert follower.seq == 15 and service.URGENT_MAX - 1e-9 <= deadline - since <= service.URGENT_CAP + 1e-9  # float
 
 
 def test_deltas_keep_an_exact_field_and_its_state_index_in_step():
