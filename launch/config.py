@@ -64,11 +64,15 @@ DOMAIN_PARAMS: dict[str, dict[str, Any]] = {
         "td_rule": "sarsa",
         "epsilon_decay": 0.006,
     },
-    # NAM and CAT learn on one field setting; the joint team's differs in one value (docs/tuning.md, "the joint
-    # team with progress reward, optimism, vigilance and horizon"): an untried joint action reads 0.1, above the
-    # values far from the sheep and below those near it, so the greedy team tries new joint moves where it
-    # gets nowhere and keeps what brings it close (0.2 tries untried moves everywhere: a random walk).
+    # Each herding team learns at its own setting (docs/tuning.md). CAT: a finer state vigilance, 0.9, and the
+    # exploration floor of the exact table, 0.005 ("CAT at its own setting"): its richer state merged at 0.85
+    # shares one value over states that need different moves, and collapses or sticks on a third of the seeds.
+    # Joint: an untried joint action reads 0.1, above the values far from the sheep and below those near it, so
+    # the greedy team tries new joint moves where it gets nowhere and keeps what brings it close (0.2 tries
+    # untried moves everywhere: a random walk; "the joint team with progress reward, optimism, vigilance and
+    # horizon").
     "herding": {**HERDING_EXACT_TABLE, **HERDING_GENERALISING},
+    "herding:cat": {"rho": (0.9, 1.0, 0.0), "rho_predict": (0.9, 1.0, 0.0), "epsilon_min": 0.005},
     "herding:joint": {"initial_q": 0.1},
 }
 """Per domain, and per DOMAIN:SENSING where one sensing differs (merged over the domain's; domain_defaults)."""
