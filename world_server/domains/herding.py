@@ -217,8 +217,8 @@ class HerdingWorld(ParallelWorld):
         self._ego_codes = tuple(_ego_codes(h) for h in homes)
         """Per shepherd, its mask code in its frame of each world mask code (used in ego frames only)."""
         self._columns = _ego_columns(homes, team, dim) if frame == "ego" else None
-        """The observation columns in each agent's frame: row i of the world observations taken at these
-        columns (one row per agent)."""
+        """The observations in each agent's frame: the world observations (agents x dim, row-major) taken at
+        these flat positions (one row per agent)."""
 
     @property
     def sheep(self) -> tuple[int, int]:
@@ -412,7 +412,7 @@ class HerdingWorld(ParallelWorld):
                 sides = [side_features(i, list(team), targets[i], self.alert_radius) for i in range(len(team))]
                 states = np.concatenate((states, np.array(sides)), axis=1)
         if self._columns is not None:
-            states = np.take_along_axis(states, self._columns, axis=1)
+            states = states.take(self._columns)  # one gather (np.take_along_axis costs ~8 us a call here)
         return dict(zip(self.possible_agents, states))
 
     def _infos(self, flock: list[tuple[int, int]] | None = None) -> dict[str, dict[str, Any]]:
@@ -518,7 +518,8 @@ def _bearing_columns(home: int, at: int, nine: bool) -> list[int]:
 
 @cache
 def _ego_columns(homes: tuple[int, ...], team: str, dim: int) -> np.ndarray:
-    """Per agent, the world observation columns of its observation in its ego frame (rows: the agents)."""
+    """Per agent, the flat positions in the row-major (agents x dim) world observations of its observation in
+    its ego frame (rows: the agents)."""
     rows = []
     if team == "joint":  # one agent; member j's [D_t, 1 - D_t, B_t] at JOINT_MEMBER_DIM * j
         row: list[int] = []
@@ -534,6 +535,7 @@ def _ego_columns(homes: tuple[int, ...], team: str, dim: int) -> np.ndarray:
                 row += [NAM_DIM + w for w in ways] + [NAM_DIM + 4 + w for w in ways]
             rows.append(row)
     out = np.array(rows, np.intp)
+    out += dim * np.arange(len(rows), dtype=np.intp)[:, None]  # row i's columns in the flat array
     out.flags.writeable = False
     return out
 
