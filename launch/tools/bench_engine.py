@@ -9,6 +9,9 @@ state, a one-hot action out of 5 and a value q in [0, 1] each. The configuration
 - herding: the herding FieldParams (vigilance 1, prediction vigilance 1 on state and action, 'state_action'
   overwrite); 21-dim states shaped like the NAM state (two complement-coded distances 1/(1 + d), a one-hot
   8-way and a one-hot 9-way bearing, either possibly all zeros); the nodes are distinct (state, action) pairs.
+- herding-default: the same nodes and states under the herding run default (launch/config.py, DOMAIN_PARAMS:
+  state vigilance 0.85 when learning and predicting, nodes whose value moves), where no exact-state index
+  applies and a predict is a resonance search per action.
 
 What is timed (CPU time of this process per call, one thread):
 - predict: Q for all 5 actions of a fresh random state of the configuration's kind.
@@ -125,7 +128,9 @@ CONFIGS = {
     "minefield": Config(FieldParams().replace(**DOMAIN_PARAMS["minefield"]), 18, _minefield_states),
     # the exact table (--preset exact-table), on which the herding numbers of docs/performance.md were measured
     "herding": Config(FieldParams().replace(**HERDING_EXACT_TABLE), 21, _herding_states),
+    "herding-default": Config(FieldParams().replace(**DOMAIN_PARAMS["herding"]), 21, _herding_states),
 }
+HERDING_PAIRS = ("herding", "herding-default")  # the configurations whose nodes are distinct (state, action) pairs
 
 
 def bench_engine(
@@ -183,7 +188,7 @@ def bench_engine(
     if unknown or not configs:
         raise ValueError(f"configs must be some of {', '.join(CONFIGS)}; got {configs!r}")
     pairs = N_ACTIONS * int(np.prod(_HERDING_CODES))
-    if "herding" in configs and max(counts) > pairs:
+    if any(c in HERDING_PAIRS for c in configs) and max(counts) > pairs:
         raise ValueError(f"the herding configuration has {pairs:,} distinct (state, action) pairs, not {max(counts):,}")
     art: ModuleType | None = None
     skipped: str | None = "disabled (artlib=False, --no-artlib)"
@@ -363,8 +368,8 @@ def machine_info() -> dict[str, Any]:
 
 
 def _random_nodes(config: str, n: int, rng: np.random.Generator) -> Nodes:
-    """n random nodes of a configuration; in 'herding' distinct (state, action) pairs."""
-    if config == "herding":
+    """n random nodes of a configuration; in the HERDING_PAIRS ones distinct (state, action) pairs."""
+    if config in HERDING_PAIRS:
         pick = rng.choice(N_ACTIONS * int(np.prod(_HERDING_CODES)), size=n, replace=False)
         codes, actions = np.unravel_index(pick, (*_HERDING_CODES, N_ACTIONS))[:4], pick % N_ACTIONS
         return Nodes(_herding_state(np.stack(codes, axis=1)), actions, rng.random(n))
