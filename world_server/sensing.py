@@ -36,7 +36,8 @@ from world_server.grid import BEARING_OF_SIGNS
 
 NAM_DIM = 21
 JOINT_MEMBER_DIM = 10
-TEAM_PART = slice(10, NAM_DIM)
+TEAM_START = 10  # the first index of the team part
+TEAM_PART = slice(TEAM_START, NAM_DIM)
 """The team part [D_o, 1 - D_o, B_o[9]] of a NAM / CAT state."""
 
 Cells = Sequence[Sequence[int]] | np.ndarray
@@ -131,12 +132,18 @@ def _agent_state(
 
 @njit(cache=True, _nrt=False)
 def _team_states(
-    out: np.ndarray, cells: np.ndarray, sigma: float, epsilon: float, whole_team: bool, extra: np.ndarray
+    out: np.ndarray,
+    cells: np.ndarray,
+    sigma: float,
+    epsilon: float,
+    whole_team: bool,
+    extra: np.ndarray,
+    team_weight: float,
 ) -> bool:
     """Write row i of out (n = out.shape[0] rows of NAM_DIM + extra.shape[1] zeros): the NAM or CAT state of
-    agent i towards its target, followed by row rows[i] of `extra`. `cells`: the n rows, the n team cells, then
-    the n target cells. False, with nothing written, when `cells` is not that long or a row is not one of
-    extra's."""
+    agent i towards its target, its team part (TEAM_PART) times team_weight, followed by row rows[i] of
+    `extra`. `cells`: the n rows, the n team cells, then the n target cells. False, with nothing written, when
+    `cells` is not that long or a row is not one of extra's."""
     n = out.shape[0]
     if cells.shape[0] != 5 * n or out.shape[1] != NAM_DIM + extra.shape[1]:
         return False
@@ -146,6 +153,9 @@ def _team_states(
     for i in range(n):
         tx, ty = cells[3 * n + 2 * i], cells[3 * n + 2 * i + 1]
         _write_agent_state(out[i], i, cells, n, n, tx, ty, sigma, epsilon, whole_team)
+        if team_weight != 1.0:  # one product per entry, as numpy's in-place multiply of the part would make
+            for k in range(TEAM_START, NAM_DIM):
+                out[i, k] *= team_weight
         for k in range(extra.shape[1]):
             out[i, NAM_DIM + k] = extra[cells[i], k]
     return True
@@ -185,7 +195,7 @@ _F1, _F2, _I1 = "float64[::1]", "float64[:, ::1]", "int64[::1]"
 _CELLS = "MemoryView(int64, 1, 'C', readonly=True)"  # what _flat returns
 SIGNATURES = {
     "_agent_state": f"boolean({_F1}, int64, {_CELLS}, int64, int64, float64, float64, boolean, {_F1})",
-    "_team_states": f"boolean({_F2}, {_CELLS}, float64, float64, boolean, {_F2})",
+    "_team_states": f"boolean({_F2}, {_CELLS}, float64, float64, boolean, {_F2}, float64)",
     "_joint_state": f"boolean({_F1}, {_CELLS})",
     "_nearest_cells": f"boolean({_I1}, {_CELLS})",
 }
@@ -283,13 +293,12 @@ def team_states(
     if rows is None:
         rows = (0,) * len(team)
     states = np.zeros((len(team), NAM_DIM + extra.shape[1]))
-    if not _team_states(states, _flat(team, targets, head=tuple(rows)), float(sigma), float(epsilon), cat, extra):
+    cells = _flat(team, targets, head=tuple(rows))
+    if not _team_states(states, cells, float(sigma), float(epsilon), cat, extra, float(team_weight)):
         raise ValueError(
             f"{len(team)} agents need as many targets and rows of extra's {extra.shape[0]}: got {len(targets)} "
             f"targets and rows {rows}"
         )
-    if team_weight != 1.0:
-        states[:, TEAM_PART] *= team_weight
     return states
 
 
