@@ -258,7 +258,9 @@ class Replica:
                 if self._unacked:
                     self.resent += len(self._unacked)
                     log.info("sending %d unacknowledged learn(s) again", len(self._unacked))
-                    self._put(self._unacked[0][0], [learned for _, learned in self._unacked], 0, 0, True, False)
+                    self._put(
+                        self._unacked[0][0], [learned for _, learned in self._unacked], 0, 0, urgent=True, last=False
+                    )
             # the deltas that came meanwhile and continue the snapshot; one that does not is dropped with the
             # rest (the next delta fetches a snapshot again), so a stray delta cannot make the replica loop
             buffered, self._buffer = sorted(self._buffer, key=lambda d: d.seq), []
