@@ -44,7 +44,7 @@ class TDFalconLearner:
 
     Use per trial: `a = start(s, mask)`, then `a = step(r, s, mask)` after every non-terminal step, and
     `finish(terminal_value)` once when the agent's trial ends (1 on success, 0 on failure); `finish` also
-    decays epsilon. Masks are boolean arrays of valid actions (None: all valid).
+    decays epsilon and the TD learning rate eta (FieldParams' schedules). Masks are boolean arrays of valid actions (None: all valid).
     """
 
     def __init__(self, field: FieldInterface, n_actions: int, params: FieldParams, rng: np.random.Generator) -> None:
@@ -55,11 +55,12 @@ class TDFalconLearner:
         self.params = params
         self.rng = rng
         self.epsilon = params.epsilon_start
+        self.eta = params.eta  # the TD learning rate of this trial (FieldParams' eta schedule)
         self._prev: tuple[np.ndarray, int, float] | None = None  # (state, action, Q(state, action))
         # What every decision reads, looked up once: the TD rule's constants and the shape of Q and of a mask.
         self._sarsa = params.td_rule == "sarsa"
         self._reward_scale, self._discount = params.reward_scale, params.discount
-        self._eta, self._bounded = params.eta, params.bounded
+        self._bounded = params.bounded
         self._shape = (self.n_actions,)
 
     def start(self, state: np.ndarray, mask: np.ndarray | None = None) -> int:
@@ -78,44 +79,57 @@ class TDFalconLearner:
         return action
 
     def finish(self, terminal_value: float) -> None:
-        """End of this agent's trial: the TD target is the terminal value; then decay epsilon."""
+        """End of this agent's trial: the TD target is the terminal value; then decay epsilon and eta."""
         if self._prev is not None:
             self._learn_prev(terminal_value)
         self._prev = None
         p = self.params
         self.epsilon = max(self.epsilon - p.epsilon_decay, p.epsilon_min)
+        self.eta = max(self.eta - p.eta_decay, p.eta_min)
+
+    def skip_to(self, finished: int) -> None:
+        """Set epsilon and eta to their scheduled values after `finished` end-of-trial decays (a learner that
+        joins a run late: docs/distributed.md, "Agents start and rejoin")."""
+        p = self.params
+        self.epsilon = max(p.epsilon_start - finished * p.epsilon_decay, p.epsilon_min)
+        self.eta = max(p.eta - finished * p.eta_decay, p.eta_min)
 
     def state(self) -> dict[str, Any]:
-        """What the learner carries from one trial to the next: epsilon and its RNG's bit-generator state.
+        """What the learner carries from one trial to the next: epsilon, eta and its RNG's bit-generator state.
 
         Plain JSON-serialisable data (the RNG state holds integers wider than 64 bits); only defined between
         trials (after `finish`), where nothing else is pending. `load_state` restores it.
         """
         if self._prev is not None:
             raise RuntimeError("a learner's state is only defined between trials: finish() the trial first")
-        return {"epsilon": float(self.epsilon), "rng": self.rng.bit_generator.state}
+        return {"epsilon": float(self.epsilon), "eta": float(self.eta), "rng": self.rng.bit_generator.state}
 
     def load_state(self, state: Mapping[str, Any]) -> None:
-        """Continue from `state()` of an earlier learner: its epsilon (in [0, 1]) and RNG stream, bit for bit."""
+        """Continue from `state()` of an earlier learner: its epsilon (in [0, 1]), eta (in [0, 1]; a state
+        written before the eta schedule existed has none and continues at FieldParams.eta) and RNG stream, bit
+        for bit."""
         try:
             epsilon, rng_state = float(state["epsilon"]), state["rng"]
-        except (KeyError, TypeError, ValueError) as exc:
+            eta = float(state.get("eta", self.params.eta))
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise ValueError(f"learner state needs 'epsilon' (a number) and 'rng': {exc!r}") from None
         if not 0.0 <= epsilon <= 1.0:
             raise ValueError(f"learner state: epsilon must lie in [0, 1], got {epsilon!r}")
+        if not 0.0 <= eta <= 1.0:
+            raise ValueError(f"learner state: eta must lie in [0, 1], got {eta!r}")
         try:
             self.rng.bit_generator.state = rng_state
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(
                 f"learner state: 'rng' is not a {type(self.rng.bit_generator).__name__} state ({exc})"
             ) from None
-        self.epsilon = epsilon
+        self.epsilon, self.eta = epsilon, eta
         self._prev = None
 
     def td_update(self, q_sa: float, target: float) -> float:
         """The new value of Q(s, a) given the TD target, in [0, 1] (the bounded or unbounded rule)."""
         delta = target - q_sa
-        new = q_sa + self._eta * delta * ((1.0 - q_sa) if self._bounded else 1.0)
+        new = q_sa + self.eta * delta * ((1.0 - q_sa) if self._bounded else 1.0)
         return min(max(new, 0.0), 1.0)
 
     def _learn_prev(self, target: float) -> None:

@@ -453,7 +453,7 @@ class AgentNode:
             rng = rejoin_rng(obs.seed, obs.index, obs.trial) if joining else agent_rng(obs.seed, obs.index)
             self.learner = TDFalconLearner(field, obs.n_actions, self.params, rng)
             if joining:
-                self.learner.epsilon = scheduled_epsilon(self.params, obs.trial - 1)
+                self.learner.skip_to(obs.trial - 1)
             self.seed = obs.seed
             log.info(
                 "learner: seed %d, index %d, state_dim %d, %d actions%s",
@@ -520,11 +520,6 @@ def rejoin_rng(seed: int, index: int, trial: int) -> np.random.Generator:
     parent = agent_rng(seed, index).bit_generator.seed_seq
     assert isinstance(parent, np.random.SeedSequence)
     return np.random.default_rng(np.random.SeedSequence(parent.entropy, spawn_key=(*parent.spawn_key, trial)))
-
-
-def scheduled_epsilon(params: FieldParams, finished: int) -> float:
-    """Epsilon after `finished` end-of-trial decays (FieldParams' schedule, as TDFalconLearner.finish applies it)."""
-    return max(params.epsilon_start - finished * params.epsilon_decay, params.epsilon_min)
 
 
 def run(conf: zenoh.Config, args: argparse.Namespace, stop: StopFlag) -> int:

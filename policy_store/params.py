@@ -16,7 +16,7 @@ TD_RULES = ("q_learning", "sarsa")
 READOUTS = ("lower", "midpoint")
 OVERWRITES = ("state", "state_action")
 VALUE_LEARNINGS = ("widen", "move")
-DEFAULT_OMITTED = {"value_learning": "widen"}
+DEFAULT_OMITTED = {"value_learning": "widen", "eta_decay": 0.0, "eta_min": 0.0}
 """Keys that to_dict() leaves out while they hold this default: they were added after fields, checkpoints and
 run summaries were first written, so a record at the default is written as before (the same run identity for
 a resumed run, the same bytes for a snapshot) and a record without the key reads as the default."""
@@ -59,7 +59,11 @@ class FieldParams:
     direct_alpha: float = 0.001
     """Choice parameter (all channels) of direct code access, > 0."""
     eta: float = 0.5
-    """TD learning rate, in (0, 1]."""
+    """TD learning rate of the first trial, in (0, 1]."""
+    eta_decay: float = 0.0
+    """Amount subtracted from the TD learning rate after each trial, >= 0 (0: a constant rate)."""
+    eta_min: float = 0.0
+    """Floor of the TD learning rate, in [0, eta]."""
     discount: float = 0.9
     """TD discount factor g, in [0, 1]."""
     reward_scale: float = 1.0
@@ -89,6 +93,8 @@ class FieldParams:
             "initial_q",
             "direct_alpha",
             "eta",
+            "eta_decay",
+            "eta_min",
             "discount",
             "reward_scale",
             "epsilon_start",
@@ -115,6 +121,8 @@ class FieldParams:
         )
         _check(self.direct_alpha > 0, "direct_alpha", self.direct_alpha, "> 0")
         _check(0 < self.eta <= 1, "eta", self.eta, "in (0, 1]")
+        _check(self.eta_decay >= 0, "eta_decay", self.eta_decay, ">= 0")
+        _check(0 <= self.eta_min <= self.eta, "eta_min", self.eta_min, f"in [0, eta] (eta {self.eta!r})")
         _check(0 <= self.discount <= 1, "discount", self.discount, "in [0, 1]")
         _check(0 <= self.reward_scale <= 1, "reward_scale", self.reward_scale, "in [0, 1]")
         _check(self.td_rule in TD_RULES, "td_rule", self.td_rule, f"one of {TD_RULES}")

@@ -106,6 +106,44 @@ def test_epsilon_schedule():
     assert learner.epsilon == pytest.approx(0.005)
 
 
+def test_eta_schedule_steps_and_floor():
+    """eta 0.1 losing 0.01 a trial to a floor of 0.05: the TD steps of trials 0, 3 and 9 use 0.1, 0.07 and
+    0.05, and a learner that skips to trial 3 (a late joiner) holds the same epsilon and eta."""
+    params = FieldParams(eta=0.1, eta_decay=0.01, eta_min=0.05, epsilon_start=0.0, epsilon_min=0.0)
+    field, learner = make(params)
+    seen = []
+    for _ in range(10):
+        learner.start(S0)
+        seen.append(learner.eta)
+        learner.finish(1.0)
+    assert seen[0] == 0.1 and seen[3] == pytest.approx(0.07) and seen[9] == pytest.approx(0.05)
+    # finish(1) from Q(S0, best) = 0.6: the bounded step 0.6 + eta * 0.4 * 0.4 with that trial's eta
+    assert [q for *_, q in field.learned][:4] == pytest.approx([0.6 + e * 0.16 for e in seen[:4]])
+    _, joiner = make(params)
+    joiner.skip_to(3)
+    assert joiner.eta == pytest.approx(seen[3]) and joiner.epsilon == 0.0
+
+
+def test_eta_schedule_in_saved_state_and_checked():
+    """state() carries eta and load_state restores it; a state without eta (written before the schedule
+    existed) continues at FieldParams.eta; an eta outside [0, 1] and an eta_min above eta are named errors."""
+    params = FieldParams(eta=0.2, eta_decay=0.05, eta_min=0.1)
+    _, learner = make(params)
+    learner.finish(0.0)
+    saved = learner.state()
+    assert saved["eta"] == pytest.approx(0.15)
+    _, again = make(params)
+    again.load_state(saved)
+    assert again.eta == pytest.approx(0.15)
+    again.load_state({k: v for k, v in saved.items() if k != "eta"})
+    assert again.eta == 0.2
+    with pytest.raises(ValueError, match="eta must lie in"):
+        again.load_state({**saved, "eta": 1.5})
+    with pytest.raises(ValueError, match="eta_min must be in"):
+        FieldParams(eta=0.1, eta_min=0.2)
+    assert "eta_decay" not in FieldParams().to_dict()  # at its default a record is written as before
+
+
 def test_greedy_choice_breaks_ties_at_random_and_respects_mask():
     """With Q = (0.7, 0.7, 0.1) both maxima are chosen; a masked action is never chosen, even exploring."""
     _, greedy = make(FieldParams(epsilon_start=0.0), q0=(0.7, 0.7, 0.1))
