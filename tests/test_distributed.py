@@ -551,3 +551,7 @@ def test_bench_bus_smoke():
     if Path("/proc/self/task").exists():  # Linux: every process's context switches per env step
         assert all(s["switches_per_step"]["world"] > 0 for s in result["system"])
         assert "context switches per env step" in text
+    for system in result["system"]:  # every process timed its callbacks (CALLBACK_CPU_ENV) and wrote them
+        assert {"world_ms", "store_ms", "agents_ms"} <= system["callback_cpu_per_step"].keys()
+        assert all(v > 0 for v in system["callback_cpu_per_step"].values())
+    assert "CPU per env step in falconet's callbacks" in text

@@ -25,6 +25,7 @@ from wire.codec import (
 from wire.keys import PREFIX, Keys, check_name
 from wire.liveliness import Membership, wait_for_tokens
 from wire.session import (
+    CALLBACK_CPU_ENV,
     DEFAULT_ENDPOINT,
     DEFAULT_TRANSPORT,
     TRANSPORTS,
@@ -74,6 +75,7 @@ __all__ = [
     "StopFlag",
     "add_zenoh_args",
     "callback",
+    "CALLBACK_CPU_ENV",
     "config_from_args",
     "configure_runtime",
     "default_transport",

@@ -15,11 +15,14 @@ host routes the router's address from (peer_listen). docs/distributed.md, "Trans
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
 import logging
 import os
 import socket
+import sys
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -350,6 +353,41 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
         raise ConnectionError(f"cannot open a Zenoh session (connect endpoints {where}): {exc}") from None
 
 
+CALLBACK_CPU_ENV = "FALCONET_CALLBACK_CPU"
+"""Set to a directory, every process started with it times the CPU (thread time) of its Zenoh callbacks and
+writes {"argv0": sys.argv[0], "callbacks": {qualname: [calls, cpu_s]}} to DIR/<pid>.json at exit; `falconet
+bench bus` reads them (the Python share of each process's CPU). Unset: callbacks are not timed."""
+_callback_cpu: dict[str, list[float]] = {}
+
+
+def _write_callback_cpu(directory: str) -> None:
+    if not os.path.isdir(directory):  # its reader is done with it (a launcher in the bench's own process)
+        return
+    try:
+        with open(os.path.join(directory, f"{os.getpid()}.json"), "w") as out:
+            json.dump({"argv0": sys.argv[0], "callbacks": _callback_cpu}, out)
+    except OSError as exc:
+        log.warning("cannot write the callback CPU times to %s: %s", directory, exc)
+
+
+def _timed(fn: Callable[[Any], Any], directory: str) -> Callable[[Any], Any]:
+    """fn, adding its calls and their thread CPU time to the process's table (CALLBACK_CPU_ENV)."""
+    if not _callback_cpu:
+        atexit.register(_write_callback_cpu, directory)
+    record = _callback_cpu.setdefault(getattr(fn, "__qualname__", repr(fn)), [0, 0.0])
+    clock = time.thread_time
+
+    def timed(arg: Any) -> None:
+        start = clock()
+        try:
+            fn(arg)
+        finally:
+            record[0] += 1
+            record[1] += clock() - start
+
+    return timed
+
+
 def callback(fn: Callable[[Any], Any]) -> Any:
     """A direct Zenoh callback: runs in Zenoh's network thread, so it must stay short (µs to tens of µs) and
     never block on Zenoh: no blocking get, no express put, no more than a few small puts (configure_runtime).
@@ -360,9 +398,12 @@ def callback(fn: Callable[[Any], Any]) -> Any:
     make a distributed run differ from the in-process one.
     """
 
+    directory = os.environ.get(CALLBACK_CPU_ENV)
+    run = _timed(fn, directory) if directory else fn
+
     def safe(arg: Any) -> None:
         try:
-            fn(arg)
+            run(arg)
         except Exception:  # an exception must never unwind into Zenoh's thread
             log.exception("callback %s failed", getattr(fn, "__qualname__", fn))
 
@@ -456,6 +497,7 @@ __all__ = [
     "config_from_args",
     "open_session",
     "callback",
+    "CALLBACK_CPU_ENV",
     "setup_logging",
     "StopFlag",
     "install_signal_handlers",

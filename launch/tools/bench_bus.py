@@ -30,6 +30,7 @@ import zenoh
 
 from launch.router import local_router
 from wire import (
+    CALLBACK_CPU_ENV,
     Keys,
     Membership,
     StopFlag,
@@ -499,13 +500,33 @@ def _switches(pid: int | str) -> int:
     return total
 
 
+_ROLES = {"policy_store": "store", "world_server": "world", "agent_node": "agents"}
+"""The role of a falconet process by the module it runs."""
+
+
 def _role(pid: int) -> str:
     try:
         argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
     except OSError:
         return "other"
     module = argv[argv.index("-m") + 1] if "-m" in argv[:-1] else ""
-    return {"policy_store": "store", "world_server": "world", "agent_node": "agents"}.get(module, "other")
+    return _ROLES.get(module, "other")
+
+
+def _callback_cpu_per_step(directory: Path, env_steps: int) -> dict[str, float]:
+    """The CPU of the Zenoh callbacks of every process of a run, by role, per env step (`<role>_ms`), from the
+    files its processes wrote at exit (CALLBACK_CPU_ENV): the part of each process's CPU that is falconet's
+    Python (the puts it makes included; the world's main thread is not a callback and is not in it)."""
+    totals: dict[str, float] = {}
+    for path in directory.glob("*.json"):
+        try:
+            data = json.loads(path.read_text())
+            role = _ROLES.get(Path(data["argv0"]).parent.name, "other")
+            cpu = sum(float(cpu_s) for _calls, cpu_s in data["callbacks"].values())
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        totals[role] = totals.get(role, 0.0) + cpu
+    return {f"{role}_ms": 1e3 * cpu / env_steps for role, cpu in sorted(totals.items())} if env_steps else {}
 
 
 def _cpu_snapshot() -> dict[str, float]:
@@ -613,7 +634,13 @@ def bench_system(
         if session is not None and trials >= 2 and Path("/proc/self/stat").exists()
         else None
     )
-    _, summaries = run_distributed(config, options, stream=io.StringIO())
+    timings = out / f"callbacks-{tag}"
+    timings.mkdir(parents=True, exist_ok=True)
+    os.environ[CALLBACK_CPU_ENV] = str(timings)  # the run's processes inherit it
+    try:
+        _, summaries = run_distributed(config, options, stream=io.StringIO())
+    finally:
+        del os.environ[CALLBACK_CPU_ENV]
     s = summaries[0]
     cpu_per_step = cpu.close() if cpu is not None else {}
     switches = cpu.switches if cpu is not None else {}
@@ -631,6 +658,7 @@ def bench_system(
         "cpu_per_step": cpu_per_step,
         "cpu_per_decision": per_decision(cpu_per_step, s["decisions_per_s"] / s["env_steps_per_s"]),
         "switches_per_step": switches,
+        "callback_cpu_per_step": _callback_cpu_per_step(timings, s["env_steps"]),
     }
 
 
@@ -784,6 +812,16 @@ def format_bus(result: dict[str, Any]) -> str:
         lines += _by_role(
             "CPU per decision (ms)                   world |  store | agents | router |  total", rows, "_ms"
         )
+    callback_rows = [(s, s["callback_cpu_per_step"]) for s in system if s.get("callback_cpu_per_step")]
+    if callback_rows:
+        lines.append("")
+        lines.append("CPU per env step in falconet's callbacks (ms; the world's main thread not included)")
+        lines.append("                                         world |  store | agents")
+        for s, c in callback_rows:
+            lines.append(
+                f"  {s['agents']:>2} agent(s), {s['mode']:<24} "
+                + " | ".join(f"{c.get(f'{role}_ms', 0.0):6.3f}" for role in ("world", "store", "agents"))
+            )
     switch_rows = [(s, s["switches_per_step"]) for s in system if s.get("switches_per_step")]
     if switch_rows:
         title = "context switches per env step            world |  store | agents | router |  total"
