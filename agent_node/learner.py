@@ -44,7 +44,8 @@ class TDFalconLearner:
 
     Use per trial: `a = start(s, mask)`, then `a = step(r, s, mask)` after every non-terminal step, and
     `finish(terminal_value)` once when the agent's trial ends (1 on success, 0 on failure); `finish` also
-    decays epsilon and the TD learning rate eta (FieldParams' schedules). Masks are boolean arrays of valid actions (None: all valid).
+    decays epsilon and the TD learning rate eta (FieldParams' schedules). Masks are boolean arrays of valid
+    actions (None: all valid).
     """
 
     def __init__(self, field: FieldInterface, n_actions: int, params: FieldParams, rng: np.random.Generator) -> None:
@@ -112,7 +113,9 @@ class TDFalconLearner:
             epsilon, rng_state = float(state["epsilon"]), state["rng"]
             eta = float(state.get("eta", self.params.eta))
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
-            raise ValueError(f"learner state needs 'epsilon' (a number) and 'rng': {exc!r}") from None
+            raise ValueError(
+                f"learner state needs 'epsilon' (a number), 'rng' and, if present, 'eta' (a number): {exc!r}"
+            ) from None
         if not 0.0 <= epsilon <= 1.0:
             raise ValueError(f"learner state: epsilon must lie in [0, 1], got {epsilon!r}")
         if not 0.0 <= eta <= 1.0:
