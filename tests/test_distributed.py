@@ -537,7 +537,14 @@ def test_bench_bus_smoke():
     ):
         assert raw[name]["n"] > 10 and 0 < raw[name]["p50_ms"] <= raw[name]["p99_ms"]
     rows = [(f["transport"], f["pattern"]) for f in result["floor"]]
-    assert rows == [("client", "bare"), ("peer", "bare"), ("peer", "replica"), ("peer", "relay")]
+    assert rows == [
+        ("client", "bare"),
+        ("peer", "bare"),
+        ("peer", "replica"),
+        ("peer", "relay"),
+        ("peer", "relay-work"),
+        ("peer", "relay-binary"),
+    ]
     for floor in result["floor"]:
         assert floor["agents"] == 1 and floor["n"] > 10 and 0 < floor["p50_ms"] <= floor["p99_ms"]
     assert [s["options"] for s in result["system"]] == [options for _, options in SYSTEM_MODES]
@@ -547,7 +554,7 @@ def test_bench_bus_smoke():
     assert result["targets"] == {}  # no 3-agent row
     text = format_bus(result)
     assert "client -> router -> client (R)" in text and "bare step, no falconet code" in text
-    assert "peers, relay pattern" in text
+    assert "peers, relay pattern" in text and "peers, relay-binary pattern" in text
     if Path("/proc/self/task").exists():  # Linux: every process's context switches per env step
         assert all(s["switches_per_step"]["world"] > 0 for s in result["system"])
         assert "context switches per env step" in text

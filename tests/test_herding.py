@@ -6,6 +6,7 @@ import pytest
 from world_server.domains import herding_policies as policies
 from world_server.domains.herding import MOVES, SHEPHERDS, WAYS, HerdingWorld, _ego_moves, to_ego
 from world_server.grid import DIRECTIONS
+from world_server.sensing import hybrid_rewards_each
 
 STAY, N, E, S, W = range(5)
 
@@ -277,6 +278,25 @@ def test_progress_reward_is_the_flock_potential_difference():
         assert alone[agent] == pytest.approx(1.0) and shaped[agent] == pytest.approx(plain[agent] + 1.0)
     with pytest.raises(ValueError, match="progress"):
         HerdingWorld(progress=-1.0)
+
+
+def test_hybrid_potential_pays_the_change_of_the_hybrid_reward():
+    """hybrid_potential=u adds u (h(s') - h(s)) to each shepherd's per-step reward, h its hybrid reward: with
+    hybrid=0 a team that keeps its place beside a sheep that stays earns 0, and one whose sheep walks off earns
+    the (negative) change."""
+    cells = [(6, 7), (7, 6), (8, 7)]
+    held = hybrid_rewards_each(cells, [(7, 7)] * 3)
+    _, plain, *_ = act(world_at((7, 7), cells, steps=1, **ENCIRCLE), STAY, STAY, STAY)  # the sheep walks south
+    _, shaped, *_ = act(
+        world_at((7, 7), cells, steps=1, hybrid=0.0, hybrid_potential=2.0, **ENCIRCLE), STAY, STAY, STAY
+    )
+    _, kept, *_ = act(world_at((7, 7), cells, steps=0, hybrid=0.0, hybrid_potential=2.0, **ENCIRCLE), STAY, STAY, STAY)
+    for i, agent in enumerate(SHEPHERDS):
+        assert plain[agent] < held[i]
+        assert shaped[agent] == pytest.approx(2.0 * (plain[agent] - held[i]))
+        assert kept[agent] == 0.0
+    with pytest.raises(ValueError, match="hybrid_potential"):
+        HerdingWorld(hybrid_potential=-1.0)
 
 
 def test_encircling_sheep_needs_the_team():

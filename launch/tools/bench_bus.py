@@ -29,6 +29,7 @@ import numpy as np
 import zenoh
 
 from launch.router import local_router
+from launch.tools import relay_work
 from wire import (
     CALLBACK_CPU_ENV,
     Keys,
@@ -56,9 +57,11 @@ STEP_TARGET_X = 2.0
 """Target for 3 agents: the world's step p50 at most this many times the bare peer floor's step p50."""
 RATE_TARGET = 0.5
 """Target for 3 agents: env steps/s at least this fraction of the bare peer floor's steps/s."""
-FLOOR_PATTERNS = ("bare", "replica", "relay")
+FLOOR_PATTERNS = ("bare", "replica", "relay", "relay-work", "relay-binary")
 """The message patterns of the floor (bench_floor): the bare step, and those of a replica step and of a world
-relaying learns and deltas, with echo-sized payloads."""
+relaying learns and deltas, with echo-sized payloads; "relay-work" and "relay-binary": the relay with
+falconet's learner, field and domain doing each message's work, encoded with falconet's codec or with fixed
+binary layouts (launch.tools.relay_work)."""
 OBS_BYTES, ACT_BYTES, LEARNS_BYTES = 144, 66, 141
 """Payload sizes (bytes) of an echo step's observation, action and one agent's learn batch of one learn, as
 the system sends them (counted on the bus, 3 and 8 agents, replica over peers)."""
@@ -80,6 +83,7 @@ def _helper(argv: list[str]) -> int:
     p.add_argument("--bare-world", type=int, default=None)
     p.add_argument("--bare-store", type=int, default=None)
     p.add_argument("--pattern", choices=FLOOR_PATTERNS, default="bare")
+    p.add_argument("--domain", default="echo")  # the relay-work pattern's domain
     p.add_argument("--get-client", action="store_true")
     p.add_argument("--seconds", type=float, default=2.0)
     add_zenoh_args(p)
@@ -90,6 +94,14 @@ def _helper(argv: list[str]) -> int:
     root = f"bench/{args.run}"
     mode = args.transport or "client"
     with zenoh.open(make_config(mode, args.connect, [], args.zenoh_config, args.connect_timeout)) as session:
+        codec = relay_work.CODECS.get(args.pattern)
+        if codec is not None and args.bare_agent is not None:
+            return relay_work.work_agent(session, root, args.bare_agent, stop, codec, args.domain)
+        if codec is not None and args.bare_world is not None:
+            members = _floor_members(root, args.bare_world, args.pattern)
+            return relay_work.work_world(session, root, args.bare_world, args.seconds, members, codec, args.domain)
+        if codec is not None and args.bare_store is not None:
+            return relay_work.work_store(session, root, stop, codec, args.domain)
         if args.bare_agent is not None:
             return _bare_agent(session, root, args.bare_agent, stop, args.pattern)
         if args.bare_world is not None:
@@ -316,6 +328,7 @@ def bench_floor(
     seconds: float,
     transport: str = "client",
     pattern: str = "bare",
+    domain: str = "echo",
 ) -> dict[str, Any]:
     """The bare step of the system's shape, without falconet code: a world process puts one observation to each
     of n agent processes and waits for their n actions (no store, no learner, no codec), all of them Zenoh
@@ -326,12 +339,13 @@ def bench_floor(
 
     `pattern` (FLOOR_PATTERNS): "bare" as above; "replica" and "relay" add a store stand-in process and the
     messages of a replica step or of a world relaying learns and deltas, with echo-sized payloads (_bare_agent,
-    _bare_store, _bare_world): the floor of each design."""
+    _bare_store, _bare_world): the floor of each design; "relay-work" and "relay-binary" the relay with falconet's
+    work per message on `domain`'s world and field (launch.tools.relay_work)."""
     if pattern not in FLOOR_PATTERNS:
         raise ValueError(f"pattern must be one of {', '.join(FLOOR_PATTERNS)}, got {pattern!r}")
-    run = f"floor{n_agents}{transport[0]}{pattern[:2]}-{int(time.time() * 1e3) % 10**8}"
+    run = f"floor{n_agents}{transport[0]}{pattern}-{int(time.time() * 1e3) % 10**8}"
     root = f"bench/{run}"
-    base = _helper_argv(endpoint, run, transport, "--pattern", pattern)
+    base = _helper_argv(endpoint, run, transport, "--pattern", pattern, "--domain", domain)
     report = _Report(session, f"{root}/floor")
     procs = [subprocess.Popen(base + ["--bare-agent", str(i)], stdin=subprocess.DEVNULL) for i in range(n_agents)]
     if pattern != "bare":
@@ -356,6 +370,8 @@ def bench_floor(
         steps = all_steps[len(all_steps) // 10 :]
         out: dict[str, Any] = {"transport": transport, "pattern": pattern, "agents": n_agents, **_pct(steps)}
         out["steps_per_s"] = len(steps) / sum(steps)
+        if "wall_s" in floor:  # a world with work between steps: its rate over the whole run
+            out["steps_per_s"] = len(all_steps) / floor["wall_s"]
         if None not in cpu0 + cpu1:
             used = [b - a for a, b in zip(cast(list[float], cpu0), cast(list[float], cpu1))]
             per_step = {
@@ -837,12 +853,12 @@ def format_bus(result: dict[str, Any]) -> str:
         for pattern, r in t.get("patterns", {}).items():
             cpu = f"; CPU per step {r['cpu_ratio']:.2f}x the floor's" if r["cpu_ratio"] is not None else ""
             lines.append(
-                f"  {'floor, ' + pattern + ' pattern':<24} step p50 {r['step_p50_ms']:.3f} ms = {r['step_ratio']:.2f}x "
+                f"  {'floor, ' + pattern + ' pattern':<25} step p50 {r['step_p50_ms']:.3f} ms = {r['step_ratio']:.2f}x "
                 f"the floor; {r['steps_per_s']:,.0f} steps/s = {100 * r['rate_ratio']:.1f}% of the floor's rate{cpu}"
             )
         for label, m in t["modes"].items():
             lines.append(
-                f"  {label:<24} step p50 {m['step_p50_ms']:.3f} ms = {m['step_ratio']:.2f}x the floor "
+                f"  {label:<25} step p50 {m['step_p50_ms']:.3f} ms = {m['step_ratio']:.2f}x the floor "
                 f"(target <= {t['step_ratio_max']:g}x): {ok(m['step_ok'])}; {m['env_steps_per_s']:,.0f} env steps/s = "
                 f"{100 * m['rate_ratio']:.1f}% of the floor's rate (target >= {100 * t['rate_ratio_min']:.0f}%): "
                 f"{ok(m['rate_ok'])}"

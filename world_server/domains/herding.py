@@ -135,6 +135,10 @@ class HerdingWorld(ParallelWorld):
         progress: weight w of the flock's progress in the per-step reward, >= 0 (default 0): the potential-based
             term Phi(s') - Phi(s) on every step but the last, with Phi = -w times the mean Chebyshev distance of
             the sheep to the corral over size - 1 (sheep_potential), the same for every shepherd.
+        hybrid_potential: weight u of the hybrid reward's potential-based form, >= 0 (default 0): the term
+            u (h_i(s') - h_i(s)) on every step but the last, h_i the shepherd's hybrid reward in a state. It pays
+            an approach on the step it happens and keeping a position nothing, so holding the sheep in play earns
+            what the timeout pays (0). With hybrid=0 the per-step reward is this term (and the progress term).
         render_mode: None or "ansi".
     """
 
@@ -159,6 +163,7 @@ class HerdingWorld(ParallelWorld):
         team_weight: float = 1.0,
         hybrid: float = 1.0,
         progress: float = 0.0,
+        hybrid_potential: float = 0.0,
         render_mode: str | None = None,
     ) -> None:
         if team not in TEAMS:
@@ -187,8 +192,10 @@ class HerdingWorld(ParallelWorld):
             raise ValueError(f"sigma must be > 0 and epsilon in (0, 1), got {sigma}, {epsilon}")
         if sheep_model not in SHEEP_MODELS:
             raise ValueError(f"sheep_model must be one of {SHEEP_MODELS}, got {sheep_model!r}")
-        if not (hybrid >= 0 and progress >= 0):
-            raise ValueError(f"hybrid and progress must be >= 0, got {hybrid}, {progress}")
+        if not (hybrid >= 0 and progress >= 0 and hybrid_potential >= 0):
+            raise ValueError(
+                f"hybrid, progress and hybrid_potential must be >= 0, got {hybrid}, {progress}, {hybrid_potential}"
+            )
         if frame not in FRAMES:
             raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
         if not 0.0 <= team_weight <= 1.0 or (team == "joint" and team_weight != 1.0):
@@ -210,6 +217,7 @@ class HerdingWorld(ParallelWorld):
         self.steps = 0
         self._border_stretches = _border_stretches(shepherds, size)
         self.frame, self.hybrid, self.progress = frame, float(hybrid), float(progress)
+        self.hybrid_potential = float(hybrid_potential)
         self.team_weight = float(team_weight)
         homes = tuple(i % 3 for i in range(shepherds)) if frame == "ego" else (WORLD_FRAME,) * shepherds
         self._world_moves = tuple(_ego_moves(h) for h in homes)
@@ -257,6 +265,7 @@ class HerdingWorld(ParallelWorld):
             raise RuntimeError("step() called on a finished trial; call reset()")
         shepherds, n = self.shepherds, self.size
         potential = self.sheep_potential() if self.progress else 0.0
+        before = hybrid_rewards_each(shepherds, self.targets()) if self.hybrid_potential else None
         occupied = {*shepherds, *self.on_field()}
         for i, action in enumerate(self._member_actions(actions)):
             dx, dy = MOVES[self._world_moves[i][action]]
@@ -279,9 +288,13 @@ class HerdingWorld(ParallelWorld):
             rewards = [corralled] * len(shepherds)
         else:
             rewards = hybrid_rewards_each(shepherds, targets)
-            if self.hybrid != 1.0 or self.progress:
+            if self.hybrid != 1.0 or self.progress or before is not None:
                 shaping = self.sheep_potential() - potential if self.progress else 0.0
-                rewards = [self.hybrid * r + shaping for r in rewards]
+                u = self.hybrid_potential
+                rewards = [
+                    self.hybrid * r + shaping + (u * (r - b) if before is not None else 0.0)
+                    for r, b in zip(rewards, before or rewards)
+                ]
         obs, infos = self._observations(targets), self._infos(flock)
         agents = self.agents
         if terminated or truncated:
