@@ -161,7 +161,8 @@ def test_options_and_params_reach_the_run_config(tmp_path, monkeypatch):
 
 def test_the_herding_defaults_and_presets_reach_the_run_config(tmp_path, capsys, monkeypatch):
     """Herding runs default to the encircling sheep in ego frames on the generalising field (NAM: a TD rate that
-    settles; joint: team weight 1, no team part, initial Q 0.1, a constant rate); --preset sets named options
+    settles and an exploration floor of 0.03; joint: team weight 1, no team part, initial Q 0.1, a constant rate
+    and the floor 0.02); --preset sets named options
     and parameters under those given; an unknown preset, or one of another domain, exits 2 naming it."""
     argv = ["run", "herding", "--mode", "inprocess", "--trials", "2", "--out", str(tmp_path / "out")]
     seen = _capture_run(monkeypatch)
@@ -169,11 +170,11 @@ def test_the_herding_defaults_and_presets_reach_the_run_config(tmp_path, capsys,
     nam = seen["config"]
     assert nam.world_options == {"sheep_model": "encircle", "frame": "ego", "team_weight": 0.25, "team": "nam"}
     assert nam.params.rho == (0.85, 1.0, 0.0) and nam.params.value_learning == "move"
-    assert (nam.params.eta, nam.params.eta_decay, nam.params.eta_min) == (0.1, 2e-5, 0.05)
+    assert (nam.params.eta, nam.params.eta_decay, nam.params.eta_min, nam.params.epsilon_min) == (0.1, 2e-5, 0.05, 0.03)
     assert main([*argv, "--sensing", "joint"]) == Exit.OK
     joint = seen["config"]
     assert joint.world_options["team_weight"] == 1.0
-    assert joint.params == nam.params.replace(initial_q=0.1, eta_decay=0.0, eta_min=0.0)
+    assert joint.params == nam.params.replace(initial_q=0.1, eta_decay=0.0, eta_min=0.0, epsilon_min=0.02)
     assert main([*argv, "--preset", "flee", "--preset", "exact-table", "--option", "team_weight=0.5"]) == Exit.OK
     old = seen["config"]
     assert old.world_options == {"sheep_model": "flee", "frame": "world", "team_weight": 0.5, "team": "nam"}
