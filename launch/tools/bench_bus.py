@@ -853,12 +853,12 @@ def format_bus(result: dict[str, Any]) -> str:
         for pattern, r in t.get("patterns", {}).items():
             cpu = f"; CPU per step {r['cpu_ratio']:.2f}x the floor's" if r["cpu_ratio"] is not None else ""
             lines.append(
-                f"  {'floor, ' + pattern + ' pattern':<25} step p50 {r['step_p50_ms']:.3f} ms = {r['step_ratio']:.2f}x "
+                f"  {'floor, ' + pattern + ' pattern':<27} step p50 {r['step_p50_ms']:.3f} ms = {r['step_ratio']:.2f}x "
                 f"the floor; {r['steps_per_s']:,.0f} steps/s = {100 * r['rate_ratio']:.1f}% of the floor's rate{cpu}"
             )
         for label, m in t["modes"].items():
             lines.append(
-                f"  {label:<25} step p50 {m['step_p50_ms']:.3f} ms = {m['step_ratio']:.2f}x the floor "
+                f"  {label:<27} step p50 {m['step_p50_ms']:.3f} ms = {m['step_ratio']:.2f}x the floor "
                 f"(target <= {t['step_ratio_max']:g}x): {ok(m['step_ok'])}; {m['env_steps_per_s']:,.0f} env steps/s = "
                 f"{100 * m['rate_ratio']:.1f}% of the floor's rate (target >= {100 * t['rate_ratio_min']:.0f}%): "
                 f"{ok(m['rate_ok'])}"
