@@ -112,3 +112,29 @@ def test_bench_scale_reports_cost_per_agent_and_the_acceptance_lines(tmp_path) -
     if result["runs"][0]["cpu_per_decision"]:  # the runs outlasted a sample of /proc
         ratio = checks["CPU per decision, 2 / 1 agents"]
         assert ratio["limit"] == CPU_RATIO_LIMIT and ratio["value"] > 0
+
+
+@pytest.mark.parametrize("pattern", ["relay-work", "relay-binary"])
+def test_relay_work_codecs_carry_a_step_and_a_delta_rebuilds_the_store_field(pattern: str) -> None:
+    """Both codecs of the relay-work patterns round-trip an observation, an action and a learn batch, and the
+    store's deltas, written into a replica, give it the store's field bit for bit."""
+    from launch.tools.relay_work import CODECS, Learns, StepAct, StepObs, pack, unpack
+    from policy_store.params import FieldParams
+
+    codec = CODECS[pattern]
+    assert unpack(pack(b"ab", b"", b"c")) == [b"ab", b"", b"c"]
+    obs = StepObs(3, 4, 1.0, False, 0.0, np.array([0.0, 1.0, 0.0]), np.array([1, 1, 0], np.int8))
+    back = codec.read_obs(codec.obs(obs, 0))
+    assert (back.trial, back.step, back.reward, back.done) == (3, 4, 1.0, False)
+    assert np.array_equal(back.state, obs.state) and np.array_equal(back.mask, obs.mask)
+    assert codec.read_act(codec.act(obs, StepAct(2, 0.25))) == StepAct(2, 0.25)
+    rng = np.random.default_rng(0)
+    store, replica = CognitiveField(3, 3, FieldParams()), CognitiveField(3, 3, FieldParams())
+    for seq in range(1, 21):
+        learns = [(np.eye(3)[rng.integers(3)], int(rng.integers(3)), float(rng.random())) for _ in range(3)]
+        batch = codec.read_learns(codec.learns(Learns(1, 3 * seq - 2, 3, 3, learns)))
+        assert (batch.source, batch.first, len(batch.learns)) == (1, 3 * seq - 2, 3)
+        changed = {store.learn(s, a, q): None for s, a, q in batch.learns}
+        replica.set_nodes(*codec.read_delta(codec.delta(seq, store, list(changed), {1: 3 * seq})))
+    assert replica.n_nodes == store.n_nodes
+    assert all(np.array_equal(replica.node_weights(j), store.node_weights(j)) for j in range(store.n_nodes))

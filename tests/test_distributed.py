@@ -553,7 +553,7 @@ def test_bench_bus_smoke():
         assert system["missing"] == 0
     assert result["targets"] == {}  # no 3-agent row
     text = format_bus(result)
-    assert "client -> router -> client (R)" in text and "bare step, no falconet code" in text
+    assert "client -> router -> client (R)" in text and "floor step: world -> N agents" in text
     assert "peers, relay pattern" in text and "peers, relay-binary pattern" in text
     if Path("/proc/self/task").exists():  # Linux: every process's context switches per env step
         assert all(s["switches_per_step"]["world"] > 0 for s in result["system"])

@@ -2,8 +2,8 @@
 
 Three parts, each against a router that this process hosts as the launcher does: raw pub/sub and get latencies
 against helper subprocesses (`bench_raw`), the bare step of the system's shape with no falconet code over
-clients and over peers, and over peers the message patterns of a replica step and of a relaying world
-(`bench_floor`), and real distributed echo runs in each of SYSTEM_MODES (`bench_system`); `bench_bus` checks
+clients and over peers, and over peers the message patterns of a replica step and of a relaying world, the
+latter also with falconet's work per message (`bench_floor`), and real distributed echo runs in each of SYSTEM_MODES (`bench_system`); `bench_bus` checks
 the 3-agent runs against the bare peer floor of the same run. All use
 direct callbacks (wire.callback), as every falconet process does. docs/performance.md explains the numbers.
 """
@@ -83,7 +83,7 @@ def _helper(argv: list[str]) -> int:
     p.add_argument("--bare-world", type=int, default=None)
     p.add_argument("--bare-store", type=int, default=None)
     p.add_argument("--pattern", choices=FLOOR_PATTERNS, default="bare")
-    p.add_argument("--domain", default="echo")  # the relay-work pattern's domain
+    p.add_argument("--domain", default="echo")  # the domain of the relay-work and relay-binary patterns
     p.add_argument("--get-client", action="store_true")
     p.add_argument("--seconds", type=float, default=2.0)
     add_zenoh_args(p)
@@ -330,8 +330,8 @@ def bench_floor(
     pattern: str = "bare",
     domain: str = "echo",
 ) -> dict[str, Any]:
-    """The bare step of the system's shape, without falconet code: a world process puts one observation to each
-    of n agent processes and waits for their n actions (no store, no learner, no codec), all of them Zenoh
+    """The bare step of the system's shape ("bare": without falconet code): a world process puts one observation
+    to each of n agent processes and waits for their n actions (no store, no learner, no codec), all of them Zenoh
     clients of the router or peers linked directly (`transport`). It bounds from below what any design of this
     shape (one process per agent, one world) can reach over that transport. The first 10% of steps are
     dropped as warm-up. On Linux, also the CPU time per step of each of its processes (world, agents, this
@@ -369,9 +369,10 @@ def bench_floor(
             raise RuntimeError(f"the bare floor run with {n_agents} agent(s) timed out on a step")
         steps = all_steps[len(all_steps) // 10 :]
         out: dict[str, Any] = {"transport": transport, "pattern": pattern, "agents": n_agents, **_pct(steps)}
-        out["steps_per_s"] = len(steps) / sum(steps)
-        if "wall_s" in floor:  # a world with work between steps: its rate over the whole run
-            out["steps_per_s"] = len(all_steps) / floor["wall_s"]
+        if "env_steps" in floor:  # a world with work between steps: its env steps over the whole run
+            out["steps_per_s"] = floor["env_steps"] / floor["wall_s"]
+        else:
+            out["steps_per_s"] = len(steps) / sum(steps)
         if None not in cpu0 + cpu1:
             used = [b - a for a, b in zip(cast(list[float], cpu0), cast(list[float], cpu1))]
             per_step = {
@@ -788,7 +789,7 @@ def format_bus(result: dict[str, Any]) -> str:
         cpu = raw["router_get_round_trip"]["cpu_ms"]
         lines.append(f"  CPU of one router -> client get, all processes: {cpu:.3f} ms")
     lines.append("")
-    lines.append("bare step, no falconet code: world -> N agents -> world   step p50 ms | step p99 ms | steps/s")
+    lines.append("floor step: world -> N agents -> world (relay-*: with work)   step p50 ms | step p99 ms | steps/s")
     for f in result.get("floor", []):
         label = _floor_label(f)
         lines.append(
@@ -798,11 +799,11 @@ def format_bus(result: dict[str, Any]) -> str:
     cpu_floor = [f for f in result.get("floor", []) if f.get("cpu_per_step")]
     if cpu_floor:
         lines.append("")
-        lines.append("CPU per bare step (ms)                    world | agents |  store | router |  total")
+        lines.append("CPU per floor step (ms)                      world | agents |  store | router |  total")
         for f in cpu_floor:
             c = f["cpu_per_step"]
             lines.append(
-                f"  {f['agents']:>2} agent(s), {_floor_label(f):<24} {c['world_ms']:6.3f} | "
+                f"  {f['agents']:>2} agent(s), {_floor_label(f):<27} {c['world_ms']:6.3f} | "
                 f"{c['agents_ms']:6.3f} | {c['store_ms']:6.3f} | {c['router_ms']:6.3f} | {c['total_ms']:6.3f}"
             )
     lines.append("")

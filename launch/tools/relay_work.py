@@ -1,11 +1,10 @@
 """The relay floor with falconet's work per message: the "relay-work" and "relay-binary" patterns of `falconet
 bench bus`.
 
-A world that relays learns and deltas (docs/performance.md, "A world that relays learns and deltas") is not
-built. These patterns measure what it could reach before building it: the relay's messages (N observations
-each carrying the store's last delta, N actions each carrying the agent's learn batch, one message world ->
-store with the team's learn batches and its one delta back), and in every process the work a relaying
-system does per message with falconet's own pieces:
+A ceiling for a world that relays learns and deltas (docs/performance.md, "A world that relays learns and
+deltas"): the relay's messages (N observations each carrying the store's last delta, N actions each carrying
+the agent's learn batch, one message world -> store with the team's learn batches and its one delta back),
+and in every process the work a relaying system does per message with falconet's own pieces:
 
 - world: the domain (`make(domain)` with the run's world options: step, reset, trial boundaries), every
   observation built and encoded, every action decoded, the learn batches passed on as bytes;
@@ -20,8 +19,9 @@ system does per message with falconet's own pieces:
 stand-in for a leaner codec, to measure the codec's share. What both leave out, so they bound the relaying
 system from above: the lag bookkeeping and acks, the fault paths, the trial rows and stats, the log's fsync
 policy. One shared field with the domain's defaults (`RunConfig(domain)`: its FieldParams and world
-options); an agent's own learns reach its replica a step later (`--max-lag 1`). `falconet bench bus` runs
-them on echo; `bench_floor(..., domain="herding")` on herding.
+options). Each step waits for the store's answer as well as the actions, so an agent predicts with at most
+its last learn missing from its replica (the staleness of `--max-lag 1`). `falconet bench bus` runs them on
+echo; `bench_floor(..., domain="herding")` on any domain.
 """
 
 from __future__ import annotations
@@ -312,8 +312,9 @@ def work_world(
     session: zenoh.Session, root: str, n_agents: int, seconds: float, members: list[str], codec: Codec, domain: str
 ) -> int:
     """The relay-work world: steps the domain with the team's actions for `seconds`, relaying learns and
-    deltas; puts {"steps": step latencies (s), "cpu_s", "wall_s": the loop's CPU and wall time} to
-    <root>/floor as JSON (as the floor's world, with the wall time: the rate counts the work between steps)."""
+    deltas; puts {"steps": round-trip latencies (s), "cpu_s", "wall_s": the loop's CPU and wall time,
+    "env_steps": domain steps} to <root>/floor as JSON (as the floor's world; the rate is env_steps / wall_s,
+    as the system counts it: a trial's done round trip is not an env step)."""
     options = RunConfig(domain).world_options
     world = make(domain, **({**options, "n_agents": n_agents} if domain == "echo" else options))
     ids = world.possible_agents
@@ -325,7 +326,7 @@ def work_world(
     acts: dict[int, StepAct] = {}
     learns: list[bytes] = []
     delta: list[bytes] = []  # the store's last answer, not yet sent on
-    answered = [True]
+    answered = [True]  # the store has answered the world's last message (none yet: True)
 
     def on_act(sample: zenoh.Sample) -> None:
         parts = unpack(payload_bytes(sample.payload))
@@ -349,7 +350,7 @@ def work_world(
     watch.close()
     steps: list[float] = []
     cpu0, wall0 = time.process_time(), time.perf_counter()
-    trial, step = 1, 0  # trials count from 1
+    trial, step, env_steps = 1, 0, 0  # trials count from 1
     observations, infos = world.reset(seed=trial)
     rewards: dict[str, float] = {}
     done = False
@@ -357,9 +358,9 @@ def work_world(
     while not missing and time.monotonic() < end:
         with got:
             t0 = time.perf_counter()
-            # the team's learns of the last step go to the store while the agents decide; its delta (that of the
-            # step before) rides on these observations
-            if learns and answered[0]:
+            # the team's learns of the last step go to the store while the agents decide (the step waits for its
+            # answer too); the delta of the step before rides on these observations
+            if learns:
                 to_store.put(pack(*learns))
                 learns.clear()
                 answered[0] = False
@@ -370,7 +371,7 @@ def work_world(
                 r = float(rewards.get(agent, 0.0))
                 o = StepObs(trial, step, r, done, r, observations[agent], infos[agent]["action_mask"])
                 obs_pubs[i].put(pack(codec.obs(o, i), *extra))
-            if not got.wait_for(lambda: len(acts) == n_agents, timeout=2.0):
+            if not got.wait_for(lambda: len(acts) == n_agents and answered[0], timeout=2.0):
                 break
             steps.append(time.perf_counter() - t0)
             chosen = {ids[i]: a.action or 0 for i, a in acts.items()}  # (a done step's acks: not stepped)
@@ -379,8 +380,8 @@ def work_world(
             observations, infos = world.reset(seed=trial)
             continue
         observations, rewards, terminated, truncated, infos = world.step(chosen)
-        step += 1
+        step, env_steps = step + 1, env_steps + 1
         done = any(terminated.values()) or any(truncated.values())
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
-    session.put(f"{root}/floor", json.dumps({"steps": steps, "cpu_s": cpu, "wall_s": wall}))
+    session.put(f"{root}/floor", json.dumps({"steps": steps, "cpu_s": cpu, "wall_s": wall, "env_steps": env_steps}))
     return 0 if steps else 1
