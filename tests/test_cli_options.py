@@ -162,8 +162,8 @@ def test_options_and_params_reach_the_run_config(tmp_path, monkeypatch):
 def test_the_herding_defaults_and_presets_reach_the_run_config(tmp_path, capsys, monkeypatch):
     """Herding runs default to the encircling sheep in ego frames on the generalising field (NAM: a TD rate that
     settles and an exploration floor of 0.03; joint: team weight 1, no team part, initial Q 0.1, a constant rate
-    and the floor 0.02); --preset sets named options
-    and parameters under those given; an unknown preset, or one of another domain, exits 2 naming it."""
+    and the floor 0.02); --preset sets named options and parameters under those given; an unknown preset, or
+    one of another domain, exits 2 naming it."""
     argv = ["run", "herding", "--mode", "inprocess", "--trials", "2", "--out", str(tmp_path / "out")]
     seen = _capture_run(monkeypatch)
     assert main(argv) == Exit.OK
