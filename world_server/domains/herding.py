@@ -265,7 +265,8 @@ class HerdingWorld(ParallelWorld):
             raise RuntimeError("step() called on a finished trial; call reset()")
         shepherds, n = self.shepherds, self.size
         potential = self.sheep_potential() if self.progress else 0.0
-        before = hybrid_rewards_each(shepherds, self.targets()) if self.hybrid_potential else None
+        u = self.hybrid_potential
+        before = hybrid_rewards_each(shepherds, self.targets()) if u else [0.0] * len(shepherds)  # h(s)
         occupied = {*shepherds, *self.on_field()}
         for i, action in enumerate(self._member_actions(actions)):
             dx, dy = MOVES[self._world_moves[i][action]]
@@ -288,13 +289,9 @@ class HerdingWorld(ParallelWorld):
             rewards = [corralled] * len(shepherds)
         else:
             rewards = hybrid_rewards_each(shepherds, targets)
-            if self.hybrid != 1.0 or self.progress or before is not None:
+            if self.hybrid != 1.0 or self.progress or u:
                 shaping = self.sheep_potential() - potential if self.progress else 0.0
-                u = self.hybrid_potential
-                rewards = [
-                    self.hybrid * r + shaping + (u * (r - b) if before is not None else 0.0)
-                    for r, b in zip(rewards, before or rewards)
-                ]
+                rewards = [self.hybrid * r + shaping + u * (r - b) for r, b in zip(rewards, before)]
         obs, infos = self._observations(targets), self._infos(flock)
         agents = self.agents
         if terminated or truncated:
