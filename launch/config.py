@@ -68,9 +68,10 @@ DOMAIN_PARAMS: dict[str, dict[str, Any]] = {
     },
     # Each herding team learns at its own setting (docs/tuning.md). NAM: a TD rate that settles, 0.1 down to
     # 0.05 at trial 2,500, so the merged values stop swinging once learnt ("a TD rate that settles"), and an
-    # exploration floor of 0.03, with which a field stuck on holding the sheep leaves it (E3). CAT: a
-    # finer state vigilance, 0.9, and the exploration floor of the exact table, 0.005 ("CAT at its own setting"): its richer state merged at 0.85
-    # shares one value over states that need different moves, and collapses or sticks on a third of the seeds.
+    # exploration floor of 0.03, with which a field stuck on holding the sheep leaves it (E3). CAT: a finer state
+    # vigilance, 0.9, and the exploration floor of the exact table, 0.005 ("CAT at its own setting"): its richer
+    # state merged at 0.85 shares one value over states that need different moves, and collapses or sticks on a
+    # third of the seeds.
     # Joint: an untried joint action reads 0.1, above the values far from the sheep and below those near it, so
     # the greedy team tries new joint moves where it gets nowhere and keeps what brings it close (0.2 tries
     # untried moves everywhere: a random walk; "the joint team with progress reward, optimism, vigilance and

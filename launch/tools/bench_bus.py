@@ -3,9 +3,10 @@
 Three parts, each against a router that this process hosts as the launcher does: raw pub/sub and get latencies
 against helper subprocesses (`bench_raw`), the bare step of the system's shape with no falconet code over
 clients and over peers, and over peers the message patterns of a replica step and of a relaying world, the
-latter also with falconet's work per message (`bench_floor`), and real distributed echo runs in each of SYSTEM_MODES (`bench_system`); `bench_bus` checks
-the 3-agent runs against the bare peer floor of the same run. All use
-direct callbacks (wire.callback), as every falconet process does. docs/performance.md explains the numbers.
+latter also with falconet's work per message (`bench_floor`), and real distributed echo runs in each of
+SYSTEM_MODES (`bench_system`); `bench_bus` checks the 3-agent runs against the bare peer floor of the same run.
+All use direct callbacks (wire.callback), as every falconet process does. docs/performance.md explains the
+numbers.
 """
 
 from __future__ import annotations
@@ -122,10 +123,7 @@ def _helper(argv: list[str]) -> int:
 
         session.declare_subscriber(f"{root}/ping", callback(on_ping))
         session.declare_queryable(f"{root}/rtt", callback(on_query))
-        session.declare_subscriber(f"{root}/quit", callback(lambda _s: stop.set("quit")))
-        token = session.liveliness().declare_token(f"{root}/alive")
-        stop.wait(60.0)
-        token.undeclare()
+        relay_work.serve_until_quit(session, root, "alive", stop, 60.0)
     return 0
 
 
@@ -167,10 +165,7 @@ def _bare_agent(session: zenoh.Session, root: str, index: int, stop: StopFlag, p
     else:
         payload = b"a" * (ACT_BYTES + LEARNS_BYTES if pattern == "relay" else 8)
         session.declare_subscriber(f"{root}/obs/{index}", callback(lambda _s: act.put(payload)))
-    session.declare_subscriber(f"{root}/quit", callback(lambda _s: stop.set("quit")))
-    token = session.liveliness().declare_token(f"{root}/bare/{index}")
-    stop.wait(120.0)
-    token.undeclare()
+    relay_work.serve_until_quit(session, root, f"bare/{index}", stop)
     return 0
 
 
@@ -196,10 +191,7 @@ def _bare_store(session: zenoh.Session, root: str, n_agents: int, stop: StopFlag
     else:
         out = session.declare_publisher(f"{root}/relay/out")
         session.declare_subscriber(f"{root}/relay/in", callback(lambda _s: out.put(b"d" * size)))
-    session.declare_subscriber(f"{root}/quit", callback(lambda _s: stop.set("quit")))
-    token = session.liveliness().declare_token(f"{root}/bare/store")
-    stop.wait(120.0)
-    token.undeclare()
+    relay_work.serve_until_quit(session, root, "bare/store", stop)
     return 0
 
 

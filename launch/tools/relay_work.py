@@ -87,6 +87,12 @@ class Learns(NamedTuple):
     learns: list[tuple[np.ndarray, int, float]]
 
 
+def _weights(field: CognitiveField, nodes: list[int]) -> np.ndarray:
+    """The templates of `nodes` as rows (len(nodes) x state_dim + n_actions + 2), as a delta carries them."""
+    width = field.state_dim + field.n_actions + 2
+    return np.array([field.node_weights(j) for j in nodes]).reshape(len(nodes), width)
+
+
 class WireCodec:
     """falconet's codec (wire)."""
 
@@ -137,7 +143,6 @@ class WireCodec:
 
     @staticmethod
     def delta(seq: int, field: CognitiveField, nodes: list[int], applied: dict[int, int]) -> bytes:
-        width = field.state_dim + field.n_actions + 2
         return Delta(
             field=FIELD,
             incarnation=1,
@@ -146,7 +151,7 @@ class WireCodec:
             n_actions=field.n_actions,
             n_nodes=field.n_nodes,
             nodes=np.array(nodes, np.uint32),
-            weights=np.array([field.node_weights(j) for j in nodes]).reshape(len(nodes), width),
+            weights=_weights(field, nodes),
             applied={f"agent-{k}": v for k, v in applied.items()},
         ).encode()
 
@@ -204,9 +209,8 @@ class BinaryCodec:
 
     @classmethod
     def delta(cls, seq: int, field: CognitiveField, nodes: list[int], applied: dict[int, int]) -> bytes:
-        width = field.state_dim + field.n_actions + 2
-        weights = np.array([field.node_weights(j) for j in nodes]).reshape(len(nodes), width)
-        head = cls.DELTA.pack(seq, field.n_nodes, len(nodes), width)
+        weights = _weights(field, nodes)
+        head = cls.DELTA.pack(seq, field.n_nodes, len(nodes), weights.shape[1])
         return head + np.array(nodes, np.uint32).tobytes() + weights.tobytes()
 
     @classmethod
@@ -235,12 +239,13 @@ class _Replica:
         self.learns.append((state, action, q))
 
 
-def _serve(session: zenoh.Session, root: str, name: str, stop: StopFlag) -> None:
-    """Declare this process's liveliness token bare/<name>, wait for the quit message, undeclare it."""
+def serve_until_quit(session: zenoh.Session, root: str, token: str, stop: StopFlag, seconds: float = 120.0) -> None:
+    """Declare the liveliness token <root>/<token> and hold it until the quit message on <root>/quit (or
+    `seconds`): the life of every helper process of `falconet bench bus` once its callbacks are declared."""
     session.declare_subscriber(f"{root}/quit", callback(lambda _s: stop.set("quit")))
-    token = session.liveliness().declare_token(f"{root}/bare/{name}")
-    stop.wait(120.0)
-    token.undeclare()
+    alive = session.liveliness().declare_token(f"{root}/{token}")
+    stop.wait(seconds)
+    alive.undeclare()
 
 
 def work_agent(session: zenoh.Session, root: str, index: int, stop: StopFlag, codec: Codec, domain: str) -> int:
@@ -275,7 +280,7 @@ def work_agent(session: zenoh.Session, root: str, index: int, stop: StopFlag, co
         act.put(pack(*reply))
 
     session.declare_subscriber(f"{root}/obs/{index}", callback(on_obs))
-    _serve(session, root, str(index), stop)
+    serve_until_quit(session, root, f"bare/{index}", stop)
     return 0
 
 
@@ -303,7 +308,7 @@ def work_store(session: zenoh.Session, root: str, stop: StopFlag, codec: Codec, 
         out.put(codec.delta(seq[0], fields[0], list(changed), applied))
 
     session.declare_subscriber(f"{root}/relay/in", callback(on_learns))
-    _serve(session, root, "store", stop)
+    serve_until_quit(session, root, "bare/store", stop)
     os.close(log_fd)
     return 0
 
