@@ -138,3 +138,12 @@ def test_relay_work_codecs_carry_a_step_and_a_delta_rebuilds_the_store_field(pat
         replica.set_nodes(*codec.read_delta(codec.delta(seq, store, list(changed), {1: 3 * seq})))
     assert replica.n_nodes == store.n_nodes
     assert all(np.array_equal(replica.node_weights(j), store.node_weights(j)) for j in range(store.n_nodes))
+
+
+def test_bench_bus_refuses_a_work_budget_it_cannot_run() -> None:
+    from launch.tools.bench_bus import bench_floor, bus_main
+
+    with pytest.raises(ValueError, match="--budget values must lie in"):
+        bus_main(["--budget", "0"])
+    with pytest.raises(ValueError, match="work_us must lie in"):
+        bench_floor(None, "tcp/127.0.0.1:1", 3, 1.0, "peer", "relay-work", work_us=10.0)  # type: ignore[arg-type]

@@ -523,10 +523,11 @@ def test_control_done_ends_an_agent(router, procs):
 @pytest.mark.integration
 def test_bench_bus_smoke():
     """`falconet bench bus` in miniature: raw latencies, the floor and one system run over clients and over
-    peers, positive and formatted."""
-    from launch.tools.bench_bus import SYSTEM_MODES, bench_bus, format_bus
+    peers, positive and formatted; with --budget, the patterns whose agents spend the work they were given."""
+    from launch.tools.bench_bus import BUDGET_AGENTS, BUDGET_PATTERNS, SYSTEM_MODES, bench_bus, format_bus
 
-    result = bench_bus((1,), seconds=0.2, trials=3)
+    work_us = 300.0
+    result = bench_bus((1,), seconds=0.2, trials=3, budget=(work_us,))
     raw = result["raw"]
     for name in (
         "pubsub_one_way",
@@ -562,3 +563,10 @@ def test_bench_bus_smoke():
         assert {"world_ms", "store_ms", "agents_ms"} <= system["callback_cpu_per_step"].keys()
         assert all(v > 0 for v in system["callback_cpu_per_step"].values())
     assert "CPU per env step in falconet's callbacks" in text
+    budget = result["budget"]
+    assert [(r["pattern"], r["work_us"]) for r in budget] == [("bare", 0.0)] + [(p, work_us) for p in BUDGET_PATTERNS]
+    for row in budget[1:]:
+        assert row["agents"] == BUDGET_AGENTS and row["rate_ratio"] > 0 and isinstance(row["targets_ok"], bool)
+        if "cpu_per_step" in row:  # Linux: every agent spent the work on every observation
+            assert row["cpu_per_step"]["agents_ms"] >= 0.9 * BUDGET_AGENTS * work_us / 1e3
+    assert f"budget ({BUDGET_AGENTS} agents, peers)" in text and "relay          300" in text

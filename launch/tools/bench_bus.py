@@ -63,6 +63,11 @@ FLOOR_PATTERNS = ("bare", "replica", "relay", "relay-work", "relay-binary")
 relaying learns and deltas, with echo-sized payloads; "relay-work" and "relay-binary": the relay with
 falconet's learner, field and domain doing each message's work, encoded with falconet's codec or with fixed
 binary layouts (launch.tools.relay_work)."""
+BUDGET_PATTERNS = ("bare", "replica", "relay")
+"""The message patterns of `falconet bench bus --budget`: each with agents that do a fixed amount of work per
+observation (`bench_floor(..., work_us=)`), against the bare 3-agent floor with none."""
+BUDGET_AGENTS = 3
+"""The team of the budget runs: that of the targets."""
 OBS_BYTES, ACT_BYTES, LEARNS_BYTES = 144, 66, 141
 """Payload sizes (bytes) of an echo step's observation, action and one agent's learn batch of one learn, as
 the system sends them (counted on the bus, 3 and 8 agents, replica over peers)."""
@@ -85,6 +90,7 @@ def _helper(argv: list[str]) -> int:
     p.add_argument("--bare-store", type=int, default=None)
     p.add_argument("--pattern", choices=FLOOR_PATTERNS, default="bare")
     p.add_argument("--domain", default="echo")  # the domain of the relay-work and relay-binary patterns
+    p.add_argument("--work-us", type=float, default=0.0)  # the bytes-only agents' busy work per observation
     p.add_argument("--get-client", action="store_true")
     p.add_argument("--seconds", type=float, default=2.0)
     add_zenoh_args(p)
@@ -104,7 +110,7 @@ def _helper(argv: list[str]) -> int:
         if codec is not None and args.bare_store is not None:
             return relay_work.work_store(session, root, stop, codec, args.domain)
         if args.bare_agent is not None:
-            return _bare_agent(session, root, args.bare_agent, stop, args.pattern)
+            return _bare_agent(session, root, args.bare_agent, stop, args.pattern, args.work_us * 1e-6)
         if args.bare_world is not None:
             return _bare_world(session, root, args.bare_world, args.seconds, args.pattern)
         if args.bare_store is not None:
@@ -146,25 +152,36 @@ def _get_client(session: zenoh.Session, root: str, seconds: float) -> int:
     return 0 if rtt else 1
 
 
-def _bare_agent(session: zenoh.Session, root: str, index: int, stop: StopFlag, pattern: str = "bare") -> int:
+def _busy(seconds: float) -> None:
+    """Spend `seconds` of this thread's CPU time (a stand-in for a decision's work)."""
+    end = time.thread_time() + seconds
+    while time.thread_time() < end:
+        pass
+
+
+def _bare_agent(
+    session: zenoh.Session, root: str, index: int, stop: StopFlag, pattern: str = "bare", work_s: float = 0.0
+) -> int:
     """A floor agent: answers every observation on obs/<index> with an action on act/<index>, from the callback
     (like agent_node, with no decoding, learner or store): 8 bytes in the "bare" pattern; in "replica" an
     echo-sized learn batch to the store stand-in first, then an echo-sized action (and it receives the step's
-    delta); in "relay" one action of the size of an echo action carrying its learn batch."""
+    delta); in "relay" one action of the size of an echo action carrying its learn batch. With `work_s`, each
+    observation first costs that much of the callback thread's CPU (seconds; _busy)."""
     act = session.declare_publisher(f"{root}/act/{index}")
-    if pattern == "replica":
-        learns = session.declare_publisher(f"{root}/learns/{index}")
+    learns = session.declare_publisher(f"{root}/learns/{index}") if pattern == "replica" else None
+    if learns is not None:
         session.declare_subscriber(f"{root}/delta", callback(lambda _s: None))
-        action = b"a" * ACT_BYTES
+    size = {"replica": ACT_BYTES, "relay": ACT_BYTES + LEARNS_BYTES}.get(pattern, 8)
+    action = b"a" * size
 
-        def on_obs(_sample: zenoh.Sample) -> None:
+    def on_obs(_sample: zenoh.Sample) -> None:
+        if work_s:
+            _busy(work_s)
+        if learns is not None:
             learns.put(b"l" * LEARNS_BYTES)
-            act.put(action)
+        act.put(action)
 
-        session.declare_subscriber(f"{root}/obs/{index}", callback(on_obs))
-    else:
-        payload = b"a" * (ACT_BYTES + LEARNS_BYTES if pattern == "relay" else 8)
-        session.declare_subscriber(f"{root}/obs/{index}", callback(lambda _s: act.put(payload)))
+    session.declare_subscriber(f"{root}/obs/{index}", callback(on_obs))
     relay_work.serve_until_quit(session, root, f"bare/{index}", stop)
     return 0
 
@@ -321,6 +338,7 @@ def bench_floor(
     transport: str = "client",
     pattern: str = "bare",
     domain: str = "echo",
+    work_us: float = 0.0,
 ) -> dict[str, Any]:
     """The bare step of the system's shape ("bare": without falconet code): a world process puts one observation
     to each of n agent processes and waits for their n actions (no store, no learner, no codec), all of them Zenoh
@@ -332,12 +350,15 @@ def bench_floor(
     `pattern` (FLOOR_PATTERNS): "bare" as above; "replica" and "relay" add a store stand-in process and the
     messages of a replica step or of a world relaying learns and deltas, with echo-sized payloads (_bare_agent,
     _bare_store, _bare_world): the floor of each design; "relay-work" and "relay-binary" the relay with falconet's
-    work per message on `domain`'s world and field (launch.tools.relay_work)."""
+    work per message on `domain`'s world and field (launch.tools.relay_work). `work_us` (bare, replica and relay):
+    every agent first spends that many microseconds of CPU on each observation, a decision's work."""
     if pattern not in FLOOR_PATTERNS:
         raise ValueError(f"pattern must be one of {', '.join(FLOOR_PATTERNS)}, got {pattern!r}")
+    if (work_us and pattern not in BUDGET_PATTERNS) or not 0 <= work_us <= 1e5:
+        raise ValueError(f"work_us must lie in [0, 1e5] and needs a pattern of {BUDGET_PATTERNS}, got {work_us!r}")
     run = f"floor{n_agents}{transport[0]}{pattern}-{int(time.time() * 1e3) % 10**8}"
     root = f"bench/{run}"
-    base = _helper_argv(endpoint, run, transport, "--pattern", pattern, "--domain", domain)
+    base = _helper_argv(endpoint, run, transport, "--pattern", pattern, "--domain", domain, "--work-us", str(work_us))
     report = _Report(session, f"{root}/floor")
     procs = [subprocess.Popen(base + ["--bare-agent", str(i)], stdin=subprocess.DEVNULL) for i in range(n_agents)]
     if pattern != "bare":
@@ -360,7 +381,8 @@ def bench_floor(
         if not all_steps:
             raise RuntimeError(f"the bare floor run with {n_agents} agent(s) timed out on a step")
         steps = all_steps[len(all_steps) // 10 :]
-        out: dict[str, Any] = {"transport": transport, "pattern": pattern, "agents": n_agents, **_pct(steps)}
+        out: dict[str, Any] = {"transport": transport, "pattern": pattern, "agents": n_agents, "work_us": work_us}
+        out.update(_pct(steps))
         if "env_steps" in floor:  # a world with work between steps: its env steps over the whole run
             out["steps_per_s"] = floor["env_steps"] / floor["wall_s"]
         else:
@@ -683,9 +705,11 @@ def bench_bus(
     seconds: float = 2.0,
     trials: int = 200,
     modes: tuple[tuple[str, dict[str, Any]], ...] = SYSTEM_MODES,
+    budget: tuple[float, ...] = (),
 ) -> dict[str, Any]:
     """The raw, floor (clients and peers) and system (each of `modes`) measurements, and the 3-agent runs
-    against STEP_TARGET_X and RATE_TARGET of the bare peer floor."""
+    against STEP_TARGET_X and RATE_TARGET of the bare peer floor. With `budget` (microseconds), also each of
+    BUDGET_PATTERNS with BUDGET_AGENTS agents doing that much work per observation (bench_budget)."""
     machine = _machine()  # before the bench adds its own load
     router = local_router()
     session = cast(zenoh.Session, router.session)  # an open router has its session
@@ -697,6 +721,7 @@ def bench_bus(
         ]
         with tempfile.TemporaryDirectory(prefix="falconet-bench-") as tmp:
             system = [bench_system(n, trials, Path(tmp), router.endpoint, session, m) for m in modes for n in agents]
+        budget_rows = bench_budget(session, router.endpoint, budget, seconds) if budget else []
     finally:
         router.close()
     targets: dict[str, Any] = {}
@@ -733,7 +758,24 @@ def bench_bus(
                     "rate_ratio": rate_ratio,
                     "rate_ok": rate_ratio >= RATE_TARGET,
                 }
-    return {"raw": raw, "floor": floor, "system": system, "targets": targets, "machine": machine}
+    out = {"raw": raw, "floor": floor, "system": system, "targets": targets, "machine": machine}
+    return {**out, "budget": budget_rows} if budget else out
+
+
+def bench_budget(session: zenoh.Session, endpoint: str, work_us: tuple[float, ...], seconds: float) -> list[dict]:
+    """How much work per decision the targets leave: the bare BUDGET_AGENTS-agent peer floor, then each of
+    BUDGET_PATTERNS with agents that spend each of `work_us` (microseconds of CPU) on every observation, each row
+    with its step and rate against that bare floor and whether both targets hold. No world or store work is
+    added, so each row bounds what a design of that message pattern can spend per decision."""
+    bare = bench_floor(session, endpoint, BUDGET_AGENTS, seconds, "peer")
+    rows = [bare]
+    for pattern in BUDGET_PATTERNS:
+        for work in work_us:
+            row = bench_floor(session, endpoint, BUDGET_AGENTS, seconds, "peer", pattern, work_us=work)
+            step_ratio, rate_ratio = row["p50_ms"] / bare["p50_ms"], row["steps_per_s"] / bare["steps_per_s"]
+            ok = step_ratio <= STEP_TARGET_X and rate_ratio >= RATE_TARGET
+            rows.append({**row, "step_ratio": step_ratio, "rate_ratio": rate_ratio, "targets_ok": ok})
+    return rows
 
 
 def _machine() -> str:
@@ -856,8 +898,28 @@ def format_bus(result: dict[str, Any]) -> str:
                 f"{100 * m['rate_ratio']:.1f}% of the floor's rate (target >= {100 * t['rate_ratio_min']:.0f}%): "
                 f"{ok(m['rate_ok'])}"
             )
+    if result.get("budget"):
+        lines += ["", *format_budget(result["budget"])]
     lines.append(f"machine: {result['machine']}")
     return "\n".join(lines)
+
+
+def format_budget(rows: list[dict[str, Any]]) -> list[str]:
+    """The lines of bench_budget's table: the bare floor, then a line per pattern and work."""
+    bare = rows[0]
+    lines = [
+        f"budget ({BUDGET_AGENTS} agents, peers): work per observation in every agent, against the bare floor "
+        f"of {bare['p50_ms']:.3f} ms, {bare['steps_per_s']:,.0f} steps/s",
+        "  pattern    work µs | step p50 ms |   x floor | steps/s | % of floor's rate | CPU per step ms | targets",
+    ]
+    for r in rows[1:]:
+        cpu = r.get("cpu_per_step", {}).get("total_ms", float("nan"))
+        lines.append(
+            f"  {r['pattern']:<9} {r['work_us']:8.0f} | {r['p50_ms']:11.3f} | {r['step_ratio']:8.2f}x | "
+            f"{r['steps_per_s']:7,.0f} | {100 * r['rate_ratio']:16.1f}% | {cpu:15.3f} | "
+            f"{'both hold' if r['targets_ok'] else 'missed'}"
+        )
+    return lines
 
 
 def _floor_label(f: dict[str, Any]) -> str:
@@ -874,11 +936,22 @@ def bus_main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--seconds", type=float, default=2.0, help="seconds per raw measurement (default 2)")
     p.add_argument("--trials", type=int, default=200, help="echo trials (10 steps each) per team size (default 200)")
+    p.add_argument(
+        "--budget",
+        type=float,
+        nargs="+",
+        default=[],
+        metavar="US",
+        help=f"also the floor patterns {', '.join(BUDGET_PATTERNS)} with {BUDGET_AGENTS} agents that each spend US "
+        "microseconds of CPU on every observation, against the targets (docs/performance.md, 'The budget per decision')",
+    )
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the numbers to FILE")
     args = p.parse_args(argv)
     if any(n < 1 for n in args.agents) or args.seconds <= 0 or args.trials < 1:
         raise ValueError("--agents, --seconds and --trials must be positive")
-    result = bench_bus(tuple(args.agents), args.seconds, args.trials)
+    if any(not 0 < w <= 1e5 for w in args.budget):
+        raise ValueError(f"--budget values must lie in (0, 100000] microseconds, got {args.budget}")
+    result = bench_bus(tuple(args.agents), args.seconds, args.trials, budget=tuple(args.budget))
     print(format_bus(result))
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
