@@ -566,7 +566,7 @@ def test_bench_bus_smoke():
     budget = result["budget"]
     assert [(r["pattern"], r["work_us"]) for r in budget] == [("bare", 0.0)] + [(p, work_us) for p in BUDGET_PATTERNS]
     for row in budget[1:]:
-        assert row["agents"] == BUDGET_AGENTS and row["rate_ratio"] > 0 and isinstance(row["targets_ok"], bool)
-        if "cpu_per_step" in row:  # Linux: every agent spent the work on every observation
-            assert row["cpu_per_step"]["agents_ms"] >= 0.9 * BUDGET_AGENTS * work_us / 1e3
+        assert row["agents"] == BUDGET_AGENTS and row["step_ratio"] > 0 and row["rate_ratio"] > 0
+        if "cpu_per_step" in row:  # Linux: every agent spent the work on every observation (/proc counts in ticks)
+            assert row["cpu_per_step"]["agents_ms"] >= 0.5 * BUDGET_AGENTS * work_us / 1e3
     assert f"budget ({BUDGET_AGENTS} agents, peers)" in text and "relay          300" in text

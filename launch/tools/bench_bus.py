@@ -68,6 +68,8 @@ BUDGET_PATTERNS = ("bare", "replica", "relay")
 observation (`bench_floor(..., work_us=)`), against the bare 3-agent floor with none."""
 BUDGET_AGENTS = 3
 """The team of the budget runs: that of the targets."""
+MAX_WORK_US = 1e5
+"""The most work per observation (microseconds) a budget run takes: 0.1 s, which already stalls a step."""
 OBS_BYTES, ACT_BYTES, LEARNS_BYTES = 144, 66, 141
 """Payload sizes (bytes) of an echo step's observation, action and one agent's learn batch of one learn, as
 the system sends them (counted on the bus, 3 and 8 agents, replica over peers)."""
@@ -354,8 +356,10 @@ def bench_floor(
     every agent first spends that many microseconds of CPU on each observation, a decision's work."""
     if pattern not in FLOOR_PATTERNS:
         raise ValueError(f"pattern must be one of {', '.join(FLOOR_PATTERNS)}, got {pattern!r}")
-    if (work_us and pattern not in BUDGET_PATTERNS) or not 0 <= work_us <= 1e5:
-        raise ValueError(f"work_us must lie in [0, 1e5] and needs a pattern of {BUDGET_PATTERNS}, got {work_us!r}")
+    if (work_us and pattern not in BUDGET_PATTERNS) or not 0 <= work_us <= MAX_WORK_US:
+        raise ValueError(
+            f"work_us must lie in [0, {MAX_WORK_US:g}] and needs a pattern of {BUDGET_PATTERNS}, got {work_us!r}"
+        )
     run = f"floor{n_agents}{transport[0]}{pattern}-{int(time.time() * 1e3) % 10**8}"
     root = f"bench/{run}"
     base = _helper_argv(endpoint, run, transport, "--pattern", pattern, "--domain", domain, "--work-us", str(work_us))
@@ -737,9 +741,8 @@ def bench_bus(
         targets["patterns"] = {  # what each design's message pattern alone costs against the target's floor
             f["pattern"]: {
                 "step_p50_ms": f["p50_ms"],
-                "step_ratio": f["p50_ms"] / bare["p50_ms"],
                 "steps_per_s": f["steps_per_s"],
-                "rate_ratio": f["steps_per_s"] / bare["steps_per_s"],
+                **against_floor(f["p50_ms"], f["steps_per_s"], bare),
                 "cpu_ratio": f["cpu_per_step"]["total_ms"] / bare["cpu_per_step"]["total_ms"]
                 if "cpu_per_step" in f and "cpu_per_step" in bare
                 else None,
@@ -749,20 +752,29 @@ def bench_bus(
         }
         for s in system:
             if s["agents"] == 3:
-                step_ratio, rate_ratio = s["step_p50_ms"] / bare["p50_ms"], s["env_steps_per_s"] / bare["steps_per_s"]
                 targets["modes"][s["mode"]] = {
                     "step_p50_ms": s["step_p50_ms"],
-                    "step_ratio": step_ratio,
-                    "step_ok": step_ratio <= STEP_TARGET_X,
                     "env_steps_per_s": s["env_steps_per_s"],
-                    "rate_ratio": rate_ratio,
-                    "rate_ok": rate_ratio >= RATE_TARGET,
+                    **against_floor(s["step_p50_ms"], s["env_steps_per_s"], bare),
                 }
-    out = {"raw": raw, "floor": floor, "system": system, "targets": targets, "machine": machine}
-    return {**out, "budget": budget_rows} if budget else out
+    return {"raw": raw, "floor": floor, "system": system, "targets": targets, "machine": machine, "budget": budget_rows}
 
 
-def bench_budget(session: zenoh.Session, endpoint: str, work_us: tuple[float, ...], seconds: float) -> list[dict]:
+def against_floor(step_p50_ms: float, steps_per_s: float, bare: dict[str, Any]) -> dict[str, Any]:
+    """A run's step p50 and rate as multiples of the bare floor row `bare`, and whether each meets its target
+    (step_ratio <= STEP_TARGET_X, rate_ratio >= RATE_TARGET)."""
+    step_ratio, rate_ratio = step_p50_ms / bare["p50_ms"], steps_per_s / bare["steps_per_s"]
+    return {
+        "step_ratio": step_ratio,
+        "step_ok": step_ratio <= STEP_TARGET_X,
+        "rate_ratio": rate_ratio,
+        "rate_ok": rate_ratio >= RATE_TARGET,
+    }
+
+
+def bench_budget(
+    session: zenoh.Session, endpoint: str, work_us: tuple[float, ...], seconds: float
+) -> list[dict[str, Any]]:
     """How much work per decision the targets leave: the bare BUDGET_AGENTS-agent peer floor, then each of
     BUDGET_PATTERNS with agents that spend each of `work_us` (microseconds of CPU) on every observation, each row
     with its step and rate against that bare floor and whether both targets hold. No world or store work is
@@ -772,9 +784,7 @@ def bench_budget(session: zenoh.Session, endpoint: str, work_us: tuple[float, ..
     for pattern in BUDGET_PATTERNS:
         for work in work_us:
             row = bench_floor(session, endpoint, BUDGET_AGENTS, seconds, "peer", pattern, work_us=work)
-            step_ratio, rate_ratio = row["p50_ms"] / bare["p50_ms"], row["steps_per_s"] / bare["steps_per_s"]
-            ok = step_ratio <= STEP_TARGET_X and rate_ratio >= RATE_TARGET
-            rows.append({**row, "step_ratio": step_ratio, "rate_ratio": rate_ratio, "targets_ok": ok})
+            rows.append({**row, **against_floor(row["p50_ms"], row["steps_per_s"], bare)})
     return rows
 
 
@@ -917,7 +927,7 @@ def format_budget(rows: list[dict[str, Any]]) -> list[str]:
         lines.append(
             f"  {r['pattern']:<9} {r['work_us']:8.0f} | {r['p50_ms']:11.3f} | {r['step_ratio']:8.2f}x | "
             f"{r['steps_per_s']:7,.0f} | {100 * r['rate_ratio']:16.1f}% | {cpu:15.3f} | "
-            f"{'both hold' if r['targets_ok'] else 'missed'}"
+            f"{'both hold' if r['step_ok'] and r['rate_ok'] else 'missed'}"
         )
     return lines
 
@@ -943,14 +953,15 @@ def bus_main(argv: list[str] | None = None) -> int:
         default=[],
         metavar="US",
         help=f"also the floor patterns {', '.join(BUDGET_PATTERNS)} with {BUDGET_AGENTS} agents that each spend US "
-        "microseconds of CPU on every observation, against the targets (docs/performance.md, 'The budget per decision')",
+        "microseconds of CPU on every observation, against the targets (docs/performance.md, 'The budget per "
+        "decision')",
     )
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the numbers to FILE")
     args = p.parse_args(argv)
     if any(n < 1 for n in args.agents) or args.seconds <= 0 or args.trials < 1:
         raise ValueError("--agents, --seconds and --trials must be positive")
-    if any(not 0 < w <= 1e5 for w in args.budget):
-        raise ValueError(f"--budget values must lie in (0, 100000] microseconds, got {args.budget}")
+    if any(not 0 < w <= MAX_WORK_US for w in args.budget):
+        raise ValueError(f"--budget values must lie in (0, {MAX_WORK_US:g}] microseconds, got {args.budget}")
     result = bench_bus(tuple(args.agents), args.seconds, args.trials, budget=tuple(args.budget))
     print(format_bus(result))
     if args.json:
